@@ -1,0 +1,88 @@
+"""From the validated fleet file to the controller's objects (one place for each mapping)."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from agents.config import (
+    BoxObstacle,
+    ColumnObstacle,
+    ControlConfig,
+    FleetConfig,
+    PrismObstacle,
+    SphereObstacle,
+)
+from agents.control import obstacles as geo
+from agents.control.controller import ControlParams
+from agents.control.graph import adjacency
+from agents.control.limits import VelocityLimits
+
+
+def velocity_limits(control: ControlConfig) -> VelocityLimits:
+    v = control.velocity_limits
+    return VelocityLimits(
+        max_speed_m_s=v.max_speed_m_s,
+        max_horizontal_m_s=v.max_horizontal_m_s,
+        max_axis_m_s=v.max_axis_m_s,
+        max_up_m_s=v.max_up_m_s,
+        max_down_m_s=v.max_down_m_s,
+    )
+
+
+def control_params(cfg: FleetConfig) -> ControlParams:
+    c = cfg.control
+    e = c.agent_ellipsoid
+    return ControlParams(
+        law=c.law,
+        k=c.finite.k,
+        k_f=c.predefined.k_f,
+        tf_s=c.predefined.tf_s,
+        lam=c.lambda_,
+        security_m=c.security_distance_m,
+        agent_security=e.security,
+        semi_axes_m=(e.a_m, e.b_m, e.c_m),
+        t_d_s=c.transition_s,
+        sensing_range_m=c.sensing_range_m,
+        limits=velocity_limits(c),
+        one_sided=c.avoidance == "one_sided",
+    )
+
+
+def obstacle_shape(ob) -> geo.Sphere | geo.Extrusion:
+    if isinstance(ob, ColumnObstacle):
+        return geo.column(ob.center_xy_m, ob.radius_m, ob.z_min_m, ob.z_max_m)
+    if isinstance(ob, SphereObstacle):
+        return geo.Sphere(tuple(ob.center_enu_m), ob.radius_m)
+    if isinstance(ob, BoxObstacle):
+        return geo.box(ob.min_enu_m, ob.max_enu_m)
+    if isinstance(ob, PrismObstacle):
+        return geo.prism(tuple(ob.vertices_xy_m), ob.z_min_m, ob.z_max_m)
+    raise TypeError(f"unknown obstacle {ob!r}")
+
+
+def obstacle_shapes(cfg: FleetConfig) -> list:
+    return [obstacle_shape(ob) for ob in cfg.obstacles]
+
+
+def graph_adjacency(cfg: FleetConfig) -> sp.csr_matrix:
+    pairs, weights = cfg.edge_indices()
+    return adjacency(len(cfg.agents), pairs, weights)
+
+
+def neighbour_table(a: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """Padded neighbour table for vectorised consensus: (idx (N,M) int, weight (N,M)).
+
+    Padded slots point at the agent itself with weight 0.
+    """
+    a = sp.csr_matrix(a)
+    n = a.shape[0]
+    deg = np.diff(a.indptr)
+    m = int(deg.max()) if n else 0
+    idx = np.tile(np.arange(n)[:, None], (1, max(m, 1)))
+    w = np.zeros((n, max(m, 1)))
+    for i in range(n):
+        s, e = a.indptr[i], a.indptr[i + 1]
+        idx[i, : e - s] = a.indices[s:e]
+        w[i, : e - s] = a.data[s:e]
+    return idx, w

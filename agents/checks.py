@@ -1,0 +1,143 @@
+"""Checks of a fleet file beyond its types: the graph, the formation, the world.
+
+`semantic_problems` is what makes a file invalid (each problem with its YAML path);
+`feasibility_report` says what will not work as configured without making the file invalid
+(the t_f the velocity limits allow, gains against the control period).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+from agents.config import FleetConfig
+from agents.control import graph as g
+from agents.control.consensus import virtual_positions
+from agents.control.limits import tf_feasibility
+
+
+def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
+    from agents.assemble import obstacle_shapes
+
+    out: list[tuple[str, str]] = []
+    ids = cfg.ids
+    seen: dict[int, int] = {}
+    for i, a in enumerate(cfg.agents):
+        if a.id in seen:
+            out.append((f"agents[{i}].id",
+                        f"agent id {a.id} is already used by agents[{seen[a.id]}]"))
+        else:
+            seen[a.id] = i
+    known = set(ids)
+    pairs_seen: dict[tuple[int, int], int] = {}
+    edges_ok = True
+    for k, e in enumerate(cfg.graph.edges):
+        a, b = e[0], e[1]
+        for end in (a, b):
+            if end not in known:
+                out.append((f"graph.edges[{k}]", f"agent {end} is not in agents"))
+                edges_ok = False
+        if a == b:
+            out.append((f"graph.edges[{k}]", f"self-loop on agent {a}"))
+            edges_ok = False
+        key = (min(a, b), max(a, b))
+        if key in pairs_seen:
+            out.append((f"graph.edges[{k}]",
+                        f"edge {a}–{b} repeats graph.edges[{pairs_seen[key]}]"))
+            edges_ok = False
+        pairs_seen.setdefault(key, k)
+    if out:
+        return out
+    if edges_ok and len(ids) > 1:
+        adj = g.adjacency(len(ids), *cfg.edge_indices())
+        if not g.is_connected(adj):
+            _, labels = connected_components(adj, directed=False)
+            groups: dict[int, list[int]] = {}
+            for aid, lab in zip(ids, labels, strict=True):
+                groups.setdefault(int(lab), []).append(aid)
+            desc = " | ".join(",".join(map(str, v)) for v in groups.values())
+            out.append(("graph.edges", f"the graph is not connected: components {desc}"))
+
+    # formation slots: pairs closer than the agents' safety ellipsoid (or touching bodies)
+    off = cfg.offsets_enu_m()
+    ell = cfg.control.agent_ellipsoid
+    emat = np.array([1 / ell.a_m**2, 1 / ell.b_m**2, 1 / ell.c_m**2])
+    radii = np.array([a.body_radius_m for a in cfg.agents])
+    n = len(ids)
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = off[i] - off[j]  # slot_i − slot_j = −(v_i − v_j)
+            inside = float(d @ (emat * d)) < 1.0 + ell.security**2
+            touch = float(np.linalg.norm(d)) < radii[i] + radii[j]
+            if inside or touch:
+                out.append((f"agents[{j}].offset_enu_m",
+                            f"formation slots of agents {ids[i]} and {ids[j]} are "
+                            f"{np.linalg.norm(d):.2f} m apart, inside the agents' safety distance"))
+
+    # start positions: inside an obstacle, or two agents on top of each other
+    starts = cfg.starts_enu_m()
+    for k, shape in enumerate(obstacle_shapes(cfg)):
+        sd = shape.nearest(starts).signed
+        for i in np.nonzero(sd < radii)[0]:
+            out.append((f"agents[{i}].start_enu_m",
+                        f"agent {ids[i]} starts inside obstacles[{k}] "
+                        f"({sd[i]:.2f} m from its surface, body radius {radii[i]:.2f} m)"))
+    for i in range(n):
+        for j in range(i + 1, n):
+            if np.linalg.norm(starts[i] - starts[j]) < radii[i] + radii[j]:
+                out.append((f"agents[{j}].start_enu_m",
+                            f"agents {ids[i]} and {ids[j]} start in contact"))
+
+    from agents.control.obstacles import simple_polygon_problem
+
+    for k, ob in enumerate(cfg.obstacles):
+        if ob.type == "prism":
+            why = simple_polygon_problem(list(ob.vertices_xy_m))
+            if why:
+                out.append((f"obstacles[{k}].vertices_xy_m", why))
+        if ob.type in ("prism", "column") and ob.z_max_m <= ob.z_min_m:
+            out.append((f"obstacles[{k}].z_max_m", "must be above z_min_m"))
+        if ob.type == "box" and any(hi <= lo for lo, hi in zip(ob.min_enu_m, ob.max_enu_m,
+                                                               strict=True)):
+            out.append((f"obstacles[{k}].max_enu_m", "must exceed min_enu_m on every axis"))
+    sb = cfg.simulation.start_box
+    if sb and any(hi < lo for lo, hi in zip(sb.min_enu_m, sb.max_enu_m, strict=True)):
+        out.append(("simulation.start_box.max_enu_m", "must not be below min_enu_m"))
+    return out
+
+
+def feasibility_report(cfg: FleetConfig) -> list[str]:
+    """Warnings about a valid file: what the configured limits and rate allow."""
+    from agents.assemble import graph_adjacency, velocity_limits
+
+    notes: list[str] = []
+    c = cfg.control
+    n = len(cfg.agents)
+    if n > 1:
+        lam_max = float(g.laplacian_spectrum(graph_adjacency(cfg))[-1]) if n <= 2000 else None
+    else:
+        lam_max = None
+    period = 1.0 / c.rate_hz
+    if c.law == "predefined":
+        qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
+        disp = qv.mean(axis=0) - qv
+        f = tf_feasibility(disp, c.predefined.tf_s, velocity_limits(c))
+        if not f.ok:
+            notes.append(
+                f"control.predefined.tf_s: {c.predefined.tf_s:g} s asks agent "
+                f"{cfg.ids[f.worst_agent]} for {f.peak_speed_m_s:.2f} m/s but the velocity limits "
+                f"allow {f.allowed_speed_m_s:.2f} m/s along its path; t_f ≥ {f.min_tf_s:.2f} s "
+                "keeps the predefined-time guarantee from these starts")
+        if lam_max is not None:
+            gain = c.predefined.k_f * lam_max * period
+            if gain >= 2.0:
+                notes.append(
+                    f"control.predefined.k_f: k_f·λ_max(L)·T = {gain:.2f} ≥ 2 at "
+                    f"{c.rate_hz:g} Hz: the discrete loop is unstable; keep k_f < "
+                    f"{2.0 / (lam_max * period):.1f}")
+            elif gain > 0.2:
+                notes.append(
+                    f"control.predefined.k_f: k_f·λ_max(L)·T = {gain:.2f}; a vehicle with PX4's "
+                    "velocity lag (~0.5 s) needs k_f·λ_max well below 1/0.5 s to converge "
+                    f"(k_f ≲ {1.0 / lam_max:.2f} here)")
+    return notes

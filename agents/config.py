@@ -1,0 +1,260 @@
+"""The fleet file: one YAML document describes a fleet, validated here.
+
+The schema lives on the agent side because a drone reads the same file as the ground station.
+Defaults are written once, in these models. `load(path)` raises `ConfigError` whose lines each
+name the YAML path of the problem (``graph.edges[3]: agent 9 is not in agents``). See
+docs/config.md for the reference.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveFloat,
+    ValidationError,
+    field_validator,
+)
+
+Vec3 = tuple[float, float, float]
+Vec2 = tuple[float, float]
+
+
+class ConfigError(ValueError):
+    """A fleet file that cannot be used; `problems` holds (yaml_path, message) pairs."""
+
+    def __init__(self, problems: list[tuple[str, str]], source: str = "config"):
+        self.problems = problems
+        self.source = source
+        lines = "\n".join(f"  {p}: {m}" if p else f"  {m}" for p, m in problems)
+        super().__init__(f"{source}: {len(problems)} problem(s)\n{lines}")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Datum(_Strict):
+    lat_deg: float = Field(ge=-90, le=90)
+    lon_deg: float = Field(ge=-180, le=180)
+    alt_m: float = 0.0
+
+
+class FleetInfo(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    datum: Datum = Datum(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
+
+
+class AgentConfig(_Strict):
+    id: int = Field(ge=0)
+    start_enu_m: Vec3
+    offset_enu_m: Vec3  # v_i of (21): q_vi = q_i + v_i, so the agent's slot is (consensus − v_i)
+    body_radius_m: PositiveFloat = 0.25
+    static: bool = False  # hovers where it is and runs no formation law (the seed's Section 5)
+
+
+class GraphConfig(_Strict):
+    # each edge: [a, b] or [a, b, weight]; undirected
+    edges: list[tuple[int, int] | tuple[int, int, PositiveFloat]] = Field(min_length=0)
+
+
+class FiniteLaw(_Strict):
+    k: PositiveFloat = 0.5
+
+
+class PredefinedLaw(_Strict):
+    k_f: PositiveFloat = 20.0
+    tf_s: PositiveFloat = 4.0
+
+
+class Ellipsoid(_Strict):
+    a_m: PositiveFloat = 0.5
+    b_m: PositiveFloat = 0.5
+    c_m: PositiveFloat = 1.0
+    security: PositiveFloat = 1.0  # R_a on ρ of (16); active while dᵀEd < 1 + R_a²
+
+
+class VelocityLimitsConfig(_Strict):
+    max_speed_m_s: PositiveFloat | None = None
+    max_horizontal_m_s: PositiveFloat | None = None
+    max_axis_m_s: tuple[PositiveFloat, PositiveFloat, PositiveFloat] | None = None
+    max_up_m_s: PositiveFloat | None = None
+    max_down_m_s: PositiveFloat | None = None
+
+
+class ControlConfig(_Strict):
+    law: Literal["finite", "predefined"] = "predefined"
+    finite: FiniteLaw = FiniteLaw()
+    predefined: PredefinedLaw = PredefinedLaw()
+    lambda_: PositiveFloat = Field(5.0, alias="lambda")
+    security_distance_m: PositiveFloat = 0.5  # R of (14), from an obstacle's surface
+    agent_ellipsoid: Ellipsoid = Ellipsoid()
+    transition_s: PositiveFloat = 0.2  # t_d
+    sensing_range_m: PositiveFloat = 3.0
+    rate_hz: PositiveFloat = 50.0
+    velocity_limits: VelocityLimitsConfig = VelocityLimitsConfig()
+    avoidance: Literal["paper", "one_sided"] = "paper"
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class ColumnObstacle(_Strict):
+    type: Literal["column"]
+    name: str | None = None
+    center_xy_m: Vec2
+    radius_m: PositiveFloat
+    z_min_m: float = 0.0
+    z_max_m: float = 1e6
+
+
+class SphereObstacle(_Strict):
+    type: Literal["sphere"]
+    name: str | None = None
+    center_enu_m: Vec3
+    radius_m: PositiveFloat
+
+
+class BoxObstacle(_Strict):
+    type: Literal["box"]
+    name: str | None = None
+    min_enu_m: Vec3
+    max_enu_m: Vec3
+
+
+class PrismObstacle(_Strict):
+    type: Literal["prism"]
+    name: str | None = None
+    vertices_xy_m: list[Vec2] = Field(min_length=3)
+    z_min_m: float = 0.0
+    z_max_m: float = 1e6
+
+
+Obstacle = Annotated[
+    ColumnObstacle | SphereObstacle | BoxObstacle | PrismObstacle, Field(discriminator="type")
+]
+
+
+class StartBox(_Strict):
+    min_enu_m: Vec3
+    max_enu_m: Vec3
+
+
+class SimulationConfig(_Strict):
+    dt_s: PositiveFloat = 0.001
+    duration_s: PositiveFloat = 10.0
+    dynamics: Literal["ideal", "first-order", "px4"] = "ideal"
+    seed: int = 0
+    tolerance_m: PositiveFloat = 0.05
+    start_box: StartBox | None = None
+
+    @field_validator("dt_s")
+    @classmethod
+    def _dt_small(cls, v: float) -> float:
+        if v > 0.1:
+            raise ValueError("dt_s above 0.1 s is too coarse to simulate a vehicle")
+        return v
+
+
+class FleetConfig(_Strict):
+    version: Literal[1]
+    fleet: FleetInfo
+    agents: list[AgentConfig] = Field(min_length=1)
+    graph: GraphConfig
+    control: ControlConfig = ControlConfig()
+    obstacles: list[Obstacle] = []
+    simulation: SimulationConfig = SimulationConfig()
+
+    # ---- derived views --------------------------------------------------------------------
+    @property
+    def ids(self) -> list[int]:
+        return [a.id for a in self.agents]
+
+    def index_of(self, agent_id: int) -> int:
+        return self.ids.index(agent_id)
+
+    def edge_indices(self) -> tuple[list[tuple[int, int]], list[float]]:
+        pos = {a: i for i, a in enumerate(self.ids)}
+        pairs = [(pos[e[0]], pos[e[1]]) for e in self.graph.edges]
+        weights = [float(e[2]) if len(e) == 3 else 1.0 for e in self.graph.edges]
+        return pairs, weights
+
+    def starts_enu_m(self) -> np.ndarray:
+        return np.array([a.start_enu_m for a in self.agents], dtype=np.float64)
+
+    def offsets_enu_m(self) -> np.ndarray:
+        return np.array([a.offset_enu_m for a in self.agents], dtype=np.float64)
+
+
+_UNION_TAGS = ("column", "sphere", "box", "prism")
+
+
+def _loc_to_path(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in _UNION_TAGS or str(part).startswith(("tuple[", "function-")):
+            continue  # pydantic's union-branch tags, not YAML keys
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def parse(data: Any, source: str = "config") -> FleetConfig:
+    """Validate a parsed YAML document; raise ConfigError naming every problem's YAML path."""
+    if not isinstance(data, dict):
+        raise ConfigError([("", "the file must hold a mapping (version:, fleet:, agents:, ...)")],
+                          source)
+    if "version" not in data:
+        raise ConfigError([("version", "missing; this reader understands version: 1")], source)
+    if data.get("version") != 1:
+        raise ConfigError([("version", f"{data.get('version')!r} is not supported; use 1")],
+                          source)
+    try:
+        cfg = FleetConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            msg = err["msg"]
+            if err["type"] == "extra_forbidden":
+                msg = "unknown key"
+            problems.append((_loc_to_path(err["loc"]), msg))
+        raise ConfigError(_dedupe(problems), source) from None
+    from agents.checks import semantic_problems
+
+    problems = semantic_problems(cfg)
+    if problems:
+        raise ConfigError(problems, source)
+    return cfg
+
+
+def load(path: str | Path) -> FleetConfig:
+    """Read and validate a fleet file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError([("", f"cannot read: {exc.strerror}")], str(path)) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        raise ConfigError([("", f"not valid YAML: {where}{getattr(exc, 'problem', exc)}")],
+                          str(path)) from None
+    return parse(data, str(path))
+
+
+def _dedupe(problems: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    seen, out = set(), []
+    for p in problems:
+        if p not in seen:
+            seen.add(p)
+            out.append(p)
+    return out

@@ -1,0 +1,70 @@
+"""Consensus of virtual agents: the formation task (Section 3.2).
+
+Shapes: N agents, M neighbour slots per agent (padded; a padded slot has weight 0), 3 axes.
+Positions in the fleet ENU frame, metres; velocities m/s; times in seconds from the formation
+start t0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def virtual_positions(pos_enu_m: FloatArray, offset_enu_m: FloatArray) -> FloatArray:
+    """q_vi = q_i + v_i (21). Both (N,3) -> (N,3)."""
+    return pos_enu_m + offset_enu_m
+
+
+def consensus_error(
+    qv_self: FloatArray, qv_nbrs: FloatArray, weights: FloatArray
+) -> FloatArray:
+    """e_vi = Σ_j a_ij (q_vj − q_vi) over graph neighbours (23).
+
+    qv_self (N,3), qv_nbrs (N,M,3), weights (N,M) → (N,3). The live agent calls it with N = 1
+    and its neighbours' beacons; the simulator with every agent and a padded neighbour table.
+    """
+    diff = qv_nbrs - qv_self[:, None, :]
+    return (weights[:, :, None] * diff).sum(axis=1)
+
+
+def time_base_generator(t_s: FloatArray | float, tf_s: float) -> tuple[FloatArray, FloatArray]:
+    """The cubic TBG of Section 4.2: h_p = 2(t/t_f)³ − 3(t/t_f)² + 1 for 0 ≤ t < t_f, else 0.
+
+    Returns (h_p, ḣ_p). Before the start (t < 0) h_p = 1, ḣ_p = 0; h_p(0) = 1, h_p(t_f) = 0
+    and ḣ_p(0) = ḣ_p(t_f) = 0 as Theorem 3.2 requires.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    s = np.clip(t / tf_s, 0.0, 1.0)
+    h = 2.0 * s**3 - 3.0 * s**2 + 1.0
+    dh = (6.0 * s**2 - 6.0 * s) / tf_s
+    return h, dh
+
+
+def finite_time_velocity(e_v: FloatArray, k: float) -> FloatArray:
+    """u_i = k ⌊e_vi⌉^½, elementwise |e|^½ sign(e) (26)–(27). (N,3) → (N,3)."""
+    return k * np.sign(e_v) * np.sqrt(np.abs(e_v))
+
+
+def tbg_scalar(t_s: float, tf_s: float) -> tuple[float, float]:
+    """`time_base_generator` for one time (plain floats: the per-period hot path)."""
+    s = min(max(t_s / tf_s, 0.0), 1.0)
+    return 2.0 * s**3 - 3.0 * s**2 + 1.0, (6.0 * s**2 - 6.0 * s) / tf_s
+
+
+def predefined_time_velocity(
+    e_v: FloatArray, e_v0: FloatArray, t_s: float, tf_s: float, k_f: float
+) -> FloatArray:
+    """u_i = −ḣ_p(t) e_vi(0) + k_f (e_vi(t) − h_p(t) e_vi(0)) (32).
+
+    e_v, e_v0 (N,3); t_s the time since the common start t0 at which e_v0 was latched.
+    """
+    h, dh = tbg_scalar(float(t_s), tf_s)
+    return k_f * e_v - (dh + k_f * h) * e_v0
+
+
+def peak_tbg_speed(displacement_m: FloatArray | float, tf_s: float) -> FloatArray:
+    """Largest speed the cubic TBG asks for to cover a displacement in t_f: 1.5·|d|/t_f."""
+    return 1.5 * np.abs(np.asarray(displacement_m, dtype=np.float64)) / tf_s

@@ -1,0 +1,144 @@
+"""One control period of the seed's distributed controller, for one agent or many at once.
+
+The offline simulator calls `control_step` with every agent (N rows); the live agent calls it
+with N = 1 and its neighbours' beacons. Composition per period:
+
+1. formation: e_v (23), then u_c by the finite-time (27) or predefined-time (32) law;
+2. avoidance: the most urgent sensed obstacle (fixed or agent), its e_o and J (13)–(17);
+3. transition h(t) (Section 4), active while e_o < 0 (inside the security distance);
+4. hierarchy (40): u = u_c + h J⁺(ė_o − J u_c);
+5. bumpless hand-over: when the attended obstacle changes identity (its J jumps), the jump in
+   the command is measured and faded out over t_d with the same cosine profile as h, so the
+   commanded velocity stays continuous (the jump per step shrinks with the period);
+6. saturation to the configured limits, and rows with non-finite inputs are commanded 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.control.consensus import (
+    consensus_error,
+    finite_time_velocity,
+    predefined_time_velocity,
+)
+from agents.control.hierarchy import hierarchical_velocity
+from agents.control.limits import VelocityLimits, sanitize
+from agents.control.tasks import Chosen
+from agents.control.transition import TransitionState, transition_update
+
+FloatArray = NDArray[np.float64]
+Law = Literal["finite", "predefined"]
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    law: Law
+    k: float = 0.5  # finite-time gain (27)
+    k_f: float = 20.0  # predefined-time feedback gain (32)
+    tf_s: float = 4.0  # predefined convergence time
+    lam: float = 5.0  # λ of ė_o = −λ e_o (14)
+    security_m: float = 0.5  # R, fixed obstacles (m)
+    agent_security: float = 0.5  # R_a on the ellipsoid pseudo-distance (16), dimensionless
+    semi_axes_m: tuple[float, float, float] = (0.5, 0.5, 1.0)  # a, b, c of (16)
+    t_d_s: float = 0.2  # transition duration
+    sensing_range_m: float = 3.0
+    limits: VelocityLimits = field(default_factory=VelocityLimits)
+    one_sided: bool = False
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    e_v0: FloatArray  # (N,3) latched at t0 (predefined law)
+    transition: TransitionState
+    active_key: NDArray[np.int64]  # (N,) attended obstacle, −1 none
+    last_u_raw: FloatArray  # (N,3) previous command before saturation
+    offset: FloatArray  # (N,3) hand-over jump being faded out
+    offset_t_s: FloatArray  # (N,) when that fade began
+    stepped: NDArray[np.bool_]  # (N,) has run at least one period
+
+    @staticmethod
+    def initial(n: int) -> ControllerState:
+        return ControllerState(
+            e_v0=np.zeros((n, 3)),
+            transition=TransitionState.initial(n),
+            active_key=np.full(n, -1, np.int64),
+            last_u_raw=np.zeros((n, 3)),
+            offset=np.zeros((n, 3)),
+            offset_t_s=np.full(n, -np.inf),
+            stepped=np.zeros(n, bool),
+        )
+
+
+def latch_start(state: ControllerState, e_v0: FloatArray) -> ControllerState:
+    """Latch e_v(0) at the common start t0 (32)."""
+    return replace(state, e_v0=np.array(e_v0, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    u: FloatArray  # (N,3) the velocity command, ENU m/s, saturated
+    u_c: FloatArray  # (N,3) the formation velocity alone
+    e_v: FloatArray  # (N,3) consensus error (23)
+    h: FloatArray  # (N,) transition value
+    key: NDArray[np.int64]  # (N,) attended obstacle (−1 none)
+    e_o: FloatArray  # (N,) its task error (inf when none)
+    invalid: NDArray[np.bool_]  # (N,) inputs were not finite; command forced to 0
+
+
+def formation_velocity(params: ControlParams, e_v: FloatArray, e_v0: FloatArray,
+                       t_s: float) -> FloatArray:
+    if params.law == "finite":
+        return finite_time_velocity(e_v, params.k)
+    return predefined_time_velocity(e_v, e_v0, t_s, params.tf_s, params.k_f)
+
+
+def control_step(
+    params: ControlParams,
+    state: ControllerState,
+    t_s: float,
+    qv_self: FloatArray,
+    qv_nbrs: FloatArray,
+    weights: FloatArray,
+    chosen: Chosen,
+) -> tuple[ControllerState, StepOutput]:
+    """One period at t_s (seconds since t0). qv_self (N,3), qv_nbrs (N,M,3), weights (N,M);
+    `chosen` the obstacle each agent attends to (`tasks.choose` over its sensed candidates)."""
+    e_v = consensus_error(qv_self, qv_nbrs, weights)
+    u_c = formation_velocity(params, e_v, state.e_v0, t_s)
+
+    has = chosen.key >= 0
+    e_o = np.where(has, chosen.e_o, 0.0)
+    tr, h = transition_update(state.transition, has & (chosen.e_o < 0.0), t_s, params.t_d_s)
+    h = np.where(has, h, 0.0)
+    u_formula = hierarchical_velocity(u_c, chosen.jac, e_o, h, params.lam, params.one_sided)
+
+    switched = state.stepped & (chosen.key != state.active_key)
+    offset, offset_t = state.offset, state.offset_t_s
+    if switched.any():
+        offset = np.where(switched[:, None], state.last_u_raw - u_formula, offset)
+        offset_t = np.where(switched, t_s, offset_t)
+    fading = t_s - offset_t < params.t_d_s
+    if fading.any():
+        frac = np.clip((t_s - offset_t) / params.t_d_s, 0.0, 1.0)
+        fade = np.where(fading, 0.5 * (1.0 + np.cos(np.pi * frac)), 0.0)
+        u_raw = u_formula + fade[:, None] * offset
+        offset = np.where(fading[:, None], offset, 0.0)
+    else:
+        u_raw = u_formula
+        if state.offset.any():
+            offset = np.zeros_like(state.offset)
+
+    u_raw, bad = sanitize(u_raw)
+    u = params.limits.saturate(u_raw)
+    new_state = ControllerState(
+        e_v0=state.e_v0, transition=tr, active_key=chosen.key, last_u_raw=u_raw,
+        offset=offset, offset_t_s=offset_t,
+        stepped=state.stepped if state.stepped.all() else np.ones_like(state.stepped),
+    )
+    return new_state, StepOutput(u=u, u_c=u_c, e_v=e_v, h=h, key=chosen.key,
+                                 e_o=np.where(has, chosen.e_o, np.inf), invalid=bad)

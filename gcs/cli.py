@@ -1,0 +1,186 @@
+"""The `gcs` command: thin argument parsing over importable functions.
+
+    gcs sim CONFIG --out DIR [--dynamics ideal|first-order|px4] [--duration S]
+                             [--random-start SEED] [--monte-carlo N --seed S --jobs J]
+    gcs check CONFIG
+
+Exit codes: 0 done, 1 a run that could not complete, 2 bad usage or an invalid config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from agents.checks import feasibility_report
+from agents.config import ConfigError, FleetConfig, load
+
+log = logging.getLogger("gcs")
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gcs", description="Ground control for drone fleets.")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="run a fleet config in the offline simulator")
+    s.add_argument("config", type=Path)
+    s.add_argument("--out", type=Path, required=True,
+                   help="directory for metrics, trajectory, PNGs")
+    s.add_argument("--dynamics", choices=["ideal", "first-order", "px4"],
+                   help="vehicle model (default: simulation.dynamics of the config)")
+    s.add_argument("--duration", type=float, help="seconds to simulate (default: the config's)")
+    s.add_argument("--random-start", type=int, metavar="SEED",
+                   help="start from a random draw in simulation.start_box "
+                   "(replays a Monte-Carlo run)")
+    s.add_argument("--monte-carlo", type=int, metavar="N", help="N random starts")
+    s.add_argument("--seed", type=int, help="first seed of the Monte-Carlo runs "
+                   "(default: simulation.seed)")
+    s.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes")
+    s.add_argument("--no-figures", action="store_true", help="skip the PNGs")
+
+    c = sub.add_parser("check", help="validate a config and report what will not work")
+    c.add_argument("config", type=Path)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    console = Console(stderr=True)
+    logging.basicConfig(level=args.log_level, format="%(message)s", datefmt="[%X]",
+                        handlers=[RichHandler(console=console, show_path=False)])
+    try:
+        cfg = load(args.config)
+    except ConfigError as exc:
+        console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
+        return EXIT_USAGE
+    if args.command == "check":
+        return _check(cfg, console)
+    if args.command == "sim":
+        return _sim(cfg, args, console)
+    return EXIT_USAGE
+
+
+def _check(cfg: FleetConfig, console: Console) -> int:
+    notes = feasibility_report(cfg)
+    console.print(f"[green]valid[/]: fleet {cfg.fleet.name!r}, {len(cfg.agents)} agents, "
+                  f"{len(cfg.graph.edges)} edges, {len(cfg.obstacles)} obstacles, "
+                  f"law {cfg.control.law}")
+    for n in notes:
+        console.print(f"[yellow]warning[/] {n}", highlight=False)
+    return EXIT_OK
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(),
+                    TextColumn("{task.completed:.1f}/{task.total:.1f}"), TimeElapsedColumn(),
+                    console=console, transient=True)
+
+
+def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+    from gcs import simrun
+    from gcs.sim import random_starts, simulate
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    for n in feasibility_report(cfg):
+        log.warning(n)
+    if args.monte_carlo:
+        seed = cfg.simulation.seed if args.seed is None else args.seed
+        with _progress(console) as prog:
+            task = prog.add_task("monte carlo", total=args.monte_carlo)
+            mc = simrun.monte_carlo(cfg, args.monte_carlo, seed, args.dynamics,
+                                    jobs=max(1, args.jobs),
+                                    progress=lambda k: prog.update(task, completed=k))
+        simrun.write_json(mc, out / "montecarlo.json")
+        _mc_table(mc, args.config, console)
+        return EXIT_OK
+
+    try:
+        starts = random_starts(cfg, args.random_start) if args.random_start is not None else None
+    except (ValueError, RuntimeError) as exc:
+        console.print(f"[bold red]cannot draw a random start[/]: {exc}")
+        return EXIT_USAGE
+    duration = args.duration or cfg.simulation.duration_s
+    t0 = time.perf_counter()
+    with _progress(console) as prog:
+        task = prog.add_task("simulating", total=duration)
+        r = simulate(cfg, dynamics=args.dynamics, starts_enu_m=starts, duration_s=duration,
+                     progress=lambda t: prog.update(task, completed=t))
+    wall = time.perf_counter() - t0
+    m = simrun.metrics_of(cfg, r)
+    m["wall_time_s"] = wall
+    if args.random_start is not None:
+        m["random_start_seed"] = args.random_start
+    simrun.write_json(m, out / "metrics.json")
+    simrun.save_trajectory(r, out / "trajectory.npz")
+    if not args.no_figures:
+        from gcs.figures import write_figures
+
+        write_figures(r, cfg, out)
+    _summary_table(m, out, console)
+    return EXIT_OK
+
+
+def _fmt(x, unit: str = "", nd: int = 3) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float):
+        return f"{x:.{nd}g}{unit}" if abs(x) < 1e-3 and x != 0 else f"{x:.{nd}f}{unit}"
+    return f"{x}{unit}"
+
+
+def _summary_table(m: dict, out: Path, console: Console) -> None:
+    t = Table(title=f"{m['law']} law, {m['agents']} agents, {m['dynamics']} dynamics")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    rows = [
+        ("convergence time", _fmt(m["convergence_time_s"], " s")),
+        ("t_f", _fmt(m["tf_s"], " s")),
+        ("formation error: start / t_f / end",
+         f"{_fmt(m['formation_error_initial_m'])} / {_fmt(m['formation_error_at_tf_m'])} / "
+         f"{_fmt(m['formation_error_final_m'])} m"),
+        ("consensus point", "[" + ", ".join(f"{x:.2f}" for x in m["consensus_point_m"]) + "] m"),
+        ("min agent distance", _fmt(m["min_agent_distance_m"], " m")),
+        ("min obstacle clearance", _fmt(m["min_obstacle_clearance_m"], " m")),
+        ("collisions", str(len(m["collisions"]))),
+        ("max speed / accel (command)",
+         f"{_fmt(m['max_speed_m_s'])} m/s / {_fmt(m['max_accel_m_s2'], nd=1)} m/s²"),
+        ("avoidance activations", str(m["avoidance_activations"])),
+        ("deadlocked", str(m["deadlocked"])),
+        ("wall time", _fmt(m.get("wall_time_s"), " s")),
+    ]
+    for k, v in rows:
+        t.add_row(k, v)
+    Console().print(t)
+    Console().print(f"wrote {out}/metrics.json, trajectory.npz and figures")
+
+
+def _mc_table(mc: dict, config: Path, console: Console) -> None:
+    t = Table(title=f"Monte Carlo: {mc['runs']} random starts, {mc['law']} law, "
+                    f"{mc['dynamics']} dynamics, avoidance {mc['avoidance']}")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    for k in ("converged", "convergence_rate", "collisions", "deadlocks",
+              "convergence_time_p50_s", "convergence_time_p95_s", "convergence_time_max_s",
+              "min_agent_distance_m", "min_obstacle_clearance_m"):
+        t.add_row(k, _fmt(mc[k]))
+    t.add_row("failed runs", str(len(mc["failed_seeds"])))
+    Console().print(t)
+    if mc["failed_seeds"]:
+        s = mc["failed_seeds"][0]
+        Console().print(f"replay a failure: gcs sim {config} --random-start {s} --out DIR")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""The one definition of every number a run reports, simulated or flown.
+
+Inputs are sampled trajectories in the fleet ENU frame: times t (T,) in seconds from the
+formation start t0, true positions q (T,N,3), commanded velocities u (T,N,3), the offsets v_i
+(N,3). The formation error at a sample is the largest ‖q_vi − mean(q_v)‖ over agents (m).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+FloatArray = NDArray[np.float64]
+REST_SPEED_M_S = 0.02  # "at rest": every vehicle slower than this ...
+REST_WINDOW_S = 1.0  # ... over the last second of the run
+
+
+def formation_error(q_v: FloatArray) -> FloatArray:
+    """Largest distance of a virtual agent from the virtual agents' mean. (T,N,3) → (T,)."""
+    centre = q_v.mean(axis=1, keepdims=True)
+    return np.linalg.norm(q_v - centre, axis=2).max(axis=1)
+
+
+def convergence_time(t: FloatArray, err: FloatArray, tol: float) -> float | None:
+    """First time after which err stays ≤ tol; None if it never settles."""
+    above = np.nonzero(err > tol)[0]
+    if above.size == 0:
+        return float(t[0])
+    last = above[-1]
+    return None if last + 1 >= t.size else float(t[last + 1])
+
+
+def value_at(t: FloatArray, x: FloatArray, when: float) -> float | None:
+    if when < t[0] or when > t[-1]:
+        return None
+    return float(x[int(np.argmin(np.abs(t - when)))])
+
+
+def min_pair_distances(q: FloatArray) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Per sample, each agent's nearest other agent: (distance (T,N) m, its index (T,N))."""
+    t_n, n, _ = q.shape
+    dist = np.full((t_n, n), np.inf)
+    idx = np.zeros((t_n, n), np.int64)
+    if n < 2:
+        return dist, idx
+    if n <= 64:  # all pairs, in chunks of samples
+        eye = np.eye(n, dtype=bool)
+        step = max(1, 2_000_000 // (n * n))
+        for k0 in range(0, t_n, step):
+            blk = q[k0 : k0 + step]
+            d = np.sqrt(((blk[:, :, None, :] - blk[:, None, :, :]) ** 2).sum(axis=3))
+            d[:, eye] = np.inf
+            idx[k0 : k0 + step] = d.argmin(axis=2)
+            dist[k0 : k0 + step] = d.min(axis=2)
+        return dist, idx
+    for k in range(t_n):
+        d, i = cKDTree(q[k]).query(q[k], k=2)
+        dist[k], idx[k] = d[:, 1], i[:, 1]
+    return dist, idx
+
+
+def collisions(t: FloatArray, q: FloatArray, radii: FloatArray, shapes: list,
+               ids: list[int]) -> tuple[list[dict[str, Any]], float, float]:
+    """Contacts closer than the body radii, and (min agent distance, min obstacle clearance)."""
+    out: list[dict[str, Any]] = []
+    dist, idx = min_pair_distances(q)
+    min_agent = float(dist.min()) if np.isfinite(dist).any() else None
+    # agent–agent: the nearest neighbour suffices for contact with equal radii; check pairs
+    contact_pairs: dict[tuple[int, int], tuple[float, float]] = {}
+    hits = np.nonzero(dist < (radii[None, :] + radii[idx]))
+    for k, i in zip(*hits, strict=True):
+        j = int(idx[k, i])
+        key = (min(i, j), max(i, j))
+        if key not in contact_pairs or dist[k, i] < contact_pairs[key][1]:
+            contact_pairs[key] = (float(t[k]), float(dist[k, i]))
+    for (i, j), (tk, dk) in sorted(contact_pairs.items()):
+        out.append({"kind": "agents", "agents": [ids[i], ids[j]], "t_s": tk,
+                    "distance_m": dk})
+    min_clear = None
+    flat = q.reshape(-1, 3)
+    for k, s in enumerate(shapes):
+        sd = s.nearest(flat).signed.reshape(q.shape[:2])
+        m = float(sd.min())
+        min_clear = m if min_clear is None else min(min_clear, m)
+        for i in np.nonzero((sd < radii[None, :]).any(axis=0))[0]:
+            kk = int(np.argmin(sd[:, i]))
+            out.append({"kind": "obstacle", "agent": ids[int(i)], "obstacle": k,
+                        "t_s": float(t[kk]), "clearance_m": float(sd[kk, i])})
+    return out, min_agent, min_clear
+
+
+def activations(h: FloatArray) -> int:
+    """How many times an agent's avoidance switched on (h leaving 0). h (T,N)."""
+    on = h > 0.0
+    return int(np.count_nonzero(on[1:] & ~on[:-1]) + np.count_nonzero(on[0]))
+
+
+def run_metrics(
+    *, law: str, tf_s: float | None, t: FloatArray, q: FloatArray, u: FloatArray,
+    v: FloatArray | None, offsets: FloatArray, h: FloatArray | None, radii: FloatArray,
+    shapes: list, ids: list[int], tolerance_m: float,
+) -> dict[str, Any]:
+    """Every figure of a run's metrics.json (keys documented in docs/metrics.md)."""
+    q_v = q + offsets[None]
+    err = formation_error(q_v)
+    conv = convergence_time(t, err, tolerance_m)
+    cols, min_agent, min_clear = collisions(t, q, radii, shapes, ids)
+    speed = np.linalg.norm(u, axis=2)
+    if t.size > 1:
+        du = np.diff(u, axis=0) / np.diff(t)[:, None, None]
+        max_acc = float(np.linalg.norm(du, axis=2).max())
+    else:
+        max_acc = 0.0
+    vel = v if v is not None else u
+    tail = t >= t[-1] - REST_WINDOW_S
+    at_rest = bool(np.linalg.norm(vel[tail], axis=2).max() < REST_SPEED_M_S)
+    finished = bool(err[-1] <= tolerance_m)
+    return {
+        "law": law,
+        "agents": len(ids),
+        "tf_s": tf_s,
+        "duration_s": float(t[-1] - t[0]),
+        "tolerance_m": tolerance_m,
+        "formation_error_initial_m": float(err[0]),
+        "formation_error_at_tf_m": value_at(t, err, tf_s) if tf_s is not None else None,
+        "formation_error_final_m": float(err[-1]),
+        "convergence_time_s": conv,
+        "consensus_point_m": [float(x) for x in q_v[-1].mean(axis=0)],
+        "min_agent_distance_m": min_agent,
+        "min_obstacle_clearance_m": min_clear,
+        "collisions": cols,
+        "max_speed_m_s": float(speed.max()),
+        "max_accel_m_s2": max_acc,
+        "avoidance_activations": activations(h) if h is not None else None,
+        "deadlocked": (not finished) and at_rest,
+    }

@@ -1,0 +1,121 @@
+"""`gcs sim`: run a config in the offline simulator and write what a run reports.
+
+One run → DIR/metrics.json, DIR/trajectory.npz, DIR/*.png. A Monte-Carlo study → one seeded
+random start per run (runs in parallel processes), DIR/montecarlo.json with the rates and the
+seeds of every failed run, each replayable with ``gcs sim CONFIG --random-start SEED``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.assemble import obstacle_shapes
+from agents.config import FleetConfig
+from gcs.metrics import run_metrics
+from gcs.sim import SimResult, random_starts, simulate
+
+log = logging.getLogger(__name__)
+
+
+def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
+    law = cfg.control.law
+    m = run_metrics(
+        law=law,
+        tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
+        t=r.t, q=r.q, u=r.u, v=r.v, offsets=r.offsets, h=r.h,
+        radii=np.array([a.body_radius_m for a in cfg.agents]),
+        shapes=obstacle_shapes(cfg), ids=cfg.ids, tolerance_m=cfg.simulation.tolerance_m,
+    )
+    m["dynamics"] = r.dynamics
+    return m
+
+
+def save_trajectory(r: SimResult, path: Path) -> None:
+    np.savez_compressed(path, t=r.t, q=r.q, v=r.v, u=r.u, q_v=r.q_v, h=r.h, ids=r.ids,
+                        offsets=r.offsets)
+
+
+def write_json(obj: Any, path: Path) -> None:
+    path.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    seed: int
+    metrics: dict[str, Any]
+
+    @property
+    def converged(self) -> bool:
+        return self.metrics["convergence_time_s"] is not None
+
+    @property
+    def failed(self) -> bool:
+        m = self.metrics
+        return (not self.converged) or bool(m["collisions"]) or bool(m["deadlocked"])
+
+
+def _one_random_run(args: tuple[FleetConfig, int, str | None]) -> RunOutcome:
+    cfg, seed, dynamics = args
+    r = simulate(cfg, dynamics=dynamics, starts_enu_m=random_starts(cfg, seed))
+    return RunOutcome(seed, metrics_of(cfg, r))
+
+
+def _pct(values: list[float], p: float) -> float | None:
+    return float(np.percentile(values, p)) if values else None
+
+
+def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = None,
+                jobs: int = 1, progress=None) -> dict[str, Any]:
+    """`runs` random starts with seeds seed, seed+1, …; returns the montecarlo.json content."""
+    seeds = [seed + i for i in range(runs)]
+    tasks = [(cfg, s, dynamics) for s in seeds]
+    outcomes: list[RunOutcome] = []
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for o in pool.map(_one_random_run, tasks, chunksize=1):
+                outcomes.append(o)
+                if progress:
+                    progress(len(outcomes))
+    else:
+        for t in tasks:
+            outcomes.append(_one_random_run(t))
+            if progress:
+                progress(len(outcomes))
+    conv = [o.metrics["convergence_time_s"] for o in outcomes if o.converged]
+    min_d = [o.metrics["min_agent_distance_m"] for o in outcomes
+             if o.metrics["min_agent_distance_m"] is not None]
+    min_c = [o.metrics["min_obstacle_clearance_m"] for o in outcomes
+             if o.metrics["min_obstacle_clearance_m"] is not None]
+    return {
+        "config": cfg.fleet.name,
+        "law": cfg.control.law,
+        "dynamics": dynamics or cfg.simulation.dynamics,
+        "avoidance": cfg.control.avoidance,
+        "runs": runs,
+        "first_seed": seed,
+        "converged": len(conv),
+        "convergence_rate": len(conv) / runs if runs else None,
+        "collisions": sum(1 for o in outcomes if o.metrics["collisions"]),
+        "deadlocks": sum(1 for o in outcomes if o.metrics["deadlocked"]),
+        "convergence_time_p50_s": _pct(conv, 50),
+        "convergence_time_p95_s": _pct(conv, 95),
+        "convergence_time_max_s": max(conv) if conv else None,
+        "min_agent_distance_m": min(min_d) if min_d else None,
+        "min_obstacle_clearance_m": min(min_c) if min_c else None,
+        "failed_seeds": [o.seed for o in outcomes if o.failed],
+        "per_run": [
+            {"seed": o.seed, "convergence_time_s": o.metrics["convergence_time_s"],
+             "formation_error_final_m": o.metrics["formation_error_final_m"],
+             "collisions": len(o.metrics["collisions"]), "deadlocked": o.metrics["deadlocked"],
+             "min_agent_distance_m": o.metrics["min_agent_distance_m"],
+             "min_obstacle_clearance_m": o.metrics["min_obstacle_clearance_m"]}
+            for o in outcomes
+        ],
+    }

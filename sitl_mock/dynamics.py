@@ -1,0 +1,360 @@
+"""Velocity-response models of simulated multicopters, vectorised over N vehicles.
+
+Data in, data out: ``state = model.step(state, vel_cmd_enu_m_s, dt_s)``. Pure numpy, no I/O.
+
+Frames and units: every vector is in the fleet frame, ENU (x east, y north, z up), metres and
+m/s; arrays are ``(N, 3)`` for N vehicles. The command is held constant (zero-order hold) over
+``dt_s``; models with dynamics sub-step internally at <= ``MAX_SUBSTEP_S`` and split sub-steps
+where a delayed command changes, so a dead time is exact for any ``dt_s`` (not only multiples).
+
+Non-finite commands: a NaN or +-inf component of a vehicle's command is treated as 0 m/s for that
+component (that vehicle, that step), so the state always stays finite. A non-finite or
+non-positive ``dt_s`` raises ``ValueError``.
+
+Initial state: ``init(pos, vel)`` puts each vehicle in the steady state of tracking a command
+equal to ``vel`` for ever (command history = ``vel`` after the model's own limits; for ``px4`` the
+acceleration and integrator that hold ``vel`` against drag).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+G_M_S2 = 9.80665
+MAX_SUBSTEP_S = 0.002
+_EPS_S = 1e-9  # breakpoints closer than this to each other or to a step boundary are merged
+
+
+def _ro(a: ArrayLike) -> NDArray[np.float64]:
+    """A read-only float64 copy, so states cannot be changed behind ``step``'s back."""
+    out = np.array(a, dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Immutable state of N vehicles; ``step`` returns a new one.
+
+    pos_enu_m: (N, 3) position, m, fleet ENU. vel_enu_m_s: (N, 3) velocity, m/s, fleet ENU.
+    internal: model-specific arrays (integrators, delay lines, acceleration), leading dim N.
+    """
+
+    pos_enu_m: NDArray[np.float64]
+    vel_enu_m_s: NDArray[np.float64]
+    internal: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+
+
+class DynamicsModel(Protocol):
+    """The seam between the mock's autopilot and its physics."""
+
+    name: str
+
+    def init(self, pos_enu_m: NDArray, vel_enu_m_s: NDArray | None = None) -> VehicleState: ...
+
+    def step(self, state: VehicleState, vel_cmd_enu_m_s: NDArray, dt_s: float) -> VehicleState: ...
+
+
+def _check_init(pos: ArrayLike, vel: ArrayLike | None) -> tuple[NDArray, NDArray]:
+    pos_a = np.array(pos, dtype=np.float64)
+    if pos_a.ndim != 2 or pos_a.shape[1] != 3:
+        raise ValueError(f"pos_enu_m must have shape (N, 3), got {pos_a.shape}")
+    vel_a = np.zeros_like(pos_a) if vel is None else np.array(vel, dtype=np.float64)
+    if vel_a.shape != pos_a.shape:
+        raise ValueError(f"vel_enu_m_s must have shape {pos_a.shape}, got {vel_a.shape}")
+    if not (np.isfinite(pos_a).all() and np.isfinite(vel_a).all()):
+        raise ValueError("initial position and velocity must be finite")
+    return pos_a, vel_a
+
+
+def _check_step(state: VehicleState, cmd: ArrayLike, dt_s: float) -> NDArray:
+    """The command as (N, 3) float64 with non-finite components replaced by 0."""
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
+    cmd_a = np.array(cmd, dtype=np.float64)
+    if cmd_a.shape != state.pos_enu_m.shape:
+        raise ValueError(f"vel_cmd_enu_m_s must have shape {state.pos_enu_m.shape}, "
+                         f"got {cmd_a.shape}")
+    return np.where(np.isfinite(cmd_a), cmd_a, 0.0)
+
+
+def _norm_scale(x: NDArray, y: NDArray, limit: float | None) -> NDArray:
+    """Factor (N,) that scales the 2D vectors (x, y) to norm <= limit (1 where within)."""
+    n = np.hypot(x, y)
+    if limit is None:
+        return np.ones_like(n)
+    return np.where(n > limit, limit / np.maximum(n, 1e-300), 1.0)
+
+
+# --- delay line ----------------------------------------------------------------------------
+# A piecewise-constant record of past commands: hist (N, K, M) values, oldest first, and
+# age (N, K) how long ago (s, before the current step) each value started. The oldest value
+# is taken to have held for ever before its start.
+
+def _grid(age: NDArray, dead_s: float, dt_s: float, max_h_s: float | None) -> NDArray:
+    """Sub-step boundaries (S+1,) from 0 to dt_s (s): at every change of the delayed command and,
+    if max_h_s is given, at most max_h_s apart."""
+    s = np.concatenate([dead_s - age[:, 1:].ravel(), [dead_s]])  # where a delayed value starts
+    s = np.unique(s[(s > _EPS_S) & (s < dt_s - _EPS_S)])
+    if s.size:
+        s = s[np.concatenate(([True], np.diff(s) > _EPS_S))]
+    knots = np.concatenate(([0.0], s, [dt_s]))
+    if max_h_s is None:
+        return knots
+    pieces = [np.linspace(a, b, math.ceil((b - a) / max_h_s - 1e-9) + 1)[:-1]
+              for a, b in itertools.pairwise(knots)]
+    return np.concatenate([*pieces, [dt_s]])
+
+
+def _delayed(hist: NDArray, age: NDArray, cmd: NDArray, dead_s: float, s: float) -> NDArray:
+    """(N, M) command acting at time s into the step: the one issued dead_s earlier."""
+    alpha = dead_s - s  # how long before the step start it was issued
+    if alpha <= 0.0:
+        return cmd
+    idx = np.maximum((age >= alpha).sum(axis=1) - 1, 0)
+    return hist[np.arange(hist.shape[0]), idx]
+
+
+def _push(hist: NDArray, age: NDArray, cmd: NDArray, dead_s: float, dt_s: float
+          ) -> tuple[NDArray, NDArray]:
+    """The delay line after a step of dt_s with cmd (N, M), trimmed to what dead_s needs."""
+    hist = np.concatenate([hist, cmd[:, None, :]], axis=1)
+    age = np.concatenate([age + dt_s, np.full((age.shape[0], 1), dt_s)], axis=1)
+    keep = int(np.min(np.maximum((age >= dead_s).sum(axis=1) - 1, 0))) if age.shape[0] else 0
+    return hist[:, keep:], age[:, keep:]
+
+
+def _new_delay_line(value: NDArray, dead_s: float) -> tuple[NDArray, NDArray]:
+    """A delay line (hist, age) in which value (N, M) has always been commanded."""
+    return value[:, None, :].copy(), np.full((value.shape[0], 1), dead_s)
+
+
+def _first_order(v: NDArray, u: NDArray, tau_s: float, h: float) -> tuple[NDArray, NDArray]:
+    """Exact (dv, dp) of v' = (u - v)/tau over h with u held constant."""
+    decay = math.exp(-h / tau_s)
+    return (u - v) * (1.0 - decay), u * h + (v - u) * tau_s * (1.0 - decay)
+
+
+# --- models --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class IdealIntegrator:
+    """The seed paper's single integrator: pos += cmd*dt, vel = cmd. No limits, no lag."""
+
+    name: str = field(default="ideal", init=False)
+
+    def init(self, pos_enu_m: NDArray, vel_enu_m_s: NDArray | None = None) -> VehicleState:
+        """State of N vehicles at pos (N, 3) m and vel (N, 3) m/s, fleet ENU."""
+        pos, vel = _check_init(pos_enu_m, vel_enu_m_s)
+        return VehicleState(_ro(pos), _ro(vel), {})
+
+    def step(self, state: VehicleState, vel_cmd_enu_m_s: NDArray, dt_s: float) -> VehicleState:
+        """Advance dt_s (s) with the commanded velocity (N, 3) m/s ENU held."""
+        cmd = _check_step(state, vel_cmd_enu_m_s, dt_s)
+        return VehicleState(_ro(state.pos_enu_m + cmd * dt_s), _ro(cmd), {})
+
+
+@dataclass(frozen=True)
+class FirstOrderVelocity:
+    """Per axis v' = (cmd(t - dead_time_s) - v)/tau_s, acceleration limited.
+
+    max_accel_m_s2 bounds the horizontal acceleration norm and, separately, |vertical accel|
+    (None: unlimited). max_speed_m_s bounds the 3D norm of the command (None: unlimited).
+    internal: "cmd_hist" (N, K, 3) m/s ENU and "cmd_age_s" (N, K), the delay line.
+    """
+
+    tau_s: float = 0.3
+    dead_time_s: float = 0.05
+    max_accel_m_s2: float | None = 5.0
+    max_speed_m_s: float | None = None
+    name: str = field(default="first-order", init=False)
+
+    def __post_init__(self) -> None:
+        if not self.tau_s > 0 or not self.dead_time_s >= 0:
+            raise ValueError("tau_s must be > 0 and dead_time_s >= 0")
+        for lim in (self.max_accel_m_s2, self.max_speed_m_s):
+            if lim is not None and not lim > 0:
+                raise ValueError("max_accel_m_s2 and max_speed_m_s must be > 0 or None")
+
+    def _limit_cmd(self, cmd: NDArray) -> NDArray:
+        if self.max_speed_m_s is None:
+            return cmd
+        n = np.sqrt(cmd[:, 0] ** 2 + cmd[:, 1] ** 2 + cmd[:, 2] ** 2)
+        return cmd * np.where(n > self.max_speed_m_s, self.max_speed_m_s / np.maximum(n, 1e-300),
+                              1.0)[:, None]
+
+    def init(self, pos_enu_m: NDArray, vel_enu_m_s: NDArray | None = None) -> VehicleState:
+        """State of N vehicles at pos (N, 3) m, vel (N, 3) m/s ENU, in steady state."""
+        pos, vel = _check_init(pos_enu_m, vel_enu_m_s)
+        hist, age = _new_delay_line(self._limit_cmd(vel), self.dead_time_s)
+        return VehicleState(_ro(pos), _ro(vel), {"cmd_hist": _ro(hist), "cmd_age_s": _ro(age)})
+
+    def step(self, state: VehicleState, vel_cmd_enu_m_s: NDArray, dt_s: float) -> VehicleState:
+        """Advance dt_s (s) with the commanded velocity (N, 3) m/s ENU held."""
+        cmd = self._limit_cmd(_check_step(state, vel_cmd_enu_m_s, dt_s))
+        hist, age = state.internal["cmd_hist"], state.internal["cmd_age_s"]
+        pos, vel = state.pos_enu_m.copy(), state.vel_enu_m_s.copy()
+        amax = self.max_accel_m_s2  # without it the update is exact: no sub-steps needed
+        grid = _grid(age, self.dead_time_s, dt_s, None if amax is None else MAX_SUBSTEP_S)
+        for s0, s1 in itertools.pairwise(grid):
+            h = s1 - s0
+            u = _delayed(hist, age, cmd, self.dead_time_s, 0.5 * (s0 + s1))
+            dv, dp = _first_order(vel, u, self.tau_s, h)
+            if amax is not None:
+                # Saturated where the initial accel exceeds the limit: constant limited accel.
+                a = (u - vel) / self.tau_s
+                k_xy = _norm_scale(a[:, 0], a[:, 1], amax)
+                a_lim = np.column_stack([a[:, 0] * k_xy, a[:, 1] * k_xy,
+                                         np.clip(a[:, 2], -amax, amax)])
+                sat = np.column_stack([k_xy < 1.0, k_xy < 1.0, np.abs(a[:, 2]) > amax])
+                dv = np.where(sat, a_lim * h, dv)
+                dp = np.where(sat, (vel + 0.5 * a_lim * h) * h, dp)
+            pos, vel = pos + dp, vel + dv
+        hist, age = _push(hist, age, cmd, self.dead_time_s, dt_s)
+        return VehicleState(_ro(pos), _ro(vel), {"cmd_hist": _ro(hist), "cmd_age_s": _ro(age)})
+
+
+@dataclass(frozen=True)
+class Px4VelocityModel:
+    """PX4's offboard velocity response (multicopter, default gains), fitted to PX4 SIH.
+
+    The command is first limited as PX4 does: horizontal norm <= xy_vel_max_m_s, climb (+z)
+    <= z_vel_max_up_m_s, descent (-z) <= z_vel_max_dn_m_s.
+    Horizontal, per axis: e = v_cmd - v; a_sp = kp e + ki int(e) - kd v', limited in horizontal
+    norm to g tan(tilt_max_deg) (integration stops while saturated); a' = (a_sp - a)/tau_accel_s;
+    v' = a - drag_1_s v. Vertical: first order, tau_z_s, dead time dead_time_z_s.
+    The D term acts on the velocity derivative v' (``kd_acts_on="vel_dot"``), as PX4's velocity
+    loop does (``- vel_dot * MPC_XY_VEL_D_ACC``); with it these defaults are the least-squares
+    fit to the reference data (bench/fit_px4_model.py). ``"accel"`` uses the thrust-side a
+    instead (kd a): north RMS 0.090 / 0.072 m/s on the two recordings instead of 0.060 / 0.058.
+    internal: "accel_xy_m_s2" (N, 2), "vel_err_int_xy_m" (N, 2), and the vertical command delay
+    line "cmd_z_hist" (N, K, 1) m/s, "cmd_z_age_s" (N, K). xy = (east, north).
+    """
+
+    kp_xy_1_s: float = 1.8
+    ki_xy_1_s2: float = 0.4
+    kd_xy: float = 0.2
+    tau_accel_s: float = 0.246
+    drag_1_s: float = 1.054
+    tilt_max_deg: float = 45.0
+    tau_z_s: float = 0.20
+    dead_time_z_s: float = 0.055
+    xy_vel_max_m_s: float = 12.0
+    z_vel_max_up_m_s: float = 3.0
+    z_vel_max_dn_m_s: float = 1.5
+    kd_acts_on: str = "vel_dot"
+    name: str = field(default="px4", init=False)
+
+    def __post_init__(self) -> None:
+        if not (self.tau_accel_s > 0 and self.tau_z_s > 0 and self.dead_time_z_s >= 0
+                and self.ki_xy_1_s2 > 0 and 0 < self.tilt_max_deg < 90):
+            raise ValueError("Px4VelocityModel: time constants and ki must be > 0, dead time "
+                             ">= 0, tilt_max_deg in (0, 90)")
+        if min(self.xy_vel_max_m_s, self.z_vel_max_up_m_s, self.z_vel_max_dn_m_s) < 0:
+            raise ValueError("Px4VelocityModel: speed limits must be >= 0")
+        if self.kd_acts_on not in ("vel_dot", "accel"):
+            raise ValueError("Px4VelocityModel: kd_acts_on must be 'vel_dot' or 'accel'")
+
+    @property
+    def accel_xy_max_m_s2(self) -> float:
+        """Horizontal acceleration limit from the tilt limit, m/s^2."""
+        return G_M_S2 * math.tan(math.radians(self.tilt_max_deg))
+
+    def limit_command(self, cmd: NDArray) -> NDArray:
+        """PX4's offboard velocity limits applied to cmd (N, 3) m/s ENU."""
+        k = _norm_scale(cmd[:, 0], cmd[:, 1], self.xy_vel_max_m_s)
+        return np.column_stack([cmd[:, 0] * k, cmd[:, 1] * k,
+                                np.clip(cmd[:, 2], -self.z_vel_max_dn_m_s,
+                                        self.z_vel_max_up_m_s)])
+
+    def init(self, pos_enu_m: NDArray, vel_enu_m_s: NDArray | None = None) -> VehicleState:
+        """State of N vehicles at pos (N, 3) m, vel (N, 3) m/s ENU, in steady state."""
+        pos, vel = _check_init(pos_enu_m, vel_enu_m_s)
+        v_xy = self.limit_command(vel)[:, :2]
+        accel = self.drag_1_s * v_xy  # holds v_xy against drag ...
+        kd_a = self.kd_xy if self.kd_acts_on == "accel" else 0.0
+        integ = (1.0 + kd_a) * accel / self.ki_xy_1_s2  # ... with zero velocity error
+        hist, age = _new_delay_line(self.limit_command(vel)[:, 2:], self.dead_time_z_s)
+        return VehicleState(_ro(pos), _ro(vel), self._internal(accel, integ, hist, age))
+
+    @staticmethod
+    def _internal(accel: NDArray, integ: NDArray, hist: NDArray, age: NDArray
+                  ) -> dict[str, NDArray]:
+        return {"accel_xy_m_s2": _ro(accel), "vel_err_int_xy_m": _ro(integ),
+                "cmd_z_hist": _ro(hist), "cmd_z_age_s": _ro(age)}
+
+    def _rhs(self, x: NDArray, u: NDArray) -> NDArray:
+        """Horizontal derivative of x = [p, v, a, int(e)] (N, 8) with command u (N, 2)."""
+        v, a = x[:, 2:4], x[:, 4:6]
+        e, v_dot = u - v, a - self.drag_1_s * v
+        a_sp = (self.kp_xy_1_s * e + self.ki_xy_1_s2 * x[:, 6:8]
+                - self.kd_xy * (v_dot if self.kd_acts_on == "vel_dot" else a))
+        k = _norm_scale(a_sp[:, 0], a_sp[:, 1], self.accel_xy_max_m_s2)[:, None]
+        di = np.where(k < 1.0, 0.0, e)
+        return np.concatenate([v, v_dot, (a_sp * k - a) / self.tau_accel_s, di], axis=1)
+
+    def step(self, state: VehicleState, vel_cmd_enu_m_s: NDArray, dt_s: float) -> VehicleState:
+        """Advance dt_s (s) with the commanded velocity (N, 3) m/s ENU held."""
+        cmd = self.limit_command(_check_step(state, vel_cmd_enu_m_s, dt_s))
+        inn = state.internal
+        # Horizontal: classical RK4, n equal sub-steps <= MAX_SUBSTEP_S (no delay, so no breaks).
+        x = np.concatenate([state.pos_enu_m[:, :2], state.vel_enu_m_s[:, :2],
+                            inn["accel_xy_m_s2"], inn["vel_err_int_xy_m"]], axis=1)
+        u_xy = cmd[:, :2]
+        n = math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9)
+        h = dt_s / n
+        for _ in range(n):
+            k1 = self._rhs(x, u_xy)
+            k2 = self._rhs(x + 0.5 * h * k1, u_xy)
+            k3 = self._rhs(x + 0.5 * h * k2, u_xy)
+            k4 = self._rhs(x + h * k3, u_xy)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        # Vertical: exact first order, piecewise over the changes of the delayed command.
+        hist, age = inn["cmd_z_hist"], inn["cmd_z_age_s"]
+        pz, vz = state.pos_enu_m[:, 2:], state.vel_enu_m_s[:, 2:]
+        grid = _grid(age, self.dead_time_z_s, dt_s, None)
+        for s0, s1 in itertools.pairwise(grid):
+            u_z = _delayed(hist, age, cmd[:, 2:], self.dead_time_z_s, 0.5 * (s0 + s1))
+            dv, dp = _first_order(vz, u_z, self.tau_z_s, s1 - s0)
+            pz, vz = pz + dp, vz + dv
+        hist, age = _push(hist, age, cmd[:, 2:], self.dead_time_z_s, dt_s)
+        return VehicleState(_ro(np.column_stack([x[:, 0:2], pz])),
+                            _ro(np.column_stack([x[:, 2:4], vz])),
+                            self._internal(x[:, 4:6], x[:, 6:8], hist, age))
+
+
+MODELS: dict[str, type] = {
+    "ideal": IdealIntegrator,
+    "first-order": FirstOrderVelocity,
+    "px4": Px4VelocityModel,
+}
+
+
+def simulate(model: DynamicsModel, state: VehicleState, vel_cmd_enu_m_s: NDArray,
+             dt_s: NDArray) -> tuple[NDArray, NDArray]:
+    """Step through a command sequence: vel_cmd (T, N, 3) m/s ENU, each held for dt_s[k] (T,) s.
+
+    Returns positions (T+1, N, 3) m and velocities (T+1, N, 3) m/s, ENU, starting with state's.
+    """
+    pos, vel = [state.pos_enu_m], [state.vel_enu_m_s]
+    for cmd, dt in zip(vel_cmd_enu_m_s, dt_s, strict=True):
+        state = model.step(state, cmd, float(dt))
+        pos.append(state.pos_enu_m)
+        vel.append(state.vel_enu_m_s)
+    return np.stack(pos), np.stack(vel)
+
+
+def make_dynamics(name: str, **params: float | None) -> DynamicsModel:
+    """The model registered as name, built with params (its constructor's keyword arguments)."""
+    try:
+        cls = MODELS[name]
+    except KeyError:
+        raise ValueError(f"unknown dynamics model {name!r}; valid choices: "
+                         f"{', '.join(sorted(MODELS))}") from None
+    return cls(**params)

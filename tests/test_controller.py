@@ -1,0 +1,140 @@
+"""One control period end to end: continuity across avoidance switching, hand-over between
+obstacles, non-finite inputs, saturation."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import yaml
+from conftest import CONFIGS
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from agents.config import parse
+from agents.control.controller import ControllerState, ControlParams, control_step, latch_start
+from agents.control.limits import VelocityLimits
+from agents.control.tasks import Chosen
+from gcs.sim import simulate
+
+
+def _crossing_config(dt: float, law: str = "predefined") -> dict:
+    """Three agents swapping sides past a column and through each other's ellipsoids."""
+    return {
+        "version": 1,
+        "fleet": {"name": "crossing"},
+        "agents": [
+            {"id": 1, "start_enu_m": [0, 0, 2], "offset_enu_m": [-2.0, 0, 0]},
+            {"id": 2, "start_enu_m": [4, 0.3, 2], "offset_enu_m": [2.0, 0, 0]},
+            {"id": 3, "start_enu_m": [2, 3, 2.2], "offset_enu_m": [0, 1.5, 0]},
+        ],
+        "graph": {"edges": [[1, 2], [2, 3], [3, 1]]},
+        "control": {"law": law, "predefined": {"k_f": 5.0, "tf_s": 4.0}, "finite": {"k": 0.8},
+                    "rate_hz": 1.0 / dt},
+        "obstacles": [{"type": "column", "center_xy_m": [2.0, -0.4], "radius_m": 0.2}],
+        "simulation": {"dt_s": dt, "duration_s": 6.0},
+    }
+
+
+def _max_step_jump(dt: float, law: str) -> tuple[float, int]:
+    cfg = parse(_crossing_config(dt, law))
+    r = simulate(cfg)
+    jump = float(np.linalg.norm(np.diff(r.u, axis=0), axis=2).max())
+    activations = int(np.count_nonzero((r.h[1:] > 0) & (r.h[:-1] == 0)))
+    return jump, activations
+
+
+@pytest.mark.parametrize("law", ["predefined", "finite"])
+def test_command_is_continuous_across_activation_and_deactivation(law: str) -> None:
+    """The largest change of u in one period shrinks in proportion to the period."""
+    coarse, n_act = _max_step_jump(4e-3, law)
+    fine, n_act_fine = _max_step_jump(1e-3, law)
+    assert n_act >= 2 and n_act_fine >= 2  # the scenario really switches avoidance
+    assert fine < coarse / 2.5, (coarse, fine)
+
+
+def _params(**kw) -> ControlParams:
+    return ControlParams(law="predefined", k_f=5.0, tf_s=4.0, **kw)
+
+
+def _chosen(key: int, jac, e_o: float) -> Chosen:
+    return Chosen(np.array([key]), np.array([e_o]), np.array([jac], dtype=float),
+                  np.array([e_o / 0.5]))
+
+
+def test_hand_over_between_obstacles_is_bumpless() -> None:
+    """The attended obstacle changes identity while h = 1: J jumps, u does not."""
+    p = _params()
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
+    dt = 1e-3
+    us = []
+    for k in range(600):
+        t = k * dt
+        ch = _chosen(0, [0.0, 1.0, 0.0], -0.1) if k < 300 else _chosen(1, [-1.0, 0.0, 0.0], -0.1)
+        st_, out = control_step(p, st_, t, qv, nb, w, ch)
+        us.append(out.u[0])
+    us = np.array(us)
+    jumps = np.linalg.norm(np.diff(us, axis=0), axis=1)
+    assert jumps[299] < 0.05  # the switch step itself
+    assert jumps.max() < 0.05
+    # and after the fade (t_d) the command is the new obstacle's own
+    ch = _chosen(1, [-1.0, 0.0, 0.0], -0.1)
+    assert np.allclose(us[-1] @ np.array([-1.0, 0, 0]), 5.0 * 0.1, atol=1e-6)  # J u = −λ e_o
+    assert ch.key[0] == 1
+
+
+def test_without_hand_over_the_switch_would_jump() -> None:
+    """Control for the test above: with t_d ≈ 0 the same switch is a jump."""
+    p = _params(t_d_s=1e-9)
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
+    outs = []
+    for k in range(4):
+        ch = _chosen(0, [0.0, 1.0, 0.0], -0.1) if k < 2 else _chosen(1, [-1.0, 0.0, 0.0], -0.1)
+        st_, out = control_step(p, st_, 0.3 + k * 1e-3, qv, nb, w, ch)
+        outs.append(out.u[0])
+    assert np.linalg.norm(np.diff(outs, axis=0), axis=1).max() > 0.3
+
+
+finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@given(arrays(np.float64, (3, 3), elements=finite_or_not),
+       arrays(np.float64, (3, 2, 3), elements=finite_or_not),
+       arrays(np.float64, (3, 3), elements=finite_or_not),
+       arrays(np.float64, 3, elements=finite_or_not),
+       st.floats(-1, 10))
+def test_no_input_produces_a_non_finite_command(qv, nb, jac, e_o, t) -> None:
+    p = _params(limits=VelocityLimits(max_speed_m_s=5.0))
+    st_ = ControllerState.initial(3)
+    ch = Chosen(np.array([0, 1, -1]), e_o, jac, e_o)
+    with np.errstate(all="ignore"):
+        st_, out = control_step(p, st_, t, qv, nb, np.ones((3, 2)), ch)
+    assert np.all(np.isfinite(out.u))
+    assert np.all(np.linalg.norm(out.u, axis=1) <= 5.0 + 1e-9)
+    bad_rows = ~np.all(np.isfinite(qv), axis=1) | ~np.all(np.isfinite(nb), axis=(1, 2))
+    assert np.all(out.u[bad_rows] == 0.0)
+    assert np.all(out.invalid[bad_rows])
+
+
+def test_saturation_keeps_direction_and_vertical_asymmetry() -> None:
+    lim = VelocityLimits(max_speed_m_s=10.0, max_horizontal_m_s=2.0, max_up_m_s=3.0,
+                         max_down_m_s=1.5, max_axis_m_s=(1.5, 5.0, 5.0))
+    u = np.array([[4.0, 0.0, 0.0], [0.0, 0.0, 6.0], [0.0, 0.0, -6.0], [1.0, 1.0, 0.0],
+                  [0.1, 0.0, 0.0]])
+    s = lim.saturate(u)
+    np.testing.assert_allclose(s, [[1.5, 0, 0], [0, 0, 3.0], [0, 0, -1.5],
+                                   [1.0, 1.0, 0.0],
+                                   [0.1, 0, 0]])
+    cross = np.cross(s, u)
+    np.testing.assert_allclose(cross, 0.0, atol=1e-12)
+
+
+def test_paper_config_copy_is_untouched_by_parse() -> None:
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    before = copy.deepcopy(data)
+    parse(data)
+    assert data == before

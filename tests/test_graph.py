@@ -1,0 +1,55 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from agents.control import graph as g
+
+
+def test_laplacian_of_weighted_path() -> None:
+    a = g.adjacency(3, [(0, 1), (1, 2)], [2.0, 0.5])
+    lap = g.laplacian(a).toarray()
+    np.testing.assert_allclose(lap, [[2, -2, 0], [-2, 2.5, -0.5], [0, -0.5, 0.5]])
+    assert np.allclose(lap.sum(axis=1), 0)
+    assert g.is_connected(a)
+
+
+def test_disconnected_graph_has_zero_fiedler_value() -> None:
+    a = g.adjacency(4, [(0, 1), (2, 3)])
+    assert not g.is_connected(a)
+    assert g.algebraic_connectivity(a) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_ring_spectrum() -> None:
+    # ring of n: eigenvalues 2 - 2 cos(2πk/n)
+    n = 5
+    a = g.adjacency(n, [(i, (i + 1) % n) for i in range(n)])
+    expect = np.sort(2 - 2 * np.cos(2 * np.pi * np.arange(n) / n))
+    np.testing.assert_allclose(g.laplacian_spectrum(a), expect, atol=1e-12)
+    assert g.algebraic_connectivity(a) == pytest.approx(expect[1])
+
+
+@pytest.mark.parametrize(("edges", "weights", "msg"), [
+    ([(0, 0)], None, "self-loop"),
+    ([(0, 5)], None, "outside"),
+    ([(0, 1), (1, 0)], None, "twice"),
+    ([(0, 1)], [0.0], "positive"),
+    ([(0, 1)], [float("nan")], "positive"),
+])
+def test_adjacency_rejects(edges, weights, msg) -> None:
+    with pytest.raises(ValueError, match=msg):
+        g.adjacency(3, edges, weights)
+
+
+@given(st.integers(2, 12), st.data())
+def test_random_tree_is_connected_and_laplacian_psd(n: int, data) -> None:
+    parents = [data.draw(st.integers(0, i - 1)) for i in range(1, n)]
+    a = g.adjacency(n, [(i, p) for i, p in zip(range(1, n), parents, strict=True)])
+    assert g.is_connected(a)
+    ev = g.laplacian_spectrum(a)
+    assert ev[0] == pytest.approx(0.0, abs=1e-9)
+    assert ev[1] > 1e-9
+    nbrs = g.neighbour_lists(a)
+    assert sum(len(i) for i, _ in nbrs) == 2 * (n - 1)
