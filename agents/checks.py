@@ -30,25 +30,19 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             seen[a.id] = i
     known = set(ids)
     pairs_seen: dict[tuple[int, int], int] = {}
-    edges_ok = True
     for k, e in enumerate(cfg.graph.edges):
         a, b = e[0], e[1]
         for end in (a, b):
             if end not in known:
                 out.append((f"graph.edges[{k}]", f"agent {end} is not in agents"))
-                edges_ok = False
         if a == b:
             out.append((f"graph.edges[{k}]", f"self-loop on agent {a}"))
-            edges_ok = False
         key = (min(a, b), max(a, b))
         if key in pairs_seen:
             out.append((f"graph.edges[{k}]",
                         f"edge {a}–{b} repeats graph.edges[{pairs_seen[key]}]"))
-            edges_ok = False
         pairs_seen.setdefault(key, k)
-    if out:
-        return out
-    if edges_ok and len(ids) > 1:
+    if not out and len(ids) > 1:  # connectivity only means something for a well-formed graph
         adj = g.adjacency(len(ids), *cfg.edge_indices())
         if not g.is_connected(adj):
             _, labels = connected_components(adj, directed=False)
@@ -79,8 +73,9 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     for k, shape in enumerate(obstacle_shapes(cfg)):
         sd = shape.nearest(starts).signed
         for i in np.nonzero(sd < radii)[0]:
+            where = "inside" if sd[i] < 0 else "touching"
             out.append((f"agents[{i}].start_enu_m",
-                        f"agent {ids[i]} starts inside obstacles[{k}] "
+                        f"agent {ids[i]} starts {where} obstacles[{k}] "
                         f"({sd[i]:.2f} m from its surface, body radius {radii[i]:.2f} m)"))
     for i in range(n):
         for j in range(i + 1, n):

@@ -15,15 +15,19 @@ import numpy as np
 import yaml
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
-    PositiveFloat,
+    Strict,
     ValidationError,
     field_validator,
 )
 
-Vec3 = tuple[float, float, float]
-Vec2 = tuple[float, float]
+# numbers: finite (allow_inf_nan=False on the models), and strict, so `yes` is not 1.0
+Real = Annotated[float, Strict()]
+PositiveFloat = Annotated[float, Strict(), Field(gt=0)]
+Vec3 = tuple[Real, Real, Real]
+Vec2 = tuple[Real, Real]
 
 
 class ConfigError(ValueError):
@@ -37,7 +41,7 @@ class ConfigError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Datum(_Strict):
@@ -59,9 +63,19 @@ class AgentConfig(_Strict):
     static: bool = False  # hovers where it is and runs no formation law (the seed's Section 5)
 
 
+def _weighted(edge: Any) -> Any:
+    """[a, b] → [a, b, 1.0], so one tuple shape carries every edge (and one error each)."""
+    if isinstance(edge, list | tuple) and len(edge) == 2:
+        return (*edge, 1.0)
+    return edge
+
+
+Edge = Annotated[tuple[int, int, PositiveFloat], BeforeValidator(_weighted)]
+
+
 class GraphConfig(_Strict):
-    # each edge: [a, b] or [a, b, weight]; undirected
-    edges: list[tuple[int, int] | tuple[int, int, PositiveFloat]] = Field(min_length=0)
+    # each edge: [a, b] (weight 1) or [a, b, weight]; undirected
+    edges: list[Edge] = Field(min_length=0)
 
 
 class FiniteLaw(_Strict):
@@ -101,7 +115,7 @@ class ControlConfig(_Strict):
     velocity_limits: VelocityLimitsConfig = VelocityLimitsConfig()
     avoidance: Literal["paper", "one_sided"] = "paper"
 
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class ColumnObstacle(_Strict):
@@ -181,7 +195,7 @@ class FleetConfig(_Strict):
     def edge_indices(self) -> tuple[list[tuple[int, int]], list[float]]:
         pos = {a: i for i, a in enumerate(self.ids)}
         pairs = [(pos[e[0]], pos[e[1]]) for e in self.graph.edges]
-        weights = [float(e[2]) if len(e) == 3 else 1.0 for e in self.graph.edges]
+        weights = [float(e[2]) for e in self.graph.edges]
         return pairs, weights
 
     def starts_enu_m(self) -> np.ndarray:
@@ -213,7 +227,7 @@ def parse(data: Any, source: str = "config") -> FleetConfig:
                           source)
     if "version" not in data:
         raise ConfigError([("version", "missing; this reader understands version: 1")], source)
-    if data.get("version") != 1:
+    if isinstance(data["version"], bool) or data["version"] != 1:
         raise ConfigError([("version", f"{data.get('version')!r} is not supported; use 1")],
                           source)
     try:

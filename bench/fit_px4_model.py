@@ -1,12 +1,13 @@
 """Replay real PX4 SITL velocity steps through the mock's dynamics models and report the fit.
 
     python bench/fit_px4_model.py                  # RMS per model, file and axis
-    python bench/fit_px4_model.py --refit          # also refit the horizontal px4 parameters on
-                                                   # file A, score them on held-out file B
+    python bench/fit_px4_model.py --refit          # also refit px4's plant (tau_accel_s,
+                                                   # drag_1_s) on file A, score on held-out B
+    python bench/fit_px4_model.py --refit --refit-params kp_xy_1_s,ki_xy_1_s2,kd_xy,tau_accel_s
     python bench/fit_px4_model.py --plot fit.png   # measured against the models, per axis
 
-The reference CSVs (``/work/shared/reference/px4-sih-velocity-steps*.csv``, NED) are found next to
-the repository (``<repo>/../shared/reference``) or in ``$FLEET_REFERENCE_DIR``, or with ``--ref``.
+The reference CSVs (``px4-sih-velocity-steps*.csv``, NED) are read from ``--ref``, else from
+beside the repository (``<repo>/../shared/reference``), else from ``$FLEET_REFERENCE_DIR``.
 Only the offboard velocity phases are replayed: from the first ``hold0`` sample (offboard engaged;
 ``ob_pre`` is the setpoint pre-stream before the mode switch, still in AUTO) up to, not
 including, ``land``, as one continuous segment per file. Each model starts at the measured
@@ -38,7 +39,9 @@ FILES = ("px4-sih-velocity-steps.csv", "px4-sih-velocity-steps-run-b.csv")
 AXES = ("north", "east", "up")
 ENU_COLUMN = {"north": 1, "east": 0, "up": 2}
 FIRST_PHASE, END_PHASE = "hold0", "land"
-REFIT_PARAMS = ("kp_xy_1_s", "ki_xy_1_s2", "kd_xy", "tau_accel_s", "drag_1_s")
+# PX4's gains (MPC_XY_VEL_P_ACC, _I_ACC, _D_ACC) are parameters we know; the plant is what we fit.
+REFIT_PARAMS = ("tau_accel_s", "drag_1_s")
+Z_PARAMS = ("tau_z_s", "dead_time_z_s")
 
 
 @dataclass(frozen=True)
@@ -56,12 +59,14 @@ class Segment:
 
 
 def reference_dir(cli: str | None) -> Path:
-    """The directory holding the reference CSVs: --ref, $FLEET_REFERENCE_DIR, or beside the repo."""
+    """The directory holding the reference CSVs: --ref, beside the repo, $FLEET_REFERENCE_DIR."""
     if cli:
         return Path(cli)
-    if os.environ.get("FLEET_REFERENCE_DIR"):
-        return Path(os.environ["FLEET_REFERENCE_DIR"])
-    return Path(__file__).resolve().parents[2] / "shared" / "reference"
+    beside = Path(__file__).resolve().parents[2] / "shared" / "reference"
+    env = os.environ.get("FLEET_REFERENCE_DIR")
+    if env and not all((beside / f).is_file() for f in FILES):
+        return Path(env)
+    return beside
 
 
 def load_segment(path: Path) -> Segment:
@@ -119,22 +124,26 @@ def report(models: dict[str, DynamicsModel], segs: list[Segment]) -> dict[str, d
     return rows
 
 
-def refit(base: Px4VelocityModel, train: Segment) -> Px4VelocityModel:
-    """Least-squares refit of the horizontal parameters on train (east and north together)."""
+def refit(base: Px4VelocityModel, train: Segment, params: tuple[str, ...]) -> Px4VelocityModel:
+    """Least-squares refit of params on train: residuals on east and north for horizontal
+    parameters, on up for the vertical ones (Z_PARAMS)."""
     from scipy.optimize import least_squares
 
-    x0 = np.array([getattr(base, p) for p in REFIT_PARAMS])
+    cols = sorted({2 if p in Z_PARAMS else c for p in params for c in (0, 1)})
+    x0 = np.array([getattr(base, p) for p in params], dtype=np.float64)
+    lo = np.where(x0 > 0, x0 * 0.2, 0.0)
+    hi = np.where(x0 > 0, x0 * 5.0, 1.0)
 
     def residuals(x: NDArray) -> NDArray:
-        model = replace(base, **dict(zip(REFIT_PARAMS, x, strict=True)))
-        return (replay(model, train) - train.vel_enu_m_s)[:, :2].ravel()
+        model = replace(base, **dict(zip(params, x, strict=True)))
+        return (replay(model, train) - train.vel_enu_m_s)[:, cols].ravel()
 
-    fit = least_squares(residuals, x0, bounds=(x0 * 0.2, x0 * 5.0), x_scale=x0,
-                        diff_step=1e-3, xtol=1e-4, ftol=1e-5, max_nfev=60)
-    print(f"refit on {train.name} ({fit.nfev} evaluations, {fit.message}):")
-    for p, a, b in zip(REFIT_PARAMS, x0, fit.x, strict=True):
-        print(f"  {p:<12} {a:8.4f} -> {b:8.4f}")
-    return replace(base, **dict(zip(REFIT_PARAMS, fit.x, strict=True)))
+    fit = least_squares(residuals, x0, bounds=(lo, hi), x_scale=np.maximum(x0, 0.01),
+                        diff_step=1e-3, max_nfev=80)
+    print(f"refit on {train.name} ({fit.nfev} evaluations: {fit.message})")
+    for p, a, b in zip(params, x0, fit.x, strict=True):
+        print(f"  {p:<14} {a:8.4f} -> {b:8.4f}")
+    return replace(base, **dict(zip(params, fit.x, strict=True)))
 
 
 def plot(models: dict[str, DynamicsModel], segs: list[Segment], out: Path) -> None:
@@ -169,7 +178,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ref", help="directory with the reference CSVs")
     parser.add_argument("--refit", action="store_true",
-                        help="refit horizontal px4 parameters on file A, score on held-out B")
+                        help="refit px4 parameters on file A, score on held-out file B")
+    parser.add_argument("--refit-params", default=",".join(REFIT_PARAMS),
+                        help="comma-separated Px4VelocityModel fields to refit "
+                             "(default: %(default)s)")
     parser.add_argument("--plot", metavar="OUT.png", help="write measured vs model plot")
     args = parser.parse_args(argv)
 
@@ -180,13 +192,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     segs = [load_segment(ref / f) for f in FILES]
     px4 = Px4VelocityModel()
-    models: dict[str, DynamicsModel] = {"px4": px4, "first-order": FirstOrderVelocity()}
+    models: dict[str, DynamicsModel] = {
+        "px4": px4,
+        "px4 kd*a": replace(px4, kd_acts_on="accel"),  # the D term on thrust accel, not v'
+        "first-order": FirstOrderVelocity(),
+    }
     print("RMS of simulated minus measured velocity, m/s (ENU axes; horiz = sqrt(mean(n², e²)))")
     rows = report(models, segs)
     if args.refit:
-        fitted = refit(px4, segs[0])
+        params = tuple(p.strip() for p in args.refit_params.split(",") if p.strip())
+        fitted = refit(px4, segs[0], params)
         rows |= report({"px4-refit": fitted}, segs)
-        for ax in ("north", "east", "horiz"):
+        for ax in ("north", "east", "horiz", "up"):
             a, b = rows[f"px4/{FILES[1]}"][ax], rows[f"px4-refit/{FILES[1]}"][ax]
             print(f"held-out {FILES[1]} {ax}: defaults {a:.4f}, refit {b:.4f} ({b - a:+.4f})")
         models["px4-refit"] = fitted

@@ -156,8 +156,6 @@ def test_non_positive_velocity_limit_is_rejected():
     assert problems_of(d) == [("control.velocity_limits.max_speed_m_s", GT0)]
 
 
-@pytest.mark.xfail(strict=True, reason="a bad weight also reports the other branch of the "
-                   "edge union: 'graph.edges[2]: Tuple should have at most 2 items ...'")
 def test_bad_edge_weight_is_the_only_problem():
     d = base()
     d["graph"]["edges"][2] = [3, 4, 0]
@@ -216,7 +214,7 @@ def test_start_whose_body_overlaps_an_obstacle():
     d["agents"][0]["start_enu_m"] = [4, 5.6, 1.2]  # 0.2 m from column o1, body radius 0.25 m
     assert problems_of(d) == [(
         "agents[0].start_enu_m",
-        "agent 1 starts inside obstacles[0] (0.20 m from its surface, body radius 0.25 m)")]
+        "agent 1 starts touching obstacles[0] (0.20 m from its surface, body radius 0.25 m)")]
 
 
 def test_two_agents_start_in_contact():
@@ -236,9 +234,7 @@ def test_two_agents_start_in_contact():
         (("fleet", "datum", "altitude"), "fleet.datum.altitude"),
         (("obstacles", 0, "height"), "obstacles[0].height"),
         (("simulation", "start_box", "center"), "simulation.start_box.center"),
-        pytest.param(("control", "lambda_"), "control.lambda_", marks=pytest.mark.xfail(
-            strict=True, reason="populate_by_name on ControlConfig accepts the Python name "
-            "lambda_ as a second YAML key for lambda")),
+        pytest.param(("control", "lambda_"), "control.lambda_"),
     ],
     ids=["top", "nested", "control", "agent", "datum", "obstacle", "start_box", "lambda_"],
 )
@@ -257,9 +253,7 @@ def test_unknown_key(where, yaml_path):
         (0, "0 is not supported; use 1"),
         ("1", "'1' is not supported; use 1"),
         (None, "None is not supported; use 1"),
-        pytest.param(True, "True is not supported; use 1", marks=pytest.mark.xfail(
-            strict=True, reason="True == 1 in Python: `version: yes` passes both the pre-check "
-            "and Literal[1]")),
+        pytest.param(True, "True is not supported; use 1"),
     ],
     ids=["2", "0", "str", "null", "bool"],
 )
@@ -419,8 +413,6 @@ def test_several_graph_problems_are_all_reported():
     ]
 
 
-@pytest.mark.xfail(strict=True, reason="semantic_problems returns right after the id and edge "
-                   "checks, so a graph problem hides every formation, start and obstacle problem")
 def test_graph_problems_do_not_hide_the_others():
     d = base()
     d["graph"]["edges"].append([3, 3])
@@ -433,8 +425,6 @@ def test_graph_problems_do_not_hide_the_others():
 
 
 # ---- values pydantic lets through -----------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="float fields accept .nan/.inf (no allow_inf_nan=False); "
-                   "PositiveFloat stops nan but not inf")
 @pytest.mark.parametrize(
     ("where", "value", "yaml_path"),
     [
@@ -450,7 +440,6 @@ def test_non_finite_number_is_rejected(where, value, yaml_path):
     assert problems_of(d) == [(yaml_path, "Input should be a finite number")]
 
 
-@pytest.mark.xfail(strict=True, reason="lax pydantic turns `k_f: yes` (YAML true) into 1.0")
 def test_boolean_gain_is_rejected():
     d = set_at(base(), ("control", "predefined", "k_f"), True)
     assert [p for p, _ in problems_of(d)] == ["control.predefined.k_f"]

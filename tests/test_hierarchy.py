@@ -38,7 +38,7 @@ def test_h_one_achieves_the_avoidance_task_and_keeps_the_tangential_part(u_c, ja
 @given(vec, unitish, arrays(np.float64, 5, elements=st.floats(-2, 2)),
        arrays(np.float64, 5, elements=st.floats(0, 1)))
 def test_matches_the_seeds_40_term_by_term(u_c, jac, e_o, h) -> None:
-    """u = J⁺ė'_o + (J_c N_o)⁺(ė_c − J_c J⁺ ė'_o) with J_c = I, using numpy's pinv for (J_c N_o)⁺."""
+    """u = J⁺ė'_o + (J_c N_o)⁺(ė_c − J_c J⁺ ė'_o), J_c = I, numpy's pinv for (J_c N_o)⁺."""
     lam = 3.0
     u = hierarchical_velocity(u_c, jac, e_o, h, lam)
     for i in range(5):

@@ -108,7 +108,7 @@ def test_obstacle_set_matches_each_shape(q) -> None:
         m = s.nearest(q)
         np.testing.assert_allclose(signed[:, k], m.signed, atol=1e-9)
         np.testing.assert_allclose(normal[:, k], m.normal, atol=1e-9)
-    k, sd, nm = sset.nearest_each(q)
+    k, sd, _nm = sset.nearest_each(q)
     np.testing.assert_allclose(sd, signed.min(axis=1), atol=1e-12)
 
 
@@ -116,7 +116,7 @@ def test_obstacle_set_column_fast_path_matches_general_path() -> None:
     cols = [column((4, 6), 0.2), column((6, 2), 0.2), column((2, 0), 0.2, 0.0, 5.0)]
     sset = ObstacleSet(cols)
     q = np.random.default_rng(1).uniform(0, 8, (200, 3)) * [1, 1, 0.5] + [0, 0, 0.5]
-    k, sd, nm = sset.nearest_each(q)
+    k, _sd, nm = sset.nearest_each(q)
     signed, normal = sset.query(q)
     np.testing.assert_array_equal(k, signed.argmin(axis=1))
     np.testing.assert_allclose(nm, normal[np.arange(200), k], atol=1e-12)

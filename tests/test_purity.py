@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = {"asyncio", "zenoh", "pymavlink", "mavsdk", "socket", "time", "logging", "rerun",
              "threading", "subprocess", "os", "io", "selectors", "multiprocessing", "requests"}
-PURE = sorted((ROOT / "agents" / "control").glob("*.py")) + [ROOT / "sitl_mock" / "dynamics.py"]
+PURE = [*sorted((ROOT / "agents" / "control").glob("*.py")), ROOT / "sitl_mock" / "dynamics.py"]
 
 
 @pytest.mark.parametrize("path", PURE, ids=lambda p: p.name)
@@ -34,7 +34,8 @@ def test_importing_control_loads_no_io_module() -> None:
     code = (
         "import sys\n"
         "import agents.control.controller, agents.control.tasks, sitl_mock.dynamics\n"
-        "bad = [m for m in ('zenoh', 'pymavlink', 'mavsdk', 'asyncio', 'rerun') if m in sys.modules]\n"
+        "io = ('zenoh', 'pymavlink', 'mavsdk', 'asyncio', 'rerun')\n"
+        "bad = [m for m in io if m in sys.modules]\n"
         "print(','.join(bad))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

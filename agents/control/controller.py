@@ -15,7 +15,7 @@ with N = 1 and its neighbours' beacons. Composition per period:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -37,18 +37,21 @@ Law = Literal["finite", "predefined"]
 
 @dataclass(frozen=True)
 class ControlParams:
+    """The controller's parameters. No defaults here: they live in the fleet file's schema
+    (agents/config.py) alone, and `agents.assemble.control_params` maps one onto the other."""
+
     law: Law
-    k: float = 0.5  # finite-time gain (27)
-    k_f: float = 20.0  # predefined-time feedback gain (32)
-    tf_s: float = 4.0  # predefined convergence time
-    lam: float = 5.0  # λ of ė_o = −λ e_o (14)
-    security_m: float = 0.5  # R, fixed obstacles (m)
-    agent_security: float = 0.5  # R_a on the ellipsoid pseudo-distance (16), dimensionless
-    semi_axes_m: tuple[float, float, float] = (0.5, 0.5, 1.0)  # a, b, c of (16)
-    t_d_s: float = 0.2  # transition duration
-    sensing_range_m: float = 3.0
-    limits: VelocityLimits = field(default_factory=VelocityLimits)
-    one_sided: bool = False
+    k: float  # finite-time gain (27)
+    k_f: float  # predefined-time feedback gain (32)
+    tf_s: float  # predefined convergence time
+    lam: float  # λ of ė_o = −λ e_o (14)
+    security_m: float  # R, fixed obstacles (m)
+    agent_security: float  # R_a on the ellipsoid pseudo-distance (16), dimensionless
+    semi_axes_m: tuple[float, float, float]  # a, b, c of (16)
+    t_d_s: float  # transition duration
+    sensing_range_m: float
+    limits: VelocityLimits
+    one_sided: bool  # avoidance only ever adds separation (not the seed's)
 
 
 @dataclass(frozen=True)

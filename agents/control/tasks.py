@@ -8,8 +8,8 @@ agent: s = dᵀ E d − 1, ρ = √s, J = (E d)ᵀ / ρ, e_o = ρ − R_a. (16) 
 ellipsoid (s < 0, already in collision) and its push-out speed −λ e_o / ‖J‖ = λ(R_a − ρ)ρ/‖Ed‖
 fades to 0 at its surface. We clamp ρ from below at R_a/2, where the factor (R_a − ρ)ρ peaks:
 closer than that (and inside the ellipsoid) the push-out is λR_a²/(4‖Ed‖), continuous at the
-clamp and growing as the agents get closer (the velocity limits cap it), and nothing is NaN. Coincident agents (d = 0) are separated along ±x by the order of their
-keys.
+clamp and growing as the agents get closer (the velocity limits cap it), and nothing is NaN.
+Coincident agents (d = 0) are separated along ±x by the order of their keys.
 
 The seed attends to one obstacle at a time, "the nearest". Metric distance and the ellipsoid's
 pseudo-distance are not comparable, so obstacles of both kinds are ranked by `margin` = e_o/R

@@ -1,0 +1,198 @@
+"""The offline simulator against the seed's Section 4, and the `gcs sim` command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from conftest import CONFIGS
+
+from agents.config import load, parse
+from gcs.sim import random_starts, simulate
+from gcs.simrun import metrics_of, monte_carlo
+
+
+@pytest.fixture(scope="module")
+def predefined():
+    cfg = load(CONFIGS / "paper_predefined.yaml")
+    r = simulate(cfg)
+    return cfg, r, metrics_of(cfg, r)
+
+
+def test_paper_predefined_reaches_the_formation_by_tf(predefined) -> None:
+    cfg, _r, m = predefined
+    assert m["convergence_time_s"] is not None
+    assert m["convergence_time_s"] <= cfg.control.predefined.tf_s
+    assert m["collisions"] == []
+    assert m["deadlocked"] is False
+    assert m["avoidance_activations"] >= 2  # it really avoids (columns and each other)
+
+
+def test_paper_predefined_velocities_start_at_zero_and_return_to_zero_at_tf(predefined) -> None:
+    """The seed's Fig. 8: null velocities at t = 0, smooth, back to ~0 at t_f."""
+    cfg, r, _ = predefined
+    speed = np.linalg.norm(r.u, axis=2)
+    assert speed[0].max() == pytest.approx(0.0, abs=1e-12)
+    k_tf = int(np.argmin(np.abs(r.t - cfg.control.predefined.tf_s)))
+    assert speed[k_tf].max() < 0.05 * speed.max()
+    assert speed[r.t > cfg.control.predefined.tf_s + 0.5].max() < 0.05
+    assert speed[-1].max() < 1e-3
+
+
+def test_paper_predefined_z_consensus_is_the_initial_average(predefined) -> None:
+    """The seed's Fig. 6d: q_vz* = 2.20, the average of the initial virtual positions (36).
+
+    (32) preserves the average exactly; only avoidance moves it (agent–agent avoidance has
+    vertical components through the ellipsoid), here by a few centimetres.
+    """
+    _cfg, r, m = predefined
+    z0 = float(r.q_v[0, :, 2].mean())
+    assert z0 == pytest.approx(2.20, abs=1e-9)
+    assert m["consensus_point_m"][2] == pytest.approx(2.20, abs=0.05)
+    assert m["consensus_point_m"][0] == pytest.approx(3.79, abs=0.05)  # the seed's q_vx*
+
+
+def test_without_obstacles_the_consensus_point_is_exactly_the_average() -> None:
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    data["obstacles"] = []
+    data["control"]["sensing_range_m"] = 0.01  # nobody sees anybody: no avoidance at all
+    cfg = parse(data)
+    r = simulate(cfg)
+    m = metrics_of(cfg, r)
+    np.testing.assert_allclose(m["consensus_point_m"], r.q_v[0].mean(axis=0), atol=1e-9)
+    assert m["formation_error_at_tf_m"] < 1e-3 * m["formation_error_initial_m"]
+    assert m["avoidance_activations"] == 0
+
+
+def test_paper_finite_converges_in_finite_time_about_the_seeds() -> None:
+    cfg = load(CONFIGS / "paper_finite.yaml")
+    m = metrics_of(cfg, simulate(cfg))
+    # the seed: "around 5 seconds" (read off its Fig. 3); to within 5 cm it takes ~6 s here
+    assert 4.0 <= m["convergence_time_s"] <= 7.5
+    assert m["collisions"] == []
+    assert m["formation_error_final_m"] < 1e-3
+
+
+@pytest.mark.parametrize("name", ["paper_irregular", "lab_triangle"])
+def test_other_seed_scenarios_converge_without_collisions(name: str) -> None:
+    cfg = load(CONFIGS / f"{name}.yaml")
+    r = simulate(cfg)
+    m = metrics_of(cfg, r)
+    assert m["convergence_time_s"] is not None, m["formation_error_final_m"]
+    assert m["collisions"] == []
+    assert m["avoidance_activations"] >= 1
+    if name == "paper_irregular":  # planar: avoidance of tall prisms never leaves the plane
+        np.testing.assert_allclose(r.q[:, :, 2], 2.0, atol=1e-9)
+        assert m["convergence_time_s"] <= cfg.control.predefined.tf_s
+    if name == "lab_triangle":  # the hovering agent does not move; the speed limit holds
+        i = cfg.ids.index(1)
+        np.testing.assert_allclose(r.q[:, i], np.broadcast_to(r.q[0, i], r.q[:, i].shape),
+                                   atol=1e-9)
+        assert np.linalg.norm(r.u, axis=2).max() <= 0.5 + 1e-9
+
+
+def test_seed_gains_do_not_converge_on_px4_dynamics_at_50_hz() -> None:
+    """DESIGN.md: on PX4's measured velocity response the seed's k_f = 20 at 50 Hz is a limit
+    cycle; k_f = 1 with t_f = 20 s (the seed's own flight experiments) gets within decimetres."""
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    data["obstacles"] = []
+    data["control"]["rate_hz"] = 50
+    data["simulation"]["dt_s"] = 0.005
+    seed_gains = parse(data)
+    m = metrics_of(seed_gains, simulate(seed_gains, dynamics="px4", duration_s=10.0))
+    assert m["convergence_time_s"] is None
+    assert m["formation_error_final_m"] > 0.5
+    data["control"]["predefined"] = {"k_f": 1.0, "tf_s": 20.0}
+    slow = parse(data)
+    m2 = metrics_of(slow, simulate(slow, dynamics="px4", duration_s=24.0))
+    assert m2["formation_error_at_tf_m"] < 0.3
+    assert m2["formation_error_final_m"] < m["formation_error_final_m"] / 5
+
+
+def test_every_dynamics_model_runs_the_paper_config() -> None:
+    cfg = load(CONFIGS / "paper_predefined.yaml")
+    for dyn in ("ideal", "first-order", "px4"):
+        r = simulate(cfg, dynamics=dyn, duration_s=1.0)
+        assert r.dynamics == dyn
+        assert np.all(np.isfinite(r.q)) and np.all(np.isfinite(r.u))
+
+
+def test_random_starts_are_reproducible_and_collision_free() -> None:
+    cfg = load(CONFIGS / "paper_predefined.yaml")
+    a, b = random_starts(cfg, 7), random_starts(cfg, 7)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, random_starts(cfg, 8))
+    box = cfg.simulation.start_box
+    assert np.all(a >= box.min_enu_m) and np.all(a <= box.max_enu_m)
+    d = np.linalg.norm(a[:, None] - a[None], axis=2) + np.eye(len(a)) * 9
+    assert d.min() > 0.5
+
+
+def test_monte_carlo_counts_and_replays(tmp_path) -> None:
+    cfg = load(CONFIGS / "paper_predefined.yaml")
+    mc = monte_carlo(cfg, runs=4, seed=100, jobs=2)
+    assert mc["runs"] == 4
+    assert mc["converged"] + len([r for r in mc["per_run"]
+                                  if r["convergence_time_s"] is None]) == 4
+    assert 0.0 <= mc["convergence_rate"] <= 1.0
+    assert [r["seed"] for r in mc["per_run"]] == [100, 101, 102, 103]
+    # a run replays exactly from its seed
+    one = mc["per_run"][2]
+    again = metrics_of(cfg, simulate(cfg, starts_enu_m=random_starts(cfg, one["seed"])))
+    assert again["convergence_time_s"] == one["convergence_time_s"]
+    assert again["formation_error_final_m"] == pytest.approx(one["formation_error_final_m"])
+
+
+def _gcs(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gcs.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_gcs_sim_writes_metrics_trajectory_and_figures(tmp_path) -> None:
+    out = tmp_path / "run"
+    p = _gcs("sim", str(CONFIGS / "paper_predefined.yaml"), "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("law", "agents", "tf_s", "duration_s", "tolerance_m", "formation_error_initial_m",
+                "formation_error_at_tf_m", "formation_error_final_m", "convergence_time_s",
+                "consensus_point_m", "min_agent_distance_m", "min_obstacle_clearance_m",
+                "collisions", "max_speed_m_s", "max_accel_m_s2", "avoidance_activations",
+                "deadlocked"):
+        assert key in m, key
+    assert m["agents"] == 7 and m["law"] == "predefined"
+    traj = np.load(out / "trajectory.npz")
+    assert traj["q"].shape[1:] == (7, 3) and traj["h"].shape[1] == 7
+    for png in ("trajectories_3d", "trajectories_top", "virtual_agents", "velocities",
+                "formation_error", "transition"):
+        assert (out / f"{png}.png").stat().st_size > 10_000
+    assert "convergence time" in p.stdout
+
+
+@pytest.mark.slow
+def test_gcs_sim_monte_carlo_and_replay_commands(tmp_path) -> None:
+    p = _gcs("sim", str(CONFIGS / "paper_predefined.yaml"), "--out", str(tmp_path),
+             "--monte-carlo", "6", "--seed", "40", "--jobs", "2")
+    assert p.returncode == 0, p.stderr
+    mc = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert mc["runs"] == 6 and len(mc["per_run"]) == 6
+    seed = mc["per_run"][0]["seed"]
+    p = _gcs("sim", str(CONFIGS / "paper_predefined.yaml"), "--out", str(tmp_path / "one"),
+             "--random-start", str(seed), "--no-figures")
+    assert p.returncode == 0, p.stderr
+    m = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    assert m["random_start_seed"] == seed
+    assert m["convergence_time_s"] == mc["per_run"][0]["convergence_time_s"]
+
+
+def test_gcs_sim_rejects_a_bad_config_with_its_path(tmp_path) -> None:
+    bad = tmp_path / "bad.yaml"
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    data["graph"]["edges"].append([1, 99])
+    bad.write_text(yaml.safe_dump(data))
+    p = _gcs("sim", str(bad), "--out", str(tmp_path / "o"))
+    assert p.returncode == 2
+    assert "graph.edges[9]" in p.stderr and "agent 99 is not in agents" in p.stderr
