@@ -9,11 +9,18 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from agents.config import FleetConfig
 from agents.control import graph as g
 from agents.control.consensus import virtual_positions
 from agents.control.limits import tf_feasibility
+
+
+# k_f·λ_max above which the predefined-time loop oscillates on PX4's measured velocity
+# response (the `px4` model; bench/px4_gain_scan.py: on the paper graph, λ_max = 5.2, k_f = 1
+# settles and k_f = 2 does not)
+PX4_STABLE_RATE_1_S = 6.0
 
 
 def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
@@ -57,16 +64,15 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     ell = cfg.control.agent_ellipsoid
     emat = np.array([1 / ell.a_m**2, 1 / ell.b_m**2, 1 / ell.c_m**2])
     radii = np.array([a.body_radius_m for a in cfg.agents])
-    n = len(ids)
-    for i in range(n):
-        for j in range(i + 1, n):
-            d = off[i] - off[j]  # slot_i − slot_j = −(v_i − v_j)
-            inside = float(d @ (emat * d)) < 1.0 + ell.security**2
-            touch = float(np.linalg.norm(d)) < radii[i] + radii[j]
-            if inside or touch:
-                out.append((f"agents[{j}].offset_enu_m",
-                            f"formation slots of agents {ids[i]} and {ids[j]} are "
-                            f"{np.linalg.norm(d):.2f} m apart, inside the agents' safety distance"))
+    reach = max(max(ell.a_m, ell.b_m, ell.c_m) * np.sqrt(1 + ell.security**2), 2 * radii.max())
+    for i, j in _close_pairs(off, reach):
+        d = off[i] - off[j]  # slot_i − slot_j = −(v_i − v_j)
+        inside = float(d @ (emat * d)) < 1.0 + ell.security**2
+        touch = float(np.linalg.norm(d)) < radii[i] + radii[j]
+        if inside or touch:
+            out.append((f"agents[{j}].offset_enu_m",
+                        f"formation slots of agents {ids[i]} and {ids[j]} are "
+                        f"{np.linalg.norm(d):.2f} m apart, inside the agents' safety distance"))
 
     # start positions: inside an obstacle, or two agents on top of each other
     starts = cfg.starts_enu_m()
@@ -77,11 +83,10 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             out.append((f"agents[{i}].start_enu_m",
                         f"agent {ids[i]} starts {where} obstacles[{k}] "
                         f"({sd[i]:.2f} m from its surface, body radius {radii[i]:.2f} m)"))
-    for i in range(n):
-        for j in range(i + 1, n):
-            if np.linalg.norm(starts[i] - starts[j]) < radii[i] + radii[j]:
-                out.append((f"agents[{j}].start_enu_m",
-                            f"agents {ids[i]} and {ids[j]} start in contact"))
+    for i, j in _close_pairs(starts, 2 * radii.max()):
+        if np.linalg.norm(starts[i] - starts[j]) < radii[i] + radii[j]:
+            out.append((f"agents[{j}].start_enu_m",
+                        f"agents {ids[i]} and {ids[j]} start in contact"))
 
     from agents.control.obstacles import simple_polygon_problem
 
@@ -99,6 +104,13 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     if sb and any(hi < lo for lo, hi in zip(sb.min_enu_m, sb.max_enu_m, strict=True)):
         out.append(("simulation.start_box.max_enu_m", "must not be below min_enu_m"))
     return out
+
+
+def _close_pairs(points: np.ndarray, radius: float) -> list[tuple[int, int]]:
+    """Index pairs (i < j) of points within `radius` of each other, in order (k-d tree)."""
+    if len(points) < 2:
+        return []
+    return sorted(map(tuple, cKDTree(points).query_pairs(radius, output_type="ndarray")))
 
 
 def feasibility_report(cfg: FleetConfig) -> list[str]:
@@ -124,15 +136,17 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
                 f"allow {f.allowed_speed_m_s:.2f} m/s along its path; t_f ≥ {f.min_tf_s:.2f} s "
                 "keeps the predefined-time guarantee from these starts")
         if lam_max is not None:
-            gain = c.predefined.k_f * lam_max * period
-            if gain >= 2.0:
+            rate = c.predefined.k_f * lam_max  # 1/s, the fastest consensus mode
+            if rate * period >= 2.0:
                 notes.append(
-                    f"control.predefined.k_f: k_f·λ_max(L)·T = {gain:.2f} ≥ 2 at "
+                    f"control.predefined.k_f: k_f·λ_max(L)·T = {rate * period:.2f} ≥ 2 at "
                     f"{c.rate_hz:g} Hz: the discrete loop is unstable; keep k_f < "
                     f"{2.0 / (lam_max * period):.1f}")
-            elif gain > 0.2:
+            if rate > PX4_STABLE_RATE_1_S:
                 notes.append(
-                    f"control.predefined.k_f: k_f·λ_max(L)·T = {gain:.2f}; a vehicle with PX4's "
-                    "velocity lag (~0.5 s) needs k_f·λ_max well below 1/0.5 s to converge "
-                    f"(k_f ≲ {1.0 / lam_max:.2f} here)")
+                    f"control.predefined.k_f: k_f·λ_max(L) = {rate:.1f} 1/s is faster than a "
+                    f"PX4 multirotor's velocity loop follows (it oscillates above about "
+                    f"{PX4_STABLE_RATE_1_S:g} 1/s): fine for ideal integrators, but for live "
+                    f"vehicles keep k_f ≲ {PX4_STABLE_RATE_1_S / lam_max:.2f} and check with "
+                    "`gcs sim --dynamics px4`")
     return notes

@@ -153,7 +153,7 @@ def plot(models: dict[str, DynamicsModel], segs: list[Segment], out: Path) -> No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(segs) * 3, 1, figsize=(14, 4.5 * len(segs)), sharex=False)
+    fig, axes = plt.subplots(len(segs) * 3, 1, figsize=(14, 6.5 * len(segs)))
     for i, seg in enumerate(segs):
         t = seg.t_s - seg.t_s[0]
         sims = {label: replay(m, seg) for label, m in models.items()}
@@ -167,7 +167,7 @@ def plot(models: dict[str, DynamicsModel], segs: list[Segment], out: Path) -> No
             ax.set_ylabel(f"v_{ax_name} m/s")
             ax.set_title(f"{seg.name}: {ax_name}", fontsize=9)
             ax.grid(True)
-            ax.legend(fontsize=7, loc="upper right")
+    axes[0].legend(fontsize=8, loc="upper left", ncol=len(models) + 2)
     axes[-1].set_xlabel(f"s since {FIRST_PHASE}")
     fig.tight_layout()
     fig.savefig(out, dpi=90)

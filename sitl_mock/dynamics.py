@@ -230,9 +230,10 @@ class Px4VelocityModel:
     norm to g tan(tilt_max_deg) (integration stops while saturated); a' = (a_sp - a)/tau_accel_s;
     v' = a - drag_1_s v. Vertical: first order, tau_z_s, dead time dead_time_z_s.
     The D term acts on the velocity derivative v' (``kd_acts_on="vel_dot"``), as PX4's velocity
-    loop does (``- vel_dot * MPC_XY_VEL_D_ACC``); with it these defaults are the least-squares
-    fit to the reference data (bench/fit_px4_model.py). ``"accel"`` uses the thrust-side a
-    instead (kd a): north RMS 0.090 / 0.072 m/s on the two recordings instead of 0.060 / 0.058.
+    loop does (``- vel_dot * MPC_XY_VEL_D_ACC``); with it a least-squares refit of tau_accel_s
+    and drag_1_s to the reference data lands within 4 % of these defaults (bench/fit_px4_model.py).
+    ``"accel"`` puts it on the thrust-side a instead (- kd a): north RMS 0.090 / 0.072 m/s on the
+    two recordings instead of 0.060 / 0.058.
     internal: "accel_xy_m_s2" (N, 2), "vel_err_int_xy_m" (N, 2), and the vertical command delay
     line "cmd_z_hist" (N, K, 1) m/s, "cmd_z_age_s" (N, K). xy = (east, north).
     """
@@ -350,7 +351,7 @@ def simulate(model: DynamicsModel, state: VehicleState, vel_cmd_enu_m_s: NDArray
     return np.stack(pos), np.stack(vel)
 
 
-def make_dynamics(name: str, **params: float | None) -> DynamicsModel:
+def make_dynamics(name: str, **params: float | str | None) -> DynamicsModel:
     """The model registered as name, built with params (its constructor's keyword arguments)."""
     try:
         cls = MODELS[name]

@@ -57,7 +57,7 @@ def test_command_is_continuous_across_activation_and_deactivation(law: str) -> N
 
 def _params(**kw) -> ControlParams:
     base = dict(law="predefined", k=0.5, k_f=5.0, tf_s=4.0, lam=5.0, security_m=0.5,
-                agent_security=1.0, semi_axes_m=(0.5, 0.5, 1.0), t_d_s=0.2,
+                agent_security=1.0, semi_axes_m=(0.5, 0.5, 1.0), t_d_s=0.2, handover_s=0.2,
                 sensing_range_m=3.0, limits=VelocityLimits(), one_sided=False)
     return ControlParams(**{**base, **kw})
 
@@ -67,39 +67,34 @@ def _chosen(key: int, jac, e_o: float) -> Chosen:
                   np.array([e_o / 0.5]))
 
 
-def test_hand_over_between_obstacles_is_bumpless() -> None:
-    """The attended obstacle changes identity while h = 1: J jumps, u does not."""
-    p = _params()
+def _switch_run(handover_s: float) -> np.ndarray:
+    """Obstacle 0 inside the security distance for 0.3 s (h reaches 1), then obstacle 1."""
+    p = _params(handover_s=handover_s)
     st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
     qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
-    dt = 1e-3
     us = []
     for k in range(600):
-        t = k * dt
         ch = _chosen(0, [0.0, 1.0, 0.0], -0.1) if k < 300 else _chosen(1, [-1.0, 0.0, 0.0], -0.1)
-        st_, out = control_step(p, st_, t, qv, nb, w, ch)
+        st_, out = control_step(p, st_, k * 1e-3, qv, nb, w, ch)
         us.append(out.u[0])
-    us = np.array(us)
+    return np.array(us)
+
+
+def test_hand_over_between_obstacles_is_bumpless() -> None:
+    """The attended obstacle changes identity while h = 1: J jumps, u does not."""
+    us = _switch_run(0.2)
     jumps = np.linalg.norm(np.diff(us, axis=0), axis=1)
-    assert jumps[299] < 0.05  # the switch step itself
     assert jumps.max() < 0.05
-    # and after the fade (t_d) the command is the new obstacle's own
-    ch = _chosen(1, [-1.0, 0.0, 0.0], -0.1)
-    assert np.allclose(us[-1] @ np.array([-1.0, 0, 0]), 5.0 * 0.1, atol=1e-6)  # J u = −λ e_o
-    assert ch.key[0] == 1
+    # after the fade the command is the new obstacle's own: J u = −λ e_o along its J
+    assert us[-1] @ np.array([-1.0, 0, 0]) == pytest.approx(5.0 * 0.1, abs=1e-6)
 
 
-def test_without_hand_over_the_switch_would_jump() -> None:
-    """Control for the test above: with t_d ≈ 0 the same switch is a jump."""
-    p = _params(t_d_s=1e-9)
-    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
-    qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
-    outs = []
-    for k in range(4):
-        ch = _chosen(0, [0.0, 1.0, 0.0], -0.1) if k < 2 else _chosen(1, [-1.0, 0.0, 0.0], -0.1)
-        st_, out = control_step(p, st_, 0.3 + k * 1e-3, qv, nb, w, ch)
-        outs.append(out.u[0])
-    assert np.linalg.norm(np.diff(outs, axis=0), axis=1).max() > 0.3
+def test_without_hand_over_the_switch_jumps() -> None:
+    """Control for the test above: handover_s = 0 (the seed as written) jumps at the switch."""
+    us = _switch_run(0.0)
+    jumps = np.linalg.norm(np.diff(us, axis=0), axis=1)
+    assert jumps[299] > 0.3
+    assert jumps[299] == jumps.max()
 
 
 finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)

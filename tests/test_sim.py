@@ -196,3 +196,18 @@ def test_gcs_sim_rejects_a_bad_config_with_its_path(tmp_path) -> None:
     p = _gcs("sim", str(bad), "--out", str(tmp_path / "o"))
     assert p.returncode == 2
     assert "graph.edges[9]" in p.stderr and "agent 99 is not in agents" in p.stderr
+
+
+def test_kd_tree_neighbour_search_matches_all_pairs(monkeypatch) -> None:
+    """Large fleets find nearby agents with a k-d tree; on a fleet where both apply, the
+    trajectories agree with the all-pairs search."""
+    import gcs.sim as sim_mod
+    from bench.sim_speed import big_fleet
+
+    cfg = parse(big_fleet(60, seed=3))
+    monkeypatch.setattr(sim_mod, "ALL_PAIRS_MAX_N", 1000)
+    ref = sim_mod.simulate(cfg, duration_s=1.5)
+    monkeypatch.setattr(sim_mod, "ALL_PAIRS_MAX_N", 10)
+    tree = sim_mod.simulate(cfg, duration_s=1.5)
+    assert np.count_nonzero(ref.h.max(axis=0) > 0) >= 5  # avoidance really happens
+    np.testing.assert_allclose(tree.q, ref.q, atol=1e-9)

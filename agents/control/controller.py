@@ -8,8 +8,9 @@ with N = 1 and its neighbours' beacons. Composition per period:
 3. transition h(t) (Section 4), active while e_o < 0 (inside the security distance);
 4. hierarchy (40): u = u_c + h J⁺(ė_o − J u_c);
 5. bumpless hand-over: when the attended obstacle changes identity (its J jumps), the jump in
-   the command is measured and faded out over t_d with the same cosine profile as h, so the
-   commanded velocity stays continuous (the jump per step shrinks with the period);
+   the command is measured and faded out over `handover_s` (default t_d) with the same cosine
+   profile as h, so the commanded velocity stays continuous (the jump per step shrinks with
+   the period); handover_s = 0 is the seed as written (the command jumps);
 6. saturation to the configured limits, and rows with non-finite inputs are commanded 0.
 """
 
@@ -49,6 +50,7 @@ class ControlParams:
     agent_security: float  # R_a on the ellipsoid pseudo-distance (16), dimensionless
     semi_axes_m: tuple[float, float, float]  # a, b, c of (16)
     t_d_s: float  # transition duration
+    handover_s: float  # fade of the command jump when the attended obstacle changes (0: none)
     sensing_range_m: float
     limits: VelocityLimits
     one_sided: bool  # avoidance only ever adds separation (not the seed's)
@@ -125,9 +127,9 @@ def control_step(
     if switched.any():
         offset = np.where(switched[:, None], state.last_u_raw - u_formula, offset)
         offset_t = np.where(switched, t_s, offset_t)
-    fading = t_s - offset_t < params.t_d_s
+    fading = t_s - offset_t < params.handover_s
     if fading.any():
-        frac = np.clip((t_s - offset_t) / params.t_d_s, 0.0, 1.0)
+        frac = np.clip((t_s - offset_t) / params.handover_s, 0.0, 1.0)
         fade = np.where(fading, 0.5 * (1.0 + np.cos(np.pi * frac)), 0.0)
         u_raw = u_formula + fade[:, None] * offset
         offset = np.where(fading[:, None], offset, 0.0)

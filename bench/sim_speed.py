@@ -1,0 +1,115 @@
+"""Offline simulator speed: agent-steps per second, and the seed's paper run.
+
+    python bench/sim_speed.py [--sizes 7 100 1000 10000] [--sim-seconds 1.0]
+
+Prints, per fleet size: agent-steps/s at dt = 10 ms with avoidance on (agents packed so that
+many are inside each other's safety ellipsoid, columns among them), and the real-time factor
+(simulated seconds per wall second, one core); then the wall time of the paper run
+(configs/paper_predefined.yaml: 7 agents, 8 s at dt = 1 ms, 1 kHz control), best of 3.
+Targets (issue 2): the paper run under 0.5 s; 1,000 agents at dt = 10 ms faster than real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agents.config import load, parse
+from gcs.sim import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def big_fleet(n: int, seed: int = 0) -> dict:
+    """n agents on a jittered grid 0.8 m apart (many start inside each other's safety
+    ellipsoid), a ring-plus-chords graph, a grid formation 2 m apart, a few columns."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    gx, gy = np.meshgrid(np.arange(side), np.arange(side))
+    grid = np.column_stack([gx.ravel(), gy.ravel()])[:n].astype(float)
+    starts = np.column_stack([grid * 0.8 + rng.uniform(-0.2, 0.2, (n, 2)),
+                              2.0 + rng.uniform(-0.3, 0.3, n)])
+    slots = np.column_stack([grid * 2.0, np.full(n, 2.0)])
+    offsets = -(slots - slots.mean(axis=0))
+    edges = [[i, (i + 1) % n] for i in range(n)] if n > 2 else [[0, 1]]
+    edges += [[i, (i + side) % n] for i in range(0, n, 3) if (i + side) % n not in (i, (i + 1) % n,
+                                                                                   (i - 1) % n)]
+    seen, uniq = set(), []
+    for a, b in edges:
+        key = (min(a, b), max(a, b))
+        if a != b and key not in seen:
+            seen.add(key)
+            uniq.append([a, b])
+    span = side * 0.8
+    cols = [{"type": "column", "center_xy_m": [float(x), float(y)], "radius_m": 0.2}
+            for x, y in rng.uniform(0, span, (max(1, n // 200), 2))]
+    agents = [{"id": i, "start_enu_m": [float(v) for v in starts[i]],
+               "offset_enu_m": [float(v) for v in offsets[i]], "body_radius_m": 0.1}
+              for i in range(n)]
+    # keep starts out of the columns
+    ok = []
+    for a in agents:
+        x, y, _ = a["start_enu_m"]
+        if all(np.hypot(x - c["center_xy_m"][0], y - c["center_xy_m"][1]) > 0.35 for c in cols):
+            ok.append(a)
+    keep = {a["id"] for a in ok}
+    remap = {old: new for new, old in enumerate(sorted(keep))}
+    for a in ok:
+        a["id"] = remap[a["id"]]
+    edges = [[remap[a], remap[b]] for a, b in uniq if a in keep and b in keep]
+    m = len(ok)
+    edges += [[k, k + 1] for k in range(m - 1)]  # a path keeps it connected
+    seen, final = set(), []
+    for a, b in edges:
+        key = (min(a, b), max(a, b))
+        if a != b and key not in seen:
+            seen.add(key)
+            final.append([a, b])
+    return {
+        "version": 1, "fleet": {"name": f"bench-{n}"}, "agents": ok, "graph": {"edges": final},
+        "control": {"law": "predefined", "predefined": {"k_f": 1.0, "tf_s": 20.0},
+                    "agent_ellipsoid": {"a_m": 0.3, "b_m": 0.3, "c_m": 0.6, "security": 2.0},
+                    "rate_hz": 100},
+        "obstacles": cols,
+        "simulation": {"dt_s": 0.01, "duration_s": 1.0},
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[7, 100, 1000, 10000])
+    ap.add_argument("--sim-seconds", type=float, default=1.0)
+    args = ap.parse_args()
+    print(f"{'agents':>8} {'steps':>6} {'wall s':>8} {'agent-steps/s':>14} {'x real time':>12}"
+          f" {'activations':>12}")
+    for n in args.sizes:
+        cfg = parse(big_fleet(n)) if n != 7 else load(ROOT / "configs/paper_predefined.yaml")
+        if n == 7:  # the seed's world at dt = 10 ms, for a like-for-like row
+            cfg = cfg.model_copy(update={
+                "simulation": cfg.simulation.model_copy(update={"dt_s": 0.01}),
+                "control": cfg.control.model_copy(update={"rate_hz": 100.0})})
+        duration = args.sim_seconds if n >= 1000 else 4 * args.sim_seconds
+        t0 = time.perf_counter()
+        r = simulate(cfg, duration_s=duration, record_every=10)
+        wall = time.perf_counter() - t0
+        steps = round(duration / cfg.simulation.dt_s)
+        act = int(np.count_nonzero(r.h.max(axis=0) > 0))
+        print(f"{len(cfg.agents):>8} {steps:>6} {wall:>8.3f} {len(cfg.agents) * steps / wall:>14,.0f}"
+              f" {duration / wall:>12.2f} {act:>12}")
+    cfg = load(ROOT / "configs/paper_predefined.yaml")
+    best = min(_timed(lambda: simulate(cfg)) for _ in range(3))
+    print(f"paper run (7 agents, 8 s, dt 1 ms, 1 kHz control): {best:.3f} s wall (best of 3; "
+          f"target < 0.5 s)")
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    main()
