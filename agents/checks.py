@@ -16,7 +16,6 @@ from agents.control import graph as g
 from agents.control.consensus import virtual_positions
 from agents.control.limits import tf_feasibility
 
-
 # k_f·λ_max above which the predefined-time loop oscillates on PX4's measured velocity
 # response (the `px4` model; bench/px4_gain_scan.py: on the paper graph, λ_max = 5.2, k_f = 1
 # settles and k_f = 2 does not)

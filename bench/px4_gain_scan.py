@@ -16,8 +16,8 @@ from pathlib import Path
 import yaml
 
 from agents.config import parse
-from gcs.simrun import metrics_of
 from gcs.sim import simulate
+from gcs.simrun import metrics_of
 
 ROOT = Path(__file__).resolve().parents[1]
 

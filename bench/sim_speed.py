@@ -97,7 +97,8 @@ def main() -> None:
         wall = time.perf_counter() - t0
         steps = round(duration / cfg.simulation.dt_s)
         act = int(np.count_nonzero(r.h.max(axis=0) > 0))
-        print(f"{len(cfg.agents):>8} {steps:>6} {wall:>8.3f} {len(cfg.agents) * steps / wall:>14,.0f}"
+        rate = len(cfg.agents) * steps / wall
+        print(f"{len(cfg.agents):>8} {steps:>6} {wall:>8.3f} {rate:>14,.0f}"
               f" {duration / wall:>12.2f} {act:>12}")
     cfg = load(ROOT / "configs/paper_predefined.yaml")
     best = min(_timed(lambda: simulate(cfg)) for _ in range(3))
