@@ -43,7 +43,7 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         agent_security=e.security,
         semi_axes_m=(e.a_m, e.b_m, e.c_m),
         t_d_s=c.transition_s,
-        handover_s=c.transition_s if c.handover_s is None else c.handover_s,
+        handover_s=c.handover_s,
         sensing_range_m=c.sensing_range_m,
         limits=velocity_limits(c),
         one_sided=c.avoidance == "one_sided",

@@ -110,9 +110,9 @@ class ControlConfig(_Strict):
     security_distance_m: PositiveFloat = 0.5  # R of (14), from an obstacle's surface
     agent_ellipsoid: Ellipsoid = Ellipsoid()
     transition_s: PositiveFloat = 0.2  # t_d
-    # fade of the command's jump when the attended obstacle changes; None: transition_s;
-    # 0: none (the seed as written: the command jumps)
-    handover_s: Annotated[float, Strict(), Field(ge=0)] | None = None
+    # fade of the command's jump when the attended obstacle changes identity; 0: none (the seed
+    # as written: the command jumps). Short, because the fade delays avoiding the new obstacle
+    handover_s: Annotated[float, Strict(), Field(ge=0)] = 0.05
     sensing_range_m: PositiveFloat = 3.0
     rate_hz: PositiveFloat = 50.0
     velocity_limits: VelocityLimitsConfig = VelocityLimitsConfig()

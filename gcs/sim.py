@@ -106,6 +106,7 @@ def simulate(
     veh = model.init(q0)
     offsets = cfg.offsets_enu_m()
     static = np.array([a.static for a in cfg.agents])
+    any_static = bool(static.any())
     nbr_idx, nbr_w = neighbour_table(graph_adjacency(cfg))
     keys = np.arange(n, dtype=np.int64)
     pairs = _AllPairs(n, shapes.k) if n <= ALL_PAIRS_MAX_N else None
@@ -131,7 +132,7 @@ def simulate(
             qv = pos + offsets
             cand = candidates_for(pos, shapes, params, keys, pairs)
             ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
-            u = np.where(static[:, None], 0.0, out.u)
+            u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
             h = out.h
         if step % rec_every == 0 and r < n_rec:
             rec_t[r], rec_q[r], rec_v[r] = t, veh.pos_enu_m, veh.vel_enu_m_s

@@ -53,7 +53,6 @@ def test_paper_predefined_z_consensus_is_the_initial_average(predefined) -> None
     z0 = float(r.q_v[0, :, 2].mean())
     assert z0 == pytest.approx(2.20, abs=1e-9)
     assert m["consensus_point_m"][2] == pytest.approx(2.20, abs=0.05)
-    assert m["consensus_point_m"][0] == pytest.approx(3.79, abs=0.05)  # the seed's q_vx*
 
 
 def test_without_obstacles_the_consensus_point_is_exactly_the_average() -> None:

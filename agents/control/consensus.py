@@ -26,8 +26,7 @@ def consensus_error(
     qv_self (N,3), qv_nbrs (N,M,3), weights (N,M) → (N,3). The live agent calls it with N = 1
     and its neighbours' beacons; the simulator with every agent and a padded neighbour table.
     """
-    diff = qv_nbrs - qv_self[:, None, :]
-    return (weights[:, :, None] * diff).sum(axis=1)
+    return np.matmul(weights[:, None, :], qv_nbrs - qv_self[:, None, :])[:, 0, :]
 
 
 def time_base_generator(t_s: FloatArray | float, tf_s: float) -> tuple[FloatArray, FloatArray]:

@@ -8,7 +8,7 @@ with N = 1 and its neighbours' beacons. Composition per period:
 3. transition h(t) (Section 4), active while e_o < 0 (inside the security distance);
 4. hierarchy (40): u = u_c + h J⁺(ė_o − J u_c);
 5. bumpless hand-over: when the attended obstacle changes identity (its J jumps), the jump in
-   the command is measured and faded out over `handover_s` (default t_d) with the same cosine
+   the command is measured and faded out over `handover_s` with the same cosine
    profile as h, so the commanded velocity stays continuous (the jump per step shrinks with
    the period); handover_s = 0 is the seed as written (the command jumps);
 6. saturation to the configured limits, and rows with non-finite inputs are commanded 0.
@@ -124,18 +124,18 @@ def control_step(
 
     switched = state.stepped & (chosen.key != state.active_key)
     offset, offset_t = state.offset, state.offset_t_s
-    if switched.any():
+    if np.count_nonzero(switched):
         offset = np.where(switched[:, None], state.last_u_raw - u_formula, offset)
         offset_t = np.where(switched, t_s, offset_t)
     fading = t_s - offset_t < params.handover_s
-    if fading.any():
+    if np.count_nonzero(fading):
         frac = np.clip((t_s - offset_t) / params.handover_s, 0.0, 1.0)
         fade = np.where(fading, 0.5 * (1.0 + np.cos(np.pi * frac)), 0.0)
         u_raw = u_formula + fade[:, None] * offset
         offset = np.where(fading[:, None], offset, 0.0)
     else:
         u_raw = u_formula
-        if state.offset.any():
+        if np.count_nonzero(state.offset):
             offset = np.zeros_like(state.offset)
 
     u_raw, bad = sanitize(u_raw)
@@ -143,7 +143,8 @@ def control_step(
     new_state = ControllerState(
         e_v0=state.e_v0, transition=tr, active_key=chosen.key, last_u_raw=u_raw,
         offset=offset, offset_t_s=offset_t,
-        stepped=state.stepped if state.stepped.all() else np.ones_like(state.stepped),
+        stepped=state.stepped if np.count_nonzero(~state.stepped) == 0
+        else np.ones_like(state.stepped),
     )
     return new_state, StepOutput(u=u, u_c=u_c, e_v=e_v, h=h, key=chosen.key,
                                  e_o=np.where(has, chosen.e_o, np.inf), invalid=bad)

@@ -29,12 +29,12 @@ def hierarchical_velocity(
     one_sided: bool = False,
 ) -> FloatArray:
     """u (N,3) from the formation velocity u_c (N,3), J (N,3), e_o (N,), h (N,) in [0, 1]."""
-    if not (h > 0.0).any():
+    if not np.count_nonzero(h > 0.0):
         return u_c  # exactly u_c: the velocity is continuous when avoidance switches
-    jj = (jac * jac).sum(axis=1)
+    jj = np.einsum("nk,nk->n", jac, jac)
     jpinv = jac / np.maximum(jj, 1e-300)[:, None]
     e_o_dot = -lam * e_o
-    correction = e_o_dot - (jac * u_c).sum(axis=1)
+    correction = e_o_dot - np.einsum("nk,nk->n", jac, u_c)
     if one_sided:
         correction = np.maximum(correction, 0.0)
     weight = np.where(h > 0.0, h * correction, 0.0)

@@ -59,10 +59,14 @@ class VelocityLimits:
         return self.scale_factor(direction * 1e6) * 1e6
 
 
+def _no_rows(u: FloatArray) -> NDArray[np.bool_]:
+    return np.zeros(u.shape[0], dtype=bool)
+
+
 def sanitize(u: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Rows with any non-finite component become 0 (never forwarded). Returns (u, bad rows)."""
-    bad = ~np.isfinite(u).all(axis=1)
-    if not bad.any():
+    bad = ~np.isfinite(u).all(axis=1) if np.count_nonzero(~np.isfinite(u)) else _no_rows(u)
+    if not np.count_nonzero(bad):
         return u, bad
     return np.where(bad[:, None], 0.0, u), bad
 

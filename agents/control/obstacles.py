@@ -238,6 +238,7 @@ class ObstacleSet:
         self._sph_idx = np.array([i for i, _ in sph], dtype=np.int64)
         self._sph_c = np.array([s.center_enu_m for _, s in sph], dtype=np.float64).reshape(-1, 3)
         self._sph_r = np.array([s.radius_m for _, s in sph], dtype=np.float64)
+        self._all_columns = self._circ_idx.size == self.k
         batched = set(self._circ_idx.tolist()) | set(self._sph_idx.tolist())
         self._other = [(i, s) for i, s in enumerate(self.shapes) if i not in batched]
 
@@ -264,7 +265,7 @@ class ObstacleSet:
         """Per point, the nearest obstacle: (index (N,), signed distance (N,), normal (N,3))."""
         n = q.shape[0]
         rows = np.arange(n)
-        if self._circ_idx.size == self.k:
+        if self._all_columns:
             fast = self._columns_fast(q)
             if fast is not None:
                 radial, dx, dy, r = fast
@@ -279,13 +280,13 @@ class ObstacleSet:
     def _columns_fast(self, q: FloatArray):
         """Radial distances when every point is beside every column, not above, below or in."""
         z = q[:, 2:3]
-        if not bool(((z > self._circ_z0) & (z < self._circ_z1)).all()):
+        if np.count_nonzero((z <= self._circ_z0) | (z >= self._circ_z1)):
             return None
         dx = q[:, 0:1] - self._circ_c[:, 0]
         dy = q[:, 1:2] - self._circ_c[:, 1]
         r = np.sqrt(dx * dx + dy * dy)
         radial = r - self._circ_r
-        if not bool((radial > 0.0).all()):
+        if np.count_nonzero(radial <= 0.0):
             return None
         return radial, dx, dy, r
 

@@ -30,6 +30,8 @@ from numpy.typing import NDArray
 from agents.control.obstacles import ObstacleSet
 
 FloatArray = NDArray[np.float64]
+_ONES3 = np.ones(3)
+_ONES3.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,8 @@ def nearest_fixed(
     k, signed, normal = obstacles.nearest_each(pos_enu_m)
     sensed = signed <= sensing_range_m
     e_o = signed - security_m
+    if np.count_nonzero(sensed) == sensed.size:
+        return Chosen(key=k, e_o=e_o, jac=normal, margin=e_o / security_m)
     return Chosen(
         key=np.where(sensed, k, -1),
         e_o=np.where(sensed, e_o, np.inf),
@@ -90,26 +94,38 @@ def nearest_agent(
     emat = _ellipsoid_matrix(semi_axes_m)
     d = pos_enu_m[:, None, :] - other_pos_enu_m  # (N,M,3); other may be (1,M,3), shared
     d2 = d * d
-    s = (d2 * emat).sum(axis=2) - 1.0
-    sensed = other_valid & (d2.sum(axis=2) <= sensing_range_m**2)
+    s = d2 @ emat - 1.0
+    sensed = other_valid & (d2 @ _ONES3 <= sensing_range_m**2)
     j = np.where(sensed, s, np.inf).argmin(axis=1)
-    rows = np.arange(n)
+    rows = _rows(n)
     any_sensed = sensed[rows, j]
     s_j = s[rows, j]
     d_j = d[rows, j]
-    coincident = (d_j * d_j).sum(axis=1) < 1e-18
-    if coincident.any():
-        sign = np.where(self_key > other_key[rows, j], 1.0, -1.0)
+    key = other_key[rows, j]
+    if np.count_nonzero(s_j <= 1e-12 - 1.0):  # coincident agents: s = −1 at d = 0
+        coincident = (d_j * d_j).sum(axis=1) < 1e-18
+        sign = np.where(self_key > key, 1.0, -1.0)
         d_j = np.where(coincident[:, None], np.stack(
             [sign * 1e-9, np.zeros(n), np.zeros(n)], axis=1), d_j)
-    rho_raw = np.sign(s_j) * np.sqrt(np.abs(s_j))
+    rho_raw = np.copysign(np.sqrt(np.abs(s_j)), s_j)
     rho = np.maximum(rho_raw, 0.5 * security)
+    jac = (d_j * emat) / rho[:, None]
+    if np.count_nonzero(any_sensed) == any_sensed.size:
+        return Chosen(key=key, e_o=rho - security, jac=jac,
+                      margin=(rho_raw - security) / security)
     return Chosen(
-        key=np.where(any_sensed, other_key[rows, j], -1),
+        key=np.where(any_sensed, key, -1),
         e_o=np.where(any_sensed, rho - security, np.inf),
-        jac=(d_j * emat) / rho[:, None],
+        jac=jac,
         margin=np.where(any_sensed, (rho_raw - security) / security, np.inf),
     )
+
+
+@lru_cache(maxsize=16)
+def _rows(n: int) -> NDArray[np.int64]:
+    r = np.arange(n)
+    r.setflags(write=False)
+    return r
 
 
 @lru_cache(maxsize=64)
@@ -125,7 +141,7 @@ def choose(*options: Chosen) -> Chosen:
     best = options[0]
     for other in options[1:]:
         take = other.margin < best.margin
-        if not take.any():
+        if not np.count_nonzero(take):
             continue
         best = Chosen(
             key=np.where(take, other.key, best.key),
