@@ -1,0 +1,127 @@
+"""sitl-mock: PX4-like MAVLink SITL vehicles, many in one process.
+
+    sitl-mock --count 3                       # instances 0..2 on a grid about the home
+    sitl-mock --config configs/paper_predefined.yaml   # one vehicle per agent, at its start
+    python -m sitl_mock --count 1 --home 47.397742,8.545594,488 --log-level DEBUG
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+import numpy as np
+
+from sitl_mock.server import MockServer, Ports
+
+log = logging.getLogger("sitl_mock")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sitl-mock", description=__doc__.split("\n\n")[0])
+    p.add_argument("--count", type=int, help="number of vehicles (default: 1, or one per agent "
+                   "of --config)")
+    p.add_argument("--first-instance", type=int, default=0, help="instance of the first vehicle "
+                   "(system id = instance + 1)")
+    p.add_argument("--config", help="fleet config: spawn each agent's vehicle below its start "
+                   "position, about the config's datum")
+    p.add_argument("--home", help="lat,lon,alt of the fleet frame's origin (default: the "
+                   "config's datum, else PX4's default home)")
+    p.add_argument("--grid-spacing", type=float, default=2.0, help="metres between vehicles "
+                   "on the default spawn grid")
+    p.add_argument("--dynamics", default="px4", choices=["px4", "first-order", "ideal"])
+    p.add_argument("--boot-time", type=float, default=4.0,
+                   help="seconds until preflight checks pass (PX4 SIH: 4–7)")
+    p.add_argument("--onboard-port", type=int, default=14580)
+    p.add_argument("--onboard-target", type=int, default=14540)
+    p.add_argument("--gcs-port", type=int, default=18570)
+    p.add_argument("--gcs-target", type=int, default=14550)
+    p.add_argument("--bind", default="127.0.0.1", help="address the vehicles' sockets bind")
+    p.add_argument("--target-host", default="127.0.0.1", help="where vehicles send first")
+    p.add_argument("--signing-key", action="append", default=[], metavar="INSTANCE:HEX",
+                   help="MAVLink 2 signing key (32 bytes, hex) for one instance; repeatable")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a PX4 parameter on every vehicle; repeatable")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
+    datum = (47.397742, 8.545594, 488.0)
+    spawns = None
+    if args.config:
+        from agents.config import ConfigError, load
+
+        try:
+            cfg = load(args.config)
+        except ConfigError as exc:
+            print(f"sitl-mock: invalid config {exc}", file=sys.stderr)
+            return 2
+        d = cfg.fleet.datum
+        datum = (d.lat_deg, d.lon_deg, d.alt_m)
+        spawns = cfg.starts_enu_m()
+    if args.home:
+        try:
+            lat, lon, alt = (float(x) for x in args.home.split(","))
+        except ValueError:
+            print("sitl-mock: --home must be lat,lon,alt", file=sys.stderr)
+            return 2
+        datum = (lat, lon, alt)
+    n = args.count or (len(spawns) if spawns is not None else 1)
+    if spawns is None or len(spawns) < n:
+        side = int(np.ceil(np.sqrt(n)))
+        grid = np.array([[args.grid_spacing * (k % side), args.grid_spacing * (k // side), 0.0]
+                         for k in range(n)])
+        spawns = grid if spawns is None else np.vstack([spawns, grid[len(spawns):]])
+    spawns = np.array(spawns[:n], float)
+    keys: dict[int, bytes] = {}
+    for item in args.signing_key:
+        try:
+            inst, hexkey = item.split(":", 1)
+            key = bytes.fromhex(hexkey)
+            if len(key) != 32:
+                raise ValueError
+            keys[int(inst)] = key
+        except ValueError:
+            print(f"sitl-mock: --signing-key {item!r}: want INSTANCE:64-hex-digits",
+                  file=sys.stderr)
+            return 2
+    params = {}
+    for item in args.param:
+        name, _, value = item.partition("=")
+        try:
+            params[name.strip().upper()] = float(value)
+        except ValueError:
+            print(f"sitl-mock: --param {item!r}: want NAME=NUMBER", file=sys.stderr)
+            return 2
+    ports = Ports(args.onboard_port, args.onboard_target, args.gcs_port, args.gcs_target,
+                  args.bind, args.target_host)
+    try:
+        server = MockServer(spawns, datum, first_instance=args.first_instance, ports=ports,
+                            dynamics=args.dynamics, boot_time_s=args.boot_time,
+                            signing_keys=keys, params=params)
+    except OSError as exc:
+        print(f"sitl-mock: cannot open the vehicles' ports: {exc}", file=sys.stderr)
+        return 1
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
+    first, last = args.first_instance, args.first_instance + n - 1
+    log.info("serving %d vehicle(s), instances %d..%d (system ids %d..%d); onboard link "
+             "%d+i -> %d+i, GCS link %d+i -> %d", n, first, last, first + 1, last + 1,
+             ports.onboard_port, ports.onboard_target, ports.gcs_port, ports.gcs_target)
+    try:
+        server.run(args.duration, stop=lambda: bool(stopping))
+    finally:
+        server.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""Start a real `sitl-mock` process on free loopback ports, for integration tests."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port_block(count: int, tries: int = 200) -> int:
+    """A base port b such that b .. b+count-1 are free UDP ports on loopback."""
+    rng = random.Random(os.getpid() ^ time.time_ns())
+    for _ in range(tries):
+        base = rng.randrange(20000, 60000 - count)
+        if all(_free(base + k) for k in range(count)):
+            return base
+    raise RuntimeError("no free block of UDP ports")
+
+
+@dataclass(frozen=True)
+class MockPorts:
+    onboard_port: int  # vehicle side, instance 0
+    onboard_target: int  # client side, instance 0 (MAVSDK / pymavlink listen here)
+    gcs_port: int
+    gcs_target: int
+    count: int
+
+    def client_url(self, i: int, scheme: str = "udpin://") -> str:
+        return f"{scheme}127.0.0.1:{self.onboard_target + min(i, 9)}"
+
+
+@contextmanager
+def running_mock(count: int = 1, *extra: str, boot_time: float = 1.0):
+    """Yield MockPorts for a `python -m sitl_mock` process; stop it (and check it) after."""
+    n = max(count, 10)
+    base = free_port_block(3 * n + 1)
+    ports = MockPorts(base, base + n, base + 2 * n, base + 3 * n, count)
+    cmd = [sys.executable, "-m", "sitl_mock", "--count", str(count),
+           "--onboard-port", str(ports.onboard_port), "--onboard-target",
+           str(ports.onboard_target), "--gcs-port", str(ports.gcs_port), "--gcs-target",
+           str(ports.gcs_target), "--boot-time", str(boot_time), *extra]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    try:
+        yield ports, proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=5)
