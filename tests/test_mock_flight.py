@@ -1,0 +1,97 @@
+"""Real clients fly the mock over real UDP: MAVSDK (its native API) and pymavlink."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+
+import pytest
+from mockfleet import ROOT, running_mock
+from pymavlink import mavutil
+
+pytestmark = pytest.mark.slow
+
+
+def test_mavsdk_flies_several_vehicles_of_one_mock_at_once() -> None:
+    n = 3
+    with running_mock(n) as (ports, proc):
+        clients = [subprocess.Popen(
+            [sys.executable, str(ROOT / "tests/clients/mavsdk_flight.py"), ports.client_url(i),
+             "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for i in range(n)]
+        results = []
+        for c in clients:
+            out, err = c.communicate(timeout=150)
+            assert c.returncode == 0, err[-3000:]
+            results.append(json.loads(out.strip().splitlines()[-1]))
+        assert proc.poll() is None, "the mock died"
+    assert sorted(r["system_id"] for r in results) == [1, 2, 3]
+    for r in results:
+        assert r["armed"] is True
+        assert r["takeoff_alt_m"] > 2.0
+        assert "OFFBOARD" in r["offboard_mode"]
+        assert 0.6 < r["vel_north_m_s"] < 1.05  # PX4's creep: ~80 % at first
+        assert 2.0 < r["moved_north_m"] < 4.5
+        assert "ON_GROUND" in r["landed_state"]
+
+
+def _ack(c, cmd: int, timeout: float = 3.0) -> int | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
+        if m is not None and m.command == cmd:
+            return m.result
+    return None
+
+
+def _wait(c, pred, timeout: float, types=None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = c.recv_match(type=types, blocking=True, timeout=0.2)
+        if m is not None and pred(m):
+            return m
+    return None
+
+
+def test_pymavlink_flies_the_stock_flow() -> None:
+    with running_mock(2) as (ports, proc):
+        for i in range(2):
+            c = mavutil.mavlink_connection(ports.client_url(i, "udpin:"), source_system=245,
+                                           source_component=190)
+            hb = c.wait_heartbeat(timeout=5)
+            assert hb is not None and hb.get_srcSystem() == i + 1
+            c.target_system, c.target_component = i + 1, 1
+            assert _wait(c, lambda m: m.onboard_control_sensors_health & 0x10000000, 5,
+                         "SYS_STATUS") is not None
+            c.mav.command_long_send(i + 1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+            assert _ack(c, 400) == 0
+            c.mav.command_long_send(i + 1, 1, 22, 0, *([math.nan] * 7))
+            assert _ack(c, 22) == 0
+            up = _wait(c, lambda m: m.relative_alt > 2200, 20, "GLOBAL_POSITION_INT")
+            assert up is not None
+
+            def sp(vn: float) -> None:
+                c.mav.set_position_target_local_ned_send(0, i + 1, 1, 1, 0x09C7, 0, 0, 0,
+                                                         vn, 0, 0, 0, 0, 0, 0, 0)
+
+            sp(0.0)
+            c.mav.command_long_send(i + 1, 1, 176, 0, 129, 6, 0, 0, 0, 0, 0)
+            assert _ack(c, 176) == 0
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                sp(1.0)
+                c.recv_match(blocking=False)
+                time.sleep(0.02)
+            hb = _wait(c, lambda m: True, 2, "HEARTBEAT")
+            assert hb.custom_mode == 6 << 16 and hb.base_mode == 145
+            vel = _wait(c, lambda m: m.vx > 0.5, 2, "LOCAL_POSITION_NED")
+            assert vel is not None
+            c.mav.command_long_send(i + 1, 1, 21, 0, *([math.nan] * 7))
+            assert _ack(c, 21) == 0
+            t = _wait(c, lambda m: "Disarmed by landing" in m.text, 30, "STATUSTEXT")
+            assert t is not None
+            c.close()
+        assert proc.poll() is None
