@@ -442,8 +442,8 @@ class MockServer:
         pos = None
         if use_pos:
             ned = to_ned(msg.x, msg.y, msg.z)
-            base = here if frame in (FRAME_LOCAL_OFFSET_NED, FRAME_BODY_OFFSET_NED, FRAME_BODY_NED) \
-                else ap.home_enu_m
+            relative = frame in (FRAME_LOCAL_OFFSET_NED, FRAME_BODY_OFFSET_NED, FRAME_BODY_NED)
+            base = here if relative else ap.home_enu_m
             pos = base + ned_to_enu(ned)
         vel = ned_to_enu(to_ned(msg.vx, msg.vy, msg.vz)) if use_vel else None
         yaw = (math.pi / 2 - msg.yaw) if use_yaw else None

@@ -106,7 +106,7 @@ class VehicleView:
 
     def geodetic(self, enu: np.ndarray | None = None) -> tuple[int, int, float]:
         lat, lon, alt = enu_to_geodetic(self.pos_enu_m if enu is None else enu, *self.datum)
-        return int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), float(alt)
+        return round(float(lat) * 1e7), round(float(lon) * 1e7), float(alt)
 
 
 def heartbeat(v: VehicleView) -> mav.MAVLink_message:
@@ -120,7 +120,7 @@ def sys_status(v: VehicleView) -> mav.MAVLink_message:
     volt = int(14000 + 2200 * v.battery_frac)
     return mav.MAVLink_sys_status_message(
         SENSORS_PRESENT, SENSORS_ENABLED, health, 150, volt, -100 if not v.armed else 1000,
-        int(round(100 * v.battery_frac)), 0, 0, 0, 0, 0, 0, 0, 0, 1)
+        round(100 * v.battery_frac), 0, 0, 0, 0, 0, 0, 0, 0, 1)
 
 
 def global_position_int(v: VehicleView) -> mav.MAVLink_message:
@@ -197,7 +197,7 @@ def battery_status(v: VehicleView) -> mav.MAVLink_message:
     mv = int(14000 + 2200 * v.battery_frac)
     return mav.MAVLink_battery_status_message(
         0, 1, 1, 32767, [mv] + [65535] * 9, -100 if not v.armed else 1000, -1, -1,
-        int(round(100 * v.battery_frac)), 0, 1, [0, 0, 0, 0], 0, 0)
+        round(100 * v.battery_frac), 0, 1, [0, 0, 0, 0], 0, 0)
 
 
 def system_time(v: VehicleView) -> mav.MAVLink_message:

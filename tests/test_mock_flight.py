@@ -73,8 +73,8 @@ def test_pymavlink_flies_the_stock_flow() -> None:
             up = _wait(c, lambda m: m.relative_alt > 2200, 20, "GLOBAL_POSITION_INT")
             assert up is not None
 
-            def sp(vn: float) -> None:
-                c.mav.set_position_target_local_ned_send(0, i + 1, 1, 1, 0x09C7, 0, 0, 0,
+            def sp(vn: float, c=c, sysid=i + 1) -> None:
+                c.mav.set_position_target_local_ned_send(0, sysid, 1, 1, 0x09C7, 0, 0, 0,
                                                          vn, 0, 0, 0, 0, 0, 0, 0)
 
             sp(0.0)
