@@ -178,6 +178,54 @@ class SimulationConfig(_Strict):
         return v
 
 
+class VehiclesConfig(_Strict):
+    """Where each agent's vehicle is and how to reach it."""
+
+    backend: Literal["mock", "px4_sitl", "mavlink"] = "mock"
+    link: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    # the agent listens here for its vehicle (PX4 SITL convention: 14540 + instance);
+    # {port} is replaced by base_port + instance (instances from 10 on share base_port + 9)
+    url: str = "udpin://127.0.0.1:{port}"
+    base_port: int = Field(14540, ge=1, le=65535)
+    first_instance: int = Field(0, ge=0)  # agents[k] flies instance first_instance + k
+    health_timeout_s: PositiveFloat = 30.0
+    vehicle_timeout_s: PositiveFloat = 1.5  # no telemetry for this long: the vehicle is lost
+    mock_boot_time_s: PositiveFloat = 4.0  # the mock's time to pass preflight checks
+
+    def instance_of(self, index: int) -> int:
+        return self.first_instance + index
+
+    def url_for(self, index: int) -> str:
+        inst = self.instance_of(index)
+        return self.url.format(port=self.base_port + min(inst, 9), instance=inst)
+
+
+class BusConfig(_Strict):
+    """The neighbour bus (Zenoh): endpoints as Zenoh locators, e.g. tcp/127.0.0.1:7447."""
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = []
+    connect: list[str] = []
+    multicast_scouting: bool = False
+    status_hz: PositiveFloat = 4.0
+    neighbour_timeout_s: PositiveFloat = 0.5  # older beacons: the neighbour is silent
+
+
+class Geofence(_Strict):
+    min_enu_m: Vec3
+    max_enu_m: Vec3
+
+
+class RuntimeConfig(_Strict):
+    """The live agent's lifecycle and safety settings."""
+
+    on_exit: Literal["hold", "land"] = "land"  # what SIGTERM/SIGINT leaves the vehicle in
+    start_tolerance_m: PositiveFloat = 0.3  # at its start position within this: ready
+    goto_speed_m_s: PositiveFloat = 1.0
+    hold_s: Annotated[float, Strict(), Field(ge=0)] = 3.0  # after convergence (gcs launch)
+    geofence: Geofence | None = None
+
+
 class FleetConfig(_Strict):
     version: Literal[1]
     fleet: FleetInfo
@@ -186,6 +234,9 @@ class FleetConfig(_Strict):
     control: ControlConfig = ControlConfig()
     obstacles: list[Obstacle] = []
     simulation: SimulationConfig = SimulationConfig()
+    vehicles: VehiclesConfig = VehiclesConfig()
+    bus: BusConfig = BusConfig()
+    runtime: RuntimeConfig = RuntimeConfig()
 
     # ---- derived views --------------------------------------------------------------------
     @property

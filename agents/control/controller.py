@@ -110,11 +110,16 @@ def control_step(
     qv_nbrs: FloatArray,
     weights: FloatArray,
     chosen: Chosen,
+    formation_gate: FloatArray | None = None,
 ) -> tuple[ControllerState, StepOutput]:
     """One period at t_s (seconds since t0). qv_self (N,3), qv_nbrs (N,M,3), weights (N,M);
-    `chosen` the obstacle each agent attends to (`tasks.choose` over its sensed candidates)."""
+    `chosen` the obstacle each agent attends to (`tasks.choose` over its sensed candidates).
+    `formation_gate` (N,) scales the formation velocity: 0 stops an agent's formation motion
+    (a silent neighbour) while its avoidance stays on."""
     e_v = consensus_error(qv_self, qv_nbrs, weights)
     u_c = formation_velocity(params, e_v, state.e_v0, t_s)
+    if formation_gate is not None:
+        u_c = u_c * formation_gate[:, None]
 
     has = chosen.key >= 0
     e_o = np.where(has, chosen.e_o, 0.0)

@@ -1,0 +1,1 @@
+"""Neighbour buses: Zenoh for real, memory for in-process use."""

@@ -1,0 +1,75 @@
+"""The seams of the live agent: a neighbour bus and a vehicle link, as small Protocols.
+
+Implementations: `agents.bus.zenoh_bus.ZenohBus` (and `agents.bus.memory_bus.MemoryBus` for
+in-process use); `agents.links.pymavlink_link.PymavlinkLink` and
+`agents.links.mavsdk_link.MavsdkLink`. A plain dict maps a config word to each.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from agents.wire import StateBeacon
+
+
+@dataclass
+class BusStats:
+    received: int = 0
+    dropped_garbled: int = 0  # not a beacon, bad checksum, wrong version, non-finite
+    dropped_impersonating: int = 0  # the id in the payload is not the id in the key
+    dropped_injected: int = 0  # dropped by a fault injector at this seam
+    commands: int = 0
+    commands_rejected: int = 0
+
+
+class NeighbourBus(Protocol):
+    stats: BusStats
+
+    def publish_state(self, beacon: StateBeacon) -> None: ...
+    def publish_status(self, status: dict[str, Any]) -> None: ...
+    def publish_ack(self, ack: dict[str, Any]) -> None: ...
+    def latest(self) -> dict[int, tuple[StateBeacon, float]]:
+        """agent id → (its newest beacon, time.monotonic() when it arrived)."""
+        ...
+    def take_commands(self) -> list[dict[str, Any]]: ...
+    def close(self) -> None: ...
+
+
+@dataclass
+class Telemetry:
+    """The vehicle as the link last heard it, in the fleet frame."""
+
+    connected: bool = False
+    last_rx_s: float = -1.0  # time.monotonic() of the newest message
+    last_position_s: float = -1.0
+    system_id: int = 0
+    armed: bool = False
+    mode: str = ""  # "OFFBOARD", "AUTO.LOITER", ...
+    custom_mode: int = 0
+    landed_state: int = 0  # MAV_LANDED_STATE
+    armable: bool = False
+    home_set: bool = False
+    pos_enu_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    vel_enu_m_s: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    texts: list[str] = field(default_factory=list)
+
+
+class VehicleLink(Protocol):
+    """Non-blocking: `poll` processes what arrived; commands return at once, their results
+    show in `results` and in telemetry."""
+
+    telemetry: Telemetry
+    results: dict[str, int]  # command name → last MAV_RESULT
+
+    def poll(self) -> Telemetry: ...
+    def arm(self) -> None: ...
+    def disarm(self) -> None: ...
+    def takeoff(self, altitude_m: float | None = None) -> None: ...
+    def send_velocity_enu(self, vel_enu_m_s: np.ndarray) -> None: ...
+    def start_offboard(self) -> None: ...
+    def hold(self) -> None: ...
+    def land(self) -> None: ...
+    def close(self) -> None: ...

@@ -1,0 +1,117 @@
+"""What crosses the neighbour bus: key expressions and the versioned state beacon.
+
+Key expressions live under ``fleet/<fleet>/`` so two fleets on one network stay apart:
+
+* ``fleet/<fleet>/agent/<id>/state``  — the beacon, every control period (binary, below);
+* ``fleet/<fleet>/agent/<id>/status`` — JSON status, a few Hz;
+* ``fleet/<fleet>/cmd``               — JSON fleet commands from the ground station;
+* ``fleet/<fleet>/agent/<id>/ack``    — JSON acknowledgements of those commands.
+
+The beacon is a fixed 64-byte little-endian record, version 1:
+
+    magic 'FB' | version u8 | lifecycle u8 | agent id u32 | seq u32 | stamp f64 (wall s)
+    | pos_enu_m 3×f32 | vel_enu_m_s 3×f32 | qv_enu_m 3×f32 | flags u16 | reserved u16 | crc u32
+
+`decode_state` rejects anything else — a wrong length, magic, version or checksum, non-finite
+numbers, or an id that does not match the key it arrived on — with `WireError` (the bus counts
+and drops those).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+MAGIC = b"FB"
+VERSION = 1
+_BODY = struct.Struct("<2sBBIId9fHH")
+_CRC = struct.Struct("<I")
+STATE_SIZE = _BODY.size + _CRC.size
+
+
+class Lifecycle(IntEnum):
+    CONNECTING = 0
+    HEALTHY = 1
+    ARMED = 2
+    TAKEOFF = 3
+    GOTO_START = 4
+    READY = 5
+    FORMATION = 6
+    HOLD = 7
+    LANDING = 8
+    LANDED = 9
+    FAULT = 10
+
+
+FLAG_AVOIDING = 1  # avoidance task active (h > 0)
+FLAG_FORMATION_PAUSED = 2  # a neighbour is silent: formation motion stopped
+FLAG_VEHICLE_LOST = 4
+
+
+class WireError(ValueError):
+    """A payload that is not a valid beacon."""
+
+
+@dataclass(frozen=True)
+class StateBeacon:
+    agent_id: int
+    seq: int
+    stamp_s: float  # wall clock (time.time()) when the state was sampled
+    lifecycle: Lifecycle
+    pos_enu_m: np.ndarray  # (3,)
+    vel_enu_m_s: np.ndarray  # (3,)
+    qv_enu_m: np.ndarray  # (3,) virtual position q + v (21)
+    flags: int = 0
+
+
+def state_key(fleet: str, agent_id: int | str) -> str:
+    return f"fleet/{fleet}/agent/{agent_id}/state"
+
+
+def status_key(fleet: str, agent_id: int | str) -> str:
+    return f"fleet/{fleet}/agent/{agent_id}/status"
+
+
+def ack_key(fleet: str, agent_id: int | str) -> str:
+    return f"fleet/{fleet}/agent/{agent_id}/ack"
+
+
+def cmd_key(fleet: str) -> str:
+    return f"fleet/{fleet}/cmd"
+
+
+def encode_state(b: StateBeacon) -> bytes:
+    body = _BODY.pack(MAGIC, VERSION, int(b.lifecycle), b.agent_id & 0xFFFFFFFF,
+                      b.seq & 0xFFFFFFFF, float(b.stamp_s), *map(float, b.pos_enu_m),
+                      *map(float, b.vel_enu_m_s), *map(float, b.qv_enu_m), b.flags & 0xFFFF, 0)
+    return body + _CRC.pack(zlib.crc32(body))
+
+
+def decode_state(payload: bytes, expected_id: int | None = None) -> StateBeacon:
+    if len(payload) != STATE_SIZE:
+        raise WireError(f"beacon of {len(payload)} bytes, expected {STATE_SIZE}")
+    body = payload[: _BODY.size]
+    (crc,) = _CRC.unpack(payload[_BODY.size:])
+    if zlib.crc32(body) != crc:
+        raise WireError("beacon checksum mismatch")
+    magic, version, life, aid, seq, stamp, *rest = _BODY.unpack(body)
+    if magic != MAGIC:
+        raise WireError("not a fleet beacon")
+    if version != VERSION:
+        raise WireError(f"beacon version {version}, this agent speaks {VERSION}")
+    if expected_id is not None and aid != expected_id:
+        raise WireError(f"beacon claims agent {aid} on agent {expected_id}'s key")
+    try:
+        lifecycle = Lifecycle(life)
+    except ValueError:
+        raise WireError(f"unknown lifecycle state {life}") from None
+    vals = rest[:9]
+    if not (math.isfinite(stamp) and all(math.isfinite(x) for x in vals)):
+        raise WireError("non-finite number in beacon")
+    return StateBeacon(aid, seq, stamp, lifecycle, np.array(vals[0:3]), np.array(vals[3:6]),
+                       np.array(vals[6:9]), rest[9])

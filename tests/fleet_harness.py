@@ -1,0 +1,159 @@
+"""A test harness acting as the ground station: a Zenoh router session, fleet commands,
+agent statuses and beacons, and true vehicle positions from the mock's GCS link."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import yaml
+import zenoh
+from mockfleet import ROOT, running_mock
+
+from agents.frames import geodetic_to_enu
+from agents.wire import ack_key, cmd_key, decode_state, state_key, status_key
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Ground:
+    def __init__(self, fleet: str, port: int):
+        c = zenoh.Config()
+        c.insert_json5("mode", '"router"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        self.fleet = fleet
+        self.session = zenoh.open(c)
+        self.lock = threading.Lock()
+        self.status: dict[int, dict] = {}
+        self.acks: list[dict] = []
+        self.beacons: dict[int, object] = {}
+        self._subs = [
+            self.session.declare_subscriber(status_key(fleet, "*"), self._on_status),
+            self.session.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
+            self.session.declare_subscriber(state_key(fleet, "*"), self._on_state),
+        ]
+        self._cmd = self.session.declare_publisher(cmd_key(fleet))
+
+    def _on_status(self, s) -> None:
+        d = json.loads(s.payload.to_bytes())
+        with self.lock:
+            self.status[d["agent"]] = d
+
+    def _on_ack(self, s) -> None:
+        with self.lock:
+            self.acks.append(json.loads(s.payload.to_bytes()))
+
+    def _on_state(self, s) -> None:
+        b = decode_state(s.payload.to_bytes())
+        with self.lock:
+            self.beacons[b.agent_id] = b
+
+    def send(self, cmd: str, **kw) -> str:
+        cid = uuid.uuid4().hex[:8]
+        self._cmd.put(json.dumps({"cmd": cmd, "id": cid, **kw}))
+        return cid
+
+    def wait_states(self, ids, states, timeout: float) -> dict[int, str]:
+        states = {states} if isinstance(states, str) else set(states)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                now = {i: self.status.get(i, {}).get("state") for i in ids}
+            if all(s in states for s in now.values()):
+                return now
+            time.sleep(0.1)
+        raise AssertionError(f"agents not in {states} after {timeout} s: {now}")
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class VehicleWatcher:
+    """True positions of every vehicle, from the mock's GCS link (18570+i → gcs_target)."""
+
+    def __init__(self, port: int, datum):
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
+        self.datum = datum
+        self.pos: dict[int, np.ndarray] = {}
+        self.track: list[tuple[float, int, np.ndarray]] = []
+        self.modes: dict[int, int] = {}
+        self._stop = False
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop:
+            m = self.conn.recv_match(blocking=True, timeout=0.2)
+            if m is None:
+                continue
+            if m.get_type() == "GLOBAL_POSITION_INT":
+                p = geodetic_to_enu(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, *self.datum)
+                self.pos[m.get_srcSystem()] = p
+                self.track.append((time.time(), m.get_srcSystem(), p))
+            elif m.get_type() == "HEARTBEAT":
+                self.modes[m.get_srcSystem()] = m.custom_mode
+
+    def close(self) -> None:
+        self._stop = True
+        self._t.join(timeout=2)
+        self.conn.close()
+
+
+@contextmanager
+def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(),
+               mock_args=()):
+    """Mock vehicles + one fleet-agent per agent + a ground harness, all on fresh ports."""
+    data = yaml.safe_load(Path(config_path).read_text())
+    n = len(data["agents"])
+    fleet = f"{data['fleet']['name']}-{uuid.uuid4().hex[:6]}"
+    zport = free_tcp_port()
+    with running_mock(n, "--config", str(config_path), *mock_args) as (ports, mock):
+        data["fleet"]["name"] = fleet
+        data.setdefault("vehicles", {}).update(
+            {"base_port": ports.onboard_target, "link": link, "url": "udpin://127.0.0.1:{port}"})
+        data["bus"] = {**data.get("bus", {}), "mode": "client",
+                       "connect": [f"tcp/127.0.0.1:{zport}"], "listen": []}
+        cfg_file = Path(config_path).with_name(f".{fleet}.yaml")
+        tmp = Path("/tmp") / cfg_file.name
+        tmp.write_text(yaml.safe_dump(data))
+        ground = Ground(fleet, zport)
+        d = data["fleet"].get("datum", {"lat_deg": 47.397742, "lon_deg": 8.545594,
+                                        "alt_m": 488.0})
+        watcher = VehicleWatcher(ports.gcs_target, (d["lat_deg"], d["lon_deg"], d["alt_m"]))
+        agents = []
+        try:
+            for a in data["agents"]:
+                agents.append(subprocess.Popen(
+                    [sys.executable, "-m", "agents", "--config", str(tmp), "--id",
+                     str(a["id"]), *extra_agent_args], cwd=ROOT, stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT, text=True, start_new_session=True))
+            yield {"ground": ground, "watcher": watcher, "agents": agents, "mock": mock,
+                   "config": tmp, "ids": [a["id"] for a in data["agents"]], "ports": ports,
+                   "data": data}
+        finally:
+            for p in agents:
+                if p.poll() is None:
+                    p.terminate()
+            for p in agents:
+                try:
+                    p.wait(timeout=8)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+            watcher.close()
+            ground.close()
+            tmp.unlink(missing_ok=True)
