@@ -17,7 +17,7 @@ def _formation_error(pos: dict[int, np.ndarray], offsets: dict[int, np.ndarray])
     return float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
 
 
-@pytest.mark.parametrize("link", ["pymavlink"])
+@pytest.mark.parametrize("link", ["pymavlink", "mavsdk"])
 def test_three_agents_form_the_triangle_and_land(link: str) -> None:
     with live_fleet(CONFIGS / "triangle_live.yaml", link=link) as f:
         g, w, ids = f["ground"], f["watcher"], f["ids"]
