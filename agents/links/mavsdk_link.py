@@ -60,6 +60,9 @@ class MavsdkLink:
         from mavsdk.plugins.offboard import VelocityNedYaw
 
         self._VelocityNedYaw = VelocityNedYaw
+        self._stop_event = asyncio.Event()
+        if self._stop:
+            return
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         async with Mavsdk(cfg) as sdk:
             await sdk.add_any_connection(self.url)
@@ -77,8 +80,7 @@ class MavsdkLink:
                 self._watch_position(), self._watch_velocity(), self._watch_armed(),
                 self._watch_mode(), self._watch_landed(), self._watch_health(),
                 self._watch_home(), self._watchdog())]
-            while not self._stop:
-                await asyncio.sleep(0.1)
+            await self._stop_event.wait()
             for t in tasks:
                 t.cancel()
 
@@ -195,4 +197,10 @@ class MavsdkLink:
 
     def close(self) -> None:
         self._stop = True
+        ev = getattr(self, "_stop_event", None)
+        if ev is not None and not self._loop.is_closed():
+            try:
+                self._loop.call_soon_threadsafe(ev.set)
+            except RuntimeError:  # the loop already ended
+                pass
         self._thread.join(timeout=5)
