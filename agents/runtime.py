@@ -84,6 +84,7 @@ class AgentRuntime:
         self.reason = ""
         self.stats = LoopStats()
         self.last_u = np.zeros(3)
+        self.was_offboard = False
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, stop) -> int:
@@ -150,6 +151,8 @@ class AgentRuntime:
                 ok, why = False, f"cannot take off from {s.name}"
         elif name == "goto_start":
             if s in (Lifecycle.HOLD, Lifecycle.READY, Lifecycle.GOTO_START):
+                if s is Lifecycle.HOLD:
+                    self.was_offboard = False
                 self._enter(Lifecycle.GOTO_START)
             else:
                 ok, why = False, f"cannot go to start from {s.name}"
@@ -167,6 +170,7 @@ class AgentRuntime:
             if s in (Lifecycle.FORMATION, Lifecycle.READY, Lifecycle.GOTO_START,
                      Lifecycle.TAKEOFF, Lifecycle.HOLD):
                 self.link.hold()
+                self.was_offboard = False
                 self._enter(Lifecycle.HOLD)
             else:
                 ok, why = False, f"cannot hold from {s.name}"
@@ -175,6 +179,7 @@ class AgentRuntime:
                 ok, why = (s is not Lifecycle.CONNECTING), "on the ground"
             else:
                 self.link.land()
+                self.was_offboard = False
                 self._enter(Lifecycle.LANDING)
         else:
             ok, why = False, f"unknown command {name!r}"
@@ -219,6 +224,10 @@ class AgentRuntime:
                 self._enter(Lifecycle.HOLD)
             elif in_state > 60.0:
                 self._fault("takeoff did not complete in 60 s")
+        elif s in (Lifecycle.GOTO_START, Lifecycle.READY, Lifecycle.FORMATION) and \
+                self.was_offboard and tel.mode != "OFFBOARD":
+            # PX4 left OFFBOARD by itself (a failsafe) or someone took over: never fight it
+            self._fault(f"vehicle left OFFBOARD (now {tel.mode}); no longer commanding it")
         elif s in (Lifecycle.GOTO_START, Lifecycle.READY):
             u = self._goto(tel.pos_enu_m, self.start)
             self._stream(u, tel, now_m)
@@ -240,7 +249,9 @@ class AgentRuntime:
         u = self._fence(np.where(np.isfinite(u), u, 0.0), tel.pos_enu_m)
         self.last_u = u
         self.link.send_velocity_enu(u)
-        if tel.mode != "OFFBOARD":
+        if tel.mode == "OFFBOARD":
+            self.was_offboard = True
+        else:
             if self.prestream_since is None:
                 self.prestream_since = now_m
             elif now_m - self.prestream_since > OFFBOARD_PRESTREAM_S and \

@@ -43,3 +43,77 @@ def test_three_agents_form_the_triangle_and_land(link: str) -> None:
         assert all(p.poll() is None for p in f["agents"])
         acks = [a for a in g.acks if a["cmd"] == "start_formation"]
         assert len(acks) == 3 and all(a["ok"] for a in acks)
+
+
+def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
+    """One flight, several faults (each would be its own flight otherwise):
+    20 % of beacons dropped at the bus seam and garbage on the state keys → the formation
+    still completes; one agent frozen for 0.8 s → its neighbours pause and resume; one agent
+    killed (-9) → its vehicle leaves OFFBOARD within COM_OF_LOSS_T as PX4 would (Return), the
+    others see a silent neighbour and stop; SIGTERM → that vehicle is handed back landing."""
+    import os
+    import signal
+
+    from agents.wire import StateBeacon, encode_state, state_key
+
+    with live_fleet(CONFIGS / "triangle_live.yaml", extra_agent_args=("--drop-state", "0.2")) as f:
+        g, w, ids, agents = f["ground"], f["watcher"], f["ids"], f["agents"]
+        offsets = {k + 1: np.array(a["offset_enu_m"], float)
+                   for k, a in enumerate(f["data"]["agents"])}
+        g.wait_states(ids, "HEALTHY", 30)
+        g.send("takeoff")
+        g.wait_states(ids, "HOLD", 40)
+        g.send("goto_start")
+        g.wait_states(ids, "READY", 30)
+        t0 = time.time() + 1.0
+        g.send("start_formation", t0=t0)
+        # garbage and an impersonator on agent 3's key, a wrong version on agent 2's
+        fleet = g.fleet
+        bad = g.session.declare_publisher(state_key(fleet, 3))
+        fake = encode_state(StateBeacon(1, 10**6, time.time(), 6, np.zeros(3), np.zeros(3),
+                                        np.zeros(3)))
+        for _ in range(20):
+            bad.put(b"\x00garbage")
+            bad.put(fake)  # claims to be agent 1 on agent 3's key
+        time.sleep(2.0)
+        os.kill(agents[2].pid, signal.SIGSTOP)  # agent 3 frozen
+        time.sleep(0.8)
+        with g.lock:
+            paused_during = {i: g.status.get(i, {}).get("paused") for i in (1, 2)}
+        os.kill(agents[2].pid, signal.SIGCONT)
+        tf = f["data"]["control"]["predefined"]["tf_s"]
+        time.sleep(max(0.0, t0 + tf + 2.5 - time.time()))
+        err = _formation_error({i: w.pos[i] for i in ids}, offsets)
+        with g.lock:
+            st = {i: dict(g.status[i]) for i in ids}
+        assert any(paused_during.values()), paused_during
+        assert not any(s["paused"] for s in st.values())
+        assert st[1]["bus"]["dropped_injected"] > 0
+        assert st[1]["bus"]["dropped_garbled"] + st[2]["bus"]["dropped_garbled"] > 0
+        assert st[1]["bus"]["dropped_impersonating"] + st[2]["bus"]["dropped_impersonating"] > 0
+        assert err < 0.2, err
+        assert all(s["state"] == "FORMATION" for s in st.values()), st
+
+        # kill -9 agent 2: no more setpoints for vehicle 2
+        t_kill = time.time()
+        os.kill(agents[1].pid, signal.SIGKILL)
+        left = None
+        while time.time() - t_kill < 3.0:
+            if w.modes.get(2) not in (None, 6 << 16):
+                left = time.time() - t_kill
+                break
+            time.sleep(0.01)
+        # the mode shows in the 1 Hz HEARTBEAT: leaves OFFBOARD at COM_OF_LOSS_T (1 s) after
+        # the last setpoint, seen here within a heartbeat period after that
+        assert left is not None and left < 1.0 + 1.1, left
+        assert w.modes[2] == (4 << 16) | (5 << 24)  # AUTO.RTL, as PX4 with no RC
+        time.sleep(1.0)
+        with g.lock:
+            st = {i: dict(g.status[i]) for i in (1, 3)}
+        assert all(s["paused"] for s in st.values()), st
+
+        # SIGTERM agent 1: its vehicle is left landing, not in OFFBOARD without setpoints
+        agents[0].send_signal(signal.SIGTERM)
+        assert agents[0].wait(timeout=10) in (0, 1)
+        time.sleep(1.2)
+        assert w.modes.get(1) == (4 << 16) | (6 << 24)  # AUTO.LAND
