@@ -117,3 +117,24 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         assert agents[0].wait(timeout=10) in (0, 1)
         time.sleep(1.2)
         assert w.modes.get(1) == (4 << 16) | (6 << 24)  # AUTO.LAND
+
+
+@pytest.mark.parametrize("name", ["paper_predefined_live", "paper_finite_live"])
+def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> None:
+    """The seed's 7-agent scenario on the mock: the formation tolerance within t_f + 2 s
+    (finite time: within 2 s of `gcs sim --dynamics px4`), no collisions, judged from the
+    vehicles' telemetry; the formation-error curve within 10 cm of the simulator's."""
+    import sys
+
+    sys.path.insert(0, str(CONFIGS.parent / "bench"))
+    from live_vs_sim import compare, fly
+
+    live = fly(CONFIGS / f"{name}.yaml")
+    cmp_ = compare(live)
+    m = live["metrics"]
+    assert m["collisions"] == []
+    assert m["convergence_time_s"] is not None
+    if m["tf_s"] is not None:
+        assert m["convergence_time_s"] <= m["tf_s"] + 2.0
+    assert abs(m["convergence_time_s"] - cmp_["sim"]["convergence_time_s"]) <= 2.0
+    assert cmp_["max_gap_m"] < 0.10, cmp_
