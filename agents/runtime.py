@@ -54,6 +54,13 @@ class LoopStats:
     neighbour_age_s: list[float] = field(default_factory=list)
 
 
+def _quantiles_ms(values: list[float]) -> dict[str, float] | None:
+    if not values:
+        return None
+    p50, p99 = np.percentile(np.asarray(values[-10_000:]) * 1e3, [50, 99])
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+
+
 class AgentRuntime:
     def __init__(self, cfg: FleetConfig, agent_id: int, bus: NeighbourBus, link: VehicleLink):
         self.cfg, self.agent_id, self.bus, self.link = cfg, agent_id, bus, link
@@ -108,10 +115,10 @@ class AgentRuntime:
 
     def _account(self, dt: float) -> None:
         self.stats.periods += 1
-        c = self.stats.compute_s
-        c.append(dt)
-        if len(c) > 10_000:
-            del c[: len(c) - 10_000]
+        for c in (self.stats.compute_s, self.stats.neighbour_age_s):
+            if len(c) > 20_000:
+                del c[: len(c) - 10_000]
+        self.stats.compute_s.append(dt)
 
     def step(self) -> None:
         now_m, now_w = time.monotonic(), time.time()
@@ -338,6 +345,8 @@ class AgentRuntime:
             "vehicle_lost": bool(self.flags & FLAG_VEHICLE_LOST), "reason": self.reason,
             "t_s": (time.time() - self.t0) if self.t0 else None,
             "missed_deadlines": self.stats.missed_deadlines, "periods": self.stats.periods,
+            "compute_ms": _quantiles_ms(self.stats.compute_s),
+            "neighbour_age_ms": _quantiles_ms(self.stats.neighbour_age_s),
             "bus": vars(self.bus.stats),
         }
 
