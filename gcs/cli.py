@@ -3,8 +3,11 @@
     gcs sim CONFIG --out DIR [--dynamics ideal|first-order|px4] [--duration S]
                              [--random-start SEED] [--monte-carlo N --seed S --jobs J]
     gcs check CONFIG
+    gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land]
+    gcs status | hold | land | abort CONFIG [--connect ENDPOINT] [--agents ID ...]
 
-Exit codes: 0 done, 1 a run that could not complete, 2 bad usage or an invalid config.
+Exit codes: 0 done, 1 a run that could not complete, 2 bad usage or an invalid config,
+130 interrupted (the fleet was landed first).
 """
 
 from __future__ import annotations
@@ -51,6 +54,23 @@ def _parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("check", help="validate a config and report what will not work")
     c.add_argument("config", type=Path)
+
+    la = sub.add_parser("launch", help="fly a fleet from its config: vehicles, agents, mission")
+    la.add_argument("config", type=Path)
+    la.add_argument("--out", type=Path, default=None,
+                    help="run directory (default: runs/<fleet>-<time>)")
+    la.add_argument("--headless", action="store_true", help="no live terminal view")
+    la.add_argument("--duration", type=float, help="formation seconds before landing "
+                    "(default: until converged and held)")
+    la.add_argument("--no-land", action="store_true", help="leave the fleet hovering at the end")
+
+    for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
+                       ("land", "land the fleet"), ("abort", "abort: land now")):
+        cp = sub.add_parser(name, help=what)
+        cp.add_argument("config", type=Path)
+        cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
+                        "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
+        cp.add_argument("--agents", type=int, nargs="+", help="only these agents")
     return p
 
 
@@ -68,7 +88,39 @@ def main(argv: list[str] | None = None) -> int:
         return _check(cfg, console)
     if args.command == "sim":
         return _sim(cfg, args, console)
+    if args.command == "launch":
+        return _launch(cfg, args, console)
+    if args.command in ("status", "hold", "land", "abort"):
+        from gcs.commands import fleet_command
+
+        return fleet_command(cfg, args.command, args.connect, args.agents, console)
     return EXIT_USAGE
+
+
+def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+    from gcs.launch import launch
+    from gcs.view import LiveView
+
+    out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    for n in feasibility_report(cfg):
+        log.warning(n)
+    if args.headless:
+        code = launch(args.config, out, duration_s=args.duration, no_land=args.no_land)
+    else:
+        with LiveView(cfg) as view:
+            code = launch(args.config, out, duration_s=args.duration, no_land=args.no_land,
+                          view=view)
+    mfile = out / "metrics.json"
+    if mfile.exists():
+        import json
+
+        m = json.loads(mfile.read_text())
+        m.setdefault("wall_time_s", None)
+        _summary_table(m, out, console)
+    result = (out / "result.txt").read_text().strip() if (out / "result.txt").exists() else ""
+    colour = "green" if code == 0 else "red"
+    console.print(f"[{colour}]{result}[/] — run directory {out}")
+    return code
 
 
 def _check(cfg: FleetConfig, console: Console) -> int:
@@ -163,7 +215,10 @@ def _summary_table(m: dict, out: Path, console: Console) -> None:
     for k, v in rows:
         t.add_row(k, v)
     Console().print(t)
-    Console().print(f"wrote {out}/metrics.json, trajectory.npz and figures")
+    written = [f.name for f in (out / "metrics.json", out / "trajectory.npz") if f.exists()]
+    if (out / "formation_error.png").exists():
+        written.append("figures")
+    Console().print(f"wrote {', '.join(written)} in {out}")
 
 
 def _mc_table(mc: dict, config: Path, console: Console) -> None:

@@ -20,6 +20,7 @@ from mockfleet import ROOT, running_mock
 
 from agents.frames import geodetic_to_enu
 from agents.wire import ack_key, cmd_key, decode_state, state_key, status_key
+from gcs.launch import die_with_parent
 
 
 def free_tcp_port() -> int:
@@ -140,8 +141,9 @@ def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(
             for a in data["agents"]:
                 agents.append(subprocess.Popen(
                     [sys.executable, "-m", "agents", "--config", str(tmp), "--id",
-                     str(a["id"]), *extra_agent_args], cwd=ROOT, stdout=subprocess.PIPE,
-                    stderr=subprocess.STDOUT, text=True, start_new_session=True))
+                     str(a["id"]), *extra_agent_args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                    stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                    preexec_fn=die_with_parent))
             yield {"ground": ground, "watcher": watcher, "agents": agents, "mock": mock,
                    "config": tmp, "ids": [a["id"] for a in data["agents"]], "ports": ports,
                    "data": data}

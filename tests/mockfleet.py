@@ -13,6 +13,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from gcs.launch import die_with_parent
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -57,8 +59,8 @@ def running_mock(count: int = 1, *extra: str, boot_time: float = 1.0):
            "--onboard-port", str(ports.onboard_port), "--onboard-target",
            str(ports.onboard_target), "--gcs-port", str(ports.gcs_port), "--gcs-target",
            str(ports.gcs_target), "--boot-time", str(boot_time), *extra]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True, preexec_fn=die_with_parent)
     try:
         yield ports, proc
     finally:

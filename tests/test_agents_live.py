@@ -17,7 +17,7 @@ def _formation_error(pos: dict[int, np.ndarray], offsets: dict[int, np.ndarray])
     return float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
 
 
-@pytest.mark.parametrize("link", ["pymavlink", "mavsdk"])
+@pytest.mark.parametrize("link", ["mavsdk"])  # pymavlink: every other live test
 def test_three_agents_form_the_triangle_and_land(link: str) -> None:
     with live_fleet(CONFIGS / "triangle_live.yaml", link=link) as f:
         g, w, ids = f["ground"], f["watcher"], f["ids"]
@@ -119,7 +119,7 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         assert w.modes.get(1) == (4 << 16) | (6 << 24)  # AUTO.LAND
 
 
-@pytest.mark.parametrize("name", ["paper_predefined_live", "paper_finite_live"])
+@pytest.mark.parametrize("name", ["paper_finite_live"])  # predefined: test_launch.py
 def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> None:
     """The seed's 7-agent scenario on the mock: the formation tolerance within t_f + 2 s
     (finite time: within 2 s of `gcs sim --dynamics px4`), no collisions, judged from the

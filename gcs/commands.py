@@ -1,0 +1,50 @@
+"""Fleet commands from any terminal: `gcs status | hold | land | abort CONFIG`."""
+
+from __future__ import annotations
+
+import time
+
+from rich.console import Console
+
+from agents.config import FleetConfig
+from gcs.ground import DEFAULT_PORT, Ground, session
+from gcs.view import fleet_table
+
+
+def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[int] | None,
+                  console: Console, wait_s: float = 2.0) -> int:
+    endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
+                                           [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
+    zs = session(mode="client", connect=endpoints)
+    ground = Ground(cfg.fleet.name, zs, keep_track=False)
+    try:
+        ids = agents or cfg.ids
+        if cmd != "status":
+            cid = ground.send(cmd, **({"agents": agents} if agents else {}))
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            if cmd == "status" and all(s is not None for s in ground.states(ids).values()):
+                break
+            if cmd != "status" and len(ground.acks_for(cid)) >= len(ids):
+                break
+            time.sleep(0.05)
+        if cmd == "status":
+            seen = [i for i, s in ground.states(ids).items() if s is not None]
+            console.print(fleet_table(cfg, ground, None))
+            if not seen:
+                console.print(f"[red]no agent of fleet {cfg.fleet.name!r} answered on "
+                              f"{endpoints}[/]")
+                return 1
+            return 0
+        acks = ground.acks_for(cid)
+        for a in sorted(acks, key=lambda a: a.get("agent", 0)):
+            mark = "[green]ok[/]" if a.get("ok") else f"[red]refused[/] {a.get('reason')}"
+            console.print(f"agent {a.get('agent')}: {cmd} {mark} (state {a.get('state')})")
+        missing = sorted(set(ids) - {a.get("agent") for a in acks})
+        if missing:
+            console.print(f"[red]no acknowledgement from agents {missing}[/]")
+            return 1
+        return 0 if all(a.get("ok") for a in acks) else 1
+    finally:
+        ground.close()
+        zs.close()

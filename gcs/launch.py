@@ -1,0 +1,383 @@
+"""`gcs launch`: a whole fleet from one fleet file, supervised, landed and stopped on exit.
+
+Starts what the file asks for — one `sitl-mock` process for `vehicles.backend: mock`, nothing
+for `px4_sitl`/`mavlink` (the vehicles are already out there) — and one `fleet-agent` per
+drone, each in its own process group, logging to DIR/logs/. Then flies the mission: wait for
+every agent to be healthy (naming any that is not), take off, go to the start positions, start
+the formation at a common t0 a little in the future, hold `runtime.hold_s` after convergence,
+land, stop everything (SIGTERM, then SIGKILL after a timeout). Ctrl-C at any moment holds and
+lands the fleet first.
+
+The run's metrics (DIR/metrics.json, the same keys as `gcs sim`, times from t0) are computed
+by `gcs.metrics` from the vehicles' telemetry as the agents relay it in their beacons; every
+vehicle's MAVLink stream on the GCS link is kept as DIR/tlogs/vehicle-<sysid>.tlog.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from agents.assemble import obstacle_shapes
+from agents.config import FleetConfig, load
+from gcs.ground import DEFAULT_PORT, Ground, free_tcp_port, session
+from gcs.metrics import formation_error, run_metrics
+
+log = logging.getLogger(__name__)
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+STOP_TIMEOUT_S = 8.0
+
+
+class MissionFailed(RuntimeError):
+    """The mission cannot go on; the message says why."""
+
+
+@dataclass
+class Fleet:
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    logs: list = field(default_factory=list)
+
+    def start(self, name: str, cmd: list[str], log_path: Path) -> subprocess.Popen:
+        fh = open(log_path, "w")  # closed in stop()
+        self.logs.append(fh)
+        p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+                             preexec_fn=die_with_parent)
+        self.procs[name] = p
+        return p
+
+    def dead(self) -> list[tuple[str, int]]:
+        return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None]
+
+    def stop(self, names: list[str] | None = None, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """SIGTERM each process group, then SIGKILL whatever is left after the timeout."""
+        targets = [self.procs[n] for n in (names or list(self.procs))]
+        for p in targets:
+            if p.poll() is None:
+                _signal_group(p, signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for p in targets:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _signal_group(p, signal.SIGKILL)
+                p.wait(timeout=5)
+        if names is None:
+            for fh in self.logs:
+                fh.close()
+
+
+def die_with_parent() -> None:
+    """preexec_fn: the child gets SIGTERM if the launcher dies (Linux), so even a launcher
+    killed with -9 leaves agents that hand their vehicles back and a mock that stops."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _signal_group(p: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(p.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def _free_udp_block(count: int, start: int) -> int:
+    def free(port: int) -> bool:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+        return True
+
+    for base in [start, *range(20000, 60000, 97)]:
+        if all(free(base + k) for k in range(count)):
+            return base
+    raise MissionFailed("no free block of UDP ports for the mock vehicles")
+
+
+class TlogRecorder:
+    """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame)."""
+
+    def __init__(self, port: int, out_dir: Path):
+        from pymavlink.dialects.v20 import development as mav
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.2)
+        self.out_dir = out_dir
+        self.files: dict[int, object] = {}
+        self.parser = mav.MAVLink(None)
+        self.parser.robust_parsing = True
+        self._stop = False
+        self.modes: dict[int, int] = {}
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop:
+            try:
+                data, _ = self.sock.recvfrom(4096)
+            except (TimeoutError, OSError):
+                continue
+            stamp = struct.pack(">Q", int(time.time() * 1e6))
+            try:
+                msgs = self.parser.parse_buffer(data) or []
+            except Exception:
+                continue
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                sysid = m.get_srcSystem()
+                f = self.files.get(sysid)
+                if f is None:
+                    path = self.out_dir / f"vehicle-{sysid}.tlog"
+                    f = self.files[sysid] = open(path, "wb")  # closed in close()
+                f.write(stamp + m.get_msgbuf())
+                if m.get_type() == "HEARTBEAT":
+                    self.modes[sysid] = m.custom_mode
+
+    def close(self) -> None:
+        self._stop = True
+        self._t.join(timeout=2)
+        self.sock.close()
+        for f in self.files.values():
+            f.close()
+
+
+def _wait(ground: Ground, ids: list[int], states: set[str], timeout_s: float, fleet: Fleet,
+          what: str, on_tick=None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        _check_alive(fleet)
+        now = ground.states(ids)
+        if all(s in states for s in now.values()):
+            return
+        faults = {i: ground.status.get(i, {}).get("reason") for i, s in now.items()
+                  if s == "FAULT"}
+        if faults:
+            raise MissionFailed(f"{what}: agent fault " + "; ".join(
+                f"agent {i}: {r}" for i, r in faults.items()))
+        if on_tick:
+            on_tick()
+        time.sleep(0.1)
+    lagging = {i: s for i, s in ground.states(ids).items() if s not in states}
+    raise MissionFailed(f"{what}: not reached after {timeout_s:g} s by " + ", ".join(
+        f"agent {i} ({s or 'no status'})" for i, s in lagging.items()))
+
+
+def _check_alive(fleet: Fleet) -> None:
+    dead = fleet.dead()
+    if dead:
+        raise MissionFailed("process died: " + ", ".join(f"{n} (exit {rc})" for n, rc in dead))
+
+
+def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
+    """Run metrics from the relayed vehicle telemetry, resampled on a 20 ms grid from t0."""
+    ids = cfg.ids
+    with ground.lock:
+        track = [b for b in ground.track if b.stamp_s >= t0 - 0.05]
+    if not track:
+        raise MissionFailed("no vehicle telemetry recorded after t0")
+    t_end = max(b.stamp_s for b in track) - t0
+    grid = np.arange(0.0, max(t_end, 0.02), 0.02)
+    q = np.full((grid.size, len(ids), 3), np.nan)
+    index = {a: k for k, a in enumerate(ids)}
+    last: dict[int, np.ndarray] = {}
+    k = 0
+    for b in sorted(track, key=lambda b: b.stamp_s):
+        while k < grid.size and b.stamp_s - t0 > grid[k]:
+            for a, p in last.items():
+                q[k, index[a]] = p
+            k += 1
+        if b.agent_id in index:
+            last[b.agent_id] = b.pos_enu_m
+    good = ~np.isnan(q[:k]).any(axis=(1, 2))
+    q, grid = q[:k][good], grid[:k][good]
+    if grid.size < 2:
+        raise MissionFailed("too little vehicle telemetry to judge the formation")
+    v = np.gradient(q, grid, axis=0)
+    law = cfg.control.law
+    return run_metrics(
+        law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None, t=grid,
+        q=q, u=v, v=v, offsets=cfg.offsets_enu_m(), h=None,
+        radii=np.array([a.body_radius_m for a in cfg.agents]), shapes=obstacle_shapes(cfg),
+        ids=ids, tolerance_m=cfg.simulation.tolerance_m)
+
+
+def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
+    with ground.lock:
+        b = dict(ground.beacons)
+    if len(b) < len(cfg.ids):
+        return None
+    qv = np.array([b[i].pos_enu_m for i in cfg.ids])[None] + cfg.offsets_enu_m()[None]
+    return float(formation_error(qv)[0])
+
+
+def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float | None = None,
+           no_land: bool = False, view=None) -> int:
+    """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status."""
+    cfg = load(config)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(exist_ok=True)
+    (out / "tlogs").mkdir(exist_ok=True)
+    data = yaml.safe_load(Path(config).read_text())
+    ids, n = cfg.ids, len(cfg.ids)
+    v = cfg.vehicles
+
+    # the bus: a router-mode session here, agents connect to it
+    if cfg.bus.listen:
+        endpoint = cfg.bus.listen[0]
+    else:
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port(DEFAULT_PORT)}"
+    data["bus"] = {**data.get("bus", {}), "mode": "client", "connect": [endpoint],
+                   "listen": []}
+    gcs_port = 14550
+    if v.backend == "mock":
+        # PX4 SITL's ports where free (the agents' 14540+i, the GCS 14550, the vehicles'
+        # 14580+i and 18570+i), else free blocks elsewhere, so two fleets can run side by side
+        base = v.base_port
+        if "base_port" not in v.model_fields_set:
+            base = _free_udp_block(11, v.base_port)
+        m = max(n + v.first_instance, 10)
+        onboard = _free_udp_block(m, 14580 if base == 14540 else base + 40)
+        gcs_vehicle = _free_udp_block(m, 18570 if base == 14540 else onboard + m + 10)
+        gcs_port = base + 10
+        data.setdefault("vehicles", {})["base_port"] = base
+    used = out / "config.yaml"
+    used.write_text(yaml.safe_dump(data, sort_keys=False))
+    (out / "zenoh_endpoint.txt").write_text(endpoint + "\n")
+    zs = session(mode="router", listen=[endpoint])
+    ground = Ground(cfg.fleet.name, zs)
+    recorder = TlogRecorder(gcs_port, out / "tlogs")
+    fleet = Fleet()
+    interrupted: list[int] = []
+    old = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))
+    old_term = signal.signal(signal.SIGTERM, lambda *_: interrupted.append(1))
+    code, reason, t0 = EXIT_FAILED, "", None
+    metrics = None
+    py = sys.executable
+    try:
+        if v.backend == "mock":
+            fleet.start("mock", [py, "-m", "sitl_mock", "--config", str(used), "--count",
+                                 str(n), "--first-instance", str(v.first_instance),
+                                 "--onboard-port", str(onboard), "--onboard-target", str(base),
+                                 "--gcs-port", str(gcs_vehicle), "--gcs-target", str(gcs_port),
+                                 "--boot-time", str(v.mock_boot_time_s)],
+                        out / "logs" / "mock.log")
+        for aid in ids:
+            fleet.start(f"agent {aid}", [py, "-m", "agents", "--config", str(used), "--id",
+                                         str(aid)], out / "logs" / f"agent-{aid}.log")
+
+        def tick() -> None:
+            if interrupted:
+                raise KeyboardInterrupt
+            if view:
+                view(ground, t0)
+
+        _wait(ground, ids, {"HEALTHY"}, v.health_timeout_s + 10, fleet,
+              "vehicles healthy", tick)
+        ground.send("takeoff")
+        _wait(ground, ids, {"HOLD"}, 90, fleet, "takeoff", tick)
+        ground.send("goto_start")
+        _wait(ground, ids, {"READY"}, 90, fleet, "start positions", tick)
+        t0 = time.time() + 2.0
+        ground.send("start_formation", t0=t0)
+        _wait(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
+        tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
+        limit = duration_s or ((tf or 20.0) * 2.0 + 10.0)
+        tol = cfg.simulation.tolerance_m
+        settled_since = None
+        while True:
+            tick()
+            _check_alive(fleet)
+            now = time.time() - t0
+            err = _current_error(cfg, ground)
+            if err is not None and err <= tol and now > 0:
+                settled_since = settled_since or time.monotonic()
+                if time.monotonic() - settled_since >= cfg.runtime.hold_s:
+                    break
+            else:
+                settled_since = None
+            if now > limit:
+                if duration_s:
+                    break
+                raise MissionFailed(f"no formation within {limit:g} s of t0 "
+                                    f"(formation error {err if err is not None else '?'} m)")
+            time.sleep(0.05)
+        metrics = live_metrics(cfg, ground, t0)
+        if metrics["collisions"]:
+            reason = f"collision: {metrics['collisions'][0]}"
+            code = EXIT_FAILED
+        else:
+            code = EXIT_OK
+    except MissionFailed as exc:
+        reason, code = str(exc), EXIT_FAILED
+    except KeyboardInterrupt:
+        reason, code = "interrupted", EXIT_INTERRUPTED
+    finally:
+        try:
+            if not (no_land and code == EXIT_OK):
+                _land_all(ground, fleet, ids)
+            if t0 is not None and metrics is None:
+                try:
+                    metrics = live_metrics(cfg, ground, t0)
+                except MissionFailed:
+                    metrics = None
+            if metrics is not None:
+                metrics.update({"dynamics": f"live ({v.backend})", "exit_reason": reason or "ok",
+                                "t0_unix_s": t0})
+                (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
+                                                             allow_nan=False) + "\n")
+        finally:
+            fleet.stop()
+            recorder.close()
+            ground.close()
+            zs.close()
+            signal.signal(signal.SIGINT, old)
+            signal.signal(signal.SIGTERM, old_term)
+    if reason:
+        log.error("launch failed: %s", reason)
+    (out / "result.txt").write_text(f"exit {code}: {reason or 'ok'}\n")
+    return code
+
+
+def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> None:
+    """Hold and land whatever is flying; wait (bounded) until every live agent is down."""
+    alive = [i for i in ids if fleet.procs.get(f"agent {i}") and
+             fleet.procs[f"agent {i}"].poll() is None]
+    if not alive:
+        return
+    flying = [i for i, s in ground.states(alive).items()
+              if s not in (None, "CONNECTING", "HEALTHY", "LANDED")]
+    if not flying:
+        return
+    log.info("landing agents %s", flying)
+    ground.send("land", agents=flying)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        states = ground.states(flying)
+        if all(s in ("LANDED", "FAULT", None) for s in states.values()):
+            return
+        time.sleep(0.2)
+
+
+def copy_config(src: Path, out: Path) -> None:
+    shutil.copy(src, out / "config.source.yaml")

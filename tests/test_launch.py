@@ -1,0 +1,133 @@
+"""`gcs launch` end to end: real mock, agent processes, Zenoh, UDP; and its failures."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+import yaml
+from conftest import CONFIGS, ROOT
+
+pytestmark = pytest.mark.slow
+
+
+def _children_gone(pid_list: list[int]) -> bool:
+    return not [p for p in pid_list if psutil.pid_exists(p) and
+                psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+
+
+def _launch(config: Path, out: Path, *extra: str, timeout: float = 240):
+    return subprocess.run([sys.executable, "-m", "gcs.cli", "launch", str(config), "--headless",
+                           "--out", str(out), *extra], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def _descendants_of_run(out: Path) -> list[int]:
+    """Processes started for this run (their command lines name its config)."""
+    used = str(out / "config.yaml")
+    return [p.pid for p in psutil.process_iter(["cmdline"])
+            if used in " ".join(p.info["cmdline"] or [])]
+
+
+def test_launch_flies_the_paper_fleet_and_reports_metrics(tmp_path) -> None:
+    out = tmp_path / "run"
+    p = _launch(CONFIGS / "paper_predefined_live.yaml", out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == []
+    assert m["convergence_time_s"] is not None
+    assert m["convergence_time_s"] <= m["tf_s"] + 2.0
+    assert m["agents"] == 7
+    for k in ("formation_error_initial_m", "formation_error_at_tf_m", "consensus_point_m",
+              "min_agent_distance_m", "min_obstacle_clearance_m", "deadlocked"):
+        assert k in m
+    assert "convergence time" in p.stdout
+    # a tlog per vehicle that pymavlink reads; logs; the config used
+    from pymavlink import mavutil
+
+    for sysid in range(1, 8):
+        t = mavutil.mavlink_connection(str(out / "tlogs" / f"vehicle-{sysid}.tlog"))
+        msg = t.recv_match(type="GLOBAL_POSITION_INT")
+        assert msg is not None and msg.get_srcSystem() == sysid
+    assert (out / "logs" / "agent-1.log").stat().st_size > 0
+    assert yaml.safe_load((out / "config.yaml").read_text())["fleet"]["name"]
+    assert _children_gone(_descendants_of_run(out))
+
+
+def test_invalid_config_is_refused_before_anything_starts(tmp_path) -> None:
+    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
+    data["graph"]["edges"] = [[1, 2]]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    p = _launch(bad, tmp_path / "run", timeout=60)
+    assert p.returncode == 2
+    assert "graph.edges" in p.stderr and "not connected" in p.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_vehicle_that_never_becomes_healthy_is_named(tmp_path) -> None:
+    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
+    data["vehicles"].update({"mock_boot_time_s": 1e6, "health_timeout_s": 3.0})
+    cfg = tmp_path / "slow.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    p = _launch(cfg, out, timeout=120)
+    assert p.returncode == 1
+    text = p.stderr + (out / "result.txt").read_text()
+    assert "not healthy" in text and "agent 1" in text
+    assert _children_gone(_descendants_of_run(out))
+
+
+def _start_launch(config: Path, out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "gcs.cli", "launch", str(config),
+                             "--headless", "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+
+def _wait_for_formation(out: Path, timeout: float = 90) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for log in (out / "logs").glob("agent-*.log") if (out / "logs").exists() else []:
+            if "READY -> FORMATION" in log.read_text():
+                return
+        time.sleep(0.5)
+    raise AssertionError("the formation never started")
+
+
+def test_an_agent_crash_fails_the_run_and_lands_the_rest(tmp_path) -> None:
+    out = tmp_path / "run"
+    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out)
+    _wait_for_formation(out)
+    victim = [p for p in psutil.process_iter(["cmdline"])
+              if str(out / "config.yaml") in " ".join(p.info["cmdline"] or [])
+              and "--id" in (p.info["cmdline"] or []) and p.info["cmdline"][-1] == "2"]
+    assert victim
+    victim[0].kill()
+    _, err = launcher.communicate(timeout=120)
+    assert launcher.returncode == 1
+    assert "process died: agent 2" in err + (out / "result.txt").read_text()
+    for i in (1, 3):
+        assert "LANDING -> LANDED" in (out / "logs" / f"agent-{i}.log").read_text()
+    assert _children_gone(_descendants_of_run(out))
+
+
+def test_ctrl_c_mid_formation_lands_the_fleet_and_leaves_nothing_running(tmp_path) -> None:
+    out = tmp_path / "run"
+    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out)
+    _wait_for_formation(out)
+    time.sleep(1.0)
+    launcher.send_signal(signal.SIGINT)
+    _, err = launcher.communicate(timeout=120)
+    assert launcher.returncode == 130, err[-2000:]
+    assert "interrupted" in (out / "result.txt").read_text()
+    for i in (1, 2, 3):
+        assert "LANDING -> LANDED" in (out / "logs" / f"agent-{i}.log").read_text()
+    assert _children_gone(_descendants_of_run(out))
+    assert os.path.exists(out / "metrics.json")
