@@ -39,6 +39,15 @@ GROUND_EPS_M = 0.02
 TAKEOFF_DETECT_M = 0.3
 LAND_DETECT_S = 0.6
 HOLD_P_XY, HOLD_P_Z = 0.95, 1.0
+G_M_S2 = 9.80665
+# AUTO.TAKEOFF after PX4's TakeoffHandling (mc_pos_control): motors spool up for
+# COM_SPOOLUP_TIME after arming, then the climb-rate limit ramps over MPC_TKO_RAMP_T from
+# -g / MPC_Z_VEL_P_ACC (zero thrust) to MPC_TKO_SPEED. PX4's auto trajectory then follows that
+# limit with bounded acceleration and brakes before the takeoff altitude; the two constants below
+# are those effective bounds, fitted to the recorded PX4 SIH takeoff (shared/reference: local z
+# RMS 0.11 m over the climb, time to 90 % of the height 7.0 s vs PX4's 6.95 s).
+TKO_ACC_M_S2 = 1.0
+TKO_BRAKE_M_S2 = 0.3
 
 
 @dataclass
@@ -73,6 +82,9 @@ class Autopilot:
     took_off: bool = False
     rtl_phase: str = ""
     rtl_alt_m: float = 0.0
+    intended_mode: Mode = Mode.AUTO_LOITER  # the user's choice; a failsafe does not change it
+    _tko_vz: float = 0.0  # AUTO.TAKEOFF: the climb rate the trajectory has reached (m/s)
+    _tko_ramp: bool = False  # this takeoff started on the ground: spool-up and ramp apply
 
     @property
     def system_id(self) -> int:
@@ -96,8 +108,8 @@ class Autopilot:
             return self._arm_disarm(p, pos, now_s)
         if cmd == CMD_NAV_TAKEOFF:
             if not self.armed:
-                self.say("Takeoff denied! Please disarm and retry", SEV_CRITICAL)
-                return DENIED
+                self.say("Switching to Takeoff is currently not available", SEV_CRITICAL)
+                return TEMPORARILY_REJECTED
             alt = self.params["MIS_TAKEOFF_ALT"]
             if math.isfinite(p[6]):
                 alt = p[6] - self._alt0_amsl
@@ -108,13 +120,15 @@ class Autopilot:
             return ACCEPTED
         if cmd == CMD_NAV_LAND:
             if not self.armed:
-                return DENIED
+                self.say("Switching to Land is currently not available", SEV_CRITICAL)
+                return TEMPORARILY_REJECTED
             self._enter(Mode.AUTO_LAND, pos, now_s)
             self.say("Landing at current position")
             return ACCEPTED
         if cmd == CMD_NAV_RETURN_TO_LAUNCH:
             if not self.armed:
-                return DENIED
+                self.say("Switching to Return is currently not available", SEV_CRITICAL)
+                return TEMPORARILY_REJECTED
             self._enter(Mode.AUTO_RTL, pos, now_s)
             return ACCEPTED
         if cmd == CMD_DO_SET_MODE:
@@ -132,8 +146,9 @@ class Autopilot:
             if self.armed:
                 return ACCEPTED
             if not (self.armable(now_s) or forced):
+                # PX4's Commander: a refused arm (or disarm) is TEMPORARILY_REJECTED
                 self.say("Arming denied: system not ready (preflight checks)", SEV_CRITICAL)
-                return DENIED
+                return TEMPORARILY_REJECTED
             self.armed, self.armed_at_s, self.took_off = True, now_s, False
             self.landed_state, self.failsafe = LANDED_ON_GROUND, False
             self.hold_enu_m = np.array(pos, float)
@@ -144,7 +159,7 @@ class Autopilot:
                 return ACCEPTED
             if self.landed_state != LANDED_ON_GROUND and not forced:
                 self.say("Disarming denied: not landed", SEV_CRITICAL)
-                return DENIED
+                return TEMPORARILY_REJECTED
             self._disarm("Disarmed by external command")
             return ACCEPTED
         return DENIED
@@ -152,6 +167,7 @@ class Autopilot:
     def _disarm(self, text: str) -> None:
         self.armed, self.failsafe = False, False
         self.mode, self.setpoint = Mode.AUTO_LOITER, None
+        self.intended_mode = Mode.AUTO_LOITER
         self.landed_state = LANDED_ON_GROUND
         self.say(text)
 
@@ -161,17 +177,22 @@ class Autopilot:
             if sp is None or now_s - sp.t_s > 1.0:
                 self.say("Switching to Offboard is currently not available", SEV_CRITICAL)
                 return TEMPORARILY_REJECTED
+        # PX4 answers every refused mode change with TEMPORARILY_REJECTED
         if mode is Mode.AUTO_MISSION:
-            self.say("Mode not available: no mission", SEV_CRITICAL)
-            return DENIED
+            self.say("Switching to Mission is currently not available", SEV_CRITICAL)
+            return TEMPORARILY_REJECTED
         if mode is Mode.AUTO_TAKEOFF and not self.armed:
-            return DENIED
+            self.say("Switching to Takeoff is currently not available", SEV_CRITICAL)
+            return TEMPORARILY_REJECTED
         self._enter(mode, pos, now_s)
         return ACCEPTED
 
-    def _enter(self, mode: Mode, pos: np.ndarray, now_s: float) -> None:
+    def _enter(self, mode: Mode, pos: np.ndarray, now_s: float, *, failsafe: bool = False,
+               hold: np.ndarray | None = None) -> None:
         if mode is not self.mode or mode in (Mode.AUTO_LOITER, Mode.POSCTL):
-            self.hold_enu_m = np.array(pos, float)
+            self.hold_enu_m = np.array(pos if hold is None else hold, float)
+        if mode is Mode.AUTO_TAKEOFF and mode is not self.mode:
+            self._tko_vz, self._tko_ramp = 0.0, not self.took_off
         if mode is Mode.AUTO_RTL and self.armed:
             home = self.home_enu_m
             far = math.hypot(*(pos[:2] - home[:2])) > self.params["RTL_MIN_DIST"]
@@ -184,7 +205,9 @@ class Autopilot:
         if mode is not Mode.OFFBOARD and self.mode is Mode.OFFBOARD:
             self.setpoint = None if mode is not Mode.OFFBOARD else self.setpoint
         self.mode = mode
-        self.failsafe = False
+        self.failsafe = failsafe
+        if not failsafe:
+            self.intended_mode = mode
 
     # ---- offboard --------------------------------------------------------------------------
     def on_setpoint(self, sp: Setpoint) -> None:
@@ -215,11 +238,7 @@ class Autopilot:
                 self.yaw_enu_rad += float(np.clip(sp.yaw_rate_rad_s, -3.5, 3.5)) * dt_s
         elif m is Mode.AUTO_TAKEOFF:
             u[:2] = HOLD_P_XY * (hold[:2] - pos[:2])
-            target = self.home_ground_z + self.takeoff_alt_m
-            ramp = p["MPC_TKO_RAMP_T"]
-            t = now_s - self._mode_since(now_s)
-            v_lim = p["MPC_TKO_SPEED"] * (min(1.0, t / ramp) ** 2 if ramp > 0 else 1.0)
-            u[2] = min(v_lim, 0.6 * (target - pos[2]))
+            u[2] = self._takeoff_climb(pos, now_s, dt_s)
         elif m is Mode.AUTO_LAND or (m is Mode.AUTO_RTL and self.rtl_phase == "land"):
             u[:2] = HOLD_P_XY * (hold[:2] - pos[:2])
             agl = pos[2] - self.home_ground_z
@@ -231,6 +250,25 @@ class Autopilot:
         return self._limit(u)
 
     home_ground_z: float = 0.0
+
+    def _takeoff_climb(self, pos: np.ndarray, now_s: float, dt_s: float) -> float:
+        """AUTO.TAKEOFF climb rate (m/s, up): PX4's spool-up and ramp, then brake to altitude."""
+        p = self.params
+        v_tko = p["MPC_TKO_SPEED"]
+        limit = v_tko
+        if self._tko_ramp:  # from the ground: spool up, then ramp from zero thrust
+            v0 = -G_M_S2 / max(p["MPC_Z_VEL_P_ACC"], 0.01)
+            start = max(self.armed_at_s + p["COM_SPOOLUP_TIME"], self._mode_since(now_s))
+            ramp = p["MPC_TKO_RAMP_T"]
+            progress = 1.0 if ramp <= dt_s else (now_s - start) / ramp
+            limit = v0 if progress < 0 else v0 + min(progress, 1.0) * (v_tko - v0)
+        d = self.home_ground_z + self.takeoff_alt_m - float(pos[2])
+        brake = (min(math.sqrt(2.0 * TKO_BRAKE_M_S2 * d), HOLD_P_Z * d) if d > 0
+                 else HOLD_P_Z * d)
+        want = min(limit, brake)
+        self._tko_vz = want if want < self._tko_vz else min(want, self._tko_vz
+                                                            + TKO_ACC_M_S2 * dt_s)
+        return self._tko_vz
 
     def _rtl(self, pos: np.ndarray) -> np.ndarray:
         home, p = self.home_enu_m, self.params
@@ -280,15 +318,20 @@ class Autopilot:
             sp = self.setpoint
             if sp is None or now_s - sp.t_s > p["COM_OF_LOSS_T"]:
                 self._offboard_lost(pos, now_s)
-        if self.mode is Mode.AUTO_TAKEOFF and agl >= self.takeoff_alt_m - 0.15:
-            self._enter(Mode.AUTO_LOITER, pos, now_s)
+        if self.mode is Mode.AUTO_TAKEOFF and agl >= self.takeoff_alt_m - p["NAV_MC_ALT_RAD"]:
+            # PX4's navigator: takeoff done within NAV_MC_ALT_RAD; Hold at the takeoff point
+            goal = np.array([*self.hold_enu_m[:2], self.home_ground_z + self.takeoff_alt_m])
+            self._enter(Mode.AUTO_LOITER, pos, now_s, hold=goal)
         if not self.took_off:
+            # EXTENDED_SYS_STATE as PX4 SIH: ON_GROUND until the takeoff is detected, then
+            # TAKEOFF while AUTO.TAKEOFF climbs, IN_AIR after
             if agl > TAKEOFF_DETECT_M:
                 self.took_off = True
-                self.landed_state = LANDED_IN_AIR
+                self.landed_state = (LANDED_TAKEOFF if self.mode is Mode.AUTO_TAKEOFF
+                                     else LANDED_IN_AIR)
                 self.say("Takeoff detected")
             elif self.mode is Mode.AUTO_TAKEOFF:
-                self.landed_state = LANDED_TAKEOFF
+                self.landed_state = LANDED_ON_GROUND
             elif (p["COM_DISARM_PRFLT"] > 0 and
                   now_s - self.armed_at_s > p["COM_DISARM_PRFLT"]):
                 self._disarm("Disarmed by auto preflight disarming")
@@ -296,7 +339,8 @@ class Autopilot:
         landing = self.mode is Mode.AUTO_LAND or (self.mode is Mode.AUTO_RTL and
                                                   self.rtl_phase == "land")
         if self.landed_state != LANDED_ON_GROUND:
-            self.landed_state = LANDED_LANDING if landing else LANDED_IN_AIR
+            self.landed_state = (LANDED_LANDING if landing else LANDED_TAKEOFF
+                                 if self.mode is Mode.AUTO_TAKEOFF else LANDED_IN_AIR)
             if on_ground:
                 self.ground_since_s = self.ground_since_s or now_s
                 if now_s - self.ground_since_s >= LAND_DETECT_S:
@@ -316,5 +360,4 @@ class Autopilot:
         action = (OBL_ACTION_MODE.get(int(p["COM_OBL_RC_ACT"]), Mode.POSCTL) if rc_present
                   else RCL_ACTION_MODE.get(int(p["NAV_RCL_ACT"]), Mode.AUTO_RTL))
         self.say("Failsafe: offboard control lost", SEV_WARNING) if action is None else None
-        self._enter(action or Mode.AUTO_LOITER, pos, now_s)
-        self.failsafe = True
+        self._enter(action or Mode.AUTO_LOITER, pos, now_s, failsafe=True)

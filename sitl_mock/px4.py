@@ -42,6 +42,13 @@ class Mode(IntEnum):
             return None
 
 
+# CURRENT_MODE.standard_mode (MAV_STANDARD_MODE) per PX4 mode, as recorded: TAKEOFF 8, RTL 5
+# (SAFE_RECOVERY), LAND 7, LOITER and OFFBOARD 0 (non-standard); POSCTL and MISSION after PX4's
+# standard-mode table (POSITION_HOLD 1, MISSION 6).
+STANDARD_MODE: dict[Mode, int] = {Mode.POSCTL: 1, Mode.AUTO_TAKEOFF: 8, Mode.AUTO_RTL: 5,
+                                  Mode.AUTO_LAND: 7, Mode.AUTO_MISSION: 6}
+
+
 def base_mode(mode: Mode, armed: bool) -> int:
     """HEARTBEAT base_mode as PX4 sends it (recorded: AUTO.* 29, OFFBOARD 17, +128 armed)."""
     if mode is Mode.OFFBOARD:
@@ -94,6 +101,9 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("MPC_LAND_ALT2", 1.0, ParamType.REAL32, 0.0, 122.0),
     ParamDef("MPC_TKO_SPEED", 1.5, ParamType.REAL32, 1.0, 5.0),
     ParamDef("MPC_TKO_RAMP_T", 3.0, ParamType.REAL32, 0.0, 5.0),
+    ParamDef("MPC_Z_VEL_P_ACC", 4.0, ParamType.REAL32, 2.0, 15.0),
+    ParamDef("COM_SPOOLUP_TIME", 1.0, ParamType.REAL32, 0.0, 30.0),
+    ParamDef("NAV_MC_ALT_RAD", 0.8, ParamType.REAL32, 0.05, 200.0),
     ParamDef("MPC_XY_P", 0.95, ParamType.REAL32, 0.0, 2.0),
     ParamDef("MPC_Z_P", 1.0, ParamType.REAL32, 0.0, 1.5),
     ParamDef("RTL_RETURN_ALT", 30.0, ParamType.REAL32, 0.0, 150.0),

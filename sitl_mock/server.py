@@ -8,12 +8,17 @@ another port or host works too.
 
 One thread: a selector for the sockets, a heap for the telemetry streams, a fixed-rate physics
 tick vectorised over every vehicle (sitl_mock.dynamics). A malformed datagram is counted and
-dropped; it never raises out of the loop, and never touches another vehicle.
+dropped; it never raises out of the loop, and never touches another vehicle. Each datagram is
+parsed on its own (a frame cut at its end is not glued to the next one). Input is read in turns
+of a few datagrams per socket and in slices of time, so that a client flooding one vehicle
+neither starves the other sockets nor holds back the physics tick and the telemetry.
 """
 
 from __future__ import annotations
 
+import hashlib
 import heapq
+import hmac
 import logging
 import math
 import selectors
@@ -45,7 +50,13 @@ CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 0b111, 0b111000, 0b111000000
 IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
 FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
-MAX_DATAGRAMS_PER_WAKE = 64
+RX_BATCH = 16  # datagrams read from one socket before the next readable socket's turn
+RX_SLICE_S = 0.002  # input holds the physics tick and due telemetry back this long at most
+RECV_BYTES = 1600 * 5  # PX4 SITL reads UDP into buf[1600 * 5]; the rest of a datagram is lost
+PARAMS_PER_STEP = 5  # PARAM_REQUEST_LIST is answered over a few wake-ups, as PX4 queues it
+SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
+NEW_STREAM_MAX_AGE = 6_000_000  # a new signed stream may be a minute behind our clock, no more
+MAX_CATCH_UP_TICKS = 5
 
 
 @dataclass
@@ -62,6 +73,40 @@ class Ports:
 
     def gcs(self, i: int) -> tuple[int, int]:
         return self.gcs_port + i, self.gcs_target
+
+
+def _signing_clock() -> int:
+    """Now, as a MAVLink 2 signing timestamp."""
+    return int((time.time() - SIGNING_EPOCH_S) * 1e5)
+
+
+class _Codec(mav.MAVLink):
+    """pymavlink's MAVLink, with a signature check that verifies before it remembers.
+
+    pymavlink (2.4.x) records a stream's timestamp before it checks the signature, so one
+    forged frame with a far-future timestamp locks the real sender out for good, and forged
+    frames from made-up (link, system, component) streams grow its table without bound. Here
+    only an authenticated frame touches that state; replays and stale new streams are refused
+    as the MAVLink 2 signing spec says.
+    """
+
+    def check_signature(self, msgbuf, srcSystem: int, srcComponent: int) -> bool:
+        sg = self.signing
+        digest = hashlib.sha256(sg.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        low, high = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+        stamp = low + (high << 32)
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = sg.stream_timestamps.get(stream)
+        if last is not None:
+            if stamp <= last:
+                return False  # a replay, or older than what this stream sent already
+        elif stamp + NEW_STREAM_MAX_AGE < max(sg.timestamp, _signing_clock()):
+            return False  # a new stream, over a minute old: a replay of an old capture
+        sg.stream_timestamps[stream] = stamp
+        sg.timestamp = max(sg.timestamp, stamp)
+        return True
 
 
 @dataclass
@@ -85,6 +130,8 @@ class Link:
     stats: LinkStats = field(default_factory=LinkStats)
 
     def send(self, msg: mav.MAVLink_message) -> None:
+        if self.mav.signing.sign_outgoing:  # the timestamp follows the clock, not the count
+            self.mav.signing.timestamp = max(self.mav.signing.timestamp, _signing_clock())
         try:
             buf = msg.pack(self.mav)
         except Exception:  # a builder produced a field out of its type's range
@@ -151,14 +198,14 @@ class MockServer:
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 sock.setblocking(False)
                 sock.bind((self.ports.bind_host, bind))
-                m = mav.MAVLink(None, srcSystem=ap.system_id, srcComponent=1)
+                m = _Codec(None, srcSystem=ap.system_id, srcComponent=1)
                 m.robust_parsing = True
                 key = (signing_keys or {}).get(inst)
                 if key is not None:
                     m.signing.secret_key = key
                     m.signing.link_id = 0 if name == "onboard" else 1
                     m.signing.sign_outgoing = True
-                    m.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+                    m.signing.timestamp = _signing_clock()
                 link = Link(name, sock, (self.ports.target_host, target), dict(rates), m)
                 links.append(link)
                 self.selector.register(sock, selectors.EVENT_READ, (row, len(links) - 1))
@@ -170,6 +217,12 @@ class MockServer:
                         self._schedule(0.0, row, li, name)
         self._next_tick = 0.0
         self._last_vel = np.zeros_like(spawns)
+        self._views: list[streams.VehicleView | None] = [None] * len(self.vehicles)
+        self._param_lists: dict[tuple[int, int], int] = {}  # (row, link) -> next index to send
+        self._rr = 0  # which readable socket is read first, in turns
+        self.faults = 0  # exceptions caught in the loop (logged), per vehicle never fatal
+        self._faulted: set[tuple[int, str]] = set()
+        self.physics_lag_events = 0
 
     # ---- time and scheduling ----------------------------------------------------------------
     def now(self) -> float:
@@ -178,6 +231,10 @@ class MockServer:
     def _schedule(self, when: float, row: int, li: int, name: str) -> None:
         self._seq += 1
         heapq.heappush(self._heap, (when, self._seq, row, li, name))
+
+    def _unschedule(self, row: int, li: int, name: str) -> None:
+        self._heap = [e for e in self._heap if e[2:] != (row, li, name)]
+        heapq.heapify(self._heap)
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -197,12 +254,19 @@ class MockServer:
         now = self.now()
         due = min(self._next_tick, self._heap[0][0] if self._heap else now + max_wait_s)
         timeout = max(0.0, min(due - now, max_wait_s))
-        for key, _ in self.selector.select(timeout):
-            self._receive(*key.data)
+        ready = sorted(key.data for key, _ in self.selector.select(timeout))
+        if ready:
+            self._receive_ready(ready, max(due, self.now() + RX_SLICE_S))
         now = self.now()
-        if now >= self._next_tick:
-            self._tick(now)
-            self._next_tick = max(self._next_tick + self.physics_dt, now - self.physics_dt)
+        ticks = 0
+        while now >= self._next_tick and ticks < MAX_CATCH_UP_TICKS:
+            # simulated time keeps up with the wall clock: several ticks after a stall
+            self._tick(self._next_tick)
+            self._next_tick += self.physics_dt
+            ticks += 1
+        if now - self._next_tick > MAX_CATCH_UP_TICKS * self.physics_dt:
+            self.physics_lag_events += 1  # hopelessly behind (an overloaded host): resync
+            self._next_tick = now + self.physics_dt
         while self._heap and self._heap[0][0] <= now:
             when, _, row, li, name = heapq.heappop(self._heap)
             link = self.vehicles[row].links[li]
@@ -213,6 +277,16 @@ class MockServer:
             # keep the rate exact on average; after a stall, restart from now (no burst)
             nxt = when + 1.0 / hz
             self._schedule(nxt if nxt > now - 0.1 else now + 1.0 / hz, row, li, name)
+        if self._param_lists:
+            self._send_param_lists()
+
+    def _fault(self, v: MockVehicle, where: str) -> None:
+        """An exception in the loop: logged (first per vehicle and place), counted, survived."""
+        self.faults += 1
+        if (v.index, where) not in self._faulted:
+            self._faulted.add((v.index, where))
+            log.exception("vehicle %d: %s failed (further failures counted only)",
+                          v.ap.instance, where)
 
     # ---- physics ----------------------------------------------------------------------------
     def _tick(self, now: float) -> None:
@@ -221,8 +295,15 @@ class MockServer:
         dt = self.physics_dt
         for v in self.vehicles:
             i = v.index
-            v.ap.tick(pos[i], vel[i], now)
-            u[i] = v.ap.velocity_command(pos[i], vel[i], now, dt)
+            try:
+                v.ap.tick(pos[i], vel[i], now)
+                u[i] = v.ap.velocity_command(pos[i], vel[i], now, dt)
+            except Exception:  # one vehicle's fault never stops the others
+                self._fault(v, "autopilot")
+                u[i] = 0.0
+            if not np.isfinite(u[i]).all():  # a non-finite command is never flown: hover
+                self._fault(v, "non-finite velocity command")
+                u[i] = 0.0
             v.battery_frac = max(0.0, v.battery_frac - dt * (1.5e-4 if v.ap.armed else 1e-6))
             self._flush_texts(v)
         st = self.model.step(self.state, u, dt)
@@ -242,6 +323,7 @@ class MockServer:
         for v in self.vehicles:
             v.acc_enu = 0.8 * v.acc_enu + 0.2 * acc[v.index]
         self.state = st
+        self._views = [None] * len(self.vehicles)
 
     def _flush_texts(self, v: MockVehicle) -> None:
         while v.ap.texts:
@@ -250,6 +332,14 @@ class MockServer:
                 link.send(mav.MAVLink_statustext_message(sev, text.encode()[:50], 0, 0))
 
     def view(self, row: int) -> streams.VehicleView:
+        """What the builders read of vehicle `row`; built once per physics tick."""
+        cached = self._views[row]
+        if cached is not None:
+            return cached
+        self._views[row] = made = self._make_view(row)
+        return made
+
+    def _make_view(self, row: int) -> streams.VehicleView:
         v = self.vehicles[row]
         ap = v.ap
         target = None
@@ -263,42 +353,67 @@ class MockServer:
             armable=ap.armable(self.now()), boot_s=self.now(),
             pos_enu_m=self.state.pos_enu_m[row], vel_enu_m_s=self.state.vel_enu_m_s[row],
             acc_enu_m_s2=v.acc_enu, yaw_enu_rad=ap.yaw_enu_rad, home_enu_m=ap.home_enu_m,
-            datum=self.datum, battery_frac=v.battery_frac, target_enu_m=target)
+            datum=self.datum, battery_frac=v.battery_frac, target_enu_m=target,
+            intended_mode=ap.intended_mode)
 
     def _send_stream(self, row: int, link: Link, name: str, now: float) -> None:
         builder = streams.BUILDERS.get(name)
         if builder is None:
             return
-        msg = builder(self.view(row))
+        try:
+            msg = builder(self.view(row))
+        except Exception:
+            self._fault(self.vehicles[row], f"{name} builder")
+            link.stats.tx_errors += 1
+            return
         if msg is not None:
             link.send(msg)
 
+    def _send_param_lists(self) -> None:
+        for (row, li), i in list(self._param_lists.items()):
+            v = self.vehicles[row]
+            end = min(i + PARAMS_PER_STEP, len(PARAMS))
+            for k in range(i, end):
+                try:
+                    v.links[li].send(self._param_value(v, k))
+                except Exception:
+                    self._fault(v, f"PARAM_VALUE {PARAMS[k].name}")
+            if end < len(PARAMS):
+                self._param_lists[row, li] = end
+            else:
+                del self._param_lists[row, li]
+
     # ---- input ------------------------------------------------------------------------------
-    def _receive(self, row: int, li: int) -> None:
+    def _receive_ready(self, ready: list[tuple[int, int]], deadline: float) -> None:
+        """Read the readable sockets in turns of RX_BATCH datagrams, the first one rotating,
+        until all are drained or `deadline` (the next tick or due telemetry, or RX_SLICE_S from
+        now if that is past) has come."""
+        k = self._rr % len(ready)
+        self._rr += 1
+        ready = ready[k:] + ready[:k]
+        while ready:
+            more = []
+            for row, li in ready:
+                if self._receive(row, li, RX_BATCH, deadline):
+                    more.append((row, li))
+                if self.now() >= deadline:
+                    return
+            ready = more
+
+    def _receive(self, row: int, li: int, limit: int = RX_BATCH,
+                 deadline: float = math.inf) -> bool:
+        """Read up to `limit` datagrams from one socket; False once it is drained."""
         v = self.vehicles[row]
         link = v.links[li]
-        for _ in range(MAX_DATAGRAMS_PER_WAKE):
+        for _ in range(limit):
             try:
-                data, addr = link.sock.recvfrom(65535)
+                data, addr = link.sock.recvfrom(RECV_BYTES)
             except (BlockingIOError, InterruptedError):
-                return
+                return False
             except OSError:  # e.g. ICMP port unreachable reported on a UDP socket
                 continue
             link.stats.rx_datagrams += 1
-            try:
-                msgs = link.mav.parse_buffer(data) or []
-            except Exception:  # the parser must never take the loop down
-                link.stats.rx_bad += 1
-                link.mav.buf = bytearray()
-                link.mav.buf_index = 0
-                continue
-            for msg in msgs:
-                if msg.get_type() == "BAD_DATA":
-                    if "signature" in str(getattr(msg, "reason", "")):
-                        link.stats.rx_rejected += 1
-                    else:
-                        link.stats.rx_bad += 1
-                    continue
+            for msg in self._parse(link, data):
                 link.peer = addr
                 link.stats.rx_messages += 1
                 try:
@@ -307,6 +422,38 @@ class MockServer:
                     link.stats.rx_bad += 1
                     log.debug("message %s from %s rejected", msg.get_type(), addr,
                               exc_info=True)
+            if self.now() >= deadline:
+                break
+        return True
+
+    @staticmethod
+    def _parse(link: Link, data: bytes) -> list:
+        """The valid messages of one datagram, parsed on its own: a frame cut at the end of a
+        datagram is dropped, not glued to the next datagram (another client's, maybe). Frames
+        of unknown message ids are dropped too: pymavlink returns them before it checks their
+        CRC or signature, so they must not count as a client having spoken."""
+        m = link.mav
+        m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
+        try:
+            msgs = m.parse_buffer(data) or []
+            if m.buf_len() > 0:
+                link.stats.rx_bad += 1  # a truncated frame
+        except Exception:  # the parser must never take the loop down
+            link.stats.rx_bad += 1
+            msgs = []
+        m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
+        good = []
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                if "signature" in str(getattr(msg, "reason", "")):
+                    link.stats.rx_rejected += 1
+                else:
+                    link.stats.rx_bad += 1
+            elif isinstance(msg, mav.MAVLink_unknown):
+                link.stats.rx_bad += 1
+            else:
+                good.append(msg)
+        return good
 
     def _handle(self, v: MockVehicle, link: Link, msg) -> None:
         t = msg.get_type()
@@ -337,9 +484,8 @@ class MockServer:
             mode = Mode.from_main_sub((msg.custom_mode >> 16) & 0xFF, msg.custom_mode >> 24)
             if mode is not None:
                 v.ap.set_mode(mode, pos, now)
-        elif t == "PARAM_REQUEST_LIST":
-            for i in range(len(PARAMS)):
-                link.send(self._param_value(v, i))
+        elif t == "PARAM_REQUEST_LIST":  # queued (a repeat restarts it), so no amplification
+            self._param_lists[v.index, v.links.index(link)] = 0
         elif t == "PARAM_REQUEST_READ":
             i = msg.param_index
             if i < 0:
@@ -353,16 +499,18 @@ class MockServer:
                 value = (float(_int_from_bytewise(msg.param_value))
                          if pd.type is ParamType.INT32 and msg.param_type == ParamType.INT32
                          else float(msg.param_value))
-                if pd.type is ParamType.INT32 and msg.param_type != ParamType.INT32:
-                    value = float(round(value))
+                if pd.type is ParamType.INT32 and math.isfinite(value):
+                    value = float(round(value))  # (round() raises on NaN and inf)
                 if math.isfinite(value):
                     lo = -math.inf if pd.minimum is None else pd.minimum
                     hi = math.inf if pd.maximum is None else pd.maximum
+                    if pd.type is ParamType.INT32:  # an INT32 holds what int32 can
+                        lo, hi = max(lo, -(2**31)), min(hi, 2**31 - 1)
                     v.ap.params[pd.name] = min(max(value, lo), hi)
                 link.send(self._param_value(v, i))
         elif t == "MISSION_REQUEST_LIST":
             link.send(mav.MAVLink_mission_count_message(
-                msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type, 0))
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
         elif t == "PING":
             if msg.target_system == 0:
                 link.send(mav.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
@@ -388,11 +536,13 @@ class MockServer:
             interval = p[1]
             default = (streams.ONBOARD_RATES_HZ if link.name == "onboard"
                        else streams.GCS_RATES_HZ).get(name, 0.0)
-            was = link.rates_hz.get(name, 0.0)
             hz = 0.0 if interval < 0 else default if interval == 0 else 1e6 / max(interval, 1e3)
             link.rates_hz[name] = hz
-            if hz > 0 and was <= 0:
-                self._schedule(now, v.index, v.links.index(link), name)
+            # one heap entry per stream, whatever the order of stops and starts
+            li = v.links.index(link)
+            self._unschedule(v.index, li, name)
+            if hz > 0:
+                self._schedule(now, v.index, li, name)
             return ACCEPTED
         if cmd in (CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             mid = 148 if cmd == CMD_REQUEST_AUTOPILOT_CAPABILITIES else p[0]
@@ -417,6 +567,8 @@ class MockServer:
         use_vel = (mask & IGNORE_VEL) != IGNORE_VEL
         use_yaw = not mask & IGNORE_YAW
         use_rate = not mask & IGNORE_YAW_RATE
+        if not (use_pos or use_vel):
+            return None  # yaw (rate) alone: PX4 needs a position, velocity or acceleration
         vals = []
         if use_pos:
             vals += [msg.x, msg.y, msg.z]

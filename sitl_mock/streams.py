@@ -24,6 +24,7 @@ from sitl_mock.px4 import (
     SENSORS_ENABLED,
     SENSORS_HEALTH,
     SENSORS_PRESENT,
+    STANDARD_MODE,
     Mode,
     base_mode,
 )
@@ -69,6 +70,7 @@ class VehicleView:
     datum: tuple[float, float, float]  # lat, lon, alt of the fleet frame's origin
     battery_frac: float
     target_enu_m: np.ndarray | None  # position target in AUTO modes
+    intended_mode: Mode | None = None  # the user's mode (differs from `mode` in a failsafe)
 
     @property
     def time_boot_ms(self) -> int:
@@ -105,7 +107,15 @@ class VehicleView:
                 cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
     def geodetic(self, enu: np.ndarray | None = None) -> tuple[int, int, float]:
-        lat, lon, alt = enu_to_geodetic(self.pos_enu_m if enu is None else enu, *self.datum)
+        if enu is None:  # the vehicle's own position: asked by several streams per tick
+            cached = self.__dict__.get("_geo")
+            if cached is None:
+                cached = self.__dict__["_geo"] = self._geodetic(self.pos_enu_m)
+            return cached
+        return self._geodetic(enu)
+
+    def _geodetic(self, enu: np.ndarray) -> tuple[int, int, float]:
+        lat, lon, alt = enu_to_geodetic(enu, *self.datum)
         return round(float(lat) * 1e7), round(float(lon) * 1e7), float(alt)
 
 
@@ -265,9 +275,9 @@ def odid_system(v: VehicleView) -> mav.MAVLink_message:
 
 
 def current_mode(v: VehicleView) -> mav.MAVLink_message:
-    std = {Mode.POSCTL: 1, Mode.AUTO_LOITER: 3, Mode.AUTO_RTL: 5, Mode.AUTO_LAND: 6,
-           Mode.AUTO_TAKEOFF: 8}.get(v.mode, 0)
-    return mav.MAVLink_current_mode_message(std, int(v.mode), int(v.mode))
+    intended = v.mode if v.intended_mode is None else v.intended_mode
+    return mav.MAVLink_current_mode_message(STANDARD_MODE.get(v.mode, 0), int(v.mode),
+                                            int(intended))
 
 
 def vibration(v: VehicleView) -> mav.MAVLink_message:

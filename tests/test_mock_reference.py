@@ -22,7 +22,6 @@ import os
 import re
 import struct
 import time
-import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -386,12 +385,11 @@ def test_message_types_per_phase_equal_px4s(ref: Reference, flight: Flight) -> N
 # ---- 2. rates --------------------------------------------------------------------------------
 def _rate_table(ref: Reference, fl: Flight) -> tuple[list[tuple], list[str]]:
     ev, mk, cl = ref.events(), fl.marks, fl.cl
-    sp = ref.spans
     # EXTENDED_SYS_STATE is 5 Hz until MAVSDK's SET_MESSAGE_INTERVAL(245, 1 s), 1 Hz after: the
     # idle window ends at that command on both sides.
     interval_cmd = next(r["t"] for r in ref.sdk_commands() if r["f"]["command"] == 511)
     comparisons = {
-        "idle": ((sp["connect"][0], interval_cmd), (mk["connect"], mk["idle_end"])),
+        "idle": ((ev["start"], interval_cmd), (mk["connect"], mk["idle_end"])),
         "takeoff+hover": ((ev["takeoff_ack"], ev["offboard_cmd"]),
                           (mk["takeoff_ack"], mk["offboard_cmd"])),
         "offboard": ((ev["offboard_ack"], ev["last_sp"]), (mk["offboard_ack"], mk["last_sp"])),
@@ -486,20 +484,29 @@ def test_landed_state_and_current_mode_per_phase_equal_px4s(ref: Reference,
         if px4m and (not mockm or not set(mockm) <= set(px4m) | before
                      or mockm[-1] != px4m[-1]):
             problems.append(f"{name}: CURRENT_MODE (standard, custom) PX4 {px4m}, mock {mockm}")
-        px4i = {r["f"]["intended_custom_mode"] for r in px4_cm}
-        mocki = {m.intended_custom_mode for m in mock_cm
-                 if (m.standard_mode, m.custom_mode) in set(px4m)}
-        if px4i and not mocki <= px4i:
-            msg = f"{name}: CURRENT_MODE intended_custom_mode PX4 {px4i}, mock {mocki}"
-            if name == "after setpoint loss":
-                # PX4 keeps the user's intention (OFFBOARD) through the failsafe; the mock's
-                # server has to pass Autopilot.intended_mode into the VehicleView for that.
-                warnings.warn(msg, stacklevel=1)
-            else:
-                problems.append(msg)
+        if name != "after setpoint loss":  # see test_current_mode_keeps_the_users_intention
+            px4i = {r["f"]["intended_custom_mode"] for r in px4_cm}
+            mocki = {m.intended_custom_mode for m in mock_cm
+                     if (m.standard_mode, m.custom_mode) in set(px4m)}
+            if px4i and not mocki <= px4i:
+                problems.append(f"{name}: CURRENT_MODE intended_custom_mode PX4 {px4i}, "
+                                f"mock {mocki}")
         if px4m:
             before = {px4m[-1]}
     assert not problems, "\n".join(problems)
+
+
+def test_current_mode_keeps_the_users_intention_in_failsafe(ref: Reference,
+                                                            flight: Flight) -> None:
+    # PX4 reports the failsafe's mode in custom_mode and the user's (OFFBOARD) in
+    # intended_custom_mode
+    ev, mk = ref.events(), flight.marks
+    px4 = {(r["f"]["custom_mode"], r["f"]["intended_custom_mode"])
+           for r in ref.px4(ev["last_sp"], ev["hold_cmd"], "CURRENT_MODE")}
+    mock = {(m.custom_mode, m.intended_custom_mode)
+            for _, m in flight.cl.msgs(mk["last_sp"], mk["hold_cmd"], "CURRENT_MODE")
+            if m.custom_mode != 6 << 16}
+    assert mock and mock <= px4, f"PX4 {px4}, mock {mock}"
 
 
 # ---- 4. offboard loss --------------------------------------------------------------------------
@@ -529,6 +536,9 @@ def test_offboard_loss_failsafe_timing_and_mode(ref: Reference, flight: Flight) 
     assert rtl, f"no STATUSTEXT like {px4_text!r}: {[m.text for _, m in texts]}"
     t_sw, m_sw = rtl[0]
     delay = t_sw - mk["last_sp"]
+    print(f"\noffboard loss: mock left OFFBOARD {delay:.3f} s after the last setpoint "
+          f"(PX4: last OFFBOARD HEARTBEAT +{px4_last_ob - ev['last_sp']:.3f} s, "
+          f"text +{px4_delay:.3f} s); mock text {m_sw.text!r}")
     assert abs(delay - COM_OF_LOSS_T_S) <= 0.1, f"mock left OFFBOARD {delay:.3f} s after"
     assert delay <= px4_delay + 0.02
     assert m_sw.severity == rtl_row["f"]["severity"]
@@ -560,6 +570,9 @@ def test_recorded_commands_answered_as_px4_did(ref: Reference, flight: Flight) -
         label = f"command {f['command']} ({row['phase']})"
         assert result == want["result"], f"{label}: result {result}, PX4 {want['result']}"
         assert latency < ACK_DEADLINE_S, f"{label}: ACK after {latency * 1000:.0f} ms"
+    print("\nACK latency, mock vs PX4 (ms): " + ", ".join(
+        f"{r['f']['command']} {lat * 1e3:.1f}/{(ref.ack_after(r)['t'] - r['t']) * 1e3:.1f}"
+        for r, _, lat in flight.acks))
     _one_ack_each(flight.cl)
     for _, m in flight.cl.msgs(0, math.inf, "COMMAND_ACK"):
         assert (m.target_system, m.target_component) == (SDK_SYS, SDK_COMP)
@@ -713,11 +726,6 @@ def test_commands_answered_as_px4_does(ref: Reference) -> None:
             assert pong is not None and time.monotonic() - t < ACK_DEADLINE_S
             assert (pong.time_usec, pong.target_system, pong.target_component) == (
                 123_456_789, SDK_SYS, SDK_COMP)
-            # MISSION_REQUEST_LIST: no mission
-            cl.c.mav.mission_request_list_send(cl.sysid, 1, 0)
-            mc = cl.pump(0.5, lambda m: m.get_type() == "MISSION_COUNT")
-            assert mc is not None and mc.count == 0
-            assert (mc.target_system, mc.target_component) == (SDK_SYS, SDK_COMP)
             # TIMESYNC request (tc1 = 0): answered with our ts1 and the vehicle's clock
             cl.c.mav.timesync_send(0, 987_654_321)
             ts = cl.pump(0.5, lambda m: m.get_type() == "TIMESYNC" and m.ts1 == 987_654_321)
@@ -770,3 +778,18 @@ def test_commands_answered_as_px4_does(ref: Reference) -> None:
         finally:
             cl.close()
         assert proc.poll() is None, "the mock died"
+
+
+def test_mission_request_list_answered_with_no_mission() -> None:
+    with running_mock(1, boot_time=1.0) as (ports, _proc):
+        cl = Client(ports.client_url(0, "udpin:"))
+        try:
+            hb = cl.pump(10.0, lambda m: m.get_type() == "HEARTBEAT")
+            assert hb is not None
+            cl.sysid = hb.get_srcSystem()
+            cl.c.mav.mission_request_list_send(cl.sysid, 1, 0)
+            mc = cl.pump(0.5, lambda m: m.get_type() == "MISSION_COUNT")
+        finally:
+            cl.close()
+    assert mc is not None and mc.count == 0
+    assert (mc.target_system, mc.target_component) == (SDK_SYS, SDK_COMP)
