@@ -13,6 +13,8 @@ from gcs.view import fleet_table
 
 def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[int] | None,
                   console: Console, wait_s: float = 2.0) -> int:
+    """Send `cmd` (or read the status) and print what the agents answer, on stdout."""
+    out = Console(width=max(Console().width, 160))
     endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
                                            [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
     zs = session(mode="client", connect=endpoints)
@@ -30,7 +32,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
             time.sleep(0.05)
         if cmd == "status":
             seen = [i for i, s in ground.states(ids).items() if s is not None]
-            console.print(fleet_table(cfg, ground, None))
+            out.print(fleet_table(cfg, ground, None))
             if not seen:
                 console.print(f"[red]no agent of fleet {cfg.fleet.name!r} answered on "
                               f"{endpoints}[/]")
@@ -39,7 +41,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
         acks = ground.acks_for(cid)
         for a in sorted(acks, key=lambda a: a.get("agent", 0)):
             mark = "[green]ok[/]" if a.get("ok") else f"[red]refused[/] {a.get('reason')}"
-            console.print(f"agent {a.get('agent')}: {cmd} {mark} (state {a.get('state')})")
+            out.print(f"agent {a.get('agent')}: {cmd} {mark} (state {a.get('state')})")
         missing = sorted(set(ids) - {a.get("agent") for a in acks})
         if missing:
             console.print(f"[red]no acknowledgement from agents {missing}[/]")

@@ -21,7 +21,6 @@ from sitl_mock.px4 import (
     MAV_STATE_ACTIVE,
     MAV_STATE_CRITICAL,
     MAV_STATE_STANDBY,
-    OBL_ACTION_MODE,
     PARAMS,
     RCL_ACTION_MODE,
     Mode,
@@ -355,9 +354,8 @@ class Autopilot:
             self._disarm("Disarmed by landing")
 
     def _offboard_lost(self, pos: np.ndarray, now_s: float) -> None:
+        """PX4 with no RC (SITL): COM_OBL_RC_ACT needs RC, so it falls back to NAV_RCL_ACT
+        (2 = Return, as recorded); NAV_RCL_ACT 0 (disabled) still holds rather than drift."""
         p = self.params
-        rc_present = p.get("COM_RC_IN_MODE", 0) in (0, 2, 3) and False  # no RC in SITL
-        action = (OBL_ACTION_MODE.get(int(p["COM_OBL_RC_ACT"]), Mode.POSCTL) if rc_present
-                  else RCL_ACTION_MODE.get(int(p["NAV_RCL_ACT"]), Mode.AUTO_RTL))
-        self.say("Failsafe: offboard control lost", SEV_WARNING) if action is None else None
+        action = RCL_ACTION_MODE.get(int(p["NAV_RCL_ACT"]), Mode.AUTO_RTL)
         self._enter(action or Mode.AUTO_LOITER, pos, now_s, failsafe=True)

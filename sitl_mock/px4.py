@@ -115,8 +115,7 @@ PARAMS: tuple[ParamDef, ...] = (
 )
 PARAM_INDEX = {p.name: i for i, p in enumerate(PARAMS)}
 
-# OFFBOARD-loss actions (COM_OBL_RC_ACT) and RC-loss actions (NAV_RCL_ACT) → the mode PX4 takes
-OBL_ACTION_MODE = {0: Mode.POSCTL, 1: Mode.POSCTL, 2: Mode.AUTO_LAND, 3: Mode.AUTO_RTL,
-                   4: Mode.AUTO_LAND, 5: Mode.AUTO_LOITER, 6: Mode.AUTO_LOITER}
+# RC-loss actions (NAV_RCL_ACT) → the mode PX4 takes; with no RC (SITL) PX4 takes this on
+# offboard loss too, since COM_OBL_RC_ACT's actions need RC
 RCL_ACTION_MODE = {0: None, 1: Mode.AUTO_LOITER, 2: Mode.AUTO_RTL, 3: Mode.AUTO_LAND,
                    5: Mode.AUTO_LOITER, 6: Mode.AUTO_LOITER}

@@ -287,6 +287,9 @@ class MockServer:
             self._faulted.add((v.index, where))
             log.exception("vehicle %d: %s failed (further failures counted only)",
                           v.ap.instance, where)
+            text = f"mock fault: {where}".encode()[:50]  # so that clients (tests) see it
+            for link in v.links:
+                link.send(mav.MAVLink_statustext_message(2, text, 0, 0))
 
     # ---- physics ----------------------------------------------------------------------------
     def _tick(self, now: float) -> None:

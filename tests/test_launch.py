@@ -123,6 +123,17 @@ def test_ctrl_c_mid_formation_lands_the_fleet_and_leaves_nothing_running(tmp_pat
     launcher = _start_launch(CONFIGS / "triangle_live.yaml", out)
     _wait_for_formation(out)
     time.sleep(1.0)
+    # fleet commands from another terminal, on the launcher's bus
+    endpoint = (out / "zenoh_endpoint.txt").read_text().strip()
+    cfg = str(CONFIGS / "triangle_live.yaml")
+    st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", cfg, "--connect", endpoint],
+                        capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert st.returncode == 0, st.stderr
+    assert st.stdout.count("FORMATION") == 3
+    hold = subprocess.run([sys.executable, "-m", "gcs.cli", "hold", cfg, "--connect", endpoint],
+                          capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert hold.returncode == 0, hold.stdout + hold.stderr
+    assert hold.stdout.count("hold ok") == 3
     launcher.send_signal(signal.SIGINT)
     _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 130, err[-2000:]
