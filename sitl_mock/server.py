@@ -16,46 +16,37 @@ neither starves the other sockets nor holds back the physics tick and the teleme
 
 from __future__ import annotations
 
-import hashlib
 import heapq
-import hmac
 import logging
 import math
 import selectors
 import socket
-import struct
 import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pymavlink.dialects.v20 import development as mav
 
-from agents.frames import geodetic_to_enu, ned_to_enu
 from sitl_mock import streams
 from sitl_mock.autopilot import (
     ACCEPTED,
     DENIED,
     UNSUPPORTED,
     Autopilot,
-    Setpoint,
 )
 from sitl_mock.dynamics import make_dynamics
+from sitl_mock.link import Codec, Link, bytewise_int, int_from_bytewise, signing_clock
 from sitl_mock.px4 import PARAM_INDEX, PARAMS, Mode, ParamType
+from sitl_mock.setpoints import parse_setpoint
 
 log = logging.getLogger(__name__)
 
 CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE = 511, 512
 CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
-# POSITION_TARGET_TYPEMASK
-IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 0b111, 0b111000, 0b111000000
-IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
-FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
 RX_BATCH = 16  # datagrams read from one socket before the next readable socket's turn
 RX_SLICE_S = 0.002  # input holds the physics tick and due telemetry back this long at most
 RECV_BYTES = 1600 * 5  # PX4 SITL reads UDP into buf[1600 * 5]; the rest of a datagram is lost
 PARAMS_PER_STEP = 5  # PARAM_REQUEST_LIST is answered over a few wake-ups, as PX4 queues it
-SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
-NEW_STREAM_MAX_AGE = 6_000_000  # a new signed stream may be a minute behind our clock, no more
 MAX_CATCH_UP_TICKS = 5
 
 
@@ -75,77 +66,6 @@ class Ports:
         return self.gcs_port + i, self.gcs_target
 
 
-def _signing_clock() -> int:
-    """Now, as a MAVLink 2 signing timestamp."""
-    return int((time.time() - SIGNING_EPOCH_S) * 1e5)
-
-
-class _Codec(mav.MAVLink):
-    """pymavlink's MAVLink, with a signature check that verifies before it remembers.
-
-    pymavlink (2.4.x) records a stream's timestamp before it checks the signature, so one
-    forged frame with a far-future timestamp locks the real sender out for good, and forged
-    frames from made-up (link, system, component) streams grow its table without bound. Here
-    only an authenticated frame touches that state; replays and stale new streams are refused
-    as the MAVLink 2 signing spec says.
-    """
-
-    def check_signature(self, msgbuf, srcSystem: int, srcComponent: int) -> bool:
-        sg = self.signing
-        digest = hashlib.sha256(sg.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
-            return False
-        low, high = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
-        stamp = low + (high << 32)
-        stream = (msgbuf[-13], srcSystem, srcComponent)
-        last = sg.stream_timestamps.get(stream)
-        if last is not None:
-            if stamp <= last:
-                return False  # a replay, or older than what this stream sent already
-        elif stamp + NEW_STREAM_MAX_AGE < max(sg.timestamp, _signing_clock()):
-            return False  # a new stream, over a minute old: a replay of an old capture
-        sg.stream_timestamps[stream] = stamp
-        sg.timestamp = max(sg.timestamp, stamp)
-        return True
-
-
-@dataclass
-class LinkStats:
-    rx_datagrams: int = 0
-    rx_messages: int = 0
-    rx_bad: int = 0
-    rx_rejected: int = 0  # unsigned or wrongly signed where signing is on
-    tx_messages: int = 0
-    tx_errors: int = 0
-
-
-@dataclass
-class Link:
-    name: str  # "onboard" | "gcs"
-    sock: socket.socket
-    default_peer: tuple[str, int]
-    rates_hz: dict[str, float]
-    mav: mav.MAVLink
-    peer: tuple[str, int] | None = None
-    stats: LinkStats = field(default_factory=LinkStats)
-
-    def send(self, msg: mav.MAVLink_message) -> None:
-        if self.mav.signing.sign_outgoing:  # the timestamp follows the clock, not the count
-            self.mav.signing.timestamp = max(self.mav.signing.timestamp, _signing_clock())
-        try:
-            buf = msg.pack(self.mav)
-        except Exception:  # a builder produced a field out of its type's range
-            log.exception("cannot pack %s", msg.get_type())
-            self.stats.tx_errors += 1
-            return
-        self.mav.seq = (self.mav.seq + 1) % 256
-        try:
-            self.sock.sendto(buf, self.peer or self.default_peer)
-            self.stats.tx_messages += 1
-        except OSError:
-            self.stats.tx_errors += 1
-
-
 @dataclass
 class MockVehicle:
     ap: Autopilot
@@ -153,15 +73,6 @@ class MockVehicle:
     index: int  # row in the physics arrays
     battery_frac: float = 1.0
     acc_enu: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-
-def _bytewise_int(v: float) -> float:
-    """PX4 sends INT32 parameters bytewise in PARAM_VALUE's float field."""
-    return struct.unpack("<f", struct.pack("<i", int(v)))[0]
-
-
-def _int_from_bytewise(f: float) -> int:
-    return struct.unpack("<i", struct.pack("<f", f))[0]
 
 
 class MockServer:
@@ -198,14 +109,14 @@ class MockServer:
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 sock.setblocking(False)
                 sock.bind((self.ports.bind_host, bind))
-                m = _Codec(None, srcSystem=ap.system_id, srcComponent=1)
+                m = Codec(None, srcSystem=ap.system_id, srcComponent=1)
                 m.robust_parsing = True
                 key = (signing_keys or {}).get(inst)
                 if key is not None:
                     m.signing.secret_key = key
                     m.signing.link_id = 0 if name == "onboard" else 1
                     m.signing.sign_outgoing = True
-                    m.signing.timestamp = _signing_clock()
+                    m.signing.timestamp = signing_clock()
                 link = Link(name, sock, (self.ports.target_host, target), dict(rates), m)
                 links.append(link)
                 self.selector.register(sock, selectors.EVENT_READ, (row, len(links) - 1))
@@ -467,7 +378,8 @@ class MockServer:
         now = self.now()
         pos = self.state.pos_enu_m[v.index]
         if t == "SET_POSITION_TARGET_LOCAL_NED":
-            sp = self._setpoint(v, msg, now)
+            sp = parse_setpoint(msg, now, v.ap.yaw_enu_rad, self.state.pos_enu_m[v.index],
+                                v.ap.home_enu_m)
             if sp is not None:
                 v.ap.on_setpoint(sp)
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
@@ -499,7 +411,7 @@ class MockServer:
             i = PARAM_INDEX.get(msg.param_id.rstrip("\x00"), -1)
             if i >= 0:
                 pd = PARAMS[i]
-                value = (float(_int_from_bytewise(msg.param_value))
+                value = (float(int_from_bytewise(msg.param_value))
                          if pd.type is ParamType.INT32 and msg.param_type == ParamType.INT32
                          else float(msg.param_value))
                 if pd.type is ParamType.INT32 and math.isfinite(value):
@@ -525,7 +437,7 @@ class MockServer:
     def _param_value(self, v: MockVehicle, i: int):
         pd = PARAMS[i]
         val = v.ap.params[pd.name]
-        f = _bytewise_int(val) if pd.type is ParamType.INT32 else float(val)
+        f = bytewise_int(val) if pd.type is ParamType.INT32 else float(val)
         return mav.MAVLink_param_value_message(pd.name.encode(), f, int(pd.type), len(PARAMS), i)
 
     def _command(self, v: MockVehicle, link: Link, cmd: int, p: list[float], pos: np.ndarray,
@@ -558,56 +470,3 @@ class MockServer:
             link.send(msg)
             return ACCEPTED
         return v.ap.command(cmd, p, pos, now)
-
-    def _setpoint(self, v: MockVehicle, msg, now: float) -> Setpoint | None:
-        """SET_POSITION_TARGET_LOCAL_NED → a Setpoint in fleet ENU, or None if unusable."""
-        mask = msg.type_mask
-        frame = msg.coordinate_frame
-        if frame not in (FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED,
-                         FRAME_BODY_OFFSET_NED):
-            return None
-        use_pos = (mask & IGNORE_POS) != IGNORE_POS
-        use_vel = (mask & IGNORE_VEL) != IGNORE_VEL
-        use_yaw = not mask & IGNORE_YAW
-        use_rate = not mask & IGNORE_YAW_RATE
-        if not (use_pos or use_vel):
-            return None  # yaw (rate) alone: PX4 needs a position, velocity or acceleration
-        vals = []
-        if use_pos:
-            vals += [msg.x, msg.y, msg.z]
-        if use_vel:
-            vals += [msg.vx, msg.vy, msg.vz]
-        if use_yaw:
-            vals.append(msg.yaw)
-        if use_rate:
-            vals.append(msg.yaw_rate)
-        if not vals or not all(math.isfinite(x) and abs(x) < 1e6 for x in vals):
-            return None  # nothing usable, or NaN/inf/absurd: ignored, never flown
-        ap = v.ap
-        psi = math.pi / 2 - ap.yaw_enu_rad  # NED yaw
-        body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
-
-        def to_ned(x: float, y: float, z: float) -> np.ndarray:
-            if body:
-                return np.array([math.cos(psi) * x - math.sin(psi) * y,
-                                 math.sin(psi) * x + math.cos(psi) * y, z])
-            return np.array([x, y, z])
-
-        here = self.state.pos_enu_m[v.index]
-        pos = None
-        if use_pos:
-            ned = to_ned(msg.x, msg.y, msg.z)
-            relative = frame in (FRAME_LOCAL_OFFSET_NED, FRAME_BODY_OFFSET_NED, FRAME_BODY_NED)
-            base = here if relative else ap.home_enu_m
-            pos = base + ned_to_enu(ned)
-        vel = ned_to_enu(to_ned(msg.vx, msg.vy, msg.vz)) if use_vel else None
-        yaw = (math.pi / 2 - msg.yaw) if use_yaw else None
-        rate = -msg.yaw_rate if use_rate else None
-        return Setpoint(now, vel, pos, yaw, rate)
-
-
-def spawns_from_home(homes_geodetic: list[tuple[float, float, float]],
-                     datum: tuple[float, float, float]) -> np.ndarray:
-    """Spawn points (N,3) fleet ENU from per-vehicle geodetic homes."""
-    lat, lon, alt = np.array(homes_geodetic, float).T
-    return geodetic_to_enu(lat, lon, alt, *datum)

@@ -1,0 +1,97 @@
+"""One MAVLink link of one mock vehicle: its socket, codec (with signing) and counters."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import logging
+import socket
+import struct
+import time
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import development as mav
+
+log = logging.getLogger(__name__)
+SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
+NEW_STREAM_MAX_AGE = 6_000_000  # a new signed stream may be a minute behind our clock, no more
+
+
+def signing_clock() -> int:
+    """Now, as a MAVLink 2 signing timestamp."""
+    return int((time.time() - SIGNING_EPOCH_S) * 1e5)
+
+
+class Codec(mav.MAVLink):
+    """pymavlink's MAVLink, with a signature check that verifies before it remembers.
+
+    pymavlink (2.4.x) records a stream's timestamp before it checks the signature, so one
+    forged frame with a far-future timestamp locks the real sender out for good, and forged
+    frames from made-up (link, system, component) streams grow its table without bound. Here
+    only an authenticated frame touches that state; replays and stale new streams are refused
+    as the MAVLink 2 signing spec says.
+    """
+
+    def check_signature(self, msgbuf, srcSystem: int, srcComponent: int) -> bool:
+        sg = self.signing
+        digest = hashlib.sha256(sg.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        low, high = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+        stamp = low + (high << 32)
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = sg.stream_timestamps.get(stream)
+        if last is not None:
+            if stamp <= last:
+                return False  # a replay, or older than what this stream sent already
+        elif stamp + NEW_STREAM_MAX_AGE < max(sg.timestamp, signing_clock()):
+            return False  # a new stream, over a minute old: a replay of an old capture
+        sg.stream_timestamps[stream] = stamp
+        sg.timestamp = max(sg.timestamp, stamp)
+        return True
+
+
+@dataclass
+class LinkStats:
+    rx_datagrams: int = 0
+    rx_messages: int = 0
+    rx_bad: int = 0
+    rx_rejected: int = 0  # unsigned or wrongly signed where signing is on
+    tx_messages: int = 0
+    tx_errors: int = 0
+
+
+@dataclass
+class Link:
+    name: str  # "onboard" | "gcs"
+    sock: socket.socket
+    default_peer: tuple[str, int]
+    rates_hz: dict[str, float]
+    mav: mav.MAVLink
+    peer: tuple[str, int] | None = None
+    stats: LinkStats = field(default_factory=LinkStats)
+
+    def send(self, msg: mav.MAVLink_message) -> None:
+        if self.mav.signing.sign_outgoing:  # the timestamp follows the clock, not the count
+            self.mav.signing.timestamp = max(self.mav.signing.timestamp, signing_clock())
+        try:
+            buf = msg.pack(self.mav)
+        except Exception:  # a builder produced a field out of its type's range
+            log.exception("cannot pack %s", msg.get_type())
+            self.stats.tx_errors += 1
+            return
+        self.mav.seq = (self.mav.seq + 1) % 256
+        try:
+            self.sock.sendto(buf, self.peer or self.default_peer)
+            self.stats.tx_messages += 1
+        except OSError:
+            self.stats.tx_errors += 1
+
+
+def bytewise_int(v: float) -> float:
+    """PX4 sends INT32 parameters bytewise in PARAM_VALUE's float field."""
+    return struct.unpack("<f", struct.pack("<i", int(v)))[0]
+
+
+def int_from_bytewise(f: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", f))[0]
