@@ -19,7 +19,7 @@ import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from fleet_harness import live_fleet  # noqa: E402
+from fleet_harness import fly_to_formation, live_fleet  # noqa: E402
 
 from agents.config import load  # noqa: E402
 
@@ -33,14 +33,8 @@ def main() -> None:
     ids = cfg.ids
     with live_fleet(Path(args.config)) as f:
         g = f["ground"]
-        g.wait_states(ids, "HEALTHY", 40)
-        g.send("takeoff")
-        g.wait_states(ids, "HOLD", 60)
-        g.send("goto_start")
-        g.wait_states(ids, "READY", 60)
         procs = [psutil.Process(p.pid) for p in f["agents"]]
-        t0 = time.time() + 1.0
-        g.send("start_formation", t0=t0)
+        fly_to_formation(g, ids)
         time.sleep(1.0)
         cpu0 = [sum(p.cpu_times()[:2]) for p in procs]
         w0 = time.monotonic()

@@ -20,7 +20,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from fleet_harness import live_fleet  # noqa: E402
+from fleet_harness import fly_to_formation, live_fleet  # noqa: E402
 
 from agents.assemble import obstacle_shapes  # noqa: E402
 from agents.config import load  # noqa: E402
@@ -39,13 +39,7 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
     window = (tf or 15.0) + 4.0
     with live_fleet(config, link=link) as f:
         g, w = f["ground"], f["watcher"]
-        g.wait_states(ids, "HEALTHY", 40)
-        g.send("takeoff")
-        g.wait_states(ids, "HOLD", 60)
-        g.send("goto_start")
-        g.wait_states(ids, "READY", 60)
-        t0 = time.time() + 1.0
-        g.send("start_formation", t0=t0)
+        t0 = fly_to_formation(g, ids)
         time.sleep(max(0.0, t0 - time.time()))
         start = np.array([w.pos[i + 1] for i in range(len(ids))])  # system id = index + 1
         time.sleep(window)

@@ -3,8 +3,6 @@ agent statuses and beacons, and true vehicle positions from the mock's GCS link.
 
 from __future__ import annotations
 
-import json
-import socket
 import subprocess
 import sys
 import threading
@@ -15,71 +13,47 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-import zenoh
 from mockfleet import ROOT, running_mock
 
 from agents.frames import geodetic_to_enu
-from agents.wire import ack_key, cmd_key, decode_state, state_key, status_key
+from gcs.ground import Ground as _Ground
+from gcs.ground import free_tcp_port, session
 from gcs.launch import die_with_parent
 
 
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+class Ground(_Ground):
+    """The ground side of the bus (gcs.ground.Ground) on its own router-mode session."""
 
-
-class Ground:
     def __init__(self, fleet: str, port: int):
-        c = zenoh.Config()
-        c.insert_json5("mode", '"router"')
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        self.fleet = fleet
-        self.session = zenoh.open(c)
-        self.lock = threading.Lock()
-        self.status: dict[int, dict] = {}
-        self.acks: list[dict] = []
-        self.beacons: dict[int, object] = {}
-        self._subs = [
-            self.session.declare_subscriber(status_key(fleet, "*"), self._on_status),
-            self.session.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
-            self.session.declare_subscriber(state_key(fleet, "*"), self._on_state),
-        ]
-        self._cmd = self.session.declare_publisher(cmd_key(fleet))
+        self._zs = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+        super().__init__(fleet, self._zs, keep_track=False)
 
-    def _on_status(self, s) -> None:
-        d = json.loads(s.payload.to_bytes())
-        with self.lock:
-            self.status[d["agent"]] = d
-
-    def _on_ack(self, s) -> None:
-        with self.lock:
-            self.acks.append(json.loads(s.payload.to_bytes()))
-
-    def _on_state(self, s) -> None:
-        b = decode_state(s.payload.to_bytes())
-        with self.lock:
-            self.beacons[b.agent_id] = b
-
-    def send(self, cmd: str, **kw) -> str:
-        cid = uuid.uuid4().hex[:8]
-        self._cmd.put(json.dumps({"cmd": cmd, "id": cid, **kw}))
-        return cid
-
-    def wait_states(self, ids, states, timeout: float) -> dict[int, str]:
+    def wait_states(self, ids, states, timeout: float) -> dict[int, str | None]:
         states = {states} if isinstance(states, str) else set(states)
         deadline = time.monotonic() + timeout
+        now = self.states(ids)
         while time.monotonic() < deadline:
-            with self.lock:
-                now = {i: self.status.get(i, {}).get("state") for i in ids}
+            now = self.states(ids)
             if all(s in states for s in now.values()):
                 return now
             time.sleep(0.1)
         raise AssertionError(f"agents not in {states} after {timeout} s: {now}")
 
     def close(self) -> None:
-        self.session.close()
+        super().close()
+        self._zs.close()
+
+
+def fly_to_formation(g: Ground, ids, t0_delay_s: float = 1.0) -> float:
+    """healthy → takeoff → hold → goto start → ready → start_formation; returns t0."""
+    g.wait_states(ids, "HEALTHY", 40)
+    g.send("takeoff")
+    g.wait_states(ids, "HOLD", 60)
+    g.send("goto_start")
+    g.wait_states(ids, "READY", 60)
+    t0 = time.time() + t0_delay_s
+    g.send("start_formation", t0=t0)
+    return t0
 
 
 class VehicleWatcher:

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 from conftest import CONFIGS
-from fleet_harness import live_fleet
+from fleet_harness import fly_to_formation, live_fleet
 
 pytestmark = pytest.mark.slow
 
@@ -23,13 +23,7 @@ def test_three_agents_form_the_triangle_and_land(link: str) -> None:
         g, w, ids = f["ground"], f["watcher"], f["ids"]
         offsets = {k + 1: np.array(a["offset_enu_m"], float)
                    for k, a in enumerate(f["data"]["agents"])}
-        g.wait_states(ids, "HEALTHY", 30)
-        g.send("takeoff")
-        g.wait_states(ids, "HOLD", 40)
-        g.send("goto_start")
-        g.wait_states(ids, "READY", 30)
-        t0 = time.time() + 1.0
-        g.send("start_formation", t0=t0)
+        t0 = fly_to_formation(g, ids)
         g.wait_states(ids, "FORMATION", 5)
         tf = f["data"]["control"]["predefined"]["tf_s"]
         time.sleep(max(0.0, t0 + tf + 2.0 - time.time()))
@@ -60,13 +54,7 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         g, w, ids, agents = f["ground"], f["watcher"], f["ids"], f["agents"]
         offsets = {k + 1: np.array(a["offset_enu_m"], float)
                    for k, a in enumerate(f["data"]["agents"])}
-        g.wait_states(ids, "HEALTHY", 30)
-        g.send("takeoff")
-        g.wait_states(ids, "HOLD", 40)
-        g.send("goto_start")
-        g.wait_states(ids, "READY", 30)
-        t0 = time.time() + 1.0
-        g.send("start_formation", t0=t0)
+        t0 = fly_to_formation(g, ids)
         # garbage and an impersonator on agent 3's key, a wrong version on agent 2's
         fleet = g.fleet
         bad = g.session.declare_publisher(state_key(fleet, 3))
