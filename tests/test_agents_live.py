@@ -106,6 +106,17 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         time.sleep(1.2)
         assert w.modes.get(1) == (4 << 16) | (6 << 24)  # AUTO.LAND
 
+        # the vehicles go silent (the mock frozen): agent 3 stops commanding and says so
+        os.kill(f["mock"].pid, signal.SIGSTOP)
+        try:
+            time.sleep(2.5)
+            with g.lock:
+                s3 = dict(g.status[3])
+        finally:
+            os.kill(f["mock"].pid, signal.SIGCONT)
+        assert s3["vehicle_lost"] is True and s3["state"] == "FAULT", s3
+        assert "vehicle silent" in s3["reason"]
+
 
 @pytest.mark.parametrize("name", ["paper_finite_live"])  # predefined: test_launch.py
 def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> None:
