@@ -191,6 +191,7 @@ class VehiclesConfig(_Strict):
     health_timeout_s: PositiveFloat = 30.0
     vehicle_timeout_s: PositiveFloat = 1.5  # no telemetry for this long: the vehicle is lost
     mock_boot_time_s: PositiveFloat = 4.0  # the mock's time to pass preflight checks
+    mock_noise_seed: int | None = None  # PX4 SIH-like estimate errors in the mock, seeded; off
 
     def instance_of(self, index: int) -> int:
         return self.first_instance + index

@@ -280,7 +280,9 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
                                  str(n), "--first-instance", str(v.first_instance),
                                  "--onboard-port", str(onboard), "--onboard-target", str(base),
                                  "--gcs-port", str(gcs_vehicle), "--gcs-target", str(gcs_port),
-                                 "--boot-time", str(v.mock_boot_time_s)],
+                                 "--boot-time", str(v.mock_boot_time_s),
+                                 *([] if v.mock_noise_seed is None
+                                   else ["--noise-seed", str(v.mock_noise_seed)])],
                         out / "logs" / "mock.log")
         for aid in ids:
             fleet.start(f"agent {aid}", [py, "-m", "agents", "--config", str(used), "--id",

@@ -44,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing key (32 bytes, hex) for one instance; repeatable")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a PX4 parameter on every vehicle; repeatable")
+    p.add_argument("--noise-seed", type=int, metavar="SEED",
+                   help="PX4 SIH-like position/velocity estimate errors, seeded (default: off)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -105,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         server = MockServer(spawns, datum, first_instance=args.first_instance, ports=ports,
                             dynamics=args.dynamics, boot_time_s=args.boot_time,
-                            signing_keys=keys, params=params)
+                            signing_keys=keys, params=params, noise_seed=args.noise_seed)
     except OSError as exc:
         print(f"sitl-mock: cannot open the vehicles' ports: {exc}", file=sys.stderr)
         return 1

@@ -36,6 +36,7 @@ from sitl_mock.autopilot import (
 )
 from sitl_mock.dynamics import make_dynamics
 from sitl_mock.link import Codec, Link, bytewise_int, int_from_bytewise, signing_clock
+from sitl_mock.noise import EstimateNoise
 from sitl_mock.px4 import PARAM_INDEX, PARAMS, Mode, ParamType
 from sitl_mock.setpoints import parse_setpoint
 
@@ -81,9 +82,11 @@ class MockServer:
     def __init__(self, spawns_enu_m: np.ndarray, datum: tuple[float, float, float], *,
                  first_instance: int = 0, ports: Ports | None = None, dynamics: str = "px4",
                  boot_time_s: float = 4.0, physics_hz: float = 100.0,
-                 signing_keys: dict[int, bytes] | None = None, params: dict | None = None):
+                 signing_keys: dict[int, bytes] | None = None, params: dict | None = None,
+                 noise_seed: int | None = None):
         self.datum = datum
         self.ports = ports or Ports()
+        self.noise: EstimateNoise | None = None  # set below: PX4 SIH-like estimate errors
         self.physics_dt = 1.0 / physics_hz
         self.model = make_dynamics(dynamics)
         spawns = np.array(spawns_enu_m, dtype=float).reshape(-1, 3)
@@ -129,6 +132,8 @@ class MockServer:
         self._next_tick = 0.0
         self._last_vel = np.zeros_like(spawns)
         self._views: list[streams.VehicleView | None] = [None] * len(self.vehicles)
+        if noise_seed is not None:
+            self.noise = EstimateNoise(len(self.vehicles), seed=noise_seed)
         self._param_lists: dict[tuple[int, int], int] = {}  # (row, link) -> next index to send
         self._rr = 0  # which readable socket is read first, in turns
         self.faults = 0  # exceptions caught in the loop (logged), per vehicle never fatal
@@ -203,15 +208,25 @@ class MockServer:
                 link.send(mav.MAVLink_statustext_message(2, text, 0, 0))
 
     # ---- physics ----------------------------------------------------------------------------
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """What the vehicles believe (and report): the truth, plus the estimate errors."""
+        pos, vel = self.state.pos_enu_m, self.state.vel_enu_m_s
+        if self.noise is None:
+            return pos, vel
+        return pos + self.noise.pos_err, vel + self.noise.vel_err
+
     def _tick(self, now: float) -> None:
         pos, vel = self.state.pos_enu_m, self.state.vel_enu_m_s
+        est_pos, est_vel = self.estimate()
         u = np.zeros_like(pos)
         dt = self.physics_dt
         for v in self.vehicles:
             i = v.index
             try:
-                v.ap.tick(pos[i], vel[i], now)
-                u[i] = v.ap.velocity_command(pos[i], vel[i], now, dt)
+                v.ap.tick(pos[i], vel[i], now)  # ground contact and landing: the truth
+                u[i] = v.ap.velocity_command(est_pos[i], est_vel[i], now, dt)
+                if self.noise is not None and v.ap.armed:
+                    u[i] -= self.noise.vel_err[i]  # PX4 tracks u in its estimate
             except Exception:  # one vehicle's fault never stops the others
                 self._fault(v, "autopilot")
                 u[i] = 0.0
@@ -237,6 +252,8 @@ class MockServer:
         for v in self.vehicles:
             v.acc_enu = 0.8 * v.acc_enu + 0.2 * acc[v.index]
         self.state = st
+        if self.noise is not None:
+            self.noise.step(dt)
         self._views = [None] * len(self.vehicles)
 
     def _flush_texts(self, v: MockVehicle) -> None:
@@ -255,6 +272,7 @@ class MockServer:
 
     def _make_view(self, row: int) -> streams.VehicleView:
         v = self.vehicles[row]
+        est_pos, est_vel = self.estimate()
         ap = v.ap
         target = None
         if ap.mode is Mode.AUTO_TAKEOFF:
@@ -265,7 +283,7 @@ class MockServer:
             system_id=ap.system_id, mode=ap.mode, armed=ap.armed,
             system_status=ap.system_status(), landed_state=ap.landed_state,
             armable=ap.armable(self.now()), boot_s=self.now(),
-            pos_enu_m=self.state.pos_enu_m[row], vel_enu_m_s=self.state.vel_enu_m_s[row],
+            pos_enu_m=est_pos[row], vel_enu_m_s=est_vel[row],
             acc_enu_m_s2=v.acc_enu, yaw_enu_rad=ap.yaw_enu_rad, home_enu_m=ap.home_enu_m,
             datum=self.datum, battery_frac=v.battery_frac, target_enu_m=target,
             intended_mode=ap.intended_mode)
