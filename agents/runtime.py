@@ -87,6 +87,7 @@ class AgentRuntime:
         self.started_m = time.monotonic()
         self.entered_m = self.started_m
         self.prestream_since: float | None = None
+        self.offboard_asked_m = -1e9
         self.last_status_m = 0.0
         self.reason = ""
         self.stats = LoopStats()
@@ -262,9 +263,9 @@ class AgentRuntime:
             if self.prestream_since is None:
                 self.prestream_since = now_m
             elif now_m - self.prestream_since > OFFBOARD_PRESTREAM_S and \
-                    int((now_m - self.prestream_since) / 1.0) != int(
-                        (now_m - self.period - self.prestream_since) / 1.0):
-                self.link.start_offboard()  # (re)try about once a second
+                    now_m - self.offboard_asked_m >= 1.0:
+                self.offboard_asked_m = now_m  # ask, and ask again once a second
+                self.link.start_offboard()
 
     def _goto(self, pos: np.ndarray, target: np.ndarray) -> np.ndarray:
         d = target - pos

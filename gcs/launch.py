@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import signal
 import socket
 import struct
@@ -379,7 +378,3 @@ def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> None:
         if all(s in ("LANDED", "FAULT", None) for s in states.values()):
             return
         time.sleep(0.2)
-
-
-def copy_config(src: Path, out: Path) -> None:
-    shutil.copy(src, out / "config.source.yaml")
