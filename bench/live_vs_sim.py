@@ -36,7 +36,8 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
     offsets = cfg.offsets_enu_m()
     law = cfg.control.law
     tf = cfg.control.predefined.tf_s if law == "predefined" else None
-    window = (tf or 15.0) + 4.0
+    # predefined time: t_f and 4 s past it; finite time: the config's simulated duration
+    window = tf + 4.0 if tf is not None else cfg.simulation.duration_s
     with live_fleet(config, link=link) as f:
         g, w = f["ground"], f["watcher"]
         t0 = fly_to_formation(g, ids)
