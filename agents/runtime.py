@@ -92,6 +92,8 @@ class AgentRuntime:
         self.reason = ""
         self.stats = LoopStats()
         self.last_u = np.zeros(3)
+        self.sent_u: np.ndarray | None = None  # the setpoint sent in this period, if any
+        self.nbr_age_s = -1.0  # the oldest neighbour datum used in this period
         self.was_offboard = False
 
     # ---- the loop -----------------------------------------------------------------------------
@@ -133,12 +135,16 @@ class AgentRuntime:
             self._fault("vehicle silent: no telemetry for "
                         f"{self.cfg.vehicles.vehicle_timeout_s:g} s; no longer commanding it")
             self.flags |= FLAG_VEHICLE_LOST
+        self.sent_u, self.nbr_age_s = None, -1.0
         self._lifecycle(tel, now_m, now_w)
         if tel.last_position_s > 0 and np.all(np.isfinite(tel.pos_enu_m)):
             self.seq += 1
             self.bus.publish_state(StateBeacon(
                 self.agent_id, self.seq, now_w, self.state, tel.pos_enu_m, tel.vel_enu_m_s,
-                tel.pos_enu_m + self.offset, self.flags))
+                tel.pos_enu_m + self.offset, self.flags,
+                self.sent_u if self.sent_u is not None else np.zeros(3),
+                self.h if self.state is Lifecycle.FORMATION else 0.0, self.nbr_age_s,
+                self.stats.missed_deadlines))
         if now_m - self.last_status_m >= 1.0 / self.cfg.bus.status_hz:
             self.last_status_m = now_m
             self.bus.publish_status(self.status(tel, now_m))
@@ -255,7 +261,7 @@ class AgentRuntime:
     def _stream(self, u: np.ndarray, tel, now_m: float) -> None:
         """Send a setpoint; enter OFFBOARD once they have streamed long enough."""
         u = self._fence(np.where(np.isfinite(u), u, 0.0), tel.pos_enu_m)
-        self.last_u = u
+        self.last_u = self.sent_u = u
         self.link.send_velocity_enu(u)
         if tel.mode == "OFFBOARD":
             self.was_offboard = True
@@ -296,6 +302,7 @@ class AgentRuntime:
                 silent.append(j)
                 continue
             self.stats.neighbour_age_s.append(now_m - got[1])
+            self.nbr_age_s = max(self.nbr_age_s, now_m - got[1])
             qv_n.append(got[0].qv_enu_m)
             w.append(wj)
         paused = bool(silent)

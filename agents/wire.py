@@ -7,10 +7,17 @@ Key expressions live under ``fleet/<fleet>/`` so two fleets on one network stay 
 * ``fleet/<fleet>/cmd``               — JSON fleet commands from the ground station;
 * ``fleet/<fleet>/agent/<id>/ack``    — JSON acknowledgements of those commands.
 
-The beacon is a fixed 64-byte little-endian record, version 1:
+The beacon is a fixed 88-byte little-endian record, version 2:
 
     magic 'FB' | version u8 | lifecycle u8 | agent id u32 | seq u32 | stamp f64 (wall s)
-    | pos_enu_m 3×f32 | vel_enu_m_s 3×f32 | qv_enu_m 3×f32 | flags u16 | reserved u16 | crc u32
+    | pos_enu_m 3×f32 | vel_enu_m_s 3×f32 | qv_enu_m 3×f32
+    | cmd_enu_m_s 3×f32 | h f32 | neighbour_age_s f32 | missed_deadlines u32
+    | flags u16 | reserved u16 | crc u32
+
+Neighbours use the first part (position, velocity, virtual position); the ground station and
+the dashboard also read the controller's side: the velocity command sent this period, the
+transition h(t), the age of the oldest neighbour datum used (−1 when none was used: not in
+FORMATION, or every neighbour silent) and the agent's count of missed control deadlines.
 
 `decode_state` rejects anything else — a wrong length, magic, version or checksum, non-finite
 numbers, or an id that does not match the key it arrived on — with `WireError` (the bus counts
@@ -22,14 +29,14 @@ from __future__ import annotations
 import math
 import struct
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
 
 MAGIC = b"FB"
-VERSION = 1
-_BODY = struct.Struct("<2sBBIId9fHH")
+VERSION = 2
+_BODY = struct.Struct("<2sBBIId14fIHH")
 _CRC = struct.Struct("<I")
 STATE_SIZE = _BODY.size + _CRC.size
 
@@ -67,6 +74,10 @@ class StateBeacon:
     vel_enu_m_s: np.ndarray  # (3,)
     qv_enu_m: np.ndarray  # (3,) virtual position q + v (21)
     flags: int = 0
+    cmd_enu_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # sent this period
+    h: float = 0.0  # transition h(t) of the avoidance task
+    neighbour_age_s: float = -1.0  # oldest neighbour datum used this period; −1: none used
+    missed_deadlines: int = 0
 
 
 def state_key(fleet: str, agent_id: int | str) -> str:
@@ -88,7 +99,9 @@ def cmd_key(fleet: str) -> str:
 def encode_state(b: StateBeacon) -> bytes:
     body = _BODY.pack(MAGIC, VERSION, int(b.lifecycle), b.agent_id & 0xFFFFFFFF,
                       b.seq & 0xFFFFFFFF, float(b.stamp_s), *map(float, b.pos_enu_m),
-                      *map(float, b.vel_enu_m_s), *map(float, b.qv_enu_m), b.flags & 0xFFFF, 0)
+                      *map(float, b.vel_enu_m_s), *map(float, b.qv_enu_m),
+                      *map(float, b.cmd_enu_m_s), float(b.h), float(b.neighbour_age_s),
+                      int(b.missed_deadlines) & 0xFFFFFFFF, b.flags & 0xFFFF, 0)
     return body + _CRC.pack(zlib.crc32(body))
 
 
@@ -110,8 +123,10 @@ def decode_state(payload: bytes, expected_id: int | None = None) -> StateBeacon:
         lifecycle = Lifecycle(life)
     except ValueError:
         raise WireError(f"unknown lifecycle state {life}") from None
-    vals = rest[:9]
+    vals = rest[:14]
     if not (math.isfinite(stamp) and all(math.isfinite(x) for x in vals)):
         raise WireError("non-finite number in beacon")
+    missed, flags = rest[14], rest[15]
     return StateBeacon(aid, seq, stamp, lifecycle, np.array(vals[0:3]), np.array(vals[3:6]),
-                       np.array(vals[6:9]), rest[9])
+                       np.array(vals[6:9]), flags, np.array(vals[9:12]), vals[12], vals[13],
+                       missed)
