@@ -63,6 +63,18 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--duration", type=float, help="formation seconds before landing "
                     "(default: until converged and held)")
     la.add_argument("--no-land", action="store_true", help="leave the fleet hovering at the end")
+    _viewer_args(la)
+    la.add_argument("--no-dashboard", action="store_true",
+                    help="no Rerun dashboard and no DIR/run.rrd")
+
+    d = sub.add_parser("dashboard", help="the fleet live in Rerun (attach to a running fleet)")
+    d.add_argument("config", type=Path)
+    d.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the launcher's, "
+                   "tcp/127.0.0.1:7447, or the config's bus.connect)")
+    d.add_argument("--rrd", type=Path, help="also record to this .rrd file "
+                   "(default: runs/<fleet>-<time>/run.rrd)")
+    d.add_argument("--duration", type=float, help="stop after this many seconds")
+    _viewer_args(d)
 
     for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
                        ("land", "land the fleet"), ("abort", "abort: land now")):
@@ -72,6 +84,15 @@ def _parser() -> argparse.ArgumentParser:
                         "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
         cp.add_argument("--agents", type=int, nargs="+", help="only these agents")
     return p
+
+
+def _viewer_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--viewer", action="store_true", help="open Rerun's native viewer")
+    p.add_argument("--web", action="store_true",
+                   help="serve Rerun's web viewer on localhost and print its URL")
+    p.add_argument("--web-port", type=int, help="port of the web viewer (default: 9090 or free)")
+    p.add_argument("--grpc-port", type=int,
+                   help="port of the viewer's data stream (default: 9876 or free)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         return _sim(cfg, args, console)
     if args.command == "launch":
         return _launch(cfg, args, console)
+    if args.command == "dashboard":
+        return _dashboard(cfg, args, console)
     if args.command in ("status", "hold", "land", "abort"):
         from gcs.commands import fleet_command
 
@@ -104,12 +127,15 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     for n in feasibility_report(cfg):
         log.warning(n)
+    dash = None if args.no_dashboard else {
+        "web": args.web, "viewer": args.viewer, "web_port": args.web_port,
+        "grpc_port": args.grpc_port}
+    kw = {"duration_s": args.duration, "no_land": args.no_land, "dashboard": dash}
     if args.headless:
-        code = launch(args.config, out, duration_s=args.duration, no_land=args.no_land)
+        code = launch(args.config, out, **kw)
     else:
         with LiveView(cfg) as view:
-            code = launch(args.config, out, duration_s=args.duration, no_land=args.no_land,
-                          view=view)
+            code = launch(args.config, out, view=view, **kw)
     mfile = out / "metrics.json"
     if mfile.exists():
         import json
@@ -121,6 +147,33 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     colour = "green" if code == 0 else "red"
     console.print(f"[{colour}]{result}[/] — run directory {out}")
     return code
+
+
+def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+    import signal
+
+    from gcs.dashboard import run_dashboard
+    from gcs.ground import DEFAULT_PORT
+
+    endpoints = [args.connect] if args.connect else (cfg.bus.connect or cfg.bus.listen or
+                                                     [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
+    rrd = args.rrd or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}" / \
+        "run.rrd"
+    stopping: list[int] = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
+
+    def url(u: str) -> None:
+        console.print(f"web viewer: [bold]{u}[/]", highlight=False)
+        print(f"WEB_VIEWER_URL {u}", flush=True)
+
+    console.print(f"dashboard of fleet {cfg.fleet.name!r} on {endpoints}, recording {rrd}")
+    stats = run_dashboard(cfg, endpoints, rrd, web=args.web, web_port=args.web_port,
+                          grpc_port=args.grpc_port, viewer=args.viewer,
+                          duration_s=args.duration, stop=lambda: bool(stopping), on_url=url)
+    console.print(f"dashboard stopped: {stats.beacons} beacons, {stats.rows} rows, "
+                  f"{stats.garbled} garbled dropped; wrote {rrd}")
+    return EXIT_OK
 
 
 def _check(cfg: FleetConfig, console: Console) -> int:
@@ -180,6 +233,9 @@ def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
         from gcs.figures import write_figures
 
         write_figures(r, cfg, out)
+    from gcs.fleetlog import write_sim_recording
+
+    write_sim_recording(cfg, r, out / "run.rrd")
     _summary_table(m, out, console)
     return EXIT_OK
 
@@ -215,7 +271,8 @@ def _summary_table(m: dict, out: Path, console: Console) -> None:
     for k, v in rows:
         t.add_row(k, v)
     Console().print(t)
-    written = [f.name for f in (out / "metrics.json", out / "trajectory.npz") if f.exists()]
+    written = [f.name for f in (out / "metrics.json", out / "trajectory.npz", out / "run.rrd")
+               if f.exists()]
     if (out / "formation_error.png").exists():
         written.append("figures")
     Console().print(f"wrote {', '.join(written)} in {out}")

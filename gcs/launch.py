@@ -49,6 +49,7 @@ class MissionFailed(RuntimeError):
 class Fleet:
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     logs: list = field(default_factory=list)
+    dashboard_lost: bool = False
 
     def start(self, name: str, cmd: list[str], log_path: Path) -> subprocess.Popen:
         fh = open(log_path, "w")  # closed in stop()
@@ -184,6 +185,11 @@ def _wait(ground: Ground, ids: list[int], states: set[str], timeout_s: float, fl
 
 def _check_alive(fleet: Fleet) -> None:
     dead = fleet.dead()
+    if any(n == "dashboard" for n, _ in dead) and not fleet.dashboard_lost:
+        fleet.dashboard_lost = True  # the flight goes on without it
+        log.warning("the dashboard stopped (exit %s); the fleet flies on, see logs/dashboard.log",
+                    fleet.procs["dashboard"].returncode)
+    dead = [(n, rc) for n, rc in dead if n != "dashboard"]
     if dead:
         raise MissionFailed("process died: " + ", ".join(f"{n} (exit {rc})" for n, rc in dead))
 
@@ -231,8 +237,11 @@ def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
 
 
 def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float | None = None,
-           no_land: bool = False, view=None) -> int:
-    """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status."""
+           no_land: bool = False, view=None, dashboard: dict | None = None) -> int:
+    """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status.
+
+    `dashboard`: start `gcs dashboard` beside the fleet, recording DIR/run.rrd, with these
+    options (`web`, `viewer`, `web_port`, `grpc_port`); None: no dashboard."""
     cfg = load(config)
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
@@ -283,6 +292,8 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
                                  *([] if v.mock_noise_seed is None
                                    else ["--noise-seed", str(v.mock_noise_seed)])],
                         out / "logs" / "mock.log")
+        if dashboard is not None:
+            _start_dashboard(fleet, py, used, endpoint, out, dashboard)
         for aid in ids:
             fleet.start(f"agent {aid}", [py, "-m", "agents", "--config", str(used), "--id",
                                          str(aid)], out / "logs" / f"agent-{aid}.log")
@@ -358,6 +369,35 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
         log.error("launch failed: %s", reason)
     (out / "result.txt").write_text(f"exit {code}: {reason or 'ok'}\n")
     return code
+
+
+def _start_dashboard(fleet: Fleet, py: str, config: Path, endpoint: str, out: Path,
+                     opts: dict) -> None:
+    """`gcs dashboard` as one more supervised process; with `web`, wait for its URL and say it."""
+    cmd = [py, "-m", "gcs", "dashboard", str(config), "--connect", endpoint,
+           "--rrd", str(out / "run.rrd")]
+    for flag in ("web", "viewer"):
+        if opts.get(flag):
+            cmd.append(f"--{flag}")
+    for k in ("web_port", "grpc_port"):
+        if opts.get(k):
+            cmd += [f"--{k.replace('_', '-')}", str(opts[k])]
+    logf = out / "logs" / "dashboard.log"
+    fleet.start("dashboard", cmd, logf)
+    if not opts.get("web"):
+        return
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        for line in logf.read_text(errors="replace").splitlines():
+            if line.startswith("WEB_VIEWER_URL "):
+                url = line.split(" ", 1)[1]
+                (out / "viewer_url.txt").write_text(url + "\n")
+                log.info("web viewer: %s", url)
+                return
+        if fleet.procs["dashboard"].poll() is not None:
+            break
+        time.sleep(0.1)
+    log.warning("the dashboard did not report its web viewer's URL (see %s)", logf)
 
 
 def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> None:

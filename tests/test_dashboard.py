@@ -1,0 +1,236 @@
+"""The Rerun dashboard: the recording read back with Rerun's own reader, a real Zenoh bus, and
+the web viewer opened in headless Chromium while a mock fleet flies."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.chunk as rrc
+from conftest import CONFIGS, ROOT
+
+from agents.config import load
+from agents.frames import geodetic_to_enu
+from agents.wire import Lifecycle, StateBeacon, encode_state, state_key
+from gcs.dashboard import Dashboard
+from gcs.fleetlog import open_fleet_log
+from gcs.ground import free_tcp_port, session
+
+
+def read_rrd(path: Path) -> dict[str, dict[str, list]]:
+    """entity path → column name → the values of every row, temporal rows in time order."""
+    rows: dict[str, list] = defaultdict(list)
+    for c in rrc.RrdReader(str(path)).stream().to_chunks():
+        rows[c.entity_path].append(c.to_record_batch())
+    out: dict[str, dict[str, list]] = {}
+    for ent, batches in rows.items():
+        cols: dict[str, list] = defaultdict(list)
+        temporal = [b for b in batches if "time" in b.schema.names]
+        static = [b for b in batches if "time" not in b.schema.names]
+        for b in static:
+            for name in b.schema.names:
+                cols["static:" + name] += b.column(name).to_pylist()
+        for b in sorted(temporal, key=lambda b: b.column("time")[0].value):
+            for name in b.schema.names:
+                vals = b.column(name)
+                cols[name] += ([v.value for v in vals] if name in ("time", "log_time")
+                               else vals.to_pylist())
+        out[ent] = dict(cols)
+    return out
+
+
+def test_gcs_sim_writes_the_dashboard_layout(tmp_path: Path) -> None:
+    from gcs.cli import main
+
+    assert main(["sim", str(CONFIGS / "paper_predefined.yaml"), "--out", str(tmp_path),
+                 "--duration", "3", "--no-figures"]) == 0
+    rec = read_rrd(tmp_path / "run.rrd")
+    traj = np.load(tmp_path / "trajectory.npz")
+    cfg = load(CONFIGS / "paper_predefined.yaml")
+    for name in ("o1", "o2", "o3", "o4", "o5"):
+        assert "static:Cylinders3D:radii" in rec[f"/world/obstacles/{name}"]
+    for p in ("/plots/formation_error/fleet", "/plots/cmd/east", "/plots/h", "/plots/h_p",
+              "/world/safety", "/world/graph", "/world/formation/slots", "/world/trails", "/log"):
+        assert p in rec, p
+    t = np.array(traj["t"])
+    for k, aid in enumerate(cfg.ids):
+        d = rec[f"/world/drone/{aid}"]
+        assert d["static:Points3D:labels"] == [[str(aid)]]
+        stamps = np.array(d["time"]) * 1e-9  # a duration timeline, ns from the formation start
+        pos = np.array([r[0] for r in d["Points3D:positions"]])
+        j = np.searchsorted(t, stamps - 1e-9)
+        assert len(stamps) > 100 and np.allclose(t[j], stamps, atol=1e-6)
+        assert np.allclose(pos, traj["q"][j, k], atol=1e-5)  # float32 in the recording
+    # one series per drone, the time base generator from 1 to 0 over t_f
+    hp = np.array(rec["/plots/h_p"]["Scalars:scalars"]).ravel()
+    assert hp[0] == pytest.approx(1.0) and hp.min() >= 0.0
+    assert np.array(rec["/plots/h"]["Scalars:scalars"]).shape[1] == len(cfg.ids)
+    err = np.array(rec["/plots/formation_error/fleet"]["Scalars:scalars"]).ravel()
+    assert err[0] > 1.0 > err[-1]
+
+
+def test_dashboard_on_a_real_bus_drops_garbage_and_keeps_order(tmp_path: Path) -> None:
+    """Beacons through a real Zenoh router: out of order, replayed, garbled, impersonating."""
+    cfg = load(CONFIGS / "lab_triangle.yaml")
+    port = free_tcp_port()
+    router = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+    client = session(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+    fl, _ = open_fleet_log(cfg, tmp_path / "run.rrd", live=True)
+    dash = Dashboard(cfg, router, fl)
+    fleet = cfg.fleet.name
+    a, b = cfg.ids[:2]
+    pubs = {i: client.declare_publisher(state_key(fleet, i)) for i in (a, b)}
+    t0 = time.time()
+
+    def beacon(aid: int, seq: int, t: float, x: float) -> bytes:
+        return encode_state(StateBeacon(aid, seq, t, Lifecycle.FORMATION, np.array([x, 0, 1.0]),
+                                        np.zeros(3), np.array([x, 0, 1.0]), 1,
+                                        np.array([0.5, 0, 0]), 0.25, 0.02, 3))
+
+    try:
+        time.sleep(0.5)  # the subscription reaches the client
+        for seq, dt in [(1, 0.00), (3, 0.08), (2, 0.04), (4, 0.12), (5, 0.16)]:
+            pubs[a].put(beacon(a, seq, t0 + dt, 10 * dt))
+            pubs[b].put(beacon(b, seq, t0 + dt, -10 * dt))
+        pubs[a].put(b"\x00garbage")
+        pubs[a].put(beacon(b, 9, t0 + 0.2, 99.0))  # agent b's beacon on a's key
+        time.sleep(0.5)
+        dash.tick(now=t0 + 0.3)
+        pubs[a].put(beacon(a, 2, t0 + 0.04, 5.0))  # replayed, older than what was logged
+        pubs[a].put(beacon(a, 6, t0 + 0.40, 4.0))
+        time.sleep(0.3)
+        dash.tick(now=t0 + 0.5)
+        assert dash.stats.garbled == 2
+        dash.close()
+    finally:
+        client.close()
+        router.close()
+    rec = read_rrd(tmp_path / "run.rrd")
+    da = rec[f"/world/drone/{a}"]
+    stamps = np.array(da["time"]) * 1e-9
+    xs = [p[0][0] for p in da["Points3D:positions"]]
+    assert np.all(np.diff(stamps) > 0)
+    assert xs == pytest.approx([0.0, 0.4, 0.8, 1.2, 1.6, 4.0])  # sorted; replay and fakes gone
+    rows = rec["/plots/h"]
+    assert np.allclose(np.array(rows["Scalars:scalars"])[:, :2], 0.25)
+    age = np.array(rec["/plots/neighbour_age_ms"]["Scalars:scalars"])[:, :2]
+    assert np.allclose(age, 20.0, atol=1e-3)
+    text = " ".join(t for row in rec.get("/log", {}).get("TextLog:text", []) for t in row)
+    assert f"agent {cfg.ids[2]}" not in text  # never heard: no event invented for it
+
+
+# ---- a mock fleet flown by `gcs launch`, with the dashboard serving the web viewer -------------
+
+@pytest.fixture(scope="module")
+def launched(tmp_path_factory):
+    out = tmp_path_factory.mktemp("launch-dashboard")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs", "launch", str(CONFIGS / "triangle_live.yaml"),
+         "--headless", "--web", "--duration", "25", "--out", str(out)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        yield out, proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=90)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+@pytest.mark.slow
+def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> None:
+    from cdp import Browser, chromium
+
+    if chromium() is None:
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    out, proc = launched
+    deadline = time.monotonic() + 90
+    while not (out / "viewer_url.txt").exists():
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "no web viewer URL from gcs launch"
+        time.sleep(0.2)
+    url = (out / "viewer_url.txt").read_text().strip()
+    grpc = url.split("url=", 1)[1]
+    grpc_host = grpc.split("//", 1)[1].split("/", 1)[0]
+    # wait until the formation is flying, so the viewer has drones to show
+    while not any("FORMATION" in line for line in _agent_log(out)):
+        assert proc.poll() is None and time.monotonic() < deadline, "fleet never in FORMATION"
+        time.sleep(0.5)
+    import matplotlib.image as mpimg
+
+    with Browser() as b:
+        b.goto(url.replace("url=rerun+", "url=rerun%2B"))
+        t_open = time.monotonic()
+        while time.monotonic() - t_open < 60:
+            streams = [u for u in b.requests if grpc_host in u and "ReadMessages" in u]
+            if streams and b.evaluate("document.title") == "Rerun Viewer" and \
+                    time.monotonic() - t_open > 12:
+                break
+            time.sleep(1.0)
+        shot = b.screenshot(out / "web_viewer.png")
+        errors = [c for c in b.console if "Data source failed" in c]
+    assert streams, f"the viewer never asked {grpc_host} for data: {b.requests[:20]}"
+    assert not errors, errors
+    img = mpimg.imread(shot)[..., :3]
+    h, w = img.shape[:2]
+    view3d = img[int(0.08 * h):int(0.55 * h), int(0.02 * w):int(0.5 * w)]
+    # the 3-D view holds the scene (obstacle-free triangle: drones, ellipsoids, edges, grid), not
+    # an empty panel: many distinct colours and a good share of non-background pixels
+    bg = np.median(view3d.reshape(-1, 3), axis=0)
+    busy = np.abs(view3d - bg).max(axis=2) > 0.08
+    colours = len(np.unique((view3d * 31).astype(int).reshape(-1, 3), axis=0))
+    assert busy.mean() > 0.01 and colours > 50, (busy.mean(), colours, shot)
+
+
+def _agent_log(out: Path) -> list[str]:
+    log = out / "logs" / "agent-1.log"
+    return log.read_text(errors="replace").splitlines() if log.exists() else []
+
+
+@pytest.mark.slow
+def test_run_rrd_positions_match_the_vehicle_telemetry(launched) -> None:
+    """Every drone's positions in DIR/run.rrd against its GLOBAL_POSITION_INT in DIR/tlogs."""
+    from pymavlink import mavutil
+
+    out, proc = launched
+    assert proc.wait(timeout=240) == 0, proc.stdout.read()
+    cfg = load(out / "config.yaml")
+    d = cfg.fleet.datum
+    rec = read_rrd(out / "run.rrd")
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["convergence_time_s"] is not None
+    for k, aid in enumerate(cfg.ids):
+        ent = rec[f"/world/drone/{aid}"]
+        stamps = np.array(ent["time"]) * 1e-9
+        pos = np.array([r[0] for r in ent["Points3D:positions"]])
+        assert len(stamps) > 200 and np.all(np.diff(stamps) > 0)
+        tlog = mavutil.mavlink_connection(str(out / "tlogs" / f"vehicle-{k + 1}.tlog"))
+        tt, tp = [], []
+        while (m := tlog.recv_match(type="GLOBAL_POSITION_INT")) is not None:
+            tt.append(m._timestamp)
+            tp.append(geodetic_to_enu(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3,
+                                      d.lat_deg, d.lon_deg, d.alt_m))
+        tt, tp = np.array(tt), np.array(tp)
+        inside = (stamps > tt[0] + 1) & (stamps < tt[-1] - 1)
+        assert inside.sum() > 200
+        ref = np.stack([np.interp(stamps[inside], tt, tp[:, a]) for a in range(3)], axis=1)
+        gap = np.linalg.norm(pos[inside] - ref, axis=1)
+        # the agent's position is the same GLOBAL_POSITION_INT, received ≤ one period apart
+        # (≤ 3 m/s × 50 ms); the median is a few centimetres
+        assert np.median(gap) < 0.05 and gap.max() < 0.25, (aid, np.median(gap), gap.max())
+    for p in ("/plots/neighbour_age_ms", "/plots/missed_deadlines", "/world/graph"):
+        assert p in rec
+    texts = [t for row in rec["/log"]["TextLog:text"] for t in row]
+    assert any(t.startswith("command start_formation to all at t0") for t in texts), texts
+    for aid in cfg.ids:
+        for what in ("CONNECTING → HEALTHY", "READY → FORMATION", "FORMATION → LANDING",
+                     "start_formation ok"):
+            assert f"agent {aid}: {what}" in " | ".join(texts), (aid, what, texts)
