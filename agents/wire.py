@@ -130,3 +130,31 @@ def decode_state(payload: bytes, expected_id: int | None = None) -> StateBeacon:
     return StateBeacon(aid, seq, stamp, lifecycle, np.array(vals[0:3]), np.array(vals[3:6]),
                        np.array(vals[6:9]), flags, np.array(vals[9:12]), vals[12], vals[13],
                        missed)
+
+
+# the same record as a numpy dtype, for decoding many beacons at once (the dashboard's path)
+STATE_DTYPE = np.dtype([
+    ("magic", "S2"), ("version", "u1"), ("lifecycle", "u1"), ("agent_id", "<u4"),
+    ("seq", "<u4"), ("stamp_s", "<f8"), ("pos_enu_m", "<f4", 3), ("vel_enu_m_s", "<f4", 3),
+    ("qv_enu_m", "<f4", 3), ("cmd_enu_m_s", "<f4", 3), ("h", "<f4"), ("neighbour_age_s", "<f4"),
+    ("missed_deadlines", "<u4"), ("flags", "<u2"), ("reserved", "<u2"), ("crc", "<u4")])
+assert STATE_DTYPE.itemsize == STATE_SIZE
+_N_LIFECYCLE = len(Lifecycle)
+
+
+def decode_states(payloads: list[bytes], key_ids: list[int]) -> tuple[np.ndarray, int]:
+    """Many beacons at once, with every check of `decode_state`: (records of STATE_DTYPE that
+    passed, number rejected). `key_ids[i]` is the id in the key payload i arrived on."""
+    ok = [i for i, p in enumerate(payloads) if len(p) == STATE_SIZE and
+          zlib.crc32(p[: _BODY.size]) == int.from_bytes(p[_BODY.size:], "little")]
+    if not ok:
+        return np.zeros(0, STATE_DTYPE), len(payloads)
+    rec = np.frombuffer(b"".join(payloads[i] for i in ok), dtype=STATE_DTYPE)
+    keys = np.array([key_ids[i] for i in ok], np.int64)
+    finite = np.isfinite(rec["stamp_s"])
+    for f in ("pos_enu_m", "vel_enu_m_s", "qv_enu_m", "cmd_enu_m_s"):
+        finite &= np.isfinite(rec[f]).all(axis=1)
+    finite &= np.isfinite(rec["h"]) & np.isfinite(rec["neighbour_age_s"])
+    good = (rec["magic"] == MAGIC) & (rec["version"] == VERSION) & \
+        (rec["lifecycle"] < _N_LIFECYCLE) & (rec["agent_id"] == keys) & finite
+    return rec[good].copy(), len(payloads) - int(good.sum())

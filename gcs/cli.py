@@ -150,6 +150,7 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
 
 
 def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+    import json
     import signal
 
     from gcs.dashboard import run_dashboard
@@ -171,8 +172,13 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
     stats = run_dashboard(cfg, endpoints, rrd, web=args.web, web_port=args.web_port,
                           grpc_port=args.grpc_port, viewer=args.viewer,
                           duration_s=args.duration, stop=lambda: bool(stopping), on_url=url)
+    lag = stats.lag_quantiles_ms()
     console.print(f"dashboard stopped: {stats.beacons} beacons, {stats.rows} rows, "
-                  f"{stats.garbled} garbled dropped; wrote {rrd}")
+                  f"{stats.garbled} garbled dropped; beacon stamp to logged p50 "
+                  f"{lag[0]:.0f} ms, p99 {lag[1]:.0f} ms; wrote {rrd}")
+    figures = {"beacons": stats.beacons, "rows": stats.rows, "garbled": stats.garbled,
+               "lag_p50_ms": float(lag[0]), "lag_p99_ms": float(lag[1])}
+    print("DASHBOARD_STATS", json.dumps(figures), flush=True)
     return EXIT_OK
 
 

@@ -1,18 +1,23 @@
 """`gcs dashboard`: the fleet live in Rerun, fed from Zenoh, and a `run.rrd` of every run.
 
 Subscribes to the fleet's beacons, statuses, commands and acknowledgements (it never
-publishes), and every `1/rate_hz` s logs what arrived in the layout of `gcs.fleetlog`:
+publishes). The Zenoh callbacks only queue the raw payloads; every `1/rate_hz` s (10 Hz) a tick
+decodes what arrived in one numpy pass (`agents.wire.decode_states`, every check of the
+single-beacon decoder) and logs it in the layout of `gcs.fleetlog`:
 
 * each drone's positions at their own beacon stamps (one `send_columns` per drone and tick);
-* the fleet-wide rows (formation error, setpoints, h, h_p, neighbour data age, missed deadlines,
-  the safety ellipsoids, edges and formation slots) on a `row_hz` grid of the beacons' own stamps,
-  each drone's newest sample at or before the grid time, held `HOLD_BACK_S` behind the newest
-  beacon so a late datagram is not missed; one `send_columns` per quantity and tick;
-* the lifecycle transitions seen in the beacons, every command and every acknowledgement, and a
-  fault's reason, as text log entries.
+* the time series (formation error, setpoints, h, h_p, neighbour data age, missed deadlines) on
+  a `row_hz` (25 Hz) grid of the beacons' own stamps — each drone's newest sample at or before
+  the grid time — kept `HOLD_BACK_S` behind the newest beacon so a late datagram still counts;
+  one `send_columns` per quantity and tick, all drones in it;
+* the 3-D scene (safety ellipsoids, edges, formation slots) at the newest row, ≤ 10 rows a
+  second, and the trails once a second;
+* lifecycle transitions seen in the beacons, every command and acknowledgement, a fault's
+  reason, and a drone whose beacons stop, as text log entries.
 
-A garbled beacon is counted and dropped; a drone that goes silent keeps its last value in the
-rows (its beacon age shows it) and gets a log entry; the dashboard never blocks the fleet.
+A garbled, impersonating, stale or replayed beacon is counted or dropped, never logged; a
+silent drone keeps its last value in the rows and gets a log entry; the dashboard only listens,
+so nothing it does can slow the fleet's control loops (it runs in its own process).
 """
 
 from __future__ import annotations
@@ -29,12 +34,15 @@ import numpy as np
 import zenoh
 
 from agents.config import FleetConfig
-from agents.wire import WireError, ack_key, cmd_key, decode_state, state_key, status_key
+from agents.wire import Lifecycle, ack_key, cmd_key, decode_states, state_key, status_key
 from gcs.fleetlog import TRAIL_S, FleetLog, open_fleet_log
 
 log = logging.getLogger(__name__)
-HOLD_BACK_S = 0.05
-SILENT_S = 1.0
+HOLD_BACK_S = 0.05  # fleet rows stay this far behind the newest beacon: late datagrams count
+SILENT_S = 1.0  # a drone without a beacon for this long gets a log entry
+SCENE_DT_S = 0.1  # the 3-D scene (ellipsoids, edges, slots): at most 10 rows a second
+TRAIL_STEP_S = 0.2  # a trail point every 0.2 s ...
+TRAIL_LOG_S = 1.0  # ... and the trails logged once a second
 
 
 @dataclass
@@ -43,17 +51,22 @@ class DashboardStats:
     garbled: int = 0
     ticks: int = 0
     rows: int = 0
-    lag_s: float = float("nan")  # wall time of the last tick minus the newest stamp logged
-    lags_s: collections.deque | None = None
+    lags: collections.deque | None = None  # per tick: logging time minus each beacon's stamp
+
+    def lag_quantiles_ms(self) -> tuple[float, float]:
+        if not self.lags:
+            return float("nan"), float("nan")
+        p50, p99 = np.percentile(np.concatenate(list(self.lags)), [50, 99]) * 1e3
+        return float(p50), float(p99)
 
 
-def _values(bs: list) -> tuple[np.ndarray, ...]:
-    """The row quantities of a drone's beacons: pos, qv, cmd (K,3); h, age in ms, missed (K,)."""
-    return (np.array([b.pos_enu_m for b in bs]), np.array([b.qv_enu_m for b in bs]),
-            np.array([b.cmd_enu_m_s for b in bs]), np.array([b.h for b in bs]),
-            np.array([b.neighbour_age_s * 1e3 if b.neighbour_age_s >= 0 else np.nan
-                      for b in bs]),
-            np.array([float(b.missed_deadlines) for b in bs]))
+def _values(r: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The row quantities of a drone's beacon records: pos, qv, cmd (K,3); h, age in ms,
+    missed deadlines (K,)."""
+    age = r["neighbour_age_s"].astype(np.float64)
+    return (r["pos_enu_m"].astype(np.float64), r["qv_enu_m"].astype(np.float64),
+            r["cmd_enu_m_s"].astype(np.float64), r["h"].astype(np.float64),
+            np.where(age >= 0, age * 1e3, np.nan), r["missed_deadlines"].astype(np.float64))
 
 
 class Dashboard:
@@ -64,17 +77,20 @@ class Dashboard:
         self.index = {aid: k for k, aid in enumerate(self.ids)}
         self.n = len(self.ids)
         self.period, self.row_dt = 1.0 / rate_hz, 1.0 / row_hz
-        self.stats = DashboardStats(lags_s=collections.deque(maxlen=100_000))
+        self.stats = DashboardStats(lags=collections.deque(maxlen=600))
         self._lock = threading.Lock()
         self._pending: list = []
         self._events: list[tuple[float, str, str]] = []
         n = self.n
+        self.id_array = np.array(self.ids, np.int64)
         self.stamp = np.full(n, -np.inf)  # each drone's newest beacon stamp
-        self.buffer: list[list] = [[] for _ in range(n)]  # beacons not yet behind a row
+        self.buffer: list[list] = [[] for _ in range(n)]  # beacon records not yet behind a row
+        self.last_scene = -np.inf
+        self.last_trails = -np.inf
         # each drone's value at the last row: pos, qv, cmd (N,3); h, age (ms), missed (N,)
         self.last = [np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full((n, 3), np.nan),
                      np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)]
-        self.lifecycle: dict[int, str] = {}
+        self.lifecycle: dict[int, int] = {}
         self.reason: dict[int, str] = {}
         self.silent: set[int] = set()
         self.trail = [collections.deque() for _ in range(n)]
@@ -92,15 +108,11 @@ class Dashboard:
     def _on_state(self, s) -> None:
         try:
             key_id = int(str(s.key_expr).split("/")[3])
-            b = decode_state(s.payload.to_bytes(), expected_id=key_id)
-        except (WireError, ValueError, IndexError):
+        except (ValueError, IndexError):
             self.stats.garbled += 1
             return
-        if b.agent_id not in self.index:
-            self.stats.garbled += 1
-            return
-        with self._lock:
-            self._pending.append(b)
+        with self._lock:  # decoded in bulk by the tick
+            self._pending.append((key_id, s.payload.to_bytes()))
 
     def _json(self, s) -> dict | None:
         try:
@@ -148,53 +160,62 @@ class Dashboard:
             pending, self._pending = self._pending, []
             events, self._events = self._events, []
         self.stats.ticks += 1
-        pending.sort(key=lambda b: b.stamp_s)
-        fresh: dict[int, list] = collections.defaultdict(list)
-        for b in pending:
-            k = self.index[b.agent_id]
-            if b.stamp_s > self.stamp[k]:  # drop stale and replayed beacons
-                fresh[k].append(b)
-                self.stamp[k] = b.stamp_s
-        for k, bs in fresh.items():
-            aid = self.ids[k]
-            self.stats.beacons += len(bs)
-            self.fl.drone_samples(aid, np.array([b.stamp_s for b in bs]),
-                                  np.array([b.pos_enu_m for b in bs]))
-            for b in bs:
-                if self.lifecycle.get(aid) != b.lifecycle.name:
-                    if aid in self.lifecycle:
-                        events.append((b.stamp_s, f"agent {aid}: {self.lifecycle[aid]} → "
-                                                  f"{b.lifecycle.name}", "INFO"))
-                    self.lifecycle[aid] = b.lifecycle.name
-                tr = self.trail[k]
-                if not tr or b.stamp_s - tr[-1][0] >= 0.1:
-                    tr.append((b.stamp_s, b.pos_enu_m))
-            self.buffer[k].extend(bs)
-        newest = max((bs[-1].stamp_s for bs in fresh.values()), default=None)
+        rec, bad = decode_states([p for _, p in pending], [k for k, _ in pending])
+        known = np.isin(rec["agent_id"], self.id_array)
+        self.stats.garbled += bad + int((~known).sum())
+        rec = rec[known]
+        rec = rec[np.lexsort((rec["stamp_s"], rec["agent_id"]))]
+        newest = None
+        cuts = np.flatnonzero(np.diff(rec["agent_id"])) + 1
+        for r in np.split(rec, cuts) if rec.size else []:
+            aid = int(r["agent_id"][0])
+            k = self.index[aid]
+            r = r[r["stamp_s"] > self.stamp[k]]  # drop stale and replayed beacons
+            if r.size == 0:
+                continue
+            keep = np.r_[True, np.diff(r["stamp_s"]) > 0]  # one sample per stamp
+            r = r[keep]
+            self.stamp[k] = r["stamp_s"][-1]
+            newest = self.stamp[k] if newest is None else max(newest, self.stamp[k])
+            self.stats.beacons += r.size
+            self.stats.lags.append(now - r["stamp_s"])
+            self.fl.drone_samples(aid, r["stamp_s"], r["pos_enu_m"])
+            life = r["lifecycle"]
+            prev = self.lifecycle.get(aid)
+            first = prev is not None and life[0] != prev
+            changes = np.nonzero(np.r_[first, life[1:] != life[:-1]])[0]
+            for c in changes:
+                before = Lifecycle(life[c - 1] if c > 0 else prev).name
+                events.append((float(r["stamp_s"][c]),
+                               f"agent {aid}: {before} → {Lifecycle(life[c]).name}", "INFO"))
+            self.lifecycle[aid] = int(life[-1])
+            tr = self.trail[k]
+            for t, p in zip(r["stamp_s"][::10], r["pos_enu_m"][::10], strict=True):
+                if not tr or t - tr[-1][0] >= TRAIL_STEP_S:
+                    tr.append((float(t), p.astype(np.float64)))
+            self.buffer[k].append(r)
         if newest is not None:
             for tr in self.trail:
                 while tr and tr[0][0] < newest - TRAIL_S:
                     tr.popleft()
-            self._rows(newest - HOLD_BACK_S)
+            self._rows(newest - HOLD_BACK_S, now)
         for k, aid in enumerate(self.ids):
             quiet = bool(np.isfinite(self.stamp[k])) and now - self.stamp[k] > SILENT_S
             if quiet and aid not in self.silent:
                 self.silent.add(aid)
                 events.append((now, f"agent {aid}: no beacon for {SILENT_S:g} s", "WARN"))
-            elif not quiet and aid in self.silent and np.isfinite(self.stamp[k]):
+            elif not quiet and aid in self.silent:
                 self.silent.discard(aid)
                 events.append((now, f"agent {aid}: beacons again", "INFO"))
         for stamp, text, level in sorted(events):
             self.fl.event(stamp, text, level)
-        if newest is not None:
-            self.stats.lag_s = now - newest
-            self.stats.lags_s.append(self.stats.lag_s)
 
-    def _rows(self, end: float) -> None:
+    def _rows(self, end: float, now: float) -> None:
         """Fleet rows on the `row_hz` grid up to `end`: each drone's newest sample at or before
-        the row time (its last known value when it has none in between)."""
+        the row time (its last known value when it has none in between); the 3-D scene at the
+        newest row, at most every `SCENE_DT_S`, with the trails every `TRAIL_LOG_S`."""
         if self.next_row is None:
-            first = min((b[0].stamp_s for b in self.buffer if b), default=None)
+            first = min((b[0]["stamp_s"][0] for b in self.buffer if b), default=None)
             if first is None:
                 return
             self.next_row = float(np.ceil(first / self.row_dt) * self.row_dt)
@@ -203,25 +224,31 @@ class Dashboard:
             return
         m = grid.size
         cols = [np.repeat(c[None], m, 0) for c in self.last]  # pos, qv, cmd, h, age, missed
-        for k, bs in enumerate(self.buffer):
-            if not bs:
+        for k, parts in enumerate(self.buffer):
+            if not parts:
                 continue
-            t = np.array([b.stamp_s for b in bs])
-            j = np.searchsorted(t, grid, side="right") - 1
+            r = np.concatenate(parts) if len(parts) > 1 else parts[0]
+            j = np.searchsorted(r["stamp_s"], grid, side="right") - 1
             have = j >= 0
-            if have.any():
-                vals = _values(bs)
-                for c, v in zip(cols, vals, strict=True):
-                    c[have, k] = v[j[have]]
-                used = int(j[-1]) + 1
-                for c, v in zip(self.last, vals, strict=True):
-                    c[k] = v[used - 1]
-                del bs[:used]
+            if not have.any():
+                self.buffer[k] = [r]
+                continue
+            vals = _values(r)
+            for c, v in zip(cols, vals, strict=True):
+                c[have, k] = v[j[have]]
+            used = int(j[-1]) + 1
+            for c, v in zip(self.last, vals, strict=True):
+                c[k] = v[used - 1]
+            self.buffer[k] = [r[used:]] if used < r.size else []
         pos, qv, cmd, h, age, missed = cols
-        trails = [np.array([p for _, p in tr]) if tr else np.zeros((0, 3)) for tr in self.trail]
-        self.fl.fleet_rows(grid, pos, qv, cmd, h,
-                           t_formation=None if self.t0 is None else grid - self.t0,
-                           age_ms=age, missed=missed, trails=trails)
+        t_form = None if self.t0 is None else grid - self.t0
+        self.fl.plot_rows(grid, qv, cmd, h, t_formation=t_form, age_ms=age, missed=missed)
+        if grid[-1] - self.last_scene >= SCENE_DT_S:
+            self.last_scene = float(grid[-1])
+            self.fl.scene_rows(grid[-1:], pos[-1:], qv[-1:], h[-1:])
+        if now - self.last_trails >= TRAIL_LOG_S:
+            self.last_trails = now
+            self.fl.trails(float(grid[-1]), [np.array([p for _, p in tr]) for tr in self.trail])
         self.stats.rows += m
         self.next_row = float(grid[-1] + self.row_dt)
 

@@ -8,7 +8,8 @@ Entity paths (ENU metres, the fleet frame; `world` is right-handed, Z up):
   sample at its own stamp — the one entity per drone;
 * ``world/safety``: every drone's safety ellipsoid (16)–(17), semi-axes R_a·(a, b, c), red while
   its avoidance task is active (h > 0), with the drone's label;
-* ``world/trails``: the last `TRAIL_S` seconds of each drone's path;
+* ``world/trails``: the last `TRAIL_S` seconds of each drone's path (logged once a second
+  live, every half second in a simulation);
 * ``world/graph``: the graph's edges between the drones;
 * ``world/formation/slots`` and ``world/formation/consensus``: the formation target, slot
   c − v_i about the current consensus point c (the virtual agents' mean);
@@ -43,6 +44,14 @@ _AVOID = (230, 60, 50, 110)
 _CALM = (60, 160, 230, 50)
 _DRONE = (250, 250, 250)
 _SLOT = (80, 220, 120)
+
+
+def _centre(qv: np.ndarray) -> np.ndarray:
+    """The consensus point: the mean of the virtual agents known at each row, (K,N,3) → (K,3)."""
+    known = np.isfinite(qv).all(axis=2)
+    cnt = known.sum(axis=1)
+    tot = np.where(known[..., None], qv, 0.0).sum(axis=1)
+    return np.where(cnt[:, None] > 0, tot / np.maximum(cnt, 1)[:, None], np.nan)
 
 
 def drone_path(agent_id: int) -> str:
@@ -166,42 +175,46 @@ class FleetLog:
             self.rec.send_columns(drone_path(agent_id), indexes=[self._time(t)],
                                   columns=rr.Points3D.columns(positions=pos))
 
-    def fleet_rows(self, t: np.ndarray, pos: np.ndarray, qv: np.ndarray, cmd: np.ndarray,
-                   h: np.ndarray, t_formation: np.ndarray | None = None,
-                   age_ms: np.ndarray | None = None, missed: np.ndarray | None = None,
-                   trails: list[np.ndarray] | None = None) -> None:
-        """K rows of fleet-wide state: t (K,), pos/qv/cmd (K,N,3), h (K,N); NaN where a drone
-        has no data yet. `t_formation` (K,) is t − t0 for the time base generator; `trails`,
-        one (L,3) path per drone, is logged at the last row."""
-        k = len(t)
-        if k == 0:
+    def plot_rows(self, t: np.ndarray, qv: np.ndarray, cmd: np.ndarray, h: np.ndarray,
+                  t_formation: np.ndarray | None = None, age_ms: np.ndarray | None = None,
+                  missed: np.ndarray | None = None) -> None:
+        """K rows of the time series: t (K,), qv/cmd (K,N,3), h (K,N); NaN where a drone has no
+        data yet. `t_formation` (K,) is t − t0 for the time base generator."""
+        if len(t) == 0:
             return
-        n = self.n
         idx = [self._time(t)]
-        c = np.nanmean(qv, axis=1) if np.isfinite(qv).any() else np.full((k, 3), np.nan)
+        c = _centre(qv)
         dev = np.linalg.norm(qv - c[:, None, :], axis=2)
         rec = self.rec
         rec.send_columns("plots/formation_error/agents", indexes=idx,
                          columns=rr.Scalars.columns(scalars=dev))
+        fleet = np.where(np.isfinite(dev).any(axis=1),
+                         np.nanmax(np.where(np.isfinite(dev), dev, -np.inf), axis=1), np.nan)
         rec.send_columns("plots/formation_error/fleet", indexes=idx,
-                         columns=rr.Scalars.columns(scalars=np.nanmax(
-                             np.where(np.isfinite(dev), dev, -np.inf), axis=1)))
+                         columns=rr.Scalars.columns(scalars=fleet))
         for a, name in enumerate(("east", "north", "up")):
             rec.send_columns(f"plots/cmd/{name}", indexes=idx,
                              columns=rr.Scalars.columns(scalars=cmd[:, :, a]))
         rec.send_columns("plots/h", indexes=idx, columns=rr.Scalars.columns(scalars=h))
         if self.tf is not None and t_formation is not None:
             hp, _ = time_base_generator(t_formation, self.tf)
-            rec.send_columns("plots/h_p", indexes=idx,
-                             columns=rr.Scalars.columns(scalars=np.where(
-                                 t_formation >= 0, hp, np.nan)))
+            rec.send_columns("plots/h_p", indexes=idx, columns=rr.Scalars.columns(
+                scalars=np.where(t_formation >= 0, hp, np.nan)))
         if age_ms is not None:
             rec.send_columns("plots/neighbour_age_ms", indexes=idx,
                              columns=rr.Scalars.columns(scalars=age_ms))
         if missed is not None:
             rec.send_columns("plots/missed_deadlines", indexes=idx,
-                             columns=rr.Scalars.columns(scalars=missed.astype(np.float64)))
-        # the 3-D view: ellipsoids, edges and slots, one row per sample
+                             columns=rr.Scalars.columns(scalars=missed))
+
+    def scene_rows(self, t: np.ndarray, pos: np.ndarray, qv: np.ndarray, h: np.ndarray) -> None:
+        """K rows of the 3-D scene: the safety ellipsoids (red while avoiding), the graph's
+        edges, the formation slots about the consensus point."""
+        k, n = len(t), self.n
+        if k == 0:
+            return
+        idx = [self._time(t)]
+        rec = self.rec
         known = np.isfinite(pos).all(axis=2)
         p = np.where(known[..., None], pos, 0.0)
         colours = np.where((h > 0)[..., None], np.array(_AVOID), np.array(_CALM))
@@ -212,17 +225,19 @@ class FleetLog:
             strips = np.stack([p[:, self.edges[:, 0]], p[:, self.edges[:, 1]]], axis=2)
             rec.send_columns("world/graph", indexes=idx, columns=rr.LineStrips3D.columns(
                 strips=list(strips.reshape(-1, 2, 3))).partition([len(self.edges)] * k))
+        c = _centre(qv)
         slots = c[:, None, :] - self.offsets[None]
         rec.send_columns("world/formation/slots", indexes=idx, columns=rr.Points3D.columns(
             positions=slots.reshape(-1, 3)).partition([n] * k))
         rec.send_columns("world/formation/consensus", indexes=idx,
                          columns=rr.Points3D.columns(positions=c))
-        if trails is not None:
-            rec.set_time(TIMELINE, **({"timestamp": float(t[-1])} if self.live
-                                      else {"duration": float(t[-1])}))
-            rec.log("world/trails", rr.LineStrips3D(
-                [tr if len(tr) >= 2 else np.zeros((0, 3)) for tr in trails],
-                radii=[0.02], colors=[(200, 200, 255, 120)]))
+
+    def trails(self, t: float, paths: list[np.ndarray]) -> None:
+        """Each drone's recent path, (L,3) per drone, at time t."""
+        self.rec.set_time(TIMELINE, **({"timestamp": t} if self.live else {"duration": t}))
+        self.rec.log("world/trails", rr.LineStrips3D(
+            [p if len(p) >= 2 else np.zeros((0, 3)) for p in paths], radii=[0.02],
+            colors=[(200, 200, 255, 120)]))
 
     def log_static_styles(self) -> None:
         """Per-entity looks that do not change: the slots and consensus markers."""
@@ -281,14 +296,13 @@ def write_sim_recording(cfg: FleetConfig, r, path: Path, rate_hz: float = 50.0) 
     t = r.t[sel]
     for k, aid in enumerate(fl.ids):
         fl.drone_samples(aid, t, r.q[sel, k])
-    fl.fleet_rows(t, r.q[sel], r.q_v[sel], r.u[sel], r.h[sel], t_formation=t)
-    # trails: a row every half second with the path of the last TRAIL_S seconds
+    fl.plot_rows(t, r.q_v[sel], r.u[sel], r.h[sel], t_formation=t)
+    fl.scene_rows(t, r.q[sel], r.q_v[sel], r.h[sel])
+    # trails: every half second the path of the last TRAIL_S seconds, a point every 0.1 s
+    every = max(1, round(0.1 / (dt * step)))
     for when in np.arange(0.0, t[-1] + 1e-9, 0.5):
         lo, hi = np.searchsorted(t, when - TRAIL_S), np.searchsorted(t, when, side="right")
-        fl.rec.set_time(TIMELINE, duration=float(when))
-        fl.rec.log("world/trails", rr.LineStrips3D(
-            [r.q[sel[lo:hi], k] for k in range(fl.n)], radii=[0.02],
-            colors=[(200, 200, 255, 120)]))
+        fl.trails(float(when), [r.q[sel[lo:hi:every], k] for k in range(fl.n)])
     fl.event(0.0, f"simulated: {cfg.control.law} law, {fl.n} agents, {r.dynamics} dynamics")
     fl.rec.flush()
     fl.rec.disconnect()

@@ -4,6 +4,7 @@ the web viewer opened in headless Chromium while a mock fleet flies."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -150,7 +151,9 @@ def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> No
     from cdp import Browser, chromium
 
     if chromium() is None:
-        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+        if os.environ.get("CI"):
+            pytest.fail("chromium missing in CI: .ci/run installs Debian's package")
+        pytest.skip("Debian's chromium is not installed (apt-get install chromium)")
     out, proc = launched
     deadline = time.monotonic() + 90
     while not (out / "viewer_url.txt").exists():
