@@ -192,6 +192,12 @@ class VehiclesConfig(_Strict):
     vehicle_timeout_s: PositiveFloat = 1.5  # no telemetry for this long: the vehicle is lost
     mock_boot_time_s: PositiveFloat = 4.0  # the mock's time to pass preflight checks
     mock_noise_seed: int | None = None  # PX4 SIH-like estimate errors in the mock, seeded; off
+    # the vehicles' own position noise: a live run's formation tolerance is at least this
+    # (PX4 SIH's simulated GPS puts ~0.1-0.3 m under any formation error, DESIGN.md)
+    tolerance_floor_m: float = Field(0.0, ge=0.0)
+
+    def live_tolerance_m(self, tolerance_m: float) -> float:
+        return max(tolerance_m, self.tolerance_floor_m)
 
     def instance_of(self, index: int) -> int:
         return self.first_instance + index

@@ -63,6 +63,8 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--duration", type=float, help="formation seconds before landing "
                     "(default: until converged and held)")
     la.add_argument("--no-land", action="store_true", help="leave the fleet hovering at the end")
+    la.add_argument("--link", choices=["pymavlink", "mavsdk"],
+                    help="the agents' vehicle link (default: the config's vehicles.link)")
     _viewer_args(la)
     la.add_argument("--no-dashboard", action="store_true",
                     help="no Rerun dashboard and no DIR/run.rrd")
@@ -75,6 +77,19 @@ def _parser() -> argparse.ArgumentParser:
                    "(default: runs/<fleet>-<time>/run.rrd)")
     d.add_argument("--duration", type=float, help="stop after this many seconds")
     _viewer_args(d)
+
+    px = sub.add_parser("px4-sitl", help="start or stop PX4 SITL instances (SIH, no Gazebo) "
+                        "from an existing PX4 build")
+    px.add_argument("action", choices=["start", "stop", "status"])
+    px.add_argument("count", type=int, nargs="?", help="instances to start")
+    px.add_argument("--config", type=Path, help="fleet file: homes under the agents' starts, "
+                    "first instance from vehicles.first_instance, count from its agents")
+    px.add_argument("--px4-bin", help="the px4 binary (default: $PX4_BIN, or "
+                    "$PX4_DIR/build/px4_sitl_default/bin/px4)")
+    px.add_argument("--workdir", type=Path, default=Path("runs/px4-sitl"),
+                    help="one working directory per instance below this (default: %(default)s)")
+    px.add_argument("--first-instance", type=int, default=None)
+    px.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for ready")
 
     for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
                        ("land", "land the fleet"), ("abort", "abort: land now")):
@@ -100,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     console = Console(stderr=True, soft_wrap=True)
     logging.basicConfig(level=args.log_level, format="%(message)s", datefmt="[%X]",
                         handlers=[RichHandler(console=console, show_path=False)])
+    if args.command == "px4-sitl":
+        return _px4_sitl(args, console)
     try:
         cfg = load(args.config)
     except ConfigError as exc:
@@ -130,7 +147,8 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     dash = None if args.no_dashboard else {
         "web": args.web, "viewer": args.viewer, "web_port": args.web_port,
         "grpc_port": args.grpc_port}
-    kw = {"duration_s": args.duration, "no_land": args.no_land, "dashboard": dash}
+    kw = {"duration_s": args.duration, "no_land": args.no_land, "dashboard": dash,
+          "link": args.link}
     if args.headless:
         code = launch(args.config, out, **kw)
     else:
@@ -180,6 +198,55 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
                "lag_p50_ms": float(lag[0]), "lag_p99_ms": float(lag[1])}
     print("DASHBOARD_STATS", json.dumps(figures), flush=True)
     return EXIT_OK
+
+
+def _px4_sitl(args: argparse.Namespace, console: Console) -> int:
+    from gcs import px4sitl
+
+    if args.action == "stop":
+        n = px4sitl.stop(args.workdir)
+        console.print(f"stopped {n} PX4 instance(s) from {args.workdir}")
+        return EXIT_OK
+    if args.action == "status":
+        rows = px4sitl.status(args.workdir)
+        _px4_table(rows, f"PX4 SITL instances in {args.workdir}")
+        return EXIT_OK if rows and all(r["running"] for r in rows) else 1
+    cfg = None
+    if args.config is not None:
+        try:
+            cfg = load(args.config)
+        except ConfigError as exc:
+            console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
+            return EXIT_USAGE
+    count = args.count or (len(cfg.agents) if cfg else None)
+    if not count or count < 1:
+        console.print("[red]how many instances? `gcs px4-sitl start N` or --config FLEET[/]")
+        return EXIT_USAGE
+    first = args.first_instance if args.first_instance is not None else \
+        (cfg.vehicles.first_instance if cfg else 0)
+    try:
+        with console.status(f"starting {count} PX4 SITL instance(s), waiting until ready"):
+            rows = px4sitl.start(count, args.workdir, first_instance=first, cfg=cfg,
+                                 px4_bin=args.px4_bin, timeout_s=args.timeout)
+    except px4sitl.Px4Error as exc:
+        console.print(f"[bold red]PX4 SITL[/]: {exc}", highlight=False)
+        return EXIT_FAILED
+    _px4_table([{**r, "running": True} for r in rows], "PX4 SITL ready")
+    console.print(f"stop them with: gcs px4-sitl stop --workdir {args.workdir}")
+    return EXIT_OK
+
+
+def _px4_table(rows: list[dict], title: str) -> None:
+    t = Table(title=title)
+    for c in ("instance", "system id", "offboard link", "pid", "running", "home (lat, lon, alt)",
+              "dir"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(str(r["instance"]), str(r["sysid"]), f"udpin://127.0.0.1:{r['offboard_port']}",
+                  str(r["pid"]), "yes" if r["running"] else "[red]no[/]",
+                  ", ".join(f"{v:.6f}" for v in r["home"][:2]) + f", {r['home'][2]:.1f}",
+                  r["dir"])
+    Console().print(t)
 
 
 def _check(cfg: FleetConfig, console: Console) -> int:

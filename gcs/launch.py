@@ -224,7 +224,7 @@ def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
         law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None, t=grid,
         q=q, u=v, v=v, offsets=cfg.offsets_enu_m(), h=None,
         radii=np.array([a.body_radius_m for a in cfg.agents]), shapes=obstacle_shapes(cfg),
-        ids=ids, tolerance_m=cfg.simulation.tolerance_m)
+        ids=ids, tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
 
 
 def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
@@ -237,16 +237,20 @@ def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
 
 
 def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float | None = None,
-           no_land: bool = False, view=None, dashboard: dict | None = None) -> int:
+           no_land: bool = False, view=None, dashboard: dict | None = None,
+           link: str | None = None) -> int:
     """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status.
 
     `dashboard`: start `gcs dashboard` beside the fleet, recording DIR/run.rrd, with these
-    options (`web`, `viewer`, `web_port`, `grpc_port`); None: no dashboard."""
+    options (`web`, `viewer`, `web_port`, `grpc_port`); None: no dashboard. `link` overrides
+    the config's `vehicles.link`."""
     cfg = load(config)
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     (out / "tlogs").mkdir(exist_ok=True)
     data = yaml.safe_load(Path(config).read_text())
+    if link is not None:
+        data.setdefault("vehicles", {})["link"] = link
     ids, n = cfg.ids, len(cfg.ids)
     v = cfg.vehicles
 
@@ -315,7 +319,7 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
         _wait(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
         tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
         limit = duration_s or ((tf or 20.0) * 2.0 + 10.0)
-        tol = cfg.simulation.tolerance_m
+        tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
         settled_since = None
         while True:
             tick()

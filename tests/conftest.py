@@ -19,3 +19,15 @@ settings.load_profile("ci" if os.environ.get("CI") else "dev")
 @pytest.fixture
 def configs_dir() -> Path:
     return CONFIGS
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """PX4 SITL tests need a PX4 build: skip them, saying so, when none is given."""
+    if os.environ.get("PX4_BIN") or os.environ.get("PX4_DIR"):
+        return
+    skip = pytest.mark.skip(reason="PX4 SITL tests need PX4_BIN=<build>/bin/px4 or "
+                            "PX4_DIR=<PX4-Autopilot built with make px4_sitl_default> "
+                            "(docs/px4-sitl.md)")
+    for item in items:
+        if item.get_closest_marker("px4") is not None:
+            item.add_marker(skip)

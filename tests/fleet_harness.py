@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from mockfleet import ROOT, running_mock
+from mockfleet import ROOT, running_vehicles
 
 from agents.frames import geodetic_to_enu
 from gcs.ground import Ground as _Ground
@@ -91,13 +91,14 @@ class VehicleWatcher:
 
 @contextmanager
 def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(),
-               mock_args=()):
-    """Mock vehicles + one fleet-agent per agent + a ground harness, all on fresh ports."""
+               mock_args=(), backend: str = "mock"):
+    """Vehicles (the mock, or PX4 SITL with backend="px4") + one fleet-agent per agent + a
+    ground harness, all on fresh ports (PX4's own are fixed)."""
     data = yaml.safe_load(Path(config_path).read_text())
     n = len(data["agents"])
     fleet = f"{data['fleet']['name']}-{uuid.uuid4().hex[:6]}"
     zport = free_tcp_port()
-    with running_mock(n, "--config", str(config_path), *mock_args) as (ports, mock):
+    with running_vehicles(n, backend, *mock_args, config=config_path) as (ports, mock):
         data["fleet"]["name"] = fleet
         data.setdefault("vehicles", {}).update(
             {"base_port": ports.onboard_target, "link": link, "url": "udpin://127.0.0.1:{port}"})

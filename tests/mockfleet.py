@@ -71,3 +71,53 @@ def running_mock(count: int = 1, *extra: str, boot_time: float = 1.0):
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=5)
+
+
+class _Instances:
+    """The PX4 instances of one `gcs.px4sitl.start`, looking like one process to a test."""
+
+    def __init__(self, rows: list[dict]):
+        self.rows = rows
+        self.pid = rows[0]["pid"]
+
+    def poll(self) -> int | None:
+        from gcs.px4sitl import _alive
+
+        return None if all(_alive(r) for r in self.rows) else 1
+
+
+@contextmanager
+def running_px4(count: int, cfg=None):
+    """Yield MockPorts-like ports for `count` PX4 SITL SIH instances (PX4's fixed ports: the
+    offboard links 14540+i, the GCS link 14550), homes under `cfg`'s starts or 3 m apart."""
+    import tempfile
+
+    from gcs import px4sitl
+
+    work = Path(tempfile.mkdtemp(prefix="px4-sitl-"))
+    rows = px4sitl.start(count, work, cfg=cfg)
+    try:
+        yield MockPorts(14580, 14540, 18570, 14550, count), _Instances(rows)
+    finally:
+        px4sitl.stop(work)
+
+
+@contextmanager
+def running_vehicles(count: int, backend: str = "mock", *extra: str, config=None):
+    """The mock (`extra` are its arguments) or PX4 SITL, behind one interface."""
+    if backend == "px4":
+        from agents.config import load
+
+        with running_px4(count, load(config) if config else None) as got:
+            yield got
+    else:
+        args = ("--config", str(config), *extra) if config else extra
+        with running_mock(count, *args) as got:
+            yield got
+
+
+def backends():
+    """Test parameters: the mock always; PX4 SITL marked `px4` (skipped without PX4_BIN)."""
+    import pytest
+
+    return ["mock", pytest.param("px4", marks=pytest.mark.px4)]

@@ -17,9 +17,13 @@ def _formation_error(pos: dict[int, np.ndarray], offsets: dict[int, np.ndarray])
     return float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
 
 
-@pytest.mark.parametrize("link", ["mavsdk"])  # pymavlink: every other live test
-def test_three_agents_form_the_triangle_and_land(link: str) -> None:
-    with live_fleet(CONFIGS / "triangle_live.yaml", link=link) as f:
+@pytest.mark.parametrize(("backend", "link"), [
+    ("mock", "mavsdk"),  # pymavlink: every other live test
+    pytest.param("px4", "pymavlink", marks=pytest.mark.px4),
+    pytest.param("px4", "mavsdk", marks=pytest.mark.px4)])
+def test_three_agents_form_the_triangle_and_land(backend: str, link: str) -> None:
+    """On PX4 SITL the formation error is judged with PX4 SIH's GPS noise floor, 0.3 m."""
+    with live_fleet(CONFIGS / "triangle_live.yaml", link=link, backend=backend) as f:
         g, w, ids = f["ground"], f["watcher"], f["ids"]
         offsets = {k + 1: np.array(a["offset_enu_m"], float)
                    for k, a in enumerate(f["data"]["agents"])}
@@ -29,7 +33,7 @@ def test_three_agents_form_the_triangle_and_land(link: str) -> None:
         time.sleep(max(0.0, t0 + tf + 2.0 - time.time()))
         # judged from the vehicles' own telemetry (the mock's GCS link), not the agents
         err = _formation_error({i: w.pos[i] for i in ids}, offsets)
-        assert err < 0.15, err
+        assert err < (0.15 if backend == "mock" else 0.3), err
         g.send("hold")
         g.wait_states(ids, "HOLD", 5)
         g.send("land")

@@ -1,4 +1,5 @@
-"""Real clients fly the mock over real UDP: MAVSDK (its native API) and pymavlink."""
+"""Real clients fly the mock over real UDP: MAVSDK (its native API) and pymavlink. The same
+tests fly PX4 SITL (marker `px4`, when PX4_BIN is set): the mock is held to what PX4 does."""
 
 from __future__ import annotations
 
@@ -9,15 +10,16 @@ import sys
 import time
 
 import pytest
-from mockfleet import ROOT, running_mock
+from mockfleet import ROOT, backends, running_vehicles
 from pymavlink import mavutil
 
 pytestmark = pytest.mark.slow
 
 
-def test_mavsdk_flies_several_vehicles_of_one_mock_at_once() -> None:
+@pytest.mark.parametrize("backend", backends())
+def test_mavsdk_flies_several_vehicles_of_one_mock_at_once(backend: str) -> None:
     n = 3
-    with running_mock(n) as (ports, proc):
+    with running_vehicles(n, backend) as (ports, proc):
         clients = [subprocess.Popen(
             [sys.executable, str(ROOT / "tests/clients/mavsdk_flight.py"), ports.client_url(i),
              "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -33,7 +35,7 @@ def test_mavsdk_flies_several_vehicles_of_one_mock_at_once() -> None:
         assert r["armed"] is True
         assert r["takeoff_alt_m"] > 2.0
         assert "OFFBOARD" in r["offboard_mode"]
-        assert 0.6 < r["vel_north_m_s"] < 1.05  # PX4's creep: ~80 % at first
+        assert 0.6 < r["vel_north_m_s"] < 1.05, json.dumps(results)  # PX4 creeps: ~80 % at first
         assert 2.0 < r["moved_north_m"] < 4.5
         assert "ON_GROUND" in r["landed_state"]
 
@@ -56,8 +58,9 @@ def _wait(c, pred, timeout: float, types=None):
     return None
 
 
-def test_pymavlink_flies_the_stock_flow() -> None:
-    with running_mock(2) as (ports, proc):
+@pytest.mark.parametrize("backend", backends())
+def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
+    with running_vehicles(2, backend) as (ports, proc):
         for i in range(2):
             c = mavutil.mavlink_connection(ports.client_url(i, "udpin:"), source_system=245,
                                            source_component=190)
