@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from agents.bus.zenoh_bus import undeclare_all
 from agents.config import FleetConfig
 from agents.wire import Lifecycle, ack_key, cmd_key, decode_states, state_key, status_key
 from gcs.fleetlog import TRAIL_S, FleetLog, open_fleet_log
@@ -262,11 +263,7 @@ class Dashboard:
         self.tick()
 
     def close(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare_all(self._subs)
         self.fl.rec.flush()
         self.fl.rec.disconnect()  # closes the sinks: the .rrd gets its footer
 

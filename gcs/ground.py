@@ -14,6 +14,7 @@ from typing import Any
 
 import zenoh
 
+from agents.bus.zenoh_bus import undeclare_all
 from agents.wire import (
     StateBeacon,
     WireError,
@@ -114,8 +115,4 @@ class Ground:
             return [a for a in self.acks if a.get("id") == cid]
 
     def close(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare_all(self._subs)

@@ -44,6 +44,15 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     return c
 
 
+def undeclare_all(entities) -> None:
+    """Undeclare Zenoh subscribers or publishers; one already gone with its session is fine."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except zenoh.ZError:
+            pass
+
+
 class ZenohBus:
     def __init__(self, fleet: str, agent_id: int, bus: BusConfig, *,
                  session: zenoh.Session | None = None,
@@ -124,10 +133,6 @@ class ZenohBus:
         return out
 
     def close(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare_all(self._subs)
         if self._own_session:
             self.session.close()

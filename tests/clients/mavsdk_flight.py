@@ -38,10 +38,6 @@ async def fly(url: str) -> dict:
         async for p in tel.subscribe_position():
             if p.relative_altitude_m > 2.0:
                 break
-        async for mode in tel.subscribe_flight_mode():  # PX4 holds once the take-off is done
-            if mode == FlightMode.HOLD:
-                break
-        p = await anext(aiter(tel.subscribe_position()))
         out["takeoff_alt_m"] = p.relative_altitude_m
         start = p
         await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
