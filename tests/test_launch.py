@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -81,7 +82,8 @@ def test_a_vehicle_that_never_becomes_healthy_is_named(tmp_path) -> None:
     p = _launch(cfg, out, timeout=120)
     assert p.returncode == 1
     text = p.stderr + (out / "result.txt").read_text()
-    assert "not healthy" in text and "agent 1" in text
+    # every vehicle is unhealthy: the first agent to time out is named (which one is a race)
+    assert re.search(r"agent [123]: vehicle not healthy after 3 s", text), text
     assert _children_gone(_descendants_of_run(out))
 
 
