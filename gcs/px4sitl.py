@@ -124,15 +124,34 @@ def start(count: int, workdir: Path, *, first_instance: int = 0, cfg=None,
             if READY in text:
                 waiting.discard(r["instance"])
             elif procs[r["instance"]].poll() is not None:
-                stop(workdir)
+                _kill(procs.values())
                 raise Px4Error(f"PX4 instance {r['instance']} exited at start-up; see "
                                f"{r['dir']}/out.log and err.log")
         time.sleep(0.2)
     if waiting:
-        stop(workdir)
+        _kill(procs.values())
         raise Px4Error(f"PX4 instances {sorted(waiting)} not ready for takeoff after "
                        f"{timeout_s:g} s (their out.log says why); all stopped")
     return started
+
+
+def _kill(procs, timeout_s: float = 10.0) -> None:
+    """Stop the instances this process started, by their Popen handles (a pid's command line
+    is not yet px4's between fork and exec, so `stop`'s check would miss a fresh one)."""
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5)
 
 
 def _load(workdir: Path) -> list[dict]:

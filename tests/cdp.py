@@ -100,12 +100,12 @@ class Browser:
     def goto(self, url: str) -> None:
         self.call("Page.navigate", url=url)
 
-    def evaluate(self, expression: str):
-        r = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+    def evaluate(self, expression: str, timeout_s: float = 10.0):
+        r = self.call("Runtime.evaluate", timeout_s, expression=expression, returnByValue=True)
         return r.get("result", {}).get("value")
 
     def screenshot(self, path: Path) -> Path:
-        data = self.call("Page.captureScreenshot", format="png")["data"]
+        data = self.call("Page.captureScreenshot", 120.0, format="png")["data"]
         path.write_bytes(base64.b64decode(data))
         return path
 

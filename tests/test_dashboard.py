@@ -133,7 +133,7 @@ def launched(tmp_path_factory):
     out = tmp_path_factory.mktemp("launch-dashboard")
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "launch", str(CONFIGS / "triangle_live.yaml"),
-         "--headless", "--web", "--duration", "25", "--out", str(out)],
+         "--headless", "--web", "--duration", "35", "--out", str(out)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         yield out, proc
@@ -172,14 +172,19 @@ def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> No
     with Browser() as b:
         b.goto(url.replace("url=rerun+", "url=rerun%2B"))
         t_open = time.monotonic()
+        title = None
         while time.monotonic() - t_open < 60:
             streams = [u for u in b.requests if grpc_host in u and "ReadMessages" in u]
-            if streams and b.evaluate("document.title") == "Rerun Viewer" and \
-                    time.monotonic() - t_open > 12:
+            try:  # the page's main thread can be busy compiling the viewer's wasm
+                title = b.evaluate("document.title")
+            except TimeoutError:
+                continue
+            if streams and title == "Rerun Viewer" and time.monotonic() - t_open > 12:
                 break
             time.sleep(1.0)
         shot = b.screenshot(out / "web_viewer.png")
         errors = [c for c in b.console if "Data source failed" in c]
+    assert title == "Rerun Viewer", title
     assert streams, f"the viewer never asked {grpc_host} for data: {b.requests[:20]}"
     assert not errors, errors
     img = mpimg.imread(shot)[..., :3]
