@@ -70,6 +70,9 @@ class Link:
     mav: mav.MAVLink
     peer: tuple[str, int] | None = None
     stats: LinkStats = field(default_factory=LinkStats)
+    # PX4 sends STATUSTEXT on a link only once it has heard a HEARTBEAT there (checked on PX4
+    # SITL: a client that never sends one gets no text, "Disarmed by landing" included)
+    heard_heartbeat: bool = False
 
     def send(self, msg: mav.MAVLink_message) -> None:
         if self.mav.signing.sign_outgoing:  # the timestamp follows the clock, not the count

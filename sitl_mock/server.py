@@ -200,7 +200,8 @@ class MockServer(MessageHandling):
                           v.ap.instance, where)
             text = f"mock fault: {where}".encode()[:50]  # so that clients (tests) see it
             for link in v.links:
-                link.send(mav.MAVLink_statustext_message(2, text, 0, 0))
+                if link.heard_heartbeat:
+                    link.send(mav.MAVLink_statustext_message(2, text, 0, 0))
 
     # ---- physics ----------------------------------------------------------------------------
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
@@ -255,7 +256,8 @@ class MockServer(MessageHandling):
         while v.ap.texts:
             sev, text = v.ap.texts.pop(0)
             for link in v.links:
-                link.send(mav.MAVLink_statustext_message(sev, text.encode()[:50], 0, 0))
+                if link.heard_heartbeat:
+                    link.send(mav.MAVLink_statustext_message(sev, text.encode()[:50], 0, 0))
 
     def view(self, row: int) -> streams.VehicleView:
         """What the builders read of vehicle `row`; built once per physics tick."""
@@ -343,6 +345,8 @@ class MockServer(MessageHandling):
             for msg in self._parse(link, data):
                 link.peer = addr
                 link.stats.rx_messages += 1
+                if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                    link.heard_heartbeat = True
                 try:
                     self._handle(v, link, msg)
                 except Exception:

@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -58,6 +59,19 @@ def _wait(c, pred, timeout: float, types=None):
     return None
 
 
+def _heartbeats(c) -> threading.Event:
+    """Send a GCS HEARTBEAT at 1 Hz on `c` until the returned event is set."""
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.is_set():
+            c.mav.heartbeat_send(6, 8, 0, 0, 4)  # GCS, INVALID autopilot, ACTIVE
+            stop.wait(1.0)
+
+    threading.Thread(target=beat, daemon=True).start()
+    return stop
+
+
 @pytest.mark.parametrize("backend", backends())
 def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
     with running_vehicles(2, backend) as (ports, proc):
@@ -67,6 +81,7 @@ def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
             hb = c.wait_heartbeat(timeout=5)
             assert hb is not None and hb.get_srcSystem() == i + 1
             c.target_system, c.target_component = i + 1, 1
+            beats = _heartbeats(c)  # a GCS: PX4 sends its texts only to a link that has one
             assert _wait(c, lambda m: m.onboard_control_sensors_health & 0x10000000, 5,
                          "SYS_STATUS") is not None
             c.mav.command_long_send(i + 1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
@@ -96,5 +111,34 @@ def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
             assert _ack(c, 21) == 0
             t = _wait(c, lambda m: "Disarmed by landing" in m.text, 30, "STATUSTEXT")
             assert t is not None
+            beats.set()
             c.close()
         assert proc.poll() is None
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_texts_go_only_to_a_link_that_sent_a_heartbeat(backend: str) -> None:
+    """PX4 (checked on SITL) says nothing on a link until it has heard a HEARTBEAT there."""
+    with running_vehicles(1, backend) as (ports, proc):
+        c = mavutil.mavlink_connection(ports.client_url(0, "udpin:"), source_system=245,
+                                       source_component=190)
+        assert c.wait_heartbeat(timeout=5) is not None
+        c.target_system, c.target_component = 1, 1
+
+        def takeoff_texts() -> list[str]:
+            c.mav.command_long_send(1, 1, 22, 0, *([math.nan] * 7))  # refused on the ground:
+            got, deadline = [], time.monotonic() + 2.0  # disarmed, so PX4 says why
+            while time.monotonic() < deadline:
+                m = c.recv_match(type="STATUSTEXT", blocking=True, timeout=0.2)
+                if m is not None:
+                    got.append(m.text)
+            return got
+
+        assert takeoff_texts() == []
+        beats = _heartbeats(c)
+        time.sleep(1.5)
+        said = takeoff_texts()
+        beats.set()
+        c.close()
+        assert proc.poll() is None
+        assert said, "no STATUSTEXT after a HEARTBEAT"
