@@ -101,7 +101,8 @@ def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
             deadline = time.monotonic() + 3.0
             while time.monotonic() < deadline:
                 sp(1.0)
-                c.recv_match(blocking=False)
+                while c.recv_match(blocking=False) is not None:  # keep the socket drained
+                    pass
                 time.sleep(0.02)
             hb = _wait(c, lambda m: True, 2, "HEARTBEAT")
             assert hb.custom_mode == 6 << 16 and hb.base_mode == 145
@@ -125,7 +126,13 @@ def test_texts_go_only_to_a_link_that_sent_a_heartbeat(backend: str) -> None:
         assert c.wait_heartbeat(timeout=5) is not None
         c.target_system, c.target_component = 1, 1
 
+        def drain(seconds: float) -> None:  # an unread socket's buffer fills and the kernel
+            deadline = time.monotonic() + seconds  # then drops what comes next (the reply)
+            while time.monotonic() < deadline:
+                c.recv_match(blocking=True, timeout=0.1)
+
         def takeoff_texts() -> list[str]:
+            drain(0.3)
             c.mav.command_long_send(1, 1, 22, 0, *([math.nan] * 7))  # refused on the ground:
             got, deadline = [], time.monotonic() + 2.0  # disarmed, so PX4 says why
             while time.monotonic() < deadline:
@@ -136,7 +143,7 @@ def test_texts_go_only_to_a_link_that_sent_a_heartbeat(backend: str) -> None:
 
         assert takeoff_texts() == []
         beats = _heartbeats(c)
-        time.sleep(1.5)
+        drain(1.5)
         said = takeoff_texts()
         beats.set()
         c.close()
