@@ -75,7 +75,7 @@ def _heartbeats(c) -> threading.Event:
 @pytest.mark.parametrize("backend", backends())
 def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
     with running_vehicles(2, backend) as (ports, proc):
-        for i in range(2):
+        for i in range(2):  # each vehicle answers as its own system; the second one flies
             c = mavutil.mavlink_connection(ports.client_url(i, "udpin:"), source_system=245,
                                            source_component=190)
             hb = c.wait_heartbeat(timeout=5)
@@ -86,6 +86,13 @@ def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
                          "SYS_STATUS") is not None
             c.mav.command_long_send(i + 1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
             assert _ack(c, 400) == 0
+            if i == 0:
+                c.mav.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)
+                assert _ack(c, 400) == 0
+                assert _wait(c, lambda m: not m.base_mode & 128, 3, "HEARTBEAT") is not None
+                beats.set()
+                c.close()
+                continue
             c.mav.command_long_send(i + 1, 1, 22, 0, *([math.nan] * 7))
             assert _ack(c, 22) == 0
             up = _wait(c, lambda m: m.relative_alt > 2200, 20, "GLOBAL_POSITION_INT")
