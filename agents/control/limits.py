@@ -8,6 +8,7 @@ vertical limits (climb and descent).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,14 +60,16 @@ class VelocityLimits:
         return self.scale_factor(direction * 1e6) * 1e6
 
 
-def _no_rows(u: FloatArray) -> NDArray[np.bool_]:
-    return np.zeros(u.shape[0], dtype=bool)
+def _no_rows(n: int) -> NDArray[np.bool_]:
+    return np.zeros(n, dtype=bool)
 
 
 def sanitize(u: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Rows with any non-finite component become 0 (never forwarded). Returns (u, bad rows)."""
-    bad = ~np.isfinite(u).all(axis=1) if np.count_nonzero(~np.isfinite(u)) else _no_rows(u)
-    if not np.count_nonzero(bad):
+    if math.isfinite(u.sum()):  # a NaN or ±inf anywhere makes the sum non-finite
+        return u, _no_rows(u.shape[0])
+    bad = ~np.isfinite(u).all(axis=1)
+    if not np.count_nonzero(bad):  # finite entries whose sum overflows
         return u, bad
     return np.where(bad[:, None], 0.0, u), bad
 

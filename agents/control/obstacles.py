@@ -18,6 +18,7 @@ polygon (the irregular obstacles of Section 4.3).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -239,6 +240,10 @@ class ObstacleSet:
         self._sph_c = np.array([s.center_enu_m for _, s in sph], dtype=np.float64).reshape(-1, 3)
         self._sph_r = np.array([s.radius_m for _, s in sph], dtype=np.float64)
         self._all_columns = self._circ_idx.size == self.k
+        # the fast path's forms: centres as complex numbers, and whether any column is bounded
+        self._circ_w = self._circ_c[:, 0] + 1j * self._circ_c[:, 1]
+        self._z_lo = float(self._circ_z0.max()) if self._circ_idx.size else -np.inf
+        self._z_hi = float(self._circ_z1.min()) if self._circ_idx.size else np.inf
         batched = set(self._circ_idx.tolist()) | set(self._sph_idx.tolist())
         self._other = [(i, s) for i, s in enumerate(self.shapes) if i not in batched]
 
@@ -263,32 +268,38 @@ class ObstacleSet:
 
     def nearest_each(self, q: FloatArray) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
         """Per point, the nearest obstacle: (index (N,), signed distance (N,), normal (N,3))."""
-        n = q.shape[0]
-        rows = np.arange(n)
         if self._all_columns:
             fast = self._columns_fast(q)
             if fast is not None:
-                radial, dx, dy, r = fast
-                k = radial.argmin(axis=1)
-                rr = r[rows, k]
-                normal = np.stack([dx[rows, k] / rr, dy[rows, k] / rr, np.zeros(n)], axis=1)
-                return self._circ_idx[k], radial[rows, k], normal
+                return fast
+        n = q.shape[0]
+        rows = np.arange(n)
         signed, normal = self.query(q)
         k = signed.argmin(axis=1)
         return k.astype(np.int64), signed[rows, k], normal[rows, k]
 
     def _columns_fast(self, q: FloatArray):
-        """Radial distances when every point is beside every column, not above, below or in."""
-        z = q[:, 2:3]
-        if np.count_nonzero((z <= self._circ_z0) | (z >= self._circ_z1)):
+        """`nearest_each` when every point is beside every column (not above, below or in):
+        the nearest is the one of least radial distance. The simulator's hot path, written
+        with as few numpy calls as it takes (x–y as complex numbers); None when it does not
+        apply."""
+        if self._z_lo > -np.inf or self._z_hi < np.inf:  # some column is bounded in z
+            z = q[:, 2]  # some point at or beyond some column's end
+            if z.min() <= self._z_lo or z.max() >= self._z_hi:
+                return None
+        d = (q[:, 0] + 1j * q[:, 1])[:, None] - self._circ_w  # (N,K)
+        radial = np.abs(d) - self._circ_r
+        k = radial.argmin(axis=1)
+        rows = _rows(q.shape[0])
+        rad_k = radial[rows, k]
+        if rad_k.min() <= 0.0:  # the least radial distance of each row: none is ≤ 0
             return None
-        dx = q[:, 0:1] - self._circ_c[:, 0]
-        dy = q[:, 1:2] - self._circ_c[:, 1]
-        r = np.sqrt(dx * dx + dy * dy)
-        radial = r - self._circ_r
-        if np.count_nonzero(radial <= 0.0):
-            return None
-        return radial, dx, dy, r
+        d_k = d[rows, k]
+        unit = d_k / np.abs(d_k)
+        normal = np.zeros((q.shape[0], 3))
+        normal[:, 0] = unit.real
+        normal[:, 1] = unit.imag
+        return self._circ_idx[k], rad_k, normal
 
     def _columns(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         dx = q[:, None, 0] - self._circ_c[None, :, 0]  # (N,K)
@@ -325,3 +336,10 @@ class ObstacleSet:
         signed = np.where(slab, s_in, s_out)
         normal = np.where(slab[..., None], in_n, out_n)
         return signed, normal
+
+
+@lru_cache(maxsize=16)
+def _rows(n: int) -> NDArray[np.int64]:
+    r = np.arange(n)
+    r.setflags(write=False)
+    return r

@@ -30,8 +30,8 @@ from numpy.typing import NDArray
 from agents.control.obstacles import ObstacleSet
 
 FloatArray = NDArray[np.float64]
-_ONES3 = np.ones(3)
-_ONES3.setflags(write=False)
+_X_AXIS = np.array([1.0, 0.0, 0.0])
+_X_AXIS.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -60,10 +60,10 @@ def nearest_fixed(
     if obstacles.k == 0:
         return Chosen.none(n)
     k, signed, normal = obstacles.nearest_each(pos_enu_m)
-    sensed = signed <= sensing_range_m
     e_o = signed - security_m
-    if np.count_nonzero(sensed) == sensed.size:
+    if signed.max() <= sensing_range_m:  # every one sensed (False with a NaN)
         return Chosen(key=k, e_o=e_o, jac=normal, margin=e_o / security_m)
+    sensed = signed <= sensing_range_m
     return Chosen(
         key=np.where(sensed, k, -1),
         e_o=np.where(sensed, e_o, np.inf),
@@ -91,34 +91,30 @@ def nearest_agent(
     n, m = pos_enu_m.shape[0], other_pos_enu_m.shape[1]
     if m == 0:
         return Chosen.none(n)
-    emat = _ellipsoid_matrix(semi_axes_m)
+    metric = _metric(semi_axes_m)
     d = pos_enu_m[:, None, :] - other_pos_enu_m  # (N,M,3); other may be (1,M,3), shared
-    d2 = d * d
-    s = d2 @ emat - 1.0
-    sensed = other_valid & (d2 @ _ONES3 <= sensing_range_m**2)
-    j = np.where(sensed, s, np.inf).argmin(axis=1)
+    both = (d * d) @ metric  # (N,M,2): dᵀEd and ‖d‖²
+    sensed = other_valid & (both[..., 1] <= sensing_range_m**2)
+    s = np.where(sensed, both[..., 0] - 1.0, np.inf)  # inf: not sensed (never NaN)
+    j = s.argmin(axis=1)
     rows = _rows(n)
-    any_sensed = sensed[rows, j]
     s_j = s[rows, j]
     d_j = d[rows, j]
     key = other_key[rows, j]
-    if np.count_nonzero(s_j <= 1e-12 - 1.0):  # coincident agents: s = −1 at d = 0
+    if s_j.min() <= 1e-12 - 1.0:  # coincident agents: s = −1 at d = 0
         coincident = (d_j * d_j).sum(axis=1) < 1e-18
         sign = np.where(self_key > key, 1.0, -1.0)
         d_j = np.where(coincident[:, None], np.stack(
             [sign * 1e-9, np.zeros(n), np.zeros(n)], axis=1), d_j)
-    rho_raw = np.copysign(np.sqrt(np.abs(s_j)), s_j)
+    rho_raw = np.copysign(np.sqrt(np.abs(s_j)), s_j)  # inf where nothing is sensed
     rho = np.maximum(rho_raw, 0.5 * security)
-    jac = (d_j * emat) / rho[:, None]
-    if np.count_nonzero(any_sensed) == any_sensed.size:
-        return Chosen(key=key, e_o=rho - security, jac=jac,
-                      margin=(rho_raw - security) / security)
-    return Chosen(
-        key=np.where(any_sensed, key, -1),
-        e_o=np.where(any_sensed, rho - security, np.inf),
-        jac=jac,
-        margin=np.where(any_sensed, (rho_raw - security) / security, np.inf),
-    )
+    jac = d_j * metric[:, 0] / rho[:, None]
+    e_o, margin = rho - security, (rho_raw - security) / security  # inf where none sensed
+    if s_j.max() < np.inf:
+        return Chosen(key=key, e_o=e_o, jac=jac, margin=margin)
+    sensed_j = s_j < np.inf
+    return Chosen(key=np.where(sensed_j, key, -1), e_o=e_o,
+                  jac=np.where(sensed_j[:, None], jac, _X_AXIS), margin=margin)
 
 
 @lru_cache(maxsize=16)
@@ -129,9 +125,10 @@ def _rows(n: int) -> NDArray[np.int64]:
 
 
 @lru_cache(maxsize=64)
-def _ellipsoid_matrix(semi_axes_m: tuple[float, float, float]) -> FloatArray:
+def _metric(semi_axes_m: tuple[float, float, float]) -> FloatArray:
+    """(3,2): d² @ it gives dᵀEd (16) and ‖d‖² in one product."""
     a, b, c = semi_axes_m
-    e = np.array([1.0 / a**2, 1.0 / b**2, 1.0 / c**2])
+    e = np.array([[1.0 / a**2, 1.0], [1.0 / b**2, 1.0], [1.0 / c**2, 1.0]])
     e.setflags(write=False)
     return e
 

@@ -47,7 +47,7 @@ def transition_update(
     h_now = transition_value(state, t_s)
     new_target = active.astype(np.float64)
     flip = new_target != state.target
-    if not np.any(flip):
+    if not np.count_nonzero(flip):
         return state, h_now
     duration = t_d_s * np.abs(new_target - h_now)
     t_start = np.where(flip, t_s, state.t_start_s)
