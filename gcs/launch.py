@@ -350,13 +350,13 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
         reason, code = "interrupted", EXIT_INTERRUPTED
     finally:
         try:
-            if not (no_land and code == EXIT_OK):
-                _land_all(ground, fleet, ids)
-            if t0 is not None and metrics is None:
+            if t0 is not None and metrics is None:  # judged as it stood, before any landing
                 try:
                     metrics = live_metrics(cfg, ground, t0)
                 except MissionFailed:
                     metrics = None
+            if not (no_land and code == EXIT_OK):
+                _land_all(ground, fleet, ids)
             if metrics is not None:
                 metrics.update({"dynamics": f"live ({v.backend})", "exit_reason": reason or "ok",
                                 "t0_unix_s": t0})
