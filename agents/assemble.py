@@ -47,6 +47,7 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         sensing_range_m=c.sensing_range_m,
         limits=velocity_limits(c),
         one_sided=c.avoidance == "one_sided",
+        lookahead_s=c.lookahead_s,
     )
 
 

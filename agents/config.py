@@ -117,6 +117,10 @@ class ControlConfig(_Strict):
     rate_hz: PositiveFloat = 50.0
     velocity_limits: VelocityLimitsConfig = VelocityLimitsConfig()
     avoidance: Literal["paper", "one_sided"] = "paper"
+    # beyond the seed: judge every obstacle where the agent (and the other agent) will be this
+    # many seconds ahead at their present velocities, so that a vehicle that lags its command
+    # (PX4: ~0.3–0.5 s) starts braking before the security distance, not at it. 0: the seed
+    lookahead_s: Annotated[float, Strict(), Field(ge=0, le=5)] = 0.0
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 

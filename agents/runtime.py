@@ -95,6 +95,7 @@ class AgentRuntime:
         self.sent_u: np.ndarray | None = None  # the setpoint sent in this period, if any
         self.nbr_age_s = -1.0  # the oldest neighbour datum used in this period
         self.was_offboard = False
+        self.takeoff_from_z = 0.0  # the vehicle's z when it took off (ENU m)
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, stop) -> int:
@@ -229,11 +230,14 @@ class AgentRuntime:
         elif s is Lifecycle.ARMED:
             if tel.armed:
                 self.link.takeoff(max(1.0, float(self.start[2])))
+                # PX4's altitude estimate may sit tens of cm off the datum (SIH: baro and GPS
+                # noise), and takeoff altitude is above home: judge the climb, not the altitude
+                self.takeoff_from_z = float(tel.pos_enu_m[2])
                 self._enter(Lifecycle.TAKEOFF)
             elif in_state > 5.0:
                 self._fault(f"arming refused (result {self.link.results.get('arm')})")
         elif s is Lifecycle.TAKEOFF:
-            up = tel.pos_enu_m[2] >= max(1.0, float(self.start[2])) - 0.35
+            up = tel.pos_enu_m[2] - self.takeoff_from_z >= max(1.0, float(self.start[2])) - 0.35
             if up and tel.mode == "AUTO.LOITER":
                 self._enter(Lifecycle.HOLD)
             elif in_state > 60.0:
@@ -320,7 +324,8 @@ class AgentRuntime:
         if not self.latched and not paused:
             self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt))
             self.latched = True
-        others = [(aid, b.pos_enu_m) for aid, (b, rx) in latest.items()
+        ahead = self.params.lookahead_s  # obstacles judged where everyone will be (0: now)
+        others = [(aid, b.pos_enu_m + ahead * b.vel_enu_m_s) for aid, (b, rx) in latest.items()
                   if now_m - rx <= timeout and aid != self.agent_id]
         if others:
             op = np.array([p for _, p in others], float)[None]
@@ -329,9 +334,10 @@ class AgentRuntime:
         else:
             op, ok, keys = np.zeros((1, 0, 3)), np.zeros((1, 0), bool), np.zeros((1, 0), int)
         p = self.params
+        seen = pos + ahead * tel.vel_enu_m_s[None, :] if ahead > 0.0 else pos
         chosen = choose(
-            nearest_fixed(pos, self.obstacles, p.security_m, p.sensing_range_m),
-            nearest_agent(pos, op, ok, keys, np.array([self.key_of[self.agent_id]]),
+            nearest_fixed(seen, self.obstacles, p.security_m, p.sensing_range_m),
+            nearest_agent(seen, op, ok, keys, np.array([self.key_of[self.agent_id]]),
                           p.semi_axes_m, p.agent_security, p.sensing_range_m))
         gate = np.array([0.0 if (paused or self.static) else 1.0])
         self.ctrl, out = control_step(p, self.ctrl, t, qv, nb, wt, chosen, gate)

@@ -4,7 +4,11 @@
 # (k_f·λ_max = 5.2 1/s) and t_f = 20 s, what the seed's own flight experiments used. Speeds
 # limited as a lab would (3 m/s horizontal, 2 up, 1 down); avoidance tuned to a vehicle that
 # lags its command by ~0.5 s (swept in `gcs sim --dynamics px4`): R = 0.9 m, R_a = 1.6,
-# λ = 2 1/s. World, graph and ellipsoid axes as in paper_predefined.yaml.
+# λ = 2 1/s. World and graph as in paper_predefined.yaml. For PX4's estimate errors (0.1-0.2 m
+# per vehicle, so up to ~0.6 m between two) the agents' ellipsoid is wider than the seed's,
+# a = b = 0.8 m (avoidance from 1.28 m side by side), and obstacles are judged 0.3 s ahead
+# (`lookahead_s`, beyond the seed): swept with `gcs sim --monte-carlo 24 --noise --keep-start`,
+# 24 noise seeds: 1 truth contact instead of 6 with a = 0.5 m and no look-ahead.
 version: 1
 fleet:
   name: paper-predefined-live
@@ -25,7 +29,8 @@ control:
   finite: {k: 0.5}
   lambda: 2.0
   security_distance_m: 0.9
-  agent_ellipsoid: {a_m: 0.5, b_m: 0.5, c_m: 1.0, security: 1.6}
+  agent_ellipsoid: {a_m: 0.8, b_m: 0.8, c_m: 1.0, security: 1.6}
+  lookahead_s: 0.3
   transition_s: 0.2
   sensing_range_m: 3.0
   rate_hz: 50

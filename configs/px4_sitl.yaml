@@ -28,7 +28,8 @@ control:
   finite: {k: 0.5}
   lambda: 2.0
   security_distance_m: 0.9
-  agent_ellipsoid: {a_m: 0.5, b_m: 0.5, c_m: 1.0, security: 1.6}
+  agent_ellipsoid: {a_m: 0.8, b_m: 0.8, c_m: 1.0, security: 1.6}
+  lookahead_s: 0.3
   transition_s: 0.2
   sensing_range_m: 3.0
   rate_hz: 50

@@ -1,7 +1,8 @@
 """The `gcs` command: thin argument parsing over importable functions.
 
     gcs sim CONFIG --out DIR [--dynamics ideal|first-order|px4] [--duration S]
-                             [--random-start SEED] [--monte-carlo N --seed S --jobs J]
+                             [--random-start SEED] [--noise-seed SEED]
+                             [--monte-carlo N --seed S --jobs J [--noise [--keep-start]]]
     gcs check CONFIG
     gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land]
     gcs status | hold | land | abort CONFIG [--connect ENDPOINT] [--agents ID ...]
@@ -46,7 +47,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--random-start", type=int, metavar="SEED",
                    help="start from a random draw in simulation.start_box "
                    "(replays a Monte-Carlo run)")
+    s.add_argument("--noise-seed", type=int, metavar="SEED",
+                   help="fly with the mock's PX4 SIH-like estimate noise of this seed")
     s.add_argument("--monte-carlo", type=int, metavar="N", help="N random starts")
+    s.add_argument("--noise", action="store_true",
+                   help="Monte-Carlo runs with estimate noise, each seeded by its run seed")
+    s.add_argument("--keep-start", action="store_true",
+                   help="Monte-Carlo runs from the config's starts (with --noise: only the "
+                   "noise varies)")
     s.add_argument("--seed", type=int, help="first seed of the Monte-Carlo runs "
                    "(default: simulation.seed)")
     s.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes")
@@ -60,8 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--out", type=Path, default=None,
                     help="run directory (default: runs/<fleet>-<time>)")
     la.add_argument("--headless", action="store_true", help="no live terminal view")
-    la.add_argument("--duration", type=float, help="formation seconds before landing "
-                    "(default: until converged and held)")
+    la.add_argument("--duration", type=float, help="at most this many formation seconds, "
+                    "then land (default: 2 t_f + 10 s, else 50 s, and failed if not converged); "
+                    "either way the fleet lands once the formation has converged and held")
     la.add_argument("--no-land", action="store_true", help="leave the fleet hovering at the end")
     la.add_argument("--link", choices=["pymavlink", "mavsdk"],
                     help="the agents' vehicle link (default: the config's vehicles.link)")
@@ -277,9 +286,14 @@ def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
         seed = cfg.simulation.seed if args.seed is None else args.seed
         with _progress(console) as prog:
             task = prog.add_task("monte carlo", total=args.monte_carlo)
-            mc = simrun.monte_carlo(cfg, args.monte_carlo, seed, args.dynamics,
-                                    jobs=max(1, args.jobs),
-                                    progress=lambda k: prog.update(task, completed=k))
+            try:
+                mc = simrun.monte_carlo(cfg, args.monte_carlo, seed, args.dynamics,
+                                        jobs=max(1, args.jobs),
+                                        progress=lambda k: prog.update(task, completed=k),
+                                        noise=args.noise, keep_start=args.keep_start)
+            except ValueError as exc:
+                console.print(f"[bold red]{exc}[/]")
+                return EXIT_USAGE
         simrun.write_json(mc, out / "montecarlo.json")
         _mc_table(mc, args.config, console)
         return EXIT_OK
@@ -294,12 +308,15 @@ def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     with _progress(console) as prog:
         task = prog.add_task("simulating", total=duration)
         r = simulate(cfg, dynamics=args.dynamics, starts_enu_m=starts, duration_s=duration,
-                     progress=lambda t: prog.update(task, completed=t))
+                     progress=lambda t: prog.update(task, completed=t),
+                     noise_seed=args.noise_seed)
     wall = time.perf_counter() - t0
     m = simrun.metrics_of(cfg, r)
     m["wall_time_s"] = wall
     if args.random_start is not None:
         m["random_start_seed"] = args.random_start
+    if args.noise_seed is not None:
+        m["noise_seed"] = args.noise_seed
     simrun.write_json(m, out / "metrics.json")
     simrun.save_trajectory(r, out / "trajectory.npz")
     if not args.no_figures:
@@ -352,7 +369,9 @@ def _summary_table(m: dict, out: Path, console: Console) -> None:
 
 
 def _mc_table(mc: dict, config: Path, console: Console) -> None:
-    t = Table(title=f"Monte Carlo: {mc['runs']} random starts, {mc['law']} law, "
+    starts = "config starts" if mc["starts"] == "config" else "random starts"
+    noise = ", estimate noise" if mc["noise"] else ""
+    t = Table(title=f"Monte Carlo: {mc['runs']} runs, {starts}{noise}, {mc['law']} law, "
                     f"{mc['dynamics']} dynamics, avoidance {mc['avoidance']}")
     t.add_column("metric")
     t.add_column("value", justify="right")
@@ -364,7 +383,9 @@ def _mc_table(mc: dict, config: Path, console: Console) -> None:
     Console().print(t)
     if mc["failed_seeds"]:
         s = mc["failed_seeds"][0]
-        Console().print(f"replay a failure: gcs sim {config} --random-start {s} --out DIR")
+        how = ("" if mc["starts"] == "config" else f" --random-start {s}") + (
+            f" --noise-seed {s}" if mc["noise"] else "")
+        Console().print(f"replay a failure: gcs sim {config}{how} --out DIR")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Chosen, choose, nearest_agent, nearest_fixed
 from sitl_mock.dynamics import make_dynamics
+from sitl_mock.noise import EstimateNoise
 
 FloatArray = NDArray[np.float64]
 ALL_PAIRS_MAX_N = 48  # above this, nearby agents come from a k-d tree
@@ -42,6 +43,7 @@ class SimResult:
     ids: NDArray[np.int64]  # (N,)
     offsets: FloatArray  # (N,3)
     dynamics: str
+    q_est: FloatArray | None = None  # (T,N,3) the positions the controllers saw (with noise)
 
 
 def nearby_agents(pos: FloatArray, sensing_range_m: float) -> tuple[FloatArray, NDArray, NDArray]:
@@ -69,8 +71,12 @@ class _AllPairs:
 
 
 def candidates_for(pos: FloatArray, shapes: list, params, keys: NDArray[np.int64],
-                   pairs: _AllPairs | None) -> Chosen:
+                   pairs: _AllPairs | None, vel: FloatArray | None = None) -> Chosen:
+    """What each agent attends to; with `params.lookahead_s` > 0 (and `vel`, the velocities
+    the agents report), judged at the positions that far ahead, as the live agent does."""
     n_fixed = shapes.k
+    if params.lookahead_s > 0.0 and vel is not None:
+        pos = pos + params.lookahead_s * vel
     fixed = nearest_fixed(pos, shapes, params.security_m, params.sensing_range_m)
     if pairs is not None:
         other, valid, other_key = pos[None], pairs.valid, pairs.key
@@ -90,8 +96,14 @@ def simulate(
     duration_s: float | None = None,
     record_every: int | None = None,
     progress: Callable[[float], None] | None = None,
+    noise_seed: int | None = None,
 ) -> SimResult:
-    """Run the whole fleet of `cfg` from its start positions (or `starts_enu_m`)."""
+    """Run the whole fleet of `cfg` from its start positions (or `starts_enu_m`).
+
+    `noise_seed` turns on the mock's PX4 SIH-like estimate errors (`sitl_mock.noise`): the
+    controllers see the truth plus each vehicle's position error, and each vehicle flies its
+    command minus its velocity error (PX4 tracks the command in its estimate). The result holds
+    the truth; `q_est` what the controllers saw."""
     params = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
     n = len(cfg.agents)
@@ -111,8 +123,9 @@ def simulate(
     keys = np.arange(n, dtype=np.int64)
     pairs = _AllPairs(n, shapes.k) if n <= ALL_PAIRS_MAX_N else None
 
+    noise = EstimateNoise(n, seed=noise_seed) if noise_seed is not None else None
     ctrl = ControllerState.initial(n)
-    qv = veh.pos_enu_m + offsets
+    qv = veh.pos_enu_m + offsets if noise is None else veh.pos_enu_m + noise.pos_err + offsets
     ctrl = latch_start(ctrl, consensus_error(qv, qv[nbr_idx], nbr_w))
 
     n_rec = n_steps // rec_every + 1
@@ -121,6 +134,7 @@ def simulate(
     rec_v = np.empty((n_rec, n, 3))
     rec_u = np.empty((n_rec, n, 3))
     rec_h = np.empty((n_rec, n))
+    rec_e = np.empty((n_rec, n, 3)) if noise is not None else None
     u = np.zeros((n, 3))
     h = np.zeros(n)
     r = 0
@@ -128,25 +142,35 @@ def simulate(
     for step in range(n_steps + 1):
         t = step * dt
         if step % ctrl_every == 0:
-            pos = veh.pos_enu_m
+            pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
             qv = pos + offsets
-            cand = candidates_for(pos, shapes, params, keys, pairs)
+            vel = None
+            if params.lookahead_s > 0.0:  # what the vehicles report: PX4's estimate
+                vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
+            cand = candidates_for(pos, shapes, params, keys, pairs, vel)
             ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
             u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
             h = out.h
         if step % rec_every == 0 and r < n_rec:
             rec_t[r], rec_q[r], rec_v[r] = t, veh.pos_enu_m, veh.vel_enu_m_s
             rec_u[r], rec_h[r] = u, h
+            if rec_e is not None:
+                rec_e[r] = veh.pos_enu_m + noise.pos_err
             r += 1
         if step == n_steps:
             break
-        veh = model.step(veh, u, dt)
+        if noise is None:
+            veh = model.step(veh, u, dt)
+        else:  # PX4 flies the command in its estimate: the truth is off by the velocity error
+            veh = model.step(veh, u - noise.vel_err, dt)
+            noise.step(dt)
         if progress is not None and step % report_every == 0:
             progress(t)
     rec_q, rec_t = rec_q[:r], rec_t[:r]
     return SimResult(t=rec_t, q=rec_q, v=rec_v[:r], u=rec_u[:r], q_v=rec_q + offsets[None],
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
-                     dynamics=model.name)
+                     dynamics=model.name if noise is None else f"{model.name}+noise",
+                     q_est=None if rec_e is None else rec_e[:r])
 
 
 def random_starts(cfg: FleetConfig, seed: int, max_draws: int = 10_000) -> FloatArray:

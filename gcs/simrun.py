@@ -18,21 +18,31 @@ import numpy as np
 
 from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig
-from gcs.metrics import run_metrics
+from gcs.metrics import formation_error, run_metrics
 from gcs.sim import SimResult, random_starts, simulate
 
 log = logging.getLogger(__name__)
 
 
 def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
+    """A run's metrics. With estimate noise, the formation is judged as a live run judges it:
+    on the positions the vehicles report, with the live tolerance (`vehicles.tolerance_floor_m`);
+    distances, clearances and collisions stay those of the true motion."""
     law = cfg.control.law
-    m = run_metrics(
-        law=law,
-        tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
-        t=r.t, q=r.q, u=r.u, v=r.v, offsets=r.offsets, h=r.h,
-        radii=np.array([a.body_radius_m for a in cfg.agents]),
-        shapes=obstacle_shapes(cfg), ids=cfg.ids, tolerance_m=cfg.simulation.tolerance_m,
-    )
+    tol = cfg.simulation.tolerance_m
+    common = dict(
+        law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
+        t=r.t, u=r.u, v=r.v, offsets=r.offsets, h=r.h,
+        radii=np.array([a.body_radius_m for a in cfg.agents]), shapes=obstacle_shapes(cfg),
+        ids=cfg.ids)
+    m = run_metrics(q=r.q, tolerance_m=tol, **common)
+    if r.q_est is not None:
+        seen = run_metrics(q=r.q_est, tolerance_m=cfg.vehicles.live_tolerance_m(tol), **common)
+        for k in ("tolerance_m", "formation_error_initial_m", "formation_error_at_tf_m",
+                  "formation_error_final_m", "convergence_time_s", "consensus_point_m",
+                  "deadlocked"):
+            m[k] = seen[k]
+        m["formation_error_true_final_m"] = float(formation_error(r.q[-1:] + r.offsets)[0])
     m["dynamics"] = r.dynamics
     return m
 
@@ -61,9 +71,11 @@ class RunOutcome:
         return (not self.converged) or bool(m["collisions"]) or bool(m["deadlocked"])
 
 
-def _one_random_run(args: tuple[FleetConfig, int, str | None]) -> RunOutcome:
-    cfg, seed, dynamics = args
-    r = simulate(cfg, dynamics=dynamics, starts_enu_m=random_starts(cfg, seed))
+def _one_random_run(args: tuple[FleetConfig, int, str | None, bool, bool]) -> RunOutcome:
+    cfg, seed, dynamics, noise, keep_start = args
+    r = simulate(cfg, dynamics=dynamics,
+                 starts_enu_m=None if keep_start else random_starts(cfg, seed),
+                 noise_seed=seed if noise else None)
     return RunOutcome(seed, metrics_of(cfg, r))
 
 
@@ -72,10 +84,15 @@ def _pct(values: list[float], p: float) -> float | None:
 
 
 def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = None,
-                jobs: int = 1, progress=None) -> dict[str, Any]:
-    """`runs` random starts with seeds seed, seed+1, …; returns the montecarlo.json content."""
+                jobs: int = 1, progress=None, *, noise: bool = False,
+                keep_start: bool = False) -> dict[str, Any]:
+    """`runs` runs with seeds seed, seed+1, …; returns the montecarlo.json content. Each run
+    starts from a random draw of its seed (or, with `keep_start`, from the config's starts) and,
+    with `noise`, flies with estimate noise of that seed."""
+    if keep_start and not noise:
+        raise ValueError("keep_start without noise would repeat one run")
     seeds = [seed + i for i in range(runs)]
-    tasks = [(cfg, s, dynamics) for s in seeds]
+    tasks = [(cfg, s, dynamics, noise, keep_start) for s in seeds]
     outcomes: list[RunOutcome] = []
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
@@ -98,6 +115,8 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
         "law": cfg.control.law,
         "dynamics": dynamics or cfg.simulation.dynamics,
         "avoidance": cfg.control.avoidance,
+        "noise": noise,
+        "starts": "config" if keep_start else "random",
         "runs": runs,
         "first_seed": seed,
         "converged": len(conv),

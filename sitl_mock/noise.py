@@ -1,11 +1,16 @@
 """PX4 SIH-like estimate errors: what a client sees is the truth plus a slow, seeded error.
 
 PX4 SIH's simulated GPS makes its position estimate wander about the truth by 0.1–0.2 m (std)
-horizontally and 0.2–0.6 m vertically, and its velocity estimate by 0.15–0.25 m/s (DESIGN.md,
-measured). PX4 controls its *estimate*, so a vehicle commanded still drifts at about that
-velocity error. Modelled as first-order Gauss–Markov processes per axis, vectorised over
-vehicles, driven by a seeded `numpy.random.Generator`: deterministic for a seed and a tick
-sequence. Pure numpy.
+horizontally and 0.2–0.6 m vertically (DESIGN.md, measured). PX4 controls its *estimate*, so a
+vehicle commanded still drifts by its velocity estimate's error. Modelled as first-order
+Gauss–Markov processes per axis, vectorised over vehicles, driven by a seeded
+`numpy.random.Generator`: deterministic for a seed and a tick sequence. Pure numpy.
+
+The velocity error's size and the position error's time constant are calibrated on what the
+formation sees: `configs/px4_sitl.yaml` flown on 7 PX4 SIH instances is 0.236 and 0.251 m off at
+t_f (reported positions) and holds 0.3 m from 17.0 and 19.5 s (two runs, docs/px4-sitl.md). The
+offline simulator with this model (`gcs sim --noise-seed S`) gives a median of 0.22 m at t_f and
+17.1 s over 10 seeds; with 0.2 m/s and 5 s (the first guess) the formation never held 0.3 m.
 """
 
 from __future__ import annotations
@@ -23,8 +28,8 @@ class EstimateNoise:
     n: int
     seed: int = 0
     pos_std_m: tuple[float, float, float] = (0.15, 0.15, 0.4)
-    vel_std_m_s: tuple[float, float, float] = (0.2, 0.2, 0.1)
-    pos_tau_s: float = 5.0
+    vel_std_m_s: tuple[float, float, float] = (0.1, 0.1, 0.05)
+    pos_tau_s: float = 25.0
     vel_tau_s: float = 2.0
     pos_err: FloatArray = field(init=False)
     vel_err: FloatArray = field(init=False)

@@ -58,7 +58,7 @@ def test_command_is_continuous_across_activation_and_deactivation(law: str) -> N
 def _params(**kw) -> ControlParams:
     base = dict(law="predefined", k=0.5, k_f=5.0, tf_s=4.0, lam=5.0, security_m=0.5,
                 agent_security=1.0, semi_axes_m=(0.5, 0.5, 1.0), t_d_s=0.2, handover_s=0.2,
-                sensing_range_m=3.0, limits=VelocityLimits(), one_sided=False)
+                sensing_range_m=3.0, limits=VelocityLimits(), one_sided=False, lookahead_s=0.0)
     return ControlParams(**{**base, **kw})
 
 

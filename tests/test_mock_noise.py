@@ -52,4 +52,4 @@ def test_process_statistics_match_the_configured_std() -> None:
     for _ in range(500):
         n.step(0.01)
     assert np.std(n.pos_err[:, 0]) == pytest.approx(0.15, rel=0.1)
-    assert np.std(n.vel_err[:, 2]) == pytest.approx(0.1, rel=0.1)
+    assert np.std(n.vel_err[:, 2]) == pytest.approx(0.05, rel=0.1)

@@ -210,3 +210,57 @@ def test_kd_tree_neighbour_search_matches_all_pairs(monkeypatch) -> None:
     tree = sim_mod.simulate(cfg, duration_s=1.5)
     assert np.count_nonzero(ref.h.max(axis=0) > 0) >= 5  # avoidance really happens
     np.testing.assert_allclose(tree.q, ref.q, atol=1e-9)
+
+
+def _live_world(**control) -> dict:
+    data = yaml.safe_load((CONFIGS / "paper_predefined_live.yaml").read_text())
+    data["control"].update(control)
+    return data
+
+
+def test_estimate_noise_is_seeded_and_the_formation_is_judged_on_what_the_vehicles_report():
+    cfg = parse(_live_world())
+    a = simulate(cfg, noise_seed=3, duration_s=6.0, dynamics="px4")
+    b = simulate(cfg, noise_seed=3, duration_s=6.0, dynamics="px4")
+    c = simulate(cfg, noise_seed=4, duration_s=6.0, dynamics="px4")
+    np.testing.assert_array_equal(a.q, b.q)
+    assert not np.allclose(a.q, c.q)
+    off = np.linalg.norm(a.q_est - a.q, axis=2)  # the estimate errors, PX4 SIH's size
+    assert 0.05 < np.median(off) < 0.8
+    assert simulate(cfg, duration_s=0.5).q_est is None
+    m = metrics_of(cfg, a)
+    assert m["tolerance_m"] == cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
+    true_err = np.linalg.norm(a.q_v[-1] - a.q_v[-1].mean(axis=0), axis=1).max()
+    assert m["formation_error_true_final_m"] == pytest.approx(true_err)
+    seen = a.q_est[-1] + a.offsets
+    assert m["formation_error_final_m"] == pytest.approx(
+        np.linalg.norm(seen - seen.mean(axis=0), axis=1).max())
+
+
+def test_lookahead_starts_avoiding_before_the_security_distance_on_px4_dynamics() -> None:
+    """A vehicle that lags its command overshoots into the security distance; judging the
+    obstacles 0.3 s ahead brakes earlier: more separation, the formation still reached."""
+    ms = {}
+    for ahead in (0.0, 0.3):
+        cfg = parse(_live_world(lookahead_s=ahead))
+        ms[ahead] = metrics_of(cfg, simulate(cfg, dynamics="px4"))
+    assert all(m["collisions"] == [] and m["convergence_time_s"] is not None
+               for m in ms.values())
+    assert ms[0.3]["min_agent_distance_m"] > ms[0.0]["min_agent_distance_m"] + 0.1, ms
+    assert ms[0.3]["min_obstacle_clearance_m"] > ms[0.0]["min_obstacle_clearance_m"], ms
+
+
+def test_gcs_sim_noise_monte_carlo_from_the_config_start_and_its_replay(tmp_path) -> None:
+    cfg = str(CONFIGS / "triangle_live.yaml")
+    p = _gcs("sim", cfg, "--out", str(tmp_path), "--monte-carlo", "2", "--seed", "5",
+             "--noise", "--keep-start", "--jobs", "2")
+    assert p.returncode == 0, p.stderr
+    mc = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert mc["noise"] is True and mc["starts"] == "config" and mc["runs"] == 2
+    p = _gcs("sim", cfg, "--out", str(tmp_path / "one"), "--noise-seed", "5", "--no-figures")
+    assert p.returncode == 0, p.stderr
+    m = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    assert m["noise_seed"] == 5 and m["dynamics"].endswith("+noise")
+    assert m["convergence_time_s"] == mc["per_run"][0]["convergence_time_s"]
+    p = _gcs("sim", cfg, "--out", str(tmp_path / "bad"), "--monte-carlo", "2", "--keep-start")
+    assert p.returncode == 2 and "keep_start without noise" in p.stdout + p.stderr

@@ -54,6 +54,7 @@ class ControlParams:
     sensing_range_m: float
     limits: VelocityLimits
     one_sided: bool  # avoidance only ever adds separation (not the seed's)
+    lookahead_s: float  # obstacles judged at the positions this far ahead (0: the seed)
 
 
 @dataclass(frozen=True)
