@@ -43,6 +43,7 @@ from agents.wire import (
 
 log = logging.getLogger(__name__)
 OFFBOARD_PRESTREAM_S = 1.2  # PX4 wants setpoints for > 1 s at > 2 Hz before OFFBOARD
+LAND_CLEAR_TIMEOUT_S = 15.0  # side-step before landing for at most this long, then land anyway
 LANDED_ON_GROUND = 1
 
 
@@ -96,6 +97,9 @@ class AgentRuntime:
         self.nbr_age_s = -1.0  # the oldest neighbour datum used in this period
         self.was_offboard = False
         self.takeoff_from_z = 0.0  # the vehicle's z when it took off (ENU m)
+        self.clearing_until: float | None = None  # landing: stepping aside until then
+        # landing beside another drone: bodies apart by 0.3 m more than contact
+        self.land_clearance_m = 2.0 * cfg.agents[self.index].body_radius_m + 0.3
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, stop) -> int:
@@ -192,10 +196,13 @@ class AgentRuntime:
         elif name in ("land", "abort"):
             if s in (Lifecycle.CONNECTING, Lifecycle.HEALTHY, Lifecycle.LANDED):
                 ok, why = (s is not Lifecycle.CONNECTING), "on the ground"
-            else:
-                self.link.land()
-                self.was_offboard = False
+            elif name == "land" and s in (Lifecycle.GOTO_START, Lifecycle.READY,
+                                          Lifecycle.FORMATION) and self.was_offboard:
+                # still in OFFBOARD: first step aside from any drone below (see _clear_below)
+                self.clearing_until = time.monotonic() + LAND_CLEAR_TIMEOUT_S
                 self._enter(Lifecycle.LANDING)
+            else:
+                self._land_now()
         else:
             ok, why = False, f"unknown command {name!r}"
         self.bus.publish_ack({"agent": self.agent_id, "cmd": name, "id": cmd.get("id"),
@@ -259,8 +266,53 @@ class AgentRuntime:
                 u = self._formation(tel, now_m, now_w)
             self._stream(u, tel, now_m)
         elif s is Lifecycle.LANDING:
-            if not tel.armed and tel.landed_state == LANDED_ON_GROUND:
+            if self.clearing_until is not None:
+                self._clear_below(tel, now_m)
+            elif not tel.armed and tel.landed_state == LANDED_ON_GROUND:
                 self._enter(Lifecycle.LANDED)
+
+    def _land_now(self) -> None:
+        self.clearing_until = None
+        self.link.land()
+        self.was_offboard = False
+        self._enter(Lifecycle.LANDING)
+
+    def _clear_below(self, tel, now_m: float) -> None:
+        """Before landing out of a formation: PX4 lands straight down, so a drone above another
+        (a stacked formation) would land on it. While any other drone, flying or landed, is
+        lower and within `land_clearance_m` (bodies 0.3 m apart) horizontally, move away from
+        it (horizontally, at the goto speed, in OFFBOARD) and land once clear; land anyway
+        after LAND_CLEAR_TIMEOUT_S or if the vehicle leaves OFFBOARD."""
+        pos = tel.pos_enu_m
+        if tel.mode != "OFFBOARD" or not np.all(np.isfinite(pos)):
+            self._land_now()
+            return
+        r = self.land_clearance_m
+        push = np.zeros(2)
+        for aid, (b, rx) in self.bus.latest().items():
+            if aid == self.agent_id or now_m - rx > self.cfg.bus.neighbour_timeout_s:
+                continue
+            d = pos[:2] - b.pos_enu_m[:2]
+            dist = float(np.hypot(*d))
+            if b.pos_enu_m[2] < pos[2] and dist < r:
+                if dist < 1e-3:  # right above: a direction of its own, by id
+                    ang = 2.399963 * self.agent_id  # the golden angle
+                    d, dist = np.array([math.cos(ang), math.sin(ang)]), 1.0
+                push += d / dist * (r - dist)
+        if not push.any():
+            log.info("agent %d: clear of the drones below: landing", self.agent_id)
+            self._land_now()
+            return
+        if time.monotonic() > self.clearing_until:
+            log.warning("agent %d: could not clear the drones below in %g s: landing anyway",
+                        self.agent_id, LAND_CLEAR_TIMEOUT_S)
+            self._land_now()
+            return
+        step = push / np.hypot(*push) * max(float(np.hypot(*push)), 0.3)  # ≥ 0.3 m per second
+        u = np.array([*step, 0.0])
+        lim = self.cfg.runtime.goto_speed_m_s
+        speed = float(np.linalg.norm(u))
+        self._stream(u * (lim / speed) if speed > lim else u, tel, now_m)
 
     def _stream(self, u: np.ndarray, tel, now_m: float) -> None:
         """Send a setpoint; enter OFFBOARD once they have streamed long enough."""

@@ -11,10 +11,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 import pytest
 import yaml
 from conftest import CONFIGS, ROOT
+
+from agents.config import load
 
 pytestmark = pytest.mark.slow
 
@@ -57,9 +60,39 @@ def test_launch_flies_the_paper_fleet_and_reports_metrics(tmp_path) -> None:
         t = mavutil.mavlink_connection(str(out / "tlogs" / f"vehicle-{sysid}.tlog"))
         msg = t.recv_match(type="GLOBAL_POSITION_INT")
         assert msg is not None and msg.get_srcSystem() == sysid
+    # the whole flight, landing included: agent 6's slot is 2 m above agent 7's, and PX4 lands
+    # straight down, so agent 6 steps aside first; no two vehicles ever touch
+    tracks = _tlog_tracks(out, 7)
+    d67 = np.linalg.norm(tracks[5][-1, :2] - tracks[6][-1, :2])
+    assert d67 > 0.75, d67  # 2 × 0.25 m bodies + 0.3 m, less the mock's 5 cm on the ground
+    n = min(len(tr) for tr in tracks)
+    q = np.stack([tr[:n] for tr in tracks], axis=1)
+    gaps = np.linalg.norm(q[:, :, None] - q[:, None], axis=3) + np.eye(7) * 1e9
+    assert gaps.min() > 0.5, gaps.min()
     assert (out / "logs" / "agent-1.log").stat().st_size > 0
     assert yaml.safe_load((out / "config.yaml").read_text())["fleet"]["name"]
     assert _children_gone(_descendants_of_run(out))
+
+
+def _tlog_tracks(out: Path, n: int) -> list[np.ndarray]:
+    """Each vehicle's GLOBAL_POSITION_INT in the fleet frame, on a common 0.1 s grid."""
+    from pymavlink import mavutil
+
+    from agents.frames import geodetic_to_enu
+
+    d = load(out / "config.yaml").fleet.datum
+    raw = []
+    for sysid in range(1, n + 1):
+        t = mavutil.mavlink_connection(str(out / "tlogs" / f"vehicle-{sysid}.tlog"))
+        ts, ps = [], []
+        while (m := t.recv_match(type="GLOBAL_POSITION_INT")) is not None:
+            ts.append(m._timestamp)
+            ps.append(geodetic_to_enu(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3,
+                                      d.lat_deg, d.lon_deg, d.alt_m))
+        raw.append((np.array(ts), np.array(ps)))
+    grid = np.arange(max(r[0][0] for r in raw), min(r[0][-1] for r in raw), 0.1)
+    return [np.stack([np.interp(grid, ts, ps[:, k]) for k in range(3)], axis=1)
+            for ts, ps in raw]
 
 
 def test_invalid_config_is_refused_before_anything_starts(tmp_path) -> None:
