@@ -96,7 +96,6 @@ class AgentRuntime:
         self.sent_u: np.ndarray | None = None  # the setpoint sent in this period, if any
         self.nbr_age_s = -1.0  # the oldest neighbour datum used in this period
         self.was_offboard = False
-        self.takeoff_from_z = 0.0  # the vehicle's z when it took off (ENU m)
         self.clearing_until: float | None = None  # landing: stepping aside until then
         # landing beside another drone: bodies apart by 0.3 m more than contact
         self.land_clearance_m = 2.0 * cfg.agents[self.index].body_radius_m + 0.3
@@ -236,15 +235,12 @@ class AgentRuntime:
                             f"home={tel.home_set})")
         elif s is Lifecycle.ARMED:
             if tel.armed:
-                self.link.takeoff(max(1.0, float(self.start[2])))
-                # PX4's altitude estimate may sit tens of cm off the datum (SIH: baro and GPS
-                # noise), and takeoff altitude is above home: judge the climb, not the altitude
-                self.takeoff_from_z = float(tel.pos_enu_m[2])
+                self.link.takeoff(max(1.0, float(self.start[2])))  # fleet-ENU altitude
                 self._enter(Lifecycle.TAKEOFF)
             elif in_state > 5.0:
                 self._fault(f"arming refused (result {self.link.results.get('arm')})")
         elif s is Lifecycle.TAKEOFF:
-            up = tel.pos_enu_m[2] - self.takeoff_from_z >= max(1.0, float(self.start[2])) - 0.35
+            up = tel.pos_enu_m[2] >= max(1.0, float(self.start[2])) - 0.35
             if up and tel.mode == "AUTO.LOITER":
                 self._enter(Lifecycle.HOLD)
             elif in_state > 60.0:

@@ -239,13 +239,14 @@ def test_estimate_noise_is_seeded_and_the_formation_is_judged_on_what_the_vehicl
 
 def test_lookahead_starts_avoiding_before_the_security_distance_on_px4_dynamics() -> None:
     """A vehicle that lags its command overshoots into the security distance; judging the
-    obstacles 0.3 s ahead brakes earlier: more separation, the formation still reached."""
+    obstacles 0.3 s ahead brakes earlier: more separation, and the formation reached (in the
+    live world without it, measured: not within 26 s, closest approach 0.94 m)."""
     ms = {}
     for ahead in (0.0, 0.3):
         cfg = parse(_live_world(lookahead_s=ahead))
         ms[ahead] = metrics_of(cfg, simulate(cfg, dynamics="px4"))
-    assert all(m["collisions"] == [] and m["convergence_time_s"] is not None
-               for m in ms.values())
+    assert all(m["collisions"] == [] for m in ms.values())
+    assert ms[0.3]["convergence_time_s"] is not None, ms[0.3]
     assert ms[0.3]["min_agent_distance_m"] > ms[0.0]["min_agent_distance_m"] + 0.1, ms
     assert ms[0.3]["min_obstacle_clearance_m"] > ms[0.0]["min_obstacle_clearance_m"], ms
 

@@ -32,6 +32,7 @@ MODE_NAMES = {"READY": "AUTO.READY", "TAKEOFF": "AUTO.TAKEOFF", "HOLD": "AUTO.LO
 class MavsdkLink:
     def __init__(self, url: str, datum: tuple[float, float, float], system_id: int):
         self.url, self.datum, self.system_id = url, datum, system_id
+        self._home_amsl_m: float | None = None  # the vehicle's home, AMSL m, once reported
         self.telemetry = Telemetry()
         self.results: dict[str, int] = {}
         self._loop = asyncio.new_event_loop()
@@ -126,7 +127,9 @@ class MavsdkLink:
             self._touch()
 
     async def _watch_home(self) -> None:
-        async for _ in self.tel.subscribe_home():
+        async for h in self.tel.subscribe_home():
+            if math.isfinite(h.absolute_altitude_m):
+                self._home_amsl_m = float(h.absolute_altitude_m)
             self.telemetry.home_set = True
 
     async def _watchdog(self) -> None:
@@ -166,9 +169,15 @@ class MavsdkLink:
         self._submit("disarm", lambda: self.action.disarm())
 
     def takeoff(self, altitude_m: float | None = None) -> None:
+        """To fleet-ENU altitude `altitude_m` (above the datum), as the pymavlink link does.
+        MAVSDK sets MIS_TAKEOFF_ALT, metres above *home*, and PX4's home altitude is its own
+        estimate, which SIH puts tens of cm off the datum: converted with the home it reports."""
         async def go() -> None:
-            if altitude_m is not None:  # MIS_TAKEOFF_ALT: metres above home
-                await self.action.set_takeoff_altitude(float(altitude_m))
+            if altitude_m is not None:
+                above_home = float(altitude_m)
+                if self._home_amsl_m is not None:
+                    above_home = self.datum[2] + float(altitude_m) - self._home_amsl_m
+                await self.action.set_takeoff_altitude(max(above_home, 0.5))
             await self.action.takeoff()
 
         self._submit("takeoff", go)
