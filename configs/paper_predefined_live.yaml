@@ -6,11 +6,12 @@
 # lags its command by ~0.5 s (swept in `gcs sim --dynamics px4`): R_a = 1.6, λ = 2 1/s.
 # World and graph as in paper_predefined.yaml. For PX4's estimate errors (0.1-0.2 m per
 # vehicle, so up to ~0.6 m between two) the margins are wider than the seed's: agents'
-# ellipsoid a = b = 0.8 m (avoidance from 1.5 m side by side), R = 1.1 m from the columns, and
+# ellipsoid a = b = 0.8 m (avoidance from 1.5 m side by side), R = 1.0 m from the columns, and
 # obstacles are judged 0.3 s ahead (`lookahead_s`, beyond the seed). Swept with
 # `gcs sim configs/px4_sitl.yaml --monte-carlo 24 --noise --keep-start` (24 noise seeds):
 # 1 run with a true contact instead of 6 (a = 0.5 m, R = 0.9 m, no look-ahead), smallest
-# column clearance 0.61 m instead of 0.15 m.
+# column clearance 0.52 m instead of 0.15 m. R = 1.1 m would not fit the formation: agents 1,
+# 3, 4 and 5 end pressed against it and the error stays 0.053 m, over the 0.05 m tolerance.
 version: 1
 fleet:
   name: paper-predefined-live
@@ -30,7 +31,7 @@ control:
   predefined: {k_f: 1.0, tf_s: 20.0}
   finite: {k: 0.5}
   lambda: 2.0
-  security_distance_m: 1.1
+  security_distance_m: 1.0
   agent_ellipsoid: {a_m: 0.8, b_m: 0.8, c_m: 1.0, security: 1.6}
   lookahead_s: 0.3
   transition_s: 0.2

@@ -28,7 +28,7 @@ control:
   predefined: {k_f: 1.0, tf_s: 20.0}
   finite: {k: 0.5}
   lambda: 2.0
-  security_distance_m: 1.1
+  security_distance_m: 1.0
   agent_ellipsoid: {a_m: 0.8, b_m: 0.8, c_m: 1.0, security: 1.6}
   lookahead_s: 0.3
   transition_s: 0.2

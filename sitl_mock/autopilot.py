@@ -105,29 +105,25 @@ class Autopilot:
         """A COMMAND_LONG/INT for the autopilot; returns the MAV_RESULT to acknowledge."""
         if cmd == CMD_COMPONENT_ARM_DISARM:
             return self._arm_disarm(p, pos, now_s)
+        # PX4 SITL (main, 2026) accepts NAV_TAKEOFF, NAV_LAND and RTL while disarmed too: the
+        # mode changes, the vehicle stays on the ground and says nothing; arming in
+        # AUTO.TAKEOFF then takes off (QGroundControl's flow). Measured in this project.
         if cmd == CMD_NAV_TAKEOFF:
-            if not self.armed:
-                self.say("Switching to Takeoff is currently not available", SEV_CRITICAL)
-                return TEMPORARILY_REJECTED
             alt = self.params["MIS_TAKEOFF_ALT"]
             if math.isfinite(p[6]):
                 alt = p[6] - self._alt0_amsl
             else:
-                self.say(f"Using default takeoff altitude: {alt:.1f} m")
+                if self.armed:
+                    self.say(f"Using default takeoff altitude: {alt:.1f} m")
             self.takeoff_alt_m = float(np.clip(alt, 0.5, 80.0))
             self._enter(Mode.AUTO_TAKEOFF, pos, now_s)
             return ACCEPTED
         if cmd == CMD_NAV_LAND:
-            if not self.armed:
-                self.say("Switching to Land is currently not available", SEV_CRITICAL)
-                return TEMPORARILY_REJECTED
             self._enter(Mode.AUTO_LAND, pos, now_s)
-            self.say("Landing at current position")
+            if self.armed:
+                self.say("Landing at current position")
             return ACCEPTED
         if cmd == CMD_NAV_RETURN_TO_LAUNCH:
-            if not self.armed:
-                self.say("Switching to Return is currently not available", SEV_CRITICAL)
-                return TEMPORARILY_REJECTED
             self._enter(Mode.AUTO_RTL, pos, now_s)
             return ACCEPTED
         if cmd == CMD_DO_SET_MODE:

@@ -126,7 +126,8 @@ def test_pymavlink_flies_the_stock_flow(backend: str) -> None:
 
 @pytest.mark.parametrize("backend", backends())
 def test_texts_go_only_to_a_link_that_sent_a_heartbeat(backend: str) -> None:
-    """PX4 (checked on SITL) says nothing on a link until it has heard a HEARTBEAT there."""
+    """PX4 (checked on SITL) says nothing on a link until it has heard a HEARTBEAT there; and
+    it takes a take-off command while disarmed as a mode change."""
     with running_vehicles(1, backend) as (ports, proc):
         c = mavutil.mavlink_connection(ports.client_url(0, "udpin:"), source_system=245,
                                        source_component=190)
@@ -138,21 +139,33 @@ def test_texts_go_only_to_a_link_that_sent_a_heartbeat(backend: str) -> None:
             while time.monotonic() < deadline:
                 c.recv_match(blocking=True, timeout=0.1)
 
-        def takeoff_texts() -> list[str]:
+        def arm_disarm_texts() -> list[str]:  # PX4 says "Armed/Disarmed by external command"
             drain(0.3)
-            c.mav.command_long_send(1, 1, 22, 0, *([math.nan] * 7))  # refused on the ground:
-            got, deadline = [], time.monotonic() + 2.0  # disarmed, so PX4 says why
-            while time.monotonic() < deadline:
-                m = c.recv_match(type="STATUSTEXT", blocking=True, timeout=0.2)
-                if m is not None:
-                    got.append(m.text)
+            got = []
+            for arm in (1, 0):
+                c.mav.command_long_send(1, 1, 400, 0, arm, 0, 0, 0, 0, 0, 0)
+                deadline = time.monotonic() + 1.5
+                while time.monotonic() < deadline:
+                    m = c.recv_match(type="STATUSTEXT", blocking=True, timeout=0.2)
+                    if m is not None:
+                        got.append(m.text.strip())
             return got
 
-        assert takeoff_texts() == []
+        drain(3.0)  # booted: arming is accepted
+        assert arm_disarm_texts() == []
         beats = _heartbeats(c)
         drain(1.5)
-        said = takeoff_texts()
+        said = arm_disarm_texts()
+        # PX4 also takes NAV_TAKEOFF while disarmed: the mode changes, nothing else (measured)
+        drain(0.3)
+        c.mav.command_long_send(1, 1, 22, 0, *([math.nan] * 7))
+        assert _ack(c, 22) == 0
+        hb = _wait(c, lambda m: m.get_srcSystem() == 1 and (m.custom_mode >> 24) == 2, 3,
+                   "HEARTBEAT")
         beats.set()
         c.close()
         assert proc.poll() is None
-        assert said, "no STATUSTEXT after a HEARTBEAT"
+        assert "Armed by external command" in said, said
+        assert "Disarmed by external command" in said, said
+        assert hb is not None and (hb.custom_mode >> 16) & 0xFF == 4, "not in AUTO.TAKEOFF"
+        assert not hb.base_mode & 128, "armed by a take-off command"

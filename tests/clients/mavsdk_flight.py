@@ -39,7 +39,10 @@ async def fly(url: str) -> dict:
             if p.relative_altitude_m > 2.0:
                 break
         out["takeoff_alt_m"] = p.relative_altitude_m
-        start = p
+        async for mode in tel.subscribe_flight_mode():  # take-off done: PX4 holds (loiters)
+            if mode == FlightMode.HOLD:
+                break
+        start = await tel.position()
         await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
         await off.start()
         await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 0.0))  # 1 m/s north
