@@ -31,7 +31,7 @@ from agents.config import FleetConfig
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
-from agents.control.tasks import choose, nearest_agent, nearest_fixed
+from agents.control.tasks import Attention
 from agents.ports import NeighbourBus, VehicleLink
 from agents.wire import (
     FLAG_AVOIDING,
@@ -72,6 +72,9 @@ class AgentRuntime:
         self.static = agent.static
         self.params = control_params(cfg)
         self.obstacles = ObstacleSet(obstacle_shapes(cfg))
+        p = self.params
+        self.attention = Attention(self.obstacles, p.security_m, p.semi_axes_m,
+                                   p.agent_security, p.sensing_range_m)
         adj = graph_adjacency(cfg).tocsr()
         row = slice(adj.indptr[self.index], adj.indptr[self.index + 1])
         self.neighbours = [cfg.ids[j] for j in adj.indices[row]]
@@ -383,10 +386,8 @@ class AgentRuntime:
             op, ok, keys = np.zeros((1, 0, 3)), np.zeros((1, 0), bool), np.zeros((1, 0), int)
         p = self.params
         seen = pos + ahead * tel.vel_enu_m_s[None, :] if ahead > 0.0 else pos
-        chosen = choose(
-            nearest_fixed(seen, self.obstacles, p.security_m, p.sensing_range_m),
-            nearest_agent(seen, op, ok, keys, np.array([self.key_of[self.agent_id]]),
-                          p.semi_axes_m, p.agent_security, p.sensing_range_m))
+        chosen = self.attention.attend(seen, op, ok, keys,
+                                       np.array([self.key_of[self.agent_id]]))
         gate = np.array([0.0 if (paused or self.static) else 1.0])
         self.ctrl, out = control_step(p, self.ctrl, t, qv, nb, wt, chosen, gate)
         self.h = float(out.h[0])

@@ -21,7 +21,7 @@ from agents.config import FleetConfig
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
-from agents.control.tasks import Chosen, choose, nearest_agent, nearest_fixed
+from agents.control.tasks import Attention, Chosen
 from sitl_mock.dynamics import make_dynamics
 from sitl_mock.noise import EstimateNoise
 
@@ -62,30 +62,24 @@ def nearby_agents(pos: FloatArray, sensing_range_m: float) -> tuple[FloatArray, 
     return pos[idx], valid, idx.astype(np.int64)
 
 
-class _AllPairs:
-    """Precomputed all-pairs index for small fleets (saves rebuilding it every period)."""
-
-    def __init__(self, n: int, n_fixed: int):
-        self.valid = ~np.eye(n, dtype=bool)
-        self.key = np.broadcast_to(n_fixed + np.arange(n, dtype=np.int64), (n, n))
+def attention_for(shapes: ObstacleSet, params) -> Attention:
+    """The candidate search of the live agents, for these obstacles and parameters."""
+    return Attention(shapes, params.security_m, params.semi_axes_m, params.agent_security,
+                     params.sensing_range_m)
 
 
-def candidates_for(pos: FloatArray, shapes: list, params, keys: NDArray[np.int64],
-                   pairs: _AllPairs | None, vel: FloatArray | None = None) -> Chosen:
+def candidates_for(pos: FloatArray, attention: Attention, params, keys: NDArray[np.int64],
+                   vel: FloatArray | None = None) -> Chosen:
     """What each agent attends to; with `params.lookahead_s` > 0 (and `vel`, the velocities
-    the agents report), judged at the positions that far ahead, as the live agent does."""
-    n_fixed = shapes.k
+    the agents report), judged at the positions that far ahead, as the live agent does. Small
+    fleets: every agent senses every other; large ones: the NEARBY_K nearest (k-d tree)."""
     if params.lookahead_s > 0.0 and vel is not None:
         pos = pos + params.lookahead_s * vel
-    fixed = nearest_fixed(pos, shapes, params.security_m, params.sensing_range_m)
-    if pairs is not None:
-        other, valid, other_key = pos[None], pairs.valid, pairs.key
-    else:
-        other, valid, idx = nearby_agents(pos, params.sensing_range_m)
-        other_key = n_fixed + idx
-    agents = nearest_agent(pos, other, valid, other_key, n_fixed + keys,
-                           params.semi_axes_m, params.agent_security, params.sensing_range_m)
-    return choose(fixed, agents)
+    if pos.shape[0] <= ALL_PAIRS_MAX_N:
+        return attention.attend_all(pos)
+    n_fixed = attention.obstacles.k
+    other, valid, idx = nearby_agents(pos, params.sensing_range_m)
+    return attention.attend(pos, other, valid, n_fixed + idx, n_fixed + keys)
 
 
 def simulate(
@@ -121,7 +115,7 @@ def simulate(
     any_static = bool(static.any())
     nbr_idx, nbr_w = neighbour_table(graph_adjacency(cfg))
     keys = np.arange(n, dtype=np.int64)
-    pairs = _AllPairs(n, shapes.k) if n <= ALL_PAIRS_MAX_N else None
+    attention = attention_for(shapes, params)
 
     noise = EstimateNoise(n, seed=noise_seed) if noise_seed is not None else None
     ctrl = ControllerState.initial(n)
@@ -147,7 +141,7 @@ def simulate(
             vel = None
             if params.lookahead_s > 0.0:  # what the vehicles report: PX4's estimate
                 vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
-            cand = candidates_for(pos, shapes, params, keys, pairs, vel)
+            cand = candidates_for(pos, attention, params, keys, vel)
             ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
             u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
             h = out.h

@@ -89,3 +89,74 @@ def test_choose_ranks_kinds_by_margin() -> None:
     best = choose(fixed, ag)
     assert best.key[0] == 7
     assert choose(fixed).key[0] == 0
+
+
+# ----- the one-pass search (Attention) against the general functions -----------------------
+def _world(draw_kinds: list[int], rng: np.random.Generator) -> list:
+    """Columns (some bounded in z) and spheres, plus a box when kind 2 is drawn (no one pass)."""
+    from agents.control.obstacles import Sphere, box
+
+    shapes = []
+    for kind in draw_kinds:
+        c = rng.uniform(-3, 3, 2)
+        if kind == 0:
+            shapes.append(column(tuple(c), rng.uniform(0.1, 0.5)))
+        elif kind == 1:
+            shapes.append(column(tuple(c), rng.uniform(0.1, 0.5), 0.0, rng.uniform(2.0, 5.0)))
+        elif kind == 3:
+            shapes.append(Sphere((*c, rng.uniform(0, 3)), rng.uniform(0.1, 0.6)))
+        else:
+            shapes.append(box((*c, 0.0), (*(c + 0.5), 2.0)))
+    return shapes
+
+
+def _same_choice(a, b) -> None:
+    np.testing.assert_array_equal(a.key, b.key)
+    np.testing.assert_allclose(a.margin, b.margin, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(a.e_o, b.e_o, rtol=1e-9, atol=1e-12)
+    sensed = a.key >= 0
+    np.testing.assert_allclose(a.jac[sensed], b.jac[sensed], rtol=1e-7, atol=1e-12)
+
+
+@given(st.lists(st.sampled_from([0, 1, 2, 3]), max_size=5), st.integers(1, 9),
+       st.integers(0, 2**31), st.sampled_from(["spread", "packed", "coincident", "nan"]))
+def test_one_pass_search_matches_the_general_functions(kinds, n, seed, layout) -> None:
+    """`Attention` gives what choose(nearest_fixed, nearest_agent) gives, for every agent seeing
+    every other (the simulator) and for per-agent beacon sets (the live agent): points inside
+    columns and spheres, beyond a bounded column's end, coincident agents, out of range, NaN."""
+    from agents.control.tasks import Attention
+
+    rng = np.random.default_rng(seed)
+    shapes = _world(kinds, rng)
+    span = {"spread": 4.0, "packed": 0.6, "coincident": 0.0, "nan": 4.0}[layout]
+    pos = rng.uniform(-span, span, (n, 3)) + np.array([0.0, 0.0, 1.5])
+    if layout == "coincident" and n > 1:
+        pos[1] = pos[0]
+    if layout == "nan":
+        pos[rng.integers(n)] = np.nan
+    att = Attention(shapes, 0.4, AXES, 0.8, 3.0)
+    k = len(shapes)
+    keys = k + np.arange(n)
+    ref = att._general(pos, pos[None], ~np.eye(n, dtype=bool),
+                       np.broadcast_to(keys, (n, n)), keys)
+    _same_choice(att.attend_all(pos), ref)
+    # the live agent's form: own slots per agent, some empty
+    m = max(n - 1, 1)
+    other = pos[rng.integers(0, n, (n, m))]
+    valid = rng.random((n, m)) < 0.7
+    okey = k + rng.integers(0, n, (n, m))
+    _same_choice(att.attend(pos, other, valid, okey, keys),
+                 att._general(pos, other, valid, okey, keys))
+    # no beacon at all
+    none = np.zeros((n, 0, 3)), np.zeros((n, 0), bool), np.zeros((n, 0), np.int64)
+    _same_choice(att.attend(pos, *none, keys), att._general(pos, *none, keys))
+
+
+def test_one_pass_search_is_taken_in_the_seed_world() -> None:
+    """The paper's columns go through the one pass (not the general fallback)."""
+    from agents.control.tasks import Attention
+
+    att = Attention([column((4, 6), 0.2), column((6, 2), 0.2)], 0.5, AXES, 1.0, 3.0)
+    assert att.fused
+    assert not Attention([column((0, 0), 0.2), *_world([2], np.random.default_rng(0))],
+                         0.5, AXES, 1.0, 3.0).fused

@@ -21,8 +21,8 @@ changes identity.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,9 +34,9 @@ _X_AXIS = np.array([1.0, 0.0, 0.0])
 _X_AXIS.setflags(write=False)
 
 
-@dataclass(frozen=True)
-class Chosen:
-    """The one obstacle each agent attends to."""
+class Chosen(NamedTuple):
+    """The one obstacle each agent attends to. (A NamedTuple: immutable, and built every
+    control period at a fraction of a frozen dataclass's cost.)"""
 
     key: NDArray[np.int64]  # (N,) −1 when nothing is sensed
     e_o: FloatArray  # (N,) task error (inf when nothing is sensed)
@@ -117,6 +117,26 @@ def nearest_agent(
                   jac=np.where(sensed_j[:, None], jac, _X_AXIS), margin=margin)
 
 
+_COINCIDENT = -np.sqrt(1.0 - 1e-12)  # ρ of dᵀEd = 1e-12: agents at one point
+
+
+def _min_max(a: FloatArray) -> tuple[float, float]:
+    """(min, max) of a 1-D array; through a list when it is short (two numpy reductions cost
+    more than the list). Callers pass arrays without NaN, or treat a NaN answer as a miss."""
+    if a.shape[0] <= 32:
+        v = a.tolist()
+        return min(v), max(v)
+    return float(a.min()), float(a.max())
+
+
+@lru_cache(maxsize=64)
+def _row_starts(n: int, m: int) -> NDArray[np.int64]:
+    """Where each row starts in a flattened (n, m) array."""
+    r = np.arange(n) * m
+    r.setflags(write=False)
+    return r
+
+
 @lru_cache(maxsize=16)
 def _rows(n: int) -> NDArray[np.int64]:
     r = np.arange(n)
@@ -147,3 +167,155 @@ def choose(*options: Chosen) -> Chosen:
             margin=np.where(take, other.margin, best.margin),
         )
     return best
+
+
+FUSED_MAX_ROWS = 64  # above this the per-call overhead no longer dominates: the general path,
+# whose (N, K) column pass and (N, M) agent pass do less work per element, is faster
+
+
+class Attention:
+    """What each agent attends to: `choose(nearest_fixed(...), nearest_agent(...))`, fixed
+    obstacles and other agents together.
+
+    When every fixed obstacle is a column or a sphere (the seed's worlds and the common case)
+    both kinds are ranked in one pass over one (N, K+M) table: a column or sphere k is the
+    point q_o,k with the weights (1, 1, 0) or (1, 1, 1) on d², an agent the same with the
+    ellipsoid's E (16), and the margins of both are (copysign(√|dᵀWd + α|) − β)/γ with α = 0,
+    β = r + R, γ = R for obstacles (ρ − R, (13)–(15)) and α = −1, β = γ = R_a for agents (16).
+    The simulator's hot path for small fleets (at most FUSED_MAX_ROWS rows); the live agent
+    calls the same. Anything the one pass does not cover (a polygon prism, a box, a point inside
+    a column or sphere, or level with a bounded column's end) and large fleets go through the
+    general functions; a test holds the two to the same answers.
+    """
+
+    def __init__(self, obstacles: ObstacleSet | Sequence, security_m: float,
+                 semi_axes_m: tuple[float, float, float], agent_security: float,
+                 sensing_range_m: float):
+        self.obstacles = obstacles if isinstance(obstacles, ObstacleSet) \
+            else ObstacleSet(list(obstacles))
+        self.security_m, self.semi_axes_m = float(security_m), tuple(semi_axes_m)
+        self.agent_security, self.sensing_range_m = float(agent_security), float(sensing_range_m)
+        obs = self.obstacles
+        k = obs.k
+        self.fused = not obs._other  # only columns and spheres
+        centre = np.zeros((k, 3))
+        weight = np.zeros((k, 3))
+        radius = np.zeros(k)
+        for i, c, r in zip(obs._circ_idx, obs._circ_c, obs._circ_r, strict=True):
+            centre[i, :2], weight[i] = c, (1.0, 1.0, 0.0)
+            radius[i] = r
+        for i, c, r in zip(obs._sph_idx, obs._sph_c, obs._sph_r, strict=True):
+            centre[i], weight[i], radius[i] = c, (1.0, 1.0, 1.0), r
+        self._z_lo, self._z_hi = obs._z_lo, obs._z_hi
+        self._k = k
+        self._fixed_pts = centre
+        a, b, c = self.semi_axes_m
+        e = np.array([1.0 / a**2, 1.0 / b**2, 1.0 / c**2])
+        rs, ra = self.security_m, self.agent_security
+        # per candidate: metric weights, range weights, α, β, 1/γ, floor of ρ, range² threshold
+        self._fixed = (weight, weight, np.zeros(k), radius + rs, np.full(k, 1.0 / rs),
+                       np.full(k, -np.inf), np.square(sensing_range_m + radius))
+        self._agent = (e, np.ones(3), -1.0, ra, 1.0 / ra, 0.5 * ra, sensing_range_m**2)
+        self._tables: dict[int, tuple] = {}
+        self._all_pairs: dict[int, tuple] = {}
+
+    def _table(self, m: int) -> tuple:
+        """Per-candidate constants for K fixed obstacles then m agent slots."""
+        got = self._tables.get(m)
+        if got is None:
+            fw, fr, fa, fb, fg, flo, fthr = self._fixed
+            aw, ar, aa, ab, ag, alo, athr = self._agent
+            wstack = np.stack([np.vstack([fw, np.tile(aw, (m, 1))]),
+                               np.vstack([fr, np.tile(ar, (m, 1))])])[:, None]  # (2,1,K+m,3)
+            alpha = np.concatenate([fa, np.full(m, aa)])
+            # gathered per chosen candidate: metric weights (3), β, floor of ρ
+            row = np.column_stack([wstack[0, 0], np.concatenate([fb, np.full(m, ab)]),
+                                   np.concatenate([flo, np.full(m, alo)])])
+            got = (wstack, alpha, np.concatenate([fb, np.full(m, ab)]),
+                   np.concatenate([fg, np.full(m, ag)]), np.concatenate([fthr, np.full(m, athr)]),
+                   row)
+            for arr in got:
+                arr.setflags(write=False)
+            self._tables[m] = got
+        return got
+
+    def attend_all(self, pos_enu_m: FloatArray) -> Chosen:
+        """Every agent of pos (N,3) senses every other (agent i has key K + i)."""
+        n = pos_enu_m.shape[0]
+        got = self._all_pairs.get(n)
+        if got is None:
+            alpha = self._table(n)[1]
+            pen = np.where(np.eye(n, dtype=bool), np.inf, alpha[self._k:])
+            pen = np.concatenate([np.broadcast_to(alpha[:self._k], (n, self._k)), pen], axis=1)
+            valid = ~np.eye(n, dtype=bool)
+            keys = np.broadcast_to(self._k + np.arange(n, dtype=np.int64), (n, n))
+            for arr in (pen, valid):
+                arr.setflags(write=False)
+            pts = np.concatenate([self._fixed_pts, np.zeros((n, 3))])[None]  # agents: per call
+            got = self._all_pairs[n] = (pen, valid, keys, self._k + _rows(n), pts)
+        pen, valid, keys, self_key, pts = got
+        if not self.fused or n > FUSED_MAX_ROWS:
+            return self._general(pos_enu_m, pos_enu_m[None], valid, keys, self_key)
+        pts[0, self._k:] = pos_enu_m  # read at once, never handed out
+        return self._fused(pos_enu_m, pts, pen, None, n, self_key, valid, keys)
+
+    def attend(self, pos_enu_m: FloatArray, other_pos_enu_m: FloatArray,
+               other_valid: NDArray[np.bool_], other_key: NDArray[np.int64],
+               self_key: NDArray[np.int64]) -> Chosen:
+        """As `nearest_agent` takes them: pos (N,3), other (N,M,3) or (1,M,3) with valid (N,M)
+        and keys (N,M), self_key (N,)."""
+        n, m = pos_enu_m.shape[0], other_pos_enu_m.shape[1]
+        if not self.fused or n > FUSED_MAX_ROWS:
+            return self._general(pos_enu_m, other_pos_enu_m, other_valid, other_key, self_key)
+        rows_other = other_pos_enu_m.shape[0]
+        fixed = np.broadcast_to(self._fixed_pts, (rows_other, self._k, 3))
+        pts = np.concatenate([fixed, other_pos_enu_m], axis=1)
+        alpha = self._table(m)[1]
+        pen = np.where(np.concatenate([np.ones((n, self._k), bool), other_valid], axis=1),
+                       alpha, np.inf)
+        keys = np.concatenate([np.broadcast_to(_rows(self._k), (n, self._k)), other_key], axis=1)
+        return self._fused(pos_enu_m, pts, pen, keys, m, self_key, other_valid, other_key)
+
+    def _general(self, pos, other, valid, other_key, self_key) -> Chosen:
+        return choose(
+            nearest_fixed(pos, self.obstacles, self.security_m, self.sensing_range_m),
+            nearest_agent(pos, other, valid, other_key, self_key, self.semi_axes_m,
+                          self.agent_security, self.sensing_range_m))
+
+    def _fused(self, pos, pts, pen, keys, m, self_key, valid, other_key) -> Chosen:
+        k = self._k
+        if pts.shape[1] == 0:  # no obstacles and no other agent
+            return Chosen.none(pos.shape[0])
+        if self._z_lo > -np.inf or self._z_hi < np.inf:  # some column is bounded in z
+            z_lo, z_hi = _min_max(pos[:, 2])
+            if not (z_lo > self._z_lo and z_hi < self._z_hi):  # (a NaN falls back too)
+                return self._general(pos, pts[:, k:], valid, other_key, self_key)
+        wstack, _, beta, inv_g, thr, row = self._table(m)
+        d = pos[:, None, :] - pts  # (N, K+m, 3)
+        both = np.vecdot((d * d)[None], wstack)  # (2, N, K+m): dᵀWd, and the range metric
+        x = np.where(both[1] <= thr, both[0] + pen, np.inf)  # inf: not sensed (never NaN)
+        raw = np.copysign(np.sqrt(np.abs(x)), x)
+        margin = (raw - beta) * inv_g
+        j = margin.argmin(axis=1)
+        n = pos.shape[0]
+        flat = _row_starts(n, d.shape[1]) + j  # (row, j) in the flattened (N, K+m) tables
+        m_j = margin.ravel()[flat]
+        lo_j, hi_j = _min_max(m_j)  # m_j has no NaN: unsensed candidates are inf
+        # a margin of −1 or less is contact: on or inside a column or sphere → the general path
+        if lo_j <= -1.0 and k and margin[:, :k].min() <= -1.0:
+            return self._general(pos, pts[:, k:], valid, other_key, self_key)
+        raw_j, d_j, c = raw.ravel()[flat], d.reshape(-1, 3)[flat], row[j]
+        key = j if keys is None else keys.ravel()[flat]
+        if lo_j <= -1.0 and raw_j.min() <= _COINCIDENT:  # dᵀEd − 1 = −1 at d = 0
+            coincident = (d_j * d_j).sum(axis=1) < 1e-18
+            sign = np.where(self_key > key, 1.0, -1.0)
+            d_j = np.where(coincident[:, None], np.stack(
+                [sign * 1e-9, np.zeros(n), np.zeros(n)], axis=1), d_j)
+        den = np.maximum(raw_j, c[:, 4])
+        jac = d_j * c[:, :3] / den[:, None]
+        e_o = den - c[:, 3]
+        if hi_j < np.inf:
+            return Chosen(key, e_o, jac, m_j)
+        sensed = m_j < np.inf
+        return Chosen(key=np.where(sensed, key, -1), e_o=e_o,
+                      jac=np.where(sensed[:, None], jac, _X_AXIS), margin=m_j)
