@@ -16,8 +16,8 @@ with N = 1 and its neighbours' beacons. Composition per period:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Literal
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,8 +57,7 @@ class ControlParams:
     lookahead_s: float  # obstacles judged at the positions this far ahead (0: the seed)
 
 
-@dataclass(frozen=True)
-class ControllerState:
+class ControllerState(NamedTuple):
     e_v0: FloatArray  # (N,3) latched at t0 (predefined law)
     transition: TransitionState
     active_key: NDArray[np.int64]  # (N,) attended obstacle, −1 none
@@ -66,6 +65,8 @@ class ControllerState:
     offset: FloatArray  # (N,3) hand-over jump being faded out
     offset_t_s: FloatArray  # (N,) when that fade began
     stepped: NDArray[np.bool_]  # (N,) has run at least one period
+    fade_until_s: float = -np.inf  # every fade has ended by then
+    all_stepped: bool = False  # every row has run at least one period
 
     @staticmethod
     def initial(n: int) -> ControllerState:
@@ -82,11 +83,10 @@ class ControllerState:
 
 def latch_start(state: ControllerState, e_v0: FloatArray) -> ControllerState:
     """Latch e_v(0) at the common start t0 (32)."""
-    return replace(state, e_v0=np.array(e_v0, dtype=np.float64))
+    return state._replace(e_v0=np.array(e_v0, dtype=np.float64))
 
 
-@dataclass(frozen=True)
-class StepOutput:
+class StepOutput(NamedTuple):
     u: FloatArray  # (N,3) the velocity command, ENU m/s, saturated
     u_c: FloatArray  # (N,3) the formation velocity alone
     e_v: FloatArray  # (N,3) consensus error (23)
@@ -123,34 +123,42 @@ def control_step(
         u_c = u_c * formation_gate[:, None]
 
     has = chosen.key >= 0
-    e_o = np.where(has, chosen.e_o, 0.0)
+    n_has = np.count_nonzero(has)
     tr, h = transition_update(state.transition, has & (chosen.e_o < 0.0), t_s, params.t_d_s)
-    h = np.where(has, h, 0.0)
-    u_formula = hierarchical_velocity(u_c, chosen.jac, e_o, h, params.lam, params.one_sided)
+    if tr.idle_at(t_s):  # h = 0 everywhere: exactly u_c
+        u_formula, h = u_c, tr.target
+    else:
+        if n_has < has.shape[0]:
+            h = np.where(has, h, 0.0)
+        e_o = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, 0.0)
+        u_formula = hierarchical_velocity(u_c, chosen.jac, e_o, h, params.lam, params.one_sided)
 
-    switched = state.stepped & (chosen.key != state.active_key)
-    offset, offset_t = state.offset, state.offset_t_s
+    switched = chosen.key != state.active_key
+    if not state.all_stepped:
+        switched &= state.stepped
+    offset, offset_t, fade_until = state.offset, state.offset_t_s, state.fade_until_s
     if np.count_nonzero(switched):
         offset = np.where(switched[:, None], state.last_u_raw - u_formula, offset)
         offset_t = np.where(switched, t_s, offset_t)
-    fading = t_s - offset_t < params.handover_s
-    if np.count_nonzero(fading):
+        fade_until = t_s + params.handover_s
+    if t_s < fade_until:
         frac = np.clip((t_s - offset_t) / params.handover_s, 0.0, 1.0)
+        fading = t_s - offset_t < params.handover_s
         fade = np.where(fading, 0.5 * (1.0 + np.cos(np.pi * frac)), 0.0)
         u_raw = u_formula + fade[:, None] * offset
         offset = np.where(fading[:, None], offset, 0.0)
     else:
         u_raw = u_formula
-        if np.count_nonzero(state.offset):
+        if state.fade_until_s > -np.inf:  # the last fade has ended: drop its offsets
             offset = np.zeros_like(state.offset)
+            fade_until = -np.inf
 
     u_raw, bad = sanitize(u_raw)
     u = params.limits.saturate(u_raw)
     new_state = ControllerState(
-        e_v0=state.e_v0, transition=tr, active_key=chosen.key, last_u_raw=u_raw,
-        offset=offset, offset_t_s=offset_t,
-        stepped=state.stepped if np.count_nonzero(~state.stepped) == 0
-        else np.ones_like(state.stepped),
+        state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
+        state.stepped if state.all_stepped else np.ones_like(state.stepped),
+        fade_until, True,
     )
-    return new_state, StepOutput(u=u, u_c=u_c, e_v=e_v, h=h, key=chosen.key,
-                                 e_o=np.where(has, chosen.e_o, np.inf), invalid=bad)
+    e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
+    return new_state, StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad)

@@ -14,6 +14,8 @@ is not held back at the security distance.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -29,13 +31,13 @@ def hierarchical_velocity(
     one_sided: bool = False,
 ) -> FloatArray:
     """u (N,3) from the formation velocity u_c (N,3), J (N,3), e_o (N,), h (N,) in [0, 1]."""
-    if not np.count_nonzero(h > 0.0):
+    if not np.count_nonzero(h):
         return u_c  # exactly u_c: the velocity is continuous when avoidance switches
-    jj = np.einsum("nk,nk->n", jac, jac)
-    jpinv = jac / np.maximum(jj, 1e-300)[:, None]
-    e_o_dot = -lam * e_o
-    correction = e_o_dot - np.einsum("nk,nk->n", jac, u_c)
+    jj = np.vecdot(jac, jac)
+    correction = -lam * e_o - np.vecdot(jac, u_c)  # ė_o − J u_c
     if one_sided:
         correction = np.maximum(correction, 0.0)
-    weight = np.where(h > 0.0, h * correction, 0.0)
-    return u_c + weight[:, None] * jpinv
+    coef = h * correction / np.maximum(jj, 1e-300)  # h (ė_o − J u_c) / (J Jᵀ)
+    if not math.isfinite(coef.sum()):  # a row with h = 0 must not take a NaN from its J
+        coef = np.where(h > 0.0, coef, 0.0)
+    return u_c + coef[:, None] * jac

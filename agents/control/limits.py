@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,7 +46,7 @@ class VelocityLimits:
         cap(-u[:, 2], self.max_down_m_s)
         return f
 
-    @property
+    @cached_property
     def any(self) -> bool:
         return any(x is not None for x in (self.max_speed_m_s, self.max_horizontal_m_s,
                                            self.max_axis_m_s, self.max_up_m_s, self.max_down_m_s))

@@ -8,7 +8,7 @@ t_d·|target − h|, so the slope |ḣ| never exceeds π/(2 t_d) however often t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,18 +16,22 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class TransitionState:
+class TransitionState(NamedTuple):
     target: FloatArray  # (N,) 0.0 or 1.0
     h_start: FloatArray  # (N,) value of h when the current ramp began
     t_start_s: FloatArray  # (N,) when it began
     duration_s: FloatArray  # (N,) how long it lasts
     settled_after_s: float = -np.inf  # every ramp has ended by then (h == target)
+    any_target: bool = False  # some agent's target is 1 (else, once settled, h is all 0)
 
     @staticmethod
     def initial(n: int) -> TransitionState:
         z = np.zeros(n)
         return TransitionState(z.copy(), z.copy(), np.full(n, -np.inf), np.zeros(n))
+
+    def idle_at(self, t_s: float) -> bool:
+        """h is 0 for every agent at t_s (no ramp running, none wanted)."""
+        return not self.any_target and t_s >= self.settled_after_s
 
 
 def transition_value(state: TransitionState, t_s: float) -> FloatArray:
@@ -45,10 +49,12 @@ def transition_update(
 ) -> tuple[TransitionState, FloatArray]:
     """Advance to time t_s with the avoidance task wanted (`active`) or not; returns (state, h)."""
     h_now = transition_value(state, t_s)
-    new_target = active.astype(np.float64)
-    flip = new_target != state.target
+    if not state.any_target and not np.count_nonzero(active):
+        return state, h_now  # none wanted, none wanted before: nothing flips
+    flip = active != state.target  # bool against 0.0 / 1.0
     if not np.count_nonzero(flip):
         return state, h_now
+    new_target = active.astype(np.float64)
     duration = t_d_s * np.abs(new_target - h_now)
     t_start = np.where(flip, t_s, state.t_start_s)
     dur = np.where(flip, duration, state.duration_s)
@@ -58,5 +64,6 @@ def transition_update(
         t_start_s=t_start,
         duration_s=dur,
         settled_after_s=max(state.settled_after_s, t_s + float(duration[flip].max())),
+        any_target=bool(np.count_nonzero(active)),
     )
     return state, h_now
