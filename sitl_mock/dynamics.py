@@ -81,7 +81,15 @@ def _check_step(state: VehicleState, cmd: ArrayLike, dt_s: float) -> NDArray:
     if cmd_a.shape != state.pos_enu_m.shape:
         raise ValueError(f"vel_cmd_enu_m_s must have shape {state.pos_enu_m.shape}, "
                          f"got {cmd_a.shape}")
+    if math.isfinite(cmd_a.sum()):  # the common case; a NaN or ±inf makes the sum non-finite
+        return cmd_a
     return np.where(np.isfinite(cmd_a), cmd_a, 0.0)
+
+
+def _frozen(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`_ro` for an array this module has just made and nobody else holds: no copy."""
+    a.flags.writeable = False
+    return a
 
 
 def _norm_scale(x: NDArray, y: NDArray, limit: float | None) -> NDArray:
@@ -156,8 +164,8 @@ class IdealIntegrator:
 
     def step(self, state: VehicleState, vel_cmd_enu_m_s: NDArray, dt_s: float) -> VehicleState:
         """Advance dt_s (s) with the commanded velocity (N, 3) m/s ENU held."""
-        cmd = _check_step(state, vel_cmd_enu_m_s, dt_s)
-        return VehicleState(_ro(state.pos_enu_m + cmd * dt_s), _ro(cmd), {})
+        cmd = _check_step(state, vel_cmd_enu_m_s, dt_s)  # a fresh array
+        return VehicleState(_frozen(state.pos_enu_m + cmd * dt_s), _frozen(cmd), {})
 
 
 @dataclass(frozen=True)
