@@ -104,6 +104,43 @@ def main() -> None:
     best = min(_timed(lambda: simulate(cfg)) for _ in range(3))
     print(f"paper run (7 agents, 8 s, dt 1 ms, 1 kHz control): {best:.3f} s wall (best of 3; "
           f"target < 0.5 s)")
+    print(f"one live agent's controller (N = 1, 6 beacons, 5 columns): "
+          f"{_live_period_us(cfg):.1f} µs per period (median of 5 x 2,000)")
+
+
+def _live_period_us(cfg) -> float:
+    """What agents.runtime calls per period for one agent: the candidate search over its
+    beacons and the columns, then control_step, at the seed's start."""
+    from agents.assemble import control_params, graph_adjacency, neighbour_table, obstacle_shapes
+    from agents.control.consensus import consensus_error
+    from agents.control.controller import ControllerState, control_step, latch_start
+    from agents.control.obstacles import ObstacleSet
+    from agents.control.tasks import Attention
+
+    p = control_params(cfg)
+    shapes = ObstacleSet(obstacle_shapes(cfg))
+    att = Attention(shapes, p.security_m, p.semi_axes_m, p.agent_security, p.sensing_range_m)
+    q = cfg.starts_enu_m()
+    qv = q + cfg.offsets_enu_m()
+    nbr, w = neighbour_table(graph_adjacency(cfg))
+    me, nb, wt = qv[:1], qv[nbr[:1]], w[:1]
+    other = q[None, 1:]
+    ok = np.ones((1, other.shape[1]), bool)
+    keys = shapes.k + np.arange(1, q.shape[0])[None]
+    ctrl = latch_start(ControllerState.initial(1), consensus_error(me, nb, wt))
+
+    def period(t: float) -> None:
+        nonlocal ctrl
+        chosen = att.attend(q[:1], other, ok, keys, np.array([shapes.k]))
+        ctrl, _ = control_step(p, ctrl, t, me, nb, wt, chosen)
+
+    runs = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for k in range(2000):
+            period(k * 0.02)
+        runs.append((time.perf_counter() - t0) / 2000 * 1e6)
+    return float(np.median(runs))
 
 
 def _timed(fn) -> float:
