@@ -136,3 +136,32 @@ def test_paper_config_copy_is_untouched_by_parse() -> None:
     before = copy.deepcopy(data)
     parse(data)
     assert data == before
+
+
+def test_a_switch_while_not_avoiding_leaves_the_formation_velocity_alone() -> None:
+    """The attended obstacle changes identity with h = 0 (both outside the security distance):
+    J does not enter the command, so nothing is faded and u is u_c exactly."""
+    p = _params(handover_s=0.2)
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
+    for k in range(200):
+        ch = _chosen(k % 2, [0.0, 1.0, 0.0] if k % 2 else [1.0, 0.0, 0.0], 0.3)
+        st_, out = control_step(p, st_, k * 1e-3, qv, nb, w, ch)
+        np.testing.assert_array_equal(out.u, out.u_c)
+        assert out.h[0] == 0.0
+
+
+def test_an_obstacle_lost_from_sensing_mid_avoidance_is_faded_out() -> None:
+    """Avoiding (h = 1), the obstacle drops out of sensing (key −1): h falls to 0 with it, and
+    the command's jump back to u_c is faded out, not taken in one period."""
+    p = _params(handover_s=0.2)
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
+    us = []
+    for k in range(600):
+        ch = _chosen(0, [-1.0, 0.0, 0.0], -0.1) if k < 300 else Chosen.none(1)
+        st_, out = control_step(p, st_, k * 1e-3, qv, nb, w, ch)
+        us.append(out.u[0])
+    jumps = np.linalg.norm(np.diff(np.array(us), axis=0), axis=1)
+    assert jumps[299] < 0.05
+    np.testing.assert_allclose(us[-1], out.u_c[0])

@@ -124,20 +124,21 @@ def control_step(
 
     has = chosen.key >= 0
     n_has = np.count_nonzero(has)
-    tr, h = transition_update(state.transition, has & (chosen.e_o < 0.0), t_s, params.t_d_s)
-    if tr.idle_at(t_s):  # h = 0 everywhere: exactly u_c
+    tr, h_tr = transition_update(state.transition, has & (chosen.e_o < 0.0), t_s, params.t_d_s)
+    offset, offset_t, fade_until = state.offset, state.offset_t_s, state.fade_until_s
+    if tr.idle_at(t_s):  # h = 0 everywhere: exactly u_c, and no J counts
         u_formula, h = u_c, tr.target
+        switched = None
     else:
-        if n_has < has.shape[0]:
-            h = np.where(has, h, 0.0)
+        h = h_tr if n_has == has.shape[0] else np.where(has, h_tr, 0.0)
         e_o = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, 0.0)
         u_formula = hierarchical_velocity(u_c, chosen.jac, e_o, h, params.lam, params.one_sided)
-
-    switched = chosen.key != state.active_key
-    if not state.all_stepped:
-        switched &= state.stepped
-    offset, offset_t, fade_until = state.offset, state.offset_t_s, state.fade_until_s
-    if np.count_nonzero(switched):
+        # a change of identity moves the command only while avoiding (h > 0; h_tr is before
+        # the has-mask, so an obstacle lost from sensing mid-avoidance is faded out too)
+        switched = (chosen.key != state.active_key) & (h_tr > 0.0)
+        if not state.all_stepped:
+            switched &= state.stepped
+    if switched is not None and np.count_nonzero(switched):
         offset = np.where(switched[:, None], state.last_u_raw - u_formula, offset)
         offset_t = np.where(switched, t_s, offset_t)
         fade_until = t_s + params.handover_s
