@@ -195,7 +195,11 @@ def _check_alive(fleet: Fleet) -> None:
 
 
 def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
-    """Run metrics from the relayed vehicle telemetry, resampled on a 20 ms grid from t0."""
+    """Run metrics from the agents' beacons, resampled on a 20 ms grid from t0 (each agent's
+    latest beacon at each grid time). As in `gcs sim`: positions and velocities are what the
+    vehicles report, `max_speed_m_s` / `max_accel_m_s2` are of the commanded velocity the
+    agents sent (not the derivative of reported positions, which estimate jumps inflate), and
+    `avoidance_activations` counts h(t) leaving 0."""
     ids = cfg.ids
     with ground.lock:
         track = [b for b in ground.track if b.stamp_s >= t0 - 0.05]
@@ -203,28 +207,29 @@ def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
         raise MissionFailed("no vehicle telemetry recorded after t0")
     t_end = max(b.stamp_s for b in track) - t0
     grid = np.arange(0.0, max(t_end, 0.02), 0.02)
-    q = np.full((grid.size, len(ids), 3), np.nan)
-    index = {a: k for k, a in enumerate(ids)}
-    last: dict[int, np.ndarray] = {}
-    k = 0
-    for b in sorted(track, key=lambda b: b.stamp_s):
-        while k < grid.size and b.stamp_s - t0 > grid[k]:
-            for a, p in last.items():
-                q[k, index[a]] = p
-            k += 1
-        if b.agent_id in index:
-            last[b.agent_id] = b.pos_enu_m
-    good = ~np.isnan(q[:k]).any(axis=(1, 2))
-    q, grid = q[:k][good], grid[:k][good]
-    if grid.size < 2:
+    n = len(ids)
+    q, vel, cmd = (np.full((grid.size, n, 3), np.nan) for _ in range(3))
+    h = np.full((grid.size, n), np.nan)
+    for i, a in enumerate(ids):
+        mine = sorted((b for b in track if b.agent_id == a), key=lambda b: b.stamp_s)
+        if not mine:
+            continue
+        at = np.searchsorted([b.stamp_s - t0 for b in mine], grid, side="right") - 1
+        ok = at >= 0  # a beacon at or before this grid time
+        q[ok, i] = np.array([b.pos_enu_m for b in mine])[at[ok]]
+        vel[ok, i] = np.array([b.vel_enu_m_s for b in mine])[at[ok]]
+        cmd[ok, i] = np.array([b.cmd_enu_m_s for b in mine])[at[ok]]
+        h[ok, i] = np.array([b.h for b in mine])[at[ok]]
+    good = ~np.isnan(q).any(axis=(1, 2))
+    if np.count_nonzero(good) < 2:
         raise MissionFailed("too little vehicle telemetry to judge the formation")
-    v = np.gradient(q, grid, axis=0)
     law = cfg.control.law
     return run_metrics(
-        law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None, t=grid,
-        q=q, u=v, v=v, offsets=cfg.offsets_enu_m(), h=None,
-        radii=np.array([a.body_radius_m for a in cfg.agents]), shapes=obstacle_shapes(cfg),
-        ids=ids, tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
+        law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
+        t=grid[good], q=q[good], u=cmd[good], v=vel[good], offsets=cfg.offsets_enu_m(),
+        h=h[good], radii=np.array([a.body_radius_m for a in cfg.agents]),
+        shapes=obstacle_shapes(cfg), ids=ids,
+        tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
 
 
 def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:

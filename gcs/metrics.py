@@ -103,7 +103,8 @@ def run_metrics(
     v: FloatArray | None, offsets: FloatArray, h: FloatArray | None, radii: FloatArray,
     shapes: list, ids: list[int], tolerance_m: float,
 ) -> dict[str, Any]:
-    """Every figure of a run's metrics.json (keys documented in docs/metrics.md)."""
+    """Every figure of a run's metrics.json (the keys are listed in the README, "What a simulated
+    run writes")."""
     q_v = q + offsets[None]
     err = formation_error(q_v)
     conv = convergence_time(t, err, tolerance_m)

@@ -1,0 +1,61 @@
+"""`gcs launch`'s metrics from the agents' beacons: the same definitions as `gcs sim`."""
+
+from __future__ import annotations
+
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from conftest import CONFIGS
+
+from agents.config import load
+from agents.wire import Lifecycle, StateBeacon
+from gcs.launch import MissionFailed, live_metrics
+
+T0 = 1_000_000.0
+
+
+def _beacons(cfg, seconds: float = 4.0, rate_hz: float = 50.0):
+    """Every agent at its start, commanded 0.5 m/s east, moving so; agent 1's reported
+    position jumps 0.6 m at 1.0 s (an estimate reset), and it avoids from 2.0 to 2.5 s."""
+    out = []
+    starts = cfg.starts_enu_m()
+    for k in range(int(seconds * rate_hz)):
+        t = k / rate_hz
+        for i, a in enumerate(cfg.ids):
+            pos = starts[i] + np.array([0.5 * t, 0.0, 0.0])
+            if i == 0 and t >= 1.0:
+                pos = pos + np.array([0.0, 0.6, 0.0])
+            h = 1.0 if (i == 0 and 2.0 <= t < 2.5) else 0.0
+            out.append(StateBeacon(a, k, T0 + t + 0.001 * i, Lifecycle.FORMATION, pos,
+                                   np.array([0.5, 0.0, 0.0]), pos + cfg.offsets_enu_m()[i],
+                                   cmd_enu_m_s=np.array([0.5, 0.0, 0.0]), h=h))
+    return out
+
+
+def _ground(track):
+    return SimpleNamespace(lock=threading.Lock(), track=track)
+
+
+def test_speed_and_accel_are_of_the_commands_not_of_position_jumps() -> None:
+    cfg = load(CONFIGS / "paper_predefined_live.yaml")
+    m = live_metrics(cfg, _ground(_beacons(cfg)), T0)
+    assert m["max_speed_m_s"] == pytest.approx(0.5)  # a 0.6 m jump in 20 ms would read 30 m/s
+    assert m["max_accel_m_s2"] == pytest.approx(0.0, abs=1e-9)
+    assert m["avoidance_activations"] == 1
+    assert not m["deadlocked"]  # the fleet is moving (reported velocities)
+    assert m["duration_s"] == pytest.approx(4.0 - 1 / 50, abs=0.03)
+
+
+def test_grid_waits_for_every_agent_and_refuses_too_little() -> None:
+    cfg = load(CONFIGS / "paper_predefined_live.yaml")
+    track = _beacons(cfg, seconds=2.0)
+    late = cfg.ids[-1]  # this agent's first beacon comes only at 1.0 s
+    track = [b for b in track if b.agent_id != late or b.stamp_s - T0 >= 1.0]
+    m = live_metrics(cfg, _ground(track), T0)
+    assert m["duration_s"] < 1.0 + 0.05  # judged only where every agent is known
+    with pytest.raises(MissionFailed):
+        live_metrics(cfg, _ground([]), T0)
+    with pytest.raises(MissionFailed):
+        live_metrics(cfg, _ground([b for b in track if b.agent_id != late]), T0)
