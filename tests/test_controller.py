@@ -165,3 +165,30 @@ def test_an_obstacle_lost_from_sensing_mid_avoidance_is_faded_out() -> None:
     jumps = np.linalg.norm(np.diff(np.array(us), axis=0), axis=1)
     assert jumps[299] < 0.05
     np.testing.assert_allclose(us[-1], out.u_c[0])
+
+
+def test_h_handed_out_cannot_change_the_controllers_state() -> None:
+    """out.h may be the transition's own target array once settled: it is read-only, so a
+    caller cannot change the controller's state through it."""
+    p = _params()
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
+    for k in range(400):  # inside the security distance: h ramps to 1 and settles there
+        st_, out = control_step(p, st_, k * 1e-3, qv, nb, w, _chosen(0, [1.0, 0.0, 0.0], -0.1))
+    assert out.h[0] == 1.0
+    with pytest.raises(ValueError):
+        out.h[0] = 0.5
+
+
+@pytest.mark.parametrize("t_d_s", [0.0, 0.2])
+def test_the_period_avoidance_ends_still_uses_the_hierarchy(t_d_s: float) -> None:
+    """The period in which the obstacle leaves the security distance reports the h of that
+    instant (1 when t_d = 0, the ramp's start otherwise) and its command, as before the ramp."""
+    p = _params(t_d_s=t_d_s)
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
+    for k in range(400):
+        st_, out = control_step(p, st_, k * 1e-3, qv, nb, w, _chosen(0, [1.0, 0.0, 0.0], -0.1))
+    st_, out = control_step(p, st_, 0.4, qv, nb, w, _chosen(0, [1.0, 0.0, 0.0], 0.1))
+    assert out.h[0] == 1.0
+    assert not np.allclose(out.u, out.u_c)  # the avoidance still shapes this period's command

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -118,22 +118,28 @@ def _same_choice(a, b) -> None:
     np.testing.assert_allclose(a.jac[sensed], b.jac[sensed], rtol=1e-7, atol=1e-12)
 
 
-@given(st.lists(st.sampled_from([0, 1, 2, 3]), max_size=5), st.integers(1, 9),
-       st.integers(0, 2**31), st.sampled_from(["spread", "packed", "coincident", "nan"]))
-def test_one_pass_search_matches_the_general_functions(kinds, n, seed, layout) -> None:
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.sampled_from([0, 1, 3]), max_size=5), st.booleans(), st.integers(1, 9),
+       st.integers(0, 2**31),
+       st.sampled_from(["spread", "packed", "coincident", "nan", "nan_z", "inf_z", "nan_x"]))
+def test_one_pass_search_matches_the_general_functions(kinds, with_box, n, seed,
+                                                       layout) -> None:
     """`Attention` gives what choose(nearest_fixed, nearest_agent) gives, for every agent seeing
     every other (the simulator) and for per-agent beacon sets (the live agent): points inside
     columns and spheres, beyond a bounded column's end, coincident agents, out of range, NaN."""
     from agents.control.tasks import Attention
 
     rng = np.random.default_rng(seed)
-    shapes = _world(kinds, rng)
-    span = {"spread": 4.0, "packed": 0.6, "coincident": 0.0, "nan": 4.0}[layout]
+    shapes = _world([*kinds, 2] if with_box else kinds, rng)  # a box: no one pass
+    span = {"packed": 0.6, "coincident": 0.0}.get(layout, 4.0)
     pos = rng.uniform(-span, span, (n, 3)) + np.array([0.0, 0.0, 1.5])
     if layout == "coincident" and n > 1:
         pos[1] = pos[0]
     if layout == "nan":
         pos[rng.integers(n)] = np.nan
+    if layout in ("nan_z", "inf_z", "nan_x"):  # one coordinate only, anywhere in the fleet
+        pos[rng.integers(n), 0 if layout == "nan_x" else 2] = \
+            np.inf if layout == "inf_z" else np.nan
     att = Attention(shapes, 0.4, AXES, 0.8, 3.0)
     k = len(shapes)
     keys = k + np.arange(n)

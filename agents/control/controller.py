@@ -126,8 +126,8 @@ def control_step(
     n_has = np.count_nonzero(has)
     tr, h_tr = transition_update(state.transition, has & (chosen.e_o < 0.0), t_s, params.t_d_s)
     offset, offset_t, fade_until = state.offset, state.offset_t_s, state.fade_until_s
-    if tr.idle_at(t_s):  # h = 0 everywhere: exactly u_c, and no J counts
-        u_formula, h = u_c, tr.target
+    if state.transition.idle_at(t_s):  # h_tr is 0 everywhere: exactly u_c, and no J counts
+        u_formula, h = u_c, h_tr
         switched = None
     else:
         h = h_tr if n_has == has.shape[0] else np.where(has, h_tr, 0.0)

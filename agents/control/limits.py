@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,8 +61,12 @@ class VelocityLimits:
         return self.scale_factor(direction * 1e6) * 1e6
 
 
+@lru_cache(maxsize=16)
 def _no_rows(n: int) -> NDArray[np.bool_]:
-    return np.zeros(n, dtype=bool)
+    """No bad row (read-only, shared)."""
+    r = np.zeros(n, dtype=bool)
+    r.flags.writeable = False
+    return r
 
 
 def sanitize(u: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:

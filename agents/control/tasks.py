@@ -20,6 +20,7 @@ changes identity.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from functools import lru_cache
 from typing import NamedTuple
@@ -120,9 +121,17 @@ def nearest_agent(
 _COINCIDENT = -np.sqrt(1.0 - 1e-12)  # ρ of dᵀEd = 1e-12: agents at one point
 
 
+def _within(z: FloatArray, lo: float, hi: float) -> bool:
+    """Every z finite and lo < z < hi; through a list when short (cheaper than numpy there)."""
+    if z.shape[0] <= 32:
+        v = z.tolist()
+        return math.isfinite(sum(v)) and (not v or (min(v) > lo and max(v) < hi))
+    return bool(np.isfinite(z).all() and (z.size == 0 or (z.min() > lo and z.max() < hi)))
+
+
 def _min_max(a: FloatArray) -> tuple[float, float]:
-    """(min, max) of a 1-D array; through a list when it is short (two numpy reductions cost
-    more than the list). Callers pass arrays without NaN, or treat a NaN answer as a miss."""
+    """(min, max) of a 1-D array without NaN; through a list when it is short (two numpy
+    reductions cost more than the list)."""
     if a.shape[0] <= 32:
         v = a.tolist()
         return min(v), max(v)
@@ -286,10 +295,10 @@ class Attention:
         k = self._k
         if pts.shape[1] == 0:  # no obstacles and no other agent
             return Chosen.none(pos.shape[0])
-        if self._z_lo > -np.inf or self._z_hi < np.inf:  # some column is bounded in z
-            z_lo, z_hi = _min_max(pos[:, 2])
-            if not (z_lo > self._z_lo and z_hi < self._z_hi):  # (a NaN falls back too)
-                return self._general(pos, pts[:, k:], valid, other_key, self_key)
+        # every z finite (a NaN or ±inf z, weighted 0 for a column, would hide it) and strictly
+        # between every bounded column's ends; a NaN x or y leaves its row unsensed either way
+        if not _within(pos[:, 2], self._z_lo, self._z_hi):
+            return self._general(pos, pts[:, k:], valid, other_key, self_key)
         wstack, _, beta, inv_g, thr, row = self._table(m)
         d = pos[:, None, :] - pts  # (N, K+m, 3)
         both = np.vecdot((d * d)[None], wstack)  # (2, N, K+m): dᵀWd, and the range metric

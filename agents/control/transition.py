@@ -27,15 +27,21 @@ class TransitionState(NamedTuple):
     @staticmethod
     def initial(n: int) -> TransitionState:
         z = np.zeros(n)
-        return TransitionState(z.copy(), z.copy(), np.full(n, -np.inf), np.zeros(n))
+        return TransitionState(_frozen(z.copy()), z.copy(), np.full(n, -np.inf), np.zeros(n))
 
     def idle_at(self, t_s: float) -> bool:
         """h is 0 for every agent at t_s (no ramp running, none wanted)."""
         return not self.any_target and t_s >= self.settled_after_s
 
 
+def _frozen(a: FloatArray) -> FloatArray:
+    a.flags.writeable = False
+    return a
+
+
 def transition_value(state: TransitionState, t_s: float) -> FloatArray:
-    """h at time t_s for each agent (N,)."""
+    """h at time t_s for each agent (N,). Once every ramp has ended this is the state's own
+    (read-only) target array."""
     if t_s >= state.settled_after_s:
         return state.target
     dur = np.maximum(state.duration_s, 1e-12)
@@ -59,7 +65,7 @@ def transition_update(
     t_start = np.where(flip, t_s, state.t_start_s)
     dur = np.where(flip, duration, state.duration_s)
     state = TransitionState(
-        target=new_target,
+        target=_frozen(new_target),  # handed out as h once settled: read-only
         h_start=np.where(flip, h_now, state.h_start),
         t_start_s=t_start,
         duration_s=dur,
