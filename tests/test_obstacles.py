@@ -95,8 +95,10 @@ def test_both_polygon_orientations_agree(q) -> None:
     a, b = SHAPES[4].nearest(q), SHAPES[5].nearest(q)
     np.testing.assert_allclose(a.signed, b.signed, atol=1e-9)
     # where the nearest point is unique the normals agree (on a vertex or the medial axis any
-    # normal of the cone is right, and edge order picks one)
-    same = np.all(np.abs(a.point - b.point) < 1e-9, axis=1) & (np.abs(a.signed) > 1e-9)
+    # normal of the cone is right, and edge order picks one). A normal taken from a difference
+    # of length d carries a rounding error of about eps·(coordinates)/d: 1e-8 at d = 1e-7 m, so
+    # they are compared from d = 1e-4 m, where that error is below 1e-10
+    same = np.all(np.abs(a.point - b.point) < 1e-9, axis=1) & (np.abs(a.signed) > 1e-4)
     np.testing.assert_allclose(a.normal[same], b.normal[same], atol=1e-9)
 
 
