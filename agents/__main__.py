@@ -1,10 +1,13 @@
-"""fleet-agent: one drone's agent process.
+"""fleet-agent: the agent process of one drone, or the host of several.
 
-    fleet-agent --config FLEET.yaml --id N [--link pymavlink|mavsdk] [--url URL]
+    fleet-agent --config FLEET.yaml --id N [--id M ...] [--link pymavlink|mavsdk] [--url URL]
 
-Reads its part of the fleet file, connects to its vehicle (vehicles.url for its instance) and
-to the neighbour bus (bus.*), then runs until SIGTERM/SIGINT, when it leaves the vehicle in
-runtime.on_exit. Exit: 0 after a clean stop, 1 after a fault, 2 for a bad config or id.
+Reads its part of the fleet file, connects to each agent's vehicle (vehicles.url for its
+instance) and to the neighbour bus (bus.*: one Zenoh session for the process), then runs the
+agents in one loop (`agents.host`) until SIGTERM/SIGINT, when each leaves its vehicle in
+runtime.on_exit. One `--id` is a companion computer's agent; several are an agent host for the
+drones that share a machine (their beacons are exchanged in memory and published as one
+batch). Exit: 0 after a clean stop, 1 after a fault, 2 for a bad config or id.
 """
 
 from __future__ import annotations
@@ -19,10 +22,16 @@ import sys
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fleet-agent", description="One drone's agent process.")
     p.add_argument("--config", required=True)
-    p.add_argument("--id", type=int, required=True, help="agent id in the fleet file")
+    p.add_argument("--id", type=int, required=True, action="append", dest="ids",
+                   help="agent id in the fleet file (repeat for an agent host of several)")
     p.add_argument("--link", choices=["pymavlink", "mavsdk"],
                    help="vehicle link backend (default: vehicles.link)")
-    p.add_argument("--url", help="vehicle URL (default: from vehicles.url for this agent)")
+    p.add_argument("--url", help="vehicle URL (default: from vehicles.url for this agent; "
+                   "with one --id only)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (replaces bus.listen; repeatable)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (added to bus.connect; repeatable)")
     p.add_argument("--drop-state", type=float, default=0.0, metavar="FRACTION",
                    help="fault injection: drop this share of incoming neighbour beacons")
     p.add_argument("--log-level", default="INFO",
@@ -32,8 +41,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    who = ",".join(str(i) for i in args.ids)
     logging.basicConfig(level=args.log_level,
-                        format=f"%(asctime)s agent {args.id} %(levelname)s %(message)s")
+                        format=f"%(asctime)s agent {who} %(levelname)s %(message)s")
     log = logging.getLogger("fleet-agent")
     from agents.config import ConfigError, load
 
@@ -42,26 +52,25 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"fleet-agent: invalid config {exc}", file=sys.stderr)
         return 2
-    if args.id not in cfg.ids:
-        print(f"fleet-agent: agent {args.id} is not in {args.config} (ids {cfg.ids})",
-              file=sys.stderr)
+    unknown = [i for i in args.ids if i not in cfg.ids]
+    if unknown or len(set(args.ids)) != len(args.ids):
+        print(f"fleet-agent: agent(s) {unknown or args.ids} not in {args.config} or repeated "
+              f"(ids {cfg.ids})", file=sys.stderr)
+        return 2
+    if args.url and len(args.ids) > 1:
+        print("fleet-agent: --url names one vehicle; give one --id with it", file=sys.stderr)
         return 2
     if not 0.0 <= args.drop_state < 1.0:
         print("fleet-agent: --drop-state must be in [0, 1)", file=sys.stderr)
         return 2
-    from agents.bus.zenoh_bus import ZenohBus
+    from agents.bus.zenoh_bus import ZenohHost
+    from agents.host import run_agents
     from agents.links import make_link
     from agents.runtime import AgentRuntime
 
-    index = cfg.index_of(args.id)
-    url = args.url or cfg.vehicles.url_for(index)
     d = cfg.fleet.datum
-    system_id = cfg.vehicles.instance_of(index) + 1
-    rng = random.Random(args.id)
+    rng = random.Random(args.ids[0])
     drop = (lambda: rng.random() < args.drop_state) if args.drop_state > 0 else None
-    link = make_link(args.link or cfg.vehicles.link, url, (d.lat_deg, d.lon_deg, d.alt_m),
-                     system_id)
-    bus = ZenohBus(cfg.fleet.name, args.id, cfg.bus, inbound_drop=drop)
     stopping: list[int] = []
 
     def _stop(signum, _frame) -> None:
@@ -69,14 +78,29 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    log.info("agent %d: vehicle %s (system %d), fleet %r", args.id, url, system_id,
-             cfg.fleet.name)
-    rt = AgentRuntime(cfg, args.id, bus, link)
+    bus = cfg.bus
+    if args.listen or args.connect:
+        bus = bus.model_copy(update={"listen": args.listen or bus.listen,
+                                     "connect": [*bus.connect, *args.connect]})
+    host = ZenohHost(cfg.fleet.name, args.ids, bus, fleet_ids=cfg.ids, inbound_drop=drop)
+    links, agents = [], []
     try:
-        return rt.run(lambda: bool(stopping))
+        for aid in args.ids:
+            index = cfg.index_of(aid)
+            url = args.url or cfg.vehicles.url_for(index)
+            system_id = cfg.vehicles.instance_of(index) + 1
+            link = make_link(args.link or cfg.vehicles.link, url,
+                             (d.lat_deg, d.lon_deg, d.alt_m), system_id,
+                             position_hz=cfg.control.rate_hz)
+            links.append(link)
+            log.info("agent %d: vehicle %s (system %d), fleet %r", aid, url, system_id,
+                     cfg.fleet.name)
+            agents.append(AgentRuntime(cfg, aid, host.ports[aid], link))
+        return run_agents(agents, lambda: bool(stopping), flush=host.flush)
     finally:
-        link.close()
-        bus.close()
+        for link in links:
+            link.close()
+        host.close()
 
 
 if __name__ == "__main__":

@@ -199,6 +199,11 @@ class VehiclesConfig(_Strict):
     # the vehicles' own position noise: a live run's formation tolerance is at least this
     # (PX4 SIH's simulated GPS puts ~0.1-0.3 m under any formation error, DESIGN.md)
     tolerance_floor_m: float = Field(0.0, ge=0.0)
+    # what the agent sets PX4's offboard-loss failsafe to at connect (NAV_RCL_ACT and
+    # COM_OBL_RC_ACT): hold (stay put, where the fleet still sees it), land (in place), or
+    # keep (leave the vehicle's own setting, PX4's default being RTL: a climb and a flight
+    # home straight through the fleet)
+    offboard_loss: Literal["hold", "land", "keep"] = "hold"
 
     def live_tolerance_m(self, tolerance_m: float) -> float:
         return max(tolerance_m, self.tolerance_floor_m)

@@ -21,8 +21,13 @@ class BusStats:
     dropped_garbled: int = 0  # not a beacon, bad checksum, wrong version, non-finite
     dropped_impersonating: int = 0  # the id in the payload is not the id in the key
     dropped_injected: int = 0  # dropped by a fault injector at this seam
+    dropped_unknown: int = 0  # an agent id that is not in the fleet
+    dropped_clock: int = 0  # stamped further in the future than the bus allows
     commands: int = 0
     commands_rejected: int = 0
+    commands_dropped: int = 0  # more pending than an agent takes: dropped
+    published: int = 0  # publisher wake-ups that put something on the bus
+    outbox_dropped: int = 0  # outgoing JSON dropped (outbox full, or the session closing)
 
 
 class NeighbourBus(Protocol):
@@ -32,7 +37,8 @@ class NeighbourBus(Protocol):
     def publish_status(self, status: dict[str, Any]) -> None: ...
     def publish_ack(self, ack: dict[str, Any]) -> None: ...
     def latest(self) -> dict[int, tuple[StateBeacon, float]]:
-        """agent id → (its newest beacon, time.monotonic() when it arrived)."""
+        """agent id → (its newest beacon, the time.monotonic() at which it was sampled, from
+        its stamp: its age is `time.monotonic()` minus that)."""
         ...
     def take_commands(self) -> list[dict[str, Any]]: ...
     def close(self) -> None: ...

@@ -8,12 +8,30 @@ lifecycle, command the vehicle, publish the beacon (and the status a few times a
 control law is `agents.control.controller.control_step` with N = 1, the same function the
 offline simulator calls for the whole fleet.
 
-Safety: a graph neighbour silent for longer than `bus.neighbour_timeout_s` stops the formation
-motion (avoidance stays on) until it is heard again; a vehicle silent for longer than
-`vehicles.vehicle_timeout_s` is no longer commanded (PX4's own offboard-loss failsafe takes
-over) and the agent reports it; non-finite inputs give a zero command; the velocity limits and
-the geofence of the config bound every command; on stop (SIGTERM/SIGINT) the vehicle is left
-in `runtime.on_exit` (hold or land), never in OFFBOARD without setpoints.
+Safety, none of it resting on timing:
+- Every datum is aged by its sampling stamp (`NeighbourBus.latest`), not by its arrival. The
+  formation gain is scaled by how much of the loop's delay margin the data age and the loop's
+  own lateness eat (`degrade_scale`): a late loop or late data slows the formation, never
+  destabilises it (the beacon's FLAG_DEGRADED says so). Avoidance keeps priority and full
+  strength.
+- Every agent ever heard stays an obstacle: a fresh one where its velocity takes it over its
+  data's age (plus `control.lookahead_s`), a silent one at its last position carried on for at
+  most `SILENT_DRIFT_S` (a vehicle whose agent went silent holds: see the failsafe below).
+- Only graph neighbours that are fresh and in FORMATION drive the consensus; a silent,
+  faulted, holding or landing neighbour pauses the formation motion until it is back.
+- At connect the agent sets PX4's offboard-loss failsafe (`vehicles.offboard_loss`, hold by
+  default: the vehicle stays where the fleet sees it, not PX4's RTL through the fleet) and is
+  not healthy until the vehicle has confirmed it.
+- If the agent's own loop stalled long enough for PX4 to leave OFFBOARD (a frozen process),
+  it takes its vehicle back when it resumes (setpoints first, then OFFBOARD); a vehicle that
+  left OFFBOARD for any other reason is not fought, and the agent faults.
+- A vehicle silent for longer than `vehicles.vehicle_timeout_s` is no longer commanded and
+  the agent reports it; non-finite inputs give a zero command; the velocity limits and the
+  geofence bound every command.
+- Landing is retried until the vehicle reports AUTO.LAND and confirmed by touchdown
+  (landed and disarmed); out of a formation a drone first steps aside from any drone below.
+  Stopping (SIGTERM/SIGINT) goes through the same path (`begin_exit`, `exit_done`): the
+  vehicle is left in `runtime.on_exit` (hold or land), never in OFFBOARD without setpoints.
 """
 
 from __future__ import annotations
@@ -22,20 +40,28 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from agents.assemble import control_params, graph_adjacency, obstacle_shapes
 from agents.config import FleetConfig
 from agents.control.consensus import consensus_error
-from agents.control.controller import ControllerState, control_step, latch_start
+from agents.control.controller import (
+    ControllerState,
+    control_step,
+    latch_start,
+    split_state,
+    stack_states,
+)
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention
 from agents.ports import NeighbourBus, VehicleLink
 from agents.wire import (
     FLAG_AVOIDING,
+    FLAG_DEGRADED,
     FLAG_FORMATION_PAUSED,
+    FLAG_RECLAIMING,
     FLAG_VEHICLE_LOST,
     Lifecycle,
     StateBeacon,
@@ -45,6 +71,28 @@ log = logging.getLogger(__name__)
 OFFBOARD_PRESTREAM_S = 1.2  # PX4 wants setpoints for > 1 s at > 2 Hz before OFFBOARD
 LAND_CLEAR_TIMEOUT_S = 15.0  # side-step before landing for at most this long, then land anyway
 LANDED_ON_GROUND = 1
+# The delay margin of the formation loop (see `degrade_scale`): the vehicle's own lag on a
+# velocity command (PX4's fitted response reaches 80 % in about 0.3 s, DESIGN.md) plus two
+# control periods is the delay the gains were chosen for.
+VEHICLE_LAG_S = 0.3
+SILENT_DRIFT_S = 1.0  # a silent agent's last velocity is carried on this long, then it stops
+STALL_S = 0.8  # a gap between two periods this long: PX4 may have declared offboard loss
+RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD is taken back
+LAND_RETRY_S = 1.0  # NAV_LAND again this often until the vehicle reports AUTO.LAND
+EXIT_TIMEOUT_S = 20.0  # stopping: landing (with its side-step) or hold, confirmed, at most
+
+
+def degrade_scale(data_age_s: float, loop_dt_s: float, period_s: float) -> float:
+    """The factor on the formation gain that keeps the loop's delay margin.
+
+    The consensus loop k_f·L closes through the vehicle's lag, the age of the data it uses
+    and the time between control periods; its margin is set by the gain times that total
+    delay (k_f·λ_max·τ). The gains were chosen for τ_nom = VEHICLE_LAG_S + 2 periods; when
+    data age and loop lateness make the delay τ larger, the gain is scaled by τ_nom/τ, so
+    k·τ — the margin — stays what it was. 1 at nominal timing, less when late, never more."""
+    nominal = VEHICLE_LAG_S + 2.0 * period_s
+    delay = VEHICLE_LAG_S + max(data_age_s, 0.0) + max(loop_dt_s, period_s)
+    return min(1.0, nominal / delay)
 
 
 @dataclass
@@ -58,8 +106,57 @@ class LoopStats:
 def _quantiles_ms(values: list[float]) -> dict[str, float] | None:
     if not values:
         return None
-    p50, p99 = np.percentile(np.asarray(values[-10_000:]) * 1e3, [50, 99])
+    p50, p99 = np.percentile(np.asarray(values[-2_000:]) * 1e3, [50, 99])
     return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+
+
+class FormationInputs(NamedTuple):
+    """One agent's controller inputs for one period (fleet ENU, m, m/s)."""
+
+    t0: float  # the formation start, wall clock s
+    t_s: float  # seconds since t0
+    qv: np.ndarray  # (3,) own virtual position q + v
+    nbrs: np.ndarray  # (K,3) the usable neighbours' virtual positions
+    weights: np.ndarray  # (K,)
+    seen: np.ndarray  # (3,) own position as avoidance judges it
+    others: np.ndarray  # (M,3) every other agent, as obstacles
+    other_keys: np.ndarray  # (M,)
+    self_key: int
+    gate: float  # formation gain factor: 0 paused, else `degrade_scale`
+
+
+def solve_formation(agents: list[AgentRuntime]) -> None:
+    """The formation command of every agent with `pending` inputs, in one batched
+    `control_step` per common t0 (an agent host steps all its agents at once: the controller
+    costs about as much for 7 rows as for 1). Each agent's `complete` sends its command."""
+    groups: dict[float, list[AgentRuntime]] = {}
+    for a in agents:
+        if a.pending is not None:
+            groups.setdefault(a.pending.t0, []).append(a)
+    for t0, group in groups.items():
+        ins = [a.pending for a in group]
+        n = len(group)
+        k = max(1, max(len(i.weights) for i in ins))
+        m = max(len(i.others) for i in ins)
+        nb, wt = np.zeros((n, k, 3)), np.zeros((n, k))
+        op, ok = np.zeros((n, m, 3)), np.zeros((n, m), bool)
+        keys = np.full((n, m), -2, np.int64)
+        for r, i in enumerate(ins):
+            nb[r, :len(i.weights)], wt[r, :len(i.weights)] = i.nbrs, i.weights
+            op[r, :len(i.others)], ok[r, :len(i.others)] = i.others, True
+            keys[r, :len(i.others)] = i.other_keys
+        qv = np.array([i.qv for i in ins])
+        seen = np.array([i.seen for i in ins])
+        lead = group[0]
+        chosen = lead.attention.attend(seen, op, ok, keys,
+                                       np.array([i.self_key for i in ins], np.int64))
+        gate = np.array([i.gate for i in ins])
+        t = time.time() - t0 if n > 1 else ins[0].t_s
+        state, out = control_step(lead.params, stack_states([a.ctrl for a in group]), t, qv,
+                                  nb, wt, chosen, gate)
+        for a, st, u, h in zip(group, split_state(state, n), out.u, out.h, strict=True):
+            a.ctrl = st
+            a.complete(u, float(h))
 
 
 class AgentRuntime:
@@ -102,26 +199,27 @@ class AgentRuntime:
         self.clearing_until: float | None = None  # landing: stepping aside until then
         # landing beside another drone: bodies apart by 0.3 m more than contact
         self.land_clearance_m = 2.0 * cfg.agents[self.index].body_radius_m + 0.3
+        self.last_step_m: float | None = None
+        self.loop_dt = self.period
+        self.stalled_m = -1e9  # when our own loop last stalled for STALL_S or more
+        self.land_asked_m = -1e9
+        self.scale = 1.0  # this period's formation gain factor (degrade_scale)
+        self.exiting: str | None = None  # "land" | "hold" once stopping
+        self.exit_since_m = 0.0
+        self.paused_by: list[int] = []
+        self.pending: FormationInputs | None = None
+        self.failsafe = cfg.vehicles.offboard_loss
+        if self.failsafe != "keep" and hasattr(link, "configure_failsafe"):
+            link.configure_failsafe(self.failsafe)
+        else:
+            self.failsafe = "keep"
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, stop) -> int:
         """Run at control.rate_hz until `stop()`; then leave the vehicle safe. 0 ok, 1 fault."""
-        nxt = time.monotonic()
-        try:
-            while not stop():
-                t_start = time.monotonic()
-                self.step()
-                self._account(time.monotonic() - t_start)
-                nxt += self.period
-                slack = nxt - time.monotonic()
-                if slack > 0:
-                    time.sleep(slack)
-                else:
-                    self.stats.missed_deadlines += 1
-                    nxt = time.monotonic()
-        finally:
-            self.leave_safe()
-        return 1 if self.state is Lifecycle.FAULT else 0
+        from agents.host import run_agents
+
+        return run_agents([self], stop, flush=getattr(self.bus, "flush", None))
 
     def _account(self, dt: float) -> None:
         self.stats.periods += 1
@@ -131,8 +229,28 @@ class AgentRuntime:
         self.stats.compute_s.append(dt)
 
     def step(self) -> None:
+        """One control period on its own (a host of several agents calls the three parts
+        itself, with one batched controller call in the middle)."""
+        self.begin_step()
+        if self.pending is not None:
+            solve_formation([self])
+        self.end_step()
+
+    def begin_step(self) -> None:
+        """Read the vehicle and the commands, advance the lifecycle and command the vehicle —
+        except in FORMATION, where the controller's inputs are left in `pending` for
+        `solve_formation`, which calls `complete`."""
         now_m, now_w = time.monotonic(), time.time()
+        self.pending = None
+        if self.last_step_m is not None:
+            self.loop_dt = now_m - self.last_step_m
+            if self.loop_dt >= STALL_S:
+                self.stalled_m = now_m
+                log.warning("agent %d: control loop stalled for %.2f s", self.agent_id,
+                            self.loop_dt)
+        self.last_step_m = now_m
         tel = self.link.poll()
+        self._tel, self._now_m, self._now_w = tel, now_m, now_w
         for cmd in self.bus.take_commands():
             self._on_command(cmd, now_w)
         vehicle_fresh = tel.connected and now_m - tel.last_position_s < \
@@ -144,6 +262,17 @@ class AgentRuntime:
             self.flags |= FLAG_VEHICLE_LOST
         self.sent_u, self.nbr_age_s = None, -1.0
         self._lifecycle(tel, now_m, now_w)
+
+    def complete(self, u: np.ndarray, h: float) -> None:
+        """The formation command of this period (from `solve_formation`): send it."""
+        self.pending = None
+        self.h = h
+        self.flags = (self.flags | FLAG_AVOIDING) if h > 0 else (self.flags & ~FLAG_AVOIDING)
+        self._stream(u, self._tel, self._now_m)
+
+    def end_step(self) -> None:
+        """Publish this period's beacon (and the status a few times a second)."""
+        tel, now_m, now_w = self._tel, self._now_m, self._now_w
         if tel.last_position_s > 0 and np.all(np.isfinite(tel.pos_enu_m)):
             self.seq += 1
             self.bus.publish_state(StateBeacon(
@@ -164,7 +293,9 @@ class AgentRuntime:
         name = cmd.get("cmd")
         ok, why = True, ""
         s = self.state
-        if name == "takeoff":
+        if self.exiting and name in ("takeoff", "goto_start", "start_formation"):
+            ok, why = False, "stopping"
+        elif name == "takeoff":
             if s is Lifecycle.HEALTHY:
                 self._enter(Lifecycle.ARMED)
                 self.link.arm()
@@ -230,12 +361,15 @@ class AgentRuntime:
         s, v = self.state, self.cfg.vehicles
         in_state = now_m - self.entered_m
         if s is Lifecycle.CONNECTING:
-            if tel.connected and tel.armable and tel.home_set and tel.last_position_s > 0:
+            failsafe_ok = self.failsafe == "keep" or self.link.failsafe_confirmed
+            if tel.connected and tel.armable and tel.home_set and tel.last_position_s > 0 \
+                    and failsafe_ok:
                 self._enter(Lifecycle.HEALTHY)
             elif now_m - self.started_m > v.health_timeout_s:
                 self._fault(f"vehicle not healthy after {v.health_timeout_s:g} s "
                             f"(connected={tel.connected}, armable={tel.armable}, "
-                            f"home={tel.home_set})")
+                            f"home={tel.home_set}, offboard-loss failsafe "
+                            f"{self.failsafe} confirmed={failsafe_ok})")
         elif s is Lifecycle.ARMED:
             if tel.armed:
                 self.link.takeoff(max(1.0, float(self.start[2])))  # fleet-ENU altitude
@@ -250,8 +384,17 @@ class AgentRuntime:
                 self._fault("takeoff did not complete in 60 s")
         elif s in (Lifecycle.GOTO_START, Lifecycle.READY, Lifecycle.FORMATION) and \
                 self.was_offboard and tel.mode != "OFFBOARD":
-            # PX4 left OFFBOARD by itself (a failsafe) or someone took over: never fight it
-            self._fault(f"vehicle left OFFBOARD (now {tel.mode}); no longer commanding it")
+            if now_m - self.stalled_m < RECLAIM_WINDOW_S and tel.mode == "AUTO.LOITER" and \
+                    tel.armed:
+                # our own loop stalled and PX4's offboard-loss hold took over: take the
+                # vehicle back (setpoints stream first, then OFFBOARD is asked again)
+                log.warning("agent %d: vehicle in %s after our loop stalled: taking it back",
+                            self.agent_id, tel.mode)
+                self.was_offboard, self.prestream_since = False, None
+                self.flags |= FLAG_RECLAIMING
+            else:
+                # PX4 left OFFBOARD by itself (a failsafe) or someone took over: never fight it
+                self._fault(f"vehicle left OFFBOARD (now {tel.mode}); no longer commanding it")
         elif s in (Lifecycle.GOTO_START, Lifecycle.READY):
             u = self._goto(tel.pos_enu_m, self.start)
             self._stream(u, tel, now_m)
@@ -260,19 +403,27 @@ class AgentRuntime:
                 self._enter(Lifecycle.READY)
         elif s is Lifecycle.FORMATION:
             if self.t0 is not None and now_w < self.t0:
-                u = self._goto(tel.pos_enu_m, self.start)  # hold the start until t0
+                self._stream(self._goto(tel.pos_enu_m, self.start), tel, now_m)  # until t0
             else:
-                u = self._formation(tel, now_m, now_w)
-            self._stream(u, tel, now_m)
+                self.pending = self._formation(tel, now_m, now_w)
         elif s is Lifecycle.LANDING:
             if self.clearing_until is not None:
                 self._clear_below(tel, now_m)
             elif not tel.armed and tel.landed_state == LANDED_ON_GROUND:
                 self._enter(Lifecycle.LANDED)
+            elif tel.armed and tel.mode != "AUTO.LAND" and \
+                    now_m - self.land_asked_m >= LAND_RETRY_S:
+                # a lost datagram, or a vehicle that went elsewhere: ask again
+                if now_m - self.land_asked_m < 3 * LAND_RETRY_S:
+                    log.warning("agent %d: vehicle in %s, not landing: asking again",
+                                self.agent_id, tel.mode or "?")
+                self.land_asked_m = now_m
+                self.link.land()
 
     def _land_now(self) -> None:
         self.clearing_until = None
         self.link.land()
+        self.land_asked_m = time.monotonic()
         self.was_offboard = False
         self._enter(Lifecycle.LANDING)
 
@@ -319,6 +470,9 @@ class AgentRuntime:
         self.last_u = self.sent_u = u
         self.link.send_velocity_enu(u)
         if tel.mode == "OFFBOARD":
+            if self.flags & FLAG_RECLAIMING:
+                log.info("agent %d: vehicle back in OFFBOARD", self.agent_id)
+                self.flags &= ~FLAG_RECLAIMING
             self.was_offboard = True
         else:
             if self.prestream_since is None:
@@ -336,38 +490,63 @@ class AgentRuntime:
         return u * (lim / speed) if speed > lim else u
 
     def _fence(self, u: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """The geofence on a command: at or beyond a face no further out, outside it back in
+        at the goto speed (per axis; plain floats: three numbers, every period)."""
         g = self.cfg.runtime.geofence
-        if g is None or not np.all(np.isfinite(pos)):
+        if g is None:
             return u
-        lo, hi = np.array(g.min_enu_m), np.array(g.max_enu_m)
-        out = u.copy()
-        out = np.where((pos <= lo) & (out < 0), 0.0, out)  # at or beyond a face: no further
-        out = np.where((pos >= hi) & (out > 0), 0.0, out)
-        back = np.clip(pos, lo, hi) - pos  # outside: come back in
-        return np.where(np.abs(back) > 0, np.sign(back) * self.cfg.runtime.goto_speed_m_s, out)
+        px, py, pz = (float(x) for x in pos)
+        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
+            return u
+        back = self.cfg.runtime.goto_speed_m_s
+        out = []
+        for p, c, lo, hi in zip((px, py, pz), (float(x) for x in u), g.min_enu_m, g.max_enu_m,
+                                strict=True):
+            if p < lo:
+                c = back  # outside: come back in
+            elif p > hi:
+                c = -back
+            elif (p <= lo and c < 0) or (p >= hi and c > 0):
+                c = 0.0  # at a face: no further
+            out.append(c)
+        return np.array(out)
 
-    def _formation(self, tel, now_m: float, now_w: float) -> np.ndarray:
+    def _formation(self, tel, now_m: float, now_w: float) -> FormationInputs:
+        """This period's controller inputs (the bookkeeping of neighbours, pause and
+        degradation done here; the controller itself runs in `solve_formation`)."""
         t = now_w - (self.t0 or now_w)
         latest = self.bus.latest()
         timeout = self.cfg.bus.neighbour_timeout_s
-        qv_n, w, silent = [], [], []
+        qv_n, w, held = [], [], []
+        oldest = max(0.0, now_m - tel.last_position_s)  # our own position's age counts too
         for j, wj in zip(self.neighbours, self.weights, strict=True):
             got = latest.get(j)
-            if got is None or now_m - got[1] > timeout:
-                silent.append(j)
+            if got is None or now_m - got[1] > timeout or \
+                    got[0].lifecycle is not Lifecycle.FORMATION:
+                held.append(j)  # silent, or not flying the formation (fault, hold, landing)
                 continue
-            self.stats.neighbour_age_s.append(now_m - got[1])
-            self.nbr_age_s = max(self.nbr_age_s, now_m - got[1])
+            age = now_m - got[1]
+            self.stats.neighbour_age_s.append(age)
+            self.nbr_age_s = max(self.nbr_age_s, age)
+            oldest = max(oldest, age)
             qv_n.append(got[0].qv_enu_m)
             w.append(wj)
-        paused = bool(silent)
-        if paused and not self.flags & FLAG_FORMATION_PAUSED:
-            log.warning("agent %d: neighbour(s) %s silent: formation paused", self.agent_id,
-                        silent)
+        paused = bool(held)
+        if paused and held != self.paused_by:
+            log.warning("agent %d: neighbour(s) %s silent or not in formation: formation "
+                        "paused", self.agent_id, held)
         elif not paused and self.flags & FLAG_FORMATION_PAUSED:
             log.info("agent %d: neighbours back: formation resumed", self.agent_id)
+        self.paused_by = held
         self.flags = (self.flags | FLAG_FORMATION_PAUSED) if paused else \
             (self.flags & ~FLAG_FORMATION_PAUSED)
+        self.scale = degrade_scale(oldest, self.loop_dt, self.period)
+        if self.scale < 0.9 and not self.flags & FLAG_DEGRADED:
+            log.warning("agent %d: data %.0f ms old, loop period %.0f ms: formation slowed to "
+                        "%.0f %%", self.agent_id, oldest * 1e3, self.loop_dt * 1e3,
+                        self.scale * 100)
+        self.flags = (self.flags | FLAG_DEGRADED) if self.scale < 0.9 else \
+            (self.flags & ~FLAG_DEGRADED)
         pos = tel.pos_enu_m[None, :]
         qv = pos + self.offset
         nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
@@ -375,24 +554,30 @@ class AgentRuntime:
         if not self.latched and not paused:
             self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt))
             self.latched = True
-        ahead = self.params.lookahead_s  # obstacles judged where everyone will be (0: now)
-        others = [(aid, b.pos_enu_m + ahead * b.vel_enu_m_s) for aid, (b, rx) in latest.items()
-                  if now_m - rx <= timeout and aid != self.agent_id]
-        if others:
-            op = np.array([p for _, p in others], float)[None]
-            ok = np.ones((1, len(others)), bool)
-            keys = np.array([[self.key_of.get(a, -2) for a, _ in others]], np.int64)
-        else:
-            op, ok, keys = np.zeros((1, 0, 3)), np.zeros((1, 0), bool), np.zeros((1, 0), int)
-        p = self.params
-        seen = pos + ahead * tel.vel_enu_m_s[None, :] if ahead > 0.0 else pos
-        chosen = self.attention.attend(seen, op, ok, keys,
-                                       np.array([self.key_of[self.agent_id]]))
-        gate = np.array([0.0 if (paused or self.static) else 1.0])
-        self.ctrl, out = control_step(p, self.ctrl, t, qv, nb, wt, chosen, gate)
-        self.h = float(out.h[0])
-        self.flags = (self.flags | FLAG_AVOIDING) if self.h > 0 else (self.flags & ~FLAG_AVOIDING)
-        return out.u[0]
+        op, keys = self._others(latest, now_m)
+        return FormationInputs(self.t0 or now_w, t, qv[0], nb[0], wt[0],
+                               self._seen_self(tel, now_m), op, keys,
+                               self.key_of[self.agent_id],
+                               0.0 if (paused or self.static) else self.scale)
+
+    def _seen_self(self, tel, now_m: float) -> np.ndarray:
+        """Our position as avoidance judges it: where our velocity takes us over the age of
+        the position and the look-ahead."""
+        ahead = self.params.lookahead_s + min(max(0.0, now_m - tel.last_position_s),
+                                              SILENT_DRIFT_S)
+        return tel.pos_enu_m + ahead * tel.vel_enu_m_s
+
+    def _others(self, latest, now_m: float):
+        """Every other agent ever heard, as an obstacle: fresh or silent, in any lifecycle
+        state. Each is carried on by its velocity over its data's age (at most
+        SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead."""
+        ahead = self.params.lookahead_s
+        others = [(aid, b.pos_enu_m + (ahead + min(now_m - rx, SILENT_DRIFT_S)) * b.vel_enu_m_s)
+                  for aid, (b, rx) in latest.items() if aid != self.agent_id]
+        if not others:
+            return np.zeros((0, 3)), np.zeros(0, np.int64)
+        return (np.array([p for _, p in others], float),
+                np.array([self.key_of.get(a, -2) for a, _ in others], np.int64))
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:
@@ -406,6 +591,8 @@ class AgentRuntime:
             "cmd_enu_m_s": [float(x) for x in self.last_u], "h": self.h,
             "neighbour_age_s": ages, "paused": bool(self.flags & FLAG_FORMATION_PAUSED),
             "vehicle_lost": bool(self.flags & FLAG_VEHICLE_LOST), "reason": self.reason,
+            "paused_by": self.paused_by, "formation_scale": round(self.scale, 3),
+            "reclaiming": bool(self.flags & FLAG_RECLAIMING),
             "t_s": (time.time() - self.t0) if self.t0 else None,
             "missed_deadlines": self.stats.missed_deadlines, "periods": self.stats.periods,
             "compute_ms": _quantiles_ms(self.stats.compute_s),
@@ -413,22 +600,50 @@ class AgentRuntime:
             "bus": vars(self.bus.stats),
         }
 
-    def leave_safe(self) -> None:
-        """Hand the vehicle back in a safe mode: never OFFBOARD without setpoints."""
-        tel = self.link.poll()
-        if not tel.connected or not tel.armed:
-            return
+    def begin_exit(self) -> None:
+        """Stopping (SIGTERM/SIGINT, the launcher gone): leave the vehicle in
+        `runtime.on_exit` through the normal paths — land with the side-step from drones
+        below, or hold — while the loop keeps running (`exit_done` says when it may stop)."""
+        tel = self.link.telemetry
         action = self.cfg.runtime.on_exit
         if self.state is Lifecycle.LANDING:
             action = "land"
+        self.exiting, self.exit_since_m = action, time.monotonic()
+        if not tel.connected or not tel.armed:
+            return
         log.info("agent %d: stopping; leaving the vehicle in %s", self.agent_id, action)
-        deadline = time.monotonic() + 2.0
-        sent = 0.0
-        while time.monotonic() < deadline:
-            if time.monotonic() - sent > 0.5:
-                (self.link.land if action == "land" else self.link.hold)()
-                sent = time.monotonic()
-            tel = self.link.poll()
-            if tel.mode != "OFFBOARD" and (action == "hold" or tel.mode == "AUTO.LAND"):
-                break
-            time.sleep(0.02)
+        if action == "land":
+            if self.state is not Lifecycle.LANDING:
+                self._on_command({"cmd": "land"}, time.time())
+        elif self.state is not Lifecycle.HOLD:
+            self.link.hold()
+            self.was_offboard = False
+            self._enter(Lifecycle.HOLD)
+
+    def exit_done(self) -> bool:
+        """The vehicle is safe to leave: on the ground or disarmed, landing (AUTO.LAND), or
+        holding (out of OFFBOARD) — or EXIT_TIMEOUT_S has passed (then asked once more)."""
+        tel = self.link.telemetry
+        if not tel.connected or not tel.armed or self.state is Lifecycle.LANDED:
+            return True
+        if self.exiting == "land":
+            done = self.state is Lifecycle.LANDING and self.clearing_until is None and \
+                tel.mode == "AUTO.LAND"
+        else:
+            done = tel.mode not in ("OFFBOARD", "")
+            if not done and time.monotonic() - self.land_asked_m >= LAND_RETRY_S:
+                self.land_asked_m = time.monotonic()
+                self.link.hold()
+        if not done and time.monotonic() - self.exit_since_m > EXIT_TIMEOUT_S:
+            log.error("agent %d: vehicle not confirmed safe (%s) %g s after stopping; "
+                      "asking once more", self.agent_id, tel.mode, EXIT_TIMEOUT_S)
+            (self.link.land if self.exiting == "land" else self.link.hold)()
+            return True
+        return done
+
+    def leave_safe(self) -> None:
+        """Stop on its own, outside a host loop: `begin_exit`, then step until `exit_done`."""
+        self.begin_exit()
+        while not self.exit_done():
+            self.step()
+            time.sleep(self.period)

@@ -5,7 +5,10 @@ Key expressions live under ``fleet/<fleet>/`` so two fleets on one network stay 
 * ``fleet/<fleet>/agent/<id>/state``  — the beacon, every control period (binary, below);
 * ``fleet/<fleet>/agent/<id>/status`` — JSON status, a few Hz;
 * ``fleet/<fleet>/cmd``               — JSON fleet commands from the ground station;
-* ``fleet/<fleet>/agent/<id>/ack``    — JSON acknowledgements of those commands.
+* ``fleet/<fleet>/agent/<id>/ack``    — JSON acknowledgements of those commands;
+* ``fleet/<fleet>/host/<id>-<id>.../states`` — the beacons of one agent host, batched: the
+  records below back to back, one per agent the key names (what agents publish; the single
+  ``state`` key is still accepted from other publishers).
 
 The beacon is a fixed 88-byte little-endian record, version 2:
 
@@ -29,6 +32,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -58,6 +62,8 @@ class Lifecycle(IntEnum):
 FLAG_AVOIDING = 1  # avoidance task active (h > 0)
 FLAG_FORMATION_PAUSED = 2  # a neighbour is silent: formation motion stopped
 FLAG_VEHICLE_LOST = 4
+FLAG_DEGRADED = 8  # data or the loop late: formation gain scaled down (see agents.runtime)
+FLAG_RECLAIMING = 16  # taking the vehicle back after the agent's own stall
 
 
 class WireError(ValueError):
@@ -94,6 +100,37 @@ def ack_key(fleet: str, agent_id: int | str) -> str:
 
 def cmd_key(fleet: str) -> str:
     return f"fleet/{fleet}/cmd"
+
+
+def batch_key(fleet: str, agent_ids: Iterable[int] | str) -> str:
+    """The beacons of one agent host, one record each, in one payload per control period:
+    ``fleet/<fleet>/host/<id>-<id>-.../states`` (the key names every id the payload may hold)."""
+    chunk = agent_ids if isinstance(agent_ids, str) else "-".join(str(a) for a in agent_ids)
+    return f"fleet/{fleet}/host/{chunk}/states"
+
+
+def batch_key_ids(key: str) -> set[int] | None:
+    """The agent ids a batch key names, or None for a key that is not one."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[2] != "host" or parts[4] != "states":
+        return None
+    try:
+        ids = {int(x) for x in parts[3].split("-")}
+    except ValueError:
+        return None
+    return ids if ids and all(a >= 0 for a in ids) else None
+
+
+def record_id(record: bytes) -> int:
+    """The agent id field of a beacon record (unchecked: `decode_state` checks the rest)."""
+    return int.from_bytes(record[4:8], "little") if len(record) >= 8 else -1
+
+
+def split_batch(payload: bytes) -> list[bytes] | None:
+    """The records of a batch payload, or None if it is not a whole number of them."""
+    if not payload or len(payload) % STATE_SIZE:
+        return None
+    return [payload[k:k + STATE_SIZE] for k in range(0, len(payload), STATE_SIZE)]
 
 
 def encode_state(b: StateBeacon) -> bytes:

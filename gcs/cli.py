@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--no-land", action="store_true", help="leave the fleet hovering at the end")
     la.add_argument("--link", choices=["pymavlink", "mavsdk"],
                     help="the agents' vehicle link (default: the config's vehicles.link)")
+    la.add_argument("--agent-processes", type=int, default=1, metavar="K",
+                    help="agent hosts to run the agents in (default 1: one process for the "
+                    "fleet, the cheapest; the fleet's size: one process per drone)")
     _viewer_args(la)
     la.add_argument("--no-dashboard", action="store_true",
                     help="no Rerun dashboard and no DIR/run.rrd")
@@ -156,8 +159,11 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     dash = None if args.no_dashboard else {
         "web": args.web, "viewer": args.viewer, "web_port": args.web_port,
         "grpc_port": args.grpc_port}
+    if args.agent_processes < 1:
+        console.print("[red]--agent-processes must be at least 1[/]")
+        return 2
     kw = {"duration_s": args.duration, "no_land": args.no_land, "dashboard": dash,
-          "link": args.link}
+          "link": args.link, "agent_processes": args.agent_processes}
     if args.headless:
         code = launch(args.config, out, **kw)
     else:

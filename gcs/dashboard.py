@@ -1,16 +1,17 @@
 """`gcs dashboard`: the fleet live in Rerun, fed from Zenoh, and a `run.rrd` of every run.
 
 Subscribes to the fleet's beacons, statuses, commands and acknowledgements (it never
-publishes). The Zenoh callbacks only queue the raw payloads; every `1/rate_hz` s (10 Hz) a tick
+publishes). The Zenoh callbacks only queue the raw payloads; every `1/rate_hz` s (5 Hz) a tick
 decodes what arrived in one numpy pass (`agents.wire.decode_states`, every check of the
 single-beacon decoder) and logs it in the layout of `gcs.fleetlog`:
 
 * each drone's positions at their own beacon stamps (one `send_columns` per drone and tick);
 * the time series (formation error, setpoints, h, h_p, neighbour data age, missed deadlines) on
-  a `row_hz` (25 Hz) grid of the beacons' own stamps — each drone's newest sample at or before
-  the grid time — kept `HOLD_BACK_S` behind the newest beacon so a late datagram still counts;
+  a `row_hz` (10 Hz: a display rate) grid of the beacons' own stamps — each drone's newest
+  sample at or before the grid time — kept `HOLD_BACK_S` behind the newest beacon so a late
+  datagram still counts;
   one `send_columns` per quantity and tick, all drones in it;
-* the 3-D scene (safety ellipsoids, edges, formation slots) at the newest row, ≤ 10 rows a
+* the 3-D scene (safety ellipsoids, edges, formation slots) at the newest row, ≤ 5 rows a
   second, and the trails once a second;
 * lifecycle transitions seen in the beacons, every command and acknowledgement, a fault's
   reason, and a drone whose beacons stop, as text log entries.
@@ -35,13 +36,24 @@ import zenoh
 
 from agents.bus.zenoh_bus import undeclare_all
 from agents.config import FleetConfig
-from agents.wire import Lifecycle, ack_key, cmd_key, decode_states, state_key, status_key
+from agents.wire import (
+    Lifecycle,
+    ack_key,
+    batch_key,
+    batch_key_ids,
+    cmd_key,
+    decode_states,
+    record_id,
+    split_batch,
+    state_key,
+    status_key,
+)
 from gcs.fleetlog import TRAIL_S, FleetLog, open_fleet_log
 
 log = logging.getLogger(__name__)
 HOLD_BACK_S = 0.05  # fleet rows stay this far behind the newest beacon: late datagrams count
 SILENT_S = 1.0  # a drone without a beacon for this long gets a log entry
-SCENE_DT_S = 0.1  # the 3-D scene (ellipsoids, edges, slots): at most 10 rows a second
+SCENE_DT_S = 0.2  # the 3-D scene (ellipsoids, edges, slots): at most 5 rows a second
 TRAIL_STEP_S = 0.2  # a trail point every 0.2 s ...
 TRAIL_LOG_S = 1.0  # ... and the trails logged once a second
 
@@ -72,7 +84,7 @@ def _values(r: np.ndarray) -> tuple[np.ndarray, ...]:
 
 class Dashboard:
     def __init__(self, cfg: FleetConfig, zs: zenoh.Session, fl: FleetLog, *,
-                 rate_hz: float = 10.0, row_hz: float = 25.0):
+                 rate_hz: float = 5.0, row_hz: float = 10.0):
         self.cfg, self.fl = cfg, fl
         self.ids = cfg.ids
         self.index = {aid: k for k, aid in enumerate(self.ids)}
@@ -100,6 +112,7 @@ class Dashboard:
         fleet = cfg.fleet.name
         self._subs = [
             zs.declare_subscriber(state_key(fleet, "*"), self._on_state),
+            zs.declare_subscriber(batch_key(fleet, "*"), self._on_batch),
             zs.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zs.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zs.declare_subscriber(cmd_key(fleet), self._on_cmd),
@@ -114,6 +127,17 @@ class Dashboard:
             return
         with self._lock:  # decoded in bulk by the tick
             self._pending.append((key_id, s.payload.to_bytes()))
+
+    def _on_batch(self, s) -> None:
+        ids = batch_key_ids(str(s.key_expr))
+        records = split_batch(s.payload.to_bytes())
+        if ids is None or records is None:
+            self.stats.garbled += 1
+            return
+        # each record is held to the ids the key names (-1: none, rejected in the tick)
+        got = [(record_id(r) if record_id(r) in ids else -1, r) for r in records]
+        with self._lock:
+            self._pending.extend(got)
 
     def _json(self, s) -> dict | None:
         try:

@@ -19,8 +19,11 @@ from agents.wire import (
     StateBeacon,
     WireError,
     ack_key,
+    batch_key,
+    batch_key_ids,
     cmd_key,
     decode_state,
+    split_batch,
     state_key,
     status_key,
 )
@@ -68,6 +71,7 @@ class Ground:
             zsession.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zsession.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zsession.declare_subscriber(state_key(fleet, "*"), self._on_state),
+            zsession.declare_subscriber(batch_key(fleet, "*"), self._on_batch),
         ]
         self._cmd = zsession.declare_publisher(cmd_key(fleet))
 
@@ -94,6 +98,20 @@ class Ground:
             b = decode_state(s.payload.to_bytes(), expected_id=key_id)
         except (WireError, ValueError, IndexError):
             return
+        self._keep(b)
+
+    def _on_batch(self, s) -> None:
+        ids = batch_key_ids(str(s.key_expr))
+        records = split_batch(s.payload.to_bytes()) if ids else None
+        for rec in records or []:
+            try:
+                b = decode_state(rec)
+            except WireError:
+                continue
+            if b.agent_id in ids:
+                self._keep(b)
+
+    def _keep(self, b: StateBeacon) -> None:
         with self.lock:
             self.beacons[b.agent_id] = b
             self.beacon_rx[b.agent_id] = time.monotonic()

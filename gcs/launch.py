@@ -38,7 +38,7 @@ from gcs.metrics import formation_error, run_metrics
 
 log = logging.getLogger(__name__)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-STOP_TIMEOUT_S = 8.0
+STOP_TIMEOUT_S = 25.0  # agents land (side-step first) or hold before they exit
 
 
 class MissionFailed(RuntimeError):
@@ -63,8 +63,13 @@ class Fleet:
         return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None]
 
     def stop(self, names: list[str] | None = None, timeout_s: float = STOP_TIMEOUT_S) -> None:
-        """SIGTERM each process group, then SIGKILL whatever is left after the timeout."""
-        targets = [self.procs[n] for n in (names or list(self.procs))]
+        """SIGTERM each process group, then SIGKILL whatever is left after the timeout. The
+        vehicles (the mock) stop last, once the agents have left them safe."""
+        chosen = names or list(self.procs)
+        if names is None and "mock" in chosen and len(chosen) > 1:
+            self.stop([n for n in chosen if n != "mock"], timeout_s)
+            chosen = ["mock"]
+        targets = [self.procs[n] for n in chosen]
         for p in targets:
             if p.poll() is None:
                 _signal_group(p, signal.SIGTERM)
@@ -113,46 +118,86 @@ def _free_udp_block(count: int, start: int) -> int:
     raise MissionFailed("no free block of UDP ports for the mock vehicles")
 
 
+def mavlink_frames(data: bytes):
+    """(system id, message id, payload, frame bytes) of each MAVLink 1 or 2 frame in a
+    datagram, from the headers alone: no CRC check, no decoding (the tlog keeps the bytes as
+    they came). Stops at the first byte that does not start a whole frame."""
+    i, n = 0, len(data)
+    while i + 8 <= n:
+        magic, length = data[i], data[i + 1]
+        if magic == 0xFD:
+            size = 12 + length + (13 if data[i + 2] & 1 else 0)
+            sysid, msgid = data[i + 5], int.from_bytes(data[i + 7:i + 10], "little")
+            payload = data[i + 10:i + 10 + length]
+        elif magic == 0xFE:
+            size = 8 + length
+            sysid, msgid, payload = data[i + 3], data[i + 5], data[i + 6:i + 6 + length]
+        else:
+            return
+        if i + size > n:
+            return
+        yield sysid, msgid, payload, data[i:i + size]
+        i += size
+
+
+# what the ground asks of each vehicle's GCS link (PX4 sends ATTITUDE and GLOBAL_POSITION_INT
+# at 50 Hz there by default): the tlog is for looking back, 10 Hz is plenty
+GCS_STREAM_HZ = {30: 10.0, 33: 10.0, 32: 5.0}  # ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION
+
+
 class TlogRecorder:
-    """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame)."""
+    """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame),
+    as bytes, without parsing messages: only the frame headers are read (system id, and the
+    mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates."""
 
     def __init__(self, port: int, out_dir: Path):
-        from pymavlink.dialects.v20 import development as mav
+        from pymavlink.dialects.v20 import common as mav
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.settimeout(0.2)
         self.out_dir = out_dir
         self.files: dict[int, object] = {}
-        self.parser = mav.MAVLink(None)
-        self.parser.robust_parsing = True
+        self._enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
         self._stop = False
         self.modes: dict[int, int] = {}
+        self.left_offboard: list[tuple[float, int, int]] = []  # (wall s, system id, mode)
+        self._asked: dict[int, float] = {}
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
+
+    def _ask_rates(self, sysid: int, addr) -> None:
+        now = time.monotonic()
+        if now - self._asked.get(sysid, -1e9) < 5.0:
+            return
+        self._asked[sysid] = now
+        for msg_id, hz in GCS_STREAM_HZ.items():
+            m = self._enc.command_long_encode(sysid, 1, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            try:
+                self.sock.sendto(m.pack(self._enc), addr)
+            except OSError:
+                pass
 
     def _run(self) -> None:
         while not self._stop:
             try:
-                data, _ = self.sock.recvfrom(4096)
+                data, addr = self.sock.recvfrom(65536)
             except (TimeoutError, OSError):
                 continue
             stamp = struct.pack(">Q", int(time.time() * 1e6))
-            try:
-                msgs = self.parser.parse_buffer(data) or []
-            except Exception:
-                continue
-            for m in msgs:
-                if m.get_type() == "BAD_DATA":
-                    continue
-                sysid = m.get_srcSystem()
+            for sysid, msgid, payload, frame in mavlink_frames(data):
                 f = self.files.get(sysid)
                 if f is None:
                     path = self.out_dir / f"vehicle-{sysid}.tlog"
                     f = self.files[sysid] = open(path, "wb")  # closed in close()
-                f.write(stamp + m.get_msgbuf())
-                if m.get_type() == "HEARTBEAT":
-                    self.modes[sysid] = m.custom_mode
+                f.write(stamp + frame)
+                if msgid == 0:  # HEARTBEAT: custom_mode is the first field
+                    mode = int.from_bytes(bytes(payload[:4]).ljust(4, b"\0"), "little")
+                    old = self.modes.get(sysid)
+                    if old is not None and (old >> 16) & 0xFF == 6 and (mode >> 16) & 0xFF != 6:
+                        self.left_offboard.append((time.time(), sysid, mode))
+                    self.modes[sysid] = mode
+                    self._ask_rates(sysid, addr)
 
     def close(self) -> None:
         self._stop = True
@@ -170,17 +215,22 @@ def _wait(ground: Ground, ids: list[int], states: set[str], timeout_s: float, fl
         now = ground.states(ids)
         if all(s in states for s in now.values()):
             return
-        faults = {i: ground.status.get(i, {}).get("reason") for i, s in now.items()
-                  if s == "FAULT"}
-        if faults:
-            raise MissionFailed(f"{what}: agent fault " + "; ".join(
-                f"agent {i}: {r}" for i, r in faults.items()))
+        _check_faults(ground, ids, what)
         if on_tick:
             on_tick()
         time.sleep(0.1)
     lagging = {i: s for i, s in ground.states(ids).items() if s not in states}
     raise MissionFailed(f"{what}: not reached after {timeout_s:g} s by " + ", ".join(
         f"agent {i} ({s or 'no status'})" for i, s in lagging.items()))
+
+
+def _check_faults(ground: Ground, ids: list[int], what: str) -> None:
+    """An agent in FAULT ends the mission (the fleet is then landed): say which and why."""
+    faults = {i: ground.status.get(i, {}).get("reason") for i, s in ground.states(ids).items()
+              if s == "FAULT"}
+    if faults:
+        raise MissionFailed(f"{what}: agent fault " + "; ".join(
+            f"agent {i}: {r}" for i, r in faults.items()))
 
 
 def _check_alive(fleet: Fleet) -> None:
@@ -232,6 +282,13 @@ def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
         tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
 
 
+def _degraded(ground: Ground, ids: list[int]) -> dict[str, int]:
+    """Per agent, its count of missed control deadlines as last reported (overload seen)."""
+    with ground.lock:
+        return {str(i): int(ground.beacons[i].missed_deadlines) for i in ids
+                if i in ground.beacons}
+
+
 def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
     with ground.lock:
         b = dict(ground.beacons)
@@ -241,14 +298,21 @@ def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
     return float(formation_error(qv)[0])
 
 
+def host_groups(ids: list[int], processes: int) -> list[list[int]]:
+    """The agents split into `processes` agent hosts (round robin by id)."""
+    k = max(1, min(processes, len(ids)))
+    return [ids[j::k] for j in range(k)]
+
+
 def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float | None = None,
            no_land: bool = False, view=None, dashboard: dict | None = None,
-           link: str | None = None) -> int:
+           link: str | None = None, agent_processes: int = 1) -> int:
     """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status.
 
     `dashboard`: start `gcs dashboard` beside the fleet, recording DIR/run.rrd, with these
     options (`web`, `viewer`, `web_port`, `grpc_port`); None: no dashboard. `link` overrides
-    the config's `vehicles.link`."""
+    the config's `vehicles.link`. `agent_processes`: how many agent hosts run the agents
+    (1: one process for the whole fleet, the cheapest; the fleet's size: one per drone)."""
     cfg = load(config)
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
@@ -259,12 +323,17 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
     ids, n = cfg.ids, len(cfg.ids)
     v = cfg.vehicles
 
-    # the bus: a router-mode session here, agents connect to it
+    # the bus: the ground's router-mode session here (commands out; statuses and beacons in,
+    # for the metrics and for `gcs status|dashboard` sessions that connect to it); agent hosts
+    # are peers that reach each other directly (each listens on its own port and connects to
+    # the hosts before it), so the neighbour exchange never passes through this process
     if cfg.bus.listen:
         endpoint = cfg.bus.listen[0]
     else:
         endpoint = f"tcp/127.0.0.1:{free_tcp_port(DEFAULT_PORT)}"
-    data["bus"] = {**data.get("bus", {}), "mode": "client", "connect": [endpoint],
+    groups = host_groups(ids, agent_processes)
+    host_eps = [f"tcp/127.0.0.1:{free_tcp_port()}" for _ in groups] if len(groups) > 1 else []
+    data["bus"] = {**data.get("bus", {}), "mode": "peer", "connect": [endpoint],
                    "listen": []}
     gcs_port = 14550
     if v.backend == "mock":
@@ -289,7 +358,7 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
     old = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))
     old_term = signal.signal(signal.SIGTERM, lambda *_: interrupted.append(1))
     code, reason, t0 = EXIT_FAILED, "", None
-    metrics = None
+    metrics, land_at = None, None
     py = sys.executable
     try:
         if v.backend == "mock":
@@ -303,9 +372,18 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
                         out / "logs" / "mock.log")
         if dashboard is not None:
             _start_dashboard(fleet, py, used, endpoint, out, dashboard)
-        for aid in ids:
-            fleet.start(f"agent {aid}", [py, "-m", "agents", "--config", str(used), "--id",
-                                         str(aid)], out / "logs" / f"agent-{aid}.log")
+        for k, group in enumerate(groups):
+            cmd = [py, "-m", "agents", "--config", str(used)]
+            for aid in group:
+                cmd += ["--id", str(aid)]
+            if host_eps:
+                cmd += ["--listen", host_eps[k]]
+                for ep in host_eps[:k]:
+                    cmd += ["--connect", ep]
+            name = f"agent {group[0]}" if len(group) == 1 else \
+                "agents " + ",".join(map(str, group))
+            fleet.start(name, cmd, out / "logs" / (f"agent-{group[0]}.log" if len(group) == 1
+                                                   else f"agents-{k + 1}.log"))
 
         def tick() -> None:
             if interrupted:
@@ -329,6 +407,7 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
         while True:
             tick()
             _check_alive(fleet)
+            _check_faults(ground, ids, "formation")
             now = time.time() - t0
             err = _current_error(cfg, ground)
             if err is not None and err <= tol and now > 0:
@@ -344,6 +423,7 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
                                     f"(formation error {err if err is not None else '?'} m)")
             time.sleep(0.05)
         metrics = live_metrics(cfg, ground, t0)
+        land_at = time.time()
         if metrics["collisions"]:
             reason = f"collision: {metrics['collisions'][0]}"
             code = EXIT_FAILED
@@ -360,11 +440,16 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
                     metrics = live_metrics(cfg, ground, t0)
                 except MissionFailed:
                     metrics = None
+            land_at = land_at or time.time()
             if not (no_land and code == EXIT_OK):
                 _land_all(ground, fleet, ids)
             if metrics is not None:
+                lost = [(round(w - t0, 2), sysid) for w, sysid, _ in recorder.left_offboard
+                        if t0 <= w < land_at]
                 metrics.update({"dynamics": f"live ({v.backend})", "exit_reason": reason or "ok",
-                                "t0_unix_s": t0})
+                                "t0_unix_s": t0, "offboard_losses": lost,
+                                "agent_processes": len(groups),
+                                "degraded_agents": _degraded(ground, ids)})
                 (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
                                                              allow_nan=False) + "\n")
         finally:

@@ -258,6 +258,9 @@ class Px4VelocityModel:
     z_vel_max_up_m_s: float = 3.0
     z_vel_max_dn_m_s: float = 1.5
     kd_acts_on: str = "vel_dot"
+    # the horizontal RK4 sub-step: 2 ms by default (the simulator's reference accuracy); the
+    # mock's 100 Hz physics tick takes one 10 ms step (error ~1e-7 of the fitted lags' scale)
+    max_substep_s: float = MAX_SUBSTEP_S
     name: str = field(default="px4", init=False)
 
     def __post_init__(self) -> None:
@@ -316,7 +319,7 @@ class Px4VelocityModel:
         x = np.concatenate([state.pos_enu_m[:, :2], state.vel_enu_m_s[:, :2],
                             inn["accel_xy_m_s2"], inn["vel_err_int_xy_m"]], axis=1)
         u_xy = cmd[:, :2]
-        n = math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9)
+        n = math.ceil(dt_s / self.max_substep_s - 1e-9)
         h = dt_s / n
         for _ in range(n):
             k1 = self._rhs(x, u_xy)

@@ -83,7 +83,10 @@ class MockServer(MessageHandling):
         self.ports = ports or Ports()
         self.noise: EstimateNoise | None = None  # set below: PX4 SIH-like estimate errors
         self.physics_dt = 1.0 / physics_hz
-        self.model = make_dynamics(dynamics)
+        # one RK4 step per physics tick (the simulator's 2 ms sub-steps would cost 5x the CPU
+        # for an accuracy far below the fitted model's own error)
+        self.model = make_dynamics(dynamics, **({"max_substep_s": 1.0 / physics_hz}
+                                               if dynamics == "px4" else {}))
         spawns = np.array(spawns_enu_m, dtype=float).reshape(-1, 3)
         spawns[:, 2] = 0.0  # vehicles start on the ground
         self.state = self.model.init(spawns)

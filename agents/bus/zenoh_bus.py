@@ -1,20 +1,38 @@
-"""The neighbour bus over Zenoh: one session per process, latest-value state, JSON commands.
+"""The neighbour bus over Zenoh: one session per process, for one agent or a host of several.
 
-Beacons are decoded in Zenoh's callback and only the newest per agent is kept (a dict
-overwrite: never a growing queue). Garbled, wrong-version or impersonating payloads are
-counted and dropped. A fault injector (`inbound_drop`) can drop a share of the incoming beacons
-at this seam, for tests of a lossy network.
+An agent host (`ZenohHost`) runs the agents of the drones that share a machine: one Zenoh
+session, one `AgentPort` per agent (the `NeighbourBus` seam each `AgentRuntime` talks to).
+- Local agents see each other's beacons in memory, at once: the neighbour exchange between
+  them never leaves the process, so no other process (the ground, a router) can delay it.
+- Every control period the host publishes one batch — the beacons of all its agents — on
+  ``fleet/<fleet>/host/<ids>/states``, and statuses and acknowledgements as JSON. A publisher
+  thread does the puts (congestion control DROP, express): the control loop only hands the
+  latest batch over, so a stalled or dead subscriber never delays a setpoint.
+- Remote beacons (other hosts', or single `agent/<id>/state` publishers) are decoded in
+  Zenoh's callback and only the newest per agent is kept (a dict overwrite: never a growing
+  queue). Garbled, wrong-version, out-of-range, impersonating (an id that the key does not
+  name), unknown (not in the fleet) and future-stamped payloads are counted and dropped; a
+  beacon stamped more than `MAX_FUTURE_S` ahead of this host's clock is refused, so no message
+  can claim freshness for longer than that.
+- Ages are by the sender's stamp (wall clock at sampling, hosts NTP-synced), not by arrival:
+  `latest()` returns (beacon, the monotonic time it was sampled), so a beacon that waited in a
+  queue is seen as old as it is.
+
+A fault injector (`inbound_drop`) can drop a share of the incoming remote beacons, for tests of
+a lossy network.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from agents.config import BusConfig
@@ -23,14 +41,21 @@ from agents.wire import (
     StateBeacon,
     WireError,
     ack_key,
+    batch_key,
+    batch_key_ids,
     cmd_key,
     decode_state,
     encode_state,
+    split_batch,
     state_key,
     status_key,
 )
 
 log = logging.getLogger(__name__)
+MAX_FUTURE_S = 1.0  # a stamp further ahead of this host's clock is refused
+MAX_POS_M = 1e5  # beyond this from the datum a reported position is garbage
+MAX_SPEED_M_S = 200.0
+MAX_PENDING_COMMANDS = 64  # per agent; more are dropped (counted) until it catches up
 
 
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
@@ -53,54 +78,133 @@ def undeclare_all(entities) -> None:
             pass
 
 
-class ZenohBus:
-    def __init__(self, fleet: str, agent_id: int, bus: BusConfig, *,
+def plausible(b: StateBeacon) -> bool:
+    return bool(np.all(np.abs(b.pos_enu_m) < MAX_POS_M) and
+                np.all(np.abs(b.qv_enu_m) < MAX_POS_M) and
+                np.all(np.abs(b.vel_enu_m_s) < MAX_SPEED_M_S))
+
+
+class AgentPort:
+    """One local agent's view of the host's bus (the `NeighbourBus` seam)."""
+
+    def __init__(self, host: ZenohHost, agent_id: int):
+        self.host, self.agent_id = host, agent_id
+        self.stats = host.stats
+        self.commands: collections.deque[dict[str, Any]] = collections.deque()
+
+    def publish_state(self, beacon: StateBeacon) -> None:
+        self.host.publish_state(beacon)
+
+    def publish_status(self, status: dict[str, Any]) -> None:
+        self.host.publish_json(status_key(self.host.fleet, self.agent_id), status)
+
+    def publish_ack(self, ack: dict[str, Any]) -> None:
+        self.host.publish_json(ack_key(self.host.fleet, self.agent_id), ack)
+
+    def latest(self) -> dict[int, tuple[StateBeacon, float]]:
+        return self.host.latest()
+
+    def flush(self) -> None:
+        self.host.flush()
+
+    def take_commands(self) -> list[dict[str, Any]]:
+        with self.host.lock:
+            out = list(self.commands)
+            self.commands.clear()
+        return out
+
+    def close(self) -> None:
+        self.host.release(self.agent_id)
+
+
+class ZenohHost:
+    def __init__(self, fleet: str, agent_ids: Iterable[int], bus: BusConfig, *,
+                 fleet_ids: Iterable[int] | None = None,
                  session: zenoh.Session | None = None,
                  inbound_drop: Callable[[], bool] | None = None):
-        self.fleet, self.agent_id = fleet, agent_id
+        self.fleet = fleet
+        self.ids = [int(a) for a in agent_ids]
+        self.fleet_ids = set(fleet_ids) if fleet_ids is not None else None
         self.stats = BusStats()
-        self._lock = threading.Lock()
+        self.lock = threading.Lock()
         self._latest: dict[int, tuple[StateBeacon, float]] = {}
-        self._commands: list[dict[str, Any]] = []
         self._drop = inbound_drop
+        self.ports = {a: AgentPort(self, a) for a in self.ids}
+        self._open = set(self.ids)
         self._own_session = session is None
         self.session = session or zenoh.open(zenoh_config(bus))
-        self._pub_state = self.session.declare_publisher(state_key(fleet, agent_id))
-        self._pub_status = self.session.declare_publisher(status_key(fleet, agent_id))
-        self._pub_ack = self.session.declare_publisher(ack_key(fleet, agent_id))
+        # the outbox: the latest batch of beacons (latest-value) and a bounded JSON queue
+        self._batch: dict[int, bytes] = {}
+        self._json: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=512)
+        self._wake = threading.Condition(self.lock)
+        self._closing = False
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._batch_key = batch_key(fleet, self.ids)
         self._subs = [
-            self.session.declare_subscriber(state_key(fleet, "*"), self._on_state),
+            self.session.declare_subscriber(batch_key(fleet, "*"), self._on_batch,
+                                            allowed_origin=zenoh.Locality.REMOTE),
+            self.session.declare_subscriber(state_key(fleet, "*"), self._on_single,
+                                            allowed_origin=zenoh.Locality.REMOTE),
             self.session.declare_subscriber(cmd_key(fleet), self._on_cmd),
         ]
+        self._thread = threading.Thread(target=self._publish_loop, name="bus-publisher",
+                                        daemon=True)
+        self._thread.start()
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            key_id = int(key.split("/")[3])
-        except (IndexError, ValueError):
-            self.stats.dropped_garbled += 1
-            return
-        if key_id == self.agent_id:
-            return
-        if self._drop is not None and self._drop():
-            self.stats.dropped_injected += 1
-            return
-        payload = sample.payload.to_bytes()
+    # ---- inbound ------------------------------------------------------------------------------
+    def _accept(self, payload: bytes, allowed: set[int] | None, now_m: float,
+                now_w: float) -> None:
         try:
             b = decode_state(payload)
         except WireError:
             self.stats.dropped_garbled += 1
             return
-        if b.agent_id != key_id:
+        if b.agent_id in self.ports:
+            return  # our own agent's id from elsewhere: ours is the truth
+        if allowed is not None and b.agent_id not in allowed:
             self.stats.dropped_impersonating += 1
             return
-        now = time.monotonic()
-        with self._lock:
-            old = self._latest.get(key_id)
-            if old is not None and b.seq <= old[0].seq and b.stamp_s <= old[0].stamp_s:
+        if self.fleet_ids is not None and b.agent_id not in self.fleet_ids:
+            self.stats.dropped_unknown += 1
+            return
+        if not plausible(b):
+            self.stats.dropped_garbled += 1
+            return
+        age = now_w - b.stamp_s
+        if age < -MAX_FUTURE_S:
+            self.stats.dropped_clock += 1
+            return
+        if self._drop is not None and self._drop():
+            self.stats.dropped_injected += 1
+            return
+        sampled_m = now_m - max(0.0, age)
+        with self.lock:
+            old = self._latest.get(b.agent_id)
+            if old is not None and b.stamp_s <= old[0].stamp_s:
                 return  # stale or replayed
-            self._latest[key_id] = (b, now)
+            self._latest[b.agent_id] = (b, sampled_m)
         self.stats.received += 1
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        ids = batch_key_ids(str(sample.key_expr))
+        if ids is None:
+            self.stats.dropped_garbled += 1
+            return
+        records = split_batch(sample.payload.to_bytes())
+        if records is None:
+            self.stats.dropped_garbled += 1
+            return
+        now_m, now_w = time.monotonic(), time.time()
+        for rec in records:
+            self._accept(rec, ids, now_m, now_w)
+
+    def _on_single(self, sample: zenoh.Sample) -> None:
+        try:
+            key_id = int(str(sample.key_expr).split("/")[3])
+        except (IndexError, ValueError):
+            self.stats.dropped_garbled += 1
+            return
+        self._accept(sample.payload.to_bytes(), {key_id}, time.monotonic(), time.time())
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         try:
@@ -110,29 +214,88 @@ class ZenohBus:
         except (ValueError, UnicodeDecodeError):
             self.stats.commands_rejected += 1
             return
-        with self._lock:
-            self._commands.append(cmd)
+        with self.lock:
+            for port in self.ports.values():
+                if len(port.commands) >= MAX_PENDING_COMMANDS:
+                    self.stats.commands_dropped += 1
+                    continue
+                port.commands.append(cmd)
         self.stats.commands += 1
 
+    # ---- outbound -----------------------------------------------------------------------------
     def publish_state(self, beacon: StateBeacon) -> None:
-        self._pub_state.put(encode_state(beacon))
+        """Seen by the local agents at once; out on Zenoh with the next `flush()`."""
+        sampled_m = time.monotonic() - max(0.0, time.time() - beacon.stamp_s)
+        data = encode_state(beacon)
+        with self.lock:
+            self._latest[beacon.agent_id] = (beacon, sampled_m)
+            self._batch[beacon.agent_id] = data
 
-    def publish_status(self, status: dict[str, Any]) -> None:
-        self._pub_status.put(json.dumps(status))
+    def publish_json(self, key: str, obj: dict[str, Any]) -> None:
+        data = json.dumps(obj).encode()
+        with self.lock:
+            if len(self._json) == self._json.maxlen:
+                self.stats.outbox_dropped += 1
+            self._json.append((key, data))
+            self._wake.notify()
 
-    def publish_ack(self, ack: dict[str, Any]) -> None:
-        self._pub_ack.put(json.dumps(ack))
+    def flush(self) -> None:
+        """Hand this period's beacons to the publisher thread (never blocks on the network)."""
+        with self.lock:
+            self._wake.notify()
 
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.DROP, express=True,
+                allowed_destination=zenoh.Locality.REMOTE)
+        return pub
+
+    def _publish_loop(self) -> None:
+        while True:
+            with self.lock:
+                while not (self._batch or self._json or self._closing):
+                    self._wake.wait()
+                if self._closing and not (self._batch or self._json):
+                    return
+                batch = b"".join(self._batch[a] for a in sorted(self._batch))
+                self._batch = {}
+                out = list(self._json)
+                self._json.clear()
+            try:
+                if batch:
+                    self._publisher(self._batch_key).put(batch)
+                for key, data in out:
+                    self._publisher(key).put(data)
+                self.stats.published += 1
+            except zenoh.ZError as exc:  # a closing session: nothing more to say
+                log.debug("publish failed: %s", exc)
+                self.stats.outbox_dropped += 1
+
+    # ---- shared -------------------------------------------------------------------------------
     def latest(self) -> dict[int, tuple[StateBeacon, float]]:
-        with self._lock:
+        with self.lock:
             return dict(self._latest)
 
-    def take_commands(self) -> list[dict[str, Any]]:
-        with self._lock:
-            out, self._commands = self._commands, []
-        return out
+    def release(self, agent_id: int) -> None:
+        self._open.discard(agent_id)
+        if not self._open:
+            self.close()
 
     def close(self) -> None:
+        with self.lock:
+            if self._closing:
+                return
+            self._closing = True
+            self._wake.notify()
+        self._thread.join(timeout=2.0)
         undeclare_all(self._subs)
+        undeclare_all(self._pubs.values())
         if self._own_session:
             self.session.close()
+
+
+def ZenohBus(fleet: str, agent_id: int, bus: BusConfig, **kw) -> AgentPort:
+    """One agent on a host of its own (a companion computer): its `AgentPort`."""
+    return ZenohHost(fleet, [agent_id], bus, **kw).ports[agent_id]

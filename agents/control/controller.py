@@ -163,3 +163,41 @@ def control_step(
     )
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
     return new_state, StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad)
+
+
+def _stack_tuple(parts: list, cls):
+    """Rows of several NamedTuple states as one: arrays concatenated along the first axis,
+    the summary scalars combined so that the stacked state is never *less* cautious than any
+    of its parts (a later `settled_after_s` / `fade_until_s` only sends rows through the
+    general path, which gives the same command; `any_target` / `all_stepped` likewise)."""
+    out = {}
+    for name in cls._fields:
+        vals = [getattr(p, name) for p in parts]
+        v0 = vals[0]
+        if isinstance(v0, tuple):  # a nested state (TransitionState)
+            out[name] = _stack_tuple(vals, type(v0))
+        elif isinstance(v0, np.ndarray):
+            out[name] = np.concatenate(vals, axis=0)
+        elif isinstance(v0, bool | np.bool_):
+            out[name] = (any if name == "any_target" else all)(bool(v) for v in vals)
+        else:
+            out[name] = max(float(v) for v in vals)
+    return cls(**out)
+
+
+def _split_tuple(state, k: int, cls):
+    """Row k of a stacked NamedTuple state: views of its arrays (`control_step` never writes
+    into a state, it builds the next one; a read-only array's view is read-only too)."""
+    return cls._make(_split_tuple(v, k, type(v)) if isinstance(v, tuple) else
+                     v[k:k + 1] if isinstance(v, np.ndarray) else v for v in state)
+
+
+def stack_states(states: list[ControllerState]) -> ControllerState:
+    """Several agents' controller states (N_i rows each) as one, for one batched
+    `control_step` (an agent host steps all its agents at once)."""
+    return states[0] if len(states) == 1 else _stack_tuple(states, ControllerState)
+
+
+def split_state(state: ControllerState, n: int) -> list[ControllerState]:
+    """The inverse of `stack_states` for n one-row states."""
+    return [state] if n == 1 else [_split_tuple(state, k, ControllerState) for k in range(n)]

@@ -4,8 +4,10 @@ MAVSDK is asyncio; the agent's loop is not. The link runs its own event loop in 
 subscriptions keep `telemetry` current, commands are scheduled onto that loop and their
 outcomes land in `results` (0 accepted, 4 failed, as MAV_RESULT). MAVSDK re-sends the last
 offboard setpoint at 20 Hz by itself; so that a stalled agent cannot keep a drone flying on a
-stale command, a watchdog zeroes the setpoint and asks PX4 to hold when the agent has not
-refreshed it for `STALE_SETPOINT_S`.
+stale command, a watchdog zeroes the setpoint when the agent has not refreshed it for
+`STALE_SETPOINT_S` (the vehicle stops, still in OFFBOARD: the agent resumes where it was) and
+asks PX4 to hold after `STALE_HOLD_S`, as PX4's own offboard loss would. `configure_failsafe`
+sets PX4's offboard-loss action through the param plugin, as the pymavlink link does.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from agents.ports import Telemetry
 
 log = logging.getLogger(__name__)
 STALE_SETPOINT_S = 0.5
+STALE_HOLD_S = 1.0  # PX4's COM_OF_LOSS_T default
 MODE_NAMES = {"READY": "AUTO.READY", "TAKEOFF": "AUTO.TAKEOFF", "HOLD": "AUTO.LOITER",
               "MISSION": "AUTO.MISSION", "RETURN_TO_LAUNCH": "AUTO.RTL", "LAND": "AUTO.LAND",
               "OFFBOARD": "OFFBOARD", "POSCTL": "POSCTL", "ALTCTL": "ALTCTL",
@@ -30,8 +33,12 @@ MODE_NAMES = {"READY": "AUTO.READY", "TAKEOFF": "AUTO.TAKEOFF", "HOLD": "AUTO.LO
 
 
 class MavsdkLink:
-    def __init__(self, url: str, datum: tuple[float, float, float], system_id: int):
+    def __init__(self, url: str, datum: tuple[float, float, float], system_id: int, *,
+                 position_hz: float = 50.0):
         self.url, self.datum, self.system_id = url, datum, system_id
+        self.position_hz = position_hz
+        self._failsafe: dict[str, int] = {}
+        self.params: dict[str, int] = {}
         self._home_amsl_m: float | None = None  # the vehicle's home, AMSL m, once reported
         self.telemetry = Telemetry()
         self.results: dict[str, int] = {}
@@ -57,6 +64,7 @@ class MavsdkLink:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
         from mavsdk.plugins.offboard import VelocityNedYaw
 
@@ -76,11 +84,13 @@ class MavsdkLink:
             self.tel = TelemetryAsync(system)
             self.action = ActionAsync(system)
             self.offboard = OffboardAsync(system)
+            self.param = ParamAsync(system)
             self._ready.set()
+            await self._guard("rates", self.tel.set_rate_position(self.position_hz))
             tasks = [asyncio.ensure_future(c) for c in (
                 self._watch_position(), self._watch_velocity(), self._watch_armed(),
                 self._watch_mode(), self._watch_landed(), self._watch_health(),
-                self._watch_home(), self._watchdog())]
+                self._watch_home(), self._watchdog(), self._set_failsafe())]
             await self._stop_event.wait()
             for t in tasks:
                 t.cancel()
@@ -132,14 +142,43 @@ class MavsdkLink:
                 self._home_amsl_m = float(h.absolute_altitude_m)
             self.telemetry.home_set = True
 
+    async def _set_failsafe(self) -> None:
+        while not self._failsafe or not self.failsafe_confirmed:
+            for name, value in self._failsafe.items():
+                try:
+                    await self.param.set_param_int(name, value)
+                    self.params[name] = int(await self.param.get_param_int(name))
+                except Exception as exc:
+                    log.warning("setting %s failed: %s", name, exc)
+            await asyncio.sleep(1.0)
+
+    def configure_failsafe(self, action: str) -> None:
+        from agents.links.pymavlink_link import FAILSAFE_PARAMS
+
+        rcl, obl = FAILSAFE_PARAMS[action]
+        self._failsafe = {"NAV_RCL_ACT": rcl, "COM_OBL_RC_ACT": obl}
+
+    @property
+    def failsafe_confirmed(self) -> bool:
+        return all(self.params.get(k) == v for k, v in self._failsafe.items())
+
     async def _watchdog(self) -> None:
+        zeroed = False
         while True:
             await asyncio.sleep(0.1)
-            stale = time.monotonic() - self._last_sp_s > STALE_SETPOINT_S
-            if self._in_offboard_cmd and stale and self.telemetry.mode == "OFFBOARD":
-                log.warning("agent stopped refreshing setpoints: zero velocity, hold")
+            age = time.monotonic() - self._last_sp_s
+            if not (self._in_offboard_cmd and self.telemetry.mode == "OFFBOARD"):
+                zeroed = False
+                continue
+            if age > STALE_SETPOINT_S and not zeroed:
+                log.warning("agent stopped refreshing setpoints: zero velocity")
                 await self._guard("watchdog", self.offboard.set_velocity_ned(
                     self._VelocityNedYaw(0.0, 0.0, 0.0, math.nan)))
+                zeroed = True
+            elif age <= STALE_SETPOINT_S:
+                zeroed = False
+            if age > STALE_HOLD_S:
+                log.warning("no setpoint for %.1f s: hold", age)
                 await self._guard("hold", self.action.hold())
                 self._in_offboard_cmd = False
 

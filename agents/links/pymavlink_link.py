@@ -1,9 +1,22 @@
-"""The vehicle link over pymavlink: a `udpin` socket, non-blocking, PX4 conventions."""
+"""The vehicle link over pymavlink: a `udpin` socket, non-blocking, PX4 conventions.
+
+The link asks the autopilot for what the agent reads, at the rates it reads it, with
+MAV_CMD_SET_MESSAGE_INTERVAL (PX4 honours it per link): GLOBAL_POSITION_INT at the control
+rate, SYS_STATUS and EXTENDED_SYS_STATE at 2 Hz; any other stream that arrives is switched off
+(interval −1, asked again at most every 2 s per message), so the agent parses a few tens of
+messages a second instead of PX4's default onboard mix of about 550. HEARTBEAT, HOME_POSITION,
+COMMAND_ACK, STATUSTEXT and PARAM_VALUE are kept as PX4 sends them.
+
+`configure_failsafe(action)` sets what PX4 does when setpoints stop (offboard loss): with no RC
+(SITL, most companion-computer setups) PX4 takes NAV_RCL_ACT, with RC COM_OBL_RC_ACT; both are
+set, and `failsafe_confirmed` turns true once the vehicle echoes both values (PARAM_VALUE).
+"""
 
 from __future__ import annotations
 
 import logging
 import math
+import struct
 import time
 
 import numpy as np
@@ -24,6 +37,23 @@ from agents.ports import Telemetry
 
 log = logging.getLogger(__name__)
 OUR_SYSTEM, OUR_COMPONENT = 245, 191  # an onboard computer talking to the autopilot
+CMD_SET_MESSAGE_INTERVAL = 511
+MSG_ID = {"GLOBAL_POSITION_INT": 33, "SYS_STATUS": 1, "EXTENDED_SYS_STATE": 245}
+KEEP = {"HEARTBEAT", "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE",
+        "GLOBAL_POSITION_INT", "SYS_STATUS", "EXTENDED_SYS_STATE", "BAD_DATA"}
+STREAM_RETRY_S = 2.0
+# offboard-loss action -> (NAV_RCL_ACT, COM_OBL_RC_ACT) as PX4 numbers them (v1.14 on)
+FAILSAFE_PARAMS = {"hold": (1, 5), "land": (3, 4)}
+MAV_PARAM_TYPE_INT32 = 6
+
+
+def _bytewise(value: int) -> float:
+    """An INT32 parameter as PARAM_SET carries it: the int's bytes read as a float."""
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def _from_bytewise(value: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", value))[0]
 
 
 def pymavlink_url(url: str) -> str:
@@ -35,8 +65,13 @@ def pymavlink_url(url: str) -> str:
 
 
 class PymavlinkLink:
-    def __init__(self, url: str, datum: tuple[float, float, float], system_id: int):
+    def __init__(self, url: str, datum: tuple[float, float, float], system_id: int, *,
+                 position_hz: float = 50.0):
         self.url, self.datum, self.system_id = url, datum, system_id
+        self.position_hz = position_hz
+        self._asked: dict[str, float] = {}  # stream -> when its interval was last asked for
+        self._failsafe: dict[str, int] = {}  # parameter -> the value we want
+        self.params: dict[str, int] = {}  # INT32 parameters as the vehicle echoed them
         self.telemetry = Telemetry()
         self.results: dict[str, int] = {}
         self.conn = mavutil.mavlink_connection(pymavlink_url(url), source_system=OUR_SYSTEM,
@@ -44,6 +79,9 @@ class PymavlinkLink:
                                                dialect="common", autoreconnect=True)
         self._last_hb_sent = 0.0
         self._pending: dict[int, str] = {}
+        self._count: dict[str, int] = {}  # messages of the streams we want, this window
+        self._window_m = time.monotonic()
+        self._streams_asked = False
 
     # ---- input -------------------------------------------------------------------------------
     def poll(self) -> Telemetry:
@@ -62,11 +100,53 @@ class PymavlinkLink:
             if m.get_srcSystem() != self.system_id or m.get_srcComponent() != 1:
                 continue
             self._handle(m, now)
+            name = m.get_type()
+            if name not in KEEP and now - self._asked.get(name, -1e9) > STREAM_RETRY_S:
+                self._asked[name] = now  # a stream we do not read: switch it off
+                self._interval(m.get_msgId(), -1.0)
+        if self.telemetry.connected:
+            self._ask_streams(now)
         return self.telemetry
+
+    def _interval(self, msg_id: int, interval_us: float) -> None:
+        self.conn.mav.command_long_send(self.system_id, 1, CMD_SET_MESSAGE_INTERVAL, 0,
+                                        float(msg_id), interval_us, 0, 0, 0, 0, 0)
+
+    def _ask_streams(self, now: float) -> None:
+        """The streams the agent reads, at its rates; asked again every STREAM_RETRY_S until
+        they come at about that rate (a datagram can be lost; a rebooted vehicle forgets)."""
+        want = {"GLOBAL_POSITION_INT": self.position_hz, "SYS_STATUS": 2.0,
+                "EXTENDED_SYS_STATE": 2.0}
+        window = now - self._window_m
+        if window >= STREAM_RETRY_S or not self._streams_asked:
+            for name, hz in want.items():
+                seen = self._count.get(name, 0) / max(window, 1e-3)
+                if not self._streams_asked or seen < 0.6 * hz or seen > 1.5 * hz:
+                    self._interval(MSG_ID[name], 1e6 / hz)
+            self._streams_asked = True
+            self._count, self._window_m = {}, now
+        if self._failsafe and not self.failsafe_confirmed and \
+                now - self._asked.get("failsafe", -1e9) >= 1.0:
+            self._asked["failsafe"] = now
+            for name, value in self._failsafe.items():
+                if self.params.get(name) != value:
+                    self.conn.mav.param_set_send(self.system_id, 1, name.encode(),
+                                                 _bytewise(value), MAV_PARAM_TYPE_INT32)
+
+    def configure_failsafe(self, action: str) -> None:
+        """What PX4 does on offboard loss: "hold" (stay put) or "land" (in place)."""
+        rcl, obl = FAILSAFE_PARAMS[action]
+        self._failsafe = {"NAV_RCL_ACT": rcl, "COM_OBL_RC_ACT": obl}
+
+    @property
+    def failsafe_confirmed(self) -> bool:
+        return all(self.params.get(k) == v for k, v in self._failsafe.items())
 
     def _handle(self, m, now: float) -> None:
         t, tel = m.get_type(), self.telemetry
         tel.last_rx_s, tel.connected, tel.system_id = now, True, m.get_srcSystem()
+        if t in MSG_ID:
+            self._count[t] = self._count.get(t, 0) + 1
         if t == "HEARTBEAT":
             tel.armed = bool(m.base_mode & 128)
             tel.custom_mode = m.custom_mode
@@ -89,6 +169,11 @@ class PymavlinkLink:
                 self.results[name] = m.result
         elif t == "STATUSTEXT":
             tel.texts = ([*tel.texts, m.text])[-20:]
+        elif t == "PARAM_VALUE":
+            name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else ""
+            if name in self._failsafe:
+                self.params[name] = _from_bytewise(m.param_value) \
+                    if m.param_type == MAV_PARAM_TYPE_INT32 else round(m.param_value)
 
     # ---- commands ----------------------------------------------------------------------------
     def _command(self, name: str, cmd: int, *params: float) -> None:

@@ -1,0 +1,101 @@
+"""An agent host: the agents of the drones that share a machine, stepped by one loop.
+
+Each agent keeps its own vehicle link, lifecycle and view of its neighbours (its
+`AgentRuntime`); the host steps them one after the other every control period, then hands the
+period's beacons to the bus (`flush`, one batch, published off the loop by the bus's own
+thread). One process per drone — a companion computer — is the same loop with one agent.
+
+The loop runs at `control.rate_hz` on the monotonic clock. A period that ends late is counted
+(missed deadline) and the next one starts at once, never in a burst to catch up: the agents
+measure their own period (`AgentRuntime.loop_dt`) and slow the formation accordingly.
+On stop every agent leaves its vehicle safe (`begin_exit`), and the loop goes on — setpoints
+keep streaming to the vehicles still side-stepping before they land — until every agent says
+its vehicle is safe (`exit_done`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from agents.runtime import AgentRuntime, solve_formation
+from agents.wire import Lifecycle
+
+log = logging.getLogger(__name__)
+
+
+def run_agents(agents: Sequence[AgentRuntime], stop: Callable[[], bool],
+               flush: Callable[[], None] | None = None) -> int:
+    """Step `agents` every control period until `stop()`, then bring every vehicle to safety.
+    Returns 1 if any agent ended in FAULT, else 0."""
+    period = agents[0].period
+    nxt = time.monotonic()
+    try:
+        while not stop():
+            _period(agents, flush)
+            nxt = _sleep_until(agents, nxt + period)
+    finally:
+        for a in agents:
+            try:
+                a.begin_exit()
+            except Exception:  # one agent's failure never keeps the others from landing
+                log.exception("agent %d: begin_exit failed", a.agent_id)
+        pending = list(agents)
+        while pending:
+            _period(pending, flush)
+            pending = [a for a in pending if not _done(a)]
+            nxt = _sleep_until(agents, nxt + period)
+    return 1 if any(a.state is Lifecycle.FAULT for a in agents) else 0
+
+
+def _done(a: AgentRuntime) -> bool:
+    try:
+        return a.exit_done()
+    except Exception:
+        log.exception("agent %d: exit_done failed", a.agent_id)
+        return True
+
+
+def _guarded(a: AgentRuntime, what: str, fn) -> None:
+    try:
+        fn()
+    except Exception:  # a bug in one agent's step must not stop the others' setpoints
+        log.exception("agent %d: %s failed", a.agent_id, what)
+        a.pending = None
+
+
+def _period(agents: Sequence[AgentRuntime], flush) -> None:
+    """One period of every agent: read and decide (`begin_step`), one batched controller call
+    for those in FORMATION (`solve_formation`), then beacons out (`end_step`)."""
+    t_start = time.monotonic()
+    for a in agents:
+        _guarded(a, "step", a.begin_step)
+    try:
+        solve_formation([a for a in agents if a.pending is not None])
+    except Exception:  # then each on its own, so that one bad row cannot stop the rest
+        log.exception("batched controller failed; stepping the agents one by one")
+        for a in agents:
+            if a.pending is not None:
+                _guarded(a, "controller", lambda a=a: solve_formation([a]))
+    for a in agents:
+        if a.pending is not None:  # its controller failed: a zero command, never silence
+            _guarded(a, "zero command", lambda a=a: a.complete(np.zeros(3), 0.0))
+        _guarded(a, "beacon", a.end_step)
+    took = time.monotonic() - t_start
+    for a in agents:
+        a._account(took / len(agents))
+    if flush is not None:
+        flush()
+
+
+def _sleep_until(agents: Sequence[AgentRuntime], nxt: float) -> float:
+    slack = nxt - time.monotonic()
+    if slack > 0:
+        time.sleep(slack)
+        return nxt
+    for a in agents:
+        a.stats.missed_deadlines += 1
+    return time.monotonic()
