@@ -60,6 +60,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.url and len(args.ids) > 1:
         print("fleet-agent: --url names one vehicle; give one --id with it", file=sys.stderr)
         return 2
+    if len(args.ids) > 1 and (args.link or cfg.vehicles.link) == "mavsdk":
+        print("fleet-agent: the MAVSDK link needs one process per vehicle (two MAVSDK instances "
+              "in one process interfere): give one --id", file=sys.stderr)
+        return 2
     if not 0.0 <= args.drop_state < 1.0:
         print("fleet-agent: --drop-state must be in [0, 1)", file=sys.stderr)
         return 2

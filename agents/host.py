@@ -43,9 +43,11 @@ def run_agents(agents: Sequence[AgentRuntime], stop: Callable[[], bool],
                 a.begin_exit()
             except Exception:  # one agent's failure never keeps the others from landing
                 log.exception("agent %d: begin_exit failed", a.agent_id)
+        # every agent goes on (its beacon too: a landing drone below is what the others step
+        # aside from) until all are done
         pending = list(agents)
         while pending:
-            _period(pending, flush)
+            _period(agents, flush)
             pending = [a for a in pending if not _done(a)]
             nxt = _sleep_until(agents, nxt + period)
     return 1 if any(a.state is Lifecycle.FAULT for a in agents) else 0

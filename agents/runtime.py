@@ -80,6 +80,7 @@ STALL_S = 0.8  # a gap between two periods this long: PX4 may have declared offb
 RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD is taken back
 LAND_RETRY_S = 1.0  # NAV_LAND again this often until the vehicle reports AUTO.LAND
 EXIT_TIMEOUT_S = 20.0  # stopping: landing (with its side-step) or hold, confirmed, at most
+DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
 
 
 def degrade_scale(data_age_s: float, loop_dt_s: float, period_s: float) -> float:
@@ -133,7 +134,7 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
     for a in agents:
         if a.pending is not None:
             groups.setdefault(a.pending.t0, []).append(a)
-    for t0, group in groups.items():
+    for group in groups.values():
         ins = [a.pending for a in group]
         n = len(group)
         k = max(1, max(len(i.weights) for i in ins))
@@ -151,7 +152,7 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         chosen = lead.attention.attend(seen, op, ok, keys,
                                        np.array([i.self_key for i in ins], np.int64))
         gate = np.array([i.gate for i in ins])
-        t = time.time() - t0 if n > 1 else ins[0].t_s
+        t = ins[0].t_s  # the period's time (the group's agents read it within a period)
         state, out = control_step(lead.params, stack_states([a.ctrl for a in group]), t, qv,
                                   nb, wt, chosen, gate)
         for a, st, u, h in zip(group, split_state(state, n), out.u, out.h, strict=True):
@@ -208,6 +209,8 @@ class AgentRuntime:
         self.exit_since_m = 0.0
         self.paused_by: list[int] = []
         self.pending: FormationInputs | None = None
+        self.degraded_count = 0
+        self.degraded_logged_m = -1e9
         self.failsafe = cfg.vehicles.offboard_loss
         if self.failsafe != "keep" and hasattr(link, "configure_failsafe"):
             link.configure_failsafe(self.failsafe)
@@ -439,8 +442,8 @@ class AgentRuntime:
             return
         r = self.land_clearance_m
         push = np.zeros(2)
-        for aid, (b, rx) in self.bus.latest().items():
-            if aid == self.agent_id or now_m - rx > self.cfg.bus.neighbour_timeout_s:
+        for aid, (b, _) in self.bus.latest().items():
+            if aid == self.agent_id:  # a silent drone below is still there: no time-out
                 continue
             d = pos[:2] - b.pos_enu_m[:2]
             dist = float(np.hypot(*d))
@@ -541,12 +544,18 @@ class AgentRuntime:
         self.flags = (self.flags | FLAG_FORMATION_PAUSED) if paused else \
             (self.flags & ~FLAG_FORMATION_PAUSED)
         self.scale = degrade_scale(oldest, self.loop_dt, self.period)
-        if self.scale < 0.9 and not self.flags & FLAG_DEGRADED:
-            log.warning("agent %d: data %.0f ms old, loop period %.0f ms: formation slowed to "
-                        "%.0f %%", self.agent_id, oldest * 1e3, self.loop_dt * 1e3,
-                        self.scale * 100)
-        self.flags = (self.flags | FLAG_DEGRADED) if self.scale < 0.9 else \
-            (self.flags & ~FLAG_DEGRADED)
+        # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
+        # DEGRADED_OFF; said in the log at most every DEGRADED_LOG_S
+        if self.scale < DEGRADED_ON and not self.flags & FLAG_DEGRADED:
+            self.flags |= FLAG_DEGRADED
+            self.degraded_count += 1
+            if now_m - self.degraded_logged_m >= DEGRADED_LOG_S:
+                self.degraded_logged_m = now_m
+                log.warning("agent %d: data %.0f ms old, loop period %.0f ms: formation slowed "
+                            "to %.0f %% (%d times so far)", self.agent_id, oldest * 1e3,
+                            self.loop_dt * 1e3, self.scale * 100, self.degraded_count)
+        elif self.scale > DEGRADED_OFF:
+            self.flags &= ~FLAG_DEGRADED
         pos = tel.pos_enu_m[None, :]
         qv = pos + self.offset
         nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
@@ -592,6 +601,7 @@ class AgentRuntime:
             "neighbour_age_s": ages, "paused": bool(self.flags & FLAG_FORMATION_PAUSED),
             "vehicle_lost": bool(self.flags & FLAG_VEHICLE_LOST), "reason": self.reason,
             "paused_by": self.paused_by, "formation_scale": round(self.scale, 3),
+            "degraded": self.degraded_count,
             "reclaiming": bool(self.flags & FLAG_RECLAIMING),
             "t_s": (time.time() - self.t0) if self.t0 else None,
             "missed_deadlines": self.stats.missed_deadlines, "periods": self.stats.periods,

@@ -49,6 +49,7 @@ class MissionFailed(RuntimeError):
 class Fleet:
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     logs: list = field(default_factory=list)
+    agent_proc: dict[int, str] = field(default_factory=dict)  # agent id -> its process's name
     dashboard_lost: bool = False
 
     def start(self, name: str, cmd: list[str], log_path: Path) -> subprocess.Popen:
@@ -331,6 +332,9 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
         endpoint = cfg.bus.listen[0]
     else:
         endpoint = f"tcp/127.0.0.1:{free_tcp_port(DEFAULT_PORT)}"
+    if (link or v.link) == "mavsdk" and agent_processes < n:
+        log.info("the MAVSDK link needs one process per vehicle: %d agent processes", n)
+        agent_processes = n
     groups = host_groups(ids, agent_processes)
     host_eps = [f"tcp/127.0.0.1:{free_tcp_port()}" for _ in groups] if len(groups) > 1 else []
     data["bus"] = {**data.get("bus", {}), "mode": "peer", "connect": [endpoint],
@@ -374,16 +378,17 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
             _start_dashboard(fleet, py, used, endpoint, out, dashboard)
         for k, group in enumerate(groups):
             cmd = [py, "-m", "agents", "--config", str(used)]
-            for aid in group:
-                cmd += ["--id", str(aid)]
             if host_eps:
                 cmd += ["--listen", host_eps[k]]
                 for ep in host_eps[:k]:
                     cmd += ["--connect", ep]
+            for aid in group:
+                cmd += ["--id", str(aid)]
             name = f"agent {group[0]}" if len(group) == 1 else \
                 "agents " + ",".join(map(str, group))
             fleet.start(name, cmd, out / "logs" / (f"agent-{group[0]}.log" if len(group) == 1
                                                    else f"agents-{k + 1}.log"))
+            fleet.agent_proc.update(dict.fromkeys(group, name))
 
         def tick() -> None:
             if interrupted:
@@ -496,8 +501,8 @@ def _start_dashboard(fleet: Fleet, py: str, config: Path, endpoint: str, out: Pa
 
 def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> None:
     """Hold and land whatever is flying; wait (bounded) until every live agent is down."""
-    alive = [i for i in ids if fleet.procs.get(f"agent {i}") and
-             fleet.procs[f"agent {i}"].poll() is None]
+    alive = [i for i in ids if i in fleet.agent_proc and
+             fleet.procs[fleet.agent_proc[i]].poll() is None]
     if not alive:
         return
     flying = [i for i, s in ground.states(alive).items()

@@ -98,7 +98,10 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         # the mode shows in the 1 Hz HEARTBEAT: leaves OFFBOARD at COM_OF_LOSS_T (1 s) after
         # the last setpoint, seen here within a heartbeat period after that
         assert left is not None and left < 1.0 + 1.1, left
-        assert w.modes[2] == (4 << 16) | (5 << 24)  # AUTO.RTL, as PX4 with no RC
+        # AUTO.LOITER: the agent set PX4's offboard-loss failsafe to hold at connect
+        # (NAV_RCL_ACT, which PX4 with no RC takes; its default, RTL, would climb and fly home
+        # through the fleet)
+        assert w.modes[2] == (4 << 16) | (3 << 24)
         time.sleep(1.0)
         with g.lock:
             st = {i: dict(g.status[i]) for i in (1, 3)}

@@ -199,7 +199,7 @@ def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> No
 
 
 def _agent_log(out: Path) -> list[str]:
-    log = out / "logs" / "agent-1.log"
+    log = out / "logs" / "agents-1.log"  # the one agent host of the launch
     return log.read_text(errors="replace").splitlines() if log.exists() else []
 
 

@@ -1,17 +1,17 @@
 """Unit tests of sitl_mock.dynamics: the contract every model keeps, and each model's behaviour.
 
-The px4 model is held to real PX4 SITL recordings (../shared/reference, or $FLEET_REFERENCE_DIR).
+The px4 model is held to real PX4 SITL recordings (tests/data/reference, or $FLEET_REFERENCE_DIR).
 """
 
 from __future__ import annotations
 
 import ast
 import dataclasses
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _reference import reference_dir
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -213,10 +213,7 @@ def test_first_order_accel_and_speed_limits() -> None:
 # --- px4, against real PX4 SITL --------------------------------------------------------------
 
 def _reference_dir() -> Path | None:
-    candidates = [Path(__file__).resolve().parents[2] / "shared" / "reference"]
-    if os.environ.get("FLEET_REFERENCE_DIR"):
-        candidates.append(Path(os.environ["FLEET_REFERENCE_DIR"]))
-    return next((d for d in candidates if all((d / f).is_file() for f in REF_FILES)), None)
+    return reference_dir(REF_FILES)
 
 
 def _offboard_segment(path: Path) -> tuple[NDArray, NDArray, NDArray]:
@@ -239,7 +236,7 @@ def test_px4_model_matches_real_px4(file: str) -> None:
     """
     ref = _reference_dir()
     if ref is None:
-        pytest.skip(f"PX4 reference CSVs {REF_FILES} not found in ../shared/reference "
+        pytest.skip(f"PX4 reference CSVs {REF_FILES} not found in tests/data/reference "
                     "or $FLEET_REFERENCE_DIR")
     t, cmd, vel = _offboard_segment(ref / file)
     model = Px4VelocityModel()

@@ -69,7 +69,7 @@ def test_launch_flies_the_paper_fleet_and_reports_metrics(tmp_path) -> None:
     q = np.stack([tr[:n] for tr in tracks], axis=1)
     gaps = np.linalg.norm(q[:, :, None] - q[:, None], axis=3) + np.eye(7) * 1e9
     assert gaps.min() > 0.5, gaps.min()
-    assert (out / "logs" / "agent-1.log").stat().st_size > 0
+    assert (out / "logs" / "agents-1.log").stat().st_size > 0  # the one agent host
     assert yaml.safe_load((out / "config.yaml").read_text())["fleet"]["name"]
     assert _children_gone(_descendants_of_run(out))
 
@@ -120,16 +120,16 @@ def test_a_vehicle_that_never_becomes_healthy_is_named(tmp_path) -> None:
     assert _children_gone(_descendants_of_run(out))
 
 
-def _start_launch(config: Path, out: Path) -> subprocess.Popen:
+def _start_launch(config: Path, out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "gcs.cli", "launch", str(config),
-                             "--headless", "--out", str(out)], stdout=subprocess.PIPE,
+                             "--headless", "--out", str(out), *extra], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=ROOT)
 
 
 def _wait_for_formation(out: Path, timeout: float = 90) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        for log in (out / "logs").glob("agent-*.log") if (out / "logs").exists() else []:
+        for log in (out / "logs").glob("agent*.log") if (out / "logs").exists() else []:
             if "READY -> FORMATION" in log.read_text():
                 return
         time.sleep(0.5)
@@ -137,8 +137,9 @@ def _wait_for_formation(out: Path, timeout: float = 90) -> None:
 
 
 def test_an_agent_crash_fails_the_run_and_lands_the_rest(tmp_path) -> None:
+    """One process per drone (companion computers): one dies, the others land."""
     out = tmp_path / "run"
-    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out)
+    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out, "--agent-processes", "3")
     _wait_for_formation(out)
     victim = [p for p in psutil.process_iter(["cmdline"])
               if str(out / "config.yaml") in " ".join(p.info["cmdline"] or [])
@@ -173,7 +174,79 @@ def test_ctrl_c_mid_formation_lands_the_fleet_and_leaves_nothing_running(tmp_pat
     _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 130, err[-2000:]
     assert "interrupted" in (out / "result.txt").read_text()
+    host_log = (out / "logs" / "agents-1.log").read_text()  # one agent host for the fleet
     for i in (1, 2, 3):
-        assert "LANDING -> LANDED" in (out / "logs" / f"agent-{i}.log").read_text()
+        assert f"agent {i}: LANDING -> LANDED" in host_log
     assert _children_gone(_descendants_of_run(out))
     assert os.path.exists(out / "metrics.json")
+
+
+def _busy() -> subprocess.Popen:
+    """A process that keeps one core busy at normal priority."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def _freeze(pids: list[int], seconds: float) -> None:
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    for pid in pids:
+        os.kill(pid, signal.SIGCONT)
+
+
+def _pids(out: Path, what: str) -> list[int]:
+    used = str(out / "config.yaml")
+    return [p.pid for p in psutil.process_iter(["cmdline"])
+            if used in " ".join(p.info["cmdline"] or []) and what in (p.info["cmdline"] or [])]
+
+
+def test_main_command_under_load_with_the_ground_and_dashboard_frozen(tmp_path) -> None:
+    """The README's main command while two busy processes take both cores for the whole
+    flight, the launcher is frozen (SIGSTOP) for 5 s and the dashboard for 5 s during the
+    formation: it completes, no contact, no vehicle ever leaves OFFBOARD before the landing."""
+    out = tmp_path / "run"
+    busy = [_busy(), _busy()]
+    try:
+        launcher = _start_launch(CONFIGS / "paper_predefined_live.yaml", out)
+        _wait_for_formation(out, timeout=150)
+        time.sleep(3.0)
+        _freeze([launcher.pid], 5.0)
+        time.sleep(2.0)
+        _freeze(_pids(out, "dashboard"), 5.0)
+        _, err = launcher.communicate(timeout=300)
+    finally:
+        for b in busy:
+            b.kill()
+    assert launcher.returncode == 0, (err[-3000:], (out / "result.txt").read_text())
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == [] and m["offboard_losses"] == [], m
+    assert m["convergence_time_s"] is not None
+    assert _children_gone(_descendants_of_run(out))
+
+
+def test_a_frozen_agent_is_avoided_holds_and_takes_its_vehicle_back(tmp_path) -> None:
+    """One process per drone; agent 3's is frozen 3 s mid-formation. Its vehicle holds where it
+    is (the failsafe the agent set at connect: not PX4's RTL through the fleet), the others
+    keep avoiding it, and when it resumes it takes the vehicle back (setpoints, then OFFBOARD);
+    the formation completes with no contact."""
+    out = tmp_path / "run"
+    launcher = _start_launch(CONFIGS / "paper_predefined_live.yaml", out,
+                             "--agent-processes", "7", "--no-dashboard")
+    _wait_for_formation(out, timeout=150)
+    time.sleep(4.0)
+    victim = [p.pid for p in psutil.process_iter(["cmdline"])
+              if str(out / "config.yaml") in " ".join(p.info["cmdline"] or [])
+              and (p.info["cmdline"] or [])[-2:] == ["--id", "3"]]
+    assert len(victim) == 1
+    _freeze(victim, 3.0)
+    _, err = launcher.communicate(timeout=240)
+    log3 = (out / "logs" / "agent-3.log").read_text()
+    assert "control loop stalled" in log3 and "taking it back" in log3, log3[-2000:]
+    assert "vehicle back in OFFBOARD" in log3
+    assert launcher.returncode == 0, (err[-3000:], (out / "result.txt").read_text())
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == [], m["collisions"]
+    # vehicle 3 left OFFBOARD once (the hold), never RTL; nobody else did
+    assert [sysid for _, sysid in m["offboard_losses"]] == [3], m["offboard_losses"]
+    tracks = _tlog_tracks(out, 7)
+    assert tracks[2][:, 2].max() < 6.0  # no RTL climb (RTL_RETURN_ALT would take it higher)

@@ -1,4 +1,5 @@
-"""The mock held to a REAL PX4 SITL session: shared/reference (PX4 SIH + MAVSDK, both directions).
+"""The mock held to a REAL PX4 SITL session: tests/data/reference (PX4 SIH + MAVSDK, both
+directions).
 
 Every expected value is read off the recording here (px4-sih-offboard.jsonl for phases, message
 types and decoded fields; px4-sih-offboard.tlog for full messages; px4-sih-velocity-steps.csv for
@@ -18,7 +19,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import re
 import struct
 import time
@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from _reference import reference_dir
 from mockfleet import running_mock
 from pymavlink import mavutil
 
@@ -58,13 +59,7 @@ EXCLUDED: dict[str, str] = {
 
 
 def _reference_dir() -> Path | None:
-    candidates = [Path(__file__).resolve().parents[2] / "shared" / "reference"]
-    if os.environ.get("FLEET_REFERENCE_DIR"):
-        candidates.append(Path(os.environ["FLEET_REFERENCE_DIR"]))
-    for d in candidates:
-        if all((d / f).is_file() for f in (JSONL, TLOG, STEPS_CSV)):
-            return d
-    return None
+    return reference_dir((JSONL, TLOG, STEPS_CSV))
 
 
 # ---- the recording -------------------------------------------------------------------------
@@ -143,8 +138,8 @@ class Reference:
 def ref() -> Reference:
     d = _reference_dir()
     if d is None:
-        pytest.skip("PX4 reference recording not found: expected ../shared/reference next to the "
-                    f"repository or FLEET_REFERENCE_DIR with {JSONL}, {TLOG}, {STEPS_CSV}")
+        pytest.skip("PX4 reference recording not found: expected tests/data/reference or "
+                    f"FLEET_REFERENCE_DIR with {JSONL}, {TLOG}, {STEPS_CSV}")
     return Reference.load(d)
 
 

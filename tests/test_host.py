@@ -1,0 +1,247 @@
+"""The agent host: batched control equals each agent alone, safe degradation, the batched bus
+on real Zenoh sessions, the ground's tlog frame reader."""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import numpy as np
+import pytest
+from conftest import CONFIGS
+
+from agents.config import BusConfig, load
+from agents.control.controller import ControllerState, split_state, stack_states
+from agents.ports import BusStats, Telemetry
+from agents.runtime import AgentRuntime, degrade_scale, solve_formation
+from agents.wire import Lifecycle, StateBeacon, batch_key, encode_state
+from gcs.ground import free_tcp_port
+from gcs.launch import mavlink_frames
+
+CFG = load(CONFIGS / "paper_predefined_live.yaml")
+
+
+class MemBus:
+    stats = BusStats()
+
+    def __init__(self) -> None:
+        self.latest_ = {}
+
+    def publish_state(self, b) -> None:
+        self.latest_[b.agent_id] = (b, time.monotonic())
+
+    def publish_status(self, d) -> None:
+        pass
+
+    def publish_ack(self, d) -> None:
+        pass
+
+    def latest(self):
+        return dict(self.latest_)
+
+    def take_commands(self):
+        return []
+
+
+class FakeLink:
+    failsafe_confirmed = True
+
+    def __init__(self, pos) -> None:
+        self.telemetry = Telemetry(connected=True, armed=True, mode="OFFBOARD", armable=True,
+                                   home_set=True, pos_enu_m=np.array(pos, float),
+                                   vel_enu_m_s=np.array([0.3, -0.2, 0.1]))
+        self.results: dict = {}
+        self.sent: list[np.ndarray] = []
+
+    def poll(self):
+        self.telemetry.last_position_s = time.monotonic()
+        return self.telemetry
+
+    def send_velocity_enu(self, u) -> None:
+        self.sent.append(np.array(u))
+
+    def configure_failsafe(self, action) -> None:
+        pass
+
+
+def _fleet(positions, t0):
+    bus = MemBus()
+    agents = [AgentRuntime(CFG, a.id, bus, FakeLink(p))
+              for a, p in zip(CFG.agents, positions, strict=True)]
+    for a in agents:
+        a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, t0, True
+    for a in agents:  # everyone heard once
+        a.begin_step()
+        a.pending = None
+        a.end_step()
+    return agents
+
+
+def test_degrade_scale_keeps_the_delay_margin() -> None:
+    period = 0.02
+    assert degrade_scale(0.0, period, period) == 1.0
+    assert degrade_scale(0.02, period, period) == pytest.approx(1.0)  # one period: nominal
+    nominal = 0.3 + 2 * period
+    for age, dt in [(0.1, 0.02), (0.3, 0.02), (0.05, 0.2), (0.4, 0.4)]:
+        s = degrade_scale(age, dt, period)
+        assert 0 < s < 1
+        # gain times total delay (the margin) is what it was at nominal timing
+        assert s * (0.3 + age + dt) == pytest.approx(nominal)
+    assert degrade_scale(0.5, period, period) < degrade_scale(0.2, period, period)
+
+
+def test_stack_and_split_states_round_trip() -> None:
+    states = [ControllerState.initial(1)._replace(e_v0=np.full((1, 3), float(k)))
+              for k in range(4)]
+    back = split_state(stack_states(states), 4)
+    for a, b in zip(states, back, strict=True):
+        np.testing.assert_array_equal(a.e_v0, b.e_v0)
+        np.testing.assert_array_equal(a.transition.target, b.transition.target)
+
+
+class Clock:
+    """time.time and time.monotonic of agents.runtime, stepped by hand."""
+
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def time(self) -> float:
+        return self.t
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+@pytest.mark.parametrize("spread", [0.0, 1.0])
+def test_batched_controller_commands_what_each_agent_would_alone(spread, monkeypatch) -> None:
+    """One `control_step` for the host's seven agents gives each the command its own N = 1
+    call gives, over many periods, avoidance included (starts squeezed near the columns)."""
+    import agents.runtime
+
+    clock = Clock()
+    monkeypatch.setattr(agents.runtime, "time", clock)
+    monkeypatch.setattr(time, "monotonic", clock.monotonic)
+    rng = np.random.default_rng(3)
+    starts = np.array([a.start_enu_m for a in CFG.agents]) * (1 - spread * 0.3) + \
+        rng.normal(0, 0.2, (len(CFG.agents), 3))
+    t0 = clock.time() - 1.0
+    batched, alone = _fleet(starts, t0), _fleet(starts, t0)
+    avoided = 0
+    for _ in range(40):
+        clock.sleep(0.02)
+        for group in (batched, alone):
+            for a in group:
+                a.begin_step()
+        solve_formation(batched)
+        for a in alone:
+            solve_formation([a])
+        for ab, aa in zip(batched, alone, strict=True):
+            np.testing.assert_allclose(ab.link.sent[-1], aa.link.sent[-1], atol=1e-9)
+            assert ab.h == pytest.approx(aa.h, abs=1e-12)
+            avoided += ab.h > 0
+            # the two fleets fly the same: move both along their command
+            for a in (ab, aa):
+                a.link.telemetry.pos_enu_m = a.link.telemetry.pos_enu_m + 0.02 * a.link.sent[-1]
+        for group in (batched, alone):
+            for a in group:
+                a.end_step()
+    assert avoided > 0  # the comparison covered the hierarchy, not only the formation
+
+
+def test_a_silent_agent_stays_an_obstacle_and_a_held_neighbour_pauses_the_formation() -> None:
+    agents = _fleet([a.start_enu_m for a in CFG.agents], time.time() - 1.0)
+    a1 = agents[0]
+    bus = a1.bus
+    b2, _ = bus.latest_[2]
+    # agent 2 silent for 5 s (its last beacon sampled then), agent 5 holding
+    bus.latest_[2] = (b2, time.monotonic() - 5.0)
+    b5, rx5 = bus.latest_[5]
+    bus.latest_[5] = (StateBeacon(5, b5.seq + 1, b5.stamp_s, Lifecycle.HOLD, b5.pos_enu_m,
+                                  b5.vel_enu_m_s, b5.qv_enu_m), rx5)
+    a1.begin_step()
+    ins = a1.pending
+    assert ins.gate == 0.0 and sorted(a1.paused_by) == [2, 5]
+    # every other agent is still among the obstacles, agent 2 carried on by at most 1 s
+    keys = set(ins.other_keys.tolist())
+    assert {a1.key_of[j] for j in (2, 3, 4, 5, 6, 7)} <= keys
+    k2 = list(ins.other_keys).index(a1.key_of[2])
+    drift = ins.others[k2] - b2.pos_enu_m
+    np.testing.assert_allclose(drift, (1.0 + CFG.control.lookahead_s) * b2.vel_enu_m_s)
+
+
+def _host(fleet, ids, port, listen: bool):
+    from agents.bus.zenoh_bus import ZenohHost
+
+    ep = f"tcp/127.0.0.1:{port}"
+    bus = BusConfig(mode="peer", listen=[ep] if listen else [], connect=[] if listen else [ep])
+    return ZenohHost(fleet, ids, bus, fleet_ids=[1, 2, 3])
+
+
+def _beacon(aid: int, stamp: float, seq: int = 1) -> StateBeacon:
+    return StateBeacon(aid, seq, stamp, Lifecycle.FORMATION, np.array([aid, 0.0, 2.0]),
+                       np.zeros(3), np.array([aid, 1.0, 2.0]))
+
+
+def _wait(pred, timeout=5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_hosts_exchange_batches_aged_by_their_stamps_on_real_zenoh() -> None:
+    fleet = f"host-{uuid.uuid4().hex[:6]}"
+    port = free_tcp_port()
+    a = _host(fleet, [1, 2], port, listen=True)
+    b = _host(fleet, [3], port, listen=False)
+    try:
+        time.sleep(0.5)
+        now = time.time()
+        # agent 1 sampled 0.3 s ago (a beacon that waited in a queue), agent 2 now
+        a.publish_state(_beacon(1, now - 0.3))
+        a.publish_state(_beacon(2, now))
+        assert set(a.latest()) == {1, 2}  # local agents see each other at once, in memory
+        a.flush()
+        assert _wait(lambda: set(b.latest()) == {1, 2})
+        got = b.latest()
+        age1 = time.monotonic() - got[1][1]
+        age2 = time.monotonic() - got[2][1]
+        assert 0.29 < age1 < 0.6 and age2 < 0.25  # by stamp, not by arrival
+        # a beacon from the future is refused: it cannot claim freshness
+        before = b.stats.dropped_clock
+        a.publish_state(_beacon(1, time.time() + 3600.0, seq=2))
+        a.flush()
+        assert _wait(lambda: b.stats.dropped_clock > before)
+        assert b.latest()[1][0].seq == 1
+        # a record the key does not name, and an id outside the fleet, are refused
+        pub = a.session.declare_publisher(batch_key(fleet, [2]))
+        pub.put(encode_state(_beacon(1, time.time(), seq=9)))
+        assert _wait(lambda: b.stats.dropped_impersonating > 0)
+        pub9 = a.session.declare_publisher(batch_key(fleet, [9]))
+        pub9.put(encode_state(_beacon(9, time.time())))
+        assert _wait(lambda: b.stats.dropped_unknown > 0)
+        pub.put(b"\x00" * 50)  # not a whole number of records
+        assert _wait(lambda: b.stats.dropped_garbled > 0)
+        assert 9 not in b.latest() and b.latest()[1][0].seq == 1
+    finally:
+        b.close()
+        a.close()
+
+
+def test_tlog_frames_are_read_from_headers_alone() -> None:
+    from pymavlink.dialects.v20 import common as mav
+
+    m2 = mav.MAVLink(None, srcSystem=4, srcComponent=1)
+    hb = mav.MAVLink_heartbeat_message(2, 12, 129, (6 << 16), 4, 3).pack(m2)
+    gpi = mav.MAVLink_global_position_int_message(1, 2, 3, 4, 5, 6, 7, 8, 9).pack(m2)
+    frames = list(mavlink_frames(hb + gpi))
+    assert [(s, i) for s, i, _, _ in frames] == [(4, 0), (4, 33)]
+    assert frames[0][3] == hb and frames[1][3] == gpi
+    assert int.from_bytes(bytes(frames[0][2][:4]).ljust(4, b"\0"), "little") == 6 << 16
+    assert list(mavlink_frames(hb + gpi[:-3])) == frames[:1]  # a cut frame is not kept
+    assert list(mavlink_frames(b"\x01\x02" + hb)) == []  # garbage: stop, never misread
