@@ -38,7 +38,8 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
     tf = cfg.control.predefined.tf_s if law == "predefined" else None
     # predefined time: t_f and 4 s past it; finite time: the config's simulated duration
     window = tf + 4.0 if tf is not None else cfg.simulation.duration_s
-    with live_fleet(config, link=link) as f:
+    # one agent host for the fleet, as `gcs launch` flies it (MAVSDK: a process per vehicle)
+    with live_fleet(config, link=link, one_host=link == "pymavlink") as f:
         g, w = f["ground"], f["watcher"]
         t0 = fly_to_formation(g, ids)
         time.sleep(max(0.0, t0 - time.time()))

@@ -91,9 +91,10 @@ class VehicleWatcher:
 
 @contextmanager
 def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(),
-               mock_args=(), backend: str = "mock"):
-    """Vehicles (the mock, or PX4 SITL with backend="px4") + one fleet-agent per agent + a
-    ground harness, all on fresh ports (PX4's own are fixed)."""
+               mock_args=(), backend: str = "mock", one_host: bool = False):
+    """Vehicles (the mock, or PX4 SITL with backend="px4") + one fleet-agent per agent (or,
+    with `one_host`, one agent host for all, as `gcs launch` runs them) + a ground harness,
+    all on fresh ports (PX4's own are fixed)."""
     data = yaml.safe_load(Path(config_path).read_text())
     n = len(data["agents"])
     fleet = f"{data['fleet']['name']}-{uuid.uuid4().hex[:6]}"
@@ -113,10 +114,13 @@ def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(
         watcher = VehicleWatcher(ports.gcs_target, (d["lat_deg"], d["lon_deg"], d["alt_m"]))
         agents = []
         try:
-            for a in data["agents"]:
+            groups = [[a["id"] for a in data["agents"]]] if one_host else \
+                [[a["id"]] for a in data["agents"]]
+            for group in groups:
+                ids = [x for aid in group for x in ("--id", str(aid))]
                 agents.append(subprocess.Popen(
-                    [sys.executable, "-m", "agents", "--config", str(tmp), "--id",
-                     str(a["id"]), *extra_agent_args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                    [sys.executable, "-m", "agents", "--config", str(tmp), *ids,
+                     *extra_agent_args], cwd=ROOT, stdout=subprocess.DEVNULL,
                     stderr=subprocess.STDOUT, text=True, start_new_session=True,
                     preexec_fn=die_with_parent))
             yield {"ground": ground, "watcher": watcher, "agents": agents, "mock": mock,

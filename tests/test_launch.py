@@ -224,29 +224,32 @@ def test_main_command_under_load_with_the_ground_and_dashboard_frozen(tmp_path) 
     assert _children_gone(_descendants_of_run(out))
 
 
-def test_a_frozen_agent_is_avoided_holds_and_takes_its_vehicle_back(tmp_path) -> None:
-    """One process per drone; agent 3's is frozen 3 s mid-formation. Its vehicle holds where it
-    is (the failsafe the agent set at connect: not PX4's RTL through the fleet), the others
-    keep avoiding it, and when it resumes it takes the vehicle back (setpoints, then OFFBOARD);
-    the formation completes with no contact."""
+def test_a_frozen_agent_host_is_avoided_holds_and_takes_its_vehicles_back(tmp_path) -> None:
+    """Two agent hosts (agents 1, 3, 5, 7 and 2, 4, 6); the second is frozen 3 s mid-formation.
+    Its vehicles hold where they are (the failsafe the agents set at connect: not PX4's RTL
+    through the fleet), the other host's agents keep avoiding them, and when the host resumes
+    its agents take their vehicles back (setpoints, then OFFBOARD); the formation completes
+    with no contact."""
     out = tmp_path / "run"
     launcher = _start_launch(CONFIGS / "paper_predefined_live.yaml", out,
-                             "--agent-processes", "7", "--no-dashboard")
+                             "--agent-processes", "2", "--no-dashboard")
     _wait_for_formation(out, timeout=150)
     time.sleep(4.0)
     victim = [p.pid for p in psutil.process_iter(["cmdline"])
               if str(out / "config.yaml") in " ".join(p.info["cmdline"] or [])
-              and (p.info["cmdline"] or [])[-2:] == ["--id", "3"]]
+              and (p.info["cmdline"] or [])[-6:] == ["--id", "2", "--id", "4", "--id", "6"]]
     assert len(victim) == 1
     _freeze(victim, 3.0)
     _, err = launcher.communicate(timeout=240)
-    log3 = (out / "logs" / "agent-3.log").read_text()
-    assert "control loop stalled" in log3 and "taking it back" in log3, log3[-2000:]
-    assert "vehicle back in OFFBOARD" in log3
+    log = (out / "logs" / "agents-2.log").read_text()
+    assert "control loop stalled" in log and "taking it back" in log, log[-2000:]
+    assert "vehicle back in OFFBOARD" in log
     assert launcher.returncode == 0, (err[-3000:], (out / "result.txt").read_text())
     m = json.loads((out / "metrics.json").read_text())
     assert m["collisions"] == [], m["collisions"]
-    # vehicle 3 left OFFBOARD once (the hold), never RTL; nobody else did
-    assert [sysid for _, sysid in m["offboard_losses"]] == [3], m["offboard_losses"]
+    # only the frozen host's vehicles left OFFBOARD (the hold), each at most once
+    lost = [sysid for _, sysid in m["offboard_losses"]]
+    assert set(lost) <= {2, 4, 6} and len(lost) == len(set(lost)), m["offboard_losses"]
     tracks = _tlog_tracks(out, 7)
-    assert tracks[2][:, 2].max() < 6.0  # no RTL climb (RTL_RETURN_ALT would take it higher)
+    for k in (1, 3, 5):  # no RTL climb (RTL_RETURN_ALT would take them far higher)
+        assert tracks[k][:, 2].max() < 6.0
