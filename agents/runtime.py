@@ -40,22 +40,18 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from agents.assemble import control_params, graph_adjacency, obstacle_shapes
 from agents.config import FleetConfig
 from agents.control.consensus import consensus_error
-from agents.control.controller import (
-    ControllerState,
-    control_step,
-    latch_start,
-    split_state,
-    stack_states,
-)
+from agents.control.controller import ControllerState, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention
+from agents.formation import FormationInputs, degrade_scale, solve_formation
+from agents.landing import LAND_CLEAR_TIMEOUT_S, Landing
 from agents.ports import NeighbourBus, VehicleLink
 from agents.wire import (
     FLAG_AVOIDING,
@@ -69,31 +65,10 @@ from agents.wire import (
 
 log = logging.getLogger(__name__)
 OFFBOARD_PRESTREAM_S = 1.2  # PX4 wants setpoints for > 1 s at > 2 Hz before OFFBOARD
-LAND_CLEAR_TIMEOUT_S = 15.0  # side-step before landing for at most this long, then land anyway
-LANDED_ON_GROUND = 1
-# The delay margin of the formation loop (see `degrade_scale`): the vehicle's own lag on a
-# velocity command (PX4's fitted response reaches 80 % in about 0.3 s, DESIGN.md) plus two
-# control periods is the delay the gains were chosen for.
-VEHICLE_LAG_S = 0.3
 SILENT_DRIFT_S = 1.0  # a silent agent's last velocity is carried on this long, then it stops
 STALL_S = 0.8  # a gap between two periods this long: PX4 may have declared offboard loss
 RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD is taken back
-LAND_RETRY_S = 1.0  # NAV_LAND again this often until the vehicle reports AUTO.LAND
-EXIT_TIMEOUT_S = 20.0  # stopping: landing (with its side-step) or hold, confirmed, at most
 DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
-
-
-def degrade_scale(data_age_s: float, loop_dt_s: float, period_s: float) -> float:
-    """The factor on the formation gain that keeps the loop's delay margin.
-
-    The consensus loop k_f·L closes through the vehicle's lag, the age of the data it uses
-    and the time between control periods; its margin is set by the gain times that total
-    delay (k_f·λ_max·τ). The gains were chosen for τ_nom = VEHICLE_LAG_S + 2 periods; when
-    data age and loop lateness make the delay τ larger, the gain is scaled by τ_nom/τ, so
-    k·τ — the margin — stays what it was. 1 at nominal timing, less when late, never more."""
-    nominal = VEHICLE_LAG_S + 2.0 * period_s
-    delay = VEHICLE_LAG_S + max(data_age_s, 0.0) + max(loop_dt_s, period_s)
-    return min(1.0, nominal / delay)
 
 
 @dataclass
@@ -111,56 +86,7 @@ def _quantiles_ms(values: list[float]) -> dict[str, float] | None:
     return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
 
 
-class FormationInputs(NamedTuple):
-    """One agent's controller inputs for one period (fleet ENU, m, m/s)."""
-
-    t0: float  # the formation start, wall clock s
-    t_s: float  # seconds since t0
-    qv: np.ndarray  # (3,) own virtual position q + v
-    nbrs: np.ndarray  # (K,3) the usable neighbours' virtual positions
-    weights: np.ndarray  # (K,)
-    seen: np.ndarray  # (3,) own position as avoidance judges it
-    others: np.ndarray  # (M,3) every other agent, as obstacles
-    other_keys: np.ndarray  # (M,)
-    self_key: int
-    gate: float  # formation gain factor: 0 paused, else `degrade_scale`
-
-
-def solve_formation(agents: list[AgentRuntime]) -> None:
-    """The formation command of every agent with `pending` inputs, in one batched
-    `control_step` per common t0 (an agent host steps all its agents at once: the controller
-    costs about as much for 7 rows as for 1). Each agent's `complete` sends its command."""
-    groups: dict[float, list[AgentRuntime]] = {}
-    for a in agents:
-        if a.pending is not None:
-            groups.setdefault(a.pending.t0, []).append(a)
-    for group in groups.values():
-        ins = [a.pending for a in group]
-        n = len(group)
-        k = max(1, max(len(i.weights) for i in ins))
-        m = max(len(i.others) for i in ins)
-        nb, wt = np.zeros((n, k, 3)), np.zeros((n, k))
-        op, ok = np.zeros((n, m, 3)), np.zeros((n, m), bool)
-        keys = np.full((n, m), -2, np.int64)
-        for r, i in enumerate(ins):
-            nb[r, :len(i.weights)], wt[r, :len(i.weights)] = i.nbrs, i.weights
-            op[r, :len(i.others)], ok[r, :len(i.others)] = i.others, True
-            keys[r, :len(i.others)] = i.other_keys
-        qv = np.array([i.qv for i in ins])
-        seen = np.array([i.seen for i in ins])
-        lead = group[0]
-        chosen = lead.attention.attend(seen, op, ok, keys,
-                                       np.array([i.self_key for i in ins], np.int64))
-        gate = np.array([i.gate for i in ins])
-        t = ins[0].t_s  # the period's time (the group's agents read it within a period)
-        state, out = control_step(lead.params, stack_states([a.ctrl for a in group]), t, qv,
-                                  nb, wt, chosen, gate)
-        for a, st, u, h in zip(group, split_state(state, n), out.u, out.h, strict=True):
-            a.ctrl = st
-            a.complete(u, float(h))
-
-
-class AgentRuntime:
+class AgentRuntime(Landing):
     def __init__(self, cfg: FleetConfig, agent_id: int, bus: NeighbourBus, link: VehicleLink):
         self.cfg, self.agent_id, self.bus, self.link = cfg, agent_id, bus, link
         self.index = cfg.index_of(agent_id)
@@ -410,62 +336,7 @@ class AgentRuntime:
             else:
                 self.pending = self._formation(tel, now_m, now_w)
         elif s is Lifecycle.LANDING:
-            if self.clearing_until is not None:
-                self._clear_below(tel, now_m)
-            elif not tel.armed and tel.landed_state == LANDED_ON_GROUND:
-                self._enter(Lifecycle.LANDED)
-            elif tel.armed and tel.mode != "AUTO.LAND" and \
-                    now_m - self.land_asked_m >= LAND_RETRY_S:
-                # a lost datagram, or a vehicle that went elsewhere: ask again
-                if now_m - self.land_asked_m < 3 * LAND_RETRY_S:
-                    log.warning("agent %d: vehicle in %s, not landing: asking again",
-                                self.agent_id, tel.mode or "?")
-                self.land_asked_m = now_m
-                self.link.land()
-
-    def _land_now(self) -> None:
-        self.clearing_until = None
-        self.link.land()
-        self.land_asked_m = time.monotonic()
-        self.was_offboard = False
-        self._enter(Lifecycle.LANDING)
-
-    def _clear_below(self, tel, now_m: float) -> None:
-        """Before landing out of a formation: PX4 lands straight down, so a drone above another
-        (a stacked formation) would land on it. While any other drone, flying or landed, is
-        lower and within `land_clearance_m` (bodies 0.3 m apart) horizontally, move away from
-        it (horizontally, at the goto speed, in OFFBOARD) and land once clear; land anyway
-        after LAND_CLEAR_TIMEOUT_S or if the vehicle leaves OFFBOARD."""
-        pos = tel.pos_enu_m
-        if tel.mode != "OFFBOARD" or not np.all(np.isfinite(pos)):
-            self._land_now()
-            return
-        r = self.land_clearance_m
-        push = np.zeros(2)
-        for aid, (b, _) in self.bus.latest().items():
-            if aid == self.agent_id:  # a silent drone below is still there: no time-out
-                continue
-            d = pos[:2] - b.pos_enu_m[:2]
-            dist = float(np.hypot(*d))
-            if b.pos_enu_m[2] < pos[2] and dist < r:
-                if dist < 1e-3:  # right above: a direction of its own, by id
-                    ang = 2.399963 * self.agent_id  # the golden angle
-                    d, dist = np.array([math.cos(ang), math.sin(ang)]), 1.0
-                push += d / dist * (r - dist)
-        if not push.any():
-            log.info("agent %d: clear of the drones below: landing", self.agent_id)
-            self._land_now()
-            return
-        if time.monotonic() > self.clearing_until:
-            log.warning("agent %d: could not clear the drones below in %g s: landing anyway",
-                        self.agent_id, LAND_CLEAR_TIMEOUT_S)
-            self._land_now()
-            return
-        step = push / np.hypot(*push) * max(float(np.hypot(*push)), 0.3)  # ≥ 0.3 m per second
-        u = np.array([*step, 0.0])
-        lim = self.cfg.runtime.goto_speed_m_s
-        speed = float(np.linalg.norm(u))
-        self._stream(u * (lim / speed) if speed > lim else u, tel, now_m)
+            self._landing(tel, now_m)
 
     def _stream(self, u: np.ndarray, tel, now_m: float) -> None:
         """Send a setpoint; enter OFFBOARD once they have streamed long enough."""
@@ -609,51 +480,3 @@ class AgentRuntime:
             "neighbour_age_ms": _quantiles_ms(self.stats.neighbour_age_s),
             "bus": vars(self.bus.stats),
         }
-
-    def begin_exit(self) -> None:
-        """Stopping (SIGTERM/SIGINT, the launcher gone): leave the vehicle in
-        `runtime.on_exit` through the normal paths — land with the side-step from drones
-        below, or hold — while the loop keeps running (`exit_done` says when it may stop)."""
-        tel = self.link.telemetry
-        action = self.cfg.runtime.on_exit
-        if self.state is Lifecycle.LANDING:
-            action = "land"
-        self.exiting, self.exit_since_m = action, time.monotonic()
-        if not tel.connected or not tel.armed:
-            return
-        log.info("agent %d: stopping; leaving the vehicle in %s", self.agent_id, action)
-        if action == "land":
-            if self.state is not Lifecycle.LANDING:
-                self._on_command({"cmd": "land"}, time.time())
-        elif self.state is not Lifecycle.HOLD:
-            self.link.hold()
-            self.was_offboard = False
-            self._enter(Lifecycle.HOLD)
-
-    def exit_done(self) -> bool:
-        """The vehicle is safe to leave: on the ground or disarmed, landing (AUTO.LAND), or
-        holding (out of OFFBOARD) — or EXIT_TIMEOUT_S has passed (then asked once more)."""
-        tel = self.link.telemetry
-        if not tel.connected or not tel.armed or self.state is Lifecycle.LANDED:
-            return True
-        if self.exiting == "land":
-            done = self.state is Lifecycle.LANDING and self.clearing_until is None and \
-                tel.mode == "AUTO.LAND"
-        else:
-            done = tel.mode not in ("OFFBOARD", "")
-            if not done and time.monotonic() - self.land_asked_m >= LAND_RETRY_S:
-                self.land_asked_m = time.monotonic()
-                self.link.hold()
-        if not done and time.monotonic() - self.exit_since_m > EXIT_TIMEOUT_S:
-            log.error("agent %d: vehicle not confirmed safe (%s) %g s after stopping; "
-                      "asking once more", self.agent_id, tel.mode, EXIT_TIMEOUT_S)
-            (self.link.land if self.exiting == "land" else self.link.hold)()
-            return True
-        return done
-
-    def leave_safe(self) -> None:
-        """Stop on its own, outside a host loop: `begin_exit`, then step until `exit_done`."""
-        self.begin_exit()
-        while not self.exit_done():
-            self.step()
-            time.sleep(self.period)

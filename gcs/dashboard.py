@@ -135,7 +135,8 @@ class Dashboard:
             self.stats.garbled += 1
             return
         # each record is held to the ids the key names (-1: none, rejected in the tick)
-        got = [(record_id(r) if record_id(r) in ids else -1, r) for r in records]
+        got = [(aid if aid in ids else -1, r) for aid, r in
+               ((record_id(r), r) for r in records)]
         with self._lock:
             self._pending.extend(got)
 

@@ -20,10 +20,8 @@ import logging
 import os
 import signal
 import socket
-import struct
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +33,7 @@ from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig, load
 from gcs.ground import DEFAULT_PORT, Ground, free_tcp_port, session
 from gcs.metrics import formation_error, run_metrics
+from gcs.tlog import TlogRecorder
 
 log = logging.getLogger(__name__)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -119,95 +118,6 @@ def _free_udp_block(count: int, start: int) -> int:
     raise MissionFailed("no free block of UDP ports for the mock vehicles")
 
 
-def mavlink_frames(data: bytes):
-    """(system id, message id, payload, frame bytes) of each MAVLink 1 or 2 frame in a
-    datagram, from the headers alone: no CRC check, no decoding (the tlog keeps the bytes as
-    they came). Stops at the first byte that does not start a whole frame."""
-    i, n = 0, len(data)
-    while i + 8 <= n:
-        magic, length = data[i], data[i + 1]
-        if magic == 0xFD:
-            size = 12 + length + (13 if data[i + 2] & 1 else 0)
-            sysid, msgid = data[i + 5], int.from_bytes(data[i + 7:i + 10], "little")
-            payload = data[i + 10:i + 10 + length]
-        elif magic == 0xFE:
-            size = 8 + length
-            sysid, msgid, payload = data[i + 3], data[i + 5], data[i + 6:i + 6 + length]
-        else:
-            return
-        if i + size > n:
-            return
-        yield sysid, msgid, payload, data[i:i + size]
-        i += size
-
-
-# what the ground asks of each vehicle's GCS link (PX4 sends ATTITUDE and GLOBAL_POSITION_INT
-# at 50 Hz there by default): the tlog is for looking back, 10 Hz is plenty
-GCS_STREAM_HZ = {30: 10.0, 33: 10.0, 32: 5.0}  # ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION
-
-
-class TlogRecorder:
-    """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame),
-    as bytes, without parsing messages: only the frame headers are read (system id, and the
-    mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates."""
-
-    def __init__(self, port: int, out_dir: Path):
-        from pymavlink.dialects.v20 import common as mav
-
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.settimeout(0.2)
-        self.out_dir = out_dir
-        self.files: dict[int, object] = {}
-        self._enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
-        self._stop = False
-        self.modes: dict[int, int] = {}
-        self.left_offboard: list[tuple[float, int, int]] = []  # (wall s, system id, mode)
-        self._asked: dict[int, float] = {}
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    def _ask_rates(self, sysid: int, addr) -> None:
-        now = time.monotonic()
-        if now - self._asked.get(sysid, -1e9) < 5.0:
-            return
-        self._asked[sysid] = now
-        for msg_id, hz in GCS_STREAM_HZ.items():
-            m = self._enc.command_long_encode(sysid, 1, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
-            try:
-                self.sock.sendto(m.pack(self._enc), addr)
-            except OSError:
-                pass
-
-    def _run(self) -> None:
-        while not self._stop:
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except (TimeoutError, OSError):
-                continue
-            stamp = struct.pack(">Q", int(time.time() * 1e6))
-            for sysid, msgid, payload, frame in mavlink_frames(data):
-                f = self.files.get(sysid)
-                if f is None:
-                    path = self.out_dir / f"vehicle-{sysid}.tlog"
-                    f = self.files[sysid] = open(path, "wb")  # closed in close()
-                f.write(stamp + frame)
-                if msgid == 0:  # HEARTBEAT: custom_mode is the first field
-                    mode = int.from_bytes(bytes(payload[:4]).ljust(4, b"\0"), "little")
-                    old = self.modes.get(sysid)
-                    if old is not None and (old >> 16) & 0xFF == 6 and (mode >> 16) & 0xFF != 6:
-                        self.left_offboard.append((time.time(), sysid, mode))
-                    self.modes[sysid] = mode
-                    self._ask_rates(sysid, addr)
-
-    def close(self) -> None:
-        self._stop = True
-        self._t.join(timeout=2)
-        self.sock.close()
-        for f in self.files.values():
-            f.close()
-
-
 def _wait(ground: Ground, ids: list[int], states: set[str], timeout_s: float, fleet: Fleet,
           what: str, on_tick=None) -> None:
     deadline = time.monotonic() + timeout_s
@@ -283,7 +193,7 @@ def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
         tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
 
 
-def _degraded(ground: Ground, ids: list[int]) -> dict[str, int]:
+def _missed_deadlines(ground: Ground, ids: list[int]) -> dict[str, int]:
     """Per agent, its count of missed control deadlines as last reported (overload seen)."""
     with ground.lock:
         return {str(i): int(ground.beacons[i].missed_deadlines) for i in ids
@@ -454,7 +364,7 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
                 metrics.update({"dynamics": f"live ({v.backend})", "exit_reason": reason or "ok",
                                 "t0_unix_s": t0, "offboard_losses": lost,
                                 "agent_processes": len(groups),
-                                "degraded_agents": _degraded(ground, ids)})
+                                "missed_deadlines": _missed_deadlines(ground, ids)})
                 (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
                                                              allow_nan=False) + "\n")
         finally:

@@ -16,7 +16,7 @@ from agents.ports import BusStats, Telemetry
 from agents.runtime import AgentRuntime, degrade_scale, solve_formation
 from agents.wire import Lifecycle, StateBeacon, batch_key, encode_state
 from gcs.ground import free_tcp_port
-from gcs.launch import mavlink_frames
+from gcs.tlog import mavlink_frames
 
 CFG = load(CONFIGS / "paper_predefined_live.yaml")
 

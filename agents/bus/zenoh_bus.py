@@ -295,7 +295,3 @@ class ZenohHost:
         if self._own_session:
             self.session.close()
 
-
-def ZenohBus(fleet: str, agent_id: int, bus: BusConfig, **kw) -> AgentPort:
-    """One agent on a host of its own (a companion computer): its `AgentPort`."""
-    return ZenohHost(fleet, [agent_id], bus, **kw).ports[agent_id]

@@ -21,3 +21,25 @@ def px4_mode_name(custom_mode: int) -> str:
     if main == 4:
         return f"AUTO.{PX4_AUTO_SUB.get(sub, sub)}"
     return name
+
+
+# offboard-loss action -> (NAV_RCL_ACT, COM_OBL_RC_ACT) as PX4 numbers them (v1.14 on); PX4
+# with no RC (SITL, most companion-computer setups) takes NAV_RCL_ACT, with RC COM_OBL_RC_ACT
+FAILSAFE_PARAMS = {"hold": (1, 5), "land": (3, 4)}
+
+
+class FailsafeParams:
+    """The offboard-loss failsafe a link sets at connect, and whether the vehicle confirmed
+    it (its echoed INT32 values in `params`). Mixed into both links."""
+
+    _failsafe: dict[str, int]
+    params: dict[str, int]
+
+    def configure_failsafe(self, action: str) -> None:
+        """What PX4 does on offboard loss: "hold" (stay put) or "land" (in place)."""
+        rcl, obl = FAILSAFE_PARAMS[action]
+        self._failsafe = {"NAV_RCL_ACT": rcl, "COM_OBL_RC_ACT": obl}
+
+    @property
+    def failsafe_confirmed(self) -> bool:
+        return all(self.params.get(k) == v for k, v in self._failsafe.items())

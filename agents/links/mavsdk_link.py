@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from agents.frames import geodetic_to_enu
+from agents.links.mavlink_common import FailsafeParams
 from agents.ports import Telemetry
 
 log = logging.getLogger(__name__)
@@ -32,7 +33,7 @@ MODE_NAMES = {"READY": "AUTO.READY", "TAKEOFF": "AUTO.TAKEOFF", "HOLD": "AUTO.LO
               "MANUAL": "MANUAL", "STABILIZED": "STABILIZED"}
 
 
-class MavsdkLink:
+class MavsdkLink(FailsafeParams):
     def __init__(self, url: str, datum: tuple[float, float, float], system_id: int, *,
                  position_hz: float = 50.0):
         self.url, self.datum, self.system_id = url, datum, system_id
@@ -143,7 +144,9 @@ class MavsdkLink:
             self.telemetry.home_set = True
 
     async def _set_failsafe(self) -> None:
-        while not self._failsafe or not self.failsafe_confirmed:
+        if not self._failsafe:  # "keep": the vehicle's own setting
+            return
+        while not self.failsafe_confirmed:
             for name, value in self._failsafe.items():
                 try:
                     await self.param.set_param_int(name, value)
@@ -151,16 +154,6 @@ class MavsdkLink:
                 except Exception as exc:
                     log.warning("setting %s failed: %s", name, exc)
             await asyncio.sleep(1.0)
-
-    def configure_failsafe(self, action: str) -> None:
-        from agents.links.pymavlink_link import FAILSAFE_PARAMS
-
-        rcl, obl = FAILSAFE_PARAMS[action]
-        self._failsafe = {"NAV_RCL_ACT": rcl, "COM_OBL_RC_ACT": obl}
-
-    @property
-    def failsafe_confirmed(self) -> bool:
-        return all(self.params.get(k) == v for k, v in self._failsafe.items())
 
     async def _watchdog(self) -> None:
         zeroed = False

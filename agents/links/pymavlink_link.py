@@ -7,9 +7,9 @@ rate, SYS_STATUS and EXTENDED_SYS_STATE at 2 Hz; any other stream that arrives i
 messages a second instead of PX4's default onboard mix of about 550. HEARTBEAT, HOME_POSITION,
 COMMAND_ACK, STATUSTEXT and PARAM_VALUE are kept as PX4 sends them.
 
-`configure_failsafe(action)` sets what PX4 does when setpoints stop (offboard loss): with no RC
-(SITL, most companion-computer setups) PX4 takes NAV_RCL_ACT, with RC COM_OBL_RC_ACT; both are
-set, and `failsafe_confirmed` turns true once the vehicle echoes both values (PARAM_VALUE).
+`configure_failsafe(action)` (`mavlink_common.FailsafeParams`) sets what PX4 does when
+setpoints stop (offboard loss): NAV_RCL_ACT and COM_OBL_RC_ACT, by PARAM_SET until the vehicle
+has echoed both values (PARAM_VALUE); `failsafe_confirmed` then turns true.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from agents.links.mavlink_common import (
     PREARM_CHECK,
     SENSOR_GPS,
     VELOCITY_ONLY_MASK,
+    FailsafeParams,
     px4_mode_name,
 )
 from agents.ports import Telemetry
@@ -42,8 +43,6 @@ MSG_ID = {"GLOBAL_POSITION_INT": 33, "SYS_STATUS": 1, "EXTENDED_SYS_STATE": 245}
 KEEP = {"HEARTBEAT", "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE",
         "GLOBAL_POSITION_INT", "SYS_STATUS", "EXTENDED_SYS_STATE", "BAD_DATA"}
 STREAM_RETRY_S = 2.0
-# offboard-loss action -> (NAV_RCL_ACT, COM_OBL_RC_ACT) as PX4 numbers them (v1.14 on)
-FAILSAFE_PARAMS = {"hold": (1, 5), "land": (3, 4)}
 MAV_PARAM_TYPE_INT32 = 6
 
 
@@ -64,7 +63,7 @@ def pymavlink_url(url: str) -> str:
     return url
 
 
-class PymavlinkLink:
+class PymavlinkLink(FailsafeParams):
     def __init__(self, url: str, datum: tuple[float, float, float], system_id: int, *,
                  position_hz: float = 50.0):
         self.url, self.datum, self.system_id = url, datum, system_id
@@ -132,15 +131,6 @@ class PymavlinkLink:
                 if self.params.get(name) != value:
                     self.conn.mav.param_set_send(self.system_id, 1, name.encode(),
                                                  _bytewise(value), MAV_PARAM_TYPE_INT32)
-
-    def configure_failsafe(self, action: str) -> None:
-        """What PX4 does on offboard loss: "hold" (stay put) or "land" (in place)."""
-        rcl, obl = FAILSAFE_PARAMS[action]
-        self._failsafe = {"NAV_RCL_ACT": rcl, "COM_OBL_RC_ACT": obl}
-
-    @property
-    def failsafe_confirmed(self) -> bool:
-        return all(self.params.get(k) == v for k, v in self._failsafe.items())
 
     def _handle(self, m, now: float) -> None:
         t, tel = m.get_type(), self.telemetry

@@ -1,0 +1,130 @@
+"""Landing and stopping, for `AgentRuntime`: always happens, never onto another drone.
+
+- `land` out of OFFBOARD first steps aside from any drone below (PX4 lands straight down), at
+  the goto speed, for at most LAND_CLEAR_TIMEOUT_S (`_clear_below`); then NAV_LAND.
+- In LANDING, NAV_LAND is asked again every LAND_RETRY_S until the vehicle reports AUTO.LAND (a
+  lost datagram no longer leaves a vehicle hovering, or in RTL); LANDED only on touchdown
+  (landed and disarmed).
+- Stopping (`begin_exit`, `exit_done`) goes through the same path, or holds, per
+  `runtime.on_exit`, while the loop keeps streaming and publishing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from agents.wire import Lifecycle
+
+log = logging.getLogger(__name__)
+LAND_CLEAR_TIMEOUT_S = 15.0  # side-step before landing for at most this long, then land anyway
+LANDED_ON_GROUND = 1
+LAND_RETRY_S = 1.0  # NAV_LAND again this often until the vehicle reports AUTO.LAND
+EXIT_TIMEOUT_S = 20.0  # stopping: landing (with its side-step) or hold, confirmed, at most
+
+
+class Landing:
+    """Mixed into `AgentRuntime` (it reads the runtime's link, bus, state and config)."""
+
+    def _landing(self, tel, now_m: float) -> None:
+        """One period in LANDING."""
+        if self.clearing_until is not None:
+            self._clear_below(tel, now_m)
+        elif not tel.armed and tel.landed_state == LANDED_ON_GROUND:
+            self._enter(Lifecycle.LANDED)
+        elif tel.armed and tel.mode != "AUTO.LAND" and \
+                now_m - self.land_asked_m >= LAND_RETRY_S:
+            # a lost datagram, or a vehicle that went elsewhere: ask again
+            if now_m - self.land_asked_m < 3 * LAND_RETRY_S:
+                log.warning("agent %d: vehicle in %s, not landing: asking again",
+                            self.agent_id, tel.mode or "?")
+            self.land_asked_m = now_m
+            self.link.land()
+
+    def _land_now(self) -> None:
+        self.clearing_until = None
+        self.link.land()
+        self.land_asked_m = time.monotonic()
+        self.was_offboard = False
+        self._enter(Lifecycle.LANDING)
+
+    def _clear_below(self, tel, now_m: float) -> None:
+        """Before landing out of a formation: PX4 lands straight down, so a drone above another
+        (a stacked formation) would land on it. While any other drone, flying or landed, is
+        lower and within `land_clearance_m` (bodies 0.3 m apart) horizontally, move away from
+        it (horizontally, at the goto speed, in OFFBOARD) and land once clear; land anyway
+        after LAND_CLEAR_TIMEOUT_S or if the vehicle leaves OFFBOARD."""
+        pos = tel.pos_enu_m
+        if tel.mode != "OFFBOARD" or not np.all(np.isfinite(pos)):
+            self._land_now()
+            return
+        r = self.land_clearance_m
+        push = np.zeros(2)
+        for aid, (b, _) in self.bus.latest().items():
+            if aid == self.agent_id:  # a silent drone below is still there: no time-out
+                continue
+            d = pos[:2] - b.pos_enu_m[:2]
+            dist = float(np.hypot(*d))
+            if b.pos_enu_m[2] < pos[2] and dist < r:
+                if dist < 1e-3:  # right above: a direction of its own, by id
+                    ang = 2.399963 * self.agent_id  # the golden angle
+                    d, dist = np.array([math.cos(ang), math.sin(ang)]), 1.0
+                push += d / dist * (r - dist)
+        if not push.any():
+            log.info("agent %d: clear of the drones below: landing", self.agent_id)
+            self._land_now()
+            return
+        if time.monotonic() > self.clearing_until:
+            log.warning("agent %d: could not clear the drones below in %g s: landing anyway",
+                        self.agent_id, LAND_CLEAR_TIMEOUT_S)
+            self._land_now()
+            return
+        step = push / np.hypot(*push) * max(float(np.hypot(*push)), 0.3)  # ≥ 0.3 m per second
+        u = np.array([*step, 0.0])
+        lim = self.cfg.runtime.goto_speed_m_s
+        speed = float(np.linalg.norm(u))
+        self._stream(u * (lim / speed) if speed > lim else u, tel, now_m)
+
+    def begin_exit(self) -> None:
+        """Stopping (SIGTERM/SIGINT, the launcher gone): leave the vehicle in
+        `runtime.on_exit` through the normal paths — land with the side-step from drones
+        below, or hold — while the loop keeps running (`exit_done` says when it may stop)."""
+        tel = self.link.telemetry
+        action = self.cfg.runtime.on_exit
+        if self.state is Lifecycle.LANDING:
+            action = "land"
+        self.exiting, self.exit_since_m = action, time.monotonic()
+        if not tel.connected or not tel.armed:
+            return
+        log.info("agent %d: stopping; leaving the vehicle in %s", self.agent_id, action)
+        if action == "land":
+            if self.state is not Lifecycle.LANDING:
+                self._on_command({"cmd": "land"}, time.time())
+        elif self.state is not Lifecycle.HOLD:
+            self.link.hold()
+            self.was_offboard = False
+            self._enter(Lifecycle.HOLD)
+
+    def exit_done(self) -> bool:
+        """The vehicle is safe to leave: on the ground or disarmed, landing (AUTO.LAND), or
+        holding (out of OFFBOARD) — or EXIT_TIMEOUT_S has passed (then asked once more)."""
+        tel = self.link.telemetry
+        if not tel.connected or not tel.armed or self.state is Lifecycle.LANDED:
+            return True
+        if self.exiting == "land":
+            done = self.state is Lifecycle.LANDING and self.clearing_until is None and \
+                tel.mode == "AUTO.LAND"
+        else:
+            done = tel.mode not in ("OFFBOARD", "")
+            if not done and time.monotonic() - self.land_asked_m >= LAND_RETRY_S:
+                self.land_asked_m = time.monotonic()
+                self.link.hold()
+        if not done and time.monotonic() - self.exit_since_m > EXIT_TIMEOUT_S:
+            log.error("agent %d: vehicle not confirmed safe (%s) %g s after stopping; "
+                      "asking once more", self.agent_id, tel.mode, EXIT_TIMEOUT_S)
+            (self.link.land if self.exiting == "land" else self.link.hold)()
+            return True
+        return done

@@ -1,0 +1,104 @@
+"""The ground's tlog recorder: every vehicle's GCS-link stream kept as it came, as bytes.
+
+A tlog is what QGroundControl and MAVProxy write: each record an 8-byte big-endian
+microsecond stamp and one raw MAVLink frame. Frames are cut from each datagram by their headers
+alone (`mavlink_frames`): no message is decoded, so recording costs next to nothing; only the
+HEARTBEAT's mode is read, to report vehicles that left OFFBOARD.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+from pathlib import Path
+
+
+def mavlink_frames(data: bytes):
+    """(system id, message id, payload, frame bytes) of each MAVLink 1 or 2 frame in a
+    datagram, from the headers alone: no CRC check, no decoding (the tlog keeps the bytes as
+    they came). Stops at the first byte that does not start a whole frame."""
+    i, n = 0, len(data)
+    while i + 8 <= n:
+        magic, length = data[i], data[i + 1]
+        if magic == 0xFD:
+            size = 12 + length + (13 if data[i + 2] & 1 else 0)
+            sysid, msgid = data[i + 5], int.from_bytes(data[i + 7:i + 10], "little")
+            payload = data[i + 10:i + 10 + length]
+        elif magic == 0xFE:
+            size = 8 + length
+            sysid, msgid, payload = data[i + 3], data[i + 5], data[i + 6:i + 6 + length]
+        else:
+            return
+        if i + size > n:
+            return
+        yield sysid, msgid, payload, data[i:i + size]
+        i += size
+
+
+# what the ground asks of each vehicle's GCS link (PX4 sends ATTITUDE and GLOBAL_POSITION_INT
+# at 50 Hz there by default): the tlog is for looking back, 10 Hz is plenty
+GCS_STREAM_HZ = {30: 10.0, 33: 10.0, 32: 5.0}  # ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION
+
+
+class TlogRecorder:
+    """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame),
+    as bytes, without parsing messages: only the frame headers are read (system id, and the
+    mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates."""
+
+    def __init__(self, port: int, out_dir: Path):
+        from pymavlink.dialects.v20 import common as mav
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.2)
+        self.out_dir = out_dir
+        self.files: dict[int, object] = {}
+        self._enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+        self._stop = False
+        self.modes: dict[int, int] = {}
+        self.left_offboard: list[tuple[float, int, int]] = []  # (wall s, system id, mode)
+        self._asked: dict[int, float] = {}
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _ask_rates(self, sysid: int, addr) -> None:
+        now = time.monotonic()
+        if now - self._asked.get(sysid, -1e9) < 5.0:
+            return
+        self._asked[sysid] = now
+        for msg_id, hz in GCS_STREAM_HZ.items():
+            m = self._enc.command_long_encode(sysid, 1, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            try:
+                self.sock.sendto(m.pack(self._enc), addr)
+            except OSError:
+                pass
+
+    def _run(self) -> None:
+        while not self._stop:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (TimeoutError, OSError):
+                continue
+            stamp = struct.pack(">Q", int(time.time() * 1e6))
+            for sysid, msgid, payload, frame in mavlink_frames(data):
+                f = self.files.get(sysid)
+                if f is None:
+                    path = self.out_dir / f"vehicle-{sysid}.tlog"
+                    f = self.files[sysid] = open(path, "wb")  # closed in close()
+                f.write(stamp + frame)
+                if msgid == 0:  # HEARTBEAT: custom_mode is the first field
+                    mode = int.from_bytes(bytes(payload[:4]).ljust(4, b"\0"), "little")
+                    old = self.modes.get(sysid)
+                    if old is not None and (old >> 16) & 0xFF == 6 and (mode >> 16) & 0xFF != 6:
+                        self.left_offboard.append((time.time(), sysid, mode))
+                    self.modes[sysid] = mode
+                    self._ask_rates(sysid, addr)
+
+    def close(self) -> None:
+        self._stop = True
+        self._t.join(timeout=2)
+        self.sock.close()
+        for f in self.files.values():
+            f.close()
