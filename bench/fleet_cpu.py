@@ -86,10 +86,13 @@ class Sampler:
                 used = t.user + t.system
             except psutil.Error:
                 continue
-            name = component(p, self.launcher.pid)
+            known = self.cpu.get(p.pid)
+            # a process's component is read once, while its command line can be read (an
+            # exiting process's cannot: it would count as '?')
+            name = known[0] if known and known[0] != "?" else component(p, self.launcher.pid)
             if name == "agents" and self.first_agent_at is None:
                 self.first_agent_at = time.monotonic()
-            first = self.cpu.get(p.pid, (name, used, used))[1]
+            first = known[1] if known else used
             self.cpu[p.pid] = (name, first, used)
 
     def stop(self) -> dict[str, float]:
@@ -187,7 +190,7 @@ def report(r: dict, n: int) -> None:
     wall = r["wall_s"]
     print(f"exit {r['code']} after {wall:.1f} s of flight " + " ".join(r["events"]))
     total = 0.0
-    for name in ("launcher", "mock", "agents", "dashboard", "other"):
+    for name in ("launcher", "mock", "agents", "dashboard", "other", "?"):
         if name in r["cpu_s"]:
             cores = r["cpu_s"][name] / wall
             total += cores
