@@ -40,6 +40,23 @@ def geodetic_to_enu(lat_deg, lon_deg, alt_m, lat0_deg: float, lon0_deg: float,
     return np.stack(np.broadcast_arrays(east, north, up), axis=-1)
 
 
+class TangentPlane:
+    """`geodetic_to_enu` and `enu_to_geodetic` of one point, for one datum, in plain floats:
+    the radii computed once (a link converts every position it hears, fifty times a second)."""
+
+    def __init__(self, lat0_deg: float, lon0_deg: float, alt0_m: float):
+        self.lat0, self.lon0, self.alt0 = lat0_deg, lon0_deg, alt0_m
+        self.r_lat, self.r_lon = _radii(lat0_deg, alt0_m)
+
+    def to_enu(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        return (math.radians(lon_deg - self.lon0) * self.r_lon,
+                math.radians(lat_deg - self.lat0) * self.r_lat, alt_m - self.alt0)
+
+    def to_geodetic(self, e: float, n: float, u: float) -> tuple[float, float, float]:
+        return (self.lat0 + math.degrees(n / self.r_lat), self.lon0 + math.degrees(e / self.r_lon),
+                self.alt0 + u)
+
+
 def enu_to_geodetic(enu_m, lat0_deg: float, lon0_deg: float,
                     alt0_m: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Fleet ENU (…,3) metres → (lat_deg, lon_deg, alt_m)."""

@@ -71,19 +71,38 @@ RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD 
 DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
 
 
+class Recent:
+    """The last `size` samples of a figure, in a ring (no growing list, no copy to read)."""
+
+    def __init__(self, size: int = 2_000, every_s: float = 2.0):
+        self.values = np.zeros(size)
+        self.n = 0
+        self.every_s = every_s  # the quantiles of 2,000 samples move slowly: cached this long
+        self._cached: tuple[float, dict[str, float] | None] = (-math.inf, None)
+
+    def append(self, x: float) -> None:
+        self.values[self.n % self.values.size] = x
+        self.n += 1
+
+    def __len__(self) -> int:
+        return min(self.n, self.values.size)
+
+    def quantiles_ms(self) -> dict[str, float] | None:
+        if not self.n:
+            return None
+        now = time.monotonic()
+        if now - self._cached[0] >= self.every_s:
+            p50, p99 = np.percentile(self.values[:len(self)], [50, 99]) * 1e3
+            self._cached = (now, {"p50": round(float(p50), 3), "p99": round(float(p99), 3)})
+        return self._cached[1]
+
+
 @dataclass
 class LoopStats:
     periods: int = 0
     missed_deadlines: int = 0
-    compute_s: list[float] = field(default_factory=list)  # last 10,000 periods
-    neighbour_age_s: list[float] = field(default_factory=list)
-
-
-def _quantiles_ms(values: list[float]) -> dict[str, float] | None:
-    if not values:
-        return None
-    p50, p99 = np.percentile(np.asarray(values[-2_000:]) * 1e3, [50, 99])
-    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+    compute_s: Recent = field(default_factory=Recent)  # the last 2,000 periods
+    neighbour_age_s: Recent = field(default_factory=Recent)  # the last 2,000 data used
 
 
 class AgentRuntime(Landing):
@@ -152,9 +171,6 @@ class AgentRuntime(Landing):
 
     def _account(self, dt: float) -> None:
         self.stats.periods += 1
-        for c in (self.stats.compute_s, self.stats.neighbour_age_s):
-            if len(c) > 20_000:
-                del c[: len(c) - 10_000]
         self.stats.compute_s.append(dt)
 
     def step(self) -> None:
@@ -476,7 +492,7 @@ class AgentRuntime(Landing):
             "reclaiming": bool(self.flags & FLAG_RECLAIMING),
             "t_s": (time.time() - self.t0) if self.t0 else None,
             "missed_deadlines": self.stats.missed_deadlines, "periods": self.stats.periods,
-            "compute_ms": _quantiles_ms(self.stats.compute_s),
-            "neighbour_age_ms": _quantiles_ms(self.stats.neighbour_age_s),
+            "compute_ms": self.stats.compute_s.quantiles_ms(),
+            "neighbour_age_ms": self.stats.neighbour_age_s.quantiles_ms(),
             "bus": vars(self.bus.stats),
         }

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import sys
 import threading
 import time
 from pathlib import Path
@@ -38,21 +39,35 @@ def mavlink_frames(data: bytes):
 
 
 # what the ground asks of each vehicle's GCS link (PX4 sends ATTITUDE and GLOBAL_POSITION_INT
-# at 50 Hz there by default): the tlog is for looking back, 10 Hz is plenty
-GCS_STREAM_HZ = {30: 10.0, 33: 10.0, 32: 5.0}  # ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION
+# at 50 Hz there by default, LOCAL_POSITION_NED at 10): the tlog is for looking back, and the
+# agents' own 50 Hz beacons are in run.rrd; 5 Hz here, LOCAL_POSITION_NED off (-1)
+GCS_STREAM_HZ = {30: 5.0, 33: 5.0, 32: -1.0}  # ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION
+DRAIN_S = 0.05  # the socket is read this often, everything waiting at once
+# Linux: the kernel's arrival time of each datagram (SO_TIMESTAMPNS = SCM_TIMESTAMPNS = 35, a
+# struct timespec; Python's socket module does not name it)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)
 
 
 class TlogRecorder:
     """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame),
     as bytes, without parsing messages: only the frame headers are read (system id, and the
-    mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates."""
+    mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates. Wakes every
+    DRAIN_S and reads all that waits (not once a datagram: a fleet sends a few hundred a
+    second); each frame is stamped with its datagram's arrival time as the kernel took it."""
 
     def __init__(self, port: int, out_dir: Path):
         from pymavlink.dialects.v20 import common as mav
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
-        self.sock.settimeout(0.2)
+        self.sock.setblocking(False)
+        self._kernel_stamps = False
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._kernel_stamps = True
+            except OSError:
+                pass
         self.out_dir = out_dir
         self.files: dict[int, object] = {}
         self._enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
@@ -69,32 +84,53 @@ class TlogRecorder:
             return
         self._asked[sysid] = now
         for msg_id, hz in GCS_STREAM_HZ.items():
-            m = self._enc.command_long_encode(sysid, 1, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            interval = 1e6 / hz if hz > 0 else -1.0
+            m = self._enc.command_long_encode(sysid, 1, 511, 0, msg_id, interval, 0, 0, 0, 0, 0)
             try:
                 self.sock.sendto(m.pack(self._enc), addr)
             except OSError:
                 pass
 
+    def _recv(self) -> tuple[bytes, object, float] | None:
+        """The next waiting datagram, its sender and its arrival (wall s); None if none."""
+        try:
+            data, anc, _, addr = self.sock.recvmsg(65536, 64)
+        except (BlockingIOError, InterruptedError):
+            return None
+        stamp = None
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, nsec = struct.unpack("@qq", raw[:16])
+                stamp = sec + nsec * 1e-9
+        return data, addr, time.time() if stamp is None else stamp
+
     def _run(self) -> None:
         while not self._stop:
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except (TimeoutError, OSError):
-                continue
-            stamp = struct.pack(">Q", int(time.time() * 1e6))
-            for sysid, msgid, payload, frame in mavlink_frames(data):
-                f = self.files.get(sysid)
-                if f is None:
-                    path = self.out_dir / f"vehicle-{sysid}.tlog"
-                    f = self.files[sysid] = open(path, "wb")  # closed in close()
-                f.write(stamp + frame)
-                if msgid == 0:  # HEARTBEAT: custom_mode is the first field
-                    mode = int.from_bytes(bytes(payload[:4]).ljust(4, b"\0"), "little")
-                    old = self.modes.get(sysid)
-                    if old is not None and (old >> 16) & 0xFF == 6 and (mode >> 16) & 0xFF != 6:
-                        self.left_offboard.append((time.time(), sysid, mode))
-                    self.modes[sysid] = mode
-                    self._ask_rates(sysid, addr)
+            time.sleep(DRAIN_S)
+            while not self._stop:
+                try:
+                    got = self._recv()
+                except OSError:  # e.g. ICMP port unreachable reported on a UDP socket
+                    continue
+                if got is None:
+                    break
+                self._record(*got)
+
+    def _record(self, data: bytes, addr, arrived_s: float) -> None:
+        stamp = struct.pack(">Q", int(arrived_s * 1e6))
+        for sysid, msgid, payload, frame in mavlink_frames(data):
+            f = self.files.get(sysid)
+            if f is None:
+                path = self.out_dir / f"vehicle-{sysid}.tlog"
+                f = self.files[sysid] = open(path, "wb")  # closed in close()
+            f.write(stamp + frame)
+            if msgid == 0:  # HEARTBEAT: custom_mode is the first field
+                mode = int.from_bytes(bytes(payload[:4]).ljust(4, b"\0"), "little")
+                old = self.modes.get(sysid)
+                if old is not None and (old >> 16) & 0xFF == 6 and (mode >> 16) & 0xFF != 6:
+                    self.left_offboard.append((arrived_s, sysid, mode))
+                self.modes[sysid] = mode
+                self._ask_rates(sysid, addr)
 
     def close(self) -> None:
         self._stop = True

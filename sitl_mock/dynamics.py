@@ -261,6 +261,11 @@ class Px4VelocityModel:
     # the horizontal RK4 sub-step: 2 ms by default (the simulator's reference accuracy); the
     # mock's 100 Hz physics tick takes one 10 ms step (error ~1e-7 of the fitted lags' scale)
     max_substep_s: float = MAX_SUBSTEP_S
+    # "rk4": the horizontal loop by RK4 sub-steps (the simulator's reference). "exact": the
+    # exact zero-order-hold solution of the loop, linear while the tilt limit is not reached
+    # (one 4x4 matrix product per step, what the mock's 100 Hz tick takes), RK4 for a step
+    # in which any vehicle's acceleration setpoint comes within 2 % of the limit.
+    horizontal: str = "rk4"
     name: str = field(default="px4", init=False)
 
     def __post_init__(self) -> None:
@@ -272,6 +277,35 @@ class Px4VelocityModel:
             raise ValueError("Px4VelocityModel: speed limits must be >= 0")
         if self.kd_acts_on not in ("vel_dot", "accel"):
             raise ValueError("Px4VelocityModel: kd_acts_on must be 'vel_dot' or 'accel'")
+        if self.horizontal not in ("rk4", "exact"):
+            raise ValueError("Px4VelocityModel: horizontal must be 'rk4' or 'exact'")
+        object.__setattr__(self, "_zoh", {})  # dt -> (Ad, Bd) of the unsaturated loop
+
+    def _linear(self) -> tuple[NDArray, NDArray, NDArray]:
+        """The unsaturated horizontal loop per axis: x' = A x + B u, x = [p, v, a, int(e)];
+        and C with a_sp = C @ [x; u] (the acceleration setpoint, to check the tilt limit)."""
+        d, kp, ki, kd, tau = (self.drag_1_s, self.kp_xy_1_s, self.ki_xy_1_s2, self.kd_xy,
+                              self.tau_accel_s)
+        # a_sp = kp (u - v) + ki I - kd (a - d v)  [vel_dot]  or  - kd a  [accel]
+        c = np.array([0.0, -kp + (kd * d if self.kd_acts_on == "vel_dot" else 0.0), -kd, ki, kp])
+        a = np.array([[0.0, 1.0, 0.0, 0.0],
+                      [0.0, -d, 1.0, 0.0],
+                      [0.0, c[1] / tau, (c[2] - 1.0) / tau, c[3] / tau],
+                      [0.0, -1.0, 0.0, 0.0]])
+        b = np.array([0.0, 0.0, kp / tau, 1.0])
+        return a, b, c
+
+    def _discrete(self, h: float) -> tuple[NDArray, NDArray, NDArray]:
+        got = self._zoh.get(h)
+        if got is None:
+            from scipy.linalg import expm  # only the mock's path needs it, once per dt
+
+            a, b, c = self._linear()
+            m = np.zeros((5, 5))
+            m[:4, :4], m[:4, 4] = a, b
+            e = expm(m * h)
+            got = self._zoh[h] = (e[:4, :4], e[:4, 4], c)
+        return got
 
     @property
     def accel_xy_max_m_s2(self) -> float:
@@ -311,31 +345,82 @@ class Px4VelocityModel:
         di = np.where(k < 1.0, 0.0, e)
         return np.concatenate([v, v_dot, (a_sp * k - a) / self.tau_accel_s, di], axis=1)
 
+    def _vertical_shared(self, pz: NDArray, vz: NDArray, hist: NDArray, age: NDArray,
+                         cmd_z: NDArray, dt_s: float):
+        """The vertical step of `_grid`, `_delayed` and `_push` (same breaks, same values) for
+        a delay line whose ages all vehicles share, computed on one row of plain floats."""
+        dead = self.dead_time_z_s
+        ages = age[0].tolist()
+        cuts = sorted(c for c in {dead - a for a in ages[1:]} | {dead}
+                      if _EPS_S < c < dt_s - _EPS_S)
+        knots = [0.0]
+        for c in cuts:
+            if c - knots[-1] > _EPS_S:
+                knots.append(c)
+        knots.append(dt_s)
+        for s0, s1 in itertools.pairwise(knots):
+            alpha = dead - 0.5 * (s0 + s1)
+            if alpha <= 0.0:
+                u_z = cmd_z
+            else:
+                u_z = hist[:, max(sum(a >= alpha for a in ages) - 1, 0)]
+            dv, dp = _first_order(vz, u_z, self.tau_z_s, s1 - s0)
+            pz, vz = pz + dp, vz + dv
+        new_ages = [a + dt_s for a in ages] + [dt_s]
+        keep = max(sum(a >= dead for a in new_ages) - 1, 0)
+        n = age.shape[0]
+        hist = np.concatenate([hist[:, keep:], cmd_z[:, None, :]], axis=1)
+        age = np.broadcast_to(np.array(new_ages[keep:]), (n, len(new_ages) - keep))
+        return pz, vz, hist, age
+
+    def _exact_xy(self, x: NDArray, u_xy: NDArray, h: float) -> NDArray | None:
+        """The horizontal state after h by the exact linear solution, or None if the tilt
+        limit may act in this step (then RK4 takes it)."""
+        ad, bd, c = self._discrete(h)
+        lim = 0.98 * self.accel_xy_max_m_s2
+        # per axis rows [p, v, a, I] of (N, 8) = [p_e p_n v_e v_n a_e a_n I_e I_n]
+        z = x.reshape(-1, 4, 2)  # (N, state, axis)
+        z1 = np.einsum("ij,njk->nik", ad, z) + bd[None, :, None] * u_xy[:, None, :]
+        for zz in (z, z1):  # the acceleration setpoint at both ends, per vehicle
+            a_sp = np.einsum("j,njk->nk", c[:4], zz) + c[4] * u_xy
+            if (a_sp[:, 0] ** 2 + a_sp[:, 1] ** 2).max(initial=0.0) > lim * lim:
+                return None
+        return z1.reshape(-1, 8)
+
     def step(self, state: VehicleState, vel_cmd_enu_m_s: NDArray, dt_s: float) -> VehicleState:
         """Advance dt_s (s) with the commanded velocity (N, 3) m/s ENU held."""
         cmd = self.limit_command(_check_step(state, vel_cmd_enu_m_s, dt_s))
         inn = state.internal
-        # Horizontal: classical RK4, n equal sub-steps <= MAX_SUBSTEP_S (no delay, so no breaks).
+        # Horizontal: classical RK4, n equal sub-steps <= MAX_SUBSTEP_S (no delay, so no breaks),
+        # or the exact solution where it applies
         x = np.concatenate([state.pos_enu_m[:, :2], state.vel_enu_m_s[:, :2],
                             inn["accel_xy_m_s2"], inn["vel_err_int_xy_m"]], axis=1)
         u_xy = cmd[:, :2]
-        n = math.ceil(dt_s / self.max_substep_s - 1e-9)
-        h = dt_s / n
-        for _ in range(n):
-            k1 = self._rhs(x, u_xy)
-            k2 = self._rhs(x + 0.5 * h * k1, u_xy)
-            k3 = self._rhs(x + 0.5 * h * k2, u_xy)
-            k4 = self._rhs(x + h * k3, u_xy)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        exact = self._exact_xy(x, u_xy, dt_s) if self.horizontal == "exact" else None
+        if exact is not None:
+            x = exact
+        else:
+            n = math.ceil(dt_s / self.max_substep_s - 1e-9)
+            h = dt_s / n
+            for _ in range(n):
+                k1 = self._rhs(x, u_xy)
+                k2 = self._rhs(x + 0.5 * h * k1, u_xy)
+                k3 = self._rhs(x + 0.5 * h * k2, u_xy)
+                k4 = self._rhs(x + h * k3, u_xy)
+                x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         # Vertical: exact first order, piecewise over the changes of the delayed command.
         hist, age = inn["cmd_z_hist"], inn["cmd_z_age_s"]
         pz, vz = state.pos_enu_m[:, 2:], state.vel_enu_m_s[:, 2:]
-        grid = _grid(age, self.dead_time_z_s, dt_s, None)
-        for s0, s1 in itertools.pairwise(grid):
-            u_z = _delayed(hist, age, cmd[:, 2:], self.dead_time_z_s, 0.5 * (s0 + s1))
-            dv, dp = _first_order(vz, u_z, self.tau_z_s, s1 - s0)
-            pz, vz = pz + dp, vz + dv
-        hist, age = _push(hist, age, cmd[:, 2:], self.dead_time_z_s, dt_s)
+        if age.shape[0] and (age == age[0]).all():  # one delay line for all (always so
+            # when every vehicle steps together): its breaks in plain floats
+            pz, vz, hist, age = self._vertical_shared(pz, vz, hist, age, cmd[:, 2:], dt_s)
+        else:
+            grid = _grid(age, self.dead_time_z_s, dt_s, None)
+            for s0, s1 in itertools.pairwise(grid):
+                u_z = _delayed(hist, age, cmd[:, 2:], self.dead_time_z_s, 0.5 * (s0 + s1))
+                dv, dp = _first_order(vz, u_z, self.tau_z_s, s1 - s0)
+                pz, vz = pz + dp, vz + dv
+            hist, age = _push(hist, age, cmd[:, 2:], self.dead_time_z_s, dt_s)
         return VehicleState(_ro(np.column_stack([x[:, 0:2], pz])),
                             _ro(np.column_stack([x[:, 2:4], vz])),
                             self._internal(x[:, 4:6], x[:, 6:8], hist, age))

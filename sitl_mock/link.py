@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import development as mav
 
+from agents import mavfast
+
 log = logging.getLogger(__name__)
 SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
 NEW_STREAM_MAX_AGE = 6_000_000  # a new signed stream may be a minute behind our clock, no more
@@ -75,10 +77,14 @@ class Link:
     heard_heartbeat: bool = False
 
     def send(self, msg: mav.MAVLink_message) -> None:
-        if self.mav.signing.sign_outgoing:  # the timestamp follows the clock, not the count
-            self.mav.signing.timestamp = max(self.mav.signing.timestamp, signing_clock())
+        m = self.mav
         try:
-            buf = msg.pack(self.mav)
+            if m.signing.sign_outgoing:  # the timestamp follows the clock, not the count
+                m.signing.timestamp = max(m.signing.timestamp, signing_clock())
+                buf = msg.pack(m)
+            else:  # the hot messages by struct, the rest by pymavlink
+                buf = mavfast.encode_message(msg, m.seq, m.srcSystem, m.srcComponent) or \
+                    msg.pack(m)
         except Exception:  # a builder produced a field out of its type's range
             log.exception("cannot pack %s", msg.get_type())
             self.stats.tx_errors += 1

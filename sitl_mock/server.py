@@ -22,11 +22,12 @@ import math
 import selectors
 import socket
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pymavlink.dialects.v20 import development as mav
 
+from agents import mavfast
 from sitl_mock import streams
 from sitl_mock.autopilot import (
     Autopilot,
@@ -44,6 +45,7 @@ RX_SLICE_S = 0.002  # input holds the physics tick and due telemetry back this l
 RECV_BYTES = 1600 * 5  # PX4 SITL reads UDP into buf[1600 * 5]; the rest of a datagram is lost
 PARAMS_PER_STEP = 5  # PARAM_REQUEST_LIST is answered over a few wake-ups, as PX4 queues it
 MAX_CATCH_UP_TICKS = 5
+_HOVER = np.zeros(3)
 
 
 @dataclass
@@ -68,7 +70,6 @@ class MockVehicle:
     links: list[Link]
     index: int  # row in the physics arrays
     battery_frac: float = 1.0
-    acc_enu: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 class MockServer(MessageHandling):
@@ -83,9 +84,11 @@ class MockServer(MessageHandling):
         self.ports = ports or Ports()
         self.noise: EstimateNoise | None = None  # set below: PX4 SIH-like estimate errors
         self.physics_dt = 1.0 / physics_hz
-        # one RK4 step per physics tick (the simulator's 2 ms sub-steps would cost 5x the CPU
-        # for an accuracy far below the fitted model's own error)
-        self.model = make_dynamics(dynamics, **({"max_substep_s": 1.0 / physics_hz}
+        # the exact solution of PX4's horizontal loop per tick (RK4 in one step where the tilt
+        # limit acts; the simulator's 2 ms RK4 sub-steps would cost 5x the CPU for an accuracy
+        # far below the fitted model's own error)
+        self.model = make_dynamics(dynamics, **({"max_substep_s": 1.0 / physics_hz,
+                                                 "horizontal": "exact"}
                                                if dynamics == "px4" else {}))
         spawns = np.array(spawns_enu_m, dtype=float).reshape(-1, 3)
         spawns[:, 2] = 0.0  # vehicles start on the ground
@@ -129,6 +132,8 @@ class MockServer(MessageHandling):
                         self._schedule(0.0, row, li, name)
         self._next_tick = 0.0
         self._last_vel = np.zeros_like(spawns)
+        self._acc = np.zeros_like(spawns)
+        self._ground = np.array([v.ap.home_ground_z for v in self.vehicles])
         self._views: list[streams.VehicleView | None] = [None] * len(self.vehicles)
         if noise_seed is not None:
             self.noise = EstimateNoise(len(self.vehicles), seed=noise_seed)
@@ -164,13 +169,18 @@ class MockServer(MessageHandling):
             self.step()
 
     def step(self, max_wait_s: float = 0.01) -> None:
-        """One wake-up: receive, tick physics if due, send due telemetry."""
-        now = self.now()
-        due = min(self._next_tick, self._heap[0][0] if self._heap else now + max_wait_s)
-        timeout = max(0.0, min(due - now, max_wait_s))
-        ready = sorted(key.data for key, _ in self.selector.select(timeout))
+        """One wake-up per physics tick: receive what came, tick, send the telemetry due.
+
+        Input is not waited for: a setpoint acts at the next tick whenever it comes, so
+        reading it as it arrives would only cost wake-ups (a fleet's host sends seven at once,
+        the streams of fourteen links fall due at their own times); a command's ACK leaves
+        at most one tick later than it could."""
+        wait = min(self._next_tick - self.now(), max_wait_s)
+        if wait > 0:
+            time.sleep(wait)
+        ready = sorted(key.data for key, _ in self.selector.select(0))
         if ready:
-            self._receive_ready(ready, max(due, self.now() + RX_SLICE_S))
+            self._receive_ready(ready, self.now() + RX_SLICE_S)
         now = self.now()
         ticks = 0
         while now >= self._next_tick and ticks < MAX_CATCH_UP_TICKS:
@@ -217,39 +227,41 @@ class MockServer(MessageHandling):
     def _tick(self, now: float) -> None:
         pos, vel = self.state.pos_enu_m, self.state.vel_enu_m_s
         est_pos, est_vel = self.estimate()
-        u = np.zeros_like(pos)
         dt = self.physics_dt
+        cmds = []
         for v in self.vehicles:
             i = v.index
             try:
                 v.ap.tick(pos[i], vel[i], now)  # ground contact and landing: the truth
-                u[i] = v.ap.velocity_command(est_pos[i], est_vel[i], now, dt)
+                ui = v.ap.velocity_command(est_pos[i], est_vel[i], now, dt)
                 if self.noise is not None and v.ap.armed:
-                    u[i] -= self.noise.vel_err[i]  # PX4 tracks u in its estimate
+                    ui = ui - self.noise.vel_err[i]  # PX4 tracks u in its estimate
             except Exception:  # one vehicle's fault never stops the others
                 self._fault(v, "autopilot")
-                u[i] = 0.0
-            if not np.isfinite(u[i]).all():  # a non-finite command is never flown: hover
-                self._fault(v, "non-finite velocity command")
-                u[i] = 0.0
+                ui = _HOVER
+            cmds.append(ui)
             v.battery_frac = max(0.0, v.battery_frac - dt * (1.5e-4 if v.ap.armed else 1e-6))
-            self._flush_texts(v)
+            if v.ap.texts:
+                self._flush_texts(v)
+        u = np.array(cmds, dtype=float).reshape(-1, 3)
+        if not math.isfinite(u.sum()):  # a non-finite command is never flown: hover
+            for i in np.flatnonzero(~np.isfinite(u).all(axis=1)):
+                self._fault(self.vehicles[i], "non-finite velocity command")
+                u[i] = 0.0
         st = self.model.step(self.state, u, dt)
         p, vv = st.pos_enu_m, st.vel_enu_m_s
-        ground = np.array([v.ap.home_ground_z for v in self.vehicles])
-        below = p[:, 2] < ground
+        below = p[:, 2] < self._ground
         if below.any():
             p = p.copy()
             vv = vv.copy()
-            p[below, 2] = ground[below]
+            p[below, 2] = self._ground[below]
             vv[below, 2] = np.maximum(vv[below, 2], 0.0)
             p.flags.writeable = False
             vv.flags.writeable = False
             st = replace(st, pos_enu_m=p, vel_enu_m_s=vv)
-        acc = (vv - self._last_vel) / dt
-        self._last_vel = vv.copy()
-        for v in self.vehicles:
-            v.acc_enu = 0.8 * v.acc_enu + 0.2 * acc[v.index]
+        # the acceleration the attitude streams tilt by, low-passed
+        self._acc = 0.8 * self._acc + 0.2 * ((vv - self._last_vel) / dt)
+        self._last_vel = vv
         self.state = st
         if self.noise is not None:
             self.noise.step(dt)
@@ -284,7 +296,7 @@ class MockServer(MessageHandling):
             system_status=ap.system_status(), landed_state=ap.landed_state,
             armable=ap.armable(self.now()), boot_s=self.now(),
             pos_enu_m=est_pos[row], vel_enu_m_s=est_vel[row],
-            acc_enu_m_s2=v.acc_enu, yaw_enu_rad=ap.yaw_enu_rad, home_enu_m=ap.home_enu_m,
+            acc_enu_m_s2=self._acc[row], yaw_enu_rad=ap.yaw_enu_rad, home_enu_m=ap.home_enu_m,
             datum=self.datum, battery_frac=v.battery_frac, target_enu_m=target,
             intended_mode=ap.intended_mode)
 
@@ -360,13 +372,19 @@ class MockServer(MessageHandling):
                 break
         return True
 
-    @staticmethod
-    def _parse(link: Link, data: bytes) -> list:
+    _fast = mavfast.Decoder(mav)
+
+    @classmethod
+    def _parse(cls, link: Link, data: bytes) -> list:
         """The valid messages of one datagram, parsed on its own: a frame cut at the end of a
         datagram is dropped, not glued to the next datagram (another client's, maybe). Frames
         of unknown message ids are dropped too: pymavlink returns them before it checks their
         CRC or signature, so they must not count as a client having spoken."""
         m = link.mav
+        if m.signing.secret_key is None:
+            fast = cls._fast.decode(data)  # whole, valid frames of the hot messages only
+            if fast is not None:
+                return fast
         m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
         try:
             msgs = m.parse_buffer(data) or []

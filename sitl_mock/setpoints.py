@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 
-from agents.frames import ned_to_enu
 from sitl_mock.autopilot import Setpoint
 
 # POSITION_TARGET_TYPEMASK
@@ -47,20 +46,18 @@ def parse_setpoint(msg, now_s: float, yaw_enu_rad: float, here_enu_m: np.ndarray
     psi = math.pi / 2 - yaw_enu_rad  # NED yaw
     body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
 
-    def to_ned(x: float, y: float, z: float) -> np.ndarray:
+    def to_enu(x: float, y: float, z: float) -> np.ndarray:
+        """A vector of the message's frame in fleet ENU (plain floats: every setpoint)."""
         if body:
-            return np.array([math.cos(psi) * x - math.sin(psi) * y,
-                             math.sin(psi) * x + math.cos(psi) * y, z])
-        return np.array([x, y, z])
+            x, y = math.cos(psi) * x - math.sin(psi) * y, math.sin(psi) * x + math.cos(psi) * y
+        return np.array((y, x, -z))  # NED -> ENU
 
-    here = here_enu_m
     pos = None
     if use_pos:
-        ned = to_ned(msg.x, msg.y, msg.z)
         relative = frame in (FRAME_LOCAL_OFFSET_NED, FRAME_BODY_OFFSET_NED, FRAME_BODY_NED)
-        base = here if relative else origin_enu_m
-        pos = base + ned_to_enu(ned)
-    vel = ned_to_enu(to_ned(msg.vx, msg.vy, msg.vz)) if use_vel else None
+        base = here_enu_m if relative else origin_enu_m
+        pos = base + to_enu(msg.x, msg.y, msg.z)
+    vel = to_enu(msg.vx, msg.vy, msg.vz) if use_vel else None
     yaw = (math.pi / 2 - msg.yaw) if use_yaw else None
     rate = -msg.yaw_rate if use_rate else None
     return Setpoint(now_s, vel, pos, yaw, rate)

@@ -8,6 +8,7 @@ Builders take a `VehicleView` and return a pymavlink message; they never raise o
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import development as mav  # common + CURRENT_MODE
 
-from agents.frames import enu_to_geodetic
+from agents.frames import TangentPlane
 from sitl_mock.px4 import (
     MAV_AUTOPILOT_PX4,
     MAV_TYPE_QUADROTOR,
@@ -115,8 +116,14 @@ class VehicleView:
         return self._geodetic(enu)
 
     def _geodetic(self, enu: np.ndarray) -> tuple[int, int, float]:
-        lat, lon, alt = enu_to_geodetic(enu, *self.datum)
-        return round(float(lat) * 1e7), round(float(lon) * 1e7), float(alt)
+        lat, lon, alt = _plane(self.datum).to_geodetic(float(enu[0]), float(enu[1]),
+                                                       float(enu[2]))
+        return round(lat * 1e7), round(lon * 1e7), alt
+
+
+@functools.lru_cache(maxsize=8)
+def _plane(datum: tuple[float, float, float]) -> TangentPlane:
+    return TangentPlane(*datum)
 
 
 def heartbeat(v: VehicleView) -> mav.MAVLink_message:

@@ -276,3 +276,25 @@ def test_px4_north_step_fast_rise_then_slow_creep() -> None:
     assert 0.85 <= vn[800] < 1.0  # 8 s
     assert (np.diff(vn[150:]) > 0).all() and vn.max() < 1.0  # a creep, no overshoot
     np.testing.assert_array_equal(vel[:, 0, [0, 2]], 0.0)
+
+
+def test_px4_exact_horizontal_equals_fine_rk4_and_hands_saturation_to_rk4() -> None:
+    """The mock's `horizontal="exact"` (one matrix product per 10 ms tick) against the
+    simulator's 2 ms RK4: equal to 1e-9 while the tilt limit is far; where it may act, the step
+    is RK4's own (the same numbers as a one-step RK4 model)."""
+    rng = np.random.default_rng(3)
+    fine, exact = Px4VelocityModel(), Px4VelocityModel(max_substep_s=0.01, horizontal="exact")
+    coarse = Px4VelocityModel(max_substep_s=0.01)
+    p0 = rng.uniform(-5, 5, (5, 3))
+    a, b = fine.init(p0), exact.init(p0)
+    for cmd in np.repeat(rng.uniform(-2, 2, (30, 5, 3)), 20, axis=0):  # 0.2 s holds
+        a, b = fine.step(a, cmd, 0.01), exact.step(b, cmd, 0.01)
+    np.testing.assert_allclose(b.pos_enu_m, a.pos_enu_m, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.vel_enu_m_s, a.vel_enu_m_s, rtol=0, atol=1e-9)
+    for k in ("accel_xy_m_s2", "vel_err_int_xy_m", "cmd_z_hist", "cmd_z_age_s"):
+        np.testing.assert_allclose(b.internal[k], a.internal[k], rtol=0, atol=1e-9)
+    c = VehicleState(b.pos_enu_m, b.vel_enu_m_s, dict(b.internal))
+    hard = np.tile([[12.0, -12.0, 0.0]], (5, 1))  # 1.8 * 17 m/s^2 >> g tan 45
+    b2, c2 = exact.step(b, hard, 0.01), coarse.step(c, hard, 0.01)
+    np.testing.assert_array_equal(b2.pos_enu_m, c2.pos_enu_m)
+    np.testing.assert_array_equal(b2.vel_enu_m_s, c2.vel_enu_m_s)

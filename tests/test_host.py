@@ -245,3 +245,44 @@ def test_tlog_frames_are_read_from_headers_alone() -> None:
     assert int.from_bytes(bytes(frames[0][2][:4]).ljust(4, b"\0"), "little") == 6 << 16
     assert list(mavlink_frames(hb + gpi[:-3])) == frames[:1]  # a cut frame is not kept
     assert list(mavlink_frames(b"\x01\x02" + hb)) == []  # garbage: stop, never misread
+
+
+def test_tlog_recorder_stamps_arrivals_and_sees_offboard_left(tmp_path) -> None:
+    """Real UDP: the recorder drains its socket every 50 ms, yet stamps each frame with its
+    own arrival, keeps the frames byte for byte, and sees a vehicle leave OFFBOARD."""
+    import socket
+    import struct
+
+    from pymavlink.dialects.v20 import common as mav
+
+    from gcs.tlog import TlogRecorder
+
+    port = free_tcp_port()  # a free number; the recorder binds UDP on it
+    rec = TlogRecorder(port, tmp_path)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    enc = mav.MAVLink(None, srcSystem=3, srcComponent=1)
+    sent, frames = [], []
+    try:
+        for k in range(6):  # OFFBOARD (main mode 6) three times, then AUTO (4)
+            f = bytes(mav.MAVLink_heartbeat_message(2, 12, 129, (6 if k < 3 else 4) << 16, 4,
+                                                    3).pack(enc))
+            sent.append(time.time())
+            tx.sendto(f, ("127.0.0.1", port))
+            frames.append(f)
+            time.sleep(0.013)
+        time.sleep(0.2)
+    finally:
+        tx.close()
+        rec.close()
+    data = (tmp_path / "vehicle-3.tlog").read_bytes()
+    stamps, got, i = [], [], 0
+    while i < len(data):
+        stamps.append(struct.unpack(">Q", data[i:i + 8])[0] * 1e-6)
+        n = 12 + data[i + 9]  # MAVLink 2: header 10 + payload + CRC 2
+        got.append(data[i + 8:i + 8 + n])
+        i += 8 + n
+    assert got == frames
+    assert max(abs(a - b) for a, b in zip(stamps, sent, strict=True)) < 0.01
+    assert len(rec.left_offboard) == 1
+    when, sysid, mode = rec.left_offboard[0]
+    assert sysid == 3 and (mode >> 16) == 4 and abs(when - sent[3]) < 0.01

@@ -169,3 +169,45 @@ def test_texts_go_only_to_a_link_that_sent_a_heartbeat(backend: str) -> None:
         assert "Disarmed by external command" in said, said
         assert hb is not None and (hb.custom_mode >> 16) & 0xFF == 4, "not in AUTO.TAKEOFF"
         assert not hb.base_mode & 128, "armed by a take-off command"
+
+
+def test_the_agent_link_hears_only_the_streams_it_reads() -> None:
+    """PymavlinkLink switches off every stream it does not read, those with ids above 255
+    (ODOMETRY, OPEN_DRONE_ID_*) and those its dialect does not know (CURRENT_MODE) included,
+    and gets GLOBAL_POSITION_INT at the control rate."""
+    import collections
+
+    import numpy as np
+    from mockfleet import running_mock
+
+    from agents.links.pymavlink_link import PymavlinkLink
+
+    with running_mock(1) as (ports, _proc):
+        link = PymavlinkLink(ports.client_url(0), (47.397742, 8.545594, 488.0), 1,
+                             position_hz=50.0)
+        heard: collections.Counter = collections.Counter()
+        read = link._read
+
+        def counting():
+            got = read()
+            for m in got or ():
+                heard[m.get_type()] += 1
+            return got
+
+        link._read = counting
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 9.0:
+                if time.monotonic() - t0 < 6.0:
+                    heard.clear()  # settling: streams are switched off as they show up
+                link.poll()
+                link.send_velocity_enu(np.zeros(3))
+                time.sleep(0.02)
+        finally:
+            link.close()
+    per_s = {k: v / 3.0 for k, v in heard.items()}
+    assert 40.0 <= per_s.get("GLOBAL_POSITION_INT", 0.0) <= 60.0, per_s
+    allowed = {"GLOBAL_POSITION_INT", "SYS_STATUS", "EXTENDED_SYS_STATE", "HEARTBEAT",
+               "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE"}
+    assert set(per_s) <= allowed, per_s
+    assert sum(per_s.values()) < 60.0, per_s

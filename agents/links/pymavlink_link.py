@@ -16,13 +16,21 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import struct
+import sys
 import time
 
 import numpy as np
+
+# pymavlink parses with its MAVLink 1 dialect unless told otherwise; that one lacks every
+# message id above 255 (ODOMETRY, OPEN_DRONE_ID_*, ...), which then arrive as UNKNOWN, cannot
+# be named, and so were never switched off (PX4 kept sending ODOMETRY at 30 Hz)
+os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from agents.frames import geodetic_to_enu
+from agents import mavfast
+from agents.frames import TangentPlane
 from agents.links.mavlink_common import (
     CMD,
     MAV_FRAME_LOCAL_NED,
@@ -39,6 +47,7 @@ from agents.ports import Telemetry
 log = logging.getLogger(__name__)
 OUR_SYSTEM, OUR_COMPONENT = 245, 191  # an onboard computer talking to the autopilot
 CMD_SET_MESSAGE_INTERVAL = 511
+SET_POSITION_TARGET_LOCAL_NED = 84
 MSG_ID = {"GLOBAL_POSITION_INT": 33, "SYS_STATUS": 1, "EXTENDED_SYS_STATE": 245}
 KEEP = {"HEARTBEAT", "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE",
         "GLOBAL_POSITION_INT", "SYS_STATUS", "EXTENDED_SYS_STATE", "BAD_DATA"}
@@ -81,6 +90,9 @@ class PymavlinkLink(FailsafeParams):
         self._count: dict[str, int] = {}  # messages of the streams we want, this window
         self._window_m = time.monotonic()
         self._streams_asked = False
+        self._streams_checked_m = -math.inf
+        self._plane = TangentPlane(*datum)
+        self._fast = mavfast.Decoder(sys.modules[type(self.conn.mav).__module__])
 
     # ---- input -------------------------------------------------------------------------------
     def poll(self) -> Telemetry:
@@ -90,22 +102,59 @@ class PymavlinkLink(FailsafeParams):
             self.conn.mav.heartbeat_send(18, 8, 0, 0, 4)  # ONBOARD_CONTROLLER, INVALID, ACTIVE
         for _ in range(500):
             try:
-                m = self.conn.recv_msg()
+                msgs = self._read()
             except (OSError, ValueError) as exc:  # a garbled datagram must not stop us
                 log.debug("link read error: %s", exc)
                 continue
-            if m is None:
+            if msgs is None:
                 break
-            if m.get_srcSystem() != self.system_id or m.get_srcComponent() != 1:
-                continue
-            self._handle(m, now)
-            name = m.get_type()
-            if name not in KEEP and now - self._asked.get(name, -1e9) > STREAM_RETRY_S:
-                self._asked[name] = now  # a stream we do not read: switch it off
-                self._interval(m.get_msgId(), -1.0)
-        if self.telemetry.connected:
+            for m in msgs:
+                name = m.get_type()
+                if name.startswith("UNKNOWN_"):  # not in our dialect: switch it off, no more
+                    self._switch_off_unknown(m, name, now)
+                    continue
+                if m.get_srcSystem() != self.system_id or m.get_srcComponent() != 1:
+                    continue
+                self._handle(m, now)
+                if name not in KEEP and now - self._asked.get(name, -1e9) > STREAM_RETRY_S:
+                    self._asked[name] = now  # a stream we do not read: switch it off
+                    self._interval(m.get_msgId(), -1.0)
+        if self.telemetry.connected and now - self._streams_checked_m >= 0.25:
+            self._streams_checked_m = now
             self._ask_streams(now)
         return self.telemetry
+
+    def _read(self) -> list | None:
+        """The messages of the next datagram ([] if none came whole), None once drained. The
+        hot ones (GLOBAL_POSITION_INT, HEARTBEAT) by `mavfast`; anything else, or anything
+        odd, through pymavlink's parser as before."""
+        conn = self.conn
+        try:
+            data, addr = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError):
+            return None
+        conn.clients.add(addr)  # what mavudp.recv does: replies go where the vehicle is
+        conn.clients_last_alive[addr] = time.time()
+        if not conn.mav.signing.secret_key:
+            fast = self._fast.decode(data)
+            if fast is not None:
+                return fast
+        out = []
+        m = conn.mav.parse_char(data)
+        while m is not None:
+            out.append(m)
+            m = conn.mav.parse_char(b"")
+        return out
+
+    def _switch_off_unknown(self, m, name: str, now: float) -> None:
+        """A message our dialect does not know (pymavlink gives it no header: id and source
+        are read from the frame itself)."""
+        buf = bytes(m.get_msgbuf() or b"")
+        if len(buf) < 10 or buf[0] != mavfast.STX_V2 or (buf[5], buf[6]) != (self.system_id, 1):
+            return
+        if now - self._asked.get(name, -1e9) > STREAM_RETRY_S:
+            self._asked[name] = now
+            self._interval(buf[7] | (buf[8] << 8) | (buf[9] << 16), -1.0)
 
     def _interval(self, msg_id: int, interval_us: float) -> None:
         self.conn.mav.command_long_send(self.system_id, 1, CMD_SET_MESSAGE_INTERVAL, 0,
@@ -142,10 +191,11 @@ class PymavlinkLink(FailsafeParams):
             tel.custom_mode = m.custom_mode
             tel.mode = px4_mode_name(m.custom_mode)
         elif t == "GLOBAL_POSITION_INT":
-            enu = geodetic_to_enu(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, *self.datum)
-            vel = np.array([m.vy, m.vx, -m.vz], float) * 0.01
-            if np.all(np.isfinite(enu)) and np.all(np.isfinite(vel)):
-                tel.pos_enu_m, tel.vel_enu_m_s, tel.last_position_s = enu, vel, now
+            # integers on the wire: always finite
+            tel.pos_enu_m = np.array(self._plane.to_enu(m.lat * 1e-7, m.lon * 1e-7,
+                                                        m.alt * 1e-3))
+            tel.vel_enu_m_s = np.array((m.vy * 0.01, m.vx * 0.01, m.vz * -0.01))
+            tel.last_position_s = now
         elif t == "SYS_STATUS":
             h = m.onboard_control_sensors_health
             tel.armable = bool(h & PREARM_CHECK) and bool(h & SENSOR_GPS)
@@ -185,11 +235,21 @@ class PymavlinkLink(FailsafeParams):
 
     def send_velocity_enu(self, vel_enu_m_s: np.ndarray) -> None:
         e, n, u = (float(x) for x in vel_enu_m_s)
-        if not all(math.isfinite(x) for x in (e, n, u)):
+        if not (math.isfinite(e) and math.isfinite(n) and math.isfinite(u)):
             e = n = u = 0.0  # never forward a non-finite command
-        self.conn.mav.set_position_target_local_ned_send(
-            0, self.system_id, 1, MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK, 0, 0, 0, n, e, -u,
-            0, 0, 0, 0, 0)
+        mav = self.conn.mav
+        if mav.signing.sign_outgoing:
+            mav.set_position_target_local_ned_send(
+                0, self.system_id, 1, MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK, 0, 0, 0, n, e, -u,
+                0, 0, 0, 0, 0)
+            return
+        # wire order: time_boot_ms, x y z, vx vy vz, afx afy afz, yaw, yaw_rate, type_mask,
+        # target system, component, frame
+        self.conn.write(mavfast.encode(
+            SET_POSITION_TARGET_LOCAL_NED, mav.seq, mav.srcSystem, mav.srcComponent,
+            (0, 0.0, 0.0, 0.0, n, e, -u, 0.0, 0.0, 0.0, 0.0, 0.0, VELOCITY_ONLY_MASK,
+             self.system_id, 1, MAV_FRAME_LOCAL_NED)))
+        mav.seq = (mav.seq + 1) % 256
 
     def start_offboard(self) -> None:
         self._command("offboard", CMD["set_mode"], *MODE_OFFBOARD)

@@ -1,0 +1,95 @@
+"""MAVLink 2 frames of the few messages a fleet sends by the hundred a second, packed and
+unpacked with `struct` instead of pymavlink's generic path (about a tenth of its cost).
+
+Only unsigned MAVLink 2 frames of the messages in `FAST` take this path, and only whole,
+CRC-checked ones: `decode` returns None for anything else in a datagram (MAVLink 1, signed, a
+bad CRC, a cut frame, another message) and the caller hands the datagram to pymavlink, which
+then counts and reports it as it always did. What comes out is pymavlink's own message objects,
+with the header pymavlink would give them, so nothing downstream can tell the paths apart
+(tests/test_mavfast.py compares the bytes and the fields with pymavlink's).
+"""
+
+from __future__ import annotations
+
+import struct
+
+from pymavlink.dialects.v20 import common as mav
+from pymavlink.dialects.v20.common import mcrf4xx  # the C CRC-16/MCRF4XX pymavlink uses
+
+STX_V2 = 0xFD
+_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id (24 bit)
+_CRC = struct.Struct("<H")
+FAST_IDS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+            mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
+_LAYOUT = {i: (mav.mavlink_map[i].unpacker, mav.mavlink_map[i].crc_extra) for i in FAST_IDS}
+
+
+def encode(msg_id: int, seq: int, system: int, component: int, fields: tuple) -> bytes:
+    """One MAVLink 2 frame (unsigned) of message `msg_id`, `fields` in wire order (pymavlink's
+    `ordered_fieldnames`), trailing zero bytes of the payload cut as MAVLink 2 does."""
+    packer, extra = _LAYOUT[msg_id]
+    payload = packer.pack(*fields)
+    n = len(payload)
+    while n > 1 and payload[n - 1] == 0:
+        n -= 1
+    payload = payload[:n]
+    header = _HEADER.pack(STX_V2, n, 0, 0, seq & 0xFF, system, component, msg_id & 0xFFFF,
+                          msg_id >> 16)
+    crc = mcrf4xx(payload + bytes((extra,)), mcrf4xx(header[1:], 0xFFFF))
+    return header + payload + _CRC.pack(crc)
+
+
+def encode_message(msg, seq: int, system: int, component: int) -> bytes | None:
+    """`encode` of a pymavlink message object of a `FAST` type; None for any other type."""
+    msg_id = type(msg).id  # not msg.id: HIGHRES_IMU, BATTERY_STATUS... have a field "id"
+    if msg_id not in _LAYOUT:
+        return None
+    return encode(msg_id, seq, system, component,
+                  tuple(getattr(msg, f) for f in msg.ordered_fieldnames))
+
+
+class Decoder:
+    """`decode` for one pymavlink dialect (`common` for the agents, `development` for the
+    mock): its message classes are what comes out."""
+
+    def __init__(self, dialect=mav):
+        self.mav = dialect
+        self.layout = {i: (dialect.mavlink_map[i], *_LAYOUT[i]) for i in FAST_IDS}
+
+    def decode(self, data: bytes) -> list | None:
+        """The messages of a datagram made only of whole, valid, unsigned MAVLink 2 frames of
+        `FAST_IDS` types, as pymavlink message objects; None if anything else is in it."""
+        out = []
+        i, end = 0, len(data)
+        header = self.mav.MAVLink_header
+        while i < end:
+            if end - i < 12 or data[i] != STX_V2 or data[i + 2] != 0:
+                return None  # not MAVLink 2, cut, or flagged (signed)
+            n = data[i + 1]
+            msg_id = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            layout = self.layout.get(msg_id)
+            stop = i + 10 + n
+            if layout is None or stop + 2 > end:
+                return None
+            cls, unpacker, extra = layout
+            crc = mcrf4xx(bytes((extra,)), mcrf4xx(data[i + 1:stop], 0xFFFF))
+            if crc != data[stop] | (data[stop + 1] << 8):
+                return None  # pymavlink will count it as bad
+            if n > unpacker.size:
+                return None
+            payload = data[i + 10:stop]
+            if n < unpacker.size:
+                payload = payload + bytes(unpacker.size - n)
+            values = unpacker.unpack(payload)
+            msg = cls(*(values[o] for o in cls.orders))
+            msg._signed = False
+            msg._msgbuf = bytearray(data[i:stop + 2])
+            msg._payload = payload
+            msg._crc = crc
+            msg._header = header(msg_id, 0, 0, n, data[i + 4], data[i + 5], data[i + 6])
+            out.append(msg)
+            i = stop + 2
+        return out
+
+
+decode = Decoder().decode

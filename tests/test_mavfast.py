@@ -1,0 +1,84 @@
+"""agents.mavfast against pymavlink: the same bytes out, the same messages in, and anything
+it does not handle exactly (signed, MAVLink 1, bad CRC, cut, other messages) left to
+pymavlink."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+from pymavlink.dialects.v20 import development as dev
+
+from agents import mavfast
+
+
+def _samples(rng: random.Random):
+    yield mav.MAVLink_heartbeat_message(rng.randrange(40), 12, rng.randrange(256),
+                                        rng.randrange(2**32), rng.randrange(9), 3)
+    yield mav.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 0)  # all zero: one byte of payload
+    yield mav.MAVLink_global_position_int_message(
+        rng.randrange(2**32), rng.randrange(-900_000_000, 900_000_000),
+        rng.randrange(-1_800_000_000, 1_800_000_000), rng.randrange(-10**6, 10**7),
+        rng.randrange(-10**5, 10**5), rng.randrange(-3000, 3000), rng.randrange(-3000, 3000),
+        rng.randrange(-3000, 3000), rng.choice([0, 65535, rng.randrange(36000)]))
+    yield mav.MAVLink_set_position_target_local_ned_message(
+        rng.randrange(2**32), rng.randrange(256), rng.randrange(256), rng.choice([1, 7, 8, 9]),
+        rng.randrange(4096), *(rng.uniform(-50, 50) for _ in range(11)))
+    yield mav.MAVLink_set_position_target_local_ned_message(  # trailing zeros cut
+        0, 1, 1, 1, 0b110111000111, 0, 0, 0, 1.5, 0.0, -0.25, 0, 0, 0, 0, 0)
+
+
+def _pymavlink_bytes(msg, seq: int, system: int, component: int) -> bytes:
+    enc = mav.MAVLink(None, srcSystem=system, srcComponent=component)
+    enc.seq = seq
+    return bytes(msg.pack(enc))
+
+
+def _fields(m) -> dict:
+    return {f: getattr(m, f) for f in m.fieldnames}
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_frames_equal_pymavlinks_both_ways(seed: int) -> None:
+    rng = random.Random(seed)
+    for msg in _samples(rng):
+        seq, system, component = rng.randrange(256), rng.randrange(1, 256), rng.randrange(256)
+        ours = mavfast.encode_message(msg, seq, system, component)
+        assert ours == _pymavlink_bytes(msg, seq, system, component), msg.get_type()
+        theirs = mav.MAVLink(None).parse_buffer(ours)
+        got = mavfast.decode(ours)
+        assert got is not None and len(got) == len(theirs) == 1
+        assert type(got[0]) is type(theirs[0])
+        assert _fields(got[0]) == _fields(theirs[0])
+        for h in ("get_srcSystem", "get_srcComponent", "get_seq", "get_msgId", "get_type"):
+            assert getattr(got[0], h)() == getattr(theirs[0], h)()
+
+
+def test_a_datagram_of_several_frames_and_the_mocks_dialect() -> None:
+    rng = random.Random(7)
+    msgs = list(_samples(rng))
+    data = b"".join(mavfast.encode_message(m, k, 1, 1) for k, m in enumerate(msgs))
+    got = mavfast.Decoder(dev).decode(data)
+    assert [m.get_type() for m in got] == [m.get_type() for m in msgs]
+    assert all(type(m).__module__ == dev.__name__ for m in got)
+    assert [m.get_seq() for m in got] == list(range(len(msgs)))
+
+
+def test_what_it_does_not_handle_is_left_to_pymavlink() -> None:
+    gpi = mav.MAVLink_global_position_int_message(1, 2, 3, 4, 5, 6, 7, 8, 9)
+    good = mavfast.encode_message(gpi, 0, 1, 1)
+    bad_crc = good[:-1] + bytes([good[-1] ^ 0xFF])
+    flipped = good[:12] + bytes([good[12] ^ 0x01]) + good[13:]
+    signed = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    signed.signing.secret_key = bytes(32)
+    signed.signing.sign_outgoing = True
+    other = mav.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(
+        mav.MAVLink(None, srcSystem=1, srcComponent=1))
+    v1_magic = b"\xfe" + good[1:]
+    for data in (bad_crc, flipped, good[:-3], good + good[:5], bytes(gpi.pack(signed)),
+                 bytes(other), good + bytes(other), v1_magic, b"\xfd" * 3):
+        assert mavfast.decode(data) is None, data.hex()
+    assert mavfast.decode(b"") == []  # an empty datagram holds nothing (and is no error)
+    assert mavfast.encode_message(mav.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0),
+                                  0, 1, 1) is None
