@@ -104,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for link in links:
             link.close()
+        log.info("bus totals: %s", " ".join(f"{k}={v}" for k, v in vars(host.stats).items()))
         host.close()
 
 

@@ -223,6 +223,10 @@ class BusConfig(_Strict):
     listen: list[str] = []
     connect: list[str] = []
     multicast_scouting: bool = False
+    # a Zenoh session namespace: every key this fleet's sessions use is under it, so fleets
+    # that share a router or a network never hear each other (`gcs launch` gives each launch
+    # its own, run-<hex>, in the run directory's config.yaml)
+    namespace: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
     status_hz: PositiveFloat = 4.0
     neighbour_timeout_s: PositiveFloat = 0.5  # older beacons: the neighbour is silent
 

@@ -1,7 +1,8 @@
 """CPU of a whole live fleet, per component and per drone, as a user runs it.
 
     python bench/fleet_cpu.py [CONFIG] [--runs 1] [--busy N] [--stop launcher:5,dashboard:5]
-                              [--no-dashboard] [--out DIR] [-- EXTRA gcs launch ARGS]
+                              [--no-dashboard] [--before REV] [--out DIR]
+                              [-- EXTRA gcs launch ARGS]
 
 Runs the README's main command (`gcs launch CONFIG --headless --out DIR`, dashboard on unless
 `--no-dashboard`) and samples every process of the launch with psutil twice a second: the
@@ -14,6 +15,12 @@ Stressors, to judge the fleet the way users run it: `--busy N` starts N processe
 normal priority for the whole flight (not counted in the fleet's CPU); `--stop NAME:S[@T]`
 freezes a component with SIGSTOP for S seconds, T seconds after the formation starts (default
 T = 3; NAME is launcher, dashboard, mock or agent<ID>, e.g. agent3:3).
+
+Before and after in one run: `--before REV` flies the same config from a copy of revision REV
+(`git archive`, its packages put first on PYTHONPATH) in turn with the working tree, `--runs`
+times each, and prints each component's ratio, after / before, of the summed CPU. This
+machine's speed drifts by up to 2x from minute to minute (shared hosts), so only ratios from
+one run are worth quoting. REV 4660c5b is the revision issue 11 was filed against.
 """
 
 from __future__ import annotations
@@ -156,14 +163,33 @@ def freeze_later(sampler: Sampler, out: Path, name: str, seconds: float, after_s
     threading.Thread(target=run, daemon=True).start()
 
 
-def fly(config: str, out: Path, args, extra: list[str]) -> dict:
+def checkout(rev: str) -> Path:
+    """Revision `rev` of this repository, unpacked in a temporary directory."""
+    where = Path(tempfile.mkdtemp(prefix=f"fleet_cpu_{rev}_"))
+    tar = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev],
+                         check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(where)], input=tar, check=True)
+    return where
+
+
+def fly(config: str, out: Path, args, extra: list[str], tree: Path | None = None) -> dict:
+    """One launch; from the copy `tree` of another revision if given (its config of the
+    same name, its packages first on PYTHONPATH)."""
+    env = None
+    if tree is not None:
+        try:
+            config = str(tree / Path(config).resolve().relative_to(ROOT))
+        except ValueError:
+            pass  # a config outside the repository: the same file for both
+        env = {**os.environ, "PYTHONPATH": str(tree)}
     cmd = [sys.executable, "-m", "gcs", "launch", config, "--headless", "--out", str(out),
            *([] if not args.no_dashboard else ["--no-dashboard"]), *extra]
     busy = [mp.Process(target=_spin, daemon=True) for _ in range(args.busy)]
     for b in busy:
         b.start()
     w0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env, cwd=tree or ROOT)
     sampler = Sampler(psutil.Process(proc.pid))
     events: list[str] = []
     for spec in args.stop:
@@ -219,6 +245,7 @@ def main() -> None:
     ap.add_argument("--busy", type=int, default=0)
     ap.add_argument("--stop", action="append", default=[], metavar="NAME:S[@T]")
     ap.add_argument("--no-dashboard", action="store_true")
+    ap.add_argument("--before", metavar="REV", help="also fly revision REV, in turn")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     from agents.config import load
@@ -227,8 +254,26 @@ def main() -> None:
     base = args.out or Path(tempfile.mkdtemp(prefix="fleet_cpu_"))
     print(f"{args.config}: {n} drones, {os.cpu_count()} cores, busy {args.busy}, "
           f"stops {args.stop or 'none'}, out {base}")
+    if not args.before:
+        for k in range(args.runs):
+            report(fly(args.config, base / f"run{k}", args, extra), n)
+        return
+    tree = checkout(args.before)
+    sums: dict[str, dict[str, float]] = {"before": {}, "after": {}}
     for k in range(args.runs):
-        report(fly(args.config, base / f"run{k}", args, extra), n)
+        for label, t in (("before", tree), ("after", None)):
+            print(f"--- run {k}, {label} ({args.before if t else 'working tree'})")
+            r = fly(args.config, base / f"run{k}-{label}", args, extra, t)
+            report(r, n)
+            for name, cpu in r["cpu_s"].items():
+                s = sums[label]
+                s[name] = s.get(name, 0.0) + cpu / r["wall_s"] / args.runs
+            sums[label]["total"] = sum(v for c, v in sums[label].items() if c != "total")
+    print(f"--- mean over {args.runs} run(s) each, cores: before ({args.before}) -> after, "
+          "ratio after/before")
+    for name in ("launcher", "mock", "agents", "dashboard", "total"):
+        b, a = sums["before"].get(name, 0.0), sums["after"].get(name, 0.0)
+        print(f"  {name:10s} {b:6.3f} -> {a:6.3f}   x{a / b if b else float('nan'):.2f}")
 
 
 if __name__ == "__main__":

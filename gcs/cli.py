@@ -59,6 +59,13 @@ def _parser() -> argparse.ArgumentParser:
                    "(default: simulation.seed)")
     s.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes")
     s.add_argument("--no-figures", action="store_true", help="skip the PNGs")
+    s.add_argument("--late", metavar="P:S", help="stress: each control period starts late "
+                   "with probability P, by S seconds (the last command held)")
+    s.add_argument("--delay", metavar="DIST", help="stress: neighbour data this old, drawn per "
+                   "pair and period: fixed:X, uniform:A:B or exp:MEAN (seconds)")
+    s.add_argument("--no-degrade", action="store_true", help="stress: the seed's fixed gains "
+                   "(no slowing of the formation as data age and lateness grow)")
+    s.add_argument("--stress-seed", type=int, default=0, help="seed of the stress draws")
 
     c = sub.add_parser("check", help="validate a config and report what will not work")
     c.add_argument("config", type=Path)
@@ -82,7 +89,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="no Rerun dashboard and no DIR/run.rrd")
 
     d = sub.add_parser("dashboard", help="the fleet live in Rerun (attach to a running fleet)")
-    d.add_argument("config", type=Path)
+    d.add_argument("config", type=Path, help="the launch's run directory (or a config)")
     d.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the launcher's, "
                    "tcp/127.0.0.1:7447, or the config's bus.connect)")
     d.add_argument("--rrd", type=Path, help="also record to this .rrd file "
@@ -106,7 +113,8 @@ def _parser() -> argparse.ArgumentParser:
     for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
                        ("land", "land the fleet"), ("abort", "abort: land now")):
         cp = sub.add_parser(name, help=what)
-        cp.add_argument("config", type=Path)
+        cp.add_argument("config", type=Path, help="the launch's run directory (or its "
+                        "config.yaml; another config reaches only an unlaunched fleet)")
         cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
                         "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
         cp.add_argument("--agents", type=int, nargs="+", help="only these agents")
@@ -122,6 +130,17 @@ def _viewer_args(p: argparse.ArgumentParser) -> None:
                    help="port of the viewer's data stream (default: 9876 or free)")
 
 
+def _run_directory(args: argparse.Namespace) -> None:
+    """A launch's run directory given as CONFIG: its config.yaml (with the launch's bus
+    namespace and endpoint) and, unless --connect says otherwise, its zenoh_endpoint.txt."""
+    run = Path(args.config)
+    if run.is_dir() and (run / "config.yaml").is_file():
+        args.config = run / "config.yaml"
+        ep = run / "zenoh_endpoint.txt"
+        if not args.connect and ep.is_file():
+            args.connect = ep.read_text().strip() or None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     console = Console(stderr=True, soft_wrap=True)
@@ -129,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
                         handlers=[RichHandler(console=console, show_path=False)])
     if args.command == "px4-sitl":
         return _px4_sitl(args, console)
+    if args.command in ("dashboard", "status", "hold", "land", "abort"):
+        _run_directory(args)
     try:
         cfg = load(args.config)
     except ConfigError as exc:
@@ -309,13 +330,22 @@ def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     except (ValueError, RuntimeError) as exc:
         console.print(f"[bold red]cannot draw a random start[/]: {exc}")
         return EXIT_USAGE
+    stress = None
+    if args.late or args.delay or args.no_degrade:
+        from gcs.sim import Stress
+
+        try:
+            stress = Stress.parse(args.late, args.delay, not args.no_degrade, args.stress_seed)
+        except ValueError as exc:
+            console.print(f"[bold red]{exc}[/]")
+            return EXIT_USAGE
     duration = args.duration or cfg.simulation.duration_s
     t0 = time.perf_counter()
     with _progress(console) as prog:
         task = prog.add_task("simulating", total=duration)
         r = simulate(cfg, dynamics=args.dynamics, starts_enu_m=starts, duration_s=duration,
                      progress=lambda t: prog.update(task, completed=t),
-                     noise_seed=args.noise_seed)
+                     noise_seed=args.noise_seed, stress=stress)
     wall = time.perf_counter() - t0
     m = simrun.metrics_of(cfg, r)
     m["wall_time_s"] = wall
@@ -323,6 +353,8 @@ def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
         m["random_start_seed"] = args.random_start
     if args.noise_seed is not None:
         m["noise_seed"] = args.noise_seed
+    if stress is not None:
+        m["stress"] = stress.describe()
     simrun.write_json(m, out / "metrics.json")
     simrun.save_trajectory(r, out / "trajectory.npz")
     if not args.no_figures:

@@ -17,7 +17,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     out = Console(width=max(Console().width, 160))
     endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
                                            [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
-    zs = session(mode="client", connect=endpoints)
+    zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace)
     ground = Ground(cfg.fleet.name, zs, keep_track=False)
     try:
         ids = agents or cfg.ids
@@ -35,7 +35,9 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
             out.print(fleet_table(cfg, ground, None))
             if not seen:
                 console.print(f"[red]no agent of fleet {cfg.fleet.name!r} answered on "
-                              f"{endpoints}[/]")
+                              f"{endpoints}[/]" + ("" if cfg.bus.namespace else
+                              " (each `gcs launch` has its own bus namespace: give its run "
+                              "directory, e.g. gcs status runs/<fleet>-<time>)"))
                 return 1
             return 0
         acks = ground.acks_for(cid)

@@ -306,7 +306,7 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
                              grpc_port=grpc_port, viewer=viewer)
     if url and on_url:
         on_url(url)
-    zs = session(mode="client", connect=endpoints)
+    zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace)
     d = Dashboard(cfg, zs, fl)
     try:
         d.run(stop or (lambda: False), duration_s)

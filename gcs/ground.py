@@ -44,7 +44,9 @@ def free_tcp_port(preferred: int | None = None) -> int:
 
 
 def session(*, mode: str = "peer", listen: Iterable[str] = (),
-            connect: Iterable[str] = ()) -> zenoh.Session:
+            connect: Iterable[str] = (), namespace: str | None = None) -> zenoh.Session:
+    """A Zenoh session; with `namespace`, every key it uses is under that prefix (a fleet's
+    `bus.namespace`)."""
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -52,6 +54,8 @@ def session(*, mode: str = "peer", listen: Iterable[str] = (),
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if namespace:
+        c.insert_json5("namespace", json.dumps(namespace))
     return zenoh.open(c)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -247,8 +248,11 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
         agent_processes = n
     groups = host_groups(ids, agent_processes)
     host_eps = [f"tcp/127.0.0.1:{free_tcp_port()}" for _ in groups] if len(groups) > 1 else []
+    # this launch's own key space: two launches of one config never hear each other, even
+    # on a shared router
+    namespace = cfg.bus.namespace or f"run-{secrets.token_hex(4)}"
     data["bus"] = {**data.get("bus", {}), "mode": "peer", "connect": [endpoint],
-                   "listen": []}
+                   "listen": [], "namespace": namespace}
     gcs_port = 14550
     if v.backend == "mock":
         # PX4 SITL's ports where free (the agents' 14540+i, the GCS 14550, the vehicles'
@@ -264,7 +268,7 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
     used = out / "config.yaml"
     used.write_text(yaml.safe_dump(data, sort_keys=False))
     (out / "zenoh_endpoint.txt").write_text(endpoint + "\n")
-    zs = session(mode="router", listen=[endpoint])
+    zs = session(mode="router", listen=[endpoint], namespace=namespace)
     ground = Ground(cfg.fleet.name, zs)
     recorder = TlogRecorder(gcs_port, out / "tlogs")
     fleet = Fleet()

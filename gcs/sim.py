@@ -9,6 +9,7 @@ between periods), physics at ``simulation.dt_s``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -22,12 +23,94 @@ from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
+from agents.formation import degrade_scale
 from sitl_mock.dynamics import make_dynamics
 from sitl_mock.noise import EstimateNoise
 
 FloatArray = NDArray[np.float64]
+STRESS_MAX_AGE_S = 2.0  # neighbour data older than this counts as silent (live: the timeout)
 ALL_PAIRS_MAX_N = 48  # above this, nearby agents come from a k-d tree
 NEARBY_K = 8  # agents considered per agent for avoidance when using the tree
+
+
+@dataclass(frozen=True)
+class Stress:
+    """The timing faults of a loaded machine, replayed offline (what `gcs sim --late --delay`
+    sets). Each control period starts late with probability `late_p`, by `late_s` (the last
+    command is held meanwhile, as a vehicle holds its last setpoint); each agent sees each
+    other agent's data `delay` old, drawn per pair and period: ("fixed", x), ("uniform", a, b)
+    or ("exp", mean) seconds (capped at STRESS_MAX_AGE_S). With the delay, avoidance sees the
+    others as the live agent does: their old position carried on by their old velocity over
+    the age and the look-ahead. `degrade` puts the live agents' `degrade_scale` on the
+    formation gain; without it the gains are the seed's, fixed."""
+
+    late_p: float = 0.0
+    late_s: float = 0.0
+    delay: tuple = ("fixed", 0.0)
+    degrade: bool = True
+    seed: int = 0
+
+    def ages(self, rng: np.random.Generator, shape: tuple[int, ...]) -> FloatArray:
+        kind, *p = self.delay
+        if kind == "fixed":
+            a = np.full(shape, float(p[0]))
+        elif kind == "uniform":
+            a = rng.uniform(float(p[0]), float(p[1]), shape)
+        elif kind == "exp":
+            a = rng.exponential(float(p[0]), shape)
+        else:
+            raise ValueError(f"unknown delay distribution {kind!r} (fixed, uniform, exp)")
+        return np.clip(a, 0.0, STRESS_MAX_AGE_S)
+
+    @classmethod
+    def parse(cls, late: str | None, delay: str | None, degrade: bool, seed: int) -> Stress:
+        """From the CLI's `--late P:S` and `--delay fixed:X|uniform:A:B|exp:MEAN`."""
+        late_p = late_s = 0.0
+        if late:
+            p, _, s_ = late.partition(":")
+            late_p, late_s = float(p), float(s_ or 0.1)
+            if not (0.0 <= late_p <= 1.0 and late_s >= 0.0):
+                raise ValueError("--late P:S needs 0 <= P <= 1 and S >= 0")
+        d: tuple = ("fixed", 0.0)
+        if delay:
+            kind, *vals = delay.split(":")
+            n = {"fixed": 1, "uniform": 2, "exp": 1}.get(kind)
+            if n is None or len(vals) != n or any(float(v) < 0 for v in vals):
+                raise ValueError("--delay is fixed:X, uniform:A:B or exp:MEAN (seconds, >= 0)")
+            d = (kind, *map(float, vals))
+        return cls(late_p, late_s, d, degrade, seed)
+
+    def describe(self) -> dict:
+        return {"late_p": self.late_p, "late_s": self.late_s, "delay": list(self.delay),
+                "degrade": self.degrade, "seed": self.seed}
+
+
+class _History:
+    """What each vehicle reported (position, velocity) at every physics step, for looking up
+    data of a given age."""
+
+    def __init__(self, keep_s: float, dt: float):
+        self.n = math.ceil(keep_s / dt) + 2
+        self.dt = dt
+        self.t: list[float] = []
+        self.pos: list[FloatArray] = []
+        self.vel: list[FloatArray] = []
+
+    def add(self, t: float, pos: FloatArray, vel: FloatArray) -> None:
+        self.t.append(t)
+        self.pos.append(pos)
+        self.vel.append(vel)
+        if len(self.t) > self.n:
+            del self.t[0], self.pos[0], self.vel[0]
+
+    def at(self, t: float, ages: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """For ages (N, N): (pos (N,N,3), vel (N,N,3), true ages (N,N)) of vehicle j as
+        agent i sees it: the newest sample not newer than t - age (the oldest kept, at most)."""
+        ts = np.array(self.t)
+        k = np.clip(np.searchsorted(ts, t - ages + 1e-9, side="right") - 1, 0, len(ts) - 1)
+        pos, vel = np.stack(self.pos), np.stack(self.vel)
+        j = np.broadcast_to(np.arange(ages.shape[1]), ages.shape)
+        return pos[k, j], vel[k, j], t - ts[k]
 
 
 @dataclass(frozen=True)
@@ -91,13 +174,15 @@ def simulate(
     record_every: int | None = None,
     progress: Callable[[float], None] | None = None,
     noise_seed: int | None = None,
+    stress: Stress | None = None,
 ) -> SimResult:
     """Run the whole fleet of `cfg` from its start positions (or `starts_enu_m`).
 
     `noise_seed` turns on the mock's PX4 SIH-like estimate errors (`sitl_mock.noise`): the
     controllers see the truth plus each vehicle's position error, and each vehicle flies its
     command minus its velocity error (PX4 tracks the command in its estimate). The result holds
-    the truth; `q_est` what the controllers saw."""
+    the truth; `q_est` what the controllers saw. `stress` replays a loaded machine's timing
+    (late periods, old neighbour data: `Stress`)."""
     params = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
     n = len(cfg.agents)
@@ -133,9 +218,26 @@ def simulate(
     h = np.zeros(n)
     r = 0
     report_every = max(1, n_steps // 100)
+    period = ctrl_every * dt
+    rng = np.random.default_rng(stress.seed) if stress is not None else None
+    hist = _History(STRESS_MAX_AGE_S + 0.1, dt) if stress is not None else None
+    next_ctrl, last_ctrl = 0.0, -period
     for step in range(n_steps + 1):
         t = step * dt
-        if step % ctrl_every == 0:
+        if stress is not None:
+            pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
+            vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
+            hist.add(t, pos, vel)
+            if t + 1e-9 >= next_ctrl:
+                ctrl, u, h = _stressed_period(params, ctrl, t, t - last_ctrl, period, pos, vel,
+                                              offsets, hist, rng, stress, attention, nbr_idx,
+                                              nbr_w, keys)
+                if any_static:
+                    u = np.where(static[:, None], 0.0, u)
+                last_ctrl = t
+                late = stress.late_s if rng.random() < stress.late_p else 0.0
+                next_ctrl = t + period + late
+        elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
             qv = pos + offsets
             vel = None
@@ -165,6 +267,34 @@ def simulate(
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
                      dynamics=model.name if noise is None else f"{model.name}+noise",
                      q_est=None if rec_e is None else rec_e[:r])
+
+
+def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, rng, stress,
+                     attention, nbr_idx, nbr_w, keys):
+    """One control period of every agent on old data, as the live agents compute it
+    (`AgentRuntime._formation`, `_others`, `solve_formation`)."""
+    n = pos.shape[0]
+    ages = stress.ages(rng, (n, n))
+    np.fill_diagonal(ages, 0.0)  # an agent's own position: fresh
+    p_seen, v_seen, age = hist.at(t, ages)
+    qv_self = pos + offsets
+    rows = np.arange(n)[:, None]
+    qv_nbrs = p_seen[rows, nbr_idx] + offsets[nbr_idx]  # (N, K, 3)
+    nbr_age = age[rows, nbr_idx]
+    ahead = params.lookahead_s
+    seen_self = pos + ahead * vel
+    others = p_seen + (ahead + np.minimum(age, 1.0))[..., None] * v_seen  # live: SILENT_DRIFT_S
+    off = ~np.eye(n, dtype=bool)
+    other = others[off].reshape(n, n - 1, 3)
+    okeys = (attention.obstacles.k + np.broadcast_to(keys, (n, n)))[off].reshape(n, n - 1)
+    chosen = attention.attend(seen_self, other, np.ones((n, n - 1), bool), okeys,
+                              attention.obstacles.k + keys)
+    gate = None
+    if stress.degrade:
+        oldest = np.where(nbr_w > 0, nbr_age, 0.0).max(axis=1)
+        gate = np.array([degrade_scale(float(a), loop_dt, period) for a in oldest])
+    ctrl, out = control_step(params, ctrl, t, qv_self, qv_nbrs, nbr_w, chosen, gate)
+    return ctrl, out.u, out.h
 
 
 def random_starts(cfg: FleetConfig, seed: int, max_draws: int = 10_000) -> FloatArray:

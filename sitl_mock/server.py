@@ -169,16 +169,12 @@ class MockServer(MessageHandling):
             self.step()
 
     def step(self, max_wait_s: float = 0.01) -> None:
-        """One wake-up per physics tick: receive what came, tick, send the telemetry due.
-
-        Input is not waited for: a setpoint acts at the next tick whenever it comes, so
-        reading it as it arrives would only cost wake-ups (a fleet's host sends seven at once,
-        the streams of fourteen links fall due at their own times); a command's ACK leaves
-        at most one tick later than it could."""
-        wait = min(self._next_tick - self.now(), max_wait_s)
-        if wait > 0:
-            time.sleep(wait)
-        ready = sorted(key.data for key, _ in self.selector.select(0))
+        """One wake-up: what came is read and answered at once (a COMMAND_ACK leaves as PX4's
+        does, within milliseconds), the physics ticks when due, and the telemetry due is sent
+        on the tick: the streams of every link fall due at their own times, and waking for
+        each would cost several hundred wake-ups a second; on the tick they are one."""
+        wait = max(0.0, min(self._next_tick - self.now(), max_wait_s))
+        ready = sorted(key.data for key, _ in self.selector.select(wait))
         if ready:
             self._receive_ready(ready, self.now() + RX_SLICE_S)
         now = self.now()

@@ -125,6 +125,7 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         assert "vehicle silent" in s3["reason"]
 
 
+@pytest.mark.xdist_group("heavy")  # held to the simulator: never beside a loading test
 @pytest.mark.parametrize("name", ["paper_finite_live"])  # predefined: test_launch.py
 def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> None:
     """The seed's 7-agent scenario on the mock: the formation tolerance within t_f + 2 s

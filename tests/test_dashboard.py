@@ -147,6 +147,7 @@ def launched(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("heavy")
 def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> None:
     from cdp import Browser, chromium
 
@@ -204,6 +205,7 @@ def _agent_log(out: Path) -> list[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("heavy")
 def test_run_rrd_positions_match_the_vehicle_telemetry(launched) -> None:
     """Every drone's positions in DIR/run.rrd against its GLOBAL_POSITION_INT in DIR/tlogs."""
     from pymavlink import mavutil

@@ -172,11 +172,12 @@ def test_a_silent_agent_stays_an_obstacle_and_a_held_neighbour_pauses_the_format
     np.testing.assert_allclose(drift, (1.0 + CFG.control.lookahead_s) * b2.vel_enu_m_s)
 
 
-def _host(fleet, ids, port, listen: bool):
+def _host(fleet, ids, port, listen: bool, namespace: str | None = None):
     from agents.bus.zenoh_bus import ZenohHost
 
     ep = f"tcp/127.0.0.1:{port}"
-    bus = BusConfig(mode="peer", listen=[ep] if listen else [], connect=[] if listen else [ep])
+    bus = BusConfig(mode="peer", listen=[ep] if listen else [], connect=[] if listen else [ep],
+                    namespace=namespace)
     return ZenohHost(fleet, ids, bus, fleet_ids=[1, 2, 3])
 
 
@@ -231,6 +232,42 @@ def test_hosts_exchange_batches_aged_by_their_stamps_on_real_zenoh() -> None:
     finally:
         b.close()
         a.close()
+
+
+def test_two_launches_of_one_fleet_on_one_router_never_hear_each_other() -> None:
+    """Same fleet name, same ids, one shared Zenoh router (the worst case: a user who points
+    both at one bus): each launch's namespace keeps its beacons and commands to itself."""
+    from gcs.ground import Ground, session
+
+    fleet = f"twins-{uuid.uuid4().hex[:6]}"
+    port = free_tcp_port()
+    router = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+    hosts = {ns: (_host(fleet, [1, 2], port, False, ns), _host(fleet, [3], port, False, ns))
+             for ns in ("run-aaaa", "run-bbbb")}
+    grounds = {ns: Ground(fleet, session(mode="client", connect=[f"tcp/127.0.0.1:{port}"],
+                                         namespace=ns), keep_track=False) for ns in hosts}
+    try:
+        time.sleep(0.7)
+        for k, (a, _) in enumerate(hosts.values()):
+            a.publish_state(_beacon(1, time.time(), seq=10 + k))
+            a.flush()
+        for k, (_, b) in enumerate(hosts.values()):
+            assert _wait(lambda b=b: 1 in b.latest())
+            time.sleep(0.3)  # time for the other launch's beacon, were it to come through
+            assert b.latest()[1][0].seq == 10 + k and b.stats.received == 1
+        grounds["run-aaaa"].send("hold")
+        assert _wait(lambda: hosts["run-aaaa"][1].stats.commands == 1)
+        time.sleep(0.3)
+        assert hosts["run-bbbb"][1].stats.commands == 0
+        assert hosts["run-bbbb"][0].ports[1].take_commands() == []
+    finally:
+        for g in grounds.values():
+            g.close()
+            g.session.close()
+        for pair in hosts.values():
+            for h in pair:
+                h.close()
+        router.close()
 
 
 def test_tlog_frames_are_read_from_headers_alone() -> None:

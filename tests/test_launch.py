@@ -40,10 +40,8 @@ def _descendants_of_run(out: Path) -> list[int]:
             if used in " ".join(p.info["cmdline"] or [])]
 
 
-def test_launch_flies_the_paper_fleet_and_reports_metrics(tmp_path) -> None:
-    out = tmp_path / "run"
-    p = _launch(CONFIGS / "paper_predefined_live.yaml", out)
-    assert p.returncode == 0, p.stderr[-3000:]
+def _check_main_command_run(out: Path, stdout: str) -> None:
+    """What the README's main command leaves: metrics, a tlog per vehicle, the landing."""
     m = json.loads((out / "metrics.json").read_text())
     assert m["collisions"] == []
     assert m["convergence_time_s"] is not None
@@ -52,7 +50,7 @@ def test_launch_flies_the_paper_fleet_and_reports_metrics(tmp_path) -> None:
     for k in ("formation_error_initial_m", "formation_error_at_tf_m", "consensus_point_m",
               "min_agent_distance_m", "min_obstacle_clearance_m", "deadlocked"):
         assert k in m
-    assert "convergence time" in p.stdout
+    assert "convergence time" in stdout
     # a tlog per vehicle that pymavlink reads; logs; the config used
     from pymavlink import mavutil
 
@@ -159,14 +157,18 @@ def test_ctrl_c_mid_formation_lands_the_fleet_and_leaves_nothing_running(tmp_pat
     launcher = _start_launch(CONFIGS / "triangle_live.yaml", out)
     _wait_for_formation(out)
     time.sleep(1.0)
-    # fleet commands from another terminal, on the launcher's bus
-    endpoint = (out / "zenoh_endpoint.txt").read_text().strip()
-    cfg = str(CONFIGS / "triangle_live.yaml")
-    st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", cfg, "--connect", endpoint],
+    # fleet commands from another terminal, on the launcher's bus: the run directory names
+    # its endpoint and namespace; the plain config (no namespace) reaches nobody, and says why
+    plain = subprocess.run([sys.executable, "-m", "gcs.cli", "status",
+                            str(CONFIGS / "triangle_live.yaml"), "--connect",
+                            (out / "zenoh_endpoint.txt").read_text().strip()],
+                           capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert plain.returncode == 1 and "run directory" in plain.stderr, plain.stderr
+    st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", str(out)],
                         capture_output=True, text=True, timeout=30, cwd=ROOT)
     assert st.returncode == 0, st.stderr
     assert st.stdout.count("FORMATION") == 3
-    hold = subprocess.run([sys.executable, "-m", "gcs.cli", "hold", cfg, "--connect", endpoint],
+    hold = subprocess.run([sys.executable, "-m", "gcs.cli", "hold", str(out)],
                           capture_output=True, text=True, timeout=30, cwd=ROOT)
     assert hold.returncode == 0, hold.stdout + hold.stderr
     assert hold.stdout.count("hold ok") == 3
@@ -200,10 +202,12 @@ def _pids(out: Path, what: str) -> list[int]:
             if used in " ".join(p.info["cmdline"] or []) and what in (p.info["cmdline"] or [])]
 
 
+@pytest.mark.xdist_group("heavy")
 def test_main_command_under_load_with_the_ground_and_dashboard_frozen(tmp_path) -> None:
     """The README's main command while two busy processes take both cores for the whole
     flight, the launcher is frozen (SIGSTOP) for 5 s and the dashboard for 5 s during the
-    formation: it completes, no contact, no vehicle ever leaves OFFBOARD before the landing."""
+    formation: it completes, no contact, no vehicle ever leaves OFFBOARD before the landing;
+    and it leaves what a quiet run does (metrics, tlogs, the landing side-step)."""
     out = tmp_path / "run"
     busy = [_busy(), _busy()]
     try:
@@ -213,17 +217,17 @@ def test_main_command_under_load_with_the_ground_and_dashboard_frozen(tmp_path) 
         _freeze([launcher.pid], 5.0)
         time.sleep(2.0)
         _freeze(_pids(out, "dashboard"), 5.0)
-        _, err = launcher.communicate(timeout=300)
+        stdout, err = launcher.communicate(timeout=300)
     finally:
         for b in busy:
             b.kill()
     assert launcher.returncode == 0, (err[-3000:], (out / "result.txt").read_text())
     m = json.loads((out / "metrics.json").read_text())
     assert m["collisions"] == [] and m["offboard_losses"] == [], m
-    assert m["convergence_time_s"] is not None
-    assert _children_gone(_descendants_of_run(out))
+    _check_main_command_run(out, stdout)
 
 
+@pytest.mark.xdist_group("heavy")
 def test_a_frozen_agent_host_is_avoided_holds_and_takes_its_vehicles_back(tmp_path) -> None:
     """Two agent hosts (agents 1, 3, 5, 7 and 2, 4, 6); the second is frozen 3 s mid-formation.
     Its vehicles hold where they are (the failsafe the agents set at connect: not PX4's RTL
@@ -253,3 +257,33 @@ def test_a_frozen_agent_host_is_avoided_holds_and_takes_its_vehicles_back(tmp_pa
     tracks = _tlog_tracks(out, 7)
     for k in (1, 3, 5):  # no RTL climb (RTL_RETURN_ALT would take them far higher)
         assert tracks[k][:, 2].max() < 6.0
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("heavy")
+def test_two_launches_of_one_config_fly_side_by_side(tmp_path) -> None:
+    """Issue 11: the same config launched twice at once on one machine: each launch has its
+    own ports and bus namespace, each fleet flies its own vehicles and hears only itself."""
+    outs = [tmp_path / "a", tmp_path / "b"]
+    procs = []
+    for out in outs:
+        procs.append(_start_launch(CONFIGS / "triangle_live.yaml", out, "--no-dashboard"))
+        time.sleep(3.0)  # ports are picked free when a launch starts
+    results = [p.communicate(timeout=240) for p in procs]
+    for p, (_, err), out in zip(procs, results, outs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["collisions"] == [] and m["convergence_time_s"] is not None
+    used = [yaml.safe_load((o / "config.yaml").read_text()) for o in outs]
+    assert used[0]["bus"]["namespace"] != used[1]["bus"]["namespace"]
+    assert used[0]["bus"]["connect"] != used[1]["bus"]["connect"]
+    assert used[0]["vehicles"]["base_port"] != used[1]["vehicles"]["base_port"]
+    for out in outs:  # every tlog is of this launch's own three vehicles
+        assert sorted(f.name for f in (out / "tlogs").iterdir()) == \
+            [f"vehicle-{i}.tlog" for i in (1, 2, 3)]
+        # one agent host per launch: it hears no other host, so any beacon it received over
+        # Zenoh would have come from the other launch
+        totals = re.search(r"bus totals: (.*)", (out / "logs" / "agents-1.log").read_text())
+        assert totals is not None
+        stats = dict(kv.split("=") for kv in totals.group(1).split())
+        assert stats["received"] == "0" and int(stats["published"]) > 500, stats

@@ -33,7 +33,8 @@ from _reference import reference_dir
 from mockfleet import running_mock
 from pymavlink import mavutil
 
-pytestmark = pytest.mark.slow
+# one module-scoped flight (one worker); its timings are PX4's: never beside a loading test
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("heavy")]
 
 JSONL, TLOG = "px4-sih-offboard.jsonl", "px4-sih-offboard.tlog"
 STEPS_CSV = "px4-sih-velocity-steps.csv"

@@ -265,3 +265,37 @@ def test_gcs_sim_noise_monte_carlo_from_the_config_start_and_its_replay(tmp_path
     assert m["convergence_time_s"] == mc["per_run"][0]["convergence_time_s"]
     p = _gcs("sim", cfg, "--out", str(tmp_path / "bad"), "--monte-carlo", "2", "--keep-start")
     assert p.returncode == 2 and "keep_start without noise" in p.stdout + p.stderr
+
+
+def test_a_loaded_machines_timing_slows_the_formation_and_never_collides() -> None:
+    """`gcs sim --late 0.3:0.3 --delay uniform:0.2:0.8` (issue 11): 30 % of the control periods
+    300 ms late, neighbour data 0.2-0.8 s old. With the agents' degradation the formation is
+    slowed and no body touches another or a column; with the seed's fixed gains the same
+    timing (same draws) drives agents into each other and into a column."""
+    from gcs.sim import Stress
+
+    cfg = load(CONFIGS / "paper_predefined_live.yaml")
+    out = {}
+    for degrade in (True, False):
+        stress = Stress.parse("0.3:0.3", "uniform:0.2:0.8", degrade, seed=0)
+        r = simulate(cfg, duration_s=30.0, stress=stress)
+        out[degrade] = metrics_of(cfg, r)
+    safe, fixed = out[True], out[False]
+    assert safe["collisions"] == [], safe["collisions"]
+    assert safe["min_obstacle_clearance_m"] > 0.2 and safe["min_agent_distance_m"] > 0.6
+    assert safe["formation_error_final_m"] < safe["formation_error_initial_m"]
+    assert fixed["collisions"], "the seed's fixed gains were expected to collide here"
+    assert fixed["min_agent_distance_m"] < safe["min_agent_distance_m"]
+
+
+def test_stress_arguments_are_checked() -> None:
+    from gcs.sim import Stress
+
+    s = Stress.parse("0.25:0.2", "exp:0.3", True, 4)
+    assert (s.late_p, s.late_s, s.delay, s.seed) == (0.25, 0.2, ("exp", 0.3), 4)
+    for late, delay in (("1.5:0.1", None), ("0.1:-1", None), (None, "gauss:1"),
+                        (None, "uniform:0.1"), (None, "fixed:-0.2")):
+        with pytest.raises(ValueError):
+            Stress.parse(late, delay, True, 0)
+    ages = Stress(delay=("uniform", 0.1, 0.3)).ages(np.random.default_rng(0), (50, 50))
+    assert 0.1 <= ages.min() and ages.max() <= 0.3

@@ -66,6 +66,8 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
         c.insert_json5("listen/endpoints", json.dumps(bus.listen))
     if bus.connect:
         c.insert_json5("connect/endpoints", json.dumps(bus.connect))
+    if bus.namespace:
+        c.insert_json5("namespace", json.dumps(bus.namespace))
     return c
 
 
