@@ -20,7 +20,6 @@ import logging
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,11 +28,13 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+import zenoh
 
 from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig, load
-from gcs.ground import DEFAULT_PORT, Ground, free_tcp_port, session
+from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.metrics import formation_error, run_metrics
+from gcs.portclaim import PortClaims
 from gcs.tlog import TlogRecorder
 
 log = logging.getLogger(__name__)
@@ -104,19 +105,11 @@ def _signal_group(p: subprocess.Popen, sig: int) -> None:
         pass
 
 
-def _free_udp_block(count: int, start: int) -> int:
-    def free(port: int) -> bool:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-        return True
-
-    for base in [start, *range(20000, 60000, 97)]:
-        if all(free(base + k) for k in range(count)):
-            return base
-    raise MissionFailed("no free block of UDP ports for the mock vehicles")
+def _free_udp_block(claims: PortClaims, count: int, start: int) -> int:
+    try:
+        return claims.udp_block(count, [start, *range(20000, 60000, 97)])
+    except OSError:
+        raise MissionFailed("no free block of UDP ports for the mock vehicles") from None
 
 
 def _wait(ground: Ground, ids: list[int], states: set[str], timeout_s: float, fleet: Fleet,
@@ -216,9 +209,28 @@ def host_groups(ids: list[int], processes: int) -> list[list[int]]:
     return [ids[j::k] for j in range(k)]
 
 
-def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float | None = None,
-           no_land: bool = False, view=None, dashboard: dict | None = None,
-           link: str | None = None, agent_processes: int = 1) -> int:
+def launch(config: Path, out: Path, **kw) -> int:
+    """Fly the fleet of `config`; returns the exit code (see `_launch`). The ports it picks are
+    claimed (`gcs.portclaim`) until it ends, so a launch started at the same moment picks
+    others; a launch that cannot start (its ports, its bus) says why in one line and leaves
+    nothing running."""
+    claims = PortClaims()
+    try:
+        return _launch(config, out, claims, **kw)
+    except (MissionFailed, OSError, zenoh.ZError) as exc:
+        reason = f"cannot start: {exc}"
+        log.error("launch failed: %s", reason)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "result.txt").write_text(f"exit {EXIT_FAILED}: {reason}\n")
+        return EXIT_FAILED
+    finally:
+        claims.release()
+
+
+def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = True,
+            duration_s: float | None = None, no_land: bool = False, view=None,
+            dashboard: dict | None = None, link: str | None = None,
+            agent_processes: int = 1) -> int:
     """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status.
 
     `dashboard`: start `gcs dashboard` beside the fleet, recording DIR/run.rrd, with these
@@ -242,12 +254,13 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
     if cfg.bus.listen:
         endpoint = cfg.bus.listen[0]
     else:
-        endpoint = f"tcp/127.0.0.1:{free_tcp_port(DEFAULT_PORT)}"
+        endpoint = f"tcp/127.0.0.1:{claims.tcp_port(DEFAULT_PORT)}"
     if (link or v.link) == "mavsdk" and agent_processes < n:
         log.info("the MAVSDK link needs one process per vehicle: %d agent processes", n)
         agent_processes = n
     groups = host_groups(ids, agent_processes)
-    host_eps = [f"tcp/127.0.0.1:{free_tcp_port()}" for _ in groups] if len(groups) > 1 else []
+    host_eps = [f"tcp/127.0.0.1:{claims.tcp_port()}" for _ in groups] if len(groups) > 1 \
+        else []
     # this launch's own key space: two launches of one config never hear each other, even
     # on a shared router
     namespace = cfg.bus.namespace or f"run-{secrets.token_hex(4)}"
@@ -259,18 +272,26 @@ def launch(config: Path, out: Path, *, headless: bool = True, duration_s: float 
         # 14580+i and 18570+i), else free blocks elsewhere, so two fleets can run side by side
         base = v.base_port
         if "base_port" not in v.model_fields_set:
-            base = _free_udp_block(11, v.base_port)
+            base = _free_udp_block(claims, 11, v.base_port)
         m = max(n + v.first_instance, 10)
-        onboard = _free_udp_block(m, 14580 if base == 14540 else base + 40)
-        gcs_vehicle = _free_udp_block(m, 18570 if base == 14540 else onboard + m + 10)
+        onboard = _free_udp_block(claims, m, 14580 if base == 14540 else base + 40)
+        gcs_vehicle = _free_udp_block(claims, m, 18570 if base == 14540 else onboard + m + 10)
         gcs_port = base + 10
         data.setdefault("vehicles", {})["base_port"] = base
     used = out / "config.yaml"
     used.write_text(yaml.safe_dump(data, sort_keys=False))
     (out / "zenoh_endpoint.txt").write_text(endpoint + "\n")
     zs = session(mode="router", listen=[endpoint], namespace=namespace)
-    ground = Ground(cfg.fleet.name, zs)
-    recorder = TlogRecorder(gcs_port, out / "tlogs")
+    try:
+        ground = Ground(cfg.fleet.name, zs)
+        try:
+            recorder = TlogRecorder(gcs_port, out / "tlogs")
+        except OSError as exc:
+            ground.close()
+            raise MissionFailed(f"the GCS link's UDP port {gcs_port}: {exc}") from None
+    except BaseException:  # nothing started yet: close the bus, or its threads keep us alive
+        zs.close()
+        raise
     fleet = Fleet()
     interrupted: list[int] = []
     old = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,27 +14,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gcs.launch import die_with_parent
+from gcs.portclaim import PortClaims
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
+_CLAIMS = PortClaims()  # claimed as `gcs launch` claims its ports: tests in parallel workers
+atexit.register(_CLAIMS.release)  # and launches never pick the same block
 
 
 def free_port_block(count: int, tries: int = 200) -> int:
-    """A base port b such that b .. b+count-1 are free UDP ports on loopback."""
+    """A base port b such that b .. b+count-1 are free UDP ports on loopback, claimed for
+    this test process (`gcs.portclaim`)."""
     rng = random.Random(os.getpid() ^ time.time_ns())
-    for _ in range(tries):
-        base = rng.randrange(20000, 60000 - count)
-        if all(_free(base + k) for k in range(count)):
-            return base
-    raise RuntimeError("no free block of UDP ports")
+    return _CLAIMS.udp_block(count, [rng.randrange(20000, 60000 - count) for _ in range(tries)])
 
 
 @dataclass(frozen=True)

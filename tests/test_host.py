@@ -323,3 +323,27 @@ def test_tlog_recorder_stamps_arrivals_and_sees_offboard_left(tmp_path) -> None:
     assert len(rec.left_offboard) == 1
     when, sysid, mode = rec.left_offboard[0]
     assert sysid == 3 and (mode >> 16) == 4 and abs(when - sent[3]) < 0.01
+
+
+def test_port_claims_keep_two_launches_off_each_others_ports(tmp_path) -> None:
+    """A port one process has claimed is not handed to another until that process is gone;
+    a dead process's claim is taken over."""
+    import subprocess
+    import sys
+
+    from gcs.portclaim import PortClaims
+
+    mine = PortClaims(tmp_path)
+    base = mine.udp_block(4, [41000, 42000])
+    assert base == 41000 or base == 42000
+    # the same directory, another process: it must skip our block
+    code = ("import sys; from pathlib import Path; from gcs.portclaim import PortClaims; "
+            f"c = PortClaims(Path({str(tmp_path)!r})); "
+            f"print(c.udp_block(4, [{base}, {base} + 500]))")
+    got = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=30)
+    assert got.stdout.strip() == str(base + 500), got.stderr
+    # that process has exited: its claim is stale, ours is not
+    assert PortClaims(tmp_path).claim("udp", base + 500)
+    mine.release()
+    assert PortClaims(tmp_path).udp_block(4, [base]) == base
