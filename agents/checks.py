@@ -20,6 +20,13 @@ from agents.control.limits import tf_feasibility
 # response (the `px4` model; bench/px4_gain_scan.py: on the paper graph, λ_max = 5.2, k_f = 1
 # settles and k_f = 2 does not)
 PX4_STABLE_RATE_1_S = 6.0
+# the fastest a PX4 multirotor flies in offboard velocity control, its defaults (MPC_XY_VEL_MAX,
+# MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN; the mock's `px4` model clips at the same numbers):
+# a limit above these is a speed the controller would plan with and the vehicle never fly
+PX4_VEL_LIMITS_M_S = {"max_horizontal_m_s": (12.0, "MPC_XY_VEL_MAX"),
+                      "max_speed_m_s": (12.0, "MPC_XY_VEL_MAX"),
+                      "max_up_m_s": (3.0, "MPC_Z_VEL_MAX_UP"),
+                      "max_down_m_s": (1.5, "MPC_Z_VEL_MAX_DN")}
 
 
 def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
@@ -87,6 +94,8 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             out.append((f"agents[{j}].start_enu_m",
                         f"agents {ids[i]} and {ids[j]} start in contact"))
 
+    out += _plan_problems(cfg, starts, radii)
+
     from agents.control.obstacles import simple_polygon_problem
 
     for k, ob in enumerate(cfg.obstacles):
@@ -103,6 +112,58 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     if sb and any(hi < lo for lo, hi in zip(sb.min_enu_m, sb.max_enu_m, strict=True)):
         out.append(("simulation.start_box.max_enu_m", "must not be below min_enu_m"))
     return out
+
+
+def _plan_problems(cfg: FleetConfig, starts: np.ndarray, radii: np.ndarray
+                   ) -> list[tuple[str, str]]:
+    """What cannot be flown as planned: starts under the ground or outside the geofence,
+    speed limits beyond the vehicle's, a goto speed beyond the limits; each with a number
+    that would work."""
+    out: list[tuple[str, str]] = []
+    ids = cfg.ids
+    for i, (z, r) in enumerate(zip(starts[:, 2], radii, strict=True)):
+        if z < r:
+            out.append((f"agents[{i}].start_enu_m",
+                        f"agent {ids[i]} starts at z = {z:.2f} m, "
+                        f"{'below' if z < 0 else 'on'} the ground (z = 0 at the datum): "
+                        f"start it at z ≥ {r:.2f} m (its body radius)"))
+    fence = cfg.runtime.geofence
+    if fence is not None:
+        lo, hi = np.array(fence.min_enu_m, float), np.array(fence.max_enu_m, float)
+        for i, p in enumerate(starts):
+            if ((p < lo) | (p > hi)).any():
+                inside = np.clip(p, lo, hi)
+                out.append((f"agents[{i}].start_enu_m",
+                            f"agent {ids[i]} starts at {_xyz(p)}, "
+                            f"{np.linalg.norm(p - inside):.2f} m outside runtime.geofence "
+                            f"({_xyz(lo)} to {_xyz(hi)}): the nearest start inside is "
+                            f"{_xyz(inside)}"))
+    lim = cfg.control.velocity_limits
+    for name, (most, param) in PX4_VEL_LIMITS_M_S.items():
+        v = getattr(lim, name)
+        if v is not None and v > most:
+            out.append((f"control.velocity_limits.{name}",
+                        f"{v:g} m/s is faster than a PX4 multirotor flies ({param} "
+                        f"{most:g} m/s): at most {most:g}"))
+    if lim.max_axis_m_s is not None:
+        for k, (v, most) in enumerate(zip(lim.max_axis_m_s, (12.0, 12.0, 1.5), strict=True)):
+            if v > most:
+                out.append((f"control.velocity_limits.max_axis_m_s[{k}]",
+                            f"{v:g} m/s is faster than a PX4 multirotor flies on that axis: "
+                            f"at most {most:g}"))
+    caps = [(n, getattr(lim, n)) for n in ("max_speed_m_s", "max_horizontal_m_s")
+            if getattr(lim, n) is not None]
+    goto = cfg.runtime.goto_speed_m_s
+    for name, cap in caps:
+        if goto > cap:
+            out.append(("runtime.goto_speed_m_s",
+                        f"{goto:g} m/s to the start positions is beyond "
+                        f"control.velocity_limits.{name} = {cap:g} m/s: at most {cap:g}"))
+    return out
+
+
+def _xyz(p) -> str:
+    return "(" + ", ".join(f"{float(x):.2f}" for x in p) + ")"
 
 
 def _close_pairs(points: np.ndarray, radius: float) -> list[tuple[int, int]]:

@@ -36,3 +36,5 @@ simulation:
   seed: 0
   tolerance_m: 0.05
   start_box: {min_enu_m: [-3, -3, 1.2], max_enu_m: [3, 3, 1.2]}
+runtime:
+  goto_speed_m_s: 0.5  # the lab's speed limit holds on the way to the starts too

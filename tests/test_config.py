@@ -472,6 +472,7 @@ def test_gcs_check_invalid_file(tmp_path: Path):
 def test_gcs_check_warns_about_an_infeasible_tf(tmp_path: Path):
     d = base()
     d["control"]["velocity_limits"] = {"max_speed_m_s": 0.5}
+    d.setdefault("runtime", {})["goto_speed_m_s"] = 0.5
     path = tmp_path / "slow.yaml"
     path.write_text(yaml.safe_dump(d))
     # the t_f the limit allows, from first principles: the cubic TBG's peak speed is
@@ -485,3 +486,65 @@ def test_gcs_check_warns_about_an_infeasible_tf(tmp_path: Path):
     out = squash(r.stderr)
     assert "warningcontrol.predefined.tf_s:4s" in out
     assert squash(f"t_f ≥ {min_tf:.2f} s") in out
+
+
+# ---- plans that cannot be flown (issue 12): each refused with its path and a number that works
+def test_a_start_below_the_ground_is_refused_with_the_lowest_start():
+    d = base()
+    d["agents"][2]["start_enu_m"] = [3, 7, -3.0]
+    assert problems_of(d) == [(
+        "agents[2].start_enu_m",
+        "agent 3 starts at z = -3.00 m, below the ground (z = 0 at the datum): start it at "
+        "z ≥ 0.25 m (its body radius)")]
+
+
+def test_starts_outside_the_geofence_are_refused_with_the_nearest_start_inside():
+    d = base()
+    d.setdefault("runtime", {})["geofence"] = {"min_enu_m": [0, -2, 0], "max_enu_m": [6, 8, 3]}
+    got = problems_of(d)
+    # agents 4 (z 1.5, x 5), 1 (x 5) are inside; agent 3 (z 4) and 6 (x 7) are not
+    assert [p for p, _ in got] == ["agents[2].start_enu_m", "agents[5].start_enu_m"]
+    assert got[0][1] == ("agent 3 starts at (3.00, 7.00, 4.00), 1.00 m outside "
+                         "runtime.geofence ((0.00, -2.00, 0.00) to (6.00, 8.00, 3.00)): the "
+                         "nearest start inside is (3.00, 7.00, 3.00)")
+
+
+@pytest.mark.parametrize(("key", "value", "most"), [
+    ("max_horizontal_m_s", 500.0, "12"), ("max_up_m_s", 5.0, "3"), ("max_down_m_s", 4.0, "1.5"),
+    ("max_speed_m_s", 40.0, "12")])
+def test_speed_limits_beyond_a_px4_multirotor_are_refused(key, value, most):
+    d = base()
+    d["control"]["velocity_limits"] = {key: value}
+    got = problems_of(d)
+    assert len(got) == 1 and got[0][0] == f"control.velocity_limits.{key}"
+    assert got[0][1].endswith(f"at most {most}"), got
+
+
+def test_a_goto_speed_beyond_the_limits_is_refused():
+    d = base()
+    d["control"]["velocity_limits"] = {"max_horizontal_m_s": 2.0}
+    d.setdefault("runtime", {})["goto_speed_m_s"] = 3.0
+    assert problems_of(d) == [(
+        "runtime.goto_speed_m_s", "3 m/s to the start positions is beyond "
+        "control.velocity_limits.max_horizontal_m_s = 2 m/s: at most 2")]
+
+
+def test_check_refuses_an_impossible_plan_with_exit_2(tmp_path: Path):
+    d = base()
+    d["agents"][0]["start_enu_m"] = [5, -1, -3.0]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(d))
+    p = subprocess.run([sys.executable, "-m", "gcs.cli", "check", str(bad)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert "agents[0].start_enu_m" in squash(p.stderr) and "0.25" in p.stderr
+
+
+def test_px4_limits_in_the_checks_are_the_mock_models():
+    from agents.checks import PX4_VEL_LIMITS_M_S
+    from sitl_mock.dynamics import Px4VelocityModel
+
+    m = Px4VelocityModel()
+    assert PX4_VEL_LIMITS_M_S["max_horizontal_m_s"][0] == m.xy_vel_max_m_s
+    assert PX4_VEL_LIMITS_M_S["max_up_m_s"][0] == m.z_vel_max_up_m_s
+    assert PX4_VEL_LIMITS_M_S["max_down_m_s"][0] == m.z_vel_max_dn_m_s
