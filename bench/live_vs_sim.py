@@ -46,6 +46,10 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
         start = np.array([w.pos[i + 1] for i in range(len(ids))])  # system id = index + 1
         time.sleep(window)
         track = list(w.track)
+        with g.lock:  # the loop's health as the agents reported it, over the formation
+            health = {i: {k: g.status.get(i, {}).get(k) for k in ("degraded",
+                                                                   "missed_deadlines")}
+                      for i in ids}
         g.send("land")
         g.wait_states(ids, "LANDED", 60)
     # resample the telemetry on a 20 ms grid from t0 (latest sample of each vehicle)
@@ -71,7 +75,8 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
                     shapes=obstacle_shapes(cfg), ids=ids,
                     tolerance_m=cfg.simulation.tolerance_m)
     return {"metrics": m, "t": grid, "err": formation_error(q + offsets[None]), "start": start,
-            "cfg": cfg, "window": window}
+            "cfg": cfg, "window": window, "health": health,
+            "degraded": sum(int(h["degraded"] or 0) for h in health.values())}
 
 
 def compare(live: dict) -> dict:

@@ -151,5 +151,9 @@ def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> Non
     allowed = 2.0 if m["tf_s"] is not None else 3.0
     assert abs(m["convergence_time_s"] - cmp_["sim"]["convergence_time_s"]) <= allowed, cmp_
     # measured 0.04–0.08 m on a quiet machine; the finite-time law's √ makes the last
-    # centimetres sensitive to timing, so the test allows 0.15 m (the note has the numbers)
-    assert cmp_["max_gap_m"] < 0.15, cmp_
+    # centimetres sensitive to timing, so the test allows 0.15 m (the note has the numbers).
+    # On a loaded machine (the other xdist worker flies too) an agent whose data or loop ran
+    # late slows its formation on purpose (`degrade_scale`), and the curve leaves the
+    # simulator's, which has no such delays: then 0.4 m, with the slowdown reported
+    limit = 0.15 if live["degraded"] == 0 else 0.4
+    assert cmp_["max_gap_m"] < limit, (live["health"], cmp_)
