@@ -39,7 +39,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -52,6 +51,7 @@ from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention
 from agents.formation import FormationInputs, degrade_scale, solve_formation
 from agents.landing import LAND_CLEAR_TIMEOUT_S, Landing
+from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
 from agents.wire import (
     FLAG_AVOIDING,
@@ -69,40 +69,6 @@ SILENT_DRIFT_S = 1.0  # a silent agent's last velocity is carried on this long, 
 STALL_S = 0.8  # a gap between two periods this long: PX4 may have declared offboard loss
 RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD is taken back
 DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
-
-
-class Recent:
-    """The last `size` samples of a figure, in a ring (no growing list, no copy to read)."""
-
-    def __init__(self, size: int = 2_000, every_s: float = 2.0):
-        self.values = np.zeros(size)
-        self.n = 0
-        self.every_s = every_s  # the quantiles of 2,000 samples move slowly: cached this long
-        self._cached: tuple[float, dict[str, float] | None] = (-math.inf, None)
-
-    def append(self, x: float) -> None:
-        self.values[self.n % self.values.size] = x
-        self.n += 1
-
-    def __len__(self) -> int:
-        return min(self.n, self.values.size)
-
-    def quantiles_ms(self) -> dict[str, float] | None:
-        if not self.n:
-            return None
-        now = time.monotonic()
-        if now - self._cached[0] >= self.every_s:
-            p50, p99 = np.percentile(self.values[:len(self)], [50, 99]) * 1e3
-            self._cached = (now, {"p50": round(float(p50), 3), "p99": round(float(p99), 3)})
-        return self._cached[1]
-
-
-@dataclass
-class LoopStats:
-    periods: int = 0
-    missed_deadlines: int = 0
-    compute_s: Recent = field(default_factory=Recent)  # the last 2,000 periods
-    neighbour_age_s: Recent = field(default_factory=Recent)  # the last 2,000 data used
 
 
 class AgentRuntime(Landing):

@@ -1,0 +1,44 @@
+"""The control loop's own figures: periods, missed deadlines, and the recent compute times
+and neighbour data ages whose quantiles an agent's status reports."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class Recent:
+    """The last `size` samples of a figure, in a ring (no growing list, no copy to read)."""
+
+    def __init__(self, size: int = 2_000, every_s: float = 2.0):
+        self.values = np.zeros(size)
+        self.n = 0
+        self.every_s = every_s  # the quantiles of 2,000 samples move slowly: cached this long
+        self._cached: tuple[float, dict[str, float] | None] = (-math.inf, None)
+
+    def append(self, x: float) -> None:
+        self.values[self.n % self.values.size] = x
+        self.n += 1
+
+    def __len__(self) -> int:
+        return min(self.n, self.values.size)
+
+    def quantiles_ms(self) -> dict[str, float] | None:
+        if not self.n:
+            return None
+        now = time.monotonic()
+        if now - self._cached[0] >= self.every_s:
+            p50, p99 = np.percentile(self.values[:len(self)], [50, 99]) * 1e3
+            self._cached = (now, {"p50": round(float(p50), 3), "p99": round(float(p99), 3)})
+        return self._cached[1]
+
+
+@dataclass
+class LoopStats:
+    periods: int = 0
+    missed_deadlines: int = 0
+    compute_s: Recent = field(default_factory=Recent)  # the last 2,000 periods
+    neighbour_age_s: Recent = field(default_factory=Recent)  # the last 2,000 data used
