@@ -146,7 +146,9 @@ def _plan_problems(cfg: FleetConfig, starts: np.ndarray, radii: np.ndarray
                         f"{v:g} m/s is faster than a PX4 multirotor flies ({param} "
                         f"{most:g} m/s): at most {most:g}"))
     if lim.max_axis_m_s is not None:
-        for k, (v, most) in enumerate(zip(lim.max_axis_m_s, (12.0, 12.0, 1.5), strict=True)):
+        axis_most = (PX4_VEL_LIMITS_M_S["max_horizontal_m_s"][0],) * 2 + \
+            (PX4_VEL_LIMITS_M_S["max_down_m_s"][0],)  # up and down alike on |z|
+        for k, (v, most) in enumerate(zip(lim.max_axis_m_s, axis_most, strict=True)):
             if v > most:
                 out.append((f"control.velocity_limits.max_axis_m_s[{k}]",
                             f"{v:g} m/s is faster than a PX4 multirotor flies on that axis: "

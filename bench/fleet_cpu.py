@@ -189,7 +189,7 @@ def fly(config: str, out: Path, args, extra: list[str], tree: Path | None = None
         b.start()
     w0 = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=env, cwd=tree or ROOT)
+                            env=env, cwd=tree)
     sampler = Sampler(psutil.Process(proc.pid))
     events: list[str] = []
     for spec in args.stop:

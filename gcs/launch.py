@@ -218,7 +218,7 @@ def launch(config: Path, out: Path, **kw) -> int:
     try:
         return _launch(config, out, claims, **kw)
     except (MissionFailed, OSError, zenoh.ZError) as exc:
-        reason = f"cannot start: {exc}"
+        reason = str(exc)  # most often before anything flew: a port, the bus
         log.error("launch failed: %s", reason)
         out.mkdir(parents=True, exist_ok=True)
         (out / "result.txt").write_text(f"exit {EXIT_FAILED}: {reason}\n")

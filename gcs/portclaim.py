@@ -17,13 +17,20 @@ from pathlib import Path
 CLAIMS_DIR = Path(tempfile.gettempdir()) / f"fleetgcs-ports-{os.getuid()}"
 
 
-def _alive(path: Path) -> bool:
+def _pid(path: Path) -> int | None:
+    """The claiming pid (a claim is written whole before it is linked into place), or None
+    if the claim is gone."""
     try:
-        pid = int(path.read_text().strip() or "0")
+        return int(path.read_text().strip())
+    except FileNotFoundError:
+        return None
     except (OSError, ValueError):
-        return False
+        return -1  # unreadable: never taken over
+
+
+def _alive(pid: int) -> bool:
     if pid <= 0:
-        return False
+        return pid < 0
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -52,18 +59,41 @@ class PortClaims:
         """Claim `proto`/`port` for this process; False if a live process holds it."""
         self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         path = self.dir / f"{proto}-{port}"
-        for _ in range(2):
-            try:
-                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
-            except FileExistsError:
-                if _alive(path):
-                    return False
-                path.unlink(missing_ok=True)  # a launch that died without releasing
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(str(os.getpid()))
-            self.held.append(path)
+        mine = self.dir / f".{proto}-{port}.{os.getpid()}"
+        mine.write_text(str(os.getpid()))
+        try:
+            for _ in range(3):
+                try:
+                    os.link(mine, path)
+                except FileExistsError:
+                    pid = _pid(path)
+                    if pid is not None and (pid == os.getpid() or _alive(pid)):
+                        return False
+                    if pid is not None and not self._bury(path, pid):
+                        return False
+                    continue
+                self.held.append(path)
+                return True
+            return False
+        finally:
+            mine.unlink(missing_ok=True)
+
+    def _bury(self, path: Path, stale_pid: int) -> bool:
+        """Move a dead process's claim out of the way; False if what was moved turned out to
+        be another process's fresh claim (then it is put back)."""
+        grave = self.dir / f".grave-{path.name}.{os.getpid()}"
+        try:
+            os.rename(path, grave)
+        except FileNotFoundError:
+            return True  # someone else moved it first: try again
+        if _pid(grave) == stale_pid:
+            grave.unlink(missing_ok=True)
             return True
+        try:
+            os.link(grave, path)  # a live claim that came in between: restore it
+        except FileExistsError:
+            pass
+        grave.unlink(missing_ok=True)
         return False
 
     def udp_block(self, count: int, starts) -> int:

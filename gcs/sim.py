@@ -24,11 +24,13 @@ from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import degrade_scale
+from agents.runtime import SILENT_DRIFT_S
 from sitl_mock.dynamics import make_dynamics
 from sitl_mock.noise import EstimateNoise
 
 FloatArray = NDArray[np.float64]
-STRESS_MAX_AGE_S = 2.0  # neighbour data older than this counts as silent (live: the timeout)
+STRESS_MAX_AGE_S = 2.0  # the oldest neighbour datum drawn (older than bus.neighbour_timeout_s
+# is silent: with the degradation on, the agent pauses its formation, as the live one does)
 ALL_PAIRS_MAX_N = 48  # above this, nearby agents come from a k-d tree
 NEARBY_K = 8  # agents considered per agent for avoidance when using the tree
 
@@ -42,7 +44,9 @@ class Stress:
     or ("exp", mean) seconds (capped at STRESS_MAX_AGE_S). With the delay, avoidance sees the
     others as the live agent does: their old position carried on by their old velocity over
     the age and the look-ahead. `degrade` puts the live agents' `degrade_scale` on the
-    formation gain; without it the gains are the seed's, fixed."""
+    formation gain and pauses an agent's formation while a neighbour's data is older than
+    `bus.neighbour_timeout_s` (as `AgentRuntime._formation` does); without it the gains are the
+    seed's, fixed."""
 
     late_p: float = 0.0
     late_s: float = 0.0
@@ -91,7 +95,6 @@ class _History:
 
     def __init__(self, keep_s: float, dt: float):
         self.n = math.ceil(keep_s / dt) + 2
-        self.dt = dt
         self.t: list[float] = []
         self.pos: list[FloatArray] = []
         self.vel: list[FloatArray] = []
@@ -231,7 +234,7 @@ def simulate(
             if t + 1e-9 >= next_ctrl:
                 ctrl, u, h = _stressed_period(params, ctrl, t, t - last_ctrl, period, pos, vel,
                                               offsets, hist, rng, stress, attention, nbr_idx,
-                                              nbr_w, keys)
+                                              nbr_w, keys, cfg.bus.neighbour_timeout_s)
                 if any_static:
                     u = np.where(static[:, None], 0.0, u)
                 last_ctrl = t
@@ -270,7 +273,7 @@ def simulate(
 
 
 def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, rng, stress,
-                     attention, nbr_idx, nbr_w, keys):
+                     attention, nbr_idx, nbr_w, keys, timeout_s):
     """One control period of every agent on old data, as the live agents compute it
     (`AgentRuntime._formation`, `_others`, `solve_formation`)."""
     n = pos.shape[0]
@@ -283,7 +286,7 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     nbr_age = age[rows, nbr_idx]
     ahead = params.lookahead_s
     seen_self = pos + ahead * vel
-    others = p_seen + (ahead + np.minimum(age, 1.0))[..., None] * v_seen  # live: SILENT_DRIFT_S
+    others = p_seen + (ahead + np.minimum(age, SILENT_DRIFT_S))[..., None] * v_seen
     off = ~np.eye(n, dtype=bool)
     other = others[off].reshape(n, n - 1, 3)
     okeys = (attention.obstacles.k + np.broadcast_to(keys, (n, n)))[off].reshape(n, n - 1)
@@ -292,7 +295,8 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     gate = None
     if stress.degrade:
         oldest = np.where(nbr_w > 0, nbr_age, 0.0).max(axis=1)
-        gate = np.array([degrade_scale(float(a), loop_dt, period) for a in oldest])
+        gate = np.array([0.0 if a > timeout_s else degrade_scale(float(a), loop_dt, period)
+                         for a in oldest])
     ctrl, out = control_step(params, ctrl, t, qv_self, qv_nbrs, nbr_w, chosen, gate)
     return ctrl, out.u, out.h
 

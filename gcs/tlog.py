@@ -61,13 +61,11 @@ class TlogRecorder:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.setblocking(False)
-        self._kernel_stamps = False
         if _SO_TIMESTAMPNS is not None:
             try:
                 self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-                self._kernel_stamps = True
             except OSError:
-                pass
+                pass  # then each frame is stamped when it is read (at most DRAIN_S late)
         self.out_dir = out_dir
         self.files: dict[int, object] = {}
         self._enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)

@@ -47,7 +47,7 @@ from agents.ports import Telemetry
 log = logging.getLogger(__name__)
 OUR_SYSTEM, OUR_COMPONENT = 245, 191  # an onboard computer talking to the autopilot
 CMD_SET_MESSAGE_INTERVAL = 511
-SET_POSITION_TARGET_LOCAL_NED = 84
+SET_POSITION_TARGET_LOCAL_NED = mavfast.mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 MSG_ID = {"GLOBAL_POSITION_INT": 33, "SYS_STATUS": 1, "EXTENDED_SYS_STATE": 245}
 KEEP = {"HEARTBEAT", "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE",
         "GLOBAL_POSITION_INT", "SYS_STATUS", "EXTENDED_SYS_STATE", "BAD_DATA"}
@@ -129,6 +129,9 @@ class PymavlinkLink(FailsafeParams):
         hot ones (GLOBAL_POSITION_INT, HEARTBEAT) by `mavfast`; anything else, or anything
         odd, through pymavlink's parser as before."""
         conn = self.conn
+        if not isinstance(conn, mavutil.mavudp):  # TCP, serial: a byte stream, pymavlink's
+            m = conn.recv_msg()
+            return None if m is None else [m]
         try:
             data, addr = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
         except (BlockingIOError, InterruptedError):
@@ -140,6 +143,8 @@ class PymavlinkLink(FailsafeParams):
             if fast is not None:
                 return fast
         out = []
+        mv = conn.mav  # each datagram on its own: a cut frame is dropped, never glued on
+        mv.buf, mv.buf_index, mv.expected_length = bytearray(), 0, mavutil.mavlink.HEADER_LEN_V1 + 2
         m = conn.mav.parse_char(data)
         while m is not None:
             out.append(m)
