@@ -149,7 +149,10 @@ def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> Non
     if m["tf_s"] is not None:
         assert m["convergence_time_s"] <= m["tf_s"] + 2.0
     allowed = 2.0 if m["tf_s"] is not None else 3.0
-    assert abs(m["convergence_time_s"] - cmp_["sim"]["convergence_time_s"]) <= allowed, cmp_
+    if live["degraded"]:  # slowed on purpose by late data or periods (see below): 6 s
+        allowed = 6.0
+    assert abs(m["convergence_time_s"] - cmp_["sim"]["convergence_time_s"]) <= allowed, \
+        (live["health"], cmp_)
     # measured 0.04–0.08 m on a quiet machine; the finite-time law's √ makes the last
     # centimetres sensitive to timing, so the test allows 0.15 m (the note has the numbers).
     # On a loaded machine (the other xdist worker flies too) an agent whose data or loop ran
