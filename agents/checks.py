@@ -8,8 +8,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from agents.config import FleetConfig
 from agents.control import graph as g
@@ -58,7 +56,7 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     if not out and len(ids) > 1:  # connectivity only means something for a well-formed graph
         adj = g.adjacency(len(ids), *cfg.edge_indices())
         if not g.is_connected(adj):
-            _, labels = connected_components(adj, directed=False)
+            labels = g.components(adj)
             groups: dict[int, list[int]] = {}
             for aid, lab in zip(ids, labels, strict=True):
                 groups.setdefault(int(lab), []).append(aid)
@@ -169,9 +167,19 @@ def _xyz(p) -> str:
 
 
 def _close_pairs(points: np.ndarray, radius: float) -> list[tuple[int, int]]:
-    """Index pairs (i < j) of points within `radius` of each other, in order (k-d tree)."""
-    if len(points) < 2:
+    """Index pairs (i < j) of points within `radius` of each other, in order: all pairs for a
+    small fleet, a k-d tree for a large one (scipy.spatial is imported only then: it costs
+    half a second of CPU, and every process of a launch checks its config)."""
+    n = len(points)
+    if n < 2:
         return []
+    if n <= 500:
+        p = np.asarray(points, float)
+        d2 = ((p[:, None, :] - p[None, :, :]) ** 2).sum(axis=2)
+        i, j = np.nonzero(np.triu(d2 <= radius * radius, k=1))
+        return list(zip(i.tolist(), j.tolist(), strict=True))
+    from scipy.spatial import cKDTree
+
     return sorted(map(tuple, cKDTree(points).query_pairs(radius, output_type="ndarray")))
 
 

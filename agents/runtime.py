@@ -184,7 +184,7 @@ class AgentRuntime(Landing):
     def end_step(self) -> None:
         """Publish this period's beacon (and the status a few times a second)."""
         tel, now_m, now_w = self._tel, self._now_m, self._now_w
-        if tel.last_position_s > 0 and np.all(np.isfinite(tel.pos_enu_m)):
+        if tel.last_position_s > 0 and math.isfinite(float(tel.pos_enu_m.sum())):
             self.seq += 1
             self.bus.publish_state(StateBeacon(
                 self.agent_id, self.seq, now_w, self.state, tel.pos_enu_m, tel.vel_enu_m_s,
@@ -434,12 +434,15 @@ class AgentRuntime(Landing):
         state. Each is carried on by its velocity over its data's age (at most
         SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead."""
         ahead = self.params.lookahead_s
-        others = [(aid, b.pos_enu_m + (ahead + min(now_m - rx, SILENT_DRIFT_S)) * b.vel_enu_m_s)
+        others = [(aid, b, ahead + min(now_m - rx, SILENT_DRIFT_S))
                   for aid, (b, rx) in latest.items() if aid != self.agent_id]
         if not others:
             return np.zeros((0, 3)), np.zeros(0, np.int64)
-        return (np.array([p for _, p in others], float),
-                np.array([self.key_of.get(a, -2) for a, _ in others], np.int64))
+        pos = np.array([b.pos_enu_m for _, b, _ in others], float)
+        vel = np.array([b.vel_enu_m_s for _, b, _ in others], float)
+        dt = np.array([t for _, _, t in others])
+        return (pos + dt[:, None] * vel,
+                np.array([self.key_of.get(a, -2) for a, _, _ in others], np.int64))
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:

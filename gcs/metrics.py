@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 FloatArray = NDArray[np.float64]
 REST_SPEED_M_S = 0.02  # "at rest": every vehicle slower than this ...
@@ -56,6 +55,8 @@ def min_pair_distances(q: FloatArray) -> tuple[FloatArray, NDArray[np.int64]]:
             idx[k0 : k0 + step] = d.argmin(axis=2)
             dist[k0 : k0 + step] = d.min(axis=2)
         return dist, idx
+    from scipy.spatial import cKDTree  # only for large fleets: its import costs 0.5 s CPU
+
     for k in range(t_n):
         d, i = cKDTree(q[k]).query(q[k], k=2)
         dist[k], idx[k] = d[:, 1], i[:, 1]

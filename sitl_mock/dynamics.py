@@ -100,6 +100,22 @@ def _norm_scale(x: NDArray, y: NDArray, limit: float | None) -> NDArray:
     return np.where(n > limit, limit / np.maximum(n, 1e-300), 1.0)
 
 
+def _expm(m: NDArray) -> NDArray:
+    """exp(m) of a small matrix by scaling and squaring of its Taylor series (to double
+    precision: the scaled norm is at most 1/2 and 20 terms leave < 1e-25). The mock needs one
+    per physics step length, and scipy.linalg would cost its every start 0.3 s of CPU."""
+    norm = float(np.abs(m).sum(axis=1).max(initial=0.0))
+    k = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    x = m / 2.0**k
+    out = term = np.eye(m.shape[0])
+    for i in range(1, 21):
+        term = term @ x / i
+        out = out + term
+    for _ in range(k):
+        out = out @ out
+    return out
+
+
 # --- delay line ----------------------------------------------------------------------------
 # A piecewise-constant record of past commands: hist (N, K, M) values, oldest first, and
 # age (N, K) how long ago (s, before the current step) each value started. The oldest value
@@ -298,12 +314,10 @@ class Px4VelocityModel:
     def _discrete(self, h: float) -> tuple[NDArray, NDArray, NDArray]:
         got = self._zoh.get(h)
         if got is None:
-            from scipy.linalg import expm  # only the mock's path needs it, once per dt
-
             a, b, c = self._linear()
             m = np.zeros((5, 5))
             m[:4, :4], m[:4, 4] = a, b
-            e = expm(m * h)
+            e = _expm(m * h)
             got = self._zoh[h] = (e[:4, :4], e[:4, 4], c)
         return got
 
@@ -315,9 +329,9 @@ class Px4VelocityModel:
     def limit_command(self, cmd: NDArray) -> NDArray:
         """PX4's offboard velocity limits applied to cmd (N, 3) m/s ENU."""
         k = _norm_scale(cmd[:, 0], cmd[:, 1], self.xy_vel_max_m_s)
-        return np.column_stack([cmd[:, 0] * k, cmd[:, 1] * k,
-                                np.clip(cmd[:, 2], -self.z_vel_max_dn_m_s,
-                                        self.z_vel_max_up_m_s)])
+        out = cmd * k[:, None]
+        out[:, 2] = np.clip(cmd[:, 2], -self.z_vel_max_dn_m_s, self.z_vel_max_up_m_s)
+        return out
 
     def init(self, pos_enu_m: NDArray, vel_enu_m_s: NDArray | None = None) -> VehicleState:
         """State of N vehicles at pos (N, 3) m, vel (N, 3) m/s ENU, in steady state."""
@@ -376,16 +390,26 @@ class Px4VelocityModel:
     def _exact_xy(self, x: NDArray, u_xy: NDArray, h: float) -> NDArray | None:
         """The horizontal state after h by the exact linear solution, or None if the tilt
         limit may act in this step (then RK4 takes it)."""
-        ad, bd, c = self._discrete(h)
+        k8, b8, c8, c_u = self._discrete8(h)
         lim = 0.98 * self.accel_xy_max_m_s2
-        # per axis rows [p, v, a, I] of (N, 8) = [p_e p_n v_e v_n a_e a_n I_e I_n]
-        z = x.reshape(-1, 4, 2)  # (N, state, axis)
-        z1 = np.einsum("ij,njk->nik", ad, z) + bd[None, :, None] * u_xy[:, None, :]
-        for zz in (z, z1):  # the acceleration setpoint at both ends, per vehicle
-            a_sp = np.einsum("j,njk->nk", c[:4], zz) + c[4] * u_xy
-            if (a_sp[:, 0] ** 2 + a_sp[:, 1] ** 2).max(initial=0.0) > lim * lim:
+        x1 = x @ k8 + u_xy @ b8
+        cu = c_u * u_xy
+        for xx in (x, x1):  # the acceleration setpoint at both ends, per vehicle
+            a_sp = xx @ c8 + cu
+            if (a_sp * a_sp).sum(axis=1).max(initial=0.0) > lim * lim:
                 return None
-        return z1.reshape(-1, 8)
+        return x1
+
+    def _discrete8(self, h: float) -> tuple[NDArray, NDArray, NDArray, float]:
+        """`_discrete` for the interleaved state rows [p_e p_n v_e v_n a_e a_n I_e I_n] (N, 8),
+        both axes at once: x' = x k8 + u b8, a_sp = x c8 + c_u u (one product each)."""
+        got = self._zoh.get(("8", h))
+        if got is None:
+            ad, bd, c = self._discrete(h)
+            eye = np.eye(2)
+            got = self._zoh["8", h] = (np.kron(ad, eye).T, np.kron(bd[:, None], eye).T,
+                                       np.kron(c[None, :4], eye).T, float(c[4]))
+        return got
 
     def step(self, state: VehicleState, vel_cmd_enu_m_s: NDArray, dt_s: float) -> VehicleState:
         """Advance dt_s (s) with the commanded velocity (N, 3) m/s ENU held."""
@@ -421,9 +445,11 @@ class Px4VelocityModel:
                 dv, dp = _first_order(vz, u_z, self.tau_z_s, s1 - s0)
                 pz, vz = pz + dp, vz + dv
             hist, age = _push(hist, age, cmd[:, 2:], self.dead_time_z_s, dt_s)
-        return VehicleState(_ro(np.column_stack([x[:, 0:2], pz])),
-                            _ro(np.column_stack([x[:, 2:4], vz])),
-                            self._internal(x[:, 4:6], x[:, 6:8], hist, age))
+        x = _frozen(np.array(x))  # fresh and held by nobody else: its slices are read-only
+        return VehicleState(_frozen(np.concatenate([x[:, 0:2], pz], axis=1)),
+                            _frozen(np.concatenate([x[:, 2:4], vz], axis=1)),
+                            {"accel_xy_m_s2": x[:, 4:6], "vel_err_int_xy_m": x[:, 6:8],
+                             "cmd_z_hist": _ro(hist), "cmd_z_age_s": _ro(age)})
 
 
 MODELS: dict[str, type] = {

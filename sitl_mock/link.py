@@ -89,6 +89,21 @@ class Link:
             log.exception("cannot pack %s", msg.get_type())
             self.stats.tx_errors += 1
             return
+        self._sendto(buf)
+
+    def send_fields(self, msg_id: int, fields: tuple) -> None:
+        """`send` of a `mavfast` message given its fields in wire order (unsigned links only:
+        the caller checks `mav.signing.sign_outgoing`)."""
+        m = self.mav
+        try:
+            buf = mavfast.encode(msg_id, m.seq, m.srcSystem, m.srcComponent, fields)
+        except Exception:  # a builder produced a field out of its type's range
+            log.exception("cannot pack message %d", msg_id)
+            self.stats.tx_errors += 1
+            return
+        self._sendto(buf)
+
+    def _sendto(self, buf: bytes) -> None:
         self.mav.seq = (self.mav.seq + 1) % 256
         try:
             self.sock.sendto(buf, self.peer or self.default_peer)

@@ -297,6 +297,16 @@ class MockServer(MessageHandling):
             intended_mode=ap.intended_mode)
 
     def _send_stream(self, row: int, link: Link, name: str, now: float) -> None:
+        fast = streams.FAST_BUILDERS.get(name)
+        if fast is not None and not link.mav.signing.sign_outgoing:
+            try:
+                fields = fast[1](self.view(row))
+            except Exception:
+                self._fault(self.vehicles[row], f"{name} builder")
+                link.stats.tx_errors += 1
+                return
+            link.send_fields(fast[0], fields)
+            return
         builder = streams.BUILDERS.get(name)
         if builder is None:
             return

@@ -140,14 +140,19 @@ def sys_status(v: VehicleView) -> mav.MAVLink_message:
         round(100 * v.battery_frac), 0, 0, 0, 0, 0, 0, 0, 0, 1)
 
 
-def global_position_int(v: VehicleView) -> mav.MAVLink_message:
+def global_position_int_fields(v: VehicleView) -> tuple:
+    """GLOBAL_POSITION_INT's fields in wire order (the stream every agent reads at its control
+    rate: `Link.send_fields` packs them without a pymavlink message object)."""
     lat, lon, alt = v.geodetic()
     vn, ve, vd = v.vel_ned()
     rel = float(v.pos_enu_m[2] - v.home_enu_m[2])
     hdg = int(math.degrees(v.yaw_ned()) % 360 * 100)
-    return mav.MAVLink_global_position_int_message(
-        v.time_boot_ms, lat, lon, int(alt * 1000), int(rel * 1000), int(vn * 100),
-        int(ve * 100), int(vd * 100), hdg)
+    return (v.time_boot_ms, lat, lon, int(alt * 1000), int(rel * 1000), int(vn * 100),
+            int(ve * 100), int(vd * 100), hdg)
+
+
+def global_position_int(v: VehicleView) -> mav.MAVLink_message:
+    return mav.MAVLink_global_position_int_message(*global_position_int_fields(v))
 
 
 def local_position_ned(v: VehicleView) -> mav.MAVLink_message:
@@ -313,6 +318,10 @@ BUILDERS: dict[str, Callable[[VehicleView], mav.MAVLink_message | None]] = {
     "OPEN_DRONE_ID_LOCATION": odid_location, "OPEN_DRONE_ID_SYSTEM": odid_system,
     "CURRENT_MODE": current_mode, "VIBRATION": vibration,
     "AUTOPILOT_VERSION": autopilot_version,
+}
+# streams whose fields `Link.send_fields` packs directly (unsigned links), by name: (id, fields)
+FAST_BUILDERS: dict[str, tuple[int, Callable[[VehicleView], tuple]]] = {
+    "GLOBAL_POSITION_INT": (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, global_position_int_fields),
 }
 NAME_BY_ID: dict[int, str] = {
     mav.mavlink_map[k].msgname.upper() and k: mav.mavlink_map[k].msgname

@@ -298,3 +298,22 @@ def test_px4_exact_horizontal_equals_fine_rk4_and_hands_saturation_to_rk4() -> N
     b2, c2 = exact.step(b, hard, 0.01), coarse.step(c, hard, 0.01)
     np.testing.assert_array_equal(b2.pos_enu_m, c2.pos_enu_m)
     np.testing.assert_array_equal(b2.vel_enu_m_s, c2.vel_enu_m_s)
+
+
+def test_mock_matrix_exponential_equals_scipy() -> None:
+    """The mock's own exp(m) (so that it never imports scipy.linalg) against scipy's, on the
+    PX4 model's step matrices and on random ones of any norm."""
+    from scipy.linalg import expm
+
+    from sitl_mock.dynamics import _expm
+
+    a, b, _ = Px4VelocityModel()._linear()
+    m = np.zeros((5, 5))
+    m[:4, :4], m[:4, 4] = a, b
+    for h in (1e-3, 0.01, 0.02, 0.1, 1.0, 10.0):
+        np.testing.assert_allclose(_expm(m * h), expm(m * h), rtol=1e-12, atol=1e-13)
+    rng = np.random.default_rng(5)
+    for scale in (0.0, 0.1, 1.0, 5.0, 20.0):
+        x = rng.normal(size=(5, 5)) * scale
+        want = expm(x)
+        np.testing.assert_allclose(_expm(x), want, rtol=0, atol=1e-12 * np.abs(want).max())

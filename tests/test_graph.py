@@ -53,3 +53,21 @@ def test_random_tree_is_connected_and_laplacian_psd(n: int, data) -> None:
     assert ev[1] > 1e-9
     nbrs = g.neighbour_lists(a)
     assert sum(len(i) for i, _ in nbrs) == 2 * (n - 1)
+
+
+@given(st.integers(1, 30), st.data())
+def test_components_match_scipy_csgraph(n: int, data) -> None:
+    """The breadth-first labels (which spare every process the csgraph import) partition the
+    agents exactly as scipy's connected_components does."""
+    from scipy.sparse.csgraph import connected_components
+
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    edges = data.draw(st.lists(st.sampled_from(pairs), unique=True, max_size=2 * n)
+                      if pairs else st.just([]))
+    a = g.adjacency(n, edges)
+    ours = g.components(a)
+    k, theirs = connected_components(a, directed=False)
+    assert ours.max(initial=-1) + 1 == k
+    # the same partition: a one-to-one map between the two labellings
+    assert len(set(zip(ours.tolist(), theirs.tolist(), strict=True))) == k
+    assert g.is_connected(a) == (k == 1)

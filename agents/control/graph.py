@@ -51,13 +51,32 @@ def laplacian(a: sp.spmatrix | NDArray[np.float64]) -> sp.csr_matrix:
     return sp.csr_matrix(sp.diags(deg) - a)
 
 
+def components(a: sp.spmatrix | NDArray[np.float64]) -> NDArray[np.int64]:
+    """Connected-component label of each agent (0, 1, ... in order of each component's first
+    agent), by breadth-first search over the symmetric adjacency. Plain numpy: every process
+    checks its config, and scipy.sparse.csgraph would add a tenth of a second to each start."""
+    a = sp.csr_matrix(a)
+    n = a.shape[0]
+    labels = np.full(n, -1, np.int64)
+    indptr, indices = a.indptr, a.indices
+    comp = 0
+    for start in range(n):
+        if labels[start] >= 0:
+            continue
+        labels[start] = comp
+        frontier = np.array([start])
+        while frontier.size:
+            nb = np.concatenate([indices[indptr[i]:indptr[i + 1]] for i in frontier])
+            nb = np.unique(nb[labels[nb] < 0])
+            labels[nb] = comp
+            frontier = nb
+        comp += 1
+    return labels
+
+
 def is_connected(a: sp.spmatrix | NDArray[np.float64]) -> bool:
     """True when every agent can reach every other (one connected component)."""
-    a = sp.csr_matrix(a)
-    if a.shape[0] <= 1:
-        return True
-    n_comp, _ = sp.csgraph.connected_components(a, directed=False)
-    return bool(n_comp == 1)
+    return bool(components(a).max(initial=0) == 0)
 
 
 def laplacian_spectrum(a: sp.spmatrix | NDArray[np.float64]) -> NDArray[np.float64]:
