@@ -37,6 +37,74 @@ def degrade_scale(data_age_s: float, loop_dt_s: float, period_s: float) -> float
     return min(1.0, nominal / delay)
 
 
+# Data about the other agents up to this old is what avoidance is sized for (its look-ahead and
+# security distances absorb it); beyond it, `age_speed_cap` slows the agent.
+NOMINAL_DATA_AGE_S = 0.1
+HELD_AFTER_S = 3.0  # an agent silent this long has a vehicle that holds (`stale_excess_age`)
+
+
+def avoidance_margin(cfg) -> float:
+    """The room (m) between where avoidance of another agent starts (its ellipsoid's security
+    boundary, along the shortest semi-axis) and contact (two bodies' radii), halved: what
+    the position error of stale data may eat before avoidance acts too late."""
+    e = cfg.control.agent_ellipsoid
+    start = min(e.a_m, e.b_m, e.c_m) * (1.0 + e.security ** 2) ** 0.5
+    contact = 2.0 * max(a.body_radius_m for a in cfg.agents)
+    return max(0.05, 0.5 * (start - contact))
+
+
+def speed_bound_of(params) -> float:
+    """The fastest any command of these controller params can be (m/s): its velocity limits
+    horizontally, PX4's own 12 m/s (MPC_XY_VEL_MAX's most) if none is set."""
+    along = params.limits.speed_bound(np.array([[1.0, 0.0, 0.0]]))
+    return float(min(along[0], 12.0))
+
+
+def age_speed_cap(excess_age_s, margin_m: float):
+    """The speed (m/s) that keeps stale data safe. Another agent's data `a` old, carried on by
+    its old velocity, is off by at most the change of its velocity over `a`; when both agents
+    fly no faster than v that is 2·v·a, and `margin_m` of error is what avoidance can absorb:
+    v = margin / (2·a), for the age beyond NOMINAL_DATA_AGE_S. No cap (inf) at nominal age.
+    Unlike `degrade_scale` it holds the avoidance motion too: safety that does not rest on
+    the data being fresh."""
+    a = np.maximum(np.asarray(excess_age_s, float), 0.0)
+    with np.errstate(divide="ignore"):
+        return np.where(a > 0.0, margin_m / (2.0 * a), np.inf)
+
+
+def stale_excess_age(pos: np.ndarray, others: np.ndarray, ages: np.ndarray,
+                     sensing_range_m: float, speed_bound_m_s: float,
+                     drift_s: float = 1.0) -> np.ndarray:
+    """Per agent, the age beyond NOMINAL_DATA_AGE_S of the stalest datum about another agent
+    that could be within sensing range: pos (N,3), others (N,M,3) where each agent believes
+    the others are, ages (N,M) s. An agent believed farther may be nearer by what two vehicles
+    cover in that time (2·speed_bound·age). A silent agent counts `drift_s` old at most (its
+    velocity is carried on that long, then it is taken to hold), and not at all once silent
+    for HELD_AFTER_S: its vehicle then holds (PX4's offboard-loss failsafe, then braking),
+    so what is known of it no longer ages."""
+    if others.shape[1] == 0:
+        return np.zeros(pos.shape[0])
+    live = np.isfinite(ages) & (ages <= HELD_AFTER_S)
+    a = np.where(live, np.minimum(ages, drift_s), 0.0)
+    d = np.linalg.norm(others - pos[:, None, :], axis=2)
+    near = live & (d < sensing_range_m + 2.0 * speed_bound_m_s * a)
+    return np.where(near, a - NOMINAL_DATA_AGE_S, 0.0).max(axis=1, initial=0.0).clip(0.0)
+
+
+class AgeEnvelope:
+    """The data age `age_speed_cap` is given: the period's age at once when it rises, and
+    down at most 1 s per second of time when it falls (a peak hold), so that the cap drops
+    as soon as data goes stale and comes back smoothly, not on every fresh datagram."""
+
+    def __init__(self, n: int = 1):
+        self.value = np.zeros(n)
+
+    def update(self, excess_age_s, dt_s: float) -> np.ndarray:
+        a = np.maximum(np.asarray(excess_age_s, float), 0.0)
+        self.value = np.maximum(a, self.value - max(dt_s, 0.0))
+        return self.value
+
+
 class FormationInputs(NamedTuple):
     """One agent's controller inputs for one period (fleet ENU, m, m/s)."""
 
@@ -50,6 +118,7 @@ class FormationInputs(NamedTuple):
     other_keys: np.ndarray  # (M,)
     self_key: int
     gate: float  # formation gain factor: 0 paused, else `degrade_scale`
+    speed_cap: float = np.inf  # m/s on the whole command (`age_speed_cap`)
 
 
 def solve_formation(agents: list[AgentRuntime]) -> None:
@@ -78,9 +147,11 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         chosen = lead.attention.attend(seen, op, ok, keys,
                                        np.array([i.self_key for i in ins], np.int64))
         gate = np.array([i.gate for i in ins])
+        cap = np.array([i.speed_cap for i in ins])
         t = ins[0].t_s  # the period's time (the group's agents read it within a period)
         state, out = control_step(lead.params, stack_states([a.ctrl for a in group]), t, qv,
-                                  nb, wt, chosen, gate)
+                                  nb, wt, chosen, gate,
+                                  speed_cap=cap if np.isfinite(cap).any() else None)
         for a, st, u, h in zip(group, split_state(state, n), out.u, out.h, strict=True):
             a.ctrl = st
             a.complete(u, float(h))

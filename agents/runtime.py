@@ -49,7 +49,16 @@ from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention
-from agents.formation import FormationInputs, degrade_scale, solve_formation
+from agents.formation import (
+    AgeEnvelope,
+    FormationInputs,
+    age_speed_cap,
+    avoidance_margin,
+    degrade_scale,
+    solve_formation,
+    speed_bound_of,
+    stale_excess_age,
+)
 from agents.landing import LAND_CLEAR_TIMEOUT_S, Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
@@ -116,6 +125,10 @@ class AgentRuntime(Landing):
         self.stalled_m = -1e9  # when our own loop last stalled for STALL_S or more
         self.land_asked_m = -1e9
         self.scale = 1.0  # this period's formation gain factor (degrade_scale)
+        self.speed_cap = math.inf  # this period's cap on the command (age_speed_cap), m/s
+        self._age_env = AgeEnvelope(1)
+        self._margin_m = avoidance_margin(cfg)
+        self._speed_bound = speed_bound_of(self.params)
         self.exiting: str | None = None  # "land" | "hold" once stopping
         self.exit_since_m = 0.0
         self.paused_by: list[int] = []
@@ -397,30 +410,37 @@ class AgentRuntime(Landing):
         self.flags = (self.flags | FLAG_FORMATION_PAUSED) if paused else \
             (self.flags & ~FLAG_FORMATION_PAUSED)
         self.scale = degrade_scale(oldest, self.loop_dt, self.period)
+        op, keys, op_age = self._others(latest, now_m)
+        pos = tel.pos_enu_m[None, :]
+        # stale data about another agent nearby caps the whole command, avoidance included
+        excess = stale_excess_age(pos, op[None], op_age[None], self.params.sensing_range_m,
+                                  self._speed_bound, SILENT_DRIFT_S)
+        self.speed_cap = float(age_speed_cap(self._age_env.update(excess, self.loop_dt),
+                                             self._margin_m)[0])
+        capped = self.speed_cap < self._speed_bound
         # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
         # DEGRADED_OFF; said in the log at most every DEGRADED_LOG_S
-        if self.scale < DEGRADED_ON and not self.flags & FLAG_DEGRADED:
+        if (self.scale < DEGRADED_ON or capped) and not self.flags & FLAG_DEGRADED:
             self.flags |= FLAG_DEGRADED
             self.degraded_count += 1
             if now_m - self.degraded_logged_m >= DEGRADED_LOG_S:
                 self.degraded_logged_m = now_m
                 log.warning("agent %d: data %.0f ms old, loop period %.0f ms: formation slowed "
-                            "to %.0f %% (%d times so far)", self.agent_id, oldest * 1e3,
-                            self.loop_dt * 1e3, self.scale * 100, self.degraded_count)
-        elif self.scale > DEGRADED_OFF:
+                            "to %.0f %%, speed capped at %.2f m/s (%d times so far)",
+                            self.agent_id, oldest * 1e3, self.loop_dt * 1e3, self.scale * 100,
+                            self.speed_cap, self.degraded_count)
+        elif self.scale > DEGRADED_OFF and not capped:
             self.flags &= ~FLAG_DEGRADED
-        pos = tel.pos_enu_m[None, :]
         qv = pos + self.offset
         nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
         wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
         if not self.latched and not paused:
             self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt))
             self.latched = True
-        op, keys = self._others(latest, now_m)
         return FormationInputs(self.t0 or now_w, t, qv[0], nb[0], wt[0],
                                self._seen_self(tel, now_m), op, keys,
                                self.key_of[self.agent_id],
-                               0.0 if (paused or self.static) else self.scale)
+                               0.0 if (paused or self.static) else self.scale, self.speed_cap)
 
     def _seen_self(self, tel, now_m: float) -> np.ndarray:
         """Our position as avoidance judges it: where our velocity takes us over the age of
@@ -434,15 +454,15 @@ class AgentRuntime(Landing):
         state. Each is carried on by its velocity over its data's age (at most
         SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead."""
         ahead = self.params.lookahead_s
-        others = [(aid, b, ahead + min(now_m - rx, SILENT_DRIFT_S))
-                  for aid, (b, rx) in latest.items() if aid != self.agent_id]
+        others = [(aid, b, now_m - rx) for aid, (b, rx) in latest.items()
+                  if aid != self.agent_id]
         if not others:
-            return np.zeros((0, 3)), np.zeros(0, np.int64)
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0)
         pos = np.array([b.pos_enu_m for _, b, _ in others], float)
         vel = np.array([b.vel_enu_m_s for _, b, _ in others], float)
-        dt = np.array([t for _, _, t in others])
-        return (pos + dt[:, None] * vel,
-                np.array([self.key_of.get(a, -2) for a, _, _ in others], np.int64))
+        age = np.array([a for _, _, a in others])
+        return (pos + (ahead + np.minimum(age, SILENT_DRIFT_S))[:, None] * vel,
+                np.array([self.key_of.get(a, -2) for a, _, _ in others], np.int64), age)
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:
@@ -457,6 +477,7 @@ class AgentRuntime(Landing):
             "neighbour_age_s": ages, "paused": bool(self.flags & FLAG_FORMATION_PAUSED),
             "vehicle_lost": bool(self.flags & FLAG_VEHICLE_LOST), "reason": self.reason,
             "paused_by": self.paused_by, "formation_scale": round(self.scale, 3),
+            "speed_cap_m_s": round(self.speed_cap, 3) if math.isfinite(self.speed_cap) else None,
             "degraded": self.degraded_count,
             "reclaiming": bool(self.flags & FLAG_RECLAIMING),
             "t_s": (time.time() - self.t0) if self.t0 else None,

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,7 +24,14 @@ from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
-from agents.formation import degrade_scale
+from agents.formation import (
+    AgeEnvelope,
+    age_speed_cap,
+    avoidance_margin,
+    degrade_scale,
+    speed_bound_of,
+    stale_excess_age,
+)
 from agents.runtime import SILENT_DRIFT_S
 from sitl_mock.dynamics import make_dynamics
 from sitl_mock.noise import EstimateNoise
@@ -224,6 +232,8 @@ def simulate(
     period = ctrl_every * dt
     rng = np.random.default_rng(stress.seed) if stress is not None else None
     hist = _History(STRESS_MAX_AGE_S + 0.1, dt) if stress is not None else None
+    guard = _AgeGuard(AgeEnvelope(n), avoidance_margin(cfg), speed_bound_of(params)) \
+        if stress is not None and stress.degrade else None
     next_ctrl, last_ctrl = 0.0, -period
     for step in range(n_steps + 1):
         t = step * dt
@@ -234,7 +244,8 @@ def simulate(
             if t + 1e-9 >= next_ctrl:
                 ctrl, u, h = _stressed_period(params, ctrl, t, t - last_ctrl, period, pos, vel,
                                               offsets, hist, rng, stress, attention, nbr_idx,
-                                              nbr_w, keys, cfg.bus.neighbour_timeout_s)
+                                              nbr_w, keys, cfg.bus.neighbour_timeout_s,
+                                              guard)
                 if any_static:
                     u = np.where(static[:, None], 0.0, u)
                 last_ctrl = t
@@ -272,8 +283,14 @@ def simulate(
                      q_est=None if rec_e is None else rec_e[:r])
 
 
+class _AgeGuard(NamedTuple):
+    envelope: AgeEnvelope
+    margin_m: float
+    speed_bound_m_s: float
+
+
 def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, rng, stress,
-                     attention, nbr_idx, nbr_w, keys, timeout_s):
+                     attention, nbr_idx, nbr_w, keys, timeout_s, guard=None):
     """One control period of every agent on old data, as the live agents compute it
     (`AgentRuntime._formation`, `_others`, `solve_formation`)."""
     n = pos.shape[0]
@@ -297,7 +314,13 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
         oldest = np.where(nbr_w > 0, nbr_age, 0.0).max(axis=1)
         gate = np.array([0.0 if a > timeout_s else degrade_scale(float(a), loop_dt, period)
                          for a in oldest])
-    ctrl, out = control_step(params, ctrl, t, qv_self, qv_nbrs, nbr_w, chosen, gate)
+    cap = None
+    if guard is not None:  # the live agents' speed cap on stale data (AgentRuntime._formation)
+        excess = stale_excess_age(pos, other, age[off].reshape(n, n - 1),
+                                  params.sensing_range_m, guard.speed_bound_m_s, SILENT_DRIFT_S)
+        cap = age_speed_cap(guard.envelope.update(excess, loop_dt), guard.margin_m)
+    ctrl, out = control_step(params, ctrl, t, qv_self, qv_nbrs, nbr_w, chosen, gate,
+                             speed_cap=cap)
     return ctrl, out.u, out.h
 
 

@@ -272,8 +272,7 @@ def test_a_loaded_machines_timing_slows_the_formation_and_never_collides() -> No
     300 ms late, neighbour data 0.1-0.45 s old (within the 0.5 s neighbour timeout). With the
     agents' degradation the formation is slowed and no body touches another or a column; with
     the seed's fixed gains the same timing (same draws) drives agents into each other and into
-    a column. (Data older than the timeout, which pauses the formation, is not yet safe: see
-    the issue 11 note.)"""
+    a column."""
     from gcs.sim import Stress
 
     cfg = load(CONFIGS / "paper_predefined_live.yaml")
@@ -288,6 +287,65 @@ def test_a_loaded_machines_timing_slows_the_formation_and_never_collides() -> No
     assert safe["formation_error_final_m"] < safe["formation_error_initial_m"]
     assert fixed["collisions"], "the seed's fixed gains were expected to collide here"
     assert fixed["min_agent_distance_m"] < safe["min_agent_distance_m"]
+
+
+@pytest.mark.parametrize("delay,seed", [("uniform:0.2:0.8", 0), ("uniform:0.2:0.8", 3),
+                                        ("exp:0.3", 1)])
+def test_data_older_than_the_neighbour_timeout_caps_the_speed_and_never_collides(
+        delay: str, seed: int) -> None:
+    """Neighbour data 0.2-0.8 s old (often past the 0.5 s timeout, so the formation pauses and
+    resumes) or exponentially distributed: the degradation of the gain alone let two agents
+    touch here (0.155 m at 21.6 s, uniform:0.2:0.8, seed 0); the speed cap on stale data
+    (`age_speed_cap`, avoidance included) keeps every body apart, and the formation still
+    closes in; without any degradation the same draws collide."""
+    from gcs.sim import Stress
+
+    cfg = load(CONFIGS / "paper_predefined_live.yaml")
+    out = {}
+    for degrade in (True, False):
+        r = simulate(cfg, duration_s=30.0,
+                     stress=Stress.parse("0.3:0.3", delay, degrade, seed=seed))
+        out[degrade] = metrics_of(cfg, r)
+    safe, fixed = out[True], out[False]
+    assert safe["collisions"] == [], safe["collisions"]
+    assert safe["min_agent_distance_m"] > 0.9 and safe["min_obstacle_clearance_m"] > 0.2
+    assert safe["formation_error_final_m"] < 0.9 * safe["formation_error_initial_m"]
+    assert fixed["collisions"] and fixed["min_agent_distance_m"] < 0.5
+
+
+def test_the_stale_data_speed_cap() -> None:
+    """`age_speed_cap` = margin / (2 · age beyond nominal), none at nominal age; the ages that
+    count are of agents that could be within sensing range, a silent one counting at most
+    its drift time and not at all once it must be holding; the envelope drops at once and
+    recovers at 1 s per s."""
+    from agents.formation import (
+        HELD_AFTER_S,
+        NOMINAL_DATA_AGE_S,
+        AgeEnvelope,
+        age_speed_cap,
+        avoidance_margin,
+        stale_excess_age,
+    )
+
+    assert np.isinf(age_speed_cap(0.0, 0.5))
+    assert age_speed_cap(0.5, 0.5) == pytest.approx(0.5)
+    cfg = load(CONFIGS / "paper_predefined_live.yaml")
+    # ellipsoid 0.8 m, security 1.6: avoidance starts at 0.8·sqrt(1 + 1.6²); bodies 0.25 m
+    assert avoidance_margin(cfg) == pytest.approx(0.5 * (0.8 * np.sqrt(1 + 1.6**2) - 0.5))
+    pos = np.zeros((1, 3))
+    others = np.array([[[2.0, 0, 0], [20.0, 0, 0], [1.0, 0, 0], [0, 1.5, 0]]])
+    ages = np.array([[0.3, 0.9, 0.05, HELD_AFTER_S + 1]])
+    # the far one (20 m) is out of reach even 0.9 s old at 3 m/s: 3 + 2·3·0.9 = 8.4 m
+    got = stale_excess_age(pos, others, ages, 3.0, 3.0)
+    assert got[0] == pytest.approx(0.3 - NOMINAL_DATA_AGE_S)
+    assert stale_excess_age(pos, others, ages, 3.0, 12.0)[0] == pytest.approx(
+        0.9 - NOMINAL_DATA_AGE_S)  # at 12 m/s it could be here
+    silent = stale_excess_age(pos, others[:, 3:], np.array([[2.0]]), 3.0, 3.0, drift_s=1.0)
+    assert silent[0] == pytest.approx(1.0 - NOMINAL_DATA_AGE_S)
+    env = AgeEnvelope(1)
+    assert env.update([0.5], 0.02)[0] == 0.5
+    assert env.update([0.0], 0.1)[0] == pytest.approx(0.4)
+    assert env.update([0.45], 0.02)[0] == 0.45
 
 
 def test_stress_arguments_are_checked() -> None:

@@ -112,11 +112,13 @@ def control_step(
     weights: FloatArray,
     chosen: Chosen,
     formation_gate: FloatArray | None = None,
+    speed_cap: FloatArray | None = None,
 ) -> tuple[ControllerState, StepOutput]:
     """One period at t_s (seconds since t0). qv_self (N,3), qv_nbrs (N,M,3), weights (N,M);
     `chosen` the obstacle each agent attends to (`tasks.choose` over its sensed candidates).
     `formation_gate` (N,) scales the formation velocity: 0 stops an agent's formation motion
-    (a silent neighbour) while its avoidance stays on."""
+    (a silent neighbour) while its avoidance stays on. `speed_cap` (N,) m/s bounds the norm of
+    the whole command after the velocity limits (stale data: `agents.formation.age_speed_cap`)."""
     e_v = consensus_error(qv_self, qv_nbrs, weights)
     u_c = formation_velocity(params, e_v, state.e_v0, t_s)
     if formation_gate is not None:
@@ -156,6 +158,11 @@ def control_step(
 
     u_raw, bad = sanitize(u_raw)
     u = params.limits.saturate(u_raw)
+    if speed_cap is not None:
+        speed = np.linalg.norm(u, axis=1)
+        over = speed > speed_cap
+        if over.any():
+            u = u * np.where(over, speed_cap / np.maximum(speed, 1e-12), 1.0)[:, None]
     new_state = ControllerState(
         state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
         state.stepped if state.all_stepped else np.ones_like(state.stepped),
