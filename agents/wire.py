@@ -179,6 +179,15 @@ assert STATE_DTYPE.itemsize == STATE_SIZE
 _N_LIFECYCLE = len(Lifecycle)
 
 
+def beacon_of_record(r: np.void) -> StateBeacon:
+    """One checked record of `decode_states` as a `StateBeacon`."""
+    return StateBeacon(int(r["agent_id"]), int(r["seq"]), float(r["stamp_s"]),
+                       Lifecycle(int(r["lifecycle"])), r["pos_enu_m"].astype(float),
+                       r["vel_enu_m_s"].astype(float), r["qv_enu_m"].astype(float),
+                       int(r["flags"]), r["cmd_enu_m_s"].astype(float), float(r["h"]),
+                       float(r["neighbour_age_s"]), int(r["missed_deadlines"]))
+
+
 def decode_states(payloads: list[bytes], key_ids: list[int]) -> tuple[np.ndarray, int]:
     """Many beacons at once, with every check of `decode_state`: (records of STATE_DTYPE that
     passed, number rejected). `key_ids[i]` is the id in the key payload i arrived on."""

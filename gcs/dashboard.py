@@ -1,7 +1,7 @@
 """`gcs dashboard`: the fleet live in Rerun, fed from Zenoh, and a `run.rrd` of every run.
 
 Subscribes to the fleet's beacons, statuses, commands and acknowledgements (it never
-publishes). The Zenoh callbacks only queue the raw payloads; every `1/rate_hz` s (5 Hz) a tick
+publishes). The Zenoh callbacks only queue the raw payloads; every `1/rate_hz` s (2.5 Hz) a tick
 decodes what arrived in one numpy pass (`agents.wire.decode_states`, every check of the
 single-beacon decoder) and logs it in the layout of `gcs.fleetlog`:
 
@@ -11,8 +11,8 @@ single-beacon decoder) and logs it in the layout of `gcs.fleetlog`:
   sample at or before the grid time — kept `HOLD_BACK_S` behind the newest beacon so a late
   datagram still counts;
   one `send_columns` per quantity and tick, all drones in it;
-* the 3-D scene (safety ellipsoids, edges, formation slots) at the newest row, ≤ 5 rows a
-  second, and the trails once a second;
+* the 3-D scene (safety ellipsoids, edges, formation slots) every SCENE_DT_S (5 rows a
+  second), one call per tick for its rows, and the trails once a second;
 * lifecycle transitions seen in the beacons, every command and acknowledgement, a fault's
   reason, and a drone whose beacons stop, as text log entries.
 
@@ -84,7 +84,7 @@ def _values(r: np.ndarray) -> tuple[np.ndarray, ...]:
 
 class Dashboard:
     def __init__(self, cfg: FleetConfig, zs: zenoh.Session, fl: FleetLog, *,
-                 rate_hz: float = 5.0, row_hz: float = 10.0):
+                 rate_hz: float = 2.5, row_hz: float = 10.0):
         self.cfg, self.fl = cfg, fl
         self.ids = cfg.ids
         self.index = {aid: k for k, aid in enumerate(self.ids)}
@@ -269,9 +269,14 @@ class Dashboard:
         pos, qv, cmd, h, age, missed = cols
         t_form = None if self.t0 is None else grid - self.t0
         self.fl.plot_rows(grid, qv, cmd, h, t_formation=t_form, age_ms=age, missed=missed)
-        if grid[-1] - self.last_scene >= SCENE_DT_S:
-            self.last_scene = float(grid[-1])
-            self.fl.scene_rows(grid[-1:], pos[-1:], qv[-1:], h[-1:])
+        # the scene's rows on its own SCENE_DT_S spacing, all of this tick's in one call
+        pick = []
+        for r, t in enumerate(grid):
+            if t - self.last_scene >= SCENE_DT_S - 1e-9:
+                self.last_scene = float(t)
+                pick.append(r)
+        if pick:
+            self.fl.scene_rows(grid[pick], pos[pick], qv[pick], h[pick])
         if now - self.last_trails >= TRAIL_LOG_S:
             self.last_trails = now
             self.fl.trails(float(grid[-1]), [np.array([p for _, p in tr]) for tr in self.trail])

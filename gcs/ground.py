@@ -3,6 +3,7 @@ statuses and state beacons (the vehicles' telemetry, relayed by their agents) in
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import socket
@@ -12,17 +13,20 @@ import uuid
 from collections.abc import Iterable
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from agents.bus.zenoh_bus import undeclare_all
 from agents.wire import (
+    STATE_DTYPE,
     StateBeacon,
-    WireError,
     ack_key,
     batch_key,
     batch_key_ids,
+    beacon_of_record,
     cmd_key,
-    decode_state,
+    decode_states,
+    record_id,
     split_batch,
     state_key,
     status_key,
@@ -30,6 +34,11 @@ from agents.wire import (
 
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 7447
+# the beacons kept for the run's metrics: the newest this many records (about 65 MB; 24 min of
+# a 7-drone fleet at 50 Hz), so that a fleet flies for hours with flat memory
+TRACK_MAX_RECORDS = 500_000
+MAX_ACKS = 1000  # acknowledgements kept (the newest)
+FUTURE_STAMP_S = 5.0  # a beacon stamped further ahead of this clock is not believed
 
 
 def free_tcp_port(preferred: int | None = None) -> int:
@@ -60,24 +69,33 @@ def session(*, mode: str = "peer", listen: Iterable[str] = (),
 
 
 class Ground:
-    """Commands and the fleet's picture. `track` keeps every beacon: (wall s, beacon)."""
+    """Commands and the fleet's picture: each agent's newest beacon (`beacons`), its status,
+    the acknowledgements, and the beacons of the run as records (`track_records`, the newest
+    TRACK_MAX_RECORDS). Beacons are decoded in bulk, with every check of the wire format; one
+    stamped more than FUTURE_STAMP_S ahead of this machine's clock is dropped."""
 
     def __init__(self, fleet: str, zsession: zenoh.Session, keep_track: bool = True):
         self.fleet, self.session = fleet, zsession
         self.lock = threading.Lock()
         self.status: dict[int, dict[str, Any]] = {}
-        self.acks: list[dict[str, Any]] = []
-        self.beacons: dict[int, StateBeacon] = {}
+        self.acks: collections.deque[dict[str, Any]] = collections.deque(maxlen=MAX_ACKS)
+        self._latest: dict[int, np.void] = {}  # each agent's newest record
+        self._converted: dict[int, tuple[np.void, StateBeacon]] = {}
         self.beacon_rx: dict[int, float] = {}
-        self.track: list[StateBeacon] = []
+        self._track: collections.deque[np.ndarray] = collections.deque()
+        self._track_n = 0
+        self.dropped = 0  # beacons that failed a check
         self.keep_track = keep_track
         self._subs = [
             zsession.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zsession.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zsession.declare_subscriber(state_key(fleet, "*"), self._on_state),
             zsession.declare_subscriber(batch_key(fleet, "*"), self._on_batch),
+            zsession.declare_subscriber(cmd_key(fleet), self._on_cmd),
         ]
         self._cmd = zsession.declare_publisher(cmd_key(fleet))
+        self._sent: set[str] = set()  # ids of our own commands
+        self.operator: list[dict[str, Any]] = []  # commands from anyone else (`gcs hold` ...)
 
     def _on_status(self, s) -> None:
         try:
@@ -93,37 +111,93 @@ class Ground:
             d = json.loads(s.payload.to_bytes())
         except ValueError:
             return
+        if not isinstance(d, dict):
+            return
         with self.lock:
             self.acks.append(d)
+
+    def _on_cmd(self, s) -> None:
+        try:
+            d = json.loads(s.payload.to_bytes())
+        except ValueError:
+            return
+        if not isinstance(d, dict) or not isinstance(d.get("cmd"), str):
+            return
+        with self.lock:
+            if d.get("id") in self._sent:
+                return
+            if len(self.operator) < MAX_ACKS:
+                self.operator.append(d)
 
     def _on_state(self, s) -> None:
         try:
             key_id = int(str(s.key_expr).split("/")[3])
-            b = decode_state(s.payload.to_bytes(), expected_id=key_id)
-        except (WireError, ValueError, IndexError):
+        except (ValueError, IndexError):
+            self.dropped += 1
             return
-        self._keep(b)
+        self._keep([s.payload.to_bytes()], [key_id])
 
     def _on_batch(self, s) -> None:
         ids = batch_key_ids(str(s.key_expr))
         records = split_batch(s.payload.to_bytes()) if ids else None
-        for rec in records or []:
-            try:
-                b = decode_state(rec)
-            except WireError:
-                continue
-            if b.agent_id in ids:
-                self._keep(b)
+        if not records:
+            self.dropped += 1
+            return
+        # each record is held to the ids its key names (-1: none, rejected by decode_states)
+        self._keep(records, [a if a in ids else -1 for a in map(record_id, records)])
 
-    def _keep(self, b: StateBeacon) -> None:
+    def _keep(self, payloads: list[bytes], key_ids: list[int]) -> None:
+        rec, bad = decode_states(payloads, key_ids)
+        ahead = rec["stamp_s"] > time.time() + FUTURE_STAMP_S
+        if ahead.any():
+            bad += int(ahead.sum())
+            rec = rec[~ahead]
+        now = time.monotonic()
         with self.lock:
-            self.beacons[b.agent_id] = b
-            self.beacon_rx[b.agent_id] = time.monotonic()
-            if self.keep_track:
-                self.track.append(b)
+            self.dropped += bad
+            latest = self._latest
+            for r in rec:  # records, not beacons: `beacons` converts when it is read
+                aid = int(r["agent_id"])
+                old = latest.get(aid)
+                if old is None or r["stamp_s"] >= old["stamp_s"]:
+                    latest[aid] = r
+                    self.beacon_rx[aid] = now
+            if self.keep_track and rec.size:
+                self._track.append(rec)
+                self._track_n += rec.size
+                while self._track_n - self._track[0].size >= TRACK_MAX_RECORDS:
+                    self._track_n -= self._track.popleft().size
+
+    @property
+    def beacons(self) -> dict[int, StateBeacon]:
+        """Each agent's newest beacon (converted from its record when it changed)."""
+        with self.lock:
+            out = {}
+            for aid, r in self._latest.items():
+                got = self._converted.get(aid)
+                if got is None or got[0] is not r:
+                    got = self._converted[aid] = (r, beacon_of_record(r))
+                out[aid] = got[1]
+            return out
+
+    def latest_positions(self, ids: Iterable[int]) -> np.ndarray | None:
+        """(N,3) the newest reported positions of `ids`, or None while one has none."""
+        with self.lock:
+            rows = [self._latest.get(i) for i in ids]
+        if any(r is None for r in rows):
+            return None
+        return np.array([r["pos_enu_m"] for r in rows], float)
+
+    def track_records(self) -> np.ndarray:
+        """The kept beacons, records of `agents.wire.STATE_DTYPE` in arrival order."""
+        with self.lock:
+            parts = list(self._track)
+        return np.concatenate(parts) if parts else np.zeros(0, STATE_DTYPE)
 
     def send(self, cmd: str, **kw: Any) -> str:
         cid = uuid.uuid4().hex[:8]
+        with self.lock:
+            self._sent.add(cid)
         self._cmd.put(json.dumps({"cmd": cmd, "id": cid, **kw}))
         log.info("command %s %s", cmd, kw or "")
         return cid

@@ -38,12 +38,33 @@ from gcs.portclaim import PortClaims
 from gcs.tlog import TlogRecorder
 
 log = logging.getLogger(__name__)
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OPERATOR, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+LAND_WAIT_S = 60.0  # the launcher waits this long for every vehicle to be landed and disarmed
 STOP_TIMEOUT_S = 25.0  # agents land (side-step first) or hold before they exit
 
 
 class MissionFailed(RuntimeError):
     """The mission cannot go on; the message says why."""
+
+
+class OperatorStop(Exception):
+    """An operator's `gcs land` or `gcs abort` (from another terminal) ended the mission."""
+
+
+class OperatorHold(Exception):
+    """An operator's `gcs hold`: the mission stops, the fleet hovers until told to land."""
+
+
+def _check_operator(ground: Ground) -> None:
+    """An operator's command, sent by someone else than this launcher, is a mission outcome."""
+    with ground.lock:
+        cmds, ground.operator[:] = list(ground.operator), []
+    for c in cmds:
+        who = c.get("agents") or "all"
+        if c["cmd"] in ("land", "abort"):
+            raise OperatorStop(f"operator {c['cmd']} (agents {who})")
+        if c["cmd"] == "hold":
+            raise OperatorHold(f"operator hold (agents {who})")
 
 
 @dataclass
@@ -121,6 +142,7 @@ def _wait(ground: Ground, ids: list[int], states: set[str], timeout_s: float, fl
         if all(s in states for s in now.values()):
             return
         _check_faults(ground, ids, what)
+        _check_operator(ground)
         if on_tick:
             on_tick()
         time.sleep(0.1)
@@ -156,25 +178,28 @@ def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
     agents sent (not the derivative of reported positions, which estimate jumps inflate), and
     `avoidance_activations` counts h(t) leaving 0."""
     ids = cfg.ids
-    with ground.lock:
-        track = [b for b in ground.track if b.stamp_s >= t0 - 0.05]
-    if not track:
+    rec = ground.track_records()
+    # from t0 to now: a stamp ahead of this clock (Ground drops those far ahead) never
+    # stretches the grid
+    rec = rec[(rec["stamp_s"] >= t0 - 0.05) & (rec["stamp_s"] <= time.time() + 1.0)]
+    if rec.size == 0:
         raise MissionFailed("no vehicle telemetry recorded after t0")
-    t_end = max(b.stamp_s for b in track) - t0
+    t_end = float(rec["stamp_s"].max()) - t0
     grid = np.arange(0.0, max(t_end, 0.02), 0.02)
     n = len(ids)
     q, vel, cmd = (np.full((grid.size, n, 3), np.nan) for _ in range(3))
     h = np.full((grid.size, n), np.nan)
     for i, a in enumerate(ids):
-        mine = sorted((b for b in track if b.agent_id == a), key=lambda b: b.stamp_s)
-        if not mine:
+        mine = rec[rec["agent_id"] == a]
+        if mine.size == 0:
             continue
-        at = np.searchsorted([b.stamp_s - t0 for b in mine], grid, side="right") - 1
+        mine = mine[np.argsort(mine["stamp_s"], kind="stable")]
+        at = np.searchsorted(mine["stamp_s"] - t0, grid, side="right") - 1
         ok = at >= 0  # a beacon at or before this grid time
-        q[ok, i] = np.array([b.pos_enu_m for b in mine])[at[ok]]
-        vel[ok, i] = np.array([b.vel_enu_m_s for b in mine])[at[ok]]
-        cmd[ok, i] = np.array([b.cmd_enu_m_s for b in mine])[at[ok]]
-        h[ok, i] = np.array([b.h for b in mine])[at[ok]]
+        q[ok, i] = mine["pos_enu_m"][at[ok]]
+        vel[ok, i] = mine["vel_enu_m_s"][at[ok]]
+        cmd[ok, i] = mine["cmd_enu_m_s"][at[ok]]
+        h[ok, i] = mine["h"][at[ok]]
     good = ~np.isnan(q).any(axis=(1, 2))
     if np.count_nonzero(good) < 2:
         raise MissionFailed("too little vehicle telemetry to judge the formation")
@@ -189,17 +214,15 @@ def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
 
 def _missed_deadlines(ground: Ground, ids: list[int]) -> dict[str, int]:
     """Per agent, its count of missed control deadlines as last reported (overload seen)."""
-    with ground.lock:
-        return {str(i): int(ground.beacons[i].missed_deadlines) for i in ids
-                if i in ground.beacons}
+    beacons = ground.beacons
+    return {str(i): int(beacons[i].missed_deadlines) for i in ids if i in beacons}
 
 
 def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
-    with ground.lock:
-        b = dict(ground.beacons)
-    if len(b) < len(cfg.ids):
+    pos = ground.latest_positions(cfg.ids)
+    if pos is None:
         return None
-    qv = np.array([b[i].pos_enu_m for i in cfg.ids])[None] + cfg.offsets_enu_m()[None]
+    qv = pos[None] + cfg.offsets_enu_m()[None]
     return float(formation_error(qv)[0])
 
 
@@ -348,6 +371,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             tick()
             _check_alive(fleet)
             _check_faults(ground, ids, "formation")
+            _check_operator(ground)
             now = time.time() - t0
             err = _current_error(cfg, ground)
             if err is not None and err <= tol and now > 0:
@@ -371,6 +395,15 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             code = EXIT_OK
     except MissionFailed as exc:
         reason, code = str(exc), EXIT_FAILED
+    except OperatorStop as exc:
+        reason, code = str(exc), EXIT_OPERATOR
+        log.warning("%s: the mission ends, the fleet is landed", reason)
+    except OperatorHold as exc:
+        code = EXIT_OPERATOR
+        try:
+            reason = _held(ground, fleet, ids, tick, str(exc), out)
+        except KeyboardInterrupt:
+            reason, code = f"{exc}, then interrupted", EXIT_INTERRUPTED
     except KeyboardInterrupt:
         reason, code = "interrupted", EXIT_INTERRUPTED
     finally:
@@ -382,7 +415,13 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                     metrics = None
             land_at = land_at or time.time()
             if not (no_land and code == EXIT_OK):
-                _land_all(ground, fleet, ids)
+                up = _land_all(ground, fleet, ids)
+                if up:
+                    not_down = "; ".join(f"agent {i}: {w}" for i, w in up.items())
+                    log.error("NOT LANDED after %g s: %s — take these vehicles over",
+                              LAND_WAIT_S, not_down)
+                    reason = (reason + "; " if reason else "") + f"not landed: {not_down}"
+                    code = EXIT_FAILED if code == EXIT_OK else code
             if metrics is not None:
                 lost = [(round(w - t0, 2), sysid) for w, sysid, _ in recorder.left_offboard
                         if t0 <= w < land_at]
@@ -434,21 +473,62 @@ def _start_dashboard(fleet: Fleet, py: str, config: Path, endpoint: str, out: Pa
     log.warning("the dashboard did not report its web viewer's URL (see %s)", logf)
 
 
-def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> None:
-    """Hold and land whatever is flying; wait (bounded) until every live agent is down."""
+def _held(ground: Ground, fleet: Fleet, ids: list[int], tick, why: str, out: Path) -> str:
+    """After an operator's hold: the fleet hovers, supervised (faults, processes), until the
+    operator lands or aborts it, or Ctrl-C (which lands it); returns the outcome."""
+    log.warning("%s: the mission is stopped and the fleet hovers; land it with `gcs land %s` "
+                "(or Ctrl-C here)", why, out)
+    while True:
+        _check_alive(fleet)
+        try:
+            _check_faults(ground, ids, "held")
+        except MissionFailed as exc:
+            return f"{why}, then {exc}"
+        try:
+            _check_operator(ground)
+        except OperatorStop as exc:
+            return f"{why}, then {exc}"
+        except OperatorHold:
+            pass
+        tick()
+        time.sleep(0.1)
+
+
+def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> dict[int, str]:
+    """Land whatever is flying and wait, at most LAND_WAIT_S, until every vehicle is landed
+    and disarmed. Returns the ones that are not, each with what is known of it (state, mode,
+    height): an agent in FAULT no longer commands its vehicle, so only its report counts."""
     alive = [i for i in ids if i in fleet.agent_proc and
              fleet.procs[fleet.agent_proc[i]].poll() is None]
-    if not alive:
-        return
     flying = [i for i, s in ground.states(alive).items()
               if s not in (None, "CONNECTING", "HEALTHY", "LANDED")]
-    if not flying:
-        return
-    log.info("landing agents %s", flying)
-    ground.send("land", agents=flying)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        states = ground.states(flying)
-        if all(s in ("LANDED", "FAULT", None) for s in states.values()):
-            return
+    if flying:
+        log.info("landing agents %s", flying)
+        ground.send("land", agents=flying)
+    deadline = time.monotonic() + LAND_WAIT_S
+    up = _airborne(ground, flying)
+    while up and time.monotonic() < deadline:
         time.sleep(0.2)
+        up = _airborne(ground, flying)
+    dead = [i for i in ids if i not in alive and i in fleet.agent_proc]
+    for i in dead:  # its agent is gone: its vehicle's last report is all there is
+        st = ground.status.get(i, {})
+        if st.get("armed") or st.get("state") not in (None, "CONNECTING", "HEALTHY", "LANDED"):
+            up[i] = f"agent process gone, last reported {st.get('state')} " \
+                    f"{st.get('mode')}, armed {st.get('armed')}"
+    return up
+
+
+def _airborne(ground: Ground, ids: list[int]) -> dict[int, str]:
+    out = {}
+    with ground.lock:
+        status = {i: dict(ground.status.get(i, {})) for i in ids}
+    for i in ids:
+        st = status[i]
+        state, armed = st.get("state"), st.get("armed")
+        if state == "LANDED" or (state == "FAULT" and armed is False):
+            continue
+        z = (st.get("pos_enu_m") or [None] * 3)[2]
+        out[i] = f"{state}, {st.get('mode')}, armed {armed}" + \
+            (f", {z:.1f} m up" if isinstance(z, int | float) else "")
+    return out

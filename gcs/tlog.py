@@ -40,8 +40,9 @@ def mavlink_frames(data: bytes):
 
 # what the ground asks of each vehicle's GCS link (PX4 sends ATTITUDE and GLOBAL_POSITION_INT
 # at 50 Hz there by default, LOCAL_POSITION_NED at 10): the tlog is for looking back, and the
-# agents' own 50 Hz beacons are in run.rrd; 5 Hz here, LOCAL_POSITION_NED off (-1)
-GCS_STREAM_HZ = {30: 5.0, 33: 5.0, 32: -1.0}  # ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION
+# agents' own 50 Hz beacons are in run.rrd; 5 Hz here, and off (-1) what repeats them:
+# LOCAL_POSITION_NED, VFR_HUD (4 Hz: speeds, heading, altitude, climb) and ALTITUDE
+GCS_STREAM_HZ = {30: 5.0, 33: 5.0, 32: -1.0, 74: -1.0, 141: -1.0}
 DRAIN_S = 0.05  # the socket is read this often, everything waiting at once
 # Linux: the kernel's arrival time of each datagram (SO_TIMESTAMPNS = SCM_TIMESTAMPNS = 35, a
 # struct timespec; Python's socket module does not name it)

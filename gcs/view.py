@@ -16,7 +16,7 @@ from gcs.ground import Ground
 def fleet_table(cfg: FleetConfig, ground: Ground, t0: float | None) -> Table:
     with ground.lock:
         status = {i: dict(ground.status.get(i, {})) for i in cfg.ids}
-        beacons = dict(ground.beacons)
+    beacons = ground.beacons
     err = None
     if len(beacons) == len(cfg.ids):
         qv = np.array([beacons[i].pos_enu_m for i in cfg.ids]) + cfg.offsets_enu_m()

@@ -184,6 +184,33 @@ def test_ctrl_c_mid_formation_lands_the_fleet_and_leaves_nothing_running(tmp_pat
     assert os.path.exists(out / "metrics.json")
 
 
+def test_an_operators_hold_then_land_is_the_outcome_and_every_vehicle_is_down(tmp_path) -> None:
+    """`gcs hold RUN` from another terminal mid-formation stops the mission (the launcher no
+    longer waits for a formation that cannot come, and says how to go on); `gcs land RUN`
+    then lands the fleet; the launcher waits until every vehicle is landed and disarmed and
+    exits 3, the operator's outcome, with both commands in its result."""
+    out = tmp_path / "run"
+    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out, "--no-dashboard")
+    _wait_for_formation(out)
+    time.sleep(1.0)
+    for cmd in ("hold", "land"):
+        p = subprocess.run([sys.executable, "-m", "gcs.cli", cmd, str(out)],
+                           capture_output=True, text=True, timeout=30, cwd=ROOT)
+        assert p.returncode == 0, p.stdout + p.stderr
+        assert p.stdout.count(f"{cmd} ok") == 3
+        time.sleep(3.0)
+    _, err = launcher.communicate(timeout=150)
+    result = (out / "result.txt").read_text()
+    assert launcher.returncode == 3, err[-2000:]
+    assert "operator hold" in result and "operator land" in result, result
+    assert "not landed" not in result
+    assert "gcs land" in err  # the launcher said how to go on from the hold
+    host_log = (out / "logs" / "agents-1.log").read_text()
+    for i in (1, 2, 3):
+        assert f"agent {i}: LANDING -> LANDED" in host_log
+    assert _children_gone(_descendants_of_run(out))
+
+
 def _busy() -> subprocess.Popen:
     """A process that keeps one core busy at normal priority."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -10,7 +9,7 @@ import pytest
 from conftest import CONFIGS
 
 from agents.config import load
-from agents.wire import Lifecycle, StateBeacon
+from agents.wire import Lifecycle, StateBeacon, decode_states, encode_state
 from gcs.launch import MissionFailed, live_metrics
 
 T0 = 1_000_000.0
@@ -35,7 +34,23 @@ def _beacons(cfg, seconds: float = 4.0, rate_hz: float = 50.0):
 
 
 def _ground(track):
-    return SimpleNamespace(lock=threading.Lock(), track=track)
+    """A stand-in for `Ground`: its beacon records, as the wire carries them."""
+    rec, bad = decode_states([encode_state(b) for b in track], [b.agent_id for b in track])
+    assert bad == 0
+    return SimpleNamespace(track_records=lambda: rec)
+
+
+def test_a_beacon_stamped_far_ahead_neither_stretches_nor_crashes_the_metrics() -> None:
+    """One beacon stamped a day ahead (a forged or broken clock) once made the 20 ms grid too
+    big to allocate, and the launcher's last duties failed with it: the metrics ignore
+    stamps ahead of this machine's clock."""
+    cfg = load(CONFIGS / "paper_predefined_live.yaml")
+    track = _beacons(cfg)
+    bad = track[-1]
+    track.append(StateBeacon(bad.agent_id, bad.seq + 1, T0 + 86400.0 * 365 * 100,
+                             Lifecycle.FORMATION, bad.pos_enu_m, bad.vel_enu_m_s, bad.qv_enu_m))
+    m = live_metrics(cfg, _ground(track), T0)
+    assert m["duration_s"] == pytest.approx(4.0 - 1 / 50, abs=0.03)
 
 
 def test_speed_and_accel_are_of_the_commands_not_of_position_jumps() -> None:

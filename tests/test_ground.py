@@ -1,0 +1,67 @@
+"""`gcs.ground.Ground` on a real Zenoh session: what it believes of the fleet, and what it keeps."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from agents.wire import Lifecycle, StateBeacon, ack_key, batch_key, encode_state
+from gcs import ground as groundmod
+from gcs.ground import Ground, free_tcp_port, session
+
+
+def _beacon(aid: int, seq: int, stamp: float) -> StateBeacon:
+    p = np.array([aid, seq * 0.01, 2.0])
+    return StateBeacon(aid, seq, stamp, Lifecycle.FORMATION, p, np.zeros(3), p)
+
+
+def _wait(cond, timeout_s: float = 5.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def test_ground_keeps_checked_beacons_in_a_bounded_track(monkeypatch) -> None:
+    """Batches decoded in bulk: an impersonating record (an id its key does not name), a
+    garbled one and one stamped a day ahead are dropped and counted, never believed; the
+    newest beacon per agent is kept, the track holds at most TRACK_MAX_RECORDS (then the
+    oldest go), and a non-dict acknowledgement is ignored."""
+    monkeypatch.setattr(groundmod, "TRACK_MAX_RECORDS", 40)
+    port = free_tcp_port()
+    router = session(mode="peer", listen=[f"tcp/127.0.0.1:{port}"])
+    client = session(mode="peer", connect=[f"tcp/127.0.0.1:{port}"])
+    g = Ground("f", router)
+    try:
+        time.sleep(0.5)  # the sessions meet
+        pub = client.declare_publisher(batch_key("f", [1, 2]))
+        now = time.time()
+        for k in range(30):
+            pub.put(encode_state(_beacon(1, k, now + 0.02 * k)) +
+                    encode_state(_beacon(2, k, now + 0.02 * k)))
+        forged = bytearray(encode_state(_beacon(1, 99, now + 1.0)))
+        forged[10] ^= 0xFF  # garbled: the checksum fails
+        pub.put(bytes(forged) + encode_state(_beacon(3, 99, now + 1.0)) +  # 3: not in the key
+                encode_state(_beacon(2, 100, now + 86400.0)))  # a day ahead
+        client.put(ack_key("f", 1), json.dumps([1, 2, 3]))  # not a dict
+        client.put(ack_key("f", 1), json.dumps({"id": "x", "ok": True}))
+        assert _wait(lambda: g.dropped >= 3 and len(g.acks_for("x")) == 1)
+        b = g.beacons
+        assert set(b) == {1, 2} and b[1].seq == 29 and b[2].seq == 29
+        assert g.beacons[1] is b[1]  # converted once, while unchanged
+        np.testing.assert_allclose(g.latest_positions([1, 2]), [[1, 0.29, 2], [2, 0.29, 2]],
+                                   rtol=1e-6)
+        assert g.latest_positions([1, 2, 3]) is None
+        rec = g.track_records()
+        assert 40 <= rec.size < 40 + 2  # bounded: the oldest batches went
+        assert rec["seq"].max() == 29 and rec["seq"].min() >= 30 - 21
+        assert g.dropped == 3
+        assert all(isinstance(a, dict) for a in g.acks)
+    finally:
+        g.close()
+        client.close()
+        router.close()
