@@ -91,18 +91,29 @@ def stale_excess_age(pos: np.ndarray, others: np.ndarray, ages: np.ndarray,
     return np.where(near, a - NOMINAL_DATA_AGE_S, 0.0).max(axis=1, initial=0.0).clip(0.0)
 
 
-class AgeEnvelope:
-    """The data age `age_speed_cap` is given: the period's age at once when it rises, and
-    down at most 1 s per second of time when it falls (a peak hold), so that the cap drops
-    as soon as data goes stale and comes back smoothly, not on every fresh datagram."""
+class StaleGuard(NamedTuple):
+    """`age_speed_cap` for a fleet's config, stepped for many agents at once: the age is held
+    at its peak and comes down at most 1 s per second of time, so that the cap drops as soon
+    as data goes stale and comes back smoothly, not on every fresh datagram."""
 
-    def __init__(self, n: int = 1):
-        self.value = np.zeros(n)
+    margin_m: float
+    speed_bound_m_s: float
+    sensing_range_m: float
+    drift_s: float
 
-    def update(self, excess_age_s, dt_s: float) -> np.ndarray:
-        a = np.maximum(np.asarray(excess_age_s, float), 0.0)
-        self.value = np.maximum(a, self.value - max(dt_s, 0.0))
-        return self.value
+    @classmethod
+    def of(cls, cfg, params, drift_s: float) -> StaleGuard:
+        return cls(avoidance_margin(cfg), speed_bound_of(params), params.sensing_range_m,
+                   drift_s)
+
+    def step(self, pos: np.ndarray, others: np.ndarray, ages: np.ndarray, held: np.ndarray,
+             dt_s) -> tuple[np.ndarray, np.ndarray]:
+        """(the held excess ages (N,), the speed caps (N,)) from pos (N,3), others (N,M,3),
+        ages (N,M) (inf: no agent) and the previous held ages (N,) `dt_s` ago."""
+        excess = stale_excess_age(pos, others, ages, self.sensing_range_m,
+                                  self.speed_bound_m_s, self.drift_s)
+        held = np.maximum(excess, held - np.maximum(dt_s, 0.0))
+        return held, age_speed_cap(held, self.margin_m)
 
 
 class FormationInputs(NamedTuple):
@@ -118,7 +129,9 @@ class FormationInputs(NamedTuple):
     other_keys: np.ndarray  # (M,)
     self_key: int
     gate: float  # formation gain factor: 0 paused, else `degrade_scale`
-    speed_cap: float = np.inf  # m/s on the whole command (`age_speed_cap`)
+    pos: np.ndarray | None = None  # (3,) own position, for `StaleGuard`
+    other_ages: np.ndarray | None = None  # (M,) s, the age of each of `others`' data
+    loop_dt: float = 0.0  # s since the agent's last period
 
 
 def solve_formation(agents: list[AgentRuntime]) -> None:
@@ -147,11 +160,21 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         chosen = lead.attention.attend(seen, op, ok, keys,
                                        np.array([i.self_key for i in ins], np.int64))
         gate = np.array([i.gate for i in ins])
-        cap = np.array([i.speed_cap for i in ins])
+        cap = None
+        if ins[0].pos is not None:  # stale data about others caps the speed (StaleGuard)
+            ages = np.full((n, m), np.inf)
+            for r, i in enumerate(ins):
+                ages[r, :len(i.others)] = i.other_ages
+            held, cap = lead.stale_guard.step(
+                np.array([i.pos for i in ins]), op, ages,
+                np.array([a.age_held for a in group]), np.array([i.loop_dt for i in ins]))
+            for a, hr, cr in zip(group, held.tolist(), cap.tolist(), strict=True):
+                a.age_held, a.speed_cap = hr, cr
+            if not np.isfinite(cap).any():
+                cap = None
         t = ins[0].t_s  # the period's time (the group's agents read it within a period)
         state, out = control_step(lead.params, stack_states([a.ctrl for a in group]), t, qv,
-                                  nb, wt, chosen, gate,
-                                  speed_cap=cap if np.isfinite(cap).any() else None)
+                                  nb, wt, chosen, gate, speed_cap=cap)
         for a, st, u, h in zip(group, split_state(state, n), out.u, out.h, strict=True):
             a.ctrl = st
             a.complete(u, float(h))

@@ -49,16 +49,7 @@ from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention
-from agents.formation import (
-    AgeEnvelope,
-    FormationInputs,
-    age_speed_cap,
-    avoidance_margin,
-    degrade_scale,
-    solve_formation,
-    speed_bound_of,
-    stale_excess_age,
-)
+from agents.formation import FormationInputs, StaleGuard, degrade_scale, solve_formation
 from agents.landing import LAND_CLEAR_TIMEOUT_S, Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
@@ -125,10 +116,10 @@ class AgentRuntime(Landing):
         self.stalled_m = -1e9  # when our own loop last stalled for STALL_S or more
         self.land_asked_m = -1e9
         self.scale = 1.0  # this period's formation gain factor (degrade_scale)
-        self.speed_cap = math.inf  # this period's cap on the command (age_speed_cap), m/s
-        self._age_env = AgeEnvelope(1)
-        self._margin_m = avoidance_margin(cfg)
-        self._speed_bound = speed_bound_of(self.params)
+        # the cap on the command from stale data about others (StaleGuard; set by
+        # solve_formation), m/s, and the held age it comes from
+        self.speed_cap, self.age_held = math.inf, 0.0
+        self.stale_guard = StaleGuard.of(cfg, self.params, SILENT_DRIFT_S)
         self.exiting: str | None = None  # "land" | "hold" once stopping
         self.exit_since_m = 0.0
         self.paused_by: list[int] = []
@@ -412,12 +403,7 @@ class AgentRuntime(Landing):
         self.scale = degrade_scale(oldest, self.loop_dt, self.period)
         op, keys, op_age = self._others(latest, now_m)
         pos = tel.pos_enu_m[None, :]
-        # stale data about another agent nearby caps the whole command, avoidance included
-        excess = stale_excess_age(pos, op[None], op_age[None], self.params.sensing_range_m,
-                                  self._speed_bound, SILENT_DRIFT_S)
-        self.speed_cap = float(age_speed_cap(self._age_env.update(excess, self.loop_dt),
-                                             self._margin_m)[0])
-        capped = self.speed_cap < self._speed_bound
+        capped = self.speed_cap < self.stale_guard.speed_bound_m_s  # as of the last period
         # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
         # DEGRADED_OFF; said in the log at most every DEGRADED_LOG_S
         if (self.scale < DEGRADED_ON or capped) and not self.flags & FLAG_DEGRADED:
@@ -440,7 +426,8 @@ class AgentRuntime(Landing):
         return FormationInputs(self.t0 or now_w, t, qv[0], nb[0], wt[0],
                                self._seen_self(tel, now_m), op, keys,
                                self.key_of[self.agent_id],
-                               0.0 if (paused or self.static) else self.scale, self.speed_cap)
+                               0.0 if (paused or self.static) else self.scale,
+                               tel.pos_enu_m, op_age, self.loop_dt)
 
     def _seen_self(self, tel, now_m: float) -> np.ndarray:
         """Our position as avoidance judges it: where our velocity takes us over the age of

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,14 +23,7 @@ from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
-from agents.formation import (
-    AgeEnvelope,
-    age_speed_cap,
-    avoidance_margin,
-    degrade_scale,
-    speed_bound_of,
-    stale_excess_age,
-)
+from agents.formation import StaleGuard, degrade_scale
 from agents.runtime import SILENT_DRIFT_S
 from sitl_mock.dynamics import make_dynamics
 from sitl_mock.noise import EstimateNoise
@@ -232,7 +224,7 @@ def simulate(
     period = ctrl_every * dt
     rng = np.random.default_rng(stress.seed) if stress is not None else None
     hist = _History(STRESS_MAX_AGE_S + 0.1, dt) if stress is not None else None
-    guard = _AgeGuard(AgeEnvelope(n), avoidance_margin(cfg), speed_bound_of(params)) \
+    guard = _Guard(StaleGuard.of(cfg, params, SILENT_DRIFT_S), np.zeros(n)) \
         if stress is not None and stress.degrade else None
     next_ctrl, last_ctrl = 0.0, -period
     for step in range(n_steps + 1):
@@ -283,10 +275,10 @@ def simulate(
                      q_est=None if rec_e is None else rec_e[:r])
 
 
-class _AgeGuard(NamedTuple):
-    envelope: AgeEnvelope
-    margin_m: float
-    speed_bound_m_s: float
+@dataclass
+class _Guard:
+    stale: StaleGuard
+    held: FloatArray  # (N,) each agent's held excess age
 
 
 def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, rng, stress,
@@ -316,9 +308,8 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
                          for a in oldest])
     cap = None
     if guard is not None:  # the live agents' speed cap on stale data (AgentRuntime._formation)
-        excess = stale_excess_age(pos, other, age[off].reshape(n, n - 1),
-                                  params.sensing_range_m, guard.speed_bound_m_s, SILENT_DRIFT_S)
-        cap = age_speed_cap(guard.envelope.update(excess, loop_dt), guard.margin_m)
+        guard.held, cap = guard.stale.step(pos, other, age[off].reshape(n, n - 1), guard.held,
+                                           loop_dt)
     ctrl, out = control_step(params, ctrl, t, qv_self, qv_nbrs, nbr_w, chosen, gate,
                              speed_cap=cap)
     return ctrl, out.u, out.h

@@ -318,10 +318,11 @@ def test_the_stale_data_speed_cap() -> None:
     count are of agents that could be within sensing range, a silent one counting at most
     its drift time and not at all once it must be holding; the envelope drops at once and
     recovers at 1 s per s."""
+    from agents.assemble import control_params
     from agents.formation import (
         HELD_AFTER_S,
         NOMINAL_DATA_AGE_S,
-        AgeEnvelope,
+        StaleGuard,
         age_speed_cap,
         avoidance_margin,
         stale_excess_age,
@@ -342,10 +343,15 @@ def test_the_stale_data_speed_cap() -> None:
         0.9 - NOMINAL_DATA_AGE_S)  # at 12 m/s it could be here
     silent = stale_excess_age(pos, others[:, 3:], np.array([[2.0]]), 3.0, 3.0, drift_s=1.0)
     assert silent[0] == pytest.approx(1.0 - NOMINAL_DATA_AGE_S)
-    env = AgeEnvelope(1)
-    assert env.update([0.5], 0.02)[0] == 0.5
-    assert env.update([0.0], 0.1)[0] == pytest.approx(0.4)
-    assert env.update([0.45], 0.02)[0] == 0.45
+    # the guard holds the age's peak and lets it down at 1 s per s
+    guard = StaleGuard.of(cfg, control_params(cfg), 1.0)
+    near = np.array([[[1.0, 0, 0]]])
+    held, cap = guard.step(pos, near, np.array([[0.6]]), np.zeros(1), 0.02)
+    assert held[0] == pytest.approx(0.5) and cap[0] == pytest.approx(guard.margin_m / 1.0)
+    held, cap = guard.step(pos, near, np.array([[0.05]]), held, 0.1)
+    assert held[0] == pytest.approx(0.4)
+    held, cap = guard.step(pos, near, np.array([[0.05]]), held, 1.0)
+    assert held[0] == 0.0 and np.isinf(cap[0])
 
 
 def test_stress_arguments_are_checked() -> None:
