@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import secrets
 import signal
@@ -415,7 +416,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                     metrics = None
             land_at = land_at or time.time()
             if not (no_land and code == EXIT_OK):
-                up = _land_all(ground, fleet, ids)
+                up = _land_all(ground, fleet, ids, recorder,
+                               {a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids})
                 if up:
                     not_down = "; ".join(f"agent {i}: {w}" for i, w in up.items())
                     log.error("NOT LANDED after %g s: %s — take these vehicles over",
@@ -494,10 +496,13 @@ def _held(ground: Ground, fleet: Fleet, ids: list[int], tick, why: str, out: Pat
         time.sleep(0.1)
 
 
-def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> dict[int, str]:
+def _land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorder | None = None,
+              system_ids: dict[int, int] | None = None) -> dict[int, str]:
     """Land whatever is flying and wait, at most LAND_WAIT_S, until every vehicle is landed
-    and disarmed. Returns the ones that are not, each with what is known of it (state, mode,
-    height): an agent in FAULT no longer commands its vehicle, so only its report counts."""
+    and disarmed. A vehicle whose agent process is gone (its PX4 holds on offboard loss) is
+    landed by the ground itself, over its GCS link (`recorder`), and judged by that link's
+    heartbeats. Returns the vehicles that are not down, each with what is known of it (state,
+    mode, height, or the link's armed flag)."""
     alive = [i for i in ids if i in fleet.agent_proc and
              fleet.procs[fleet.agent_proc[i]].poll() is None]
     flying = [i for i, s in ground.states(alive).items()
@@ -505,17 +510,27 @@ def _land_all(ground: Ground, fleet: Fleet, ids: list[int]) -> dict[int, str]:
     if flying:
         log.info("landing agents %s", flying)
         ground.send("land", agents=flying)
-    deadline = time.monotonic() + LAND_WAIT_S
-    up = _airborne(ground, flying)
-    while up and time.monotonic() < deadline:
-        time.sleep(0.2)
+    orphans = {}  # agent id -> system id of a vehicle still armed whose agent is gone
+    if recorder is not None and system_ids:
+        orphans = {i: system_ids[i] for i in ids if i not in alive and i in fleet.agent_proc
+                   and recorder.armed.get(system_ids[i])}
+    if orphans:
+        log.warning("landing over the GCS link the vehicles of agents %s (their agents are "
+                    "gone)", sorted(orphans))
+    deadline, asked = time.monotonic() + LAND_WAIT_S, -math.inf
+    while True:
         up = _airborne(ground, flying)
-    dead = [i for i in ids if i not in alive and i in fleet.agent_proc]
-    for i in dead:  # its agent is gone: its vehicle's last report is all there is
-        st = ground.status.get(i, {})
-        if st.get("armed") or st.get("state") not in (None, "CONNECTING", "HEALTHY", "LANDED"):
-            up[i] = f"agent process gone, last reported {st.get('state')} " \
-                    f"{st.get('mode')}, armed {st.get('armed')}"
+        for i, sysid in orphans.items():
+            if recorder.armed.get(sysid):
+                up[i] = f"agent process gone; vehicle {sysid} armed (GCS link), landing it"
+        if not up or time.monotonic() >= deadline:
+            break
+        if orphans and time.monotonic() - asked >= 2.0:  # asked again: a datagram can be lost
+            asked = time.monotonic()
+            for i, sysid in orphans.items():
+                if recorder.armed.get(sysid):
+                    recorder.land(sysid)
+        time.sleep(0.2)
     return up
 
 

@@ -72,6 +72,8 @@ class TlogRecorder:
         self._enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
         self._stop = False
         self.modes: dict[int, int] = {}
+        self.armed: dict[int, bool] = {}  # from each vehicle's HEARTBEAT on its GCS link
+        self._addr: dict[int, object] = {}  # where each vehicle's GCS link speaks from
         self.left_offboard: list[tuple[float, int, int]] = []  # (wall s, system id, mode)
         self._asked: dict[int, float] = {}
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -123,13 +125,30 @@ class TlogRecorder:
                 path = self.out_dir / f"vehicle-{sysid}.tlog"
                 f = self.files[sysid] = open(path, "wb")  # closed in close()
             f.write(stamp + frame)
-            if msgid == 0:  # HEARTBEAT: custom_mode is the first field
-                mode = int.from_bytes(bytes(payload[:4]).ljust(4, b"\0"), "little")
+            if msgid == 0:  # HEARTBEAT: custom_mode (uint32), type, autopilot, base_mode
+                hb = bytes(payload[:9]).ljust(9, b"\0")  # MAVLink 2 cuts trailing zeros
+                mode = int.from_bytes(hb[:4], "little")
+                self.armed[sysid] = bool(hb[6] & 128)
+                self._addr[sysid] = addr
                 old = self.modes.get(sysid)
                 if old is not None and (old >> 16) & 0xFF == 6 and (mode >> 16) & 0xFF != 6:
                     self.left_offboard.append((arrived_s, sysid, mode))
                 self.modes[sysid] = mode
                 self._ask_rates(sysid, addr)
+
+    def land(self, sysid: int) -> bool:
+        """MAV_CMD_NAV_LAND to vehicle `sysid` over its GCS link — the ground's own way to a
+        vehicle whose agent is gone. False if that vehicle has not been heard."""
+        addr = self._addr.get(sysid)
+        if addr is None:
+            return False
+        nan = float("nan")
+        m = self._enc.command_long_encode(sysid, 1, 21, 0, nan, nan, nan, nan, nan, nan, nan)
+        try:
+            self.sock.sendto(m.pack(self._enc), addr)
+        except OSError:
+            return False
+        return True
 
     def close(self) -> None:
         self._stop = True

@@ -145,11 +145,18 @@ def test_an_agent_crash_fails_the_run_and_lands_the_rest(tmp_path) -> None:
               and "--id" in (p.info["cmdline"] or []) and p.info["cmdline"][-1] == "2"]
     assert victim
     victim[0].kill()
-    _, err = launcher.communicate(timeout=120)
+    _, err = launcher.communicate(timeout=150)
+    result = (out / "result.txt").read_text()
     assert launcher.returncode == 1
-    assert "process died: agent 2" in err + (out / "result.txt").read_text()
+    assert "process died: agent 2" in err + result
     for i in (1, 3):
-        assert "LANDING -> LANDED" in (out / "logs" / f"agent-{i}.log").read_text()
+        log = (out / "logs" / f"agent-{i}.log").read_text()
+        assert "LANDING -> LANDED" in log
+        assert "AUTO.RTL" not in log  # landed where it was, never through a return home
+    # agent 2's vehicle, holding on offboard loss, was landed by the ground over its GCS
+    # link and seen disarmed there: no vehicle is left in the air
+    assert "landing over the GCS link the vehicles of agents [2]" in err
+    assert "not landed" not in result, result
     assert _children_gone(_descendants_of_run(out))
 
 
