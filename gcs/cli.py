@@ -5,7 +5,7 @@
                              [--monte-carlo N --seed S --jobs J [--noise [--keep-start]]]
     gcs check CONFIG
     gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land]
-    gcs status | hold | land | abort CONFIG [--connect ENDPOINT] [--agents ID ...]
+    gcs status | hold | land | abort [RUN_DIR | CONFIG] [--connect ENDPOINT] [--agents ID ...]
 
 Exit codes: 0 done, 1 a run that could not complete, 2 bad usage or an invalid config,
 130 interrupted (the fleet was landed first).
@@ -89,7 +89,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="no Rerun dashboard and no DIR/run.rrd")
 
     d = sub.add_parser("dashboard", help="the fleet live in Rerun (attach to a running fleet)")
-    d.add_argument("config", type=Path, help="the launch's run directory (or a config)")
+    d.add_argument("config", type=Path, nargs="?", help="the launch's run directory, or a "
+                   "fleet file (its running launch); none: the one launch that runs")
     d.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the launcher's, "
                    "tcp/127.0.0.1:7447, or the config's bus.connect)")
     d.add_argument("--rrd", type=Path, help="also record to this .rrd file "
@@ -113,8 +114,8 @@ def _parser() -> argparse.ArgumentParser:
     for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
                        ("land", "land the fleet"), ("abort", "abort: land now")):
         cp = sub.add_parser(name, help=what)
-        cp.add_argument("config", type=Path, help="the launch's run directory (or its "
-                        "config.yaml; another config reaches only an unlaunched fleet)")
+        cp.add_argument("config", type=Path, nargs="?", help="the launch's run directory, or "
+                        "a fleet file (its running launch); none: the one launch that runs")
         cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
                         "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
         cp.add_argument("--agents", type=int, nargs="+", help="only these agents")
@@ -128,6 +129,37 @@ def _viewer_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--web-port", type=int, help="port of the web viewer (default: 9090 or free)")
     p.add_argument("--grpc-port", type=int,
                    help="port of the viewer's data stream (default: 9876 or free)")
+
+
+def _find_launch(args: argparse.Namespace) -> str | None:
+    """No run directory given: the running launch (`gcs.state`) — the only one, or the one
+    of the fleet file given — as args.config; an error line if there is none or several."""
+    from gcs import state
+
+    if args.config is None:
+        found = state.running()
+        if not found:
+            return ("no running launch found (none registered in "
+                    f"{state.state_dir()}): give its run directory, e.g. gcs {args.command} "
+                    "runs/<fleet>-<time>")
+        if len(found) > 1:
+            return ("several launches run: give one run directory — " +
+                    ", ".join(e["run_dir"] for e in found))
+        args.config = Path(found[0]["run_dir"])
+        return None
+    if args.connect or Path(args.config).is_dir():
+        return None
+    try:  # a fleet file: the launch of that fleet, if one runs
+        fleet = load(args.config).fleet.name
+    except ConfigError:
+        return None  # said when the config is loaded
+    found = state.running(fleet)
+    if len(found) == 1:
+        args.config = Path(found[0]["run_dir"])
+    elif len(found) > 1:
+        return (f"several launches of fleet {fleet!r} run: give one run directory — " +
+                ", ".join(e["run_dir"] for e in found))
+    return None
 
 
 def _run_directory(args: argparse.Namespace) -> None:
@@ -149,6 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "px4-sitl":
         return _px4_sitl(args, console)
     if args.command in ("dashboard", "status", "hold", "land", "abort"):
+        problem = _find_launch(args)
+        if problem:
+            console.print(f"[red]{problem}[/]", highlight=False)
+            return EXIT_FAILED
         _run_directory(args)
     try:
         cfg = load(args.config)

@@ -33,6 +33,7 @@ import zenoh
 
 from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig, load
+from gcs import state
 from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.metrics import formation_error, run_metrics
 from gcs.portclaim import PortClaims
@@ -317,6 +318,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         zs.close()
         raise
     fleet = Fleet()
+    # found by `gcs status | hold | land | abort | dashboard` without the run directory
+    registered = state.register(cfg.fleet.name, out, endpoint, namespace)
+    log.info("bus %s (namespace %s); from another terminal: gcs status %s", endpoint,
+             namespace, out)
     interrupted: list[int] = []
     old = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))
     old_term = signal.signal(signal.SIGTERM, lambda *_: interrupted.append(1))
@@ -434,6 +439,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
                                                              allow_nan=False) + "\n")
         finally:
+            state.unregister(registered)
             fleet.stop()
             recorder.close()
             ground.close()
@@ -527,7 +533,7 @@ def _land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecord
             break
         if orphans and time.monotonic() - asked >= 2.0:  # asked again: a datagram can be lost
             asked = time.monotonic()
-            for i, sysid in orphans.items():
+            for sysid in orphans.values():
                 if recorder.armed.get(sysid):
                     recorder.land(sysid)
         time.sleep(0.2)

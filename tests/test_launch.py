@@ -119,10 +119,10 @@ def test_a_vehicle_that_never_becomes_healthy_is_named(tmp_path) -> None:
     assert _children_gone(_descendants_of_run(out))
 
 
-def _start_launch(config: Path, out: Path, *extra: str) -> subprocess.Popen:
+def _start_launch(config: Path, out: Path, *extra: str, env=None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "gcs.cli", "launch", str(config),
                              "--headless", "--out", str(out), *extra], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
 
 
 def _wait_for_formation(out: Path, timeout: float = 90) -> None:
@@ -195,18 +195,25 @@ def test_an_operators_hold_then_land_is_the_outcome_and_every_vehicle_is_down(tm
     """`gcs hold RUN` from another terminal mid-formation stops the mission (the launcher no
     longer waits for a formation that cannot come, and says how to go on); `gcs land RUN`
     then lands the fleet; the launcher waits until every vehicle is landed and disarmed and
-    exits 3, the operator's outcome, with both commands in its result."""
+    exits 3, the operator's outcome, with both commands in its result. The commands find the
+    launch without its run directory (the per-user registry, `gcs.state`): `gcs hold` with no
+    argument, `gcs land FLEET.yaml` by the fleet's name; once it has ended, nothing is found."""
     out = tmp_path / "run"
-    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out, "--no-dashboard")
+    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")}  # this test's own registry
+    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out, "--no-dashboard", env=env)
     _wait_for_formation(out)
     time.sleep(1.0)
-    for cmd in ("hold", "land"):
-        p = subprocess.run([sys.executable, "-m", "gcs.cli", cmd, str(out)],
-                           capture_output=True, text=True, timeout=30, cwd=ROOT)
+    for cmd, where in (("hold", []), ("land", [str(CONFIGS / "triangle_live.yaml")])):
+        p = subprocess.run([sys.executable, "-m", "gcs.cli", cmd, *where],
+                           capture_output=True, text=True, timeout=30, cwd=ROOT, env=env)
         assert p.returncode == 0, p.stdout + p.stderr
         assert p.stdout.count(f"{cmd} ok") == 3
         time.sleep(3.0)
     _, err = launcher.communicate(timeout=150)
+    gone = subprocess.run([sys.executable, "-m", "gcs.cli", "status"], capture_output=True,
+                          text=True, timeout=30, cwd=ROOT, env=env)
+    assert gone.returncode == 1 and "no running launch found" in gone.stderr, gone.stderr
+    assert "Traceback" not in gone.stderr
     result = (out / "result.txt").read_text()
     assert launcher.returncode == 3, err[-2000:]
     assert "operator hold" in result and "operator land" in result, result
