@@ -28,7 +28,8 @@ def _pid(path: Path) -> int | None:
         return -1  # unreadable: never taken over
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether process `pid` runs (a negative pid: an unknown owner, taken to run)."""
     if pid <= 0:
         return pid < 0
     try:
@@ -67,7 +68,7 @@ class PortClaims:
                     os.link(mine, path)
                 except FileExistsError:
                     pid = _pid(path)
-                    if pid is not None and (pid == os.getpid() or _alive(pid)):
+                    if pid is not None and (pid == os.getpid() or process_alive(pid)):
                         return False
                     if pid is not None and not self._bury(path, pid):
                         return False

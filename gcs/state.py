@@ -15,6 +15,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from gcs.portclaim import process_alive
+
 
 def state_dir() -> Path:
     base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
@@ -46,16 +48,6 @@ def unregister(path: Path | None) -> None:
             pass
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def running(fleet: str | None = None) -> list[dict[str, Any]]:
     """The running launches (of `fleet`, if given), newest first."""
     out = []
@@ -70,7 +62,7 @@ def running(fleet: str | None = None) -> list[dict[str, Any]]:
             run_dir = Path(entry["run_dir"])
         except (OSError, ValueError, KeyError, TypeError):
             continue
-        if not _alive(pid) or not run_dir.is_dir():
+        if not process_alive(pid) or not run_dir.is_dir():
             unregister(f)  # its launcher is gone
             continue
         if fleet is None or entry.get("fleet") == fleet:
