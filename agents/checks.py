@@ -119,6 +119,14 @@ def _plan_problems(cfg: FleetConfig, starts: np.ndarray, radii: np.ndarray
     that would work."""
     out: list[tuple[str, str]] = []
     ids = cfg.ids
+    v = cfg.vehicles
+    last = v.instance_of(len(ids) - 1)
+    if v.backend == "px4_sitl" and last >= 10 and "{port}" in v.url:
+        out.append(("vehicles.first_instance",
+                    f"PX4 SITL sends the onboard link of every instance from 9 on to base_port "
+                    f"+ 9, so instances {min(last, 9)}..{last} would share one agent port: at "
+                    f"most 10 vehicles (instances 0..9) on one machine; this fleet needs "
+                    f"instances {v.first_instance}..{last}"))
     for i, (z, r) in enumerate(zip(starts[:, 2], radii, strict=True)):
         if z < r:
             out.append((f"agents[{i}].start_enu_m",

@@ -188,7 +188,8 @@ class VehiclesConfig(_Strict):
     backend: Literal["mock", "px4_sitl", "mavlink"] = "mock"
     link: Literal["pymavlink", "mavsdk"] = "pymavlink"
     # the agent listens here for its vehicle (PX4 SITL convention: 14540 + instance);
-    # {port} is replaced by base_port + instance (instances from 10 on share base_port + 9)
+    # {port} is replaced by base_port + instance (PX4 SITL sends instances from 9 on to
+    # base_port + 9, so at most 10 per machine; the mock gives every vehicle its own port)
     url: str = "udpin://127.0.0.1:{port}"
     base_port: int = Field(14540, ge=1, le=65535)
     first_instance: int = Field(0, ge=0)  # agents[k] flies instance first_instance + k
@@ -211,9 +212,13 @@ class VehiclesConfig(_Strict):
     def instance_of(self, index: int) -> int:
         return self.first_instance + index
 
+    def agent_port(self, instance: int) -> int:
+        """The port the vehicle of `instance` sends its onboard link to."""
+        return self.base_port + (instance if self.backend == "mock" else min(instance, 9))
+
     def url_for(self, index: int) -> str:
         inst = self.instance_of(index)
-        return self.url.format(port=self.base_port + min(inst, 9), instance=inst)
+        return self.url.format(port=self.agent_port(inst), instance=inst)
 
 
 class BusConfig(_Strict):

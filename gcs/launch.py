@@ -295,13 +295,16 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     if v.backend == "mock":
         # PX4 SITL's ports where free (the agents' 14540+i, the GCS 14550, the vehicles'
         # 14580+i and 18570+i), else free blocks elsewhere, so two fleets can run side by side
+        # (one agent port per vehicle, then the GCS port: 11 for up to 10 vehicles, as PX4)
+        m = max(n + v.first_instance, 10)
         base = v.base_port
         if "base_port" not in v.model_fields_set:
-            base = _free_udp_block(claims, 11, v.base_port)
-        m = max(n + v.first_instance, 10)
-        onboard = _free_udp_block(claims, m, 14580 if base == 14540 else base + 40)
-        gcs_vehicle = _free_udp_block(claims, m, 18570 if base == 14540 else onboard + m + 10)
-        gcs_port = base + 10
+            base = _free_udp_block(claims, m + 1, v.base_port)
+        onboard = _free_udp_block(claims, m, 14580 if base == 14540 and m == 10
+                                  else base + m + 30)
+        gcs_vehicle = _free_udp_block(claims, m, 18570 if base == 14540 and m == 10
+                                      else onboard + m + 10)
+        gcs_port = base + m
         data.setdefault("vehicles", {})["base_port"] = base
     used = out / "config.yaml"
     used.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -334,6 +337,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                  str(n), "--first-instance", str(v.first_instance),
                                  "--onboard-port", str(onboard), "--onboard-target", str(base),
                                  "--gcs-port", str(gcs_vehicle), "--gcs-target", str(gcs_port),
+                                 "--one-port-per-vehicle",
                                  "--boot-time", str(v.mock_boot_time_s),
                                  *([] if v.mock_noise_seed is None
                                    else ["--noise-seed", str(v.mock_noise_seed)])],

@@ -36,6 +36,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="seconds until preflight checks pass (PX4 SIH: 4–7)")
     p.add_argument("--onboard-port", type=int, default=14580)
     p.add_argument("--onboard-target", type=int, default=14540)
+    p.add_argument("--one-port-per-vehicle", action="store_true",
+                   help="every vehicle's onboard link to onboard-target + instance (PX4 SITL "
+                   "sends instances from 9 on to onboard-target + 9)")
     p.add_argument("--gcs-port", type=int, default=18570)
     p.add_argument("--gcs-target", type=int, default=14550)
     p.add_argument("--bind", default="127.0.0.1", help="address the vehicles' sockets bind")
@@ -103,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sitl-mock: --param {item!r}: want NAME=NUMBER", file=sys.stderr)
             return 2
     ports = Ports(args.onboard_port, args.onboard_target, args.gcs_port, args.gcs_target,
-                  args.bind, args.target_host)
+                  args.bind, args.target_host,
+                  target_cap=None if args.one_port_per_vehicle else 9)
     try:
         server = MockServer(spawns, datum, first_instance=args.first_instance, ports=ports,
                             dynamics=args.dynamics, boot_time_s=args.boot_time,

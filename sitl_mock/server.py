@@ -56,9 +56,13 @@ class Ports:
     gcs_target: int = 14550
     bind_host: str = "127.0.0.1"
     target_host: str = "127.0.0.1"
+    # PX4 SITL's convention: instances from 9 on send their onboard link to target + 9;
+    # None: every vehicle to its own port (`gcs launch` on the mock, for fleets over 10)
+    target_cap: int | None = 9
 
     def onboard(self, i: int) -> tuple[int, int]:
-        return self.onboard_port + i, self.onboard_target + min(i, 9)
+        k = i if self.target_cap is None else min(i, self.target_cap)
+        return self.onboard_port + i, self.onboard_target + k
 
     def gcs(self, i: int) -> tuple[int, int]:
         return self.gcs_port + i, self.gcs_target

@@ -529,6 +529,21 @@ def test_a_goto_speed_beyond_the_limits_is_refused():
         "control.velocity_limits.max_horizontal_m_s = 2 m/s: at most 2")]
 
 
+def test_more_than_ten_px4_sitl_instances_on_one_machine_are_refused():
+    """PX4 SITL sends the onboard link of instances 9 and up to one port (14549): the fleet's
+    agents could not each have their vehicle. The mock gives each its own port."""
+    d = base()
+    d["vehicles"] = {"backend": "px4_sitl", "first_instance": 5}  # 7 agents: instances 5..11
+    got = problems_of(d)
+    assert [p for p, _ in got] == ["vehicles.first_instance"]
+    assert "at most 10 vehicles (instances 0..9)" in got[0][1] and "5..11" in got[0][1]
+    from agents.checks import semantic_problems
+    from agents.config import FleetConfig
+
+    d["vehicles"] = {"backend": "mock", "first_instance": 5}
+    assert semantic_problems(FleetConfig.model_validate(d)) == []
+
+
 def test_check_refuses_an_impossible_plan_with_exit_2(tmp_path: Path):
     d = base()
     d["agents"][0]["start_enu_m"] = [5, -1, -3.0]

@@ -211,3 +211,36 @@ def test_the_agent_link_hears_only_the_streams_it_reads() -> None:
                "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE"}
     assert set(per_s) <= allowed, per_s
     assert sum(per_s.values()) < 60.0, per_s
+
+
+def test_fifteen_vehicles_of_one_mock_pair_with_their_fifteen_agent_links() -> None:
+    """Over 10 vehicles (PX4 SITL sends instances from 9 on to one port, 14549): the mock as
+    `gcs launch` runs it gives each vehicle its own agent port, the config's URL for the mock
+    names it, and every one of 15 agent links hears its own vehicle (system id) and only it;
+    `gcs check` refuses such a fleet on PX4 SITL, which cannot do it."""
+    from mockfleet import running_mock
+
+    from agents.config import VehiclesConfig
+    from agents.links.pymavlink_link import PymavlinkLink
+
+    n = 15
+    with running_mock(n, "--one-port-per-vehicle") as (ports, _proc):
+        vc = VehiclesConfig(backend="mock", base_port=ports.onboard_target)
+        assert len({vc.url_for(i) for i in range(n)}) == n
+        links = [PymavlinkLink(vc.url_for(i), (47.397742, 8.545594, 488.0), i + 1,
+                               position_hz=10.0) for i in range(n)]
+        try:
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline:
+                tels = [link.poll() for link in links]
+                if all(t.connected and t.last_position_s > 0 for t in tels):
+                    break
+                time.sleep(0.05)
+            assert [t.system_id for t in tels] == list(range(1, n + 1)), \
+                [(t.connected, t.system_id) for t in tels]
+            assert all(t.last_position_s > 0 for t in tels)
+        finally:
+            for link in links:
+                link.close()
+    px4 = VehiclesConfig(backend="px4_sitl")
+    assert px4.url_for(12) == px4.url_for(9)  # PX4's convention, kept for PX4
