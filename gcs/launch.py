@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import secrets
 import signal
@@ -37,36 +36,23 @@ from gcs import state
 from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.metrics import formation_error, run_metrics
 from gcs.portclaim import PortClaims
+from gcs.supervise import (
+    LAND_WAIT_S,
+    MissionFailed,
+    OperatorHold,
+    OperatorStop,
+    check_alive,
+    check_faults,
+    check_operator,
+    hold_until_told,
+    land_all,
+    wait_states,
+)
 from gcs.tlog import TlogRecorder
 
 log = logging.getLogger(__name__)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OPERATOR, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-LAND_WAIT_S = 60.0  # the launcher waits this long for every vehicle to be landed and disarmed
 STOP_TIMEOUT_S = 25.0  # agents land (side-step first) or hold before they exit
-
-
-class MissionFailed(RuntimeError):
-    """The mission cannot go on; the message says why."""
-
-
-class OperatorStop(Exception):
-    """An operator's `gcs land` or `gcs abort` (from another terminal) ended the mission."""
-
-
-class OperatorHold(Exception):
-    """An operator's `gcs hold`: the mission stops, the fleet hovers until told to land."""
-
-
-def _check_operator(ground: Ground) -> None:
-    """An operator's command, sent by someone else than this launcher, is a mission outcome."""
-    with ground.lock:
-        cmds, ground.operator[:] = list(ground.operator), []
-    for c in cmds:
-        who = c.get("agents") or "all"
-        if c["cmd"] in ("land", "abort"):
-            raise OperatorStop(f"operator {c['cmd']} (agents {who})")
-        if c["cmd"] == "hold":
-            raise OperatorHold(f"operator hold (agents {who})")
 
 
 @dataclass
@@ -133,44 +119,6 @@ def _free_udp_block(claims: PortClaims, count: int, start: int) -> int:
         return claims.udp_block(count, [start, *range(20000, 60000, 97)])
     except OSError:
         raise MissionFailed("no free block of UDP ports for the mock vehicles") from None
-
-
-def _wait(ground: Ground, ids: list[int], states: set[str], timeout_s: float, fleet: Fleet,
-          what: str, on_tick=None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        _check_alive(fleet)
-        now = ground.states(ids)
-        if all(s in states for s in now.values()):
-            return
-        _check_faults(ground, ids, what)
-        _check_operator(ground)
-        if on_tick:
-            on_tick()
-        time.sleep(0.1)
-    lagging = {i: s for i, s in ground.states(ids).items() if s not in states}
-    raise MissionFailed(f"{what}: not reached after {timeout_s:g} s by " + ", ".join(
-        f"agent {i} ({s or 'no status'})" for i, s in lagging.items()))
-
-
-def _check_faults(ground: Ground, ids: list[int], what: str) -> None:
-    """An agent in FAULT ends the mission (the fleet is then landed): say which and why."""
-    faults = {i: ground.status.get(i, {}).get("reason") for i, s in ground.states(ids).items()
-              if s == "FAULT"}
-    if faults:
-        raise MissionFailed(f"{what}: agent fault " + "; ".join(
-            f"agent {i}: {r}" for i, r in faults.items()))
-
-
-def _check_alive(fleet: Fleet) -> None:
-    dead = fleet.dead()
-    if any(n == "dashboard" for n, _ in dead) and not fleet.dashboard_lost:
-        fleet.dashboard_lost = True  # the flight goes on without it
-        log.warning("the dashboard stopped (exit %s); the fleet flies on, see logs/dashboard.log",
-                    fleet.procs["dashboard"].returncode)
-    dead = [(n, rc) for n, rc in dead if n != "dashboard"]
-    if dead:
-        raise MissionFailed("process died: " + ", ".join(f"{n} (exit {rc})" for n, rc in dead))
 
 
 def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
@@ -364,24 +312,24 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             if view:
                 view(ground, t0)
 
-        _wait(ground, ids, {"HEALTHY"}, v.health_timeout_s + 10, fleet,
+        wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + 10, fleet,
               "vehicles healthy", tick)
         ground.send("takeoff")
-        _wait(ground, ids, {"HOLD"}, 90, fleet, "takeoff", tick)
+        wait_states(ground, ids, {"HOLD"}, 90, fleet, "takeoff", tick)
         ground.send("goto_start")
-        _wait(ground, ids, {"READY"}, 90, fleet, "start positions", tick)
+        wait_states(ground, ids, {"READY"}, 90, fleet, "start positions", tick)
         t0 = time.time() + 2.0
         ground.send("start_formation", t0=t0)
-        _wait(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
+        wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
         tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
         limit = duration_s or ((tf or 20.0) * 2.0 + 10.0)
         tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
         settled_since = None
         while True:
             tick()
-            _check_alive(fleet)
-            _check_faults(ground, ids, "formation")
-            _check_operator(ground)
+            check_alive(fleet)
+            check_faults(ground, ids, "formation")
+            check_operator(ground)
             now = time.time() - t0
             err = _current_error(cfg, ground)
             if err is not None and err <= tol and now > 0:
@@ -411,7 +359,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     except OperatorHold as exc:
         code = EXIT_OPERATOR
         try:
-            reason = _held(ground, fleet, ids, tick, str(exc), out)
+            reason = hold_until_told(ground, fleet, ids, tick, str(exc), out)
         except KeyboardInterrupt:
             reason, code = f"{exc}, then interrupted", EXIT_INTERRUPTED
     except KeyboardInterrupt:
@@ -425,7 +373,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                     metrics = None
             land_at = land_at or time.time()
             if not (no_land and code == EXIT_OK):
-                up = _land_all(ground, fleet, ids, recorder,
+                up = land_all(ground, fleet, ids, recorder,
                                {a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids})
                 if up:
                     not_down = "; ".join(f"agent {i}: {w}" for i, w in up.items())
@@ -485,75 +433,3 @@ def _start_dashboard(fleet: Fleet, py: str, config: Path, endpoint: str, out: Pa
     log.warning("the dashboard did not report its web viewer's URL (see %s)", logf)
 
 
-def _held(ground: Ground, fleet: Fleet, ids: list[int], tick, why: str, out: Path) -> str:
-    """After an operator's hold: the fleet hovers, supervised (faults, processes), until the
-    operator lands or aborts it, or Ctrl-C (which lands it); returns the outcome."""
-    log.warning("%s: the mission is stopped and the fleet hovers; land it with `gcs land %s` "
-                "(or Ctrl-C here)", why, out)
-    while True:
-        _check_alive(fleet)
-        try:
-            _check_faults(ground, ids, "held")
-        except MissionFailed as exc:
-            return f"{why}, then {exc}"
-        try:
-            _check_operator(ground)
-        except OperatorStop as exc:
-            return f"{why}, then {exc}"
-        except OperatorHold:
-            pass
-        tick()
-        time.sleep(0.1)
-
-
-def _land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorder | None = None,
-              system_ids: dict[int, int] | None = None) -> dict[int, str]:
-    """Land whatever is flying and wait, at most LAND_WAIT_S, until every vehicle is landed
-    and disarmed. A vehicle whose agent process is gone (its PX4 holds on offboard loss) is
-    landed by the ground itself, over its GCS link (`recorder`), and judged by that link's
-    heartbeats. Returns the vehicles that are not down, each with what is known of it (state,
-    mode, height, or the link's armed flag)."""
-    alive = [i for i in ids if i in fleet.agent_proc and
-             fleet.procs[fleet.agent_proc[i]].poll() is None]
-    flying = [i for i, s in ground.states(alive).items()
-              if s not in (None, "CONNECTING", "HEALTHY", "LANDED")]
-    if flying:
-        log.info("landing agents %s", flying)
-        ground.send("land", agents=flying)
-    orphans = {}  # agent id -> system id of a vehicle still armed whose agent is gone
-    if recorder is not None and system_ids:
-        orphans = {i: system_ids[i] for i in ids if i not in alive and i in fleet.agent_proc
-                   and recorder.armed.get(system_ids[i])}
-    if orphans:
-        log.warning("landing over the GCS link the vehicles of agents %s (their agents are "
-                    "gone)", sorted(orphans))
-    deadline, asked = time.monotonic() + LAND_WAIT_S, -math.inf
-    while True:
-        up = _airborne(ground, flying)
-        for i, sysid in orphans.items():
-            if recorder.armed.get(sysid):
-                up[i] = f"agent process gone; vehicle {sysid} armed (GCS link), landing it"
-        if not up or time.monotonic() >= deadline:
-            break
-        if orphans and time.monotonic() - asked >= 2.0:  # asked again: a datagram can be lost
-            asked = time.monotonic()
-            for sysid in orphans.values():
-                if recorder.armed.get(sysid):
-                    recorder.land(sysid)
-        time.sleep(0.2)
-    return up
-
-
-def _airborne(ground: Ground, ids: list[int]) -> dict[int, str]:
-    out = {}
-    with ground.lock:
-        status = {i: dict(ground.status.get(i, {})) for i in ids}
-    for i in ids:
-        st = status[i]
-        state, armed = st.get("state"), st.get("armed")
-        if state == "LANDED" or (state == "FAULT" and armed is False):
-            continue
-        z = (st.get("pos_enu_m") or [None] * 3)[2]
-        out[i] = f"{state}, {st.get('mode')}, armed {armed}" + \
-            (f", {z:.1f} m up" if isinstance(z, int | float) else "")
-    return out

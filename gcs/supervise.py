@@ -1,0 +1,157 @@
+"""How `gcs launch` watches a mission and ends it: the states it waits for, the faults and
+operator commands that stop it (each a mission outcome: `MissionFailed`, `OperatorStop`,
+`OperatorHold`), and the landing that every ending goes through — confirmed landed and
+disarmed, or the vehicles that are not named."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from gcs.ground import Ground
+
+if TYPE_CHECKING:
+    from gcs.launch import Fleet
+    from gcs.tlog import TlogRecorder
+
+log = logging.getLogger("gcs.launch")
+LAND_WAIT_S = 60.0  # the launcher waits this long for every vehicle to be landed and disarmed
+
+
+class MissionFailed(RuntimeError):
+    """The mission cannot go on; the message says why."""
+
+
+class OperatorStop(Exception):
+    """An operator's `gcs land` or `gcs abort` (from another terminal) ended the mission."""
+
+
+class OperatorHold(Exception):
+    """An operator's `gcs hold`: the mission stops, the fleet hovers until told to land."""
+
+
+def check_operator(ground: Ground) -> None:
+    """An operator's command, sent by someone else than this launcher, is a mission outcome."""
+    with ground.lock:
+        cmds, ground.operator[:] = list(ground.operator), []
+    for c in cmds:
+        who = c.get("agents") or "all"
+        if c["cmd"] in ("land", "abort"):
+            raise OperatorStop(f"operator {c['cmd']} (agents {who})")
+        if c["cmd"] == "hold":
+            raise OperatorHold(f"operator hold (agents {who})")
+
+
+def wait_states(ground: Ground, ids: list[int], states: set[str], timeout_s: float,
+                fleet: Fleet, what: str, on_tick=None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        check_alive(fleet)
+        now = ground.states(ids)
+        if all(s in states for s in now.values()):
+            return
+        check_faults(ground, ids, what)
+        check_operator(ground)
+        if on_tick:
+            on_tick()
+        time.sleep(0.1)
+    lagging = {i: s for i, s in ground.states(ids).items() if s not in states}
+    raise MissionFailed(f"{what}: not reached after {timeout_s:g} s by " + ", ".join(
+        f"agent {i} ({s or 'no status'})" for i, s in lagging.items()))
+
+
+def check_faults(ground: Ground, ids: list[int], what: str) -> None:
+    """An agent in FAULT ends the mission (the fleet is then landed): say which and why."""
+    faults = {i: ground.status.get(i, {}).get("reason") for i, s in ground.states(ids).items()
+              if s == "FAULT"}
+    if faults:
+        raise MissionFailed(f"{what}: agent fault " + "; ".join(
+            f"agent {i}: {r}" for i, r in faults.items()))
+
+
+def check_alive(fleet: Fleet) -> None:
+    dead = fleet.dead()
+    if any(n == "dashboard" for n, _ in dead) and not fleet.dashboard_lost:
+        fleet.dashboard_lost = True  # the flight goes on without it
+        log.warning("the dashboard stopped (exit %s); the fleet flies on, see logs/dashboard.log",
+                    fleet.procs["dashboard"].returncode)
+    dead = [(n, rc) for n, rc in dead if n != "dashboard"]
+    if dead:
+        raise MissionFailed("process died: " + ", ".join(f"{n} (exit {rc})" for n, rc in dead))
+
+
+def hold_until_told(ground: Ground, fleet: Fleet, ids: list[int], tick, why: str, out: Path) -> str:
+    """After an operator's hold: the fleet hovers, supervised (faults, processes), until the
+    operator lands or aborts it, or Ctrl-C (which lands it); returns the outcome."""
+    log.warning("%s: the mission is stopped and the fleet hovers; land it with `gcs land %s` "
+                "(or Ctrl-C here)", why, out)
+    while True:
+        check_alive(fleet)
+        try:
+            check_faults(ground, ids, "held")
+        except MissionFailed as exc:
+            return f"{why}, then {exc}"
+        try:
+            check_operator(ground)
+        except OperatorStop as exc:
+            return f"{why}, then {exc}"
+        except OperatorHold:
+            pass
+        tick()
+        time.sleep(0.1)
+
+
+def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorder | None = None,
+              system_ids: dict[int, int] | None = None) -> dict[int, str]:
+    """Land whatever is flying and wait, at most LAND_WAIT_S, until every vehicle is landed
+    and disarmed. A vehicle whose agent process is gone (its PX4 holds on offboard loss) is
+    landed by the ground itself, over its GCS link (`recorder`), and judged by that link's
+    heartbeats. Returns the vehicles that are not down, each with what is known of it (state,
+    mode, height, or the link's armed flag)."""
+    alive = [i for i in ids if i in fleet.agent_proc and
+             fleet.procs[fleet.agent_proc[i]].poll() is None]
+    flying = [i for i, s in ground.states(alive).items()
+              if s not in (None, "CONNECTING", "HEALTHY", "LANDED")]
+    if flying:
+        log.info("landing agents %s", flying)
+        ground.send("land", agents=flying)
+    orphans = {}  # agent id -> system id of a vehicle still armed whose agent is gone
+    if recorder is not None and system_ids:
+        orphans = {i: system_ids[i] for i in ids if i not in alive and i in fleet.agent_proc
+                   and recorder.armed.get(system_ids[i])}
+    if orphans:
+        log.warning("landing over the GCS link the vehicles of agents %s (their agents are "
+                    "gone)", sorted(orphans))
+    deadline, asked = time.monotonic() + LAND_WAIT_S, -math.inf
+    while True:
+        up = airborne(ground, flying)
+        for i, sysid in orphans.items():
+            if recorder.armed.get(sysid):
+                up[i] = f"agent process gone; vehicle {sysid} armed (GCS link), landing it"
+        if not up or time.monotonic() >= deadline:
+            break
+        if orphans and time.monotonic() - asked >= 2.0:  # asked again: a datagram can be lost
+            asked = time.monotonic()
+            for sysid in orphans.values():
+                if recorder.armed.get(sysid):
+                    recorder.land(sysid)
+        time.sleep(0.2)
+    return up
+
+
+def airborne(ground: Ground, ids: list[int]) -> dict[int, str]:
+    out = {}
+    with ground.lock:
+        status = {i: dict(ground.status.get(i, {})) for i in ids}
+    for i in ids:
+        st = status[i]
+        state, armed = st.get("state"), st.get("armed")
+        if state == "LANDED" or (state == "FAULT" and armed is False):
+            continue
+        z = (st.get("pos_enu_m") or [None] * 3)[2]
+        out[i] = f"{state}, {st.get('mode')}, armed {armed}" + \
+            (f", {z:.1f} m up" if isinstance(z, int | float) else "")
+    return out
