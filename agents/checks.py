@@ -55,8 +55,8 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
         pairs_seen.setdefault(key, k)
     if not out and len(ids) > 1:  # connectivity only means something for a well-formed graph
         adj = g.adjacency(len(ids), *cfg.edge_indices())
-        if not g.is_connected(adj):
-            labels = g.components(adj)
+        labels = g.components(adj)
+        if labels.max(initial=0) > 0:  # more than one component
             groups: dict[int, list[int]] = {}
             for aid, lab in zip(ids, labels, strict=True):
                 groups.setdefault(int(lab), []).append(aid)
@@ -120,13 +120,14 @@ def _plan_problems(cfg: FleetConfig, starts: np.ndarray, radii: np.ndarray
     out: list[tuple[str, str]] = []
     ids = cfg.ids
     v = cfg.vehicles
-    last = v.instance_of(len(ids) - 1)
-    if v.backend == "px4_sitl" and last >= 10 and "{port}" in v.url:
+    urls = [v.url_for(i) for i in range(len(ids))]
+    if len(set(urls)) < len(urls):  # PX4 SITL: instances from 9 on send to base_port + 9
+        last = v.instance_of(len(ids) - 1)
         out.append(("vehicles.first_instance",
-                    f"PX4 SITL sends the onboard link of every instance from 9 on to base_port "
-                    f"+ 9, so instances {min(last, 9)}..{last} would share one agent port: at "
-                    f"most 10 vehicles (instances 0..9) on one machine; this fleet needs "
-                    f"instances {v.first_instance}..{last}"))
+                    f"instances {v.first_instance}..{last} would share agent ports "
+                    f"({len(urls) - len(set(urls))} of {len(urls)} taken twice): PX4 SITL sends "
+                    f"the onboard link of every instance from 9 on to base_port + 9, so at "
+                    f"most 10 vehicles (instances 0..9) on one machine"))
     for i, (z, r) in enumerate(zip(starts[:, 2], radii, strict=True)):
         if z < r:
             out.append((f"agents[{i}].start_enu_m",

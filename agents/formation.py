@@ -9,6 +9,7 @@ the loop's delay margin when data or the loop run late.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -74,17 +75,19 @@ def age_speed_cap(excess_age_s, margin_m: float):
 
 def stale_excess_age(pos: np.ndarray, others: np.ndarray, ages: np.ndarray,
                      sensing_range_m: float, speed_bound_m_s: float,
-                     drift_s: float = 1.0) -> np.ndarray:
+                     drift_s: float = 1.0, held_after_s: float = HELD_AFTER_S) -> np.ndarray:
     """Per agent, the age beyond NOMINAL_DATA_AGE_S of the stalest datum about another agent
     that could be within sensing range: pos (N,3), others (N,M,3) where each agent believes
     the others are, ages (N,M) s. An agent believed farther may be nearer by what two vehicles
     cover in that time (2·speed_bound·age). A silent agent counts `drift_s` old at most (its
     velocity is carried on that long, then it is taken to hold), and not at all once silent
-    for HELD_AFTER_S: its vehicle then holds (PX4's offboard-loss failsafe, then braking),
-    so what is known of it no longer ages."""
+    for `held_after_s`: its vehicle then holds (the offboard-loss failsafe the agents set,
+    then braking), so what is known of it no longer ages. With the failsafe left as the
+    vehicle's own (`offboard_loss: keep`: PX4's RTL climbs and flies home) it never stops
+    counting."""
     if others.shape[1] == 0:
         return np.zeros(pos.shape[0])
-    live = np.isfinite(ages) & (ages <= HELD_AFTER_S)
+    live = np.isfinite(ages) & (ages <= held_after_s)
     a = np.where(live, np.minimum(ages, drift_s), 0.0)
     d = np.linalg.norm(others - pos[:, None, :], axis=2)
     near = live & (d < sensing_range_m + 2.0 * speed_bound_m_s * a)
@@ -100,18 +103,20 @@ class StaleGuard(NamedTuple):
     speed_bound_m_s: float
     sensing_range_m: float
     drift_s: float
+    held_after_s: float
 
     @classmethod
     def of(cls, cfg, params, drift_s: float) -> StaleGuard:
+        held = math.inf if cfg.vehicles.offboard_loss == "keep" else HELD_AFTER_S
         return cls(avoidance_margin(cfg), speed_bound_of(params), params.sensing_range_m,
-                   drift_s)
+                   drift_s, held)
 
     def step(self, pos: np.ndarray, others: np.ndarray, ages: np.ndarray, held: np.ndarray,
              dt_s) -> tuple[np.ndarray, np.ndarray]:
         """(the held excess ages (N,), the speed caps (N,)) from pos (N,3), others (N,M,3),
         ages (N,M) (inf: no agent) and the previous held ages (N,) `dt_s` ago."""
         excess = stale_excess_age(pos, others, ages, self.sensing_range_m,
-                                  self.speed_bound_m_s, self.drift_s)
+                                  self.speed_bound_m_s, self.drift_s, self.held_after_s)
         held = np.maximum(excess, held - np.maximum(dt_s, 0.0))
         return held, age_speed_cap(held, self.margin_m)
 
@@ -129,9 +134,9 @@ class FormationInputs(NamedTuple):
     other_keys: np.ndarray  # (M,)
     self_key: int
     gate: float  # formation gain factor: 0 paused, else `degrade_scale`
-    pos: np.ndarray | None = None  # (3,) own position, for `StaleGuard`
-    other_ages: np.ndarray | None = None  # (M,) s, the age of each of `others`' data
-    loop_dt: float = 0.0  # s since the agent's last period
+    pos: np.ndarray  # (3,) own position, for `StaleGuard`
+    other_ages: np.ndarray  # (M,) s, the age of each of `others`' data
+    loop_dt: float  # s since the agent's last period
 
 
 def solve_formation(agents: list[AgentRuntime]) -> None:
@@ -150,28 +155,25 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         nb, wt = np.zeros((n, k, 3)), np.zeros((n, k))
         op, ok = np.zeros((n, m, 3)), np.zeros((n, m), bool)
         keys = np.full((n, m), -2, np.int64)
+        ages = np.full((n, m), np.inf)  # inf: no agent in this column
         for r, i in enumerate(ins):
             nb[r, :len(i.weights)], wt[r, :len(i.weights)] = i.nbrs, i.weights
             op[r, :len(i.others)], ok[r, :len(i.others)] = i.others, True
-            keys[r, :len(i.others)] = i.other_keys
+            keys[r, :len(i.others)], ages[r, :len(i.others)] = i.other_keys, i.other_ages
         qv = np.array([i.qv for i in ins])
         seen = np.array([i.seen for i in ins])
         lead = group[0]
         chosen = lead.attention.attend(seen, op, ok, keys,
                                        np.array([i.self_key for i in ins], np.int64))
         gate = np.array([i.gate for i in ins])
-        cap = None
-        if ins[0].pos is not None:  # stale data about others caps the speed (StaleGuard)
-            ages = np.full((n, m), np.inf)
-            for r, i in enumerate(ins):
-                ages[r, :len(i.others)] = i.other_ages
-            held, cap = lead.stale_guard.step(
-                np.array([i.pos for i in ins]), op, ages,
-                np.array([a.age_held for a in group]), np.array([i.loop_dt for i in ins]))
-            for a, hr, cr in zip(group, held.tolist(), cap.tolist(), strict=True):
-                a.age_held, a.speed_cap = hr, cr
-            if not np.isfinite(cap).any():
-                cap = None
+        # stale data about others caps the speed (StaleGuard)
+        held, cap = lead.stale_guard.step(
+            np.array([i.pos for i in ins]), op, ages, np.array([a.age_held for a in group]),
+            np.array([i.loop_dt for i in ins]))
+        for a, hr, cr in zip(group, held.tolist(), cap.tolist(), strict=True):
+            a.age_held, a.speed_cap = hr, cr
+        if not np.isfinite(cap).any():
+            cap = None
         t = ins[0].t_s  # the period's time (the group's agents read it within a period)
         state, out = control_step(lead.params, stack_states([a.ctrl for a in group]), t, qv,
                                   nb, wt, chosen, gate, speed_cap=cap)

@@ -412,9 +412,10 @@ class AgentRuntime(Landing):
             if now_m - self.degraded_logged_m >= DEGRADED_LOG_S:
                 self.degraded_logged_m = now_m
                 log.warning("agent %d: data %.0f ms old, loop period %.0f ms: formation slowed "
-                            "to %.0f %%, speed capped at %.2f m/s (%d times so far)",
+                            "to %.0f %%, speed cap %s (%d times so far)",
                             self.agent_id, oldest * 1e3, self.loop_dt * 1e3, self.scale * 100,
-                            self.speed_cap, self.degraded_count)
+                            f"{self.speed_cap:.2f} m/s" if capped else "none",
+                            self.degraded_count)
         elif self.scale > DEGRADED_OFF and not capped:
             self.flags &= ~FLAG_DEGRADED
         qv = pos + self.offset

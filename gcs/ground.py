@@ -133,7 +133,7 @@ class Ground:
         try:
             key_id = int(str(s.key_expr).split("/")[3])
         except (ValueError, IndexError):
-            self.dropped += 1
+            self._drop()
             return
         self._keep([s.payload.to_bytes()], [key_id])
 
@@ -141,10 +141,14 @@ class Ground:
         ids = batch_key_ids(str(s.key_expr))
         records = split_batch(s.payload.to_bytes()) if ids else None
         if not records:
-            self.dropped += 1
+            self._drop()
             return
         # each record is held to the ids its key names (-1: none, rejected by decode_states)
         self._keep(records, [a if a in ids else -1 for a in map(record_id, records)])
+
+    def _drop(self) -> None:
+        with self.lock:
+            self.dropped += 1
 
     def _keep(self, payloads: list[bytes], key_ids: list[int]) -> None:
         rec, bad = decode_states(payloads, key_ids)
@@ -187,6 +191,12 @@ class Ground:
         if any(r is None for r in rows):
             return None
         return np.array([r["pos_enu_m"] for r in rows], float)
+
+    def take_operator_commands(self) -> list[dict[str, Any]]:
+        """The commands others sent since the last call (`gcs hold` ... from a terminal)."""
+        with self.lock:
+            out, self.operator = self.operator, []
+        return out
 
     def track_records(self) -> np.ndarray:
         """The kept beacons, records of `agents.wire.STATE_DTYPE` in arrival order."""

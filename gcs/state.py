@@ -66,6 +66,9 @@ def running(fleet: str | None = None) -> list[dict[str, Any]]:
             unregister(f)  # its launcher is gone
             continue
         if fleet is None or entry.get("fleet") == fleet:
-            entry["mtime"] = f.stat().st_mtime
+            try:
+                entry["mtime"] = f.stat().st_mtime
+            except OSError:  # unregistered just now: it has ended
+                continue
             out.append(entry)
     return sorted(out, key=lambda e: -e["mtime"])

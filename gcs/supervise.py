@@ -35,14 +35,15 @@ class OperatorHold(Exception):
 
 def check_operator(ground: Ground) -> None:
     """An operator's command, sent by someone else than this launcher, is a mission outcome."""
-    with ground.lock:
-        cmds, ground.operator[:] = list(ground.operator), []
-    for c in cmds:
+    held = None
+    for c in ground.take_operator_commands():  # all of them: a land after a hold wins
         who = c.get("agents") or "all"
         if c["cmd"] in ("land", "abort"):
             raise OperatorStop(f"operator {c['cmd']} (agents {who})")
         if c["cmd"] == "hold":
-            raise OperatorHold(f"operator hold (agents {who})")
+            held = f"operator hold (agents {who})"
+    if held:
+        raise OperatorHold(held)
 
 
 def wait_states(ground: Ground, ids: list[int], states: set[str], timeout_s: float,
@@ -89,10 +90,10 @@ def hold_until_told(ground: Ground, fleet: Fleet, ids: list[int], tick, why: str
     log.warning("%s: the mission is stopped and the fleet hovers; land it with `gcs land %s` "
                 "(or Ctrl-C here)", why, out)
     while True:
-        check_alive(fleet)
         try:
+            check_alive(fleet)
             check_faults(ground, ids, "held")
-        except MissionFailed as exc:
+        except MissionFailed as exc:  # the outcome, said as such (and the fleet landed)
             return f"{why}, then {exc}"
         try:
             check_operator(ground)

@@ -38,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--onboard-target", type=int, default=14540)
     p.add_argument("--one-port-per-vehicle", action="store_true",
                    help="every vehicle's onboard link to onboard-target + instance (PX4 SITL "
-                   "sends instances from 9 on to onboard-target + 9)")
+                   "sends instances from 9 on to onboard-target + 9); the default with a "
+                   "--config whose vehicles.backend is mock, as its agents expect")
     p.add_argument("--gcs-port", type=int, default=18570)
     p.add_argument("--gcs-target", type=int, default=14550)
     p.add_argument("--bind", default="127.0.0.1", help="address the vehicles' sockets bind")
@@ -60,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
     datum = (47.397742, 8.545594, 488.0)
     spawns = None
+    own_ports = args.one_port_per_vehicle
     if args.config:
         from agents.config import ConfigError, load
 
@@ -71,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         d = cfg.fleet.datum
         datum = (d.lat_deg, d.lon_deg, d.alt_m)
         spawns = cfg.starts_enu_m()
+        own_ports = own_ports or cfg.vehicles.backend == "mock"  # VehiclesConfig.agent_port
     if args.home:
         try:
             lat, lon, alt = (float(x) for x in args.home.split(","))
@@ -107,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     ports = Ports(args.onboard_port, args.onboard_target, args.gcs_port, args.gcs_target,
                   args.bind, args.target_host,
-                  target_cap=None if args.one_port_per_vehicle else 9)
+                  target_cap=None if own_ports else 9)
     try:
         server = MockServer(spawns, datum, first_instance=args.first_instance, ports=ports,
                             dynamics=args.dynamics, boot_time_s=args.boot_time,

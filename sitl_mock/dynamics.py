@@ -445,7 +445,7 @@ class Px4VelocityModel:
                 dv, dp = _first_order(vz, u_z, self.tau_z_s, s1 - s0)
                 pz, vz = pz + dp, vz + dv
             hist, age = _push(hist, age, cmd[:, 2:], self.dead_time_z_s, dt_s)
-        x = _frozen(np.array(x))  # fresh and held by nobody else: its slices are read-only
+        x = _frozen(x)  # fresh (a product or an RK4 sum) and held by nobody: read-only views
         return VehicleState(_frozen(np.concatenate([x[:, 0:2], pz], axis=1)),
                             _frozen(np.concatenate([x[:, 2:4], vz], axis=1)),
                             {"accel_xy_m_s2": x[:, 4:6], "vel_err_int_xy_m": x[:, 6:8],

@@ -65,3 +65,35 @@ def test_ground_keeps_checked_beacons_in_a_bounded_track(monkeypatch) -> None:
         g.close()
         client.close()
         router.close()
+
+
+def test_operator_commands_are_all_read_and_a_land_wins_over_a_hold() -> None:
+    """Commands from another terminal (not this ground's own) are the mission's outcome: a
+    hold and a land seen in one poll end the mission (the land), never a hold that waits for
+    a land already taken."""
+    import pytest
+
+    from agents.wire import cmd_key
+    from gcs.supervise import OperatorHold, OperatorStop, check_operator
+
+    port = free_tcp_port()
+    router = session(mode="peer", listen=[f"tcp/127.0.0.1:{port}"])
+    client = session(mode="peer", connect=[f"tcp/127.0.0.1:{port}"])
+    g = Ground("f", router)
+    try:
+        time.sleep(0.5)
+        g.send("takeoff")  # our own: not an operator's
+        client.put(cmd_key("f"), json.dumps({"cmd": "hold", "id": "a"}))
+        client.put(cmd_key("f"), json.dumps({"cmd": "land", "id": "b"}))
+        assert _wait(lambda: len(g.operator) == 2)
+        with pytest.raises(OperatorStop, match="operator land"):
+            check_operator(g)
+        check_operator(g)  # nothing left
+        client.put(cmd_key("f"), json.dumps({"cmd": "hold", "id": "c", "agents": [2]}))
+        assert _wait(lambda: len(g.operator) == 1)
+        with pytest.raises(OperatorHold, match=r"agents \[2\]"):
+            check_operator(g)
+    finally:
+        g.close()
+        client.close()
+        router.close()

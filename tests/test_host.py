@@ -347,3 +347,39 @@ def test_port_claims_keep_two_launches_off_each_others_ports(tmp_path) -> None:
     assert PortClaims(tmp_path).claim("udp", base + 500)
     mine.release()
     assert PortClaims(tmp_path).udp_block(4, [base]) == base
+
+
+def test_stale_beacons_cap_the_live_agents_commands() -> None:
+    """The live path of the stale-data cap (`solve_formation` with `StaleGuard`): every other
+    agent's beacon 0.4 s old (within the neighbour timeout, so the formation runs) caps each
+    agent's command at margin / (2 · 0.3 s), the cap is in the status, the flag `degraded`
+    goes up the next period; fresh data again and the cap decays away (1 s of age per s)."""
+    from agents.formation import NOMINAL_DATA_AGE_S, avoidance_margin
+    from agents.wire import FLAG_DEGRADED
+
+    # 12 s into the 20 s formation: the law asks more than the cap allows
+    agents = _fleet(np.array([a.start_enu_m for a in CFG.agents]), time.time() - 12.0)
+    bus = agents[0].bus
+    want = avoidance_margin(CFG) / (2 * (0.4 - NOMINAL_DATA_AGE_S))
+    for _ in range(2):
+        now = time.monotonic()
+        bus.latest_ = {aid: (b, now - 0.4) for aid, (b, _) in bus.latest_.items()}
+        for a in agents:
+            a.begin_step()
+        solve_formation(agents)
+    speeds = [float(np.linalg.norm(a.link.sent[-1])) for a in agents]
+    for a, v in zip(agents, speeds, strict=True):
+        assert a.speed_cap == pytest.approx(want, rel=0.05)
+        assert v <= a.speed_cap + 1e-9
+        assert a.status(a.link.telemetry, time.monotonic())["speed_cap_m_s"] == \
+            pytest.approx(a.speed_cap, abs=1e-3)
+        assert a.flags & FLAG_DEGRADED
+    assert max(speeds) == pytest.approx(want, rel=0.05)  # it did hold a command back
+    for _ in range(3):  # fresh data, 0.5 s apart: the held age comes down, then the cap goes
+        for a in agents:
+            a.last_step_m -= 0.5  # the period before was 0.5 s ago
+            a.begin_step()
+        solve_formation(agents)
+        for a in agents:
+            a.end_step()
+    assert all(np.isinf(a.speed_cap) for a in agents)

@@ -352,6 +352,15 @@ def test_the_stale_data_speed_cap() -> None:
     assert held[0] == pytest.approx(0.4)
     held, cap = guard.step(pos, near, np.array([[0.05]]), held, 1.0)
     assert held[0] == 0.0 and np.isinf(cap[0])
+    # a silent agent stops counting after HELD_AFTER_S only if its vehicle holds: with the
+    # vehicle's own failsafe (offboard_loss: keep, PX4's RTL) it always counts
+    silent = np.array([[HELD_AFTER_S + 2.0]])
+    assert guard.step(pos, near, silent, np.zeros(1), 0.02)[0][0] == 0.0
+    keep = cfg.model_copy(update={"vehicles": cfg.vehicles.model_copy(
+        update={"offboard_loss": "keep"})})
+    kept = StaleGuard.of(keep, control_params(keep), 1.0)
+    assert kept.step(pos, near, silent, np.zeros(1), 0.02)[0][0] == pytest.approx(
+        1.0 - NOMINAL_DATA_AGE_S)
 
 
 def test_stress_arguments_are_checked() -> None:
