@@ -36,6 +36,7 @@ Safety, none of it resting on timing:
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
@@ -69,6 +70,7 @@ SILENT_DRIFT_S = 1.0  # a silent agent's last velocity is carried on this long, 
 STALL_S = 0.8  # a gap between two periods this long: PX4 may have declared offboard loss
 RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD is taken back
 DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
+ANSWERED_KEEP = 64  # command ids remembered: a resent copy is answered, never acted on again
 
 
 class AgentRuntime(Landing):
@@ -123,6 +125,7 @@ class AgentRuntime(Landing):
         self.exiting: str | None = None  # "land" | "hold" once stopping
         self.exit_since_m = 0.0
         self.paused_by: list[int] = []
+        self.answered: collections.OrderedDict[str, dict[str, Any]] = collections.OrderedDict()
         self.pending: FormationInputs | None = None
         self.degraded_count = 0
         self.degraded_logged_m = -1e9
@@ -202,9 +205,34 @@ class AgentRuntime(Landing):
 
     # ---- commands -------------------------------------------------------------------------------
     def _on_command(self, cmd: dict[str, Any], now_w: float) -> None:
+        """Act on a fleet command once (by its id: the ground sends it again until answered)
+        and answer every copy."""
         targets = cmd.get("agents")
+        if targets is not None and (not isinstance(targets, list) or not all(
+                isinstance(t, int) and not isinstance(t, bool) for t in targets)):
+            self._answer(cmd, False, "agents must be a list of agent ids")
+            return
         if targets is not None and self.agent_id not in targets:
             return
+        cid = cmd.get("id")
+        if isinstance(cid, str) and cid in self.answered:
+            self.bus.publish_ack(self.answered[cid])
+            return
+        self._act(cmd)
+
+    def _answer(self, cmd: dict[str, Any], ok: bool, why: str) -> None:
+        name, cid = cmd.get("cmd"), cmd.get("id")
+        ack = {"agent": self.agent_id, "cmd": name, "id": cid, "ok": ok, "reason": why,
+               "state": self.state.name}
+        if isinstance(cid, str):
+            self.answered[cid] = ack
+            if len(self.answered) > ANSWERED_KEEP:
+                self.answered.popitem(last=False)
+        self.bus.publish_ack(ack)
+        (log.info if ok else log.warning)("command %s: %s %s", name, "ok" if ok else "refused",
+                                          why)
+
+    def _act(self, cmd: dict[str, Any]) -> None:
         name = cmd.get("cmd")
         ok, why = True, ""
         s = self.state
@@ -253,10 +281,7 @@ class AgentRuntime(Landing):
                 self._land_now()
         else:
             ok, why = False, f"unknown command {name!r}"
-        self.bus.publish_ack({"agent": self.agent_id, "cmd": name, "id": cmd.get("id"),
-                              "ok": ok, "reason": why, "state": self.state.name})
-        (log.info if ok else log.warning)("command %s: %s %s", name, "ok" if ok else "refused",
-                                          why)
+        self._answer(cmd, ok, why)
 
     def _enter(self, s: Lifecycle) -> None:
         if s is not self.state:

@@ -12,13 +12,14 @@ from gcs.view import fleet_table
 
 
 def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[int] | None,
-                  console: Console, wait_s: float = 2.0) -> int:
-    """Send `cmd` (or read the status) and print what the agents answer, on stdout."""
+                  console: Console, wait_s: float = 5.0) -> int:
+    """Send `cmd` (or read the status) and print what the agents answer, on stdout. A command
+    goes again to the agents that have not answered (`Ground`), for at most `wait_s`."""
     out = Console(width=max(Console().width, 160))
     endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
                                            [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
     zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace)
-    ground = Ground(cfg.fleet.name, zs, keep_track=False)
+    ground = Ground(cfg.fleet.name, zs, keep_track=False, ids=agents or cfg.ids)
     try:
         ids = agents or cfg.ids
         if cmd != "status":

@@ -94,6 +94,7 @@ class Dashboard:
         self._lock = threading.Lock()
         self._pending: list = []
         self._events: list[tuple[float, str, str]] = []
+        self._seen: collections.OrderedDict[tuple, None] = collections.OrderedDict()
         n = self.n
         self.id_array = np.array(self.ids, np.int64)
         self.stamp = np.full(n, -np.inf)  # each drone's newest beacon stamp
@@ -160,6 +161,8 @@ class Dashboard:
         d = self._json(s)
         if d is None:
             return
+        if self._repeat(("ack", d.get("id"), d.get("agent"))):
+            return  # the answer to a resent copy
         ok = "ok" if d.get("ok") else f"refused: {d.get('reason')}"
         self._event(time.time(), f"agent {d.get('agent')}: {d.get('cmd')} {ok} "
                                  f"(state {d.get('state')})", "INFO" if d.get("ok") else "WARN")
@@ -169,11 +172,27 @@ class Dashboard:
         if d is None:
             return
         who = d.get("agents") or "all"
+        if self._repeat(("cmd", d.get("id"))):
+            self._event(time.time(), f"command {d.get('cmd')} sent again to {who} (no answer "
+                                     "yet)", "WARN")
+            return
         extra = ""
         if d.get("cmd") == "start_formation" and isinstance(d.get("t0"), int | float):
             self.t0 = float(d["t0"])
             extra = f" at t0 = {time.strftime('%H:%M:%S', time.localtime(self.t0))}"
         self._event(time.time(), f"command {d.get('cmd')} to {who}{extra}", "INFO")
+
+    def _repeat(self, key: tuple) -> bool:
+        """Whether `key` was seen before (a command's id, an agent's answer to it)."""
+        if key[1] is None:
+            return False
+        with self._lock:
+            if key in self._seen:
+                return True
+            self._seen[key] = None
+            if len(self._seen) > 1000:
+                self._seen.popitem(last=False)
+        return False
 
     def _event(self, stamp: float, text: str, level: str) -> None:
         with self._lock:

@@ -39,6 +39,10 @@ DEFAULT_PORT = 7447
 TRACK_MAX_RECORDS = 500_000
 MAX_ACKS = 1000  # acknowledgements kept (the newest)
 FUTURE_STAMP_S = 5.0  # a beacon stamped further ahead of this clock is not believed
+# a command not yet acknowledged by every agent it names is sent again, with the same id (the
+# agents act on an id once and answer each copy): every RESEND_S, for at most RESEND_FOR_S
+RESEND_S = 0.5
+RESEND_FOR_S = 10.0
 
 
 def free_tcp_port(preferred: int | None = None) -> int:
@@ -72,10 +76,17 @@ class Ground:
     """Commands and the fleet's picture: each agent's newest beacon (`beacons`), its status,
     the acknowledgements, and the beacons of the run as records (`track_records`, the newest
     TRACK_MAX_RECORDS). Beacons are decoded in bulk, with every check of the wire format; one
-    stamped more than FUTURE_STAMP_S ahead of this machine's clock is dropped."""
+    stamped more than FUTURE_STAMP_S ahead of this machine's clock is dropped.
 
-    def __init__(self, fleet: str, zsession: zenoh.Session, keep_track: bool = True):
+    A command is delivered at least once and acted on once: until every agent it is for
+    (`agents=`, else `ids`) has acknowledged it, a thread sends it again to those still
+    silent, with the same id (a datagram dropped by a congested transport, an agent whose
+    subscriber was not there yet)."""
+
+    def __init__(self, fleet: str, zsession: zenoh.Session, keep_track: bool = True,
+                 ids: Iterable[int] | None = None):
         self.fleet, self.session = fleet, zsession
+        self.ids = sorted(int(i) for i in ids) if ids is not None else None
         self.lock = threading.Lock()
         self.status: dict[int, dict[str, Any]] = {}
         self.acks: collections.deque[dict[str, Any]] = collections.deque(maxlen=MAX_ACKS)
@@ -95,7 +106,13 @@ class Ground:
         ]
         self._cmd = zsession.declare_publisher(cmd_key(fleet))
         self._sent: set[str] = set()  # ids of our own commands
+        self._acked: dict[str, set[int]] = {}  # our command id -> the agents that answered
+        # our command id -> (its message, the agents it is for, sent at, next resend at)
+        self._pending: dict[str, tuple[dict[str, Any], set[int], float, float]] = {}
+        self._seen_ops: collections.OrderedDict[str, None] = collections.OrderedDict()
         self.operator: list[dict[str, Any]] = []  # commands from anyone else (`gcs hold` ...)
+        self._stop = threading.Event()
+        self._resender: threading.Thread | None = None
 
     def _on_status(self, s) -> None:
         try:
@@ -115,6 +132,9 @@ class Ground:
             return
         with self.lock:
             self.acks.append(d)
+            got = self._acked.get(d.get("id"))  # type: ignore[arg-type]
+            if got is not None and isinstance(d.get("agent"), int):
+                got.add(d["agent"])
 
     def _on_cmd(self, s) -> None:
         try:
@@ -123,9 +143,16 @@ class Ground:
             return
         if not isinstance(d, dict) or not isinstance(d.get("cmd"), str):
             return
+        cid = d.get("id")
         with self.lock:
-            if d.get("id") in self._sent:
+            if cid in self._sent:
                 return
+            if isinstance(cid, str):  # a resent copy of one already seen is the same command
+                if cid in self._seen_ops:
+                    return
+                self._seen_ops[cid] = None
+                if len(self._seen_ops) > MAX_ACKS:
+                    self._seen_ops.popitem(last=False)
             if len(self.operator) < MAX_ACKS:
                 self.operator.append(d)
 
@@ -205,12 +232,49 @@ class Ground:
         return np.concatenate(parts) if parts else np.zeros(0, STATE_DTYPE)
 
     def send(self, cmd: str, **kw: Any) -> str:
+        """Send `cmd` to the fleet (or to `agents=[...]`); returns its id. Sent again to the
+        agents that have not answered (see the class)."""
         cid = uuid.uuid4().hex[:8]
+        msg = {"cmd": cmd, "id": cid, **kw}
+        targets = kw.get("agents") or self.ids
+        now = time.monotonic()
         with self.lock:
             self._sent.add(cid)
-        self._cmd.put(json.dumps({"cmd": cmd, "id": cid, **kw}))
+            if targets:
+                self._acked[cid] = set()
+                self._pending[cid] = (msg, {int(t) for t in targets}, now, now + RESEND_S)
+                if self._resender is None:
+                    self._resender = threading.Thread(target=self._resend_loop,
+                                                      name="ground-resend", daemon=True)
+                    self._resender.start()
+        self._cmd.put(json.dumps(msg))
         log.info("command %s %s", cmd, kw or "")
         return cid
+
+    def _resend_loop(self) -> None:
+        while not self._stop.wait(0.1):
+            now, out = time.monotonic(), []
+            with self.lock:
+                for cid, (msg, targets, sent, nxt) in list(self._pending.items()):
+                    missing = targets - self._acked.get(cid, set())
+                    if not missing or now - sent > RESEND_FOR_S:
+                        del self._pending[cid]
+                        self._acked.pop(cid, None)
+                    elif now >= nxt:
+                        self._pending[cid] = (msg, targets, sent, now + RESEND_S)
+                        out.append({**msg, "agents": sorted(missing)})
+            for msg in out:
+                log.debug("command %s %s: no answer yet from agents %s, sent again",
+                          msg["cmd"], msg["id"], msg["agents"])
+                try:
+                    self._cmd.put(json.dumps(msg))
+                except zenoh.ZError:  # the session is closing
+                    return
+
+    def unanswered(self, cid: str) -> bool:
+        """Whether `cid` is still being sent again (some agent it is for has not answered)."""
+        with self.lock:
+            return cid in self._pending
 
     def states(self, ids: Iterable[int]) -> dict[int, str | None]:
         with self.lock:
@@ -221,4 +285,7 @@ class Ground:
             return [a for a in self.acks if a.get("id") == cid]
 
     def close(self) -> None:
+        self._stop.set()
+        if self._resender is not None:
+            self._resender.join(timeout=1.0)
         undeclare_all(self._subs)

@@ -259,7 +259,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     (out / "zenoh_endpoint.txt").write_text(endpoint + "\n")
     zs = session(mode="router", listen=[endpoint], namespace=namespace)
     try:
-        ground = Ground(cfg.fleet.name, zs)
+        ground = Ground(cfg.fleet.name, zs, ids=cfg.ids)
         try:
             recorder = TlogRecorder(gcs_port, out / "tlogs")
         except OSError as exc:

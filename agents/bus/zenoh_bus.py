@@ -247,11 +247,15 @@ class ZenohHost:
             self._wake.notify()
 
     def _publisher(self, key: str) -> zenoh.Publisher:
+        """Beacons go express (each at once, latency first); statuses and acknowledgements are
+        batched by Zenoh, so that a period's burst of them takes one slot of the transmit
+        queue instead of one each (with express, a burst beyond the queue's few slots is
+        dropped when its thread is late, as on a loaded machine)."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP, express=True,
-                allowed_destination=zenoh.Locality.REMOTE)
+                key, congestion_control=zenoh.CongestionControl.DROP,
+                express=key == self._batch_key, allowed_destination=zenoh.Locality.REMOTE)
         return pub
 
     def _publish_loop(self) -> None:
