@@ -208,10 +208,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs.launch import launch
+    from gcs.reach import reach_notes
     from gcs.view import LiveView
 
     out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    for n in feasibility_report(cfg):
+    for n in feasibility_report(cfg) + reach_notes(cfg, sim=False):
         log.warning(n)
     dash = None if args.no_dashboard else {
         "web": args.web, "viewer": args.viewer, "web_port": args.web_port,
@@ -322,7 +323,9 @@ def _px4_table(rows: list[dict], title: str) -> None:
 
 
 def _check(cfg: FleetConfig, console: Console) -> int:
-    notes = feasibility_report(cfg)
+    from gcs.reach import reach_notes
+
+    notes = feasibility_report(cfg) + reach_notes(cfg)
     console.print(f"[green]valid[/]: fleet {cfg.fleet.name!r}, {len(cfg.agents)} agents, "
                   f"{len(cfg.graph.edges)} edges, {len(cfg.obstacles)} obstacles, "
                   f"law {cfg.control.law}")
@@ -339,11 +342,12 @@ def _progress(console: Console) -> Progress:
 
 def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs import simrun
+    from gcs.reach import reach_notes
     from gcs.sim import random_starts, simulate
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    for n in feasibility_report(cfg):
+    for n in feasibility_report(cfg) + reach_notes(cfg, live=False):
         log.warning(n)
     if args.monte_carlo:
         seed = cfg.simulation.seed if args.seed is None else args.seed
