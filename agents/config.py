@@ -198,7 +198,7 @@ class VehiclesConfig(_Strict):
     mock_boot_time_s: PositiveFloat = 4.0  # the mock's time to pass preflight checks
     mock_noise_seed: int | None = None  # PX4 SIH-like estimate errors in the mock, seeded; off
     # the vehicles' own position noise: a live run's formation tolerance is at least this
-    # (PX4 SIH's simulated GPS puts ~0.1-0.3 m under any formation error, DESIGN.md)
+    # (PX4 SIH's simulated GPS puts ~0.1-0.3 m under any formation error, docs/px4-response.md)
     tolerance_floor_m: float = Field(0.0, ge=0.0)
     # what the agent sets PX4's offboard-loss failsafe to at connect (NAV_RCL_ACT and
     # COM_OBL_RC_ACT): hold (stay put, where the fleet still sees it), land (in place), or

@@ -14,14 +14,14 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from agents.control.controller import control_step, split_state, stack_states
+from agents.control.controller import control_step, stack_states
 
 if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
 
 # The delay margin of the formation loop (see `degrade_scale`): the vehicle's own lag on a
-# velocity command (PX4's fitted response reaches 80 % in about 0.3 s, DESIGN.md) plus two
-# control periods is the delay the gains were chosen for.
+# velocity command (PX4's fitted response reaches 80 % in about 0.3 s,
+# docs/px4-response.md) plus two control periods is the delay the gains were chosen for.
 VEHICLE_LAG_S = 0.3
 
 
@@ -115,9 +115,17 @@ class StaleGuard(NamedTuple):
              dt_s) -> tuple[np.ndarray, np.ndarray]:
         """(the held excess ages (N,), the speed caps (N,)) from pos (N,3), others (N,M,3),
         ages (N,M) (inf: no agent) and the previous held ages (N,) `dt_s` ago."""
-        excess = stale_excess_age(pos, others, ages, self.sensing_range_m,
-                                  self.speed_bound_m_s, self.drift_s, self.held_after_s)
-        held = np.maximum(excess, held - np.maximum(dt_s, 0.0))
+        held = held - np.maximum(dt_s, 0.0)
+        # the common case, every datum about the others fresh: nothing beyond the nominal age
+        stale = (ages > NOMINAL_DATA_AGE_S) & (ages <= self.held_after_s) & np.isfinite(ages)
+        if stale.any():
+            held = np.maximum(held, stale_excess_age(
+                pos, others, ages, self.sensing_range_m, self.speed_bound_m_s, self.drift_s,
+                self.held_after_s))
+        else:
+            held = np.maximum(held, 0.0)
+        if not held.any():
+            return held, np.full(held.shape, np.inf)
         return held, age_speed_cap(held, self.margin_m)
 
 
@@ -175,8 +183,20 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         if not np.isfinite(cap).any():
             cap = None
         t = ins[0].t_s  # the period's time (the group's agents read it within a period)
-        state, out = control_step(lead.params, stack_states([a.ctrl for a in group]), t, qv,
-                                  nb, wt, chosen, gate, speed_cap=cap)
-        for a, st, u, h in zip(group, split_state(state, n), out.u, out.h, strict=True):
-            a.ctrl = st
+        # the batched state of the last period as it is, while every agent's state is still
+        # its row of it, in order (no stacking and splitting of 7 one-row states per period)
+        rows = [a._ctrl_row for a in group]
+        last = rows[0][0] if rows[0] is not None else None
+        if n > 1 and last is not None and last.e_v0.shape[0] == n and all(
+                r is not None and r[0] is last and r[1] == k for k, r in enumerate(rows)):
+            state0 = last
+        else:
+            state0 = stack_states([a.ctrl for a in group])
+        state, out = control_step(lead.params, state0, t, qv, nb, wt, chosen, gate,
+                                  speed_cap=cap)
+        for k, (a, u, h) in enumerate(zip(group, out.u, out.h, strict=True)):
+            if n > 1:
+                a.set_ctrl_row(state, k)
+            else:
+                a.ctrl = state
             a.complete(u, float(h))

@@ -47,7 +47,7 @@ import numpy as np
 from agents.assemble import control_params, graph_adjacency, obstacle_shapes
 from agents.config import FleetConfig
 from agents.control.consensus import consensus_error
-from agents.control.controller import ControllerState, latch_start
+from agents.control.controller import ControllerState, latch_start, state_row
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention
 from agents.formation import FormationInputs, StaleGuard, degrade_scale, solve_formation
@@ -91,8 +91,10 @@ class AgentRuntime(Landing):
         self.neighbours = [cfg.ids[j] for j in adj.indices[row]]
         self.weights = np.array(adj.data[row], float)
         self.key_of = {aid: self.obstacles.k + k for k, aid in enumerate(cfg.ids)}
+        self._keys_of: tuple[np.ndarray | None, np.ndarray] = (None, np.zeros(0, np.int64))
         self.period = 1.0 / cfg.control.rate_hz
         self.state = Lifecycle.CONNECTING
+        self._ctrl_row: tuple[ControllerState, int] | None = None
         self.ctrl = ControllerState.initial(1)
         self.t0: float | None = None
         self.latched = False
@@ -202,6 +204,23 @@ class AgentRuntime(Landing):
         if now_m - self.last_status_m >= 1.0 / self.cfg.bus.status_hz:
             self.last_status_m = now_m
             self.bus.publish_status(self.status(tel, now_m))
+
+    @property
+    def ctrl(self) -> ControllerState:
+        """This agent's controller state: its own, or its row of the batched state that the
+        host's last `solve_formation` left (split off when first read)."""
+        if self._ctrl is None:
+            stacked, k = self._ctrl_row
+            self._ctrl = state_row(stacked, k)
+        return self._ctrl
+
+    @ctrl.setter
+    def ctrl(self, st: ControllerState) -> None:
+        self._ctrl, self._ctrl_row = st, None
+
+    def set_ctrl_row(self, stacked: ControllerState, k: int) -> None:
+        """Our state is row k of `stacked` (a batched `control_step`'s result)."""
+        self._ctrl, self._ctrl_row = None, (stacked, k)
 
     # ---- commands -------------------------------------------------------------------------------
     def _on_command(self, cmd: dict[str, Any], now_w: float) -> None:
@@ -351,7 +370,10 @@ class AgentRuntime(Landing):
 
     def _stream(self, u: np.ndarray, tel, now_m: float) -> None:
         """Send a setpoint; enter OFFBOARD once they have streamed long enough."""
-        u = self._fence(np.where(np.isfinite(u), u, 0.0), tel.pos_enu_m)
+        u = np.asarray(u, float)
+        if not math.isfinite(float(u.sum())):
+            u = np.where(np.isfinite(u), u, 0.0)
+        u = self._fence(u, tel.pos_enu_m)
         self.last_u = self.sent_u = u
         self.link.send_velocity_enu(u)
         if tel.mode == "OFFBOARD":
@@ -380,12 +402,12 @@ class AgentRuntime(Landing):
         g = self.cfg.runtime.geofence
         if g is None:
             return u
-        px, py, pz = (float(x) for x in pos)
+        px, py, pz = pos.tolist()
         if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
             return u
         back = self.cfg.runtime.goto_speed_m_s
         out = []
-        for p, c, lo, hi in zip((px, py, pz), (float(x) for x in u), g.min_enu_m, g.max_enu_m,
+        for p, c, lo, hi in zip((px, py, pz), u.tolist(), g.min_enu_m, g.max_enu_m,
                                 strict=True):
             if p < lo:
                 c = back  # outside: come back in
@@ -467,6 +489,16 @@ class AgentRuntime(Landing):
         state. Each is carried on by its velocity over its data's age (at most
         SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead."""
         ahead = self.params.lookahead_s
+        snapshot = getattr(self.bus, "snapshot", None)
+        if snapshot is not None:  # the host's arrays, built once for all its agents
+            ids, pos, vel, sampled = snapshot()
+            mine = ids != self.agent_id
+            if self._keys_of[0] is not ids:
+                self._keys_of = (ids, np.array([self.key_of.get(int(a), -2) for a in ids],
+                                               np.int64))
+            age = now_m - sampled[mine]
+            return (pos[mine] + (ahead + np.minimum(age, SILENT_DRIFT_S))[:, None] * vel[mine],
+                    self._keys_of[1][mine], age)
         others = [(aid, b, now_m - rx) for aid, (b, rx) in latest.items()
                   if aid != self.agent_id]
         if not others:

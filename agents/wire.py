@@ -133,11 +133,17 @@ def split_batch(payload: bytes) -> list[bytes] | None:
     return [payload[k:k + STATE_SIZE] for k in range(0, len(payload), STATE_SIZE)]
 
 
+def _floats3(v) -> list[float]:
+    # an array's tolist() is ten times faster than float() of each of its items
+    return v.tolist() if isinstance(v, np.ndarray) and v.dtype == np.float64 else \
+        [float(x) for x in v]
+
+
 def encode_state(b: StateBeacon) -> bytes:
     body = _BODY.pack(MAGIC, VERSION, int(b.lifecycle), b.agent_id & 0xFFFFFFFF,
-                      b.seq & 0xFFFFFFFF, float(b.stamp_s), *map(float, b.pos_enu_m),
-                      *map(float, b.vel_enu_m_s), *map(float, b.qv_enu_m),
-                      *map(float, b.cmd_enu_m_s), float(b.h), float(b.neighbour_age_s),
+                      b.seq & 0xFFFFFFFF, float(b.stamp_s), *_floats3(b.pos_enu_m),
+                      *_floats3(b.vel_enu_m_s), *_floats3(b.qv_enu_m),
+                      *_floats3(b.cmd_enu_m_s), float(b.h), float(b.neighbour_age_s),
                       int(b.missed_deadlines) & 0xFFFFFFFF, b.flags & 0xFFFF, 0)
     return body + _CRC.pack(zlib.crc32(body))
 

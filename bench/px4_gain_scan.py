@@ -2,10 +2,10 @@
 
     python bench/px4_gain_scan.py [--config configs/paper_predefined.yaml] [--rate 50]
 
-Runs the config without obstacles (the formation law alone, as DESIGN.md's PX4 SIH flights)
-on the `px4` vehicle model at the given control rate, for k_f in a range and t_f in {4, 20},
-and prints the formation error at t_f, the final error after t_f + 4 s, the convergence time
-(tolerance 0.05 m) and the largest commanded speed.
+Runs the config without obstacles (the formation law alone, as the PX4 SIH flights of
+docs/px4-response.md) on the `px4` vehicle model at the given control rate, for k_f in a
+range and t_f in {4, 20}, and prints the formation error at t_f, the final error after
+t_f + 4 s, the convergence time (tolerance 0.05 m) and the largest commanded speed.
 """
 
 from __future__ import annotations

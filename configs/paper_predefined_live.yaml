@@ -1,6 +1,6 @@
 # The seed's Section 4.2 scenario flown live: 7 vehicles, 5 columns, the predefined-time law
 # (32) with gains a PX4 multirotor can follow. On PX4's measured velocity response the seed's
-# k_f = 20 at 50 Hz never converges (DESIGN.md; `bench/px4_gain_scan.py`): here k_f = 1
+# k_f = 20 at 50 Hz never converges (docs/px4-response.md; `bench/px4_gain_scan.py`): here k_f = 1
 # (k_f·λ_max = 5.2 1/s) and t_f = 20 s, what the seed's own flight experiments used. Speeds
 # limited as a lab would (3 m/s horizontal, 2 up, 1 down); avoidance tuned to a vehicle that
 # lags its command by ~0.5 s (swept in `gcs sim --dynamics px4`): R_a = 1.6, λ = 2 1/s.

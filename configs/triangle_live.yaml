@@ -1,5 +1,5 @@
 # Three vehicles form a 1.5 m triangle live: the smallest fleet the agents' integration test
-# flies (mock or PX4 SITL). Gains a PX4-like vehicle can follow (see DESIGN.md): the
+# flies (mock or PX4 SITL). Gains a PX4-like vehicle can follow (docs/px4-response.md): the
 # predefined-time law with k_f = 0.8 (k_f·λ_max = 2.4 1/s) and t_f = 8 s, at 50 Hz.
 version: 1
 fleet:

@@ -212,7 +212,7 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     from gcs.view import LiveView
 
     out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    for n in feasibility_report(cfg) + reach_notes(cfg, sim=False):
+    for n in feasibility_report(cfg) + reach_notes(cfg, sim=False, fixes=False):
         log.warning(n)
     dash = None if args.no_dashboard else {
         "web": args.web, "viewer": args.viewer, "web_port": args.web_port,

@@ -198,10 +198,12 @@ def shortest_tf(cfg: FleetConfig, model: str, tolerance_m: float, tf_max: float
                    .error_at_tf_m <= tolerance_m, 0.0, tf_max)
 
 
-def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True) -> list[str]:
+def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True, fixes: bool = True
+                ) -> list[str]:
     """Warnings for a predefined-time fleet that (32) leaves out of its shape at t_f: on the
     simulator's dynamics (`sim`) and on the live vehicles' response (`live`: PX4's, which the
-    mock flies too), each with the k_f or the t_f that brings it in."""
+    mock flies too), each (with `fixes`; a search of about a second) with the k_f or the t_f
+    that brings it in."""
     from agents.assemble import graph_adjacency
     from agents.checks import PX4_STABLE_RATE_1_S
 
@@ -235,8 +237,10 @@ def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True) -> list[s
             continue
         when = (f"within it from {r.settled_s:.1f} s" if r.settled_s is not None else
                 f"not within it by {SETTLE_HORIZON * tf:g} s")
-        k_min = smallest_k_f(cfg, model, tol, k_max) if k_max > k_f else None
-        if k_min is not None:
+        k_min = smallest_k_f(cfg, model, tol, k_max) if fixes and k_max > k_f else None
+        if not fixes:
+            fix = "`gcs check` names a k_f or t_f that brings it in"
+        elif k_min is not None:
             fix = f"k_f = {k_min:.2f} brings it in by t_f (stable below {k_max:.2f})"
         else:
             tf_min = shortest_tf(cfg, model, tol, 8.0 * tf)

@@ -1,9 +1,9 @@
 """PX4 SIH-like estimate errors: what a client sees is the truth plus a slow, seeded error.
 
 PX4 SIH's simulated GPS makes its position estimate wander about the truth by 0.1–0.2 m (std)
-horizontally and 0.2–0.6 m vertically (DESIGN.md, measured). PX4 controls its *estimate*, so a
-vehicle commanded still drifts by its velocity estimate's error. Modelled as first-order
-Gauss–Markov processes per axis, vectorised over vehicles, driven by a seeded
+horizontally and 0.2–0.6 m vertically (docs/px4-response.md, measured). PX4 controls its
+*estimate*, so a vehicle commanded still drifts by its velocity estimate's error. Modelled as
+first-order Gauss–Markov processes per axis, vectorised over vehicles, driven by a seeded
 `numpy.random.Generator`: deterministic for a seed and a tick sequence. Pure numpy.
 
 The velocity error's size and the position error's time constant are calibrated on what the

@@ -106,6 +106,9 @@ class AgentPort:
     def latest(self) -> dict[int, tuple[StateBeacon, float]]:
         return self.host.latest()
 
+    def snapshot(self):
+        return self.host.snapshot()
+
     def flush(self) -> None:
         self.host.flush()
 
@@ -130,6 +133,8 @@ class ZenohHost:
         self.stats = BusStats()
         self.lock = threading.Lock()
         self._latest: dict[int, tuple[StateBeacon, float]] = {}
+        self._version = 0  # bumped at every change of _latest
+        self._snap: tuple[int, tuple] | None = None
         self._drop = inbound_drop
         self.ports = {a: AgentPort(self, a) for a in self.ids}
         self._open = set(self.ids)
@@ -185,6 +190,7 @@ class ZenohHost:
             if old is not None and b.stamp_s <= old[0].stamp_s:
                 return  # stale or replayed
             self._latest[b.agent_id] = (b, sampled_m)
+            self._version += 1
         self.stats.received += 1
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
@@ -231,6 +237,7 @@ class ZenohHost:
         data = encode_state(beacon)
         with self.lock:
             self._latest[beacon.agent_id] = (beacon, sampled_m)
+            self._version += 1
             self._batch[beacon.agent_id] = data
 
     def publish_json(self, key: str, obj: dict[str, Any]) -> None:
@@ -283,6 +290,25 @@ class ZenohHost:
     def latest(self) -> dict[int, tuple[StateBeacon, float]]:
         with self.lock:
             return dict(self._latest)
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every agent's newest beacon as arrays, by id: ids (K,), positions (K,3), velocities
+        (K,3), the monotonic times they were sampled (K,). Built once per change of what is
+        known (the host's agents all read it in one period), read-only."""
+        with self.lock:
+            if self._snap is not None and self._snap[0] == self._version:
+                return self._snap[1]
+            version, items = self._version, sorted(self._latest.items())
+        ids = np.array([a for a, _ in items], np.int64)
+        pos = np.array([b.pos_enu_m for _, (b, _) in items], float).reshape(-1, 3)
+        vel = np.array([b.vel_enu_m_s for _, (b, _) in items], float).reshape(-1, 3)
+        sampled = np.array([rx for _, (_, rx) in items], float)
+        for a in (ids, pos, vel, sampled):
+            a.flags.writeable = False
+        snap = (ids, pos, vel, sampled)
+        with self.lock:
+            self._snap = (version, snap)
+        return snap
 
     def release(self, agent_id: int) -> None:
         self._open.discard(agent_id)

@@ -205,6 +205,11 @@ def stack_states(states: list[ControllerState]) -> ControllerState:
     return states[0] if len(states) == 1 else _stack_tuple(states, ControllerState)
 
 
+def state_row(state: ControllerState, k: int) -> ControllerState:
+    """Row k of a stacked state (views), as one agent's own."""
+    return _split_tuple(state, k, ControllerState)
+
+
 def split_state(state: ControllerState, n: int) -> list[ControllerState]:
     """The inverse of `stack_states` for n one-row states."""
     return [state] if n == 1 else [_split_tuple(state, k, ControllerState) for k in range(n)]
