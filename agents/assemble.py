@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
 
 from agents.config import (
     BoxObstacle,
@@ -15,8 +16,11 @@ from agents.config import (
 )
 from agents.control import obstacles as geo
 from agents.control.controller import ControlParams
-from agents.control.graph import adjacency
+from agents.control.graph import Csr, adjacency, csr
 from agents.control.limits import VelocityLimits
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 def velocity_limits(control: ControlConfig) -> VelocityLimits:
@@ -68,8 +72,15 @@ def obstacle_shapes(cfg: FleetConfig) -> list:
 
 
 def graph_adjacency(cfg: FleetConfig) -> sp.csr_matrix:
+    """The fleet's graph as a scipy sparse matrix (the simulator's, for large fleets)."""
     pairs, weights = cfg.edge_indices()
     return adjacency(len(cfg.agents), pairs, weights)
+
+
+def graph_csr(cfg: FleetConfig) -> Csr:
+    """The fleet's graph, numpy only (what the live processes use)."""
+    pairs, weights = cfg.edge_indices()
+    return csr(len(cfg.agents), pairs, weights)
 
 
 def neighbour_table(a: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
@@ -77,6 +88,8 @@ def neighbour_table(a: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
 
     Padded slots point at the agent itself with weight 0.
     """
+    import scipy.sparse as sp
+
     a = sp.csr_matrix(a)
     n = a.shape[0]
     deg = np.diff(a.indptr)

@@ -54,7 +54,7 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
                         f"edge {a}–{b} repeats graph.edges[{pairs_seen[key]}]"))
         pairs_seen.setdefault(key, k)
     if not out and len(ids) > 1:  # connectivity only means something for a well-formed graph
-        adj = g.adjacency(len(ids), *cfg.edge_indices())
+        adj = g.csr(len(ids), *cfg.edge_indices())
         labels = g.components(adj)
         if labels.max(initial=0) > 0:  # more than one component
             groups: dict[int, list[int]] = {}
@@ -194,13 +194,13 @@ def _close_pairs(points: np.ndarray, radius: float) -> list[tuple[int, int]]:
 
 def feasibility_report(cfg: FleetConfig) -> list[str]:
     """Warnings about a valid file: what the configured limits and rate allow."""
-    from agents.assemble import graph_adjacency, velocity_limits
+    from agents.assemble import graph_csr, velocity_limits
 
     notes: list[str] = []
     c = cfg.control
     n = len(cfg.agents)
     if n > 1:
-        lam_max = float(g.laplacian_spectrum(graph_adjacency(cfg))[-1]) if n <= 2000 else None
+        lam_max = float(g.laplacian_spectrum(graph_csr(cfg))[-1]) if n <= 2000 else None
     else:
         lam_max = None
     period = 1.0 / c.rate_hz

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.assemble import control_params, graph_adjacency, obstacle_shapes
+from agents.assemble import control_params, graph_csr, obstacle_shapes
 from agents.config import FleetConfig
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, latch_start, state_row
@@ -86,7 +86,7 @@ class AgentRuntime(Landing):
         p = self.params
         self.attention = Attention(self.obstacles, p.security_m, p.semi_axes_m,
                                    p.agent_security, p.sensing_range_m)
-        adj = graph_adjacency(cfg).tocsr()
+        adj = graph_csr(cfg)
         row = slice(adj.indptr[self.index], adj.indptr[self.index + 1])
         self.neighbours = [cfg.ids[j] for j in adj.indices[row]]
         self.weights = np.array(adj.data[row], float)

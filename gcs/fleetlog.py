@@ -32,7 +32,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from agents.assemble import graph_adjacency
+from agents.assemble import graph_csr
 from agents.config import FleetConfig
 from agents.control.consensus import time_base_generator
 
@@ -94,8 +94,10 @@ class FleetLog:
         self.ids = cfg.ids
         self.n = len(self.ids)
         self.offsets = cfg.offsets_enu_m()
-        a = graph_adjacency(cfg).tocoo()
-        self.edges = np.array([(i, j) for i, j in zip(a.row, a.col, strict=True) if i < j],
+        a = graph_csr(cfg)
+        rows = np.repeat(np.arange(a.n), np.diff(a.indptr))
+        self.edges = np.array([(i, j) for i, j in zip(rows.tolist(), a.indices.tolist(),
+                                                       strict=True) if i < j],
                               np.int64).reshape(-1, 2)
         e = cfg.control.agent_ellipsoid
         self.half = np.array([e.a_m, e.b_m, e.c_m]) * e.security

@@ -141,7 +141,7 @@ def reach(cfg: FleetConfig, model: str, tolerance_m: float, k_f: float | None = 
           tf_s: float | None = None, settle: bool = True) -> Reach | None:
     """The formation error at t_f and (with `settle`) the settling time of `cfg`'s predefined
     law on `model` (None for another law, one agent, or more than MAX_AGENTS)."""
-    from agents.assemble import graph_adjacency
+    from agents.assemble import graph_csr
 
     c = cfg.control
     n = len(cfg.agents)
@@ -149,7 +149,7 @@ def reach(cfg: FleetConfig, model: str, tolerance_m: float, k_f: float | None = 
         return None
     k_f = c.predefined.k_f if k_f is None else k_f
     tf_s = c.predefined.tf_s if tf_s is None else tf_s
-    lap = g.laplacian(graph_adjacency(cfg)).toarray()
+    lap = g.laplacian_dense(graph_csr(cfg))
     lams, vecs = np.linalg.eigh(0.5 * (lap + lap.T))
     qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
     coef = vecs.T @ (qv - qv.mean(axis=0))  # (N,3): each mode's share of the start
@@ -204,13 +204,13 @@ def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True, fixes: bo
     simulator's dynamics (`sim`) and on the live vehicles' response (`live`: PX4's, which the
     mock flies too), each (with `fixes`; a search of about a second) with the k_f or the t_f
     that brings it in."""
-    from agents.assemble import graph_adjacency
+    from agents.assemble import graph_csr
     from agents.checks import PX4_STABLE_RATE_1_S
 
     c = cfg.control
     if c.law != "predefined" or not 2 <= len(cfg.agents) <= MAX_AGENTS:
         return []
-    lams = g.laplacian_spectrum(graph_adjacency(cfg))
+    lams = g.laplacian_spectrum(graph_csr(cfg))
     lam2, lam_max = float(lams[1]), float(lams[-1])
     k_discrete = 1.8 / (lam_max / c.rate_hz)  # k_f λ_max T < 2, with a margin
     k_px4 = min(k_discrete, PX4_STABLE_RATE_1_S / lam_max)

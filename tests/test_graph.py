@@ -71,3 +71,54 @@ def test_components_match_scipy_csgraph(n: int, data) -> None:
     # the same partition: a one-to-one map between the two labellings
     assert len(set(zip(ours.tolist(), theirs.tolist(), strict=True))) == k
     assert g.is_connected(a) == (k == 1)
+
+
+@given(st.integers(1, 25), st.data())
+def test_the_numpy_csr_is_scipys_adjacency(n: int, data) -> None:
+    """`csr` (what live processes use, no scipy) holds the rows scipy's matrix holds, in the
+    same order, and gives the same components, Laplacian and spectrum."""
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    edges = data.draw(st.lists(st.sampled_from(pairs), unique=True, max_size=3 * n)
+                      if pairs else st.just([]))
+    w = data.draw(st.lists(st.floats(0.1, 5.0), min_size=len(edges), max_size=len(edges)))
+    ours, theirs = g.csr(n, edges, w), g.adjacency(n, edges, w)
+    np.testing.assert_array_equal(ours.indptr, theirs.indptr)
+    np.testing.assert_array_equal(ours.indices, theirs.indices)
+    np.testing.assert_array_equal(ours.data, theirs.data)
+    np.testing.assert_array_equal(ours.toarray(), theirs.toarray())
+    np.testing.assert_array_equal(g.components(ours), g.components(theirs))
+    np.testing.assert_allclose(g.laplacian_dense(ours), g.laplacian(theirs).toarray())
+    for (i1, w1), (i2, w2) in zip(g.neighbour_lists(ours), g.neighbour_lists(theirs),
+                                  strict=True):
+        np.testing.assert_array_equal(i1, i2)
+        np.testing.assert_array_equal(w1, w2)
+
+
+def test_a_live_agent_never_imports_scipy() -> None:
+    """An agent (its config checked, its runtime built, one step flown), a launcher's checks
+    and the dashboard's layout run without scipy: each would pay about 0.2 s of CPU at start."""
+    import subprocess
+    import sys
+
+    code = """
+import sys, time
+sys.path.insert(0, 'tests')
+from conftest import CONFIGS
+from agents.config import load
+from agents.checks import feasibility_report
+from gcs.reach import reach_notes
+import test_host as th
+cfg = load(CONFIGS / 'paper_predefined_live.yaml')
+feasibility_report(cfg); reach_notes(cfg, sim=False, fixes=False)
+agents = th._fleet([a.start_enu_m for a in th.CFG.agents], time.time() - 1.0)
+from agents.host import _period
+_period(agents, None)
+import gcs.dashboard, gcs.launch, sitl_mock.server
+print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))
+"""
+    from pathlib import Path
+
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
