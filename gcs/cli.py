@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -27,6 +28,7 @@ from rich.table import Table
 
 from agents.checks import feasibility_report
 from agents.config import ConfigError, FleetConfig, load
+from gcs.trajectory import save_trajectory
 
 log = logging.getLogger("gcs")
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -66,6 +68,12 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-degrade", action="store_true", help="stress: the seed's fixed gains "
                    "(no slowing of the formation as data age and lateness grow)")
     s.add_argument("--stress-seed", type=int, default=0, help="seed of the stress draws")
+
+    rp = sub.add_parser("report", help="the figures of a run (gcs launch or gcs sim) from its "
+                        "directory")
+    rp.add_argument("run_dir", type=Path, help="the run directory (DIR/trajectory.npz)")
+    rp.add_argument("--config", type=Path, help="its fleet file (default: DIR/config.yaml)")
+    rp.add_argument("--out", type=Path, help="write the PNGs here (default: DIR)")
 
     c = sub.add_parser("check", help="validate a config and report what will not work")
     c.add_argument("config", type=Path)
@@ -180,6 +188,10 @@ def main(argv: list[str] | None = None) -> int:
                         handlers=[RichHandler(console=console, show_path=False)])
     if args.command == "px4-sitl":
         return _px4_sitl(args, console)
+    if args.command == "report":
+        from gcs.report import report
+
+        return report(args.run_dir, args.config, args.out, console)
     if args.command in ("dashboard", "status", "hold", "land", "abort"):
         problem = _find_launch(args)
         if problem:
@@ -396,7 +408,9 @@ def _sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     if stress is not None:
         m["stress"] = stress.describe()
     simrun.write_json(m, out / "metrics.json")
-    simrun.save_trajectory(r, out / "trajectory.npz")
+    save_trajectory(r, out / "trajectory.npz")
+    if args.config.resolve() != (out / "config.yaml").resolve():
+        shutil.copyfile(args.config, out / "config.yaml")  # for `gcs report DIR`
     if not args.no_figures:
         from gcs.figures import write_figures
 
@@ -444,6 +458,8 @@ def _summary_table(m: dict, out: Path, console: Console) -> None:
     if (out / "formation_error.png").exists():
         written.append("figures")
     Console().print(f"wrote {', '.join(written)} in {out}")
+    if (out / "trajectory.npz").exists() and not (out / "formation_error.png").exists():
+        Console().print(f"figures: gcs report {out}", highlight=False)
 
 
 def _mc_table(mc: dict, config: Path, console: Console) -> None:

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from agents.assemble import obstacle_shape
 from agents.config import FleetConfig
 from gcs.metrics import convergence_time, formation_error
-from gcs.sim import SimResult
+from gcs.trajectory import SimResult
 
 FloatArray = NDArray[np.float64]
 MAX_AGENTS = 20  # agents' series drawn at most
@@ -74,7 +74,9 @@ def _title(result: SimResult, cfg: FleetConfig, what: str, n_shown: int) -> str:
         law_txt = f"finite-time law (k = {cfg.control.finite.k:g})"
     n = result.ids.size
     shown = f" — {n_shown} of {n} agents shown" if n_shown < n else ""
-    return f"{what}\n{law_txt}, {result.dynamics} dynamics, fleet {cfg.fleet.name}{shown}"
+    how = (f"flown {result.dynamics[len('live'):].strip(' ()') or ''} (reported positions)"
+           if result.dynamics.startswith("live") else f"{result.dynamics} dynamics")
+    return f"{what}\n{law_txt}, {how}, fleet {cfg.fleet.name}{shown}"
 
 
 def _tf(cfg: FleetConfig) -> float | None:

@@ -9,7 +9,8 @@ land, stop everything (SIGTERM, then SIGKILL after a timeout). Ctrl-C at any mom
 lands the fleet first.
 
 The run's metrics (DIR/metrics.json, the same keys as `gcs sim`, times from t0) are computed
-by `gcs.metrics` from the vehicles' telemetry as the agents relay it in their beacons; every
+by `gcs.metrics` from the vehicles' telemetry as the agents relay it in their beacons, and the
+flight they judge is kept as DIR/trajectory.npz (`gcs.trajectory`, for `gcs report DIR`); every
 vehicle's MAVLink stream on the GCS link is kept as DIR/tlogs/vehicle-<sysid>.tlog.
 """
 
@@ -49,6 +50,7 @@ from gcs.supervise import (
     wait_states,
 )
 from gcs.tlog import TlogRecorder
+from gcs.trajectory import SimResult, save_trajectory
 
 log = logging.getLogger(__name__)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OPERATOR, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -121,17 +123,19 @@ def _free_udp_block(claims: PortClaims, count: int, start: int) -> int:
         raise MissionFailed("no free block of UDP ports for the mock vehicles") from None
 
 
-def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
-    """Run metrics from the agents' beacons, resampled on a 20 ms grid from t0 (each agent's
-    latest beacon at each grid time). As in `gcs sim`: positions and velocities are what the
-    vehicles report, `max_speed_m_s` / `max_accel_m_s2` are of the commanded velocity the
-    agents sent (not the derivative of reported positions, which estimate jumps inflate), and
-    `avoidance_activations` counts h(t) leaving 0."""
+def live_trajectory(cfg: FleetConfig, ground: Ground, t0: float, backend: str,
+                    until: float | None = None) -> SimResult:
+    """The flight from t0 (to the wall-clock time `until`) as `gcs sim` records one (a
+    `SimResult`, so that the same metrics and figures apply): the agents' beacons resampled on
+    a 20 ms grid (each agent's latest beacon at each grid time), kept from the first time every
+    agent has one. Positions and velocities are what the vehicles report; `u` is the commanded
+    velocity the agents sent."""
     ids = cfg.ids
     rec = ground.track_records()
     # from t0 to now: a stamp ahead of this clock (Ground drops those far ahead) never
     # stretches the grid
-    rec = rec[(rec["stamp_s"] >= t0 - 0.05) & (rec["stamp_s"] <= time.time() + 1.0)]
+    end = time.time() + 1.0 if until is None else min(until, time.time() + 1.0)
+    rec = rec[(rec["stamp_s"] >= t0 - 0.05) & (rec["stamp_s"] <= end)]
     if rec.size == 0:
         raise MissionFailed("no vehicle telemetry recorded after t0")
     t_end = float(rec["stamp_s"].max()) - t0
@@ -153,12 +157,25 @@ def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
     good = ~np.isnan(q).any(axis=(1, 2))
     if np.count_nonzero(good) < 2:
         raise MissionFailed("too little vehicle telemetry to judge the formation")
+    offsets = cfg.offsets_enu_m()
+    q = q[good]
+    return SimResult(t=grid[good], q=q, v=vel[good], u=cmd[good], q_v=q + offsets[None],
+                     h=h[good], ids=np.array(ids, np.int64), offsets=offsets,
+                     dynamics=f"live ({backend})")
+
+
+def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
+    """Run metrics from the agents' beacons (`live_trajectory`), as `gcs sim` computes them:
+    `max_speed_m_s` / `max_accel_m_s2` are of the commanded velocity the agents sent (not the
+    derivative of reported positions, which estimate jumps inflate), and
+    `avoidance_activations` counts h(t) leaving 0."""
+    r = live_trajectory(cfg, ground, t0, cfg.vehicles.backend)
     law = cfg.control.law
     return run_metrics(
         law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
-        t=grid[good], q=q[good], u=cmd[good], v=vel[good], offsets=cfg.offsets_enu_m(),
-        h=h[good], radii=np.array([a.body_radius_m for a in cfg.agents]),
-        shapes=obstacle_shapes(cfg), ids=ids,
+        t=r.t, q=r.q, u=r.u, v=r.v, offsets=r.offsets, h=r.h,
+        radii=np.array([a.body_radius_m for a in cfg.agents]),
+        shapes=obstacle_shapes(cfg), ids=cfg.ids,
         tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
 
 
@@ -390,6 +407,12 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                 "missed_deadlines": _missed_deadlines(ground, ids)})
                 (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
                                                              allow_nan=False) + "\n")
+            if t0 is not None:  # the flight that metrics.json judges, for `gcs report DIR`
+                try:
+                    save_trajectory(live_trajectory(cfg, ground, t0, v.backend, land_at),
+                                    out / "trajectory.npz")
+                except MissionFailed:
+                    pass
         finally:
             state.unregister(registered)
             fleet.stop()

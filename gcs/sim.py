@@ -25,6 +25,7 @@ from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import StaleGuard, degrade_scale
 from agents.runtime import SILENT_DRIFT_S
+from gcs.trajectory import SimResult
 from sitl_mock.dynamics import make_dynamics
 from sitl_mock.noise import EstimateNoise
 
@@ -116,20 +117,6 @@ class _History:
         return pos[k, j], vel[k, j], t - ts[k]
 
 
-@dataclass(frozen=True)
-class SimResult:
-    """A simulated run, sampled at every recorded step. Times in s from the formation start."""
-
-    t: FloatArray  # (T,)
-    q: FloatArray  # (T,N,3) true positions, ENU m
-    v: FloatArray  # (T,N,3) true velocities, ENU m/s
-    u: FloatArray  # (T,N,3) commanded velocities, ENU m/s
-    q_v: FloatArray  # (T,N,3) virtual agents (21)
-    h: FloatArray  # (T,N) transition value
-    ids: NDArray[np.int64]  # (N,)
-    offsets: FloatArray  # (N,3)
-    dynamics: str
-    q_est: FloatArray | None = None  # (T,N,3) the positions the controllers saw (with noise)
 
 
 def nearby_agents(pos: FloatArray, sensing_range_m: float) -> tuple[FloatArray, NDArray, NDArray]:

@@ -47,11 +47,6 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     return m
 
 
-def save_trajectory(r: SimResult, path: Path) -> None:
-    np.savez_compressed(path, t=r.t, q=r.q, v=r.v, u=r.u, q_v=r.q_v, h=r.h, ids=r.ids,
-                        offsets=r.offsets)
-
-
 def write_json(obj: Any, path: Path) -> None:
     path.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
 

@@ -71,6 +71,23 @@ def _check_main_command_run(out: Path, stdout: str, late_s: float = 2.0) -> None
     assert (out / "logs" / "agents-1.log").stat().st_size > 0  # the one agent host
     assert yaml.safe_load((out / "config.yaml").read_text())["fleet"]["name"]
     assert _children_gone(_descendants_of_run(out))
+    # the flight that metrics.json judges, kept as `gcs sim` keeps its own: the same numbers
+    # come out of it, and `gcs report` draws its figures
+    from gcs.metrics import convergence_time, formation_error
+    from gcs.trajectory import load_trajectory
+
+    cfg = load(out / "config.yaml")
+    r = load_trajectory(out / "trajectory.npz")
+    assert r.live and r.ids.tolist() == cfg.ids
+    tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
+    assert convergence_time(r.t, formation_error(r.q_v), tol) == \
+        pytest.approx(m["convergence_time_s"], abs=0.021)
+    rep = subprocess.run([sys.executable, "-m", "gcs.cli", "report", str(out)],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert rep.returncode == 0, rep.stderr
+    for name in ("trajectories_3d", "trajectories_top", "virtual_agents", "velocities",
+                 "formation_error", "transition"):
+        assert (out / f"{name}.png").stat().st_size > 10_000
 
 
 def _tlog_tracks(out: Path, n: int) -> list[np.ndarray]:
