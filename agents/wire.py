@@ -29,6 +29,7 @@ and drops those).
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import zlib
@@ -109,13 +110,14 @@ def batch_key(fleet: str, agent_ids: Iterable[int] | str) -> str:
     return f"fleet/{fleet}/host/{chunk}/states"
 
 
-def batch_key_ids(key: str) -> set[int] | None:
+@functools.lru_cache(maxsize=256)  # the same few keys, 50 times a second each
+def batch_key_ids(key: str) -> frozenset[int] | None:
     """The agent ids a batch key names, or None for a key that is not one."""
     parts = key.split("/")
     if len(parts) != 5 or parts[2] != "host" or parts[4] != "states":
         return None
     try:
-        ids = {int(x) for x in parts[3].split("-")}
+        ids = frozenset(int(x) for x in parts[3].split("-"))
     except ValueError:
         return None
     return ids if ids and all(a >= 0 for a in ids) else None

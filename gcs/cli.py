@@ -237,7 +237,7 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     if args.headless:
         code = launch(args.config, out, **kw)
     else:
-        with LiveView(cfg) as view:
+        with LiveView(cfg, console) as view:  # the log handler's console: logs scroll above
             code = launch(args.config, out, view=view, **kw)
     mfile = out / "metrics.json"
     if mfile.exists():

@@ -295,6 +295,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     old_term = signal.signal(signal.SIGTERM, lambda *_: interrupted.append(1))
     code, reason, t0 = EXIT_FAILED, "", None
     metrics, land_at = None, None
+    phase = ["vehicles healthy"]  # what the terminal view says the mission is doing
     py = sys.executable
     try:
         if v.backend == "mock":
@@ -327,16 +328,19 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             if interrupted:
                 raise KeyboardInterrupt
             if view:
-                view(ground, t0)
+                view(ground, t0, phase[0])
 
         wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + 10, fleet,
               "vehicles healthy", tick)
         ground.send("takeoff")
+        phase[0] = "take-off"
         wait_states(ground, ids, {"HOLD"}, 90, fleet, "takeoff", tick)
         ground.send("goto_start")
+        phase[0] = "start positions"
         wait_states(ground, ids, {"READY"}, 90, fleet, "start positions", tick)
         t0 = time.time() + 2.0
         ground.send("start_formation", t0=t0)
+        phase[0] = "formation"
         wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
         tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
         limit = duration_s or ((tf or 20.0) * 2.0 + 10.0)
@@ -375,6 +379,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         log.warning("%s: the mission ends, the fleet is landed", reason)
     except OperatorHold as exc:
         code = EXIT_OPERATOR
+        phase[0] = "held by the operator"
         try:
             reason = hold_until_told(ground, fleet, ids, tick, str(exc), out)
         except KeyboardInterrupt:
@@ -391,7 +396,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             land_at = land_at or time.time()
             if not (no_land and code == EXIT_OK):
                 up = land_all(ground, fleet, ids, recorder,
-                               {a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids})
+                              {a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids},
+                              on_tick=(lambda: view(ground, t0, "landing")) if view else None)
                 if up:
                     not_down = "; ".join(f"agent {i}: {w}" for i, w in up.items())
                     log.error("NOT LANDED after %g s: %s — take these vehicles over",

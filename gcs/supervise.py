@@ -106,12 +106,12 @@ def hold_until_told(ground: Ground, fleet: Fleet, ids: list[int], tick, why: str
 
 
 def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorder | None = None,
-              system_ids: dict[int, int] | None = None) -> dict[int, str]:
+             system_ids: dict[int, int] | None = None, on_tick=None) -> dict[int, str]:
     """Land whatever is flying and wait, at most LAND_WAIT_S, until every vehicle is landed
     and disarmed. A vehicle whose agent process is gone (its PX4 holds on offboard loss) is
     landed by the ground itself, over its GCS link (`recorder`), and judged by that link's
     heartbeats. Returns the vehicles that are not down, each with what is known of it (state,
-    mode, height, or the link's armed flag)."""
+    mode, height, or the link's armed flag). `on_tick()` is called on every poll (the view)."""
     alive = [i for i in ids if i in fleet.agent_proc and
              fleet.procs[fleet.agent_proc[i]].poll() is None]
     flying = [i for i, s in ground.states(alive).items()
@@ -139,6 +139,11 @@ def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorde
             for sysid in orphans.values():
                 if recorder.armed.get(sysid):
                     recorder.land(sysid)
+        if on_tick is not None:
+            try:
+                on_tick()  # the terminal view, live through the landing
+            except Exception:  # a drawing problem never stops the landing
+                log.debug("view failed", exc_info=True)
         time.sleep(0.2)
     return up
 

@@ -1,32 +1,32 @@
-"""The live terminal view of a flying fleet, and the summary table at the end (rich)."""
+"""The live terminal view of a flying fleet, and the summary table at the end (rich).
+
+The view draws on the console the log handler writes to, so that log lines scroll above the
+table instead of through it; it says which phase the mission is in (healthy, take-off, start
+positions, formation, hold, landing), and in the formation the time from t0 against t_f and
+the formation error against the tolerance. It is redrawn through the landing too, and leaves
+no table behind when it ends (`transient`): the launcher's summary follows it.
+"""
 
 from __future__ import annotations
 
 import time
 
 import numpy as np
-from rich.console import Console
+from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
+from rich.text import Text
 
 from agents.config import FleetConfig
 from gcs.ground import Ground
+
+PHASES = ("vehicles healthy", "take-off", "start positions", "formation", "landing")
 
 
 def fleet_table(cfg: FleetConfig, ground: Ground, t0: float | None) -> Table:
     with ground.lock:
         status = {i: dict(ground.status.get(i, {})) for i in cfg.ids}
-    beacons = ground.beacons
-    err = None
-    if len(beacons) == len(cfg.ids):
-        qv = np.array([beacons[i].pos_enu_m for i in cfg.ids]) + cfg.offsets_enu_m()
-        err = float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
-    title = f"fleet {cfg.fleet.name}"
-    if t0 is not None:
-        title += f"   t − t0 = {time.time() - t0:6.1f} s"
-    if err is not None:
-        title += f"   formation error {err:.3f} m"
-    t = Table(title=title)
+    t = Table(title=f"fleet {cfg.fleet.name}", title_justify="left")
     for col in ("agent", "state", "mode", "armed", "position ENU (m)", "neighbours",
                 "avoiding", "note"):
         t.add_column(col)
@@ -35,20 +35,58 @@ def fleet_table(cfg: FleetConfig, ground: Ground, t0: float | None) -> Table:
         ages = s.get("neighbour_age_s") or {}
         fresh = sum(1 for a in ages.values() if a is not None and a < cfg.bus.neighbour_timeout_s)
         pos = s.get("pos_enu_m")
-        t.add_row(str(i), s.get("state", "—"), s.get("mode", ""),
+        state = s.get("state", "—")
+        notes = []
+        if s.get("paused"):
+            notes.append("formation paused by " + ", ".join(map(str, s.get("paused_by") or []))
+                         if s.get("paused_by") else "formation paused")
+        if s.get("speed_cap_m_s") is not None:
+            notes.append(f"stale data: speed ≤ {s['speed_cap_m_s']:.2f} m/s")
+        if state == "FAULT" and s.get("reason"):  # a fault's reason; a landing is a state
+            notes.append(f"[red]{s['reason']}[/]")
+        t.add_row(str(i), f"[red]{state}[/]" if state == "FAULT" else state, s.get("mode", ""),
                   "yes" if s.get("armed") else "no",
                   "—" if not pos else "[" + ", ".join(f"{x:6.2f}" for x in pos) + "]",
                   f"{fresh}/{len(ages)}", "yes" if (s.get("h") or 0) > 0 else "",
-                  ("paused " if s.get("paused") else "") + (s.get("reason") or ""))
+                  "; ".join(notes))
     return t
 
 
-class LiveView:
-    """Redraws the fleet table a few times a second while the mission runs."""
+def formation_error(cfg: FleetConfig, ground: Ground) -> float | None:
+    pos = ground.latest_positions(cfg.ids)
+    if pos is None:
+        return None
+    qv = pos + cfg.offsets_enu_m()
+    return float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
 
-    def __init__(self, cfg: FleetConfig):
+
+def phase_line(cfg: FleetConfig, ground: Ground, t0: float | None, phase: str) -> Text:
+    """`phase k/5: name`, and in the formation t − t0 against t_f and the error against the
+    tolerance."""
+    k = PHASES.index(phase) + 1 if phase in PHASES else None
+    line = Text(f"phase {k}/{len(PHASES)}: " if k else "", style="bold")
+    line.append(phase, style="bold cyan")
+    if t0 is not None and phase in ("formation", "landing"):
+        dt = time.time() - t0
+        tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
+        line.append(f"   t − t0 = {dt:6.1f} s" + (f" (t_f = {tf:g} s)" if tf else ""))
+    err = formation_error(cfg, ground)
+    if err is not None and phase in ("formation", "start positions"):
+        tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
+        line.append(f"   formation error {err:.3f} m ", style="green" if err <= tol else "")
+        line.append(f"(tolerance {tol:g} m)")
+    return line
+
+
+class LiveView:
+    """Redraws the phase and the fleet table a few times a second while the mission runs, on
+    `console` (the one the log handler writes to)."""
+
+    def __init__(self, cfg: FleetConfig, console: Console | None = None):
         self.cfg = cfg
-        self.live = Live(console=Console(stderr=True), refresh_per_second=4, transient=False)
+        self.phase = PHASES[0]
+        self.live = Live(console=console or Console(stderr=True), refresh_per_second=4,
+                         transient=True)
         self._last = 0.0
 
     def __enter__(self) -> LiveView:
@@ -58,8 +96,11 @@ class LiveView:
     def __exit__(self, *exc) -> None:
         self.live.__exit__(*exc)
 
-    def __call__(self, ground: Ground, t0: float | None) -> None:
+    def __call__(self, ground: Ground, t0: float | None, phase: str | None = None) -> None:
+        if phase:
+            self.phase = phase
         now = time.monotonic()
         if now - self._last >= 0.25:
             self._last = now
-            self.live.update(fleet_table(self.cfg, ground, t0))
+            self.live.update(Group(phase_line(self.cfg, ground, t0, self.phase),
+                                   fleet_table(self.cfg, ground, t0)))

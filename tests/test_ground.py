@@ -97,3 +97,42 @@ def test_operator_commands_are_all_read_and_a_land_wins_over_a_hold() -> None:
         g.close()
         client.close()
         router.close()
+
+
+def test_the_terminal_view_says_the_phase_and_only_faults_as_faults() -> None:
+    """The live view's phase line (which of the five phases, t − t0 against t_f in the
+    formation) and its table: a FAULT's reason in the note, a landing's old reason not."""
+    from conftest import CONFIGS
+    from rich.console import Console
+
+    from agents.config import load
+    from gcs.view import LiveView, fleet_table, phase_line
+
+    cfg = load(CONFIGS / "triangle_live.yaml")
+    port = free_tcp_port()
+    router = session(mode="peer", listen=[f"tcp/127.0.0.1:{port}"])
+    g = Ground(cfg.fleet.name, router)
+    try:
+        g.status.update({
+            1: {"agent": 1, "state": "FAULT", "reason": "vehicle left OFFBOARD (now AUTO.RTL)",
+                "mode": "AUTO.RTL", "armed": True, "pos_enu_m": [0, 0, 2]},
+            2: {"agent": 2, "state": "LANDING", "reason": "vehicle left OFFBOARD (now LAND)",
+                "mode": "AUTO.LAND", "armed": True, "pos_enu_m": [4, 0, 1]},
+            3: {"agent": 3, "state": "FORMATION", "paused": True, "paused_by": [1],
+                "speed_cap_m_s": 0.4, "mode": "OFFBOARD", "armed": True, "pos_enu_m": [1, 4, 3]},
+        })
+        con = Console(record=True, width=200)
+        con.print(phase_line(cfg, g, time.time() - 3.0, "formation"))
+        con.print(fleet_table(cfg, g, None))
+        text = con.export_text()
+        assert "phase 4/5: formation" in text and "(t_f = 8 s)" in text
+        assert "vehicle left OFFBOARD (now AUTO.RTL)" in text
+        assert "(now LAND)" not in text  # a landing is its state, not a fault note
+        assert "formation paused by 1" in text and "speed ≤ 0.40 m/s" in text
+        view = LiveView(cfg, Console(record=True, width=200))
+        with view:
+            view(g, None, "landing")
+        assert view.phase == "landing"
+    finally:
+        g.close()
+        router.close()
