@@ -220,12 +220,21 @@ def main(argv: list[str] | None = None) -> int:
 
 def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs.launch import launch
-    from gcs.reach import reach_notes
+    from gcs.reach import reach_findings, too_late
     from gcs.view import LiveView
 
     out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    for n in feasibility_report(cfg) + reach_notes(cfg, sim=False, fixes=False):
+    found = reach_findings(cfg, sim=False, fixes=False)
+    for n in feasibility_report(cfg) + [text for text, _, _ in found]:
         log.warning(n)
+    tf = cfg.control.predefined.tf_s
+    limit = args.duration or 2.0 * tf + 10.0  # the launcher's own wait for the formation
+    if not args.duration and any(too_late(r, limit) for _, _, r in found):
+        console.print(f"[bold red]refused[/]: on the live vehicles this plan does not form "
+                      f"within the launcher's {limit:g} s (see the warning above; `gcs check "
+                      f"{args.config}` names a k_f or t_f that does); nothing was started",
+                      highlight=False)
+        return EXIT_USAGE
     dash = None if args.no_dashboard else {
         "web": args.web, "viewer": args.viewer, "web_port": args.web_port,
         "grpc_port": args.grpc_port}
@@ -335,15 +344,26 @@ def _px4_table(rows: list[dict], title: str) -> None:
 
 
 def _check(cfg: FleetConfig, console: Console) -> int:
-    from gcs.reach import reach_notes
+    from gcs.reach import late_grace_s, reach_findings, too_late
 
-    notes = feasibility_report(cfg) + reach_notes(cfg)
-    console.print(f"[green]valid[/]: fleet {cfg.fleet.name!r}, {len(cfg.agents)} agents, "
-                  f"{len(cfg.graph.edges)} edges, {len(cfg.obstacles)} obstacles, "
-                  f"law {cfg.control.law}")
+    found = reach_findings(cfg)
+    tf = cfg.control.predefined.tf_s
+    # refused: a plan that its own simulator cannot bring in by t_f (and a little grace)
+    refused = [text for text, kind, r in found if kind == "sim" and
+               too_late(r, tf + late_grace_s(tf))]
+    notes = feasibility_report(cfg) + [text for text, _, _ in found if text not in refused]
+    if refused:
+        console.print(f"[bold red]refused[/]: fleet {cfg.fleet.name!r} cannot be flown as "
+                      "planned:", highlight=False)
+        for n in refused:
+            console.print(f"[red]problem[/] {n}", highlight=False)
+    else:
+        console.print(f"[green]valid[/]: fleet {cfg.fleet.name!r}, {len(cfg.agents)} agents, "
+                      f"{len(cfg.graph.edges)} edges, {len(cfg.obstacles)} obstacles, "
+                      f"law {cfg.control.law}")
     for n in notes:
         console.print(f"[yellow]warning[/] {n}", highlight=False)
-    return EXIT_OK
+    return EXIT_USAGE if refused else EXIT_OK
 
 
 def _progress(console: Console) -> Progress:

@@ -198,12 +198,24 @@ def shortest_tf(cfg: FleetConfig, model: str, tolerance_m: float, tf_max: float
                    .error_at_tf_m <= tolerance_m, 0.0, tf_max)
 
 
+def late_grace_s(tf_s: float) -> float:
+    """How late after t_f a formation may come in before `gcs check` refuses the plan."""
+    return max(2.0, 0.1 * tf_s)
+
+
 def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True, fixes: bool = True
                 ) -> list[str]:
-    """Warnings for a predefined-time fleet that (32) leaves out of its shape at t_f: on the
-    simulator's dynamics (`sim`) and on the live vehicles' response (`live`: PX4's, which the
-    mock flies too), each (with `fixes`; a search of about a second) with the k_f or the t_f
-    that brings it in."""
+    """`reach_findings`' texts."""
+    return [text for text, _, _ in reach_findings(cfg, sim, live, fixes)]
+
+
+def reach_findings(cfg: FleetConfig, sim: bool = True, live: bool = True, fixes: bool = True
+                   ) -> list[tuple[str, str, Reach]]:
+    """What (32) leaves out of a predefined-time fleet's shape at t_f: on the simulator's
+    dynamics (`sim`) and on the live vehicles' response (`live`: PX4's, which the mock flies
+    too), each (with `fixes`; a search of about a second) with the k_f or the t_f that brings
+    it in. Returns (text, "sim" or "live", the Reach) per finding; a finding about both is
+    "sim"."""
     from agents.assemble import graph_csr
     from agents.checks import PX4_STABLE_RATE_1_S
 
@@ -214,17 +226,17 @@ def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True, fixes: bo
     lam2, lam_max = float(lams[1]), float(lams[-1])
     k_discrete = 1.8 / (lam_max / c.rate_hz)  # k_f λ_max T < 2, with a margin
     k_px4 = min(k_discrete, PX4_STABLE_RATE_1_S / lam_max)
-    cases: dict[tuple[str, float], list] = {}  # (model, tolerance) -> [where..., k_max]
+    cases: dict[tuple[str, float], list] = {}  # (model, tolerance) -> [where..., k_max, kind]
     if sim:
         dyn = cfg.simulation.dynamics
         cases[dyn, cfg.simulation.tolerance_m] = [
-            [f"`gcs sim` ({dyn} dynamics)"], k_discrete if dyn == "ideal" else k_px4]
+            [f"`gcs sim` ({dyn} dynamics)"], k_discrete if dyn == "ideal" else k_px4, "sim"]
     if live:
         key = ("px4", cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
-        cases.setdefault(key, [[], k_px4])[0].append("the live vehicles")
-    notes = []
+        cases.setdefault(key, [[], k_px4, "live"])[0].append("the live vehicles")
+    notes: list[tuple[str, str, Reach]] = []
     k_f, tf = c.predefined.k_f, c.predefined.tf_s
-    for (model, tol), (wheres, k_max) in cases.items():
+    for (model, tol), (wheres, k_max, kind) in cases.items():
         r = reach(cfg, model, tol)
         if r is None or r.error_at_tf_m <= tol:
             continue
@@ -232,8 +244,8 @@ def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True, fixes: bo
                 "first-order": "a first-order velocity response"}[model]
         head = f"control.predefined: on {what} ({' and '.join(wheres)}) the formation "
         if r.diverges:
-            notes.append(head + f"never forms: the loop diverges (k_f·λ_max(L) = "
-                         f"{k_f * lam_max:.1f} 1/s); keep k_f ≲ {k_max:.2f}")
+            notes.append((head + f"never forms: the loop diverges (k_f·λ_max(L) = "
+                          f"{k_f * lam_max:.1f} 1/s); keep k_f ≲ {k_max:.2f}", kind, r))
             continue
         when = (f"within it from {r.settled_s:.1f} s" if r.settled_s is not None else
                 f"not within it by {SETTLE_HORIZON * tf:g} s")
@@ -246,7 +258,12 @@ def reach_notes(cfg: FleetConfig, sim: bool = True, live: bool = True, fixes: bo
             tf_min = shortest_tf(cfg, model, tol, 8.0 * tf)
             fix = (f"t_f = {tf_min:.1f} s brings it in at this k_f" if tf_min is not None
                    else f"no t_f up to {8.0 * tf:g} s brings it in at this k_f")
-        notes.append(head + f"is {r.error_at_tf_m:.3g} m from its shape at t_f = {tf:g} s "
-                     f"(tolerance {tol:g} m) and {when}: (32) leaves a residual at t_f that "
-                     f"shrinks with k_f·λ₂(L) (here {k_f:g} × {lam2:.2f}); {fix}")
+        notes.append((head + f"is {r.error_at_tf_m:.3g} m from its shape at t_f = {tf:g} s "
+                      f"(tolerance {tol:g} m) and {when}: (32) leaves a residual at t_f that "
+                      f"shrinks with k_f·λ₂(L) (here {k_f:g} × {lam2:.2f}); {fix}", kind, r))
     return notes
+
+
+def too_late(r: Reach, by_s: float) -> bool:
+    """Whether `r` diverges or is not within its tolerance by `by_s` (s from t0)."""
+    return r.diverges or r.settled_s is None or r.settled_s > by_s

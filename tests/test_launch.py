@@ -348,3 +348,47 @@ def test_two_launches_of_one_config_fly_side_by_side(tmp_path) -> None:
         assert totals is not None
         stats = dict(kv.split("=") for kv in totals.group(1).split())
         assert stats["received"] == "0" and int(stats["published"]) > 500, stats
+
+
+def test_an_agent_fault_stops_the_mission_within_2_s_and_lands_every_vehicle(tmp_path) -> None:
+    """A pilot switches vehicle 2 to AUTO.LOITER from a second GCS mid-formation (DO_SET_MODE
+    on its GCS link): agent 2 no longer commands it (FAULT, "vehicle left OFFBOARD"), and the
+    launcher stops the mission within 2 s — the fleet's land command follows the fault by at
+    most that, in the agents' own log — names the agent and the cause, lands every vehicle
+    (the faulted one too, by its agent) and waits until all are landed and disarmed."""
+    import re
+    from datetime import datetime
+
+    from pymavlink import mavutil
+
+    out = tmp_path / "run"
+    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out, "--no-dashboard")
+    _wait_for_formation(out)
+    time.sleep(1.0)
+    mock = [p.info["cmdline"] for p in psutil.process_iter(["cmdline"])
+            if "sitl_mock" in " ".join(p.info["cmdline"] or [])
+            and str(out / "config.yaml") in " ".join(p.info["cmdline"] or [])]
+    assert len(mock) == 1
+    gcs_port = int(mock[0][mock[0].index("--gcs-port") + 1])
+    pilot = mavutil.mavlink_connection(f"udpout:127.0.0.1:{gcs_port + 1}", source_system=200,
+                                       dialect="common")
+    for _ in range(3):  # a datagram can be lost: as a GCS does, ask again
+        pilot.mav.command_long_send(2, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)  # AUTO.LOITER
+        time.sleep(0.1)
+    _, err = launcher.communicate(timeout=150)
+    pilot.close()
+    result = (out / "result.txt").read_text()
+    assert launcher.returncode == 1, err[-3000:]
+    assert "agent fault agent 2: vehicle left OFFBOARD (now AUTO.LOITER)" in result, result
+    assert "not landed" not in result, result
+    log = (out / "logs" / "agents-1.log").read_text()
+
+    def when(pattern: str) -> datetime:
+        line = next(ln for ln in log.splitlines() if re.search(pattern, ln))
+        return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+
+    fault, land = when(r"agent 2: \w+ -> FAULT"), when(r"command land: ok")
+    assert 0 <= (land - fault).total_seconds() <= 2.0, (fault, land)
+    for i in (1, 3):
+        assert f"agent {i}: LANDING -> LANDED" in log
+    assert _children_gone(_descendants_of_run(out))

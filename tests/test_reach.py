@@ -50,14 +50,18 @@ def test_the_predicted_error_at_tf_is_the_simulators(dynamics) -> None:
     assert not r.diverges
 
 
-def test_gcs_check_says_when_the_formation_comes_late_and_what_brings_it_in(tmp_path) -> None:
+def test_gcs_check_refuses_a_formation_that_comes_late_and_names_what_brings_it_in(
+        tmp_path) -> None:
+    """The ring (λ₂ = 0.17) with k_f = 0.5 comes in 6 s after t_f = 10 s even on ideal
+    vehicles: refused (exit 2), with the k_f that brings it in by t_f."""
     d = _ring()
     path = tmp_path / "ring.yaml"
     path.write_text(yaml.safe_dump(d))
     r = subprocess.run([sys.executable, "-m", "gcs.cli", "check", str(path)],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 2, r.stderr
     text = " ".join((r.stdout + r.stderr).split())
+    assert "refused" in text and "problem control.predefined" in text
     assert "on ideal vehicles (`gcs sim` (ideal dynamics))" in text
     assert "λ₂(L)" in text and "0.17" in text
     # the k_f it names does bring the formation in by t_f, on ideal vehicles
@@ -77,3 +81,16 @@ def test_a_diverging_gain_is_named_and_a_good_plan_gets_no_note() -> None:
     d["graph"] = {"edges": [[i, j] for i in range(1, n + 1) for j in range(i + 1, n + 1)]}
     d["control"]["predefined"] = {"k_f": 1.0, "tf_s": 10.0}  # complete graph: λ = n
     assert reach_notes(parse(d), live=False) == []
+
+
+def test_gcs_launch_refuses_a_plan_that_never_forms_on_the_live_vehicles(tmp_path) -> None:
+    """The seed's k_f = 20 diverges on PX4's response: the launcher says so and starts
+    nothing (no run directory, no process)."""
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "gcs.cli", "launch",
+                        str(CONFIGS / "paper_predefined.yaml"), "--headless", "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    text = " ".join(r.stderr.split())
+    assert "diverges" in text and "nothing was started" in text
+    assert not out.exists()
