@@ -5,7 +5,8 @@
                               [-- EXTRA gcs launch ARGS]
 
 Runs the README's main command (`gcs launch CONFIG --headless --out DIR`, dashboard on unless
-`--no-dashboard`) and samples every process of the launch with psutil twice a second: the
+`--no-dashboard`; with `--no-figures`: the PNGs a launch draws once its fleet is down are not
+the flight's cost) and samples every process of the launch with psutil twice a second: the
 launcher, the mock (`sitl-mock`), the agent processes (`fleet-agent`, one per drone or hosts of
 several), the dashboard. It prints, over the flight (from the first agent's start to the
 launcher's exit), each component's average CPU in cores (1.00 = one core busy), the total, the
@@ -182,8 +183,12 @@ def fly(config: str, out: Path, args, extra: list[str], tree: Path | None = None
         except ValueError:
             pass  # a config outside the repository: the same file for both
         env = {**os.environ, "PYTHONPATH": str(tree)}
+    # the flight only: the figures a launch draws once every process of the fleet is down are
+    # not the fleet's cost (a revision from before they were drawn has no such option)
+    cli = ((tree or ROOT) / "gcs" / "cli.py").read_text()
+    no_figures = ["--no-figures"] if 'la.add_argument("--no-figures"' in cli else []
     cmd = [sys.executable, "-m", "gcs", "launch", config, "--headless", "--out", str(out),
-           *([] if not args.no_dashboard else ["--no-dashboard"]), *extra]
+           *([] if not args.no_dashboard else ["--no-dashboard"]), *no_figures, *extra]
     busy = [mp.Process(target=_spin, daemon=True) for _ in range(args.busy)]
     for b in busy:
         b.start()

@@ -87,6 +87,8 @@ def _parser() -> argparse.ArgumentParser:
                     "then land (default: 2 t_f + 10 s, else 50 s, and failed if not converged); "
                     "either way the fleet lands once the formation has converged and held")
     la.add_argument("--no-land", action="store_true", help="leave the fleet hovering at the end")
+    la.add_argument("--no-figures", action="store_true", help="skip the PNGs drawn once the "
+                    "fleet is down (`gcs report DIR` draws them later)")
     la.add_argument("--link", choices=["pymavlink", "mavsdk"],
                     help="the agents' vehicle link (default: the config's vehicles.link)")
     la.add_argument("--agent-processes", type=int, default=1, metavar="K",
@@ -248,6 +250,14 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     else:
         with LiveView(cfg, console) as view:  # the log handler's console: logs scroll above
             code = launch(args.config, out, view=view, **kw)
+    if not args.no_figures and (out / "trajectory.npz").exists():
+        # every process of the fleet is down by now: the figures cost nothing in flight
+        from gcs.report import report
+
+        try:
+            report(out, None, None, console)
+        except Exception as exc:  # the flight's outcome stands without its figures
+            log.warning("figures not drawn (%s); `gcs report %s` draws them", exc, out)
     mfile = out / "metrics.json"
     if mfile.exists():
         import json

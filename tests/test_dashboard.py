@@ -133,7 +133,7 @@ def launched(tmp_path_factory):
     out = tmp_path_factory.mktemp("launch-dashboard")
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "launch", str(CONFIGS / "triangle_live.yaml"),
-         "--headless", "--web", "--duration", "35", "--out", str(out)],
+         "--headless", "--web", "--duration", "35", "--no-figures", "--out", str(out)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         yield out, proc

@@ -29,8 +29,8 @@ def _children_gone(pid_list: list[int]) -> bool:
 
 def _launch(config: Path, out: Path, *extra: str, timeout: float = 240):
     return subprocess.run([sys.executable, "-m", "gcs.cli", "launch", str(config), "--headless",
-                           "--out", str(out), *extra], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+                           "--out", str(out), "--no-figures", *extra], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
 
 
 def _descendants_of_run(out: Path) -> list[int]:
@@ -72,7 +72,8 @@ def _check_main_command_run(out: Path, stdout: str, late_s: float = 2.0) -> None
     assert yaml.safe_load((out / "config.yaml").read_text())["fleet"]["name"]
     assert _children_gone(_descendants_of_run(out))
     # the flight that metrics.json judges, kept as `gcs sim` keeps its own: the same numbers
-    # come out of it, and `gcs report` draws its figures
+    # come out of it; the launch drew its figures once the fleet was down, and `gcs report`
+    # draws them again
     from gcs.metrics import convergence_time, formation_error
     from gcs.trajectory import load_trajectory
 
@@ -82,12 +83,15 @@ def _check_main_command_run(out: Path, stdout: str, late_s: float = 2.0) -> None
     tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
     assert convergence_time(r.t, formation_error(r.q_v), tol) == \
         pytest.approx(m["convergence_time_s"], abs=0.021)
-    rep = subprocess.run([sys.executable, "-m", "gcs.cli", "report", str(out)],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    names = ("trajectories_3d", "trajectories_top", "virtual_agents", "velocities",
+             "formation_error", "transition")
+    drawn = {n: (out / f"{n}.png").stat().st_size for n in names}
+    assert min(drawn.values()) > 10_000, drawn
+    rep = subprocess.run([sys.executable, "-m", "gcs.cli", "report", str(out), "--out",
+                          str(out / "again")], capture_output=True, text=True, timeout=120,
+                         cwd=ROOT)
     assert rep.returncode == 0, rep.stderr
-    for name in ("trajectories_3d", "trajectories_top", "virtual_agents", "velocities",
-                 "formation_error", "transition"):
-        assert (out / f"{name}.png").stat().st_size > 10_000
+    assert all((out / "again" / f"{n}.png").stat().st_size > 10_000 for n in names)
 
 
 def _tlog_tracks(out: Path, n: int) -> list[np.ndarray]:
@@ -136,10 +140,15 @@ def test_a_vehicle_that_never_becomes_healthy_is_named(tmp_path) -> None:
     assert _children_gone(_descendants_of_run(out))
 
 
-def _start_launch(config: Path, out: Path, *extra: str, env=None) -> subprocess.Popen:
+def _start_launch(config: Path, out: Path, *extra: str, env=None,
+                  figures: bool = False) -> subprocess.Popen:
+    """`gcs launch` as a user runs it (the figures, drawn once the fleet is down, only when
+    asked: they add seconds to every flight of the suite)."""
     return subprocess.Popen([sys.executable, "-m", "gcs.cli", "launch", str(config),
-                             "--headless", "--out", str(out), *extra], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+                             "--headless", "--out", str(out),
+                             *([] if figures else ["--no-figures"]), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env=env)
 
 
 def _wait_for_formation(out: Path, timeout: float = 90) -> None:
@@ -270,7 +279,7 @@ def test_main_command_under_load_with_the_ground_and_dashboard_frozen(tmp_path) 
     out = tmp_path / "run"
     busy = [_busy(), _busy()]
     try:
-        launcher = _start_launch(CONFIGS / "paper_predefined_live.yaml", out)
+        launcher = _start_launch(CONFIGS / "paper_predefined_live.yaml", out, figures=True)
         _wait_for_formation(out, timeout=150)
         time.sleep(3.0)
         _freeze([launcher.pid], 5.0)
