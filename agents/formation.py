@@ -20,8 +20,9 @@ if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
 
 # The delay margin of the formation loop (see `degrade_scale`): the vehicle's own lag on a
-# velocity command (PX4's fitted response reaches 80 % in about 0.3 s,
-# docs/px4-response.md) plus two control periods is the delay the gains were chosen for.
+# velocity command (PX4's fitted response: 10 % of a step at about 0.26 s, then a rise with
+# τ ≈ 0.5 s, docs/px4-response.md; 0.3 s is the delay the live gains were tuned with) plus
+# two control periods is the delay the gains were chosen for.
 VEHICLE_LAG_S = 0.3
 
 

@@ -128,6 +128,7 @@ class AgentRuntime(Landing):
         self.exit_since_m = 0.0
         self.paused_by: list[int] = []
         self.answered: collections.OrderedDict[str, dict[str, Any]] = collections.OrderedDict()
+        self.last_stop_sent_s = -math.inf  # when the newest stop we acted on was first sent
         self.pending: FormationInputs | None = None
         self.degraded_count = 0
         self.degraded_logged_m = -1e9
@@ -255,8 +256,15 @@ class AgentRuntime(Landing):
         name = cmd.get("cmd")
         ok, why = True, ""
         s = self.state
+        sent = cmd.get("sent_s")
+        sent = float(sent) if isinstance(sent, int | float) and math.isfinite(sent) else None
+        if name in ("hold", "land", "abort") and sent is not None:
+            self.last_stop_sent_s = max(self.last_stop_sent_s, sent)
         if self.exiting and name in ("takeoff", "goto_start", "start_formation"):
             ok, why = False, "stopping"
+        elif name in ("takeoff", "goto_start", "start_formation") and sent is not None and \
+                sent < self.last_stop_sent_s:
+            ok, why = False, "sent before a later hold, land or abort"
         elif name == "takeoff":
             if s is Lifecycle.HEALTHY:
                 self._enter(Lifecycle.ARMED)

@@ -231,7 +231,7 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         log.warning(n)
     tf = cfg.control.predefined.tf_s
     limit = args.duration or 2.0 * tf + 10.0  # the launcher's own wait for the formation
-    if not args.duration and any(too_late(r, limit) for _, _, r in found):
+    if any(r.diverges or (not args.duration and too_late(r, limit)) for _, _, r in found):
         console.print(f"[bold red]refused[/]: on the live vehicles this plan does not form "
                       f"within the launcher's {limit:g} s (see the warning above; `gcs check "
                       f"{args.config}` names a k_f or t_f that does); nothing was started",

@@ -28,7 +28,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
         while time.monotonic() < deadline:
             if cmd == "status" and all(s is not None for s in ground.states(ids).values()):
                 break
-            if cmd != "status" and len(ground.acks_for(cid)) >= len(ids):
+            if cmd != "status" and {a.get("agent") for a in ground.acks_for(cid)} >= set(ids):
                 break
             time.sleep(0.05)
         if cmd == "status":
@@ -41,7 +41,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
                               "directory, e.g. gcs status runs/<fleet>-<time>)"))
                 return 1
             return 0
-        acks = ground.acks_for(cid)
+        acks = list({a.get("agent"): a for a in ground.acks_for(cid)}.values())  # one each
         for a in sorted(acks, key=lambda a: a.get("agent", 0)):
             mark = "[green]ok[/]" if a.get("ok") else f"[red]refused[/] {a.get('reason')}"
             out.print(f"agent {a.get('agent')}: {cmd} {mark} (state {a.get('state')})")

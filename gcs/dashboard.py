@@ -173,8 +173,9 @@ class Dashboard:
             return
         who = d.get("agents") or "all"
         if self._repeat(("cmd", d.get("id"))):
-            self._event(time.time(), f"command {d.get('cmd')} sent again to {who} (no answer "
-                                     "yet)", "WARN")
+            if not self._repeat(("resent", d.get("id"))):  # said once per command
+                self._event(time.time(), f"command {d.get('cmd')} sent again to {who} (no "
+                                         "answer yet)", "WARN")
             return
         extra = ""
         if d.get("cmd") == "start_formation" and isinstance(d.get("t0"), int | float):

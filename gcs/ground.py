@@ -43,6 +43,7 @@ FUTURE_STAMP_S = 5.0  # a beacon stamped further ahead of this clock is not beli
 # agents act on an id once and answer each copy): every RESEND_S, for at most RESEND_FOR_S
 RESEND_S = 0.5
 RESEND_FOR_S = 10.0
+STOP_COMMANDS = ("hold", "land", "abort")  # sending or seeing one cancels every resend
 
 
 def free_tcp_port(preferred: int | None = None) -> int:
@@ -81,7 +82,8 @@ class Ground:
     A command is delivered at least once and acted on once: until every agent it is for
     (`agents=`, else `ids`) has acknowledged it, a thread sends it again to those still
     silent, with the same id (a datagram dropped by a congested transport, an agent whose
-    subscriber was not there yet)."""
+    subscriber was not there yet). A stop (hold, land, abort), ours or an operator's, ends
+    every resend: no takeoff reaches an agent after the fleet was told to stop."""
 
     def __init__(self, fleet: str, zsession: zenoh.Session, keep_track: bool = True,
                  ids: Iterable[int] | None = None):
@@ -147,6 +149,8 @@ class Ground:
         with self.lock:
             if cid in self._sent:
                 return
+            if d.get("cmd") in STOP_COMMANDS:  # an operator's stop: nothing of ours sent again
+                self._pending.clear()
             if isinstance(cid, str):  # a resent copy of one already seen is the same command
                 if cid in self._seen_ops:
                     return
@@ -235,10 +239,14 @@ class Ground:
         """Send `cmd` to the fleet (or to `agents=[...]`); returns its id. Sent again to the
         agents that have not answered (see the class)."""
         cid = uuid.uuid4().hex[:8]
-        msg = {"cmd": cmd, "id": cid, **kw}
-        targets = kw.get("agents") or self.ids
+        # sent_s: when it first went out, the same on every copy (an agent refuses a motion
+        # command older than a stop it has acted on)
+        msg = {"cmd": cmd, "id": cid, "sent_s": time.time(), **kw}
+        targets = kw["agents"] if "agents" in kw else self.ids
         now = time.monotonic()
         with self.lock:
+            if cmd in STOP_COMMANDS:
+                self._pending.clear()  # no takeoff or goto_start sent again after a stop
             self._sent.add(cid)
             if targets:
                 self._acked[cid] = set()

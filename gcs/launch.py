@@ -229,6 +229,11 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     (1: one process for the whole fleet, the cheapest; the fleet's size: one per drone)."""
     cfg = load(config)
     out.mkdir(parents=True, exist_ok=True)
+    # a run directory used again: nothing of the last run may pass for this one's
+    for old in ("metrics.json", "trajectory.npz", "result.txt", "trajectories_3d.png",
+                "trajectories_top.png", "virtual_agents.png", "velocities.png",
+                "formation_error.png", "transition.png"):
+        (out / old).unlink(missing_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     (out / "tlogs").mkdir(exist_ok=True)
     data = yaml.safe_load(Path(config).read_text())
@@ -419,6 +424,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                     out / "trajectory.npz")
                 except MissionFailed:
                     pass
+                except Exception:  # never at the cost of the results and the exit code
+                    log.exception("the trajectory was not saved")
         finally:
             state.unregister(registered)
             fleet.stop()

@@ -36,7 +36,7 @@ from sitl_mock.dynamics import make_dynamics
 FloatArray = NDArray[np.float64]
 MAX_AGENTS = 500  # beyond this, the check is skipped (a dense eigendecomposition per call)
 AMPLITUDE_M = 1e-3  # each mode's start: small, so that no vehicle limit is ever reached
-SETTLE_HORIZON = 3.0  # the settling time is looked for up to this many t_f
+SETTLE_HORIZON = 3.0  # settling is looked for up to this many t_f, and to 2 t_f + 15 s
 
 
 @dataclass(frozen=True)
@@ -153,13 +153,15 @@ def reach(cfg: FleetConfig, model: str, tolerance_m: float, k_f: float | None = 
     lams, vecs = np.linalg.eigh(0.5 * (lap + lap.T))
     qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
     coef = vecs.T @ (qv - qv.mean(axis=0))  # (N,3): each mode's share of the start
-    t, r_h, r_z = mode_ratios(lams, k_f, tf_s, c.rate_hz, model,
-                              (SETTLE_HORIZON if settle else 1.0) * tf_s + 1.0 / c.rate_hz)
+    # settling is looked for well past the launcher's own wait (2 t_f + 10 s): an error that
+    # overshoots and comes back above the tolerance is seen
+    horizon = max(SETTLE_HORIZON * tf_s, 2.0 * tf_s + 10.0) + 5.0 if settle else tf_s
+    t, r_h, r_z = mode_ratios(lams, k_f, tf_s, c.rate_hz, model, horizon + 1.0 / c.rate_hz)
     # d(t) = V diag(r(t)) c, per axis; the error is the largest ‖d_i(t)‖
     with np.errstate(over="ignore", invalid="ignore"):
-        dx = np.einsum("im,km,m->ki", vecs, r_h, coef[:, 0])
-        dy = np.einsum("im,km,m->ki", vecs, r_h, coef[:, 1])
-        dz = np.einsum("im,km,m->ki", vecs, r_z, coef[:, 2])
+        dx = (r_h * coef[:, 0]) @ vecs.T
+        dy = (r_h * coef[:, 1]) @ vecs.T
+        dz = (r_z * coef[:, 2]) @ vecs.T
         err = np.sqrt(dx**2 + dy**2 + dz**2).max(axis=1)
     err = np.where(np.isfinite(err), err, np.inf)
     at_tf = float(np.interp(tf_s, t, err))

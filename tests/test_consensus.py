@@ -111,7 +111,8 @@ def test_finite_time_law_converges_in_finite_time() -> None:
 
 
 def test_finite_time_law_moves_the_consensus_point() -> None:
-    """(27) does not preserve the average (Σ sign·√ ≠ 0), unlike (32): DESIGN.md's pitfall."""
+    """(27) does not preserve the average (Σ sign·√ ≠ 0), unlike (32): a pitfall of the seed
+    (docs/controller.md)."""
     n, edges = 4, [(0, 1), (0, 2), (0, 3)]  # a star: the hub's error is 3x a leaf's
     qv0 = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]])
     _, _, qv = run_consensus(n, edges, qv0, "finite", t_end=30.0)

@@ -259,7 +259,8 @@ def test_px4_command_limits_are_asymmetric() -> None:
 
 
 def test_px4_north_step_fast_rise_then_slow_creep() -> None:
-    """DESIGN.md: ~10 % at 0.26 s, ~80 % within ~1.5 s, then a creep towards 100 % over ~8 s.
+    """docs/px4-response.md: ~10 % at 0.26 s, ~80 % within ~1.5 s, then a creep towards 100 %
+    over ~8 s.
 
     Real PX4 measured, 1 m/s north (run B; run A's 1 and 5 m/s and its 2 m/s east step give
     0.72-0.74 at 1.5 s and 0.81-0.84 at 4 s): 0.06 at 0.26 s, 0.79 at 1.5 s, 0.89 at 4 s, 1.00

@@ -443,3 +443,52 @@ def test_a_command_reaches_an_agent_that_missed_it_and_is_acted_on_once() -> Non
             if h is not None:
                 h.close()
         router.close()
+
+
+def test_a_stop_ends_every_resend_and_an_older_motion_command_is_refused() -> None:
+    """After a hold, land or abort — the ground's own or an operator's — no takeoff or
+    goto_start is sent again (an agent that missed the takeoff must not take off while the
+    fleet lands); an agent refuses a motion command first sent before a stop it acted on; a
+    command for no agent (`agents=[]`) is never sent again to all."""
+    import json
+
+    from agents.wire import cmd_key
+    from gcs.ground import Ground, session
+
+    class HoldLink(FakeLink):
+        def hold(self) -> None:
+            pass
+
+        def arm(self) -> None:
+            raise AssertionError("armed by a takeoff sent before the stop")
+
+    fleet = f"stop-{uuid.uuid4().hex[:6]}"
+    port = free_tcp_port()
+    router = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+    client = session(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+    g = Ground(fleet, router, keep_track=False, ids=[1, 2])
+    try:
+        time.sleep(0.5)
+        takeoff = g.send("takeoff")  # agent 2 (and 1) silent: it would be sent again
+        assert g.unanswered(takeoff)
+        land = g.send("land", agents=[1])
+        assert not g.unanswered(takeoff) and g.unanswered(land)
+        goto = g.send("goto_start")
+        client.put(cmd_key(fleet), json.dumps({"cmd": "hold", "id": "op1"}))  # an operator
+        assert _wait(lambda: not g.unanswered(goto) and not g.unanswered(land))
+        nobody = g.send("hold", agents=[])
+        assert not g.unanswered(nobody)
+    finally:
+        g.close()
+        client.close()
+        router.close()
+    a = AgentRuntime(CFG, 1, MemBus(), HoldLink(CFG.agents[0].start_enu_m))
+    a.state = Lifecycle.HEALTHY
+    acks = []
+    a.bus.publish_ack = acks.append
+    a._on_command({"cmd": "land", "id": "L", "sent_s": 100.0}, time.time())
+    a._on_command({"cmd": "takeoff", "id": "T", "sent_s": 99.5}, time.time())
+    assert a.state is Lifecycle.HEALTHY
+    assert not acks[-1]["ok"] and "before a later hold, land or abort" in acks[-1]["reason"]
+    a._on_command({"cmd": "goto_start", "id": "G", "sent_s": 99.9}, time.time())
+    assert not acks[-1]["ok"]

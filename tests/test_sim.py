@@ -95,8 +95,9 @@ def test_other_seed_scenarios_converge_without_collisions(name: str) -> None:
 
 
 def test_seed_gains_do_not_converge_on_px4_dynamics_at_50_hz() -> None:
-    """DESIGN.md: on PX4's measured velocity response the seed's k_f = 20 at 50 Hz is a limit
-    cycle; k_f = 1 with t_f = 20 s (the seed's own flight experiments) gets within decimetres."""
+    """docs/px4-response.md: on PX4's measured velocity response the seed's k_f = 20 at 50 Hz
+    is a limit cycle; k_f = 1 with t_f = 20 s (the seed's own flight experiments) gets within
+    decimetres."""
     data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
     data["obstacles"] = []
     data["control"]["rate_hz"] = 50
