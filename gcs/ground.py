@@ -92,6 +92,7 @@ class Ground:
         self.lock = threading.Lock()
         self.status: dict[int, dict[str, Any]] = {}
         self.acks: collections.deque[dict[str, Any]] = collections.deque(maxlen=MAX_ACKS)
+        self.ack_count = 0  # acknowledgements ever received (the view's events follow it)
         self._latest: dict[int, np.void] = {}  # each agent's newest record
         self._converted: dict[int, tuple[np.void, StateBeacon]] = {}
         self.beacon_rx: dict[int, float] = {}
@@ -134,6 +135,7 @@ class Ground:
             return
         with self.lock:
             self.acks.append(d)
+            self.ack_count += 1
             got = self._acked.get(d.get("id"))  # type: ignore[arg-type]
             if got is not None and isinstance(d.get("agent"), int):
                 got.add(d["agent"])

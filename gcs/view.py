@@ -3,12 +3,15 @@
 The view draws on the console the log handler writes to, so that log lines scroll above the
 table instead of through it; it says which phase the mission is in (healthy, take-off, start
 positions, formation, hold, landing), and in the formation the time from t0 against t_f and
-the formation error against the tolerance. It is redrawn through the landing too, and leaves
-no table behind when it ends (`transient`): the launcher's summary follows it.
+the formation error against the tolerance; under the table, a pane of the fleet's events
+(each agent's lifecycle transitions, a fault with its reason, the answers to commands). It
+is redrawn through the landing too, and leaves no table behind when it ends (`transient`):
+the launcher's summary follows it.
 """
 
 from __future__ import annotations
 
+import collections
 import time
 
 import numpy as np
@@ -78,13 +81,56 @@ def phase_line(cfg: FleetConfig, ground: Ground, t0: float | None, phase: str) -
     return line
 
 
+class Events:
+    """The fleet's events for the view's pane: each agent's lifecycle transitions (a fault
+    with its reason) and every answer to a command, newest last, at most `keep`."""
+
+    def __init__(self, ids: list[int], keep: int = 8):
+        self.lines: collections.deque[Text] = collections.deque(maxlen=keep)
+        self.states: dict[int, str] = {}
+        self.acks_seen = 0
+        self.ids = ids
+
+    def update(self, ground: Ground) -> None:
+        clock = time.strftime("%H:%M:%S")
+        with ground.lock:
+            status = {i: dict(ground.status.get(i, {})) for i in self.ids}
+            new = min(ground.ack_count - self.acks_seen, len(ground.acks))
+            acks = list(ground.acks)[len(ground.acks) - new:] if new > 0 else []
+            self.acks_seen = ground.ack_count
+        for i, st in status.items():
+            state, old = st.get("state"), self.states.get(i)
+            if not state or state == old:
+                continue
+            self.states[i] = state
+            if old is not None:
+                fault = state == "FAULT"
+                self.lines.append(Text(f"{clock} agent {i}: {old} → {state}" + (
+                    f" ({st.get('reason')})" if fault and st.get("reason") else ""),
+                    style="red" if fault else ""))
+        # the answers of this redraw, one line per command (the answers to resent copies once)
+        oks: dict[tuple, list] = {}
+        for a in acks:
+            cmd = (a.get("id"), a.get("cmd"))
+            if a.get("ok"):
+                if a.get("agent") not in oks.setdefault(cmd, []):
+                    oks[cmd].append(a.get("agent"))
+            else:
+                self.lines.append(Text(f"{clock} agent {a.get('agent')}: {a.get('cmd')} "
+                                       f"refused ({a.get('reason')})", style="yellow"))
+        for (_, name), who in oks.items():
+            self.lines.append(Text(f"{clock} {name} ok: agent{'s' if len(who) > 1 else ''} "
+                                   + ", ".join(map(str, sorted(who, key=str)))))
+
+
 class LiveView:
-    """Redraws the phase and the fleet table a few times a second while the mission runs, on
-    `console` (the one the log handler writes to)."""
+    """Redraws the phase, the fleet table and the events pane a few times a second while the
+    mission runs, on `console` (the one the log handler writes to)."""
 
     def __init__(self, cfg: FleetConfig, console: Console | None = None):
         self.cfg = cfg
         self.phase = PHASES[0]
+        self.events = Events(cfg.ids)
         self.live = Live(console=console or Console(stderr=True), refresh_per_second=4,
                          transient=True)
         self._last = 0.0
@@ -102,5 +148,10 @@ class LiveView:
         now = time.monotonic()
         if now - self._last >= 0.25:
             self._last = now
+            self.events.update(ground)
+            pane = Text("events", style="bold")
+            for line in self.events.lines:
+                pane.append("\n")
+                pane.append_text(line)
             self.live.update(Group(phase_line(self.cfg, ground, t0, self.phase),
-                                   fleet_table(self.cfg, ground, t0)))
+                                   fleet_table(self.cfg, ground, t0), pane))
