@@ -42,6 +42,7 @@ from gcs.supervise import (
     MissionFailed,
     OperatorHold,
     OperatorStop,
+    Watch,
     check_alive,
     check_faults,
     check_operator,
@@ -329,11 +330,15 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                                    else f"agents-{k + 1}.log"))
             fleet.agent_proc.update(dict.fromkeys(group, name))
 
+        watch = Watch(cfg)
+
         def tick() -> None:
             if interrupted:
                 raise KeyboardInterrupt
             if view:
                 view(ground, t0, phase[0])
+            if phase[0] not in ("vehicles healthy", "take-off"):  # on or just off the ground
+                watch.check(ground, phase[0])  # contact, obstacle, geofence: the mission ends
 
         wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + 10, fleet,
               "vehicles healthy", tick)

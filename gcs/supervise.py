@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from gcs.ground import Ground
 
 if TYPE_CHECKING:
@@ -71,6 +73,58 @@ def check_faults(ground: Ground, ids: list[int], what: str) -> None:
     if faults:
         raise MissionFailed(f"{what}: agent fault " + "; ".join(
             f"agent {i}: {r}" for i, r in faults.items()))
+
+
+FENCE_BREACH_M = 0.5  # a reported position this far outside the geofence is a breach
+
+
+class Watch:
+    """What the launcher checks in the fleet's reported positions while it flies, every
+    supervision tick: two bodies in contact, a body in an obstacle, a vehicle outside the
+    geofence by more than FENCE_BREACH_M plus twice `vehicles.tolerance_floor_m` (the agents'
+    own fence turns a vehicle back at its faces: one beyond is not under their control). Each
+    ends the mission, named (the fleet is then landed)."""
+
+    def __init__(self, cfg):
+        from agents.assemble import obstacle_shapes
+
+        self.cfg, self.ids = cfg, cfg.ids
+        self.radii = np.array([a.body_radius_m for a in cfg.agents])
+        self.shapes = obstacle_shapes(cfg)
+        g = cfg.runtime.geofence
+        self.fence = None if g is None else (np.array(g.min_enu_m, float),
+                                             np.array(g.max_enu_m, float))
+        # beyond the vehicles' own position noise (PX4 SIH: vertical errors of decimetres)
+        self.breach_m = FENCE_BREACH_M + 2.0 * cfg.vehicles.tolerance_floor_m
+
+    def check(self, ground: Ground, what: str) -> None:
+        pos = ground.latest_positions(self.ids)
+        if pos is None or not np.isfinite(pos).all():
+            return
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=2) + np.eye(len(self.ids)) * 1e9
+        touch = np.argwhere(np.triu(d < self.radii[:, None] + self.radii[None, :]))
+        if touch.size:
+            i, j = touch[0]
+            raise MissionFailed(f"{what}: contact: agents {self.ids[i]} and {self.ids[j]} "
+                                f"{d[i, j]:.2f} m apart (bodies {self.radii[i]:g} + "
+                                f"{self.radii[j]:g} m)")
+        for k, shape in enumerate(self.shapes):
+            sd = shape.nearest(pos).signed
+            inside = np.nonzero(sd < self.radii)[0]
+            if inside.size:
+                i = inside[0]
+                raise MissionFailed(f"{what}: contact: agent {self.ids[i]} with obstacle {k} "
+                                    f"(clearance {sd[i]:.2f} m, body {self.radii[i]:g} m)")
+        if self.fence is not None:
+            lo, hi = self.fence
+            out = np.maximum(lo - pos, 0.0) + np.maximum(pos - hi, 0.0)
+            far = np.nonzero(np.linalg.norm(out, axis=1) > self.breach_m)[0]
+            if far.size:
+                i = far[0]
+                raise MissionFailed(
+                    f"{what}: geofence breach: agent {self.ids[i]} at "
+                    f"[{', '.join(f'{x:.2f}' for x in pos[i])}] m, "
+                    f"{np.linalg.norm(out[i]):.2f} m outside runtime.geofence")
 
 
 def check_alive(fleet: Fleet) -> None:

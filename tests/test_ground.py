@@ -136,3 +136,46 @@ def test_the_terminal_view_says_the_phase_and_only_faults_as_faults() -> None:
     finally:
         g.close()
         router.close()
+
+
+def test_the_launchers_watch_stops_on_contact_and_geofence_breach() -> None:
+    """`gcs.supervise.Watch` on the fleet's reported positions, as the launcher's every tick
+    sees them: fine apart and inside; two bodies closer than their radii; a vehicle 1 m above
+    the fence (beyond the 0.5 m breach margin) — each named."""
+    import pytest
+    from conftest import CONFIGS
+
+    from agents.config import load
+    from gcs.supervise import MissionFailed, Watch
+
+    cfg = load(CONFIGS / "triangle_live.yaml")  # bodies 0.25 m, fence up to z = 10 m
+    port = free_tcp_port()
+    router = session(mode="peer", listen=[f"tcp/127.0.0.1:{port}"])
+    client = session(mode="peer", connect=[f"tcp/127.0.0.1:{port}"])
+    g = Ground(cfg.fleet.name, router)
+    watch = Watch(cfg)
+    try:
+        time.sleep(0.5)
+        pub = client.declare_publisher(batch_key(cfg.fleet.name, [1, 2, 3]))
+        seq = iter(range(1, 100))
+
+        def fly(*pos) -> None:
+            k, now = next(seq), time.time()
+            pub.put(b"".join(encode_state(StateBeacon(
+                i + 1, k, now, Lifecycle.FORMATION, np.array(p, float), np.zeros(3),
+                np.array(p, float))) for i, p in enumerate(pos)))
+            assert _wait(lambda: all(g.beacons.get(i + 1) is not None and
+                                     g.beacons[i + 1].seq == k for i in range(3)))
+
+        fly([0, 0, 2], [4, 0, 2], [1, 4, 3])
+        watch.check(g, "formation")  # apart and inside: nothing
+        fly([0, 0, 2], [0.3, 0, 2], [1, 4, 3])
+        with pytest.raises(MissionFailed, match=r"formation: contact: agents 1 and 2 0.30 m"):
+            watch.check(g, "formation")
+        fly([0, 0, 2], [4, 0, 2], [1, 4, 11.0])
+        with pytest.raises(MissionFailed, match=r"geofence breach: agent 3 .* 1.00 m outside"):
+            watch.check(g, "formation")
+    finally:
+        g.close()
+        client.close()
+        router.close()
