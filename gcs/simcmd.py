@@ -1,0 +1,157 @@
+"""`gcs sim` (one run, or a Monte Carlo study) and the run summaries that `gcs sim` and
+`gcs launch` print: the argument handling over `gcs.sim`, `gcs.simrun` and `gcs.figures`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from agents.checks import feasibility_report
+from agents.config import FleetConfig
+from gcs.trajectory import save_trajectory
+
+log = logging.getLogger("gcs")
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(),
+                    TextColumn("{task.completed:.1f}/{task.total:.1f}"), TimeElapsedColumn(),
+                    console=console, transient=True)
+
+
+def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+    from gcs import simrun
+    from gcs.reach import reach_notes
+    from gcs.sim import random_starts, simulate
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    for n in feasibility_report(cfg) + reach_notes(cfg, live=False):
+        log.warning(n)
+    if args.monte_carlo:
+        seed = cfg.simulation.seed if args.seed is None else args.seed
+        with _progress(console) as prog:
+            task = prog.add_task("monte carlo", total=args.monte_carlo)
+            try:
+                mc = simrun.monte_carlo(cfg, args.monte_carlo, seed, args.dynamics,
+                                        jobs=max(1, args.jobs),
+                                        progress=lambda k: prog.update(task, completed=k),
+                                        noise=args.noise, keep_start=args.keep_start)
+            except ValueError as exc:
+                console.print(f"[bold red]{exc}[/]")
+                return EXIT_USAGE
+        simrun.write_json(mc, out / "montecarlo.json")
+        _mc_table(mc, args.config, console)
+        return EXIT_OK
+
+    try:
+        starts = random_starts(cfg, args.random_start) if args.random_start is not None else None
+    except (ValueError, RuntimeError) as exc:
+        console.print(f"[bold red]cannot draw a random start[/]: {exc}")
+        return EXIT_USAGE
+    stress = None
+    if args.late or args.delay or args.no_degrade:
+        from gcs.sim import Stress
+
+        try:
+            stress = Stress.parse(args.late, args.delay, not args.no_degrade, args.stress_seed)
+        except ValueError as exc:
+            console.print(f"[bold red]{exc}[/]")
+            return EXIT_USAGE
+    duration = args.duration or cfg.simulation.duration_s
+    t0 = time.perf_counter()
+    with _progress(console) as prog:
+        task = prog.add_task("simulating", total=duration)
+        r = simulate(cfg, dynamics=args.dynamics, starts_enu_m=starts, duration_s=duration,
+                     progress=lambda t: prog.update(task, completed=t),
+                     noise_seed=args.noise_seed, stress=stress)
+    wall = time.perf_counter() - t0
+    m = simrun.metrics_of(cfg, r)
+    m["wall_time_s"] = wall
+    if args.random_start is not None:
+        m["random_start_seed"] = args.random_start
+    if args.noise_seed is not None:
+        m["noise_seed"] = args.noise_seed
+    if stress is not None:
+        m["stress"] = stress.describe()
+    simrun.write_json(m, out / "metrics.json")
+    save_trajectory(r, out / "trajectory.npz")
+    if args.config.resolve() != (out / "config.yaml").resolve():
+        shutil.copyfile(args.config, out / "config.yaml")  # for `gcs report DIR`
+    if not args.no_figures:
+        from gcs.figures import write_figures
+
+        write_figures(r, cfg, out)
+    from gcs.fleetlog import write_sim_recording
+
+    write_sim_recording(cfg, r, out / "run.rrd")
+    summary_table(m, out, console)
+    return EXIT_OK
+
+
+def _fmt(x, unit: str = "", nd: int = 3) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float):
+        return f"{x:.{nd}g}{unit}" if abs(x) < 1e-3 and x != 0 else f"{x:.{nd}f}{unit}"
+    return f"{x}{unit}"
+
+
+def summary_table(m: dict, out: Path, console: Console) -> None:
+    t = Table(title=f"{m['law']} law, {m['agents']} agents, {m['dynamics']} dynamics")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    rows = [
+        ("convergence time", _fmt(m["convergence_time_s"], " s")),
+        ("t_f", _fmt(m["tf_s"], " s")),
+        ("formation error: start / t_f / end",
+         f"{_fmt(m['formation_error_initial_m'])} / {_fmt(m['formation_error_at_tf_m'])} / "
+         f"{_fmt(m['formation_error_final_m'])} m"),
+        ("consensus point", "[" + ", ".join(f"{x:.2f}" for x in m["consensus_point_m"]) + "] m"),
+        ("min agent distance", _fmt(m["min_agent_distance_m"], " m")),
+        ("min obstacle clearance", _fmt(m["min_obstacle_clearance_m"], " m")),
+        ("collisions", str(len(m["collisions"]))),
+        ("max speed / accel (command)",
+         f"{_fmt(m['max_speed_m_s'])} m/s / {_fmt(m['max_accel_m_s2'], nd=1)} m/s²"),
+        ("avoidance activations", str(m["avoidance_activations"])),
+        ("deadlocked", str(m["deadlocked"])),
+        ("wall time", _fmt(m.get("wall_time_s"), " s")),
+    ]
+    for k, v in rows:
+        t.add_row(k, v)
+    Console().print(t)
+    written = [f.name for f in (out / "metrics.json", out / "trajectory.npz", out / "run.rrd")
+               if f.exists()]
+    if (out / "formation_error.png").exists():
+        written.append("figures")
+    Console().print(f"wrote {', '.join(written)} in {out}")
+    if (out / "trajectory.npz").exists() and not (out / "formation_error.png").exists():
+        Console().print(f"figures: gcs report {out}", highlight=False)
+
+
+def _mc_table(mc: dict, config: Path, console: Console) -> None:
+    starts = "config starts" if mc["starts"] == "config" else "random starts"
+    noise = ", estimate noise" if mc["noise"] else ""
+    t = Table(title=f"Monte Carlo: {mc['runs']} runs, {starts}{noise}, {mc['law']} law, "
+                    f"{mc['dynamics']} dynamics, avoidance {mc['avoidance']}")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    for k in ("converged", "convergence_rate", "collisions", "deadlocks",
+              "convergence_time_p50_s", "convergence_time_p95_s", "convergence_time_max_s",
+              "min_agent_distance_m", "min_obstacle_clearance_m"):
+        t.add_row(k, _fmt(mc[k]))
+    t.add_row("failed runs", str(len(mc["failed_seeds"])))
+    Console().print(t)
+    if mc["failed_seeds"]:
+        s = mc["failed_seeds"][0]
+        how = ("" if mc["starts"] == "config" else f" --random-start {s}") + (
+            f" --noise-seed {s}" if mc["noise"] else "")
+        Console().print(f"replay a failure: gcs sim {config}{how} --out DIR")
