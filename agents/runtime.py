@@ -45,13 +45,14 @@ from typing import Any
 import numpy as np
 
 from agents.assemble import control_params, graph_csr, obstacle_shapes
+from agents.commands import FleetCommands
 from agents.config import FleetConfig
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, latch_start, state_row
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention
 from agents.formation import FormationInputs, StaleGuard, degrade_scale, solve_formation
-from agents.landing import LAND_CLEAR_TIMEOUT_S, Landing
+from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
 from agents.wire import (
@@ -70,10 +71,9 @@ SILENT_DRIFT_S = 1.0  # a silent agent's last velocity is carried on this long, 
 STALL_S = 0.8  # a gap between two periods this long: PX4 may have declared offboard loss
 RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD is taken back
 DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
-ANSWERED_KEEP = 64  # command ids remembered: a resent copy is answered, never acted on again
 
 
-class AgentRuntime(Landing):
+class AgentRuntime(FleetCommands, Landing):
     def __init__(self, cfg: FleetConfig, agent_id: int, bus: NeighbourBus, link: VehicleLink):
         self.cfg, self.agent_id, self.bus, self.link = cfg, agent_id, bus, link
         self.index = cfg.index_of(agent_id)
@@ -222,93 +222,6 @@ class AgentRuntime(Landing):
     def set_ctrl_row(self, stacked: ControllerState, k: int) -> None:
         """Our state is row k of `stacked` (a batched `control_step`'s result)."""
         self._ctrl, self._ctrl_row = None, (stacked, k)
-
-    # ---- commands -------------------------------------------------------------------------------
-    def _on_command(self, cmd: dict[str, Any], now_w: float) -> None:
-        """Act on a fleet command once (by its id: the ground sends it again until answered)
-        and answer every copy."""
-        targets = cmd.get("agents")
-        if targets is not None and (not isinstance(targets, list) or not all(
-                isinstance(t, int) and not isinstance(t, bool) for t in targets)):
-            self._answer(cmd, False, "agents must be a list of agent ids")
-            return
-        if targets is not None and self.agent_id not in targets:
-            return
-        cid = cmd.get("id")
-        if isinstance(cid, str) and cid in self.answered:
-            self.bus.publish_ack(self.answered[cid])
-            return
-        self._act(cmd)
-
-    def _answer(self, cmd: dict[str, Any], ok: bool, why: str) -> None:
-        name, cid = cmd.get("cmd"), cmd.get("id")
-        ack = {"agent": self.agent_id, "cmd": name, "id": cid, "ok": ok, "reason": why,
-               "state": self.state.name}
-        if isinstance(cid, str):
-            self.answered[cid] = ack
-            if len(self.answered) > ANSWERED_KEEP:
-                self.answered.popitem(last=False)
-        self.bus.publish_ack(ack)
-        (log.info if ok else log.warning)("command %s: %s %s", name, "ok" if ok else "refused",
-                                          why)
-
-    def _act(self, cmd: dict[str, Any]) -> None:
-        name = cmd.get("cmd")
-        ok, why = True, ""
-        s = self.state
-        sent = cmd.get("sent_s")
-        sent = float(sent) if isinstance(sent, int | float) and math.isfinite(sent) else None
-        if name in ("hold", "land", "abort") and sent is not None:
-            self.last_stop_sent_s = max(self.last_stop_sent_s, sent)
-        if self.exiting and name in ("takeoff", "goto_start", "start_formation"):
-            ok, why = False, "stopping"
-        elif name in ("takeoff", "goto_start", "start_formation") and sent is not None and \
-                sent < self.last_stop_sent_s:
-            ok, why = False, "sent before a later hold, land or abort"
-        elif name == "takeoff":
-            if s is Lifecycle.HEALTHY:
-                self._enter(Lifecycle.ARMED)
-                self.link.arm()
-            elif s not in (Lifecycle.ARMED, Lifecycle.TAKEOFF, Lifecycle.HOLD):
-                ok, why = False, f"cannot take off from {s.name}"
-        elif name == "goto_start":
-            if s in (Lifecycle.HOLD, Lifecycle.READY, Lifecycle.GOTO_START):
-                if s is Lifecycle.HOLD:
-                    self.was_offboard = False
-                self._enter(Lifecycle.GOTO_START)
-            else:
-                ok, why = False, f"cannot go to start from {s.name}"
-        elif name == "start_formation":
-            t0 = cmd.get("t0")
-            if s is not Lifecycle.READY:
-                ok, why = False, f"not ready (state {s.name})"
-            elif not isinstance(t0, int | float) or not math.isfinite(t0):
-                ok, why = False, "start_formation needs a finite t0 (wall-clock seconds)"
-            else:
-                self.t0, self.latched = float(t0), False
-                self.ctrl = ControllerState.initial(1)
-                self._enter(Lifecycle.FORMATION)
-        elif name == "hold":
-            if s in (Lifecycle.FORMATION, Lifecycle.READY, Lifecycle.GOTO_START,
-                     Lifecycle.TAKEOFF, Lifecycle.HOLD):
-                self.link.hold()
-                self.was_offboard = False
-                self._enter(Lifecycle.HOLD)
-            else:
-                ok, why = False, f"cannot hold from {s.name}"
-        elif name in ("land", "abort"):
-            if s in (Lifecycle.CONNECTING, Lifecycle.HEALTHY, Lifecycle.LANDED):
-                ok, why = (s is not Lifecycle.CONNECTING), "on the ground"
-            elif name == "land" and s in (Lifecycle.GOTO_START, Lifecycle.READY,
-                                          Lifecycle.FORMATION) and self.was_offboard:
-                # still in OFFBOARD: first step aside from any drone below (see _clear_below)
-                self.clearing_until = time.monotonic() + LAND_CLEAR_TIMEOUT_S
-                self._enter(Lifecycle.LANDING)
-            else:
-                self._land_now()
-        else:
-            ok, why = False, f"unknown command {name!r}"
-        self._answer(cmd, ok, why)
 
     def _enter(self, s: Lifecycle) -> None:
         if s is not self.state:

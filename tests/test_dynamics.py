@@ -45,13 +45,17 @@ def _all_arrays(state: VehicleState) -> list[NDArray]:
 # --- the contract, for every model ---------------------------------------------------------
 
 def test_dynamics_imports_no_io_module() -> None:
-    tree = ast.parse(Path(dynamics.__file__).read_text())
-    roots = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
-             for a in n.names}
-    roots |= {(n.module or "").split(".")[0] for n in ast.walk(tree)
-              if isinstance(n, ast.ImportFrom)}
-    assert roots <= {"__future__", "dataclasses", "itertools", "math", "typing", "numpy",
-                     "scipy"}, roots
+    pure = {"sitl_mock.dynamics", "sitl_mock.motion", "sitl_mock.px4model"}
+    for name in pure:
+        tree = ast.parse((Path(dynamics.__file__).parent / f"{name.split('.')[1]}.py")
+                         .read_text())
+        roots = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
+                 for a in n.names}
+        mods = {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        roots |= {m.split(".")[0] for m in mods if not m.startswith("sitl_mock")}
+        assert {m for m in mods if m.startswith("sitl_mock")} <= pure, (name, mods)
+        assert roots <= {"__future__", "dataclasses", "itertools", "math", "typing", "numpy",
+                         "scipy"}, (name, roots)
 
 
 def test_registry() -> None:
@@ -306,7 +310,7 @@ def test_mock_matrix_exponential_equals_scipy() -> None:
     PX4 model's step matrices and on random ones of any norm."""
     from scipy.linalg import expm
 
-    from sitl_mock.dynamics import _expm
+    from sitl_mock.motion import _expm
 
     a, b, _ = Px4VelocityModel()._linear()
     m = np.zeros((5, 5))

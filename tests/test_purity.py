@@ -12,7 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = {"asyncio", "zenoh", "pymavlink", "mavsdk", "socket", "time", "logging", "rerun",
              "threading", "subprocess", "os", "io", "selectors", "multiprocessing", "requests"}
-PURE = [*sorted((ROOT / "agents" / "control").glob("*.py")), ROOT / "sitl_mock" / "dynamics.py"]
+PURE = [*sorted((ROOT / "agents" / "control").glob("*.py")),
+        *(ROOT / "sitl_mock" / f for f in ("dynamics.py", "motion.py", "px4model.py"))]
 
 
 @pytest.mark.parametrize("path", PURE, ids=lambda p: p.name)
@@ -24,9 +25,11 @@ def test_pure_module_imports_no_io(path: Path) -> None:
             names |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module.split(".")[0])
+            if node.module.startswith("sitl_mock"):  # only the mock's pure modules
+                assert node.module in {f"sitl_mock.{p.stem}" for p in PURE}, node.module
     assert not names & FORBIDDEN, f"{path.name} imports {sorted(names & FORBIDDEN)}"
     assert names <= {"__future__", "numpy", "scipy", "dataclasses", "typing", "collections",
-                     "functools", "math", "agents", "itertools", "enum"}, names
+                     "functools", "math", "agents", "itertools", "enum", "sitl_mock"}, names
 
 
 def test_importing_control_loads_no_io_module() -> None:
