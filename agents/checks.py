@@ -121,7 +121,9 @@ def _plan_problems(cfg: FleetConfig, starts: np.ndarray, radii: np.ndarray
     ids = cfg.ids
     v = cfg.vehicles
     urls = [v.url_for(i) for i in range(len(ids))]
-    if len(set(urls)) < len(urls):  # PX4 SITL: instances from 9 on send to base_port + 9
+    # PX4 SITL: instances from 9 on send to base_port + 9 (real vehicles, `mavlink`, may all
+    # use one URL: each agent runs on its own companion computer)
+    if v.backend == "px4_sitl" and len(set(urls)) < len(urls):
         last = v.instance_of(len(ids) - 1)
         out.append(("vehicles.first_instance",
                     f"instances {v.first_instance}..{last} would share agent ports "

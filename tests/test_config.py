@@ -542,6 +542,9 @@ def test_more_than_ten_px4_sitl_instances_on_one_machine_are_refused():
 
     d["vehicles"] = {"backend": "mock", "first_instance": 5}
     assert semantic_problems(FleetConfig.model_validate(d)) == []
+    # real vehicles: one serial port per companion computer, the same URL for every agent
+    d["vehicles"] = {"backend": "mavlink", "url": "serial:///dev/ttyACM0:921600"}
+    assert semantic_problems(FleetConfig.model_validate(d)) == []
 
 
 def test_check_refuses_an_impossible_plan_with_exit_2(tmp_path: Path):
