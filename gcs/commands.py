@@ -41,7 +41,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
                               "directory, e.g. gcs status runs/<fleet>-<time>)"))
                 return 1
             return 0
-        acks = list({a.get("agent"): a for a in ground.acks_for(cid)}.values())  # one each
+        acks = ground.acks_for(cid)  # one per agent
         for a in sorted(acks, key=lambda a: a.get("agent", 0)):
             mark = "[green]ok[/]" if a.get("ok") else f"[red]refused[/] {a.get('reason')}"
             out.print(f"agent {a.get('agent')}: {cmd} {mark} (state {a.get('state')})")

@@ -109,9 +109,11 @@ class Ground:
         ]
         self._cmd = zsession.declare_publisher(cmd_key(fleet))
         self._sent: set[str] = set()  # ids of our own commands
-        self._acked: dict[str, set[int]] = {}  # our command id -> the agents that answered
-        # our command id -> (its message, the agents it is for, sent at, next resend at)
-        self._pending: dict[str, tuple[dict[str, Any], set[int], float, float]] = {}
+        # (command id, agent) of every answer kept: one answer per agent and command
+        self._answers: collections.OrderedDict[tuple, None] = collections.OrderedDict()
+        # our command id -> [its message, the agents that have not answered, sent at, next
+        # resend at]
+        self._pending: dict[str, list] = {}
         self._seen_ops: collections.OrderedDict[str, None] = collections.OrderedDict()
         self.operator: list[dict[str, Any]] = []  # commands from anyone else (`gcs hold` ...)
         self._stop = threading.Event()
@@ -133,12 +135,18 @@ class Ground:
             return
         if not isinstance(d, dict):
             return
+        key = (d.get("id"), d.get("agent"))
         with self.lock:
+            if key in self._answers:
+                return  # an agent's answer to a resent copy: its first answer stands
+            self._answers[key] = None
+            if len(self._answers) > MAX_ACKS:
+                self._answers.popitem(last=False)
             self.acks.append(d)
             self.ack_count += 1
-            got = self._acked.get(d.get("id"))  # type: ignore[arg-type]
-            if got is not None and isinstance(d.get("agent"), int):
-                got.add(d["agent"])
+            pending = self._pending.get(d.get("id"))  # type: ignore[arg-type]
+            if pending is not None:
+                pending[1].discard(d.get("agent"))
 
     def _on_cmd(self, s) -> None:
         try:
@@ -251,8 +259,7 @@ class Ground:
                 self._pending.clear()  # no takeoff or goto_start sent again after a stop
             self._sent.add(cid)
             if targets:
-                self._acked[cid] = set()
-                self._pending[cid] = (msg, {int(t) for t in targets}, now, now + RESEND_S)
+                self._pending[cid] = [msg, {int(t) for t in targets}, now, now + RESEND_S]
                 if self._resender is None:
                     self._resender = threading.Thread(target=self._resend_loop,
                                                       name="ground-resend", daemon=True)
@@ -265,13 +272,11 @@ class Ground:
         while not self._stop.wait(0.1):
             now, out = time.monotonic(), []
             with self.lock:
-                for cid, (msg, targets, sent, nxt) in list(self._pending.items()):
-                    missing = targets - self._acked.get(cid, set())
+                for cid, (msg, missing, sent, nxt) in list(self._pending.items()):
                     if not missing or now - sent > RESEND_FOR_S:
                         del self._pending[cid]
-                        self._acked.pop(cid, None)
                     elif now >= nxt:
-                        self._pending[cid] = (msg, targets, sent, now + RESEND_S)
+                        self._pending[cid][3] = now + RESEND_S
                         out.append({**msg, "agents": sorted(missing)})
             for msg in out:
                 log.debug("command %s %s: no answer yet from agents %s, sent again",

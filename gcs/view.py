@@ -108,13 +108,12 @@ class Events:
                 self.lines.append(Text(f"{clock} agent {i}: {old} → {state}" + (
                     f" ({st.get('reason')})" if fault and st.get("reason") else ""),
                     style="red" if fault else ""))
-        # the answers of this redraw, one line per command (the answers to resent copies once)
+        # the answers of this redraw, one line per command (Ground keeps one per agent)
         oks: dict[tuple, list] = {}
         for a in acks:
             cmd = (a.get("id"), a.get("cmd"))
             if a.get("ok"):
-                if a.get("agent") not in oks.setdefault(cmd, []):
-                    oks[cmd].append(a.get("agent"))
+                oks.setdefault(cmd, []).append(a.get("agent"))
             else:
                 self.lines.append(Text(f"{clock} agent {a.get('agent')}: {a.get('cmd')} "
                                        f"refused ({a.get('reason')})", style="yellow"))

@@ -56,15 +56,21 @@ def test_a_command_reaches_an_agent_that_missed_it_and_is_acted_on_once() -> Non
         assert _wait(lambda: not g.unanswered(cid))
         assert a2.state is Lifecycle.HOLD and a2.link.holds == 1
         copy = {"cmd": "hold", "id": cid}
+        answered = []
+        publish = a1.bus.publish_ack
+        a1.bus.publish_ack = lambda ack: (answered.append(ack), publish(ack))
         a1._on_command(copy, time.time())  # a late copy: answered, not acted on again
         assert a1.link.holds == 1
+        assert [a["id"] for a in answered] == [cid] and answered[0]["ok"]
         a1._on_command({"cmd": "land", "id": "bad1", "agents": 5}, time.time())
         a1.bus.flush()
         assert _wait(lambda: len(g.acks_for("bad1")) == 1)
         bad = g.acks_for("bad1")[0]
         assert not bad["ok"] and "list of agent ids" in bad["reason"]
         assert a1.state is Lifecycle.HOLD
-        assert _wait(lambda: len(g.acks_for(cid)) >= 3)  # the late copy's answer too
+        a1.bus.flush()  # the late copy's answer reaches the ground, which keeps one per agent
+        time.sleep(0.3)
+        assert sorted(a["agent"] for a in g.acks_for(cid)) == [1, 2]
     finally:
         g.close()
         for h in (h1, h2):

@@ -48,8 +48,11 @@ def test_ground_keeps_checked_beacons_in_a_bounded_track(monkeypatch) -> None:
         pub.put(bytes(forged) + encode_state(_beacon(3, 99, now + 1.0)) +  # 3: not in the key
                 encode_state(_beacon(2, 100, now + 86400.0)))  # a day ahead
         client.put(ack_key("f", 1), json.dumps([1, 2, 3]))  # not a dict
-        client.put(ack_key("f", 1), json.dumps({"id": "x", "ok": True}))
+        client.put(ack_key("f", 1), json.dumps({"id": "x", "agent": 1, "ok": True}))
+        client.put(ack_key("f", 1), json.dumps({"id": "x", "agent": 1, "ok": True}))  # a copy's
         assert _wait(lambda: g.dropped >= 3 and len(g.acks_for("x")) == 1)
+        time.sleep(0.2)
+        assert g.ack_count == 1 and len(g.acks_for("x")) == 1  # one answer per agent
         b = g.beacons
         assert set(b) == {1, 2} and b[1].seq == 29 and b[2].seq == 29
         assert g.beacons[1] is b[1]  # converted once, while unchanged
@@ -129,10 +132,29 @@ def test_the_terminal_view_says_the_phase_and_only_faults_as_faults() -> None:
         assert "vehicle left OFFBOARD (now AUTO.RTL)" in text
         assert "(now LAND)" not in text  # a landing is its state, not a fault note
         assert "formation paused by 1" in text and "speed ≤ 0.40 m/s" in text
-        view = LiveView(cfg, Console(record=True, width=200))
-        with view:
-            view(g, None, "landing")
-        assert view.phase == "landing"
+        shown = Console(record=True, width=200, force_terminal=True)
+        view = LiveView(cfg, shown)
+        client = session(mode="peer", connect=[f"tcp/127.0.0.1:{port}"])
+        try:
+            time.sleep(0.5)
+            with view:
+                view(g, None, "landing")
+                g.status[3] = {**g.status[3], "state": "LANDING"}
+                for _ in range(2):  # an answer, and the answer to a resent copy
+                    client.put(ack_key(cfg.fleet.name, 3),
+                               json.dumps({"agent": 3, "cmd": "land", "id": "x", "ok": True}))
+                assert _wait(lambda: g.ack_count == 1)
+                time.sleep(0.2)
+                view._last = 0.0
+                view(g, None)
+        finally:
+            client.close()
+        events = [str(t) for t in view.events.lines]
+        assert len(events) == 2, events
+        assert events[0].endswith("agent 3: FORMATION → LANDING"), events
+        assert events[1].endswith("land ok: agent 3"), events
+        drawn = " ".join(shown.export_text().split())
+        assert "phase 5/5: landing" in drawn and "land ok: agent 3" in drawn
     finally:
         g.close()
         router.close()
