@@ -40,8 +40,25 @@ class NeighbourBus(Protocol):
         """agent id → (its newest beacon, the time.monotonic() at which it was sampled, from
         its stamp: its age is `time.monotonic()` minus that)."""
         ...
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`latest()` as arrays (`snapshot_of`)."""
+        ...
     def take_commands(self) -> list[dict[str, Any]]: ...
     def close(self) -> None: ...
+
+
+def snapshot_of(latest: dict[int, tuple[StateBeacon, float]]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every agent's newest beacon as read-only arrays, by id: ids (K,), positions (K,3),
+    velocities (K,3), the monotonic times they were sampled (K,)."""
+    items = sorted(latest.items())
+    ids = np.array([a for a, _ in items], np.int64)
+    pos = np.array([b.pos_enu_m for _, (b, _) in items], float).reshape(-1, 3)
+    vel = np.array([b.vel_enu_m_s for _, (b, _) in items], float).reshape(-1, 3)
+    sampled = np.array([rx for _, (_, rx) in items], float)
+    for a in (ids, pos, vel, sampled):
+        a.flags.writeable = False
+    return ids, pos, vel, sampled
 
 
 @dataclass

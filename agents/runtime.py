@@ -91,7 +91,6 @@ class AgentRuntime(FleetCommands, Landing):
         self.neighbours = [cfg.ids[j] for j in adj.indices[row]]
         self.weights = np.array(adj.data[row], float)
         self.key_of = {aid: self.obstacles.k + k for k, aid in enumerate(cfg.ids)}
-        self._keys_of: tuple[np.ndarray | None, np.ndarray] = (None, np.zeros(0, np.int64))
         self.period = 1.0 / cfg.control.rate_hz
         self.state = Lifecycle.CONNECTING
         self._ctrl_row: tuple[ControllerState, int] | None = None
@@ -369,7 +368,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.flags = (self.flags | FLAG_FORMATION_PAUSED) if paused else \
             (self.flags & ~FLAG_FORMATION_PAUSED)
         self.scale = degrade_scale(oldest, self.loop_dt, self.period)
-        op, keys, op_age = self._others(latest, now_m)
+        op, keys, op_age = self._others(now_m)
         pos = tel.pos_enu_m[None, :]
         capped = self.speed_cap < self.stale_guard.speed_bound_m_s  # as of the last period
         # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
@@ -405,30 +404,17 @@ class AgentRuntime(FleetCommands, Landing):
                                               SILENT_DRIFT_S)
         return tel.pos_enu_m + ahead * tel.vel_enu_m_s
 
-    def _others(self, latest, now_m: float):
+    def _others(self, now_m: float):
         """Every other agent ever heard, as an obstacle: fresh or silent, in any lifecycle
         state. Each is carried on by its velocity over its data's age (at most
-        SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead."""
-        ahead = self.params.lookahead_s
-        snapshot = getattr(self.bus, "snapshot", None)
-        if snapshot is not None:  # the host's arrays, built once for all its agents
-            ids, pos, vel, sampled = snapshot()
-            mine = ids != self.agent_id
-            if self._keys_of[0] is not ids:
-                self._keys_of = (ids, np.array([self.key_of.get(int(a), -2) for a in ids],
-                                               np.int64))
-            age = now_m - sampled[mine]
-            return (pos[mine] + (ahead + np.minimum(age, SILENT_DRIFT_S))[:, None] * vel[mine],
-                    self._keys_of[1][mine], age)
-        others = [(aid, b, now_m - rx) for aid, (b, rx) in latest.items()
-                  if aid != self.agent_id]
-        if not others:
-            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0)
-        pos = np.array([b.pos_enu_m for _, b, _ in others], float)
-        vel = np.array([b.vel_enu_m_s for _, b, _ in others], float)
-        age = np.array([a for _, _, a in others])
-        return (pos + (ahead + np.minimum(age, SILENT_DRIFT_S))[:, None] * vel,
-                np.array([self.key_of.get(a, -2) for a, _, _ in others], np.int64), age)
+        SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead. From the bus's
+        `snapshot` (a host builds it once per period for all its agents)."""
+        ids, pos, vel, sampled = self.bus.snapshot()
+        mine = ids != self.agent_id
+        age = now_m - sampled[mine]
+        keys = np.array([self.key_of.get(a, -2) for a in ids[mine].tolist()], np.int64)
+        return (pos[mine] + (self.params.lookahead_s + np.minimum(age, SILENT_DRIFT_S))[:, None]
+                * vel[mine], keys, age)
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:

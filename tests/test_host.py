@@ -12,7 +12,7 @@ from conftest import CONFIGS
 
 from agents.config import BusConfig, load
 from agents.control.controller import ControllerState, split_state, stack_states
-from agents.ports import BusStats, Telemetry
+from agents.ports import BusStats, Telemetry, snapshot_of
 from agents.runtime import AgentRuntime, degrade_scale, solve_formation
 from agents.wire import Lifecycle, StateBeacon, batch_key, encode_state
 from gcs.ground import free_tcp_port
@@ -38,6 +38,9 @@ class MemBus:
 
     def latest(self):
         return dict(self.latest_)
+
+    def snapshot(self):
+        return snapshot_of(self.latest_)
 
     def take_commands(self):
         return []

@@ -36,7 +36,7 @@ import numpy as np
 import zenoh
 
 from agents.config import BusConfig
-from agents.ports import BusStats
+from agents.ports import BusStats, snapshot_of
 from agents.wire import (
     StateBeacon,
     WireError,
@@ -292,20 +292,13 @@ class ZenohHost:
             return dict(self._latest)
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Every agent's newest beacon as arrays, by id: ids (K,), positions (K,3), velocities
-        (K,3), the monotonic times they were sampled (K,). Built once per change of what is
-        known (the host's agents all read it in one period), read-only."""
+        """`agents.ports.snapshot_of` the newest beacons, built once per change of what is
+        known (the host's agents all read it in one period)."""
         with self.lock:
             if self._snap is not None and self._snap[0] == self._version:
                 return self._snap[1]
-            version, items = self._version, sorted(self._latest.items())
-        ids = np.array([a for a, _ in items], np.int64)
-        pos = np.array([b.pos_enu_m for _, (b, _) in items], float).reshape(-1, 3)
-        vel = np.array([b.vel_enu_m_s for _, (b, _) in items], float).reshape(-1, 3)
-        sampled = np.array([rx for _, (_, rx) in items], float)
-        for a in (ids, pos, vel, sampled):
-            a.flags.writeable = False
-        snap = (ids, pos, vel, sampled)
+            version, latest = self._version, dict(self._latest)
+        snap = snapshot_of(latest)
         with self.lock:
             self._snap = (version, snap)
         return snap
