@@ -222,14 +222,14 @@ def main(argv: list[str] | None = None) -> int:
 def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs.launch import launch
     from gcs.reach import reach_findings, too_late
+    from gcs.supervise import formation_wait_s
     from gcs.view import LiveView
 
     out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     found = reach_findings(cfg, sim=False, fixes=False)
     for n in feasibility_report(cfg) + [text for text, _, _ in found]:
         log.warning(n)
-    tf = cfg.control.predefined.tf_s
-    limit = args.duration or 2.0 * tf + 10.0  # the launcher's own wait for the formation
+    limit = formation_wait_s(cfg, args.duration)  # the launcher's own wait for the formation
     if any(r.diverges or (not args.duration and too_late(r, limit)) for _, _, r in found):
         console.print(f"[bold red]refused[/]: on the live vehicles this plan does not form "
                       f"within the launcher's {limit:g} s (see the warning above; `gcs check "

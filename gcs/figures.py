@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from agents.assemble import obstacle_shape
 from agents.config import FleetConfig
 from gcs.metrics import convergence_time, formation_error
-from gcs.trajectory import SimResult
+from gcs.trajectory import FIGURES, SimResult
 
 FloatArray = NDArray[np.float64]
 MAX_AGENTS = 20  # agents' series drawn at most
@@ -322,9 +322,7 @@ def write_figures(result: SimResult, cfg: FleetConfig, out_dir: Path, *,
     cols = _colours(ai.size)
     labels = [f"A{int(result.ids[i])}" for i in ai]
     common = (result, cfg, ai, ti, cols, labels)
-    paths = {name: out_dir / f"{name}.png" for name in (
-        "trajectories_3d", "trajectories_top", "virtual_agents", "velocities",
-        "formation_error", "transition")}
+    paths = {name: out_dir / f"{name}.png" for name in FIGURES}
     _fig_3d(paths["trajectories_3d"], *common)
     _fig_top(paths["trajectories_top"], *common)
     _fig_per_axis(paths["virtual_agents"], *common, which="q_v")

@@ -35,7 +35,7 @@ from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig, load
 from gcs import state
 from gcs.ground import DEFAULT_PORT, Ground, session
-from gcs.metrics import formation_error, run_metrics
+from gcs.metrics import run_metrics
 from gcs.portclaim import PortClaims
 from gcs.supervise import (
     LAND_WAIT_S,
@@ -46,12 +46,14 @@ from gcs.supervise import (
     check_alive,
     check_faults,
     check_operator,
+    current_error,
+    formation_wait_s,
     hold_until_told,
     land_all,
     wait_states,
 )
 from gcs.tlog import TlogRecorder
-from gcs.trajectory import SimResult, save_trajectory
+from gcs.trajectory import FIGURES, SimResult, save_trajectory
 
 log = logging.getLogger(__name__)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OPERATOR, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -186,14 +188,6 @@ def _missed_deadlines(ground: Ground, ids: list[int]) -> dict[str, int]:
     return {str(i): int(beacons[i].missed_deadlines) for i in ids if i in beacons}
 
 
-def _current_error(cfg: FleetConfig, ground: Ground) -> float | None:
-    pos = ground.latest_positions(cfg.ids)
-    if pos is None:
-        return None
-    qv = pos[None] + cfg.offsets_enu_m()[None]
-    return float(formation_error(qv)[0])
-
-
 def host_groups(ids: list[int], processes: int) -> list[list[int]]:
     """The agents split into `processes` agent hosts (round robin by id)."""
     k = max(1, min(processes, len(ids)))
@@ -231,9 +225,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     cfg = load(config)
     out.mkdir(parents=True, exist_ok=True)
     # a run directory used again: nothing of the last run may pass for this one's
-    for old in ("metrics.json", "trajectory.npz", "result.txt", "trajectories_3d.png",
-                "trajectories_top.png", "virtual_agents.png", "velocities.png",
-                "formation_error.png", "transition.png"):
+    for old in ("metrics.json", "trajectory.npz", "result.txt",
+                *(f"{n}.png" for n in FIGURES)):
         (out / old).unlink(missing_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     (out / "tlogs").mkdir(exist_ok=True)
@@ -352,8 +345,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         ground.send("start_formation", t0=t0)
         phase[0] = "formation"
         wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
-        tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
-        limit = duration_s or ((tf or 20.0) * 2.0 + 10.0)
+        limit = formation_wait_s(cfg, duration_s)
         tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
         settled_since = None
         while True:
@@ -362,7 +354,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             check_faults(ground, ids, "formation")
             check_operator(ground)
             now = time.time() - t0
-            err = _current_error(cfg, ground)
+            err = current_error(cfg, ground)
             if err is not None and err <= tol and now > 0:
                 settled_since = settled_since or time.monotonic()
                 if time.monotonic() - settled_since >= cfg.runtime.hold_s:

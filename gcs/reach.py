@@ -31,7 +31,9 @@ from numpy.typing import NDArray
 from agents.config import FleetConfig
 from agents.control import graph as g
 from agents.control.consensus import tbg_scalar, virtual_positions
+from gcs.metrics import convergence_time
 from sitl_mock.dynamics import make_dynamics
+from sitl_mock.motion import _first_order
 
 FloatArray = NDArray[np.float64]
 MAX_AGENTS = 500  # beyond this, the check is skipped (a dense eigendecomposition per call)
@@ -76,9 +78,8 @@ class _Lag:
     def _hold(self, u: FloatArray, s: float) -> None:
         if s <= 0.0:
             return
-        e = math.exp(-s / self.tau)
-        self.p = self.p + u * s + (self.v - u) * self.tau * (1.0 - e)
-        self.v = u + (self.v - u) * e
+        dv, dp = _first_order(self.v, u, self.tau, s)
+        self.p, self.v = self.p + dp, self.v + dv
 
     def step(self, u: FloatArray) -> FloatArray:
         self.hist = [*self.hist[1:], u]
@@ -165,11 +166,7 @@ def reach(cfg: FleetConfig, model: str, tolerance_m: float, k_f: float | None = 
         err = np.sqrt(dx**2 + dy**2 + dz**2).max(axis=1)
     err = np.where(np.isfinite(err), err, np.inf)
     at_tf = float(np.interp(tf_s, t, err))
-    settled = None
-    if settle:
-        above = np.nonzero(err > tolerance_m)[0]
-        settled = float(t[0]) if above.size == 0 else (
-            None if above[-1] + 1 >= t.size else float(t[above[-1] + 1]))
+    settled = convergence_time(t, err, tolerance_m) if settle else None
     return Reach(model, k_f, tf_s, at_tf, settled, tolerance_m, bool(err[-1] > err[0]))
 
 

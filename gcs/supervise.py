@@ -78,6 +78,24 @@ def check_faults(ground: Ground, ids: list[int], what: str) -> None:
 FENCE_BREACH_M = 0.5  # a reported position this far outside the geofence is a breach
 
 
+def formation_wait_s(cfg, duration_s: float | None = None) -> float:
+    """How long after t0 the launcher waits for the formation: `--duration`, else 2 t_f + 10 s
+    (the predefined law), else 50 s."""
+    tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
+    return duration_s or ((tf or 20.0) * 2.0 + 10.0)
+
+
+def current_error(cfg, ground: Ground) -> float | None:
+    """The formation error of the newest reported positions (`gcs.metrics.formation_error`),
+    None while an agent has none."""
+    from gcs.metrics import formation_error
+
+    pos = ground.latest_positions(cfg.ids)
+    if pos is None:
+        return None
+    return float(formation_error(pos[None] + cfg.offsets_enu_m()[None])[0])
+
+
 class Watch:
     """What the launcher checks in the fleet's reported positions while it flies, every
     supervision tick: two bodies in contact, a body in an obstacle, a vehicle outside the

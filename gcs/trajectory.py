@@ -15,6 +15,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+# the seed-style figures of a run (`gcs.figures.write_figures`): DIR/<name>.png
+FIGURES = ("trajectories_3d", "trajectories_top", "virtual_agents", "velocities",
+           "formation_error", "transition")
 
 
 @dataclass(frozen=True)

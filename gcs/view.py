@@ -14,7 +14,6 @@ from __future__ import annotations
 import collections
 import time
 
-import numpy as np
 from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
@@ -22,6 +21,7 @@ from rich.text import Text
 
 from agents.config import FleetConfig
 from gcs.ground import Ground
+from gcs.supervise import current_error
 
 PHASES = ("vehicles healthy", "take-off", "start positions", "formation", "landing")
 
@@ -55,14 +55,6 @@ def fleet_table(cfg: FleetConfig, ground: Ground, t0: float | None) -> Table:
     return t
 
 
-def formation_error(cfg: FleetConfig, ground: Ground) -> float | None:
-    pos = ground.latest_positions(cfg.ids)
-    if pos is None:
-        return None
-    qv = pos + cfg.offsets_enu_m()
-    return float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
-
-
 def phase_line(cfg: FleetConfig, ground: Ground, t0: float | None, phase: str) -> Text:
     """`phase k/5: name`, and in the formation t − t0 against t_f and the error against the
     tolerance."""
@@ -73,7 +65,7 @@ def phase_line(cfg: FleetConfig, ground: Ground, t0: float | None, phase: str) -
         dt = time.time() - t0
         tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
         line.append(f"   t − t0 = {dt:6.1f} s" + (f" (t_f = {tf:g} s)" if tf else ""))
-    err = formation_error(cfg, ground)
+    err = current_error(cfg, ground)
     if err is not None and phase in ("formation", "start positions"):
         tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
         line.append(f"   formation error {err:.3f} m ", style="green" if err <= tol else "")

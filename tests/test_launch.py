@@ -22,12 +22,6 @@ from agents.config import load
 pytestmark = pytest.mark.slow
 
 
-def cfg_wait_s(config: Path) -> float:
-    """How long after t_f the launcher waits for the formation (its limit is 2 t_f + 10 s)."""
-    tf = load(config).control.predefined.tf_s
-    return tf + 10.0
-
-
 def _children_gone(pid_list: list[int]) -> bool:
     return not [p for p in pid_list if psutil.pid_exists(p) and
                 psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
@@ -46,13 +40,15 @@ def _descendants_of_run(out: Path) -> list[int]:
             if used in " ".join(p.info["cmdline"] or [])]
 
 
-def _check_main_command_run(out: Path, stdout: str, late_s: float = 2.0) -> None:
+def _check_main_command_run(out: Path, stdout: str, late_s: float | None = 2.0) -> None:
     """What the README's main command leaves: metrics, a tlog per vehicle, the landing; the
-    formation within `late_s` of t_f."""
+    formation within `late_s` of t_f (None: only that it formed, as the launcher's exit 0
+    says, within its own wait)."""
     m = json.loads((out / "metrics.json").read_text())
     assert m["collisions"] == []
     assert m["convergence_time_s"] is not None
-    assert m["convergence_time_s"] <= m["tf_s"] + late_s
+    if late_s is not None:
+        assert m["convergence_time_s"] <= m["tf_s"] + late_s
     assert m["agents"] == 7
     for k in ("formation_error_initial_m", "formation_error_at_tf_m", "consensus_point_m",
               "min_agent_distance_m", "min_obstacle_clearance_m", "deadlocked"):
@@ -89,8 +85,8 @@ def _check_main_command_run(out: Path, stdout: str, late_s: float = 2.0) -> None
     tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
     assert convergence_time(r.t, formation_error(r.q_v), tol) == \
         pytest.approx(m["convergence_time_s"], abs=0.021)
-    names = ("trajectories_3d", "trajectories_top", "virtual_agents", "velocities",
-             "formation_error", "transition")
+    from gcs.trajectory import FIGURES as names
+
     drawn = {n: (out / f"{n}.png").stat().st_size for n in names}
     assert min(drawn.values()) > 10_000, drawn
     rep = subprocess.run([sys.executable, "-m", "gcs.cli", "report", str(out), "--out",
@@ -303,7 +299,7 @@ def test_main_command_under_load_with_the_ground_and_dashboard_frozen(tmp_path) 
     # 33.6 s in a CI run whose other worker was busy too (host periods of up to 0.1 s, the
     # formation at 65-73 %): what is held here is safety and completion, within the
     # launcher's own wait (2 t_f + 10 s), not a time
-    _check_main_command_run(out, stdout, late_s=cfg_wait_s(CONFIGS / "paper_predefined_live.yaml"))
+    _check_main_command_run(out, stdout, late_s=None)
 
 
 @pytest.mark.xdist_group("heavy")
