@@ -126,9 +126,8 @@ def _free_udp_block(claims: PortClaims, count: int, start: int) -> int:
         raise MissionFailed("no free block of UDP ports for the mock vehicles") from None
 
 
-def live_trajectory(cfg: FleetConfig, ground: Ground, t0: float, backend: str,
-                    until: float | None = None) -> SimResult:
-    """The flight from t0 (to the wall-clock time `until`) as `gcs sim` records one (a
+def live_trajectory(cfg: FleetConfig, ground: Ground, t0: float, backend: str) -> SimResult:
+    """The flight from t0 to now as `gcs sim` records one (a
     `SimResult`, so that the same metrics and figures apply): the agents' beacons resampled on
     a 20 ms grid (each agent's latest beacon at each grid time), kept from the first time every
     agent has one. Positions and velocities are what the vehicles report; `u` is the commanded
@@ -137,8 +136,7 @@ def live_trajectory(cfg: FleetConfig, ground: Ground, t0: float, backend: str,
     rec = ground.track_records()
     # from t0 to now: a stamp ahead of this clock (Ground drops those far ahead) never
     # stretches the grid
-    end = time.time() + 1.0 if until is None else min(until, time.time() + 1.0)
-    rec = rec[(rec["stamp_s"] >= t0 - 0.05) & (rec["stamp_s"] <= end)]
+    rec = rec[(rec["stamp_s"] >= t0 - 0.05) & (rec["stamp_s"] <= time.time() + 1.0)]
     if rec.size == 0:
         raise MissionFailed("no vehicle telemetry recorded after t0")
     t_end = float(rec["stamp_s"].max()) - t0
@@ -168,11 +166,14 @@ def live_trajectory(cfg: FleetConfig, ground: Ground, t0: float, backend: str,
 
 
 def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
-    """Run metrics from the agents' beacons (`live_trajectory`), as `gcs sim` computes them:
-    `max_speed_m_s` / `max_accel_m_s2` are of the commanded velocity the agents sent (not the
-    derivative of reported positions, which estimate jumps inflate), and
-    `avoidance_activations` counts h(t) leaving 0."""
-    r = live_trajectory(cfg, ground, t0, cfg.vehicles.backend)
+    """`flight_metrics` of the flight from t0 to now (`live_trajectory`)."""
+    return flight_metrics(cfg, live_trajectory(cfg, ground, t0, cfg.vehicles.backend))
+
+
+def flight_metrics(cfg: FleetConfig, r: SimResult) -> dict:
+    """Run metrics of a flight, as `gcs sim` computes them: `max_speed_m_s` / `max_accel_m_s2`
+    are of the commanded velocity the agents sent (not the derivative of reported positions,
+    which estimate jumps inflate), and `avoidance_activations` counts h(t) leaving 0."""
     law = cfg.control.law
     return run_metrics(
         law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
@@ -293,7 +294,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     old = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))
     old_term = signal.signal(signal.SIGTERM, lambda *_: interrupted.append(1))
     code, reason, t0 = EXIT_FAILED, "", None
-    metrics, land_at = None, None
+    metrics, land_at, flight = None, None, None
     phase = ["vehicles healthy"]  # what the terminal view says the mission is doing
     py = sys.executable
     try:
@@ -367,7 +368,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 raise MissionFailed(f"no formation within {limit:g} s of t0 "
                                     f"(formation error {err if err is not None else '?'} m)")
             time.sleep(0.05)
-        metrics = live_metrics(cfg, ground, t0)
+        flight = live_trajectory(cfg, ground, t0, v.backend)
+        metrics = flight_metrics(cfg, flight)
         land_at = time.time()
         if metrics["collisions"]:
             reason = f"collision: {metrics['collisions'][0]}"
@@ -392,7 +394,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         try:
             if t0 is not None and metrics is None:  # judged as it stood, before any landing
                 try:
-                    metrics = live_metrics(cfg, ground, t0)
+                    flight = live_trajectory(cfg, ground, t0, v.backend)
+                    metrics = flight_metrics(cfg, flight)
                 except MissionFailed:
                     metrics = None
             land_at = land_at or time.time()
@@ -415,12 +418,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                 "missed_deadlines": _missed_deadlines(ground, ids)})
                 (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
                                                              allow_nan=False) + "\n")
-            if t0 is not None:  # the flight that metrics.json judges, for `gcs report DIR`
+            if flight is not None:  # the flight that metrics.json judges, for `gcs report DIR`
                 try:
-                    save_trajectory(live_trajectory(cfg, ground, t0, v.backend, land_at),
-                                    out / "trajectory.npz")
-                except MissionFailed:
-                    pass
+                    save_trajectory(flight, out / "trajectory.npz")
                 except Exception:  # never at the cost of the results and the exit code
                     log.exception("the trajectory was not saved")
         finally:
