@@ -105,10 +105,11 @@ class Watch:
 
     def __init__(self, cfg):
         from agents.assemble import obstacle_shapes
+        from agents.control.obstacles import ObstacleSet
 
         self.cfg, self.ids = cfg, cfg.ids
         self.radii = np.array([a.body_radius_m for a in cfg.agents])
-        self.shapes = obstacle_shapes(cfg)
+        self.obstacles = ObstacleSet(obstacle_shapes(cfg))  # all at once (20 Hz)
         g = cfg.runtime.geofence
         self.fence = None if g is None else (np.array(g.min_enu_m, float),
                                              np.array(g.max_enu_m, float))
@@ -126,13 +127,13 @@ class Watch:
             raise MissionFailed(f"{what}: contact: agents {self.ids[i]} and {self.ids[j]} "
                                 f"{d[i, j]:.2f} m apart (bodies {self.radii[i]:g} + "
                                 f"{self.radii[j]:g} m)")
-        for k, shape in enumerate(self.shapes):
-            sd = shape.nearest(pos).signed
-            inside = np.nonzero(sd < self.radii)[0]
+        if self.obstacles.k:
+            sd = self.obstacles.query(pos)[0]  # (N, K) signed distances
+            inside = np.argwhere(sd < self.radii[:, None])
             if inside.size:
-                i = inside[0]
+                i, k = inside[0]
                 raise MissionFailed(f"{what}: contact: agent {self.ids[i]} with obstacle {k} "
-                                    f"(clearance {sd[i]:.2f} m, body {self.radii[i]:g} m)")
+                                    f"(clearance {sd[i, k]:.2f} m, body {self.radii[i]:g} m)")
         if self.fence is not None:
             lo, hi = self.fence
             out = np.maximum(lo - pos, 0.0) + np.maximum(pos - hi, 0.0)

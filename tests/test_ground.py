@@ -160,10 +160,11 @@ def test_the_terminal_view_says_the_phase_and_only_faults_as_faults() -> None:
         router.close()
 
 
-def test_the_launchers_watch_stops_on_contact_and_geofence_breach() -> None:
+def test_the_launchers_watch_stops_on_contact_and_geofence_breach(tmp_path) -> None:
     """`gcs.supervise.Watch` on the fleet's reported positions, as the launcher's every tick
-    sees them: fine apart and inside; two bodies closer than their radii; a vehicle 1 m above
-    the fence (beyond the 0.5 m breach margin) — each named."""
+    sees them: fine apart and inside; two bodies closer than their radii; a body closer to a
+    column than its radius; a vehicle 1 m above the fence (beyond the 0.5 m breach margin) —
+    each named."""
     import pytest
     from conftest import CONFIGS
 
@@ -171,6 +172,11 @@ def test_the_launchers_watch_stops_on_contact_and_geofence_breach() -> None:
     from gcs.supervise import MissionFailed, Watch
 
     cfg = load(CONFIGS / "triangle_live.yaml")  # bodies 0.25 m, fence up to z = 10 m
+    text = (CONFIGS / "triangle_live.yaml").read_text()
+    (tmp_path / "poles.yaml").write_text(text + "obstacles:\n"
+        "  - {type: column, name: p1, center_xy_m: [9, 9], radius_m: 0.2}\n"
+        "  - {type: column, name: p2, center_xy_m: [-3, 1], radius_m: 0.2}\n")
+    poles = Watch(load(tmp_path / "poles.yaml"))
     port = free_tcp_port()
     router = session(mode="peer", listen=[f"tcp/127.0.0.1:{port}"])
     client = session(mode="peer", connect=[f"tcp/127.0.0.1:{port}"])
@@ -191,6 +197,12 @@ def test_the_launchers_watch_stops_on_contact_and_geofence_breach() -> None:
 
         fly([0, 0, 2], [4, 0, 2], [1, 4, 3])
         watch.check(g, "formation")  # apart and inside: nothing
+        poles.check(g, "formation")
+        fly([0, 0, 2], [4, 0, 2], [-3.3, 1.1, 3])  # 0.32 m from p2's axis: 0.12 m from it
+        watch.check(g, "formation")
+        with pytest.raises(MissionFailed, match=r"formation: contact: agent 3 with obstacle 1 "
+                                                r"\(clearance 0.12 m, body 0.25 m\)"):
+            poles.check(g, "formation")
         fly([0, 0, 2], [0.3, 0, 2], [1, 4, 3])
         with pytest.raises(MissionFailed, match=r"formation: contact: agents 1 and 2 0.30 m"):
             watch.check(g, "formation")
