@@ -36,7 +36,7 @@ control:
   lookahead_s: 0.3
   transition_s: 0.2
   sensing_range_m: 3.0
-  rate_hz: 50
+  rate_hz: 25  # setpoints as MAVSDK streams them (20 Hz; PX4 wants > 2): see docs/performance.md
   velocity_limits: {max_horizontal_m_s: 3.0, max_up_m_s: 2.0, max_down_m_s: 1.0}
 obstacles:
   - {type: column, name: o1, center_xy_m: [4, 6], radius_m: 0.2}

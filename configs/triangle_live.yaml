@@ -1,6 +1,6 @@
 # Three vehicles form a 1.5 m triangle live: the smallest fleet the agents' integration test
 # flies (mock or PX4 SITL). Gains a PX4-like vehicle can follow (docs/px4-response.md): the
-# predefined-time law with k_f = 0.8 (k_f·λ_max = 2.4 1/s) and t_f = 8 s, at 50 Hz.
+# predefined-time law with k_f = 0.8 (k_f·λ_max = 2.4 1/s) and t_f = 8 s, at 25 Hz.
 version: 1
 fleet:
   name: triangle
@@ -15,7 +15,7 @@ control:
   law: predefined
   predefined: {k_f: 0.8, tf_s: 8.0}
   finite: {k: 0.3}
-  rate_hz: 50
+  rate_hz: 25  # setpoints as MAVSDK streams them (20 Hz; PX4 wants > 2): see docs/performance.md
   agent_ellipsoid: {a_m: 0.5, b_m: 0.5, c_m: 1.0, security: 1.0}
   velocity_limits: {max_horizontal_m_s: 2.0, max_up_m_s: 1.5, max_down_m_s: 1.0}
 simulation:
