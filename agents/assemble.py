@@ -51,7 +51,10 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         sensing_range_m=c.sensing_range_m,
         limits=velocity_limits(c),
         one_sided=c.avoidance == "one_sided",
-        lookahead_s=c.lookahead_s,
+        # the seed's scheme judges obstacles ahead; the barriers' own bound grows with the
+        # closing speed, and a shifted position would break the argument (docs/barrier.md)
+        lookahead_s=0.0 if c.avoidance == "barrier" else c.lookahead_s,
+        avoidance="seed" if c.avoidance == "paper" else c.avoidance,
     )
 
 

@@ -116,7 +116,10 @@ class ControlConfig(_Strict):
     sensing_range_m: PositiveFloat = 3.0
     rate_hz: PositiveFloat = 50.0
     velocity_limits: VelocityLimitsConfig = VelocityLimitsConfig()
-    avoidance: Literal["paper", "one_sided"] = "paper"
+    # "seed" (also "paper"): the seed's one obstacle at a time with the transition h(t);
+    # "one_sided": the same, letting formation motion that gains separation through;
+    # "barrier": every nearby obstacle and agent at once, with a shared escape (docs/barrier.md)
+    avoidance: Literal["seed", "paper", "one_sided", "barrier"] = "paper"
     # beyond the seed: judge every obstacle where the agent (and the other agent) will be this
     # many seconds ahead at their present velocities, so that a vehicle that lags its command
     # (PX4: ~0.3–0.5 s) starts braking before the security distance, not at it. 0: the seed

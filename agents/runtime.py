@@ -47,10 +47,10 @@ import numpy as np
 from agents.assemble import control_params, graph_csr, obstacle_shapes
 from agents.commands import FleetCommands
 from agents.config import FleetConfig
+from agents.control.barrier import sensing_for
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, latch_start, state_row
 from agents.control.obstacles import ObstacleSet
-from agents.control.tasks import Attention
 from agents.formation import FormationInputs, StaleGuard, degrade_scale, solve_formation
 from agents.landing import Landing
 from agents.loopstats import LoopStats
@@ -83,9 +83,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.static = agent.static
         self.params = control_params(cfg)
         self.obstacles = ObstacleSet(obstacle_shapes(cfg))
-        p = self.params
-        self.attention = Attention(self.obstacles, p.security_m, p.semi_axes_m,
-                                   p.agent_security, p.sensing_range_m)
+        self.attention = sensing_for(self.obstacles, self.params)  # the seed's or barriers
         adj = graph_csr(cfg)
         row = slice(adj.indptr[self.index], adj.indptr[self.index + 1])
         self.neighbours = [cfg.ids[j] for j in adj.indices[row]]

@@ -65,6 +65,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-degrade", action="store_true", help="stress: the seed's fixed gains "
                    "(no slowing of the formation as data age and lateness grow)")
     s.add_argument("--stress-seed", type=int, default=0, help="seed of the stress draws")
+    s.add_argument("--avoidance", choices=["seed", "one_sided", "barrier", "both"],
+                   help="avoidance scheme (default: control.avoidance of the config): the "
+                   "seed's, or every barrier at once (docs/barrier.md); both: a Monte-Carlo "
+                   "study of seed and barrier side by side, on the same starts and seeds")
 
     rp = sub.add_parser("report", help="the figures of a run (gcs launch or gcs sim) from its "
                         "directory")

@@ -330,3 +330,30 @@ def write_figures(result: SimResult, cfg: FleetConfig, out_dir: Path, *,
     _fig_error(paths["formation_error"], result, cfg, ti, tol)
     _fig_transition(paths["transition"], *common)
     return list(paths.values())
+
+
+def closest_approach_figure(studies: dict[str, dict], cfg: FleetConfig, path: Path) -> Path:
+    """Monte-Carlo studies side by side (montecarlo.json contents, named by scheme): per run,
+    the closest approach of two agents and of an agent to an obstacle's surface, as
+    cumulative distributions, with the contact lines (two bodies; one body)."""
+    radius = max(a.body_radius_m for a in cfg.agents)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), layout="constrained")
+    for ax, key, contact, what in (
+            (axes[0], "min_agent_distance_m", 2 * radius, "closest two agents (centres, m)"),
+            (axes[1], "min_obstacle_clearance_m", radius, "closest agent to an obstacle (m)")):
+        for name, mc in studies.items():
+            vals = np.sort([r[key] for r in mc["per_run"] if r[key] is not None])
+            if vals.size:
+                ax.step(vals, np.arange(1, vals.size + 1) / vals.size, where="post",
+                        label=f"{name}: {int(np.sum(vals < contact))} of {vals.size} in contact")
+        ax.axvline(contact, color="red", lw=1, ls="--")
+        ax.set(xlabel=what, ylabel="fraction of runs", ylim=(0, 1.02))
+        ax.legend(fontsize=8, loc="lower right")
+        ax.grid(alpha=0.3)
+    first = next(iter(studies.values()))
+    fig.suptitle(f"{cfg.fleet.name}: closest approach per run, {first['runs']} runs "
+                 f"({first['dynamics']} dynamics{', noise' if first['noise'] else ''}); "
+                 f"red: contact", fontsize=10)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path

@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from agents.assemble import control_params, graph_adjacency, neighbour_table, obstacle_shapes
 from agents.config import FleetConfig
+from agents.control.barrier import Barriers, sensing_for
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
@@ -135,10 +136,10 @@ def nearby_agents(pos: FloatArray, sensing_range_m: float) -> tuple[FloatArray, 
     return pos[idx], valid, idx.astype(np.int64)
 
 
-def attention_for(shapes: ObstacleSet, params) -> Attention:
-    """The candidate search of the live agents, for these obstacles and parameters."""
-    return Attention(shapes, params.security_m, params.semi_axes_m, params.agent_security,
-                     params.sensing_range_m)
+def attention_for(shapes: ObstacleSet, params) -> Attention | Barriers:
+    """The candidate search of the live agents, for these obstacles and parameters (the
+    seed's one attended obstacle, or every barrier: `control.avoidance`)."""
+    return sensing_for(shapes, params)
 
 
 def candidates_for(pos: FloatArray, attention: Attention, params, keys: NDArray[np.int64],

@@ -27,6 +27,12 @@ def _progress(console: Console) -> Progress:
                     console=console, transient=True)
 
 
+def with_avoidance(cfg: FleetConfig, scheme: str) -> FleetConfig:
+    """`cfg` with `control.avoidance` set to `scheme` (same starts, seeds and world)."""
+    return cfg.model_copy(update={"control": cfg.control.model_copy(
+        update={"avoidance": scheme})})
+
+
 def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs import simrun
     from gcs.reach import reach_notes
@@ -34,6 +40,14 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.avoidance == "both":
+        if not args.monte_carlo:
+            console.print("[bold red]--avoidance both compares Monte-Carlo studies: give "
+                          "--monte-carlo N[/]")
+            return EXIT_USAGE
+        return _compare(cfg, args, console)
+    if args.avoidance:
+        cfg = with_avoidance(cfg, args.avoidance)
     for n in feasibility_report(cfg) + reach_notes(cfg, live=False):
         log.warning(n)
     if args.monte_carlo:
@@ -97,6 +111,62 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     return EXIT_OK
 
 
+def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+    """The same Monte-Carlo study (starts, seeds, noise) with the seed's avoidance and with
+    the barrier scheme: DIR/montecarlo-<scheme>.json each, one table, closest_approach.png."""
+    from gcs import simrun
+
+    seed = cfg.simulation.seed if args.seed is None else args.seed
+    studies = {}
+    for scheme in ("seed", "barrier"):
+        with _progress(console) as prog:
+            task = prog.add_task(f"monte carlo, {scheme}", total=args.monte_carlo)
+            try:
+                studies[scheme] = simrun.monte_carlo(
+                    with_avoidance(cfg, scheme), args.monte_carlo, seed, args.dynamics,
+                    jobs=max(1, args.jobs),
+                    progress=lambda k, task=task: prog.update(task, completed=k),
+                    noise=args.noise, keep_start=args.keep_start)
+            except ValueError as exc:
+                console.print(f"[bold red]{exc}[/]")
+                return EXIT_USAGE
+        simrun.write_json(studies[scheme], args.out / f"montecarlo-{scheme}.json")
+    _compare_table(studies, args.config, console)
+    if not args.no_figures:
+        from gcs.figures import closest_approach_figure
+
+        closest_approach_figure(studies, cfg, args.out / "closest_approach.png")
+    return EXIT_OK
+
+
+MC_ROWS = ("converged", "convergence_rate", "collisions", "deadlocks", "convergence_time_p50_s",
+           "convergence_time_p95_s", "convergence_time_max_s", "min_agent_distance_m",
+           "min_obstacle_clearance_m", "max_accel_p99_m_s2", "max_accel_m_s2")
+
+
+def _compare_table(studies: dict, config: Path, console: Console) -> None:
+    first = next(iter(studies.values()))
+    starts = "config starts" if first["starts"] == "config" else "random starts"
+    noise = ", estimate noise" if first["noise"] else ""
+    t = Table(title=f"Monte Carlo: {first['runs']} runs each (seeds {first['first_seed']}–"
+                    f"{first['first_seed'] + first['runs'] - 1}), {starts}{noise}, "
+                    f"{first['law']} law, {first['dynamics']} dynamics")
+    t.add_column("metric")
+    for name in studies:
+        t.add_column(f"avoidance {name}", justify="right")
+    for k in MC_ROWS:
+        t.add_row(k, *(_fmt(s[k]) for s in studies.values()))
+    t.add_row("failed runs", *(str(len(s["failed_seeds"])) for s in studies.values()))
+    Console().print(t)
+    for name, s in studies.items():
+        if s["failed_seeds"]:
+            k = s["failed_seeds"][0]
+            noise = f" --noise-seed {k}" if s["noise"] else ""
+            start = "" if s["starts"] == "config" else f" --random-start {k}"
+            Console().print(f"replay a failure of {name}: gcs sim {config}{start}{noise} "
+                            f"--avoidance {name} --out DIR", highlight=False)
+
+
 def _fmt(x, unit: str = "", nd: int = 3) -> str:
     if x is None:
         return "—"
@@ -144,9 +214,7 @@ def _mc_table(mc: dict, config: Path, console: Console) -> None:
                     f"{mc['dynamics']} dynamics, avoidance {mc['avoidance']}")
     t.add_column("metric")
     t.add_column("value", justify="right")
-    for k in ("converged", "convergence_rate", "collisions", "deadlocks",
-              "convergence_time_p50_s", "convergence_time_p95_s", "convergence_time_max_s",
-              "min_agent_distance_m", "min_obstacle_clearance_m"):
+    for k in MC_ROWS:
         t.add_row(k, _fmt(mc[k]))
     t.add_row("failed runs", str(len(mc["failed_seeds"])))
     Console().print(t)
@@ -154,4 +222,6 @@ def _mc_table(mc: dict, config: Path, console: Console) -> None:
         s = mc["failed_seeds"][0]
         how = ("" if mc["starts"] == "config" else f" --random-start {s}") + (
             f" --noise-seed {s}" if mc["noise"] else "")
-        Console().print(f"replay a failure: gcs sim {config}{how} --out DIR")
+        scheme = f" --avoidance {mc['avoidance']}" if mc["avoidance"] != "seed" else ""
+        Console().print(f"replay a failure: gcs sim {config}{how}{scheme} --out DIR",
+                        highlight=False)

@@ -44,6 +44,7 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
             m[k] = seen[k]
         m["formation_error_true_final_m"] = float(formation_error(r.q[-1:] + r.offsets)[0])
     m["dynamics"] = r.dynamics
+    m["avoidance"] = "seed" if cfg.control.avoidance == "paper" else cfg.control.avoidance
     return m
 
 
@@ -105,11 +106,12 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
              if o.metrics["min_agent_distance_m"] is not None]
     min_c = [o.metrics["min_obstacle_clearance_m"] for o in outcomes
              if o.metrics["min_obstacle_clearance_m"] is not None]
+    acc = [o.metrics["max_accel_m_s2"] for o in outcomes]
     return {
         "config": cfg.fleet.name,
         "law": cfg.control.law,
         "dynamics": dynamics or cfg.simulation.dynamics,
-        "avoidance": cfg.control.avoidance,
+        "avoidance": "seed" if cfg.control.avoidance == "paper" else cfg.control.avoidance,
         "noise": noise,
         "starts": "config" if keep_start else "random",
         "runs": runs,
@@ -123,13 +125,18 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
         "convergence_time_max_s": max(conv) if conv else None,
         "min_agent_distance_m": min(min_d) if min_d else None,
         "min_obstacle_clearance_m": min(min_c) if min_c else None,
+        "max_accel_m_s2": max(acc) if acc else None,  # of the command, over every run
+        "max_accel_p99_m_s2": _pct(acc, 99),
         "failed_seeds": [o.seed for o in outcomes if o.failed],
         "per_run": [
             {"seed": o.seed, "convergence_time_s": o.metrics["convergence_time_s"],
              "formation_error_final_m": o.metrics["formation_error_final_m"],
              "collisions": len(o.metrics["collisions"]), "deadlocked": o.metrics["deadlocked"],
              "min_agent_distance_m": o.metrics["min_agent_distance_m"],
-             "min_obstacle_clearance_m": o.metrics["min_obstacle_clearance_m"]}
+             "min_obstacle_clearance_m": o.metrics["min_obstacle_clearance_m"],
+             "max_speed_m_s": o.metrics["max_speed_m_s"],
+             "max_accel_m_s2": o.metrics["max_accel_m_s2"],
+             "avoidance_activations": o.metrics["avoidance_activations"]}
             for o in outcomes
         ],
     }

@@ -22,6 +22,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.control.barrier import Constraints, barrier_velocity
 from agents.control.consensus import (
     consensus_error,
     finite_time_velocity,
@@ -55,6 +56,7 @@ class ControlParams:
     limits: VelocityLimits
     one_sided: bool  # avoidance only ever adds separation (not the seed's)
     lookahead_s: float  # obstacles judged at the positions this far ahead (0: the seed)
+    avoidance: str = "seed"  # "seed" | "one_sided" | "barrier" (agents.control.barrier)
 
 
 class ControllerState(NamedTuple):
@@ -123,6 +125,8 @@ def control_step(
     u_c = formation_velocity(params, e_v, state.e_v0, t_s)
     if formation_gate is not None:
         u_c = u_c * formation_gate[:, None]
+    if isinstance(chosen, Constraints):  # control.avoidance: barrier
+        return _barrier_step(params, state, u_c, e_v, chosen, speed_cap)
 
     has = chosen.key >= 0
     n_has = np.count_nonzero(has)
@@ -156,13 +160,7 @@ def control_step(
             offset = np.zeros_like(state.offset)
             fade_until = -np.inf
 
-    u_raw, bad = sanitize(u_raw)
-    u = params.limits.saturate(u_raw)
-    if speed_cap is not None:
-        speed = np.linalg.norm(u, axis=1)
-        over = speed > speed_cap
-        if over.any():
-            u = u * np.where(over, speed_cap / np.maximum(speed, 1e-12), 1.0)[:, None]
+    u_raw, u, bad = _finish(params, u_raw, speed_cap)
     new_state = ControllerState(
         state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
         state.stepped if state.all_stepped else np.ones_like(state.stepped),
@@ -170,6 +168,41 @@ def control_step(
     )
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
     return new_state, StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad)
+
+
+def _finish(params: ControlParams, u_raw: FloatArray, speed_cap: FloatArray | None
+            ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """(u_raw with non-finite rows zeroed, the command after the limits and the speed cap, the
+    rows that were not finite)."""
+    u_raw, bad = sanitize(u_raw)
+    u = params.limits.saturate(u_raw)
+    if speed_cap is not None:
+        speed = np.linalg.norm(u, axis=1)
+        over = speed > speed_cap
+        if over.any():
+            u = u * np.where(over, speed_cap / np.maximum(speed, 1e-12), 1.0)[:, None]
+    return u_raw, u, bad
+
+
+def _barrier_step(params: ControlParams, state: ControllerState, u_c: FloatArray,
+                  e_v: FloatArray, cons: Constraints, speed_cap: FloatArray | None
+                  ) -> tuple[ControllerState, StepOutput]:
+    """The period of `control.avoidance: barrier` (agents.control.barrier): no transition and
+    no hand-over (the filter is continuous by itself); h is the nearness of the nearest
+    barrier (0 when nothing is near, 1 on a barrier)."""
+    u_raw, h = barrier_velocity(u_c, cons, params.lam)
+    u_raw, u, bad = _finish(params, u_raw, speed_cap)
+    n = u.shape[0]
+    if cons.h.shape[1]:
+        j = np.argmin(cons.h, axis=1)
+        e_o = cons.h[np.arange(n), j]
+        key = np.where(np.isfinite(e_o), cons.key[np.arange(n), j], -1)
+    else:
+        e_o, key = np.full(n, np.inf), np.full(n, -1, np.int64)
+    new_state = state._replace(
+        last_u_raw=u_raw, active_key=key, all_stepped=True,
+        stepped=state.stepped if state.all_stepped else np.ones_like(state.stepped))
+    return new_state, StepOutput(u, u_c, e_v, h, key, e_o, bad)
 
 
 def _stack_tuple(parts: list, cls):

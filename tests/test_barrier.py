@@ -1,0 +1,177 @@
+"""`control.avoidance: barrier` (agents/control/barrier.py, docs/barrier.md): the exact
+filter against a reference solver, the seed's law untouched where nothing is near, and the
+encounters the seed's scheme stalls or collides in."""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+import pytest
+
+from agents.assemble import control_params
+from agents.config import parse
+from agents.control.barrier import Barriers, barrier_bound, safe_velocity
+from agents.control.controller import ControllerState, control_step, latch_start
+from agents.control.obstacles import ObstacleSet, column
+from gcs.metrics import formation_error
+from gcs.sim import simulate
+
+
+def _reference_qp(u: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The projection by brute force: every active set of up to three of all the
+    constraints, the feasible projection with non-negative multipliers (KKT), one by one."""
+    if (g @ u - b).min() >= 0:
+        return u
+    found = []
+    for size in (1, 2, 3):
+        for s in combinations(range(len(b)), size):
+            a = g[list(s)]
+            lam, *_ = np.linalg.lstsq(a @ a.T, b[list(s)] - a @ u, rcond=None)
+            x = u + a.T @ lam
+            if lam.min() >= -1e-9 and (g @ x - b).min() >= -1e-9:
+                found.append(x)
+    assert found
+    return min(found, key=lambda x: float(((x - u) ** 2).sum()))
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_filter_is_the_exact_projection(seed: int) -> None:
+    """Random rows of 1–12 constraints, feasible by construction (u = 0 satisfies them with
+    room), against SLSQP: the same velocity to 1e-6 m/s, and every constraint held."""
+    rng = np.random.default_rng(seed)
+    n, c = 5, int(rng.integers(1, 13))
+    g = rng.normal(size=(n, c, 3)) * rng.uniform(0.5, 2.0, size=(n, c, 1))
+    b = -rng.uniform(0.0, 3.0, size=(n, c))  # u = 0 is feasible
+    u_n = rng.normal(scale=6.0, size=(n, 3))
+    out = safe_velocity(u_n, g, b)
+    for r in range(n):
+        assert (g[r] @ out[r] - b[r]).min() >= -1e-7
+        np.testing.assert_allclose(out[r], _reference_qp(u_n[r], g[r], b[r]), atol=1e-6)
+
+
+def test_rows_that_need_nothing_are_returned_as_they_are() -> None:
+    g = np.array([[[1.0, 0.0, 0.0]]])
+    u_n = np.array([[2.0, 1.0, 0.0]])
+    assert safe_velocity(u_n, g, np.array([[-1.0]])) is u_n
+    assert safe_velocity(u_n, g, np.array([[-np.inf]])) is u_n
+
+
+def _params(**kw):
+    cfg = parse({"version": 1, "fleet": {"name": "b"},
+                 "agents": [{"id": 1, "start_enu_m": [0, 0, 2], "offset_enu_m": [1, 0, 0]},
+                            {"id": 2, "start_enu_m": [6, 0, 2], "offset_enu_m": [-1, 0, 0]}],
+                 "graph": {"edges": [[1, 2]]},
+                 "control": {"avoidance": "barrier", "lambda": 2.0,
+                             "security_distance_m": 0.5, **kw}})
+    return control_params(cfg)
+
+
+def test_nothing_near_gives_the_seeds_formation_velocity_bit_for_bit() -> None:
+    """Two agents 6 m apart, a column 2.5 m off: the barrier scheme's command is the seed's
+    formation velocity exactly, and zero at t = 0 (32)."""
+    p = _params()
+    sense = Barriers(ObstacleSet([column((3.0, 2.7), 0.2)]), p.security_m, p.semi_axes_m,
+                     p.agent_security, p.sensing_range_m)
+    pos = np.array([[0.0, 0.0, 2.0], [6.0, 0.0, 2.0]])
+    qv = pos + np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    nb, w = qv[[1, 0]][:, None, :], np.ones((2, 1))
+    st = latch_start(ControllerState.initial(2), qv[[1, 0]] - qv)
+    for t in (0.0, 0.7, 2.5):
+        st, out = control_step(p, st, t, qv, nb, w, sense.attend_all(pos))
+        np.testing.assert_array_equal(out.u, p.limits.saturate(out.u_c))
+        assert (out.h == 0).all()
+        if t == 0.0:
+            assert not out.u.any()
+
+
+def test_a_barrier_entering_sensing_moves_no_bound() -> None:
+    """At the edge of sensing a barrier allows any velocity (its bound is −inf there and
+    tends to −inf as the edge comes near), so its appearance cannot jump the command."""
+    p = _params()
+    sense = Barriers(ObstacleSet([column((0.0, 0.0), 0.2)]), p.security_m, p.semi_axes_m,
+                     p.agent_security, p.sensing_range_m)
+    edge = 0.2 + p.sensing_range_m
+    xs = edge - np.array([1e-1, 1e-2, 1e-3, 1e-4])
+    bounds = [barrier_bound(sense.attend_all(np.array([[x, 0.0, 2.0]])), p.lam)[0, 0]
+              for x in xs]
+    assert all(np.diff(bounds) < 0) and bounds[-1] < -1e3
+    beyond = sense.attend_all(np.array([[edge + 1e-3, 0.0, 2.0]]))
+    assert barrier_bound(beyond, p.lam)[0, 0] == -np.inf
+
+
+def _duel(scheme: str, column_in_way: bool) -> dict:
+    """Two agents swapping places head-on (their slots 4 m apart on the x axis), with a
+    column on the line between them or not: the seed's worst case, a dead-centre encounter."""
+    obstacles = [{"type": "column", "center_xy_m": [0.0, 0.0], "radius_m": 0.2}] \
+        if column_in_way else []
+    cfg = parse({
+        "version": 1, "fleet": {"name": "duel"},
+        "agents": [{"id": 1, "start_enu_m": [-3, 0, 2], "offset_enu_m": [-2, 0, 0]},
+                   {"id": 2, "start_enu_m": [3, 0, 2], "offset_enu_m": [2, 0, 0]}],
+        "graph": {"edges": [[1, 2]]},
+        "control": {"law": "predefined", "predefined": {"k_f": 2.0, "tf_s": 6.0},
+                    "avoidance": scheme, "lambda": 2.0, "security_distance_m": 0.5,
+                    "rate_hz": 100, "velocity_limits": {"max_speed_m_s": 3.0}},
+        "obstacles": obstacles,
+        "simulation": {"dt_s": 0.01, "duration_s": 14.0, "dynamics": "ideal"},
+    })
+    r = simulate(cfg)
+    d = np.linalg.norm(r.q[:, 0] - r.q[:, 1], axis=1)
+    return {"error": float(formation_error(r.q[-1:] + r.offsets)[0]), "closest": float(d.min()),
+            "jump": float(np.linalg.norm(np.diff(r.u, axis=0), axis=2).max()),
+            "column": float(np.linalg.norm(r.q[:, :, :2], axis=2).min()) - 0.2}
+
+
+@pytest.mark.parametrize("column_in_way", [False, True], ids=["head-on", "through-a-column"])
+def test_a_dead_centre_swap_that_the_seed_stalls_in_completes(column_in_way: bool) -> None:
+    """Exactly on the line, the seed's avoidance holds both agents at the security distance
+    for ever (the pull is parallel to J: N u_c = 0). The barrier's shared escape turns both
+    to their right: the swap completes, bodies apart, the command continuous."""
+    seed = _duel("seed", column_in_way)
+    assert seed["error"] > 1.0  # the seed's deadlock, still there
+    new = _duel("barrier", column_in_way)
+    assert new["error"] < 0.05, new
+    assert new["closest"] > 0.5, new  # two 0.25 m bodies
+    if column_in_way:
+        assert new["column"] > 0.25, new  # the column's surface and a 0.25 m body
+    assert new["jump"] < 0.3, new  # m/s per 10 ms period, under a 3 m/s limit
+
+
+def test_gcs_sim_compares_both_schemes_on_the_same_starts(tmp_path) -> None:
+    """`gcs sim CONFIG --monte-carlo N --avoidance both`: one study per scheme on the same
+    seeds, one table, the closest-approach figure; a failure's replay names its scheme."""
+    import json
+    import subprocess
+    import sys
+
+    import yaml
+
+    cfg = {"version": 1, "fleet": {"name": "pair"},
+           "agents": [{"id": 1, "start_enu_m": [-3, 0, 2], "offset_enu_m": [-1.5, 0, 0]},
+                      {"id": 2, "start_enu_m": [3, 0, 2], "offset_enu_m": [1.5, 0, 0]}],
+           "graph": {"edges": [[1, 2]]},
+           "control": {"law": "predefined", "predefined": {"k_f": 2.0, "tf_s": 3.0},
+                       "rate_hz": 50, "velocity_limits": {"max_speed_m_s": 3.0}},
+           "obstacles": [{"type": "column", "center_xy_m": [0, 0], "radius_m": 0.2}],
+           "simulation": {"dt_s": 0.02, "duration_s": 8.0, "dynamics": "ideal",
+                          "start_box": {"min_enu_m": [-4, -1, 1.5], "max_enu_m": [4, 1, 2.5]}}}
+    path = tmp_path / "pair.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    p = subprocess.run([sys.executable, "-m", "gcs.cli", "sim", str(path), "--out",
+                        str(tmp_path / "cmp"), "--monte-carlo", "3", "--seed", "7",
+                        "--avoidance", "both", "--jobs", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "avoidance seed" in p.stdout and "avoidance barrier" in p.stdout
+    studies = {s: json.loads((tmp_path / "cmp" / f"montecarlo-{s}.json").read_text())
+               for s in ("seed", "barrier")}
+    assert [r["seed"] for r in studies["seed"]["per_run"]] == [7, 8, 9]
+    assert [r["seed"] for r in studies["barrier"]["per_run"]] == [7, 8, 9]
+    assert studies["barrier"]["avoidance"] == "barrier"
+    assert all("max_accel_m_s2" in r for r in studies["barrier"]["per_run"])
+    assert (tmp_path / "cmp" / "closest_approach.png").stat().st_size > 10_000
+    q = subprocess.run([sys.executable, "-m", "gcs.cli", "sim", str(path), "--out",
+                        str(tmp_path / "x"), "--avoidance", "both"],
+                       capture_output=True, text=True, timeout=120)
+    assert q.returncode == 2 and "--monte-carlo" in q.stdout + q.stderr
