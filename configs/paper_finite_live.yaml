@@ -1,5 +1,5 @@
 # The seed's Section 4.1 scenario flown live: 7 vehicles, 5 columns, the finite-time law (27)
-# at 25 Hz on PX4-like vehicles. The seed's k = 0.5 brings two agents into contact on PX4's
+# at 50 Hz on PX4-like vehicles. The seed's k = 0.5 brings two agents into contact on PX4's
 # lagging velocity response (`gcs sim --dynamics px4`); k = 0.3 does not. Speeds limited as a
 # lab would (3 m/s horizontal, 2 up, 1 down); avoidance tuned to a vehicle that lags its command
 # by ~0.5 s: R = 0.9 m, R_a = 1.6, λ = 2 1/s. World, graph and ellipsoid axes as in
@@ -27,7 +27,7 @@ control:
   agent_ellipsoid: {a_m: 0.5, b_m: 0.5, c_m: 1.0, security: 1.6}
   transition_s: 0.2
   sensing_range_m: 3.0
-  rate_hz: 25  # setpoints as MAVSDK streams them (20 Hz; PX4 wants > 2): see docs/performance.md
+  rate_hz: 50  # not 25: the live flight came 0.49 m close at 25 Hz (docs/performance.md)
   velocity_limits: {max_horizontal_m_s: 3.0, max_up_m_s: 2.0, max_down_m_s: 1.0}
 obstacles:
   - {type: column, name: o1, center_xy_m: [4, 6], radius_m: 0.2}
