@@ -100,7 +100,7 @@ def test_a_barrier_entering_sensing_moves_no_bound() -> None:
     assert barrier_bound(beyond, p.lam)[0, 0] == -np.inf
 
 
-def _duel(scheme: str, column_in_way: bool) -> dict:
+def _duel(scheme: str, column_in_way: bool, rate_hz: float = 100.0) -> dict:
     """Two agents swapping places head-on (their slots 4 m apart on the x axis), with a
     column on the line between them or not: the seed's worst case, a dead-centre encounter."""
     obstacles = [{"type": "column", "center_xy_m": [0.0, 0.0], "radius_m": 0.2}] \
@@ -112,9 +112,9 @@ def _duel(scheme: str, column_in_way: bool) -> dict:
         "graph": {"edges": [[1, 2]]},
         "control": {"law": "predefined", "predefined": {"k_f": 2.0, "tf_s": 6.0},
                     "avoidance": scheme, "lambda": 2.0, "security_distance_m": 0.5,
-                    "rate_hz": 100, "velocity_limits": {"max_speed_m_s": 3.0}},
+                    "rate_hz": rate_hz, "velocity_limits": {"max_speed_m_s": 3.0}},
         "obstacles": obstacles,
-        "simulation": {"dt_s": 0.01, "duration_s": 14.0, "dynamics": "ideal"},
+        "simulation": {"dt_s": 1.0 / rate_hz, "duration_s": 14.0, "dynamics": "ideal"},
     })
     r = simulate(cfg)
     d = np.linalg.norm(r.q[:, 0] - r.q[:, 1], axis=1)
@@ -127,7 +127,8 @@ def _duel(scheme: str, column_in_way: bool) -> dict:
 def test_a_dead_centre_swap_that_the_seed_stalls_in_completes(column_in_way: bool) -> None:
     """Exactly on the line, the seed's avoidance holds both agents at the security distance
     for ever (the pull is parallel to J: N u_c = 0). The barrier's shared escape turns both
-    to their right: the swap completes, bodies apart, the command continuous."""
+    to their right: the swap completes, bodies apart, and the command is continuous: its
+    largest change in one period shrinks with the period (100 → 400 Hz)."""
     seed = _duel("seed", column_in_way)
     assert seed["error"] > 1.0  # the seed's deadlock, still there
     new = _duel("barrier", column_in_way)
@@ -135,7 +136,9 @@ def test_a_dead_centre_swap_that_the_seed_stalls_in_completes(column_in_way: boo
     assert new["closest"] > 0.5, new  # two 0.25 m bodies
     if column_in_way:
         assert new["column"] > 0.25, new  # the column's surface and a 0.25 m body
-    assert new["jump"] < 0.3, new  # m/s per 10 ms period, under a 3 m/s limit
+    fine = _duel("barrier", column_in_way, rate_hz=400.0)
+    assert fine["error"] < 0.05 and fine["closest"] > 0.5, fine
+    assert fine["jump"] < new["jump"] / 2.5, (new, fine)
 
 
 def test_gcs_sim_compares_both_schemes_on_the_same_starts(tmp_path) -> None:
@@ -175,3 +178,35 @@ def test_gcs_sim_compares_both_schemes_on_the_same_starts(tmp_path) -> None:
                         str(tmp_path / "x"), "--avoidance", "both"],
                        capture_output=True, text=True, timeout=120)
     assert q.returncode == 2 and "--monte-carlo" in q.stdout + q.stderr
+
+
+def test_inside_a_barrier_the_command_pushes_out_at_its_bound() -> None:
+    """Two agents stacked inside each other's barrier with no formation pull (u_c = 0, as a
+    settled or paused agent): each commands the outward speed its half of the barrier asks,
+    not 0 (the speed cap pulls toward the slowest safe velocity, not toward rest)."""
+    from agents.control.barrier import barrier_velocity
+
+    p = _params()
+    sense = Barriers(ObstacleSet([]), p.security_m, p.semi_axes_m, p.agent_security,
+                     p.sensing_range_m)
+    pos = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0]])  # 1 m apart, barrier at 1.41 m
+    cons = sense.attend_all(pos)
+    u, near = barrier_velocity(np.zeros((2, 3)), cons, p.lam)
+    bound = barrier_bound(cons, p.lam)
+    assert (near == 1.0).all()
+    assert u[0, 2] < -0.1 and u[1, 2] > 0.1, u  # apart, vertically
+    for i in range(2):
+        assert (cons.grad[i] @ u[i] - bound[i])[np.isfinite(bound[i])].min() >= -1e-9
+
+
+def test_coincident_agents_on_different_hosts_push_apart() -> None:
+    """Each live agent calls `attend` with its own row: two at the same point get opposite
+    gradients from the order of their keys, so they separate instead of pushing alike."""
+    p = _params()
+    sense = Barriers(ObstacleSet([]), p.security_m, p.semi_axes_m, p.agent_security,
+                     p.sensing_range_m)
+    here = np.array([[1.0, 2.0, 3.0]])
+    a = sense.attend(here, here[None], np.ones((1, 1), bool), np.array([[11]]), np.array([10]))
+    b = sense.attend(here, here[None], np.ones((1, 1), bool), np.array([[10]]), np.array([11]))
+    assert a.grad[0, 0, 0] * b.grad[0, 0, 0] < 0
+    assert np.isfinite(a.grad).all() and np.isfinite(b.grad).all()

@@ -70,16 +70,16 @@ class Barriers:
         """Every agent of pos (N,3) senses every other (agent i has key K + i)."""
         n = pos_enu_m.shape[0]
         keys = np.broadcast_to(self.obstacles.k + np.arange(n, dtype=np.int64), (n, n))
-        return self._build(pos_enu_m, pos_enu_m[None], ~np.eye(n, dtype=bool), keys)
+        return self._build(pos_enu_m, pos_enu_m[None], ~np.eye(n, dtype=bool), keys,
+                           self.obstacles.k + np.arange(n, dtype=np.int64))
 
     def attend(self, pos_enu_m: FloatArray, other_pos_enu_m: FloatArray,
                other_valid: NDArray[np.bool_], other_key: NDArray[np.int64],
                self_key: NDArray[np.int64]) -> Constraints:
         """pos (N,3), other (N,M,3) or (1,M,3) with valid (N,M) and keys (N,M)."""
-        del self_key  # coincident agents are told apart by their keys' order below
-        return self._build(pos_enu_m, other_pos_enu_m, other_valid, other_key)
+        return self._build(pos_enu_m, other_pos_enu_m, other_valid, other_key, self_key)
 
-    def _build(self, pos, other, valid, other_key) -> Constraints:
+    def _build(self, pos, other, valid, other_key, self_key) -> Constraints:
         n, k = pos.shape[0], self.obstacles.k
         m = other.shape[1]
         rng = self.sensing_range_m
@@ -93,8 +93,7 @@ class Barriers:
         dist2 = (d * d).sum(axis=2)
         coincident = dist2 < 1e-18
         if coincident.any():  # d = 0: apart along ±x by the order of the keys
-            self_key = k + np.arange(n)[:, None]
-            sign = np.where(self_key > other_key, 1.0, -1.0)
+            sign = np.where(np.asarray(self_key)[:, None] > other_key, 1.0, -1.0)
             d = np.where(coincident[..., None], sign[..., None] * np.array([1e-9, 0, 0]), d)
         ed = d * self._e
         r_e = np.sqrt(np.maximum((d * ed).sum(axis=2), 1e-300))
@@ -119,11 +118,13 @@ def _smoothstep(x: FloatArray) -> FloatArray:
 def escape_velocity(u_c: FloatArray, cons: Constraints, bound: FloatArray, lam: float
                     ) -> tuple[FloatArray, FloatArray]:
     """(u_n (N,3), nearness (N,) in [0, 1]): u_c plus, for every near barrier that blocks it,
-    the speed it blocks (what the filter would take from u_c along n̂; at most λH, the
+    the speed it blocks (what the filter would take from u_c along n̂; at most λsH/‖∇h‖, the
     barrier's own speed scale) along its tangent ẑ × n̂. A barrier u_c approaches slowly
     enough (its constraint holds) adds nothing: an agent settling into a slot beside another
     is not turned. u_n is u_c itself where nothing is near or nothing blocks."""
-    near = _smoothstep(1.0 - cons.h / cons.reach)  # (N, C): 0 for h ≥ H (and for h = inf)
+    # (N, C): 0 for h ≥ H (and for h = inf), and gone by the edge of sensing
+    near = _smoothstep(1.0 - cons.h / np.where(cons.h_max > 0.0,
+                                               np.minimum(cons.reach, cons.h_max), cons.reach))
     nearness = near.max(axis=1, initial=0.0)
     if not np.count_nonzero(nearness):
         return u_c, nearness
@@ -133,11 +134,11 @@ def escape_velocity(u_c: FloatArray, cons: Constraints, bound: FloatArray, lam: 
     if not np.count_nonzero(blocked * near):
         return u_c, nearness
     n_hat = g / gn[..., None]
-    push = np.minimum(blocked, lam * cons.reach) * near  # (N, C)
+    push = np.minimum(blocked, lam * cons.share * cons.reach / gn) * near  # (N, C), m/s
     tangent = np.stack([-n_hat[..., 1], n_hat[..., 0], np.zeros_like(push)], axis=2)
     # which way round: the way u_c already slides, once that is a quarter of what is
     # blocked; to the right (the shared rule) when it slides less. Continuous, and where the
-    # two cancel u_c itself slides at a quarter of the blocked speed: never a stop
+    # two cancel (u_c sliding left at an eighth of the blocked speed) u_c itself still slides
     along = (tangent * u_c[:, None, :]).sum(axis=2)
     way = np.clip(ESCAPE_BIAS + along / np.maximum(ESCAPE_FOLLOW * blocked, 1e-12), -1.0, 1.0)
     return u_c + ((way * push)[..., None] * tangent).sum(axis=1), nearness
@@ -257,14 +258,19 @@ def barrier_velocity(u_c: FloatArray, cons: Constraints, lam: float
     u = safe_velocity(u_n, cons.grad, bound)
     if u is u_n:
         return u, nearness
-    # never faster than u_n: between two barriers at a small angle the optimum runs far along
-    # their intersection. Scaling toward 0 keeps every constraint where no barrier is crossed
-    # (0 satisfies bound ≤ 0), keeps a crossed barrier's push outwards, and the direction, so
-    # u stays continuous
+    # never faster than u_n (or than the slowest safe velocity u*, on a crossed barrier):
+    # between two barriers at a small angle the optimum runs far along their intersection.
+    # u is pulled toward u* (0 where no barrier is crossed): a mix of two feasible velocities
+    # is feasible, and the pull is continuous
     speed, cap = np.linalg.norm(u, axis=1), np.linalg.norm(u_n, axis=1)
     over = speed > cap
     if over.any():
-        u = u * np.where(over, cap / np.maximum(speed, 1e-300), 1.0)[:, None]
+        least = safe_velocity(np.zeros_like(u), cons.grad, bound)
+        floor = np.linalg.norm(least, axis=1)
+        gap = np.linalg.norm(u - least, axis=1)
+        theta = np.clip((np.maximum(cap, floor) - floor) / np.maximum(gap, 1e-300), 0.0, 1.0)
+        theta = np.where(over, theta, 1.0)
+        u = least + theta[:, None] * (u - least)
     return u, nearness
 
 
