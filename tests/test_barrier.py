@@ -50,6 +50,24 @@ def test_the_filter_is_the_exact_projection(seed: int) -> None:
         np.testing.assert_allclose(out[r], _reference_qp(u_n[r], g[r], b[r]), atol=1e-6)
 
 
+@pytest.mark.parametrize("seed", range(12))
+def test_the_filter_is_exact_beyond_all_max_constraints(seed: int) -> None:
+    """Rows of 17–30 constraints (beyond `ALL_MAX`: solved by constraint generation), some
+    absent (−inf), against the brute-force reference."""
+    rng = np.random.default_rng(100 + seed)
+    n, c = 3, int(rng.integers(17, 31))
+    g = rng.normal(size=(n, c, 3))
+    b = -rng.uniform(0.0, 2.0, size=(n, c))
+    b[rng.random((n, c)) < 0.15] = -np.inf
+    u_n = rng.normal(scale=8.0, size=(n, 3))
+    out = safe_velocity(u_n, g, b)
+    for r in range(n):
+        live = np.isfinite(b[r])
+        assert (g[r][live] @ out[r] - b[r][live]).min() >= -1e-7
+        np.testing.assert_allclose(out[r], _reference_qp(u_n[r], g[r][live], b[r][live]),
+                                   atol=1e-6)
+
+
 def test_rows_that_need_nothing_are_returned_as_they_are() -> None:
     g = np.array([[[1.0, 0.0, 0.0]]])
     u_n = np.array([[2.0, 1.0, 0.0]])

@@ -35,7 +35,6 @@ from agents.control.obstacles import ObstacleSet
 FloatArray = NDArray[np.float64]
 CANDIDATES = 8  # the most binding barriers of a row the exact solve considers together
 ALL_MAX = 16  # a row the candidates do not solve: all its constraints, up to this many
-DYKSTRA_SWEEPS = 400  # and beyond: Dykstra's projections, this many sweeps
 _TOL = 1e-9
 ESCAPE_BIAS = 0.5  # the shared turn to the right, where u_c slides neither way
 ESCAPE_FOLLOW = 0.25  # u_c sliding this fraction of the blocked speed sets the way round
@@ -150,7 +149,8 @@ def safe_velocity(u_n: FloatArray, grad: FloatArray, bound: FloatArray) -> Float
     two or three constraints with non-negative multipliers (the KKT conditions: such a point
     is the optimum, which is unique), searched among the row's CANDIDATES most binding
     constraints, then, for a row whose optimum needs another, among all of its constraints
-    (up to ALL_MAX; beyond, Dykstra's alternating projections, which converge to it). A row
+    (up to ALL_MAX; beyond, by constraint generation: the optimum over a working set of at
+    most CANDIDATES, grown by what it violates until it violates nothing). A row
     with no feasible velocity at all (the barriers leave no room) gets the least violating
     one found. Rows that need nothing are u_n itself."""
     slack = (grad * u_n[:, None, :]).sum(axis=2) - bound  # (N, C)
@@ -167,9 +167,11 @@ def safe_velocity(u_n: FloatArray, grad: FloatArray, bound: FloatArray) -> Float
         if g.shape[1] <= ALL_MAX:
             x2, ok2, v2 = _enumerate(u0[left], g[left], b[left], order[left])
         else:
-            x2 = _dykstra(u0[left], g[left], b[left])
-            v2 = _violation(x2, g[left], b[left])
-            ok2 = v2 <= 1e-6
+            x2, ok2, v2 = x[left].copy(), solved[left].copy(), viol[left].copy()
+            for k, r in enumerate(left):
+                got = _generate(u0[r], g[r], b[r])
+                if got is not None:
+                    x2[k], ok2[k], v2[k] = got, True, 0.0
         use = ok2 | (v2 < viol[left])
         x[left[use]], solved[left[use]], viol[left[use]] = x2[use], ok2[use], v2[use]
     out = u_n.copy()
@@ -226,19 +228,29 @@ def _enumerate(u0: FloatArray, g: FloatArray, b: FloatArray, order: NDArray[np.i
     return best, np.isfinite(best_cost), least_viol
 
 
-def _dykstra(u0: FloatArray, g: FloatArray, b: FloatArray) -> FloatArray:
-    """The projection of u0 (R,3) onto {u: g_k·u ≥ b_k for all k} by Dykstra's algorithm."""
-    x = u0.copy()
-    g2 = np.maximum((g * g).sum(axis=2), 1e-300)
-    corr = np.zeros(g.shape)
-    for _ in range(DYKSTRA_SWEEPS):
-        for k in range(g.shape[1]):
-            y = x + corr[:, k]
-            step = np.maximum(0.0, b[:, k] - (g[:, k] * y).sum(axis=1)) / g2[:, k]
-            step = np.where(np.isfinite(step), step, 0.0)
-            x = y + step[:, None] * g[:, k]
-            corr[:, k] = y - x
-    return x
+def _generate(u0: FloatArray, g: FloatArray, b: FloatArray) -> FloatArray | None:
+    """The optimum of one row (u0 (3,), g (C,3), b (C,)) by constraint generation, or None if
+    its constraints leave no room. The optimum over a working set is a lower bound of the full
+    one; feasible for all, it is the full optimum. Otherwise the working set keeps its tight
+    constraints and takes the most violated ones: the optimum's cost grows at every round, so
+    the rounds end."""
+    live = np.flatnonzero(np.isfinite(b))
+    g, b = g[live], b[live]
+    gn = np.maximum(np.linalg.norm(g, axis=1), 1e-300)
+    work = np.argsort((g @ u0 - b) / gn)[:CANDIDATES]
+    for _ in range(4 * len(b) + 4):
+        x, ok, _ = _enumerate(u0[None], g[None, work], b[None, work],
+                              np.arange(work.size)[None])
+        if not ok[0]:
+            return None  # even the working set has no feasible point
+        x = x[0]
+        slack = g @ x - b
+        if slack.min() >= -1e-7:
+            return x
+        tight = work[np.abs(slack[work]) <= 1e-7]
+        worst = [int(k) for k in np.argsort(slack) if slack[k] < -1e-7 and k not in tight]
+        work = np.concatenate([tight, worst[:max(1, CANDIDATES - tight.size)]]).astype(int)
+    return None
 
 
 def barrier_bound(cons: Constraints, lam: float) -> FloatArray:
