@@ -230,4 +230,24 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
                     f"{PX4_STABLE_RATE_1_S:g} 1/s): fine for ideal integrators, but for live "
                     f"vehicles keep k_f ≲ {PX4_STABLE_RATE_1_S / lam_max:.2f} and check with "
                     "`gcs sim --dynamics px4`")
+    if c.avoidance == "barrier":
+        notes += _barrier_reach_notes(c)
     return notes
+
+
+def _barrier_reach_notes(c) -> list[str]:
+    """`control.avoidance: barrier` fades a barrier in from the edge of sensing
+    (docs/barrier.md): that edge must lie beyond the barrier, for obstacles and, along the
+    ellipsoid's longest axis, for agents; otherwise a barrier appears with a jump."""
+    e = c.agent_ellipsoid
+    edge_agent = (1.0 + e.security**2) ** 0.5 * max(e.a_m, e.b_m, e.c_m)  # m, worst direction
+    out = []
+    if c.sensing_range_m <= c.security_distance_m:
+        out.append(f"control.sensing_range_m: {c.sensing_range_m:g} m is within the obstacles' "
+                   f"barrier (security_distance_m {c.security_distance_m:g} m): with avoidance "
+                   "barrier an obstacle comes into sensing with a jump of the command")
+    if c.sensing_range_m <= edge_agent:
+        out.append(f"control.sensing_range_m: {c.sensing_range_m:g} m is within the agents' "
+                   f"barrier ({edge_agent:.2f} m along the ellipsoid's longest axis): with "
+                   "avoidance barrier another agent comes into sensing with a jump of the command")
+    return out

@@ -228,3 +228,24 @@ def test_coincident_agents_on_different_hosts_push_apart() -> None:
     b = sense.attend(here, here[None], np.ones((1, 1), bool), np.array([[10]]), np.array([11]))
     assert a.grad[0, 0, 0] * b.grad[0, 0, 0] < 0
     assert np.isfinite(a.grad).all() and np.isfinite(b.grad).all()
+
+
+def test_gcs_check_warns_when_sensing_ends_inside_a_barrier() -> None:
+    """With avoidance barrier, a sensing range inside the obstacles' or the agents' barrier is
+    named (a barrier would come into sensing with a jump); the shipped ranges are not."""
+    from agents.checks import feasibility_report
+
+    def notes(**control):
+        cfg = parse({"version": 1, "fleet": {"name": "b"},
+                     "agents": [{"id": 1, "start_enu_m": [0, 0, 2], "offset_enu_m": [1, 0, 0]},
+                                {"id": 2, "start_enu_m": [6, 0, 2], "offset_enu_m": [-1, 0, 0]}],
+                     "graph": {"edges": [[1, 2]]},
+                     "control": {"predefined": {"k_f": 1.0, "tf_s": 10.0}, **control}})
+        return [n for n in feasibility_report(cfg) if n.startswith("control.sensing_range_m")]
+
+    assert notes(avoidance="barrier", sensing_range_m=3.0) == []
+    short = notes(avoidance="barrier", sensing_range_m=1.2)
+    assert len(short) == 1 and "agents' barrier (1.41 m" in short[0]
+    both = notes(avoidance="barrier", sensing_range_m=0.4, security_distance_m=0.5)
+    assert len(both) == 2
+    assert notes(avoidance="seed", sensing_range_m=0.4, security_distance_m=0.5) == []
