@@ -53,8 +53,8 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         one_sided=c.avoidance == "one_sided",
         # the seed's scheme judges obstacles ahead; the barriers' own bound grows with the
         # closing speed, and a shifted position would break the argument (docs/barrier.md)
-        lookahead_s=0.0 if c.avoidance == "barrier" else c.lookahead_s,
-        avoidance="seed" if c.avoidance == "paper" else c.avoidance,
+        lookahead_s=0.0 if c.scheme == "barrier" else c.lookahead_s,
+        avoidance=c.scheme,
     )
 
 

@@ -125,6 +125,11 @@ class ControlConfig(_Strict):
     # (PX4: ~0.3–0.5 s) starts braking before the security distance, not at it. 0: the seed
     lookahead_s: Annotated[float, Strict(), Field(ge=0, le=5)] = 0.0
 
+    @property
+    def scheme(self) -> str:
+        """`avoidance` by its one name: "seed" for "paper" (its old name)."""
+        return "seed" if self.avoidance == "paper" else self.avoidance
+
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 

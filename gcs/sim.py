@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from agents.assemble import control_params, graph_adjacency, neighbour_table, obstacle_shapes
 from agents.config import FleetConfig
-from agents.control.barrier import Barriers, sensing_for
+from agents.control.barrier import sensing_for
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
@@ -136,12 +136,6 @@ def nearby_agents(pos: FloatArray, sensing_range_m: float) -> tuple[FloatArray, 
     return pos[idx], valid, idx.astype(np.int64)
 
 
-def attention_for(shapes: ObstacleSet, params) -> Attention | Barriers:
-    """The candidate search of the live agents, for these obstacles and parameters (the
-    seed's one attended obstacle, or every barrier: `control.avoidance`)."""
-    return sensing_for(shapes, params)
-
-
 def candidates_for(pos: FloatArray, attention: Attention, params, keys: NDArray[np.int64],
                    vel: FloatArray | None = None) -> Chosen:
     """What each agent attends to; with `params.lookahead_s` > 0 (and `vel`, the velocities
@@ -191,7 +185,7 @@ def simulate(
     any_static = bool(static.any())
     nbr_idx, nbr_w = neighbour_table(graph_adjacency(cfg))
     keys = np.arange(n, dtype=np.int64)
-    attention = attention_for(shapes, params)
+    attention = sensing_for(shapes, params)  # the live agents' own: the seed's or barriers
 
     noise = EstimateNoise(n, seed=noise_seed) if noise_seed is not None else None
     ctrl = ControllerState.initial(n)

@@ -63,7 +63,7 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
                 console.print(f"[bold red]{exc}[/]")
                 return EXIT_USAGE
         simrun.write_json(mc, out / "montecarlo.json")
-        _mc_table(mc, args.config, console)
+        _mc_table({mc['avoidance']: mc}, args.config, console)
         return EXIT_OK
 
     try:
@@ -131,7 +131,7 @@ def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> in
                 console.print(f"[bold red]{exc}[/]")
                 return EXIT_USAGE
         simrun.write_json(studies[scheme], args.out / f"montecarlo-{scheme}.json")
-    _compare_table(studies, args.config, console)
+    _mc_table(studies, args.config, console)
     if not args.no_figures:
         from gcs.figures import closest_approach_figure
 
@@ -144,11 +144,13 @@ MC_ROWS = ("converged", "convergence_rate", "collisions", "deadlocks", "converge
            "min_obstacle_clearance_m", "max_accel_p99_m_s2", "max_accel_m_s2")
 
 
-def _compare_table(studies: dict, config: Path, console: Console) -> None:
+def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
+    """One table of one or more Monte-Carlo studies (named by their avoidance scheme), a column
+    each, and the replay command of each one's first failure."""
     first = next(iter(studies.values()))
     starts = "config starts" if first["starts"] == "config" else "random starts"
     noise = ", estimate noise" if first["noise"] else ""
-    t = Table(title=f"Monte Carlo: {first['runs']} runs each (seeds {first['first_seed']}–"
+    t = Table(title=f"Monte Carlo: {first['runs']} runs (seeds {first['first_seed']}–"
                     f"{first['first_seed'] + first['runs'] - 1}), {starts}{noise}, "
                     f"{first['law']} law, {first['dynamics']} dynamics")
     t.add_column("metric")
@@ -161,10 +163,11 @@ def _compare_table(studies: dict, config: Path, console: Console) -> None:
     for name, s in studies.items():
         if s["failed_seeds"]:
             k = s["failed_seeds"][0]
-            noise = f" --noise-seed {k}" if s["noise"] else ""
-            start = "" if s["starts"] == "config" else f" --random-start {k}"
-            Console().print(f"replay a failure of {name}: gcs sim {config}{start}{noise} "
-                            f"--avoidance {name} --out DIR", highlight=False)
+            how = ("" if s["starts"] == "config" else f" --random-start {k}") + (
+                f" --noise-seed {k}" if s["noise"] else "")
+            scheme = f" --avoidance {name}" if name != "seed" or len(studies) > 1 else ""
+            Console().print(f"replay a failure{f' of {name}' if len(studies) > 1 else ''}: "
+                            f"gcs sim {config}{how}{scheme} --out DIR", highlight=False)
 
 
 def _fmt(x, unit: str = "", nd: int = 3) -> str:
@@ -205,23 +208,3 @@ def summary_table(m: dict, out: Path, console: Console) -> None:
     Console().print(f"wrote {', '.join(written)} in {out}")
     if (out / "trajectory.npz").exists() and not (out / "formation_error.png").exists():
         Console().print(f"figures: gcs report {out}", highlight=False)
-
-
-def _mc_table(mc: dict, config: Path, console: Console) -> None:
-    starts = "config starts" if mc["starts"] == "config" else "random starts"
-    noise = ", estimate noise" if mc["noise"] else ""
-    t = Table(title=f"Monte Carlo: {mc['runs']} runs, {starts}{noise}, {mc['law']} law, "
-                    f"{mc['dynamics']} dynamics, avoidance {mc['avoidance']}")
-    t.add_column("metric")
-    t.add_column("value", justify="right")
-    for k in MC_ROWS:
-        t.add_row(k, _fmt(mc[k]))
-    t.add_row("failed runs", str(len(mc["failed_seeds"])))
-    Console().print(t)
-    if mc["failed_seeds"]:
-        s = mc["failed_seeds"][0]
-        how = ("" if mc["starts"] == "config" else f" --random-start {s}") + (
-            f" --noise-seed {s}" if mc["noise"] else "")
-        scheme = f" --avoidance {mc['avoidance']}" if mc["avoidance"] != "seed" else ""
-        Console().print(f"replay a failure: gcs sim {config}{how}{scheme} --out DIR",
-                        highlight=False)

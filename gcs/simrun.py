@@ -44,7 +44,7 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
             m[k] = seen[k]
         m["formation_error_true_final_m"] = float(formation_error(r.q[-1:] + r.offsets)[0])
     m["dynamics"] = r.dynamics
-    m["avoidance"] = "seed" if cfg.control.avoidance == "paper" else cfg.control.avoidance
+    m["avoidance"] = cfg.control.scheme
     return m
 
 
@@ -111,7 +111,7 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
         "config": cfg.fleet.name,
         "law": cfg.control.law,
         "dynamics": dynamics or cfg.simulation.dynamics,
-        "avoidance": "seed" if cfg.control.avoidance == "paper" else cfg.control.avoidance,
+        "avoidance": cfg.control.scheme,
         "noise": noise,
         "starts": "config" if keep_start else "random",
         "runs": runs,
