@@ -62,6 +62,9 @@ def _parser() -> argparse.ArgumentParser:
                    "with probability P, by S seconds (the last command held)")
     s.add_argument("--delay", metavar="DIST", help="stress: neighbour data this old, drawn per "
                    "pair and period: fixed:X, uniform:A:B or exp:MEAN (seconds)")
+    s.add_argument("--jitter", type=float, metavar="F", help="stress: each control period "
+                   "lasts up to F times its nominal length (drawn uniformly per period), as a "
+                   "loop on a busy machine runs")
     s.add_argument("--no-degrade", action="store_true", help="stress: the seed's fixed gains "
                    "(no slowing of the formation as data age and lateness grow)")
     s.add_argument("--stress-seed", type=int, default=0, help="seed of the stress draws")

@@ -99,10 +99,30 @@ def activations(h: FloatArray) -> int:
     return int(np.count_nonzero(on[1:] & ~on[:-1]) + np.count_nonzero(on[0]))
 
 
+ENCOUNTER_GAP_S = 0.5  # avoidance off for less than this and on again: the same encounter
+
+
+def switching(t: FloatArray, on: NDArray[np.bool_], gap_s: float = ENCOUNTER_GAP_S
+              ) -> tuple[int, int]:
+    """(switch-ons, encounters) of avoidance over a run: `on` (T,N) avoidance acting. An
+    encounter is a stretch of acting whose gaps are all shorter than `gap_s`; avoidance that
+    does not chatter switches on once per encounter, and the ratio says how much it does."""
+    ons = encounters = 0
+    for k in range(on.shape[1]):
+        a = on[:, k]
+        starts = np.flatnonzero(a & ~np.concatenate(([False], a[:-1])))
+        ends = np.flatnonzero(a & ~np.concatenate((a[1:], [False])))  # last acting sample
+        ons += starts.size
+        if starts.size:
+            gaps = t[starts[1:]] - t[ends[:-1]]
+            encounters += 1 + int(np.count_nonzero(gaps >= gap_s))
+    return ons, encounters
+
+
 def run_metrics(
     *, law: str, tf_s: float | None, t: FloatArray, q: FloatArray, u: FloatArray,
     v: FloatArray | None, offsets: FloatArray, h: FloatArray | None, radii: FloatArray,
-    shapes: list, ids: list[int], tolerance_m: float,
+    shapes: list, ids: list[int], tolerance_m: float, acting: NDArray[np.bool_] | None = None,
 ) -> dict[str, Any]:
     """Every figure of a run's metrics.json (the keys are listed in the README, "What a simulated
     run writes")."""
@@ -120,6 +140,9 @@ def run_metrics(
     tail = t >= t[-1] - REST_WINDOW_S
     at_rest = bool(np.linalg.norm(vel[tail], axis=2).max() < REST_SPEED_M_S)
     finished = bool(err[-1] <= tolerance_m)
+    if acting is None and h is not None:
+        acting = h > 0.0
+    ons, enc = switching(t, acting) if acting is not None else (None, None)
     return {
         "law": law,
         "agents": len(ids),
@@ -137,5 +160,7 @@ def run_metrics(
         "max_speed_m_s": float(speed.max()),
         "max_accel_m_s2": max_acc,
         "avoidance_activations": activations(h) if h is not None else None,
+        "avoidance_encounters": enc,
+        "avoidance_switches_per_encounter": (ons / enc) if enc else None,
         "deadlocked": (not finished) and at_rest,
     }

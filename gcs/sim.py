@@ -39,9 +39,11 @@ NEARBY_K = 8  # agents considered per agent for avoidance when using the tree
 
 @dataclass(frozen=True)
 class Stress:
-    """The timing faults of a loaded machine, replayed offline (what `gcs sim --late --delay`
-    sets). Each control period starts late with probability `late_p`, by `late_s` (the last
-    command is held meanwhile, as a vehicle holds its last setpoint); each agent sees each
+    """The timing faults of a loaded machine, replayed offline (what `gcs sim --late --delay
+    --jitter` sets). Each control period starts late with probability `late_p`, by `late_s`
+    (the last command is held meanwhile, as a vehicle holds its last setpoint), and lasts
+    `jitter` times its nominal length at most (a factor drawn uniformly in [1, jitter] per
+    period: a loop that a busy machine runs late, again and again); each agent sees each
     other agent's data `delay` old, drawn per pair and period: ("fixed", x), ("uniform", a, b)
     or ("exp", mean) seconds (capped at STRESS_MAX_AGE_S). With the delay, avoidance sees the
     others as the live agent does: their old position carried on by their old velocity over
@@ -55,6 +57,14 @@ class Stress:
     delay: tuple = ("fixed", 0.0)
     degrade: bool = True
     seed: int = 0
+    jitter: float = 1.0
+
+    def next_start(self, rng: np.random.Generator, t: float, period: float) -> float:
+        """When the period after one that started at t starts (the draws of a run without
+        jitter are those of a run before jitter existed: same seed, same faults)."""
+        stretch = rng.uniform(1.0, self.jitter) if self.jitter > 1.0 else 1.0
+        late = self.late_s if rng.random() < self.late_p else 0.0
+        return t + period * stretch + late
 
     def ages(self, rng: np.random.Generator, shape: tuple[int, ...]) -> FloatArray:
         kind, *p = self.delay
@@ -69,8 +79,9 @@ class Stress:
         return np.clip(a, 0.0, STRESS_MAX_AGE_S)
 
     @classmethod
-    def parse(cls, late: str | None, delay: str | None, degrade: bool, seed: int) -> Stress:
-        """From the CLI's `--late P:S` and `--delay fixed:X|uniform:A:B|exp:MEAN`."""
+    def parse(cls, late: str | None, delay: str | None, degrade: bool, seed: int,
+              jitter: float | None = None) -> Stress:
+        """From the CLI's `--late P:S`, `--delay fixed:X|uniform:A:B|exp:MEAN`, `--jitter F`."""
         late_p = late_s = 0.0
         if late:
             p, _, s_ = late.partition(":")
@@ -84,11 +95,14 @@ class Stress:
             if n is None or len(vals) != n or any(float(v) < 0 for v in vals):
                 raise ValueError("--delay is fixed:X, uniform:A:B or exp:MEAN (seconds, >= 0)")
             d = (kind, *map(float, vals))
-        return cls(late_p, late_s, d, degrade, seed)
+        j = 1.0 if jitter is None else float(jitter)
+        if not (1.0 <= j <= 10.0):
+            raise ValueError("--jitter F stretches periods up to F times: 1 <= F <= 10")
+        return cls(late_p, late_s, d, degrade, seed, j)
 
     def describe(self) -> dict:
         return {"late_p": self.late_p, "late_s": self.late_s, "delay": list(self.delay),
-                "degrade": self.degrade, "seed": self.seed}
+                "jitter": self.jitter, "degrade": self.degrade, "seed": self.seed}
 
 
 class _History:
@@ -198,9 +212,11 @@ def simulate(
     rec_v = np.empty((n_rec, n, 3))
     rec_u = np.empty((n_rec, n, 3))
     rec_h = np.empty((n_rec, n))
+    rec_a = np.zeros((n_rec, n), bool)
     rec_e = np.empty((n_rec, n, 3)) if noise is not None else None
     u = np.zeros((n, 3))
     h = np.zeros(n)
+    acting = np.zeros(n, bool)
     r = 0
     report_every = max(1, n_steps // 100)
     period = ctrl_every * dt
@@ -216,15 +232,13 @@ def simulate(
             vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
             hist.add(t, pos, vel)
             if t + 1e-9 >= next_ctrl:
-                ctrl, u, h = _stressed_period(params, ctrl, t, t - last_ctrl, period, pos, vel,
-                                              offsets, hist, rng, stress, attention, nbr_idx,
-                                              nbr_w, keys, cfg.bus.neighbour_timeout_s,
-                                              guard)
+                ctrl, u, h, acting = _stressed_period(
+                    params, ctrl, t, t - last_ctrl, period, pos, vel, offsets, hist, rng,
+                    stress, attention, nbr_idx, nbr_w, keys, cfg.bus.neighbour_timeout_s, guard)
                 if any_static:
                     u = np.where(static[:, None], 0.0, u)
                 last_ctrl = t
-                late = stress.late_s if rng.random() < stress.late_p else 0.0
-                next_ctrl = t + period + late
+                next_ctrl = stress.next_start(rng, t, period)
         elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
             qv = pos + offsets
@@ -234,10 +248,10 @@ def simulate(
             cand = candidates_for(pos, attention, params, keys, vel)
             ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
             u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
-            h = out.h
+            h, acting = out.h, out.acting
         if step % rec_every == 0 and r < n_rec:
             rec_t[r], rec_q[r], rec_v[r] = t, veh.pos_enu_m, veh.vel_enu_m_s
-            rec_u[r], rec_h[r] = u, h
+            rec_u[r], rec_h[r], rec_a[r] = u, h, acting
             if rec_e is not None:
                 rec_e[r] = veh.pos_enu_m + noise.pos_err
             r += 1
@@ -254,7 +268,7 @@ def simulate(
     return SimResult(t=rec_t, q=rec_q, v=rec_v[:r], u=rec_u[:r], q_v=rec_q + offsets[None],
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
                      dynamics=model.name if noise is None else f"{model.name}+noise",
-                     q_est=None if rec_e is None else rec_e[:r])
+                     q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r])
 
 
 @dataclass
@@ -294,7 +308,7 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
                                            loop_dt)
     ctrl, out = control_step(params, ctrl, t, qv_self, qv_nbrs, nbr_w, chosen, gate,
                              speed_cap=cap)
-    return ctrl, out.u, out.h
+    return ctrl, out.u, out.h, out.acting
 
 
 def random_starts(cfg: FleetConfig, seed: int, max_draws: int = 10_000) -> FloatArray:

@@ -33,6 +33,34 @@ def with_avoidance(cfg: FleetConfig, scheme: str) -> FleetConfig:
         update={"avoidance": scheme})})
 
 
+def stress_of(args: argparse.Namespace):
+    """The `gcs.sim.Stress` of `--late`, `--delay`, `--jitter`, `--no-degrade` (None if none is
+    given); ValueError with the CLI's wording on a bad value."""
+    if not (args.late or args.delay or args.jitter or args.no_degrade):
+        return None
+    from gcs.sim import Stress
+
+    return Stress.parse(args.late, args.delay, not args.no_degrade, args.stress_seed,
+                        args.jitter)
+
+
+def _stress_flags(stress: dict | None, seed: int) -> str:
+    """The CLI flags that replay Monte-Carlo run `seed`'s stress (`simrun.run_stress`)."""
+    if not stress:
+        return ""
+    out = ""
+    if stress["late_p"] > 0:
+        out += f" --late {stress['late_p']:g}:{stress['late_s']:g}"
+    kind, *vals = stress["delay"]
+    if kind != "fixed" or vals[0] > 0:
+        out += " --delay " + ":".join([kind, *(f"{v:g}" for v in vals)])
+    if stress["jitter"] > 1:
+        out += f" --jitter {stress['jitter']:g}"
+    if not stress["degrade"]:
+        out += " --no-degrade"
+    return out + f" --stress-seed {stress['seed'] + seed}"
+
+
 def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs import simrun
     from gcs.reach import reach_notes
@@ -40,12 +68,17 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        stress = stress_of(args)
+    except ValueError as exc:
+        console.print(f"[bold red]{exc}[/]")
+        return EXIT_USAGE
     if args.avoidance == "both":
         if not args.monte_carlo:
             console.print("[bold red]--avoidance both compares Monte-Carlo studies: give "
                           "--monte-carlo N[/]")
             return EXIT_USAGE
-        return _compare(cfg, args, console)
+        return _compare(cfg, args, console, stress)
     if args.avoidance:
         cfg = with_avoidance(cfg, args.avoidance)
     for n in feasibility_report(cfg) + reach_notes(cfg, live=False):
@@ -58,7 +91,8 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
                 mc = simrun.monte_carlo(cfg, args.monte_carlo, seed, args.dynamics,
                                         jobs=max(1, args.jobs),
                                         progress=lambda k: prog.update(task, completed=k),
-                                        noise=args.noise, keep_start=args.keep_start)
+                                        noise=args.noise, keep_start=args.keep_start,
+                                        duration_s=args.duration, stress=stress)
             except ValueError as exc:
                 console.print(f"[bold red]{exc}[/]")
                 return EXIT_USAGE
@@ -71,15 +105,6 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     except (ValueError, RuntimeError) as exc:
         console.print(f"[bold red]cannot draw a random start[/]: {exc}")
         return EXIT_USAGE
-    stress = None
-    if args.late or args.delay or args.no_degrade:
-        from gcs.sim import Stress
-
-        try:
-            stress = Stress.parse(args.late, args.delay, not args.no_degrade, args.stress_seed)
-        except ValueError as exc:
-            console.print(f"[bold red]{exc}[/]")
-            return EXIT_USAGE
     duration = args.duration or cfg.simulation.duration_s
     t0 = time.perf_counter()
     with _progress(console) as prog:
@@ -111,7 +136,7 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     return EXIT_OK
 
 
-def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console, stress) -> int:
     """The same Monte-Carlo study (starts, seeds, noise) with the seed's avoidance and with
     the barrier scheme: DIR/montecarlo-<scheme>.json each, one table, closest_approach.png."""
     from gcs import simrun
@@ -126,7 +151,8 @@ def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> in
                     with_avoidance(cfg, scheme), args.monte_carlo, seed, args.dynamics,
                     jobs=max(1, args.jobs),
                     progress=lambda k, task=task: prog.update(task, completed=k),
-                    noise=args.noise, keep_start=args.keep_start)
+                    noise=args.noise, keep_start=args.keep_start, duration_s=args.duration,
+                    stress=stress)
             except ValueError as exc:
                 console.print(f"[bold red]{exc}[/]")
                 return EXIT_USAGE
@@ -141,7 +167,8 @@ def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> in
 
 MC_ROWS = ("converged", "convergence_rate", "collisions", "deadlocks", "convergence_time_p50_s",
            "convergence_time_p95_s", "convergence_time_max_s", "min_agent_distance_m",
-           "min_obstacle_clearance_m", "max_accel_p99_m_s2", "max_accel_m_s2")
+           "min_obstacle_clearance_m", "max_accel_p99_m_s2", "max_accel_m_s2",
+           "switches_per_encounter_p50", "switches_per_encounter_max")
 
 
 def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
@@ -150,9 +177,13 @@ def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
     first = next(iter(studies.values()))
     starts = "config starts" if first["starts"] == "config" else "random starts"
     noise = ", estimate noise" if first["noise"] else ""
+    stress = first.get("stress")
+    if stress:
+        noise += ", stress" + _stress_flags(stress, 0).split(" --stress-seed")[0]
     t = Table(title=f"Monte Carlo: {first['runs']} runs (seeds {first['first_seed']}–"
                     f"{first['first_seed'] + first['runs'] - 1}), {starts}{noise}, "
-                    f"{first['law']} law, {first['dynamics']} dynamics")
+                    f"{first['law']} law, {first['dynamics']} dynamics, "
+                    f"{first['duration_s']:g} s each")
     t.add_column("metric")
     for name in studies:
         t.add_column(f"avoidance {name}", justify="right")
@@ -164,7 +195,8 @@ def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
         if s["failed_seeds"]:
             k = s["failed_seeds"][0]
             how = ("" if s["starts"] == "config" else f" --random-start {k}") + (
-                f" --noise-seed {k}" if s["noise"] else "")
+                f" --noise-seed {k}" if s["noise"] else "") + _stress_flags(s.get("stress"), k)
+            how += f" --dynamics {s['dynamics']} --duration {s['duration_s']:g}"
             scheme = f" --avoidance {name}" if name != "seed" or len(studies) > 1 else ""
             Console().print(f"replay a failure{f' of {name}' if len(studies) > 1 else ''}: "
                             f"gcs sim {config}{how}{scheme} --out DIR", highlight=False)
@@ -195,6 +227,7 @@ def summary_table(m: dict, out: Path, console: Console) -> None:
         ("max speed / accel (command)",
          f"{_fmt(m['max_speed_m_s'])} m/s / {_fmt(m['max_accel_m_s2'], nd=1)} m/s²"),
         ("avoidance activations", str(m["avoidance_activations"])),
+        ("avoidance switch-ons per encounter", _fmt(m.get("avoidance_switches_per_encounter"))),
         ("deadlocked", str(m["deadlocked"])),
         ("wall time", _fmt(m.get("wall_time_s"), " s")),
     ]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import logging
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,7 @@ import numpy as np
 from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig
 from gcs.metrics import formation_error, run_metrics
-from gcs.sim import SimResult, random_starts, simulate
+from gcs.sim import SimResult, Stress, random_starts, simulate
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +32,7 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     tol = cfg.simulation.tolerance_m
     common = dict(
         law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
-        t=r.t, u=r.u, v=r.v, offsets=r.offsets, h=r.h,
+        t=r.t, u=r.u, v=r.v, offsets=r.offsets, h=r.h, acting=r.acting,
         radii=np.array([a.body_radius_m for a in cfg.agents]), shapes=obstacle_shapes(cfg),
         ids=cfg.ids)
     m = run_metrics(q=r.q, tolerance_m=tol, **common)
@@ -67,12 +67,18 @@ class RunOutcome:
         return (not self.converged) or bool(m["collisions"]) or bool(m["deadlocked"])
 
 
-def _one_random_run(args: tuple[FleetConfig, int, str | None, bool, bool]) -> RunOutcome:
-    cfg, seed, dynamics, noise, keep_start = args
+def _one_random_run(args: tuple) -> RunOutcome:
+    cfg, seed, dynamics, noise, keep_start, duration_s, stress = args
     r = simulate(cfg, dynamics=dynamics,
                  starts_enu_m=None if keep_start else random_starts(cfg, seed),
-                 noise_seed=seed if noise else None)
+                 noise_seed=seed if noise else None, duration_s=duration_s,
+                 stress=None if stress is None else run_stress(stress, seed))
     return RunOutcome(seed, metrics_of(cfg, r))
+
+
+def run_stress(stress: Stress, seed: int) -> Stress:
+    """The stress of Monte-Carlo run `seed`: its own timing draws (`--stress-seed` + seed)."""
+    return replace(stress, seed=stress.seed + seed)
 
 
 def _pct(values: list[float], p: float) -> float | None:
@@ -81,14 +87,16 @@ def _pct(values: list[float], p: float) -> float | None:
 
 def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = None,
                 jobs: int = 1, progress=None, *, noise: bool = False,
-                keep_start: bool = False) -> dict[str, Any]:
+                keep_start: bool = False, duration_s: float | None = None,
+                stress: Stress | None = None) -> dict[str, Any]:
     """`runs` runs with seeds seed, seed+1, …; returns the montecarlo.json content. Each run
-    starts from a random draw of its seed (or, with `keep_start`, from the config's starts) and,
-    with `noise`, flies with estimate noise of that seed."""
+    starts from a random draw of its seed (or, with `keep_start`, from the config's starts),
+    with `noise` flies with estimate noise of that seed, and with `stress` replays a loaded
+    machine's timing, drawn from `stress.seed` + its seed (`run_stress`)."""
     if keep_start and not noise:
         raise ValueError("keep_start without noise would repeat one run")
     seeds = [seed + i for i in range(runs)]
-    tasks = [(cfg, s, dynamics, noise, keep_start) for s in seeds]
+    tasks = [(cfg, s, dynamics, noise, keep_start, duration_s, stress) for s in seeds]
     outcomes: list[RunOutcome] = []
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
@@ -107,12 +115,16 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
     min_c = [o.metrics["min_obstacle_clearance_m"] for o in outcomes
              if o.metrics["min_obstacle_clearance_m"] is not None]
     acc = [o.metrics["max_accel_m_s2"] for o in outcomes]
+    sw = [o.metrics["avoidance_switches_per_encounter"] for o in outcomes
+          if o.metrics["avoidance_switches_per_encounter"] is not None]
     return {
         "config": cfg.fleet.name,
         "law": cfg.control.law,
         "dynamics": dynamics or cfg.simulation.dynamics,
         "avoidance": cfg.control.scheme,
         "noise": noise,
+        "stress": None if stress is None else stress.describe(),
+        "duration_s": duration_s if duration_s is not None else cfg.simulation.duration_s,
         "starts": "config" if keep_start else "random",
         "runs": runs,
         "first_seed": seed,
@@ -127,6 +139,8 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
         "min_obstacle_clearance_m": min(min_c) if min_c else None,
         "max_accel_m_s2": max(acc) if acc else None,  # of the command, over every run
         "max_accel_p99_m_s2": _pct(acc, 99),
+        "switches_per_encounter_p50": _pct(sw, 50),  # chatter: 1 when it does not
+        "switches_per_encounter_max": max(sw) if sw else None,
         "failed_seeds": [o.seed for o in outcomes if o.failed],
         "per_run": [
             {"seed": o.seed, "convergence_time_s": o.metrics["convergence_time_s"],
@@ -136,7 +150,10 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
              "min_obstacle_clearance_m": o.metrics["min_obstacle_clearance_m"],
              "max_speed_m_s": o.metrics["max_speed_m_s"],
              "max_accel_m_s2": o.metrics["max_accel_m_s2"],
-             "avoidance_activations": o.metrics["avoidance_activations"]}
+             "avoidance_activations": o.metrics["avoidance_activations"],
+             "avoidance_encounters": o.metrics["avoidance_encounters"],
+             "avoidance_switches_per_encounter":
+                 o.metrics["avoidance_switches_per_encounter"]}
             for o in outcomes
         ],
     }

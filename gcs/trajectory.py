@@ -34,6 +34,7 @@ class SimResult:
     offsets: FloatArray  # (N,3)
     dynamics: str
     q_est: FloatArray | None = None  # (T,N,3) the positions the controllers saw (with noise)
+    acting: NDArray[np.bool_] | None = None  # (T,N) avoidance changing the command (sim only)
 
     @property
     def live(self) -> bool:

@@ -375,3 +375,66 @@ def test_stress_arguments_are_checked() -> None:
             Stress.parse(late, delay, True, 0)
     ages = Stress(delay=("uniform", 0.1, 0.3)).ages(np.random.default_rng(0), (50, 50))
     assert 0.1 <= ages.min() and ages.max() <= 0.3
+
+
+def test_jitter_stretches_each_period_up_to_its_factor_and_is_checked() -> None:
+    """`--jitter 3`: each control period lasts between 1 and 3 nominal periods, drawn uniformly;
+    without jitter the draws are those of the late-only stress (same seed, same faults)."""
+    from gcs.sim import Stress
+
+    rng = np.random.default_rng(7)
+    s = Stress.parse(None, None, True, 0, jitter=3.0)
+    lengths = np.array([s.next_start(rng, 0.0, 0.04) for _ in range(4000)])
+    assert lengths.min() >= 0.04 and lengths.max() <= 0.12 + 1e-12
+    assert abs(lengths.mean() - 0.08) < 0.002  # uniform on [1, 3] periods: mean 2
+    late = Stress.parse("0.5:0.2", None, True, 0)
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    got = [late.next_start(a, 0.0, 0.04) for _ in range(200)]
+    want = [0.04 + (0.2 if b.random() < 0.5 else 0.0) for _ in range(200)]
+    assert got == want
+    for bad in (0.5, 11.0):
+        with pytest.raises(ValueError, match="--jitter"):
+            Stress.parse(None, None, True, 0, jitter=bad)
+
+
+def test_a_stressed_monte_carlo_replays_from_its_printed_command(tmp_path) -> None:
+    """`gcs sim --monte-carlo N --jitter F --late P:S --duration D`: every run is stressed
+    (each with its own draws, `--stress-seed` + its seed) for D seconds, the study says so, and
+    the replay command it prints gives that run's metrics again."""
+    cfg = str(CONFIGS / "paper_predefined_live.yaml")
+    p = _gcs("sim", cfg, "--out", str(tmp_path), "--monte-carlo", "2", "--seed", "3",
+             "--jitter", "3", "--late", "0.2:0.1", "--stress-seed", "10", "--duration", "12",
+             "--jobs", "2")
+    assert p.returncode == 0, p.stderr
+    mc = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert mc["stress"]["jitter"] == 3.0 and mc["stress"]["late_p"] == 0.2
+    assert mc["duration_s"] == 12.0
+    plain = monte_carlo(load(cfg), runs=2, seed=3, duration_s=12.0)
+    assert [r["formation_error_final_m"] for r in plain["per_run"]] != \
+        [r["formation_error_final_m"] for r in mc["per_run"]]
+    line = " ".join(p.stdout.split())  # rich wraps the command over lines
+    if "replay a failure" in line:
+        cmd = line.split("replay a failure: gcs sim ")[1].split(" --out DIR")[0].split()
+        assert "--jitter" in cmd and "--stress-seed" in cmd
+    else:  # no failure to replay: the command of run 4 as the table would print it
+        cmd = [cfg, "--random-start", "4", "--jitter", "3", "--late", "0.2:0.1",
+               "--stress-seed", "14", "--duration", "12"]
+    seed = int(cmd[cmd.index("--random-start") + 1])
+    p = _gcs("sim", *cmd, "--out", str(tmp_path / "one"), "--no-figures")
+    assert p.returncode == 0, p.stderr
+    m = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    run = next(r for r in mc["per_run"] if r["seed"] == seed)
+    assert m["formation_error_final_m"] == pytest.approx(run["formation_error_final_m"])
+    assert m["min_agent_distance_m"] == pytest.approx(run["min_agent_distance_m"])
+
+
+def test_switching_counts_chatter_per_encounter() -> None:
+    from gcs.metrics import switching
+
+    t = np.arange(0.0, 10.0, 0.1)
+    on = np.zeros((t.size, 3), bool)
+    on[10:30, 0] = True  # one clean encounter
+    on[50:52, 1] = on[53:55, 1] = on[56:58, 1] = True  # one encounter that chatters: 3 ons
+    on[80:85, 1] = True  # a second encounter of agent 1, 2.3 s later
+    assert switching(t, on) == (5, 3)
+    assert switching(t, np.zeros((t.size, 2), bool)) == (0, 0)

@@ -96,6 +96,12 @@ class StepOutput(NamedTuple):
     key: NDArray[np.int64]  # (N,) attended obstacle (−1 none)
     e_o: FloatArray  # (N,) its task error (inf when none)
     invalid: NDArray[np.bool_]  # (N,) inputs were not finite; command forced to 0
+    # (N,) avoidance is changing the command: the seed's h > 0, a barrier's filter or escape
+    # moving it by more than ACTING_M_S (what chatter is counted on: gcs.metrics.switching)
+    acting: NDArray[np.bool_] | None = None
+
+
+ACTING_M_S = 0.01  # a barrier acts when it moves the command by more than this
 
 
 def formation_velocity(params: ControlParams, e_v: FloatArray, e_v0: FloatArray,
@@ -167,7 +173,7 @@ def control_step(
         fade_until, True,
     )
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
-    return new_state, StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad)
+    return new_state, StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
 
 
 def _finish(params: ControlParams, u_raw: FloatArray, speed_cap: FloatArray | None
@@ -191,6 +197,8 @@ def _barrier_step(params: ControlParams, state: ControllerState, u_c: FloatArray
     no hand-over (the filter is continuous by itself); h is the nearness of the nearest
     barrier (0 when nothing is near, 1 on a barrier)."""
     u_raw, h = barrier_velocity(u_c, cons, params.lam)
+    d = u_raw - u_c
+    acting = np.einsum("ij,ij->i", d, d) > ACTING_M_S**2
     u_raw, u, bad = _finish(params, u_raw, speed_cap)
     n = u.shape[0]
     if cons.h.shape[1]:
@@ -202,7 +210,7 @@ def _barrier_step(params: ControlParams, state: ControllerState, u_c: FloatArray
     new_state = state._replace(
         last_u_raw=u_raw, active_key=key, all_stepped=True,
         stepped=state.stepped if state.all_stepped else np.ones_like(state.stepped))
-    return new_state, StepOutput(u, u_c, e_v, h, key, e_o, bad)
+    return new_state, StepOutput(u, u_c, e_v, h, key, e_o, bad, acting)
 
 
 def _stack_tuple(parts: list, cls):
