@@ -1,11 +1,15 @@
 """Offline simulator speed: agent-steps per second, and the seed's paper run.
 
     python bench/sim_speed.py [--sizes 7 100 1000 10000] [--sim-seconds 1.0]
+                              [--avoidance seed barrier]
 
-Prints, per fleet size: agent-steps/s at dt = 10 ms with avoidance on (agents packed so that
-many are inside each other's safety ellipsoid, columns among them), and the real-time factor
-(simulated seconds per wall second, one core); then the wall time of the paper run
-(configs/paper_predefined.yaml: 7 agents, 8 s at dt = 1 ms, 1 kHz control), best of 3.
+Prints, per avoidance scheme (`control.avoidance`: the seed's, and the barriers of
+docs/barrier.md) and fleet size: agent-steps/s at dt = 10 ms with avoidance on (agents packed
+so that many are inside each other's safety ellipsoid, columns among them), and the real-time
+factor (simulated seconds per wall second, one core); then, per scheme, the wall time of the
+paper run (configs/paper_predefined.yaml: 7 agents, 8 s at dt = 1 ms, 1 kHz control), best of
+3, and one live agent's controller period; and the barrier's cost as a ratio to the seed's,
+measured in this one run.
 Targets (issue 2): the paper run under 0.5 s; 1,000 agents at dt = 10 ms faster than real time.
 """
 
@@ -19,6 +23,7 @@ import numpy as np
 
 from agents.config import load, parse
 from gcs.sim import simulate
+from gcs.simcmd import with_avoidance
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -82,44 +87,57 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[7, 100, 1000, 10000])
     ap.add_argument("--sim-seconds", type=float, default=1.0)
+    ap.add_argument("--avoidance", nargs="+", choices=["seed", "barrier"],
+                    default=["seed", "barrier"])
     args = ap.parse_args()
-    print(f"{'agents':>8} {'steps':>6} {'wall s':>8} {'agent-steps/s':>14} {'x real time':>12}"
-          f" {'activations':>12}")
-    for n in args.sizes:
-        cfg = parse(big_fleet(n)) if n != 7 else load(ROOT / "configs/paper_predefined.yaml")
-        if n == 7:  # the seed's world at dt = 10 ms, for a like-for-like row
-            cfg = cfg.model_copy(update={
-                "simulation": cfg.simulation.model_copy(update={"dt_s": 0.01}),
-                "control": cfg.control.model_copy(update={"rate_hz": 100.0})})
-        duration = args.sim_seconds if n >= 1000 else 4 * args.sim_seconds
-        t0 = time.perf_counter()
-        r = simulate(cfg, duration_s=duration, record_every=10)
-        wall = time.perf_counter() - t0
-        steps = round(duration / cfg.simulation.dt_s)
-        act = int(np.count_nonzero(r.h.max(axis=0) > 0))
-        rate = len(cfg.agents) * steps / wall
-        print(f"{len(cfg.agents):>8} {steps:>6} {wall:>8.3f} {rate:>14,.0f}"
-              f" {duration / wall:>12.2f} {act:>12}")
-    cfg = load(ROOT / "configs/paper_predefined.yaml")
-    best = min(_timed(lambda: simulate(cfg)) for _ in range(3))
-    print(f"paper run (7 agents, 8 s, dt 1 ms, 1 kHz control): {best:.3f} s wall (best of 3; "
-          f"target < 0.5 s)")
-    print(f"one live agent's controller (N = 1, 6 beacons, 5 columns): "
-          f"{_live_period_us(cfg):.1f} µs per period (median of 5 x 2,000)")
+    print(f"{'avoidance':>9} {'agents':>8} {'steps':>6} {'wall s':>8} {'agent-steps/s':>14}"
+          f" {'x real time':>12} {'activations':>12}")
+    rates: dict[tuple[str, int], float] = {}
+    for scheme in args.avoidance:
+        for n in args.sizes:
+            cfg = parse(big_fleet(n)) if n != 7 else load(ROOT / "configs/paper_predefined.yaml")
+            if n == 7:  # the seed's world at dt = 10 ms, for a like-for-like row
+                cfg = cfg.model_copy(update={
+                    "simulation": cfg.simulation.model_copy(update={"dt_s": 0.01}),
+                    "control": cfg.control.model_copy(update={"rate_hz": 100.0})})
+            cfg = with_avoidance(cfg, scheme)
+            duration = args.sim_seconds if n >= 1000 else 4 * args.sim_seconds
+            t0 = time.perf_counter()
+            r = simulate(cfg, duration_s=duration, record_every=10)
+            wall = time.perf_counter() - t0
+            steps = round(duration / cfg.simulation.dt_s)
+            act = int(np.count_nonzero(r.acting.any(axis=0)))
+            rate = rates[scheme, n] = len(cfg.agents) * steps / wall
+            print(f"{scheme:>9} {len(cfg.agents):>8} {steps:>6} {wall:>8.3f} {rate:>14,.0f}"
+                  f" {duration / wall:>12.2f} {act:>12}")
+    paper, live = {}, {}
+    for scheme in args.avoidance:
+        cfg = with_avoidance(load(ROOT / "configs/paper_predefined.yaml"), scheme)
+        paper[scheme] = min(_timed(lambda cfg=cfg: simulate(cfg)) for _ in range(3))
+        live[scheme] = _live_period_us(cfg)
+        print(f"{scheme}: paper run (7 agents, 8 s, dt 1 ms, 1 kHz control): "
+              f"{paper[scheme]:.3f} s wall (best of 3; target < 0.5 s); one live agent's "
+              f"controller (N = 1, 6 beacons, 5 columns): {live[scheme]:.1f} µs per period "
+              f"(median of 5 x 2,000)")
+    if {"seed", "barrier"} <= set(args.avoidance):
+        per_size = ", ".join(f"{n} agents x{rates['seed', n] / rates['barrier', n]:.2f}"
+                             for n in args.sizes)
+        print(f"barrier / seed cost, this run: paper run x{paper['barrier'] / paper['seed']:.2f}"
+              f", live period x{live['barrier'] / live['seed']:.2f}, per agent-step: {per_size}")
 
 
 def _live_period_us(cfg) -> float:
     """What agents.runtime calls per period for one agent: the candidate search over its
     beacons and the columns, then control_step, at the seed's start."""
     from agents.assemble import control_params, graph_adjacency, neighbour_table, obstacle_shapes
+    from agents.control.barrier import sensing_for
     from agents.control.consensus import consensus_error
     from agents.control.controller import ControllerState, control_step, latch_start
     from agents.control.obstacles import ObstacleSet
-    from agents.control.tasks import Attention
 
     p = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
-    att = Attention(shapes, p.security_m, p.semi_axes_m, p.agent_security, p.sensing_range_m)
+    att = sensing_for(shapes, p)  # the seed's Attention or the Barriers, as the agents use
     q = cfg.starts_enu_m()
     qv = q + cfg.offsets_enu_m()
     nbr, w = neighbour_table(graph_adjacency(cfg))

@@ -124,6 +124,32 @@ def test_obstacle_set_column_fast_path_matches_general_path() -> None:
     np.testing.assert_allclose(nm, normal[np.arange(200), k], atol=1e-12)
 
 
+def test_the_column_side_query_is_the_general_one_bit_for_bit() -> None:
+    """`ObstacleSet.query` on columns takes a short path where every point is level with every
+    column and outside it (the barriers' every period); it gives the same bits as the general
+    path, and declines every point that is above, below or inside a column."""
+    cols = [column((4, 6), 0.2), column((6, 2), 0.2), column((2, 0), 0.2, 0.0, 5.0)]
+    sset = ObstacleSet(cols)
+    rng = np.random.default_rng(4)
+    taken = 0
+    for _ in range(300):
+        q = rng.uniform([-1, -2, -1], [9, 9, 6.5], (int(rng.integers(1, 8)), 3))
+        side = sset._columns_side(q)
+        general = sset._columns(q)
+        level = (q[:, 2] > 0.0).all() and (q[:, 2] < 5.0).all()
+        outside = (general[0] > 1e-9).all()
+        if side is None:
+            assert not (level and outside)
+            continue
+        taken += 1
+        assert level and outside
+        np.testing.assert_array_equal(side[0], general[0])
+        np.testing.assert_array_equal(side[1], general[1])
+        got = sset.query(q)
+        np.testing.assert_array_equal(got[0], general[0])
+    assert taken > 50
+
+
 @pytest.mark.parametrize(("verts", "bad"), [
     ([(0, 0), (1, 0), (0, 1)], None),
     (list(L_SHAPE), None),

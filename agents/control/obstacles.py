@@ -249,6 +249,10 @@ class ObstacleSet:
 
     def query(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(signed (N,K) m, normal (N,K,3)) for points q (N,3)."""
+        if self._all_columns:
+            fast = self._columns_side(q)
+            if fast is not None:
+                return fast
         n = q.shape[0]
         signed = np.empty((n, self.k))
         normal = np.empty((n, self.k, 3))
@@ -300,6 +304,27 @@ class ObstacleSet:
         normal[:, 0] = unit.real
         normal[:, 1] = unit.imag
         return self._circ_idx[k], rad_k, normal
+
+    def _columns_side(self, q: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """`_columns` where every point is level with every column's span and outside its
+        footprint (a flight's usual case: the nearest surface point is on the side), with the
+        same arithmetic in a third of its numpy calls, so the same bits. None where any point
+        is not (then `_columns` decides)."""
+        if self._z_lo > -np.inf or self._z_hi < np.inf:  # as `_columns_fast`: strictly level
+            z = q[:, 2]
+            if z.min() <= self._z_lo or z.max() >= self._z_hi:
+                return None
+        dx = q[:, None, 0] - self._circ_c[None, :, 0]  # (N,K)
+        dy = q[:, None, 1] - self._circ_c[None, :, 1]
+        r = np.sqrt(dx * dx + dy * dy)
+        radial = r - self._circ_r[None]
+        if not (radial > _EPS).all():
+            return None
+        s_out = np.sqrt(radial * radial)  # `_columns`' distance to the side, dz = 0
+        normal = np.zeros((q.shape[0], self.k, 3))
+        normal[..., 0] = dx / r * radial / s_out
+        normal[..., 1] = dy / r * radial / s_out
+        return s_out, normal
 
     def _columns(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         dx = q[:, None, 0] - self._circ_c[None, :, 0]  # (N,K)
