@@ -109,6 +109,10 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     sb = cfg.simulation.start_box
     if sb and any(hi < lo for lo, hi in zip(sb.min_enu_m, sb.max_enu_m, strict=True)):
         out.append(("simulation.start_box.max_enu_m", "must not be below min_enu_m"))
+    m, n = cfg.simulation.random_graph_edges, len(cfg.agents)
+    if m is not None and not (n - 1 <= m <= n * (n - 1) // 2):
+        out.append(("simulation.random_graph_edges", f"a connected graph of {n} agents has "
+                    f"{n - 1} to {n * (n - 1) // 2} edges, not {m}"))
     return out
 
 

@@ -26,6 +26,7 @@ from pydantic import (
 # numbers: finite (allow_inf_nan=False on the models), and strict, so `yes` is not 1.0
 Real = Annotated[float, Strict()]
 PositiveFloat = Annotated[float, Strict(), Field(gt=0)]
+PositiveInt = Annotated[int, Strict(), Field(gt=0)]
 Vec3 = tuple[Real, Real, Real]
 Vec2 = tuple[Real, Real]
 
@@ -181,6 +182,10 @@ class SimulationConfig(_Strict):
     seed: int = 0
     tolerance_m: PositiveFloat = 0.05
     start_box: StartBox | None = None
+    # each random start (`gcs sim --random-start S`, every Monte-Carlo run) also draws its own
+    # connected graph of this many edges from S (`gcs.sim.random_graph`); graph.edges is the
+    # graph of every other run, and of the live fleet
+    random_graph_edges: PositiveInt | None = None
 
     @field_validator("dt_s")
     @classmethod

@@ -311,6 +311,33 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     return ctrl, out.u, out.h, out.acting
 
 
+def random_graph(cfg: FleetConfig, seed: int) -> FleetConfig:
+    """`cfg` with the connected graph of `simulation.random_graph_edges` edges that random
+    start `seed` flies (a uniformly random spanning tree, by a random walk, then edges drawn
+    uniformly from the rest); `cfg` itself where the config asks for none."""
+    m = cfg.simulation.random_graph_edges
+    if m is None:
+        return cfg
+    ids = cfg.ids
+    n = len(ids)
+    rng = np.random.default_rng([seed, 0x6EAF])  # not the start's own stream
+    at = int(rng.integers(n))
+    seen, edges = {at}, set()
+    while len(seen) < n:  # Aldous-Broder: the first entry of each node is a tree edge
+        nxt = int(rng.integers(n - 1))
+        nxt += nxt >= at
+        if nxt not in seen:
+            seen.add(nxt)
+            edges.add((min(at, nxt), max(at, nxt)))
+        at = nxt
+    rest = [(a, b) for a in range(n) for b in range(a + 1, n) if (a, b) not in edges]
+    for k in rng.permutation(len(rest))[:max(0, m - len(edges))]:
+        edges.add(rest[k])
+    graph = cfg.graph.model_copy(update={"edges": [(ids[a], ids[b], 1.0)
+                                                   for a, b in sorted(edges)]})
+    return cfg.model_copy(update={"graph": graph})
+
+
 def random_starts(cfg: FleetConfig, seed: int, max_draws: int = 10_000) -> FloatArray:
     """Uniform starts in simulation.start_box; draws that collide at the start are redrawn.
 

@@ -64,7 +64,7 @@ def _stress_flags(stress: dict | None, seed: int) -> str:
 def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs import simrun
     from gcs.reach import reach_notes
-    from gcs.sim import random_starts, simulate
+    from gcs.sim import random_graph, random_starts, simulate
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -102,6 +102,8 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
 
     try:
         starts = random_starts(cfg, args.random_start) if args.random_start is not None else None
+        if args.random_start is not None:
+            cfg = random_graph(cfg, args.random_start)
     except (ValueError, RuntimeError) as exc:
         console.print(f"[bold red]cannot draw a random start[/]: {exc}")
         return EXIT_USAGE

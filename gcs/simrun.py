@@ -19,7 +19,7 @@ import numpy as np
 from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig
 from gcs.metrics import formation_error, run_metrics
-from gcs.sim import SimResult, Stress, random_starts, simulate
+from gcs.sim import SimResult, Stress, random_graph, random_starts, simulate
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,8 @@ class RunOutcome:
 
 def _one_random_run(args: tuple) -> RunOutcome:
     cfg, seed, dynamics, noise, keep_start, duration_s, stress = args
+    if not keep_start:
+        cfg = random_graph(cfg, seed)  # the config's graph unless it asks for random ones
     r = simulate(cfg, dynamics=dynamics,
                  starts_enu_m=None if keep_start else random_starts(cfg, seed),
                  noise_seed=seed if noise else None, duration_s=duration_s,

@@ -438,3 +438,31 @@ def test_switching_counts_chatter_per_encounter() -> None:
     on[80:85, 1] = True  # a second encounter of agent 1, 2.3 s later
     assert switching(t, on) == (5, 3)
     assert switching(t, np.zeros((t.size, 2), bool)) == (0, 0)
+
+
+def test_random_graphs_are_connected_seeded_and_of_the_asked_size() -> None:
+    """`simulation.random_graph_edges`: each random start draws its own connected graph of
+    that many edges (configs/dense_world.yaml: 20 agents, 40 edges), the same for the same
+    seed; the config's own graph otherwise."""
+    from agents.assemble import graph_adjacency
+    from agents.checks import semantic_problems
+    from agents.control.graph import laplacian_spectrum
+    from gcs.sim import random_graph
+
+    cfg = load(CONFIGS / "dense_world.yaml")
+    graphs = []
+    for seed in range(12):
+        g = random_graph(cfg, seed)
+        edges = {tuple(sorted(e[:2])) for e in g.graph.edges}
+        assert len(edges) == len(g.graph.edges) == 40
+        assert all(a != b and {a, b} <= set(cfg.ids) for a, b in edges)
+        lam = laplacian_spectrum(graph_adjacency(g))
+        assert lam[1] > 1e-9  # connected: λ₂ > 0
+        assert random_graph(cfg, seed).graph.edges == g.graph.edges
+        graphs.append(edges)
+    assert len({frozenset(e) for e in graphs}) == 12
+    plain = load(CONFIGS / "paper_predefined.yaml")
+    assert random_graph(plain, 3) is plain
+    bad = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(
+        update={"random_graph_edges": 500})})
+    assert [p for p, _ in semantic_problems(bad)] == ["simulation.random_graph_edges"]
