@@ -175,12 +175,16 @@ def flight_metrics(cfg: FleetConfig, r: SimResult) -> dict:
     are of the commanded velocity the agents sent (not the derivative of reported positions,
     which estimate jumps inflate), and `avoidance_activations` counts h(t) leaving 0."""
     law = cfg.control.law
-    return run_metrics(
+    m = run_metrics(
         law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
         t=r.t, q=r.q, u=r.u, v=r.v, offsets=r.offsets, h=r.h,
         radii=np.array([a.body_radius_m for a in cfg.agents]),
         shapes=obstacle_shapes(cfg), ids=cfg.ids,
         tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
+    if cfg.control.scheme == "barrier":  # its beacons' h is the nearness of a barrier, not
+        # whether the filter acted: its switching is not seen from the ground
+        m["avoidance_encounters"] = m["avoidance_switches_per_encounter"] = None
+    return m
 
 
 def _missed_deadlines(ground: Ground, ids: list[int]) -> dict[str, int]:

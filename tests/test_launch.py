@@ -406,3 +406,29 @@ def test_an_agent_fault_stops_the_mission_within_2_s_and_lands_every_vehicle(tmp
     for i in (1, 3):
         assert f"agent {i}: LANDING -> LANDED" in log
     assert _children_gone(_descendants_of_run(out))
+
+
+def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_path) -> None:
+    """`control.avoidance: barrier` (issue 13) in the live agents: the seed's scenario
+    (paper_predefined_live.yaml) on the mock completes, judged from the vehicles' own tlogs:
+    no two bodies and no body and column ever touch, no vehicle leaves OFFBOARD. On PX4-like
+    dynamics the barrier is slower than the seed's scheme here (`gcs sim`: 29.6 s against
+    20.3 s; live 32.3 s on a loaded machine): what is held is safety and completion."""
+    data = yaml.safe_load((CONFIGS / "paper_predefined_live.yaml").read_text())
+    data["control"]["avoidance"] = "barrier"
+    config = tmp_path / "barrier_live.yaml"
+    config.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = tmp_path / "run"
+    p = _launch(config, out, "--no-dashboard", timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == [] and m["offboard_losses"] == [], m
+    assert m["convergence_time_s"] is not None
+    tracks = _tlog_tracks(out, 7)
+    n = min(len(tr) for tr in tracks)
+    q = np.stack([tr[:n] for tr in tracks], axis=1)  # (T, 7, 3) as the vehicles reported
+    gaps = np.linalg.norm(q[:, :, None] - q[:, None], axis=3) + np.eye(7) * 1e9
+    assert gaps.min() > 0.5, gaps.min()  # 2 × 0.25 m bodies
+    cols = np.array([o["center_xy_m"] for o in data["obstacles"]])
+    to_col = np.linalg.norm(q[:, :, None, :2] - cols[None, None], axis=3) - 0.2
+    assert to_col.min() > 0.25, to_col.min()  # a body off every column's surface
