@@ -170,7 +170,8 @@ def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console, stres
 MC_ROWS = ("converged", "convergence_rate", "collisions", "deadlocks", "convergence_time_p50_s",
            "convergence_time_p95_s", "convergence_time_max_s", "min_agent_distance_m",
            "min_obstacle_clearance_m", "max_accel_p99_m_s2", "max_accel_m_s2",
-           "switches_per_encounter_p50", "switches_per_encounter_max")
+           "switches_per_encounter_p50", "switches_per_encounter_max", "runs_with_blocked_slots",
+           "failed_with_blocked_slots")
 
 
 def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:

@@ -18,6 +18,7 @@ import numpy as np
 
 from agents.assemble import obstacle_shapes
 from agents.config import FleetConfig
+from agents.control.obstacles import ObstacleSet
 from gcs.metrics import formation_error, run_metrics
 from gcs.sim import SimResult, Stress, random_graph, random_starts, simulate
 
@@ -45,7 +46,20 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
         m["formation_error_true_final_m"] = float(formation_error(r.q[-1:] + r.offsets)[0])
     m["dynamics"] = r.dynamics
     m["avoidance"] = cfg.control.scheme
+    m["blocked_slots"] = blocked_slots(cfg, r)
     return m
+
+
+def blocked_slots(cfg: FleetConfig, r: SimResult) -> int:
+    """How many agents' slots, at the end of a run (its consensus point − v_i), lie within the
+    security distance of an obstacle: a formation that cannot come in where it is (the reason a
+    run that neither collides nor stalls misses the tolerance, most often)."""
+    shapes = obstacle_shapes(cfg)
+    if not shapes:
+        return 0
+    slots = r.q_v[-1].mean(axis=0) - r.offsets
+    signed, _ = ObstacleSet(shapes).query(slots)
+    return int(np.count_nonzero((signed < cfg.control.security_distance_m).any(axis=1)))
 
 
 def write_json(obj: Any, path: Path) -> None:
@@ -143,6 +157,11 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
         "max_accel_p99_m_s2": _pct(acc, 99),
         "switches_per_encounter_p50": _pct(sw, 50),  # chatter: 1 when it does not
         "switches_per_encounter_max": max(sw) if sw else None,
+        # runs that ended with some slot inside an obstacle's security distance, and of them
+        # those that did not converge
+        "runs_with_blocked_slots": sum(1 for o in outcomes if o.metrics["blocked_slots"]),
+        "failed_with_blocked_slots": sum(1 for o in outcomes
+                                         if o.metrics["blocked_slots"] and o.failed),
         "failed_seeds": [o.seed for o in outcomes if o.failed],
         "per_run": [
             {"seed": o.seed, "convergence_time_s": o.metrics["convergence_time_s"],
@@ -155,7 +174,8 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
              "avoidance_activations": o.metrics["avoidance_activations"],
              "avoidance_encounters": o.metrics["avoidance_encounters"],
              "avoidance_switches_per_encounter":
-                 o.metrics["avoidance_switches_per_encounter"]}
+                 o.metrics["avoidance_switches_per_encounter"],
+             "blocked_slots": o.metrics["blocked_slots"]}
             for o in outcomes
         ],
     }

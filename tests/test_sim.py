@@ -466,3 +466,24 @@ def test_random_graphs_are_connected_seeded_and_of_the_asked_size() -> None:
     bad = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(
         update={"random_graph_edges": 500})})
     assert [p for p, _ in semantic_problems(bad)] == ["simulation.random_graph_edges"]
+
+
+def test_blocked_slots_counts_slots_inside_an_obstacles_security_distance() -> None:
+    """`blocked_slots`: the slots (end consensus point − v_i) within the security distance of
+    an obstacle, the reason most runs that neither collide nor stall miss the tolerance."""
+    from gcs.simrun import blocked_slots
+    from gcs.trajectory import SimResult
+
+    cfg = load(CONFIGS / "paper_predefined.yaml")  # columns at (4,6), (6,2), ...; R = 0.5
+    offsets = cfg.offsets_enu_m()
+    n = len(cfg.agents)
+
+    def ending_at(consensus):
+        qv = np.broadcast_to(np.asarray(consensus, float), (1, n, 3)).copy()
+        return SimResult(t=np.zeros(1), q=qv - offsets, v=np.zeros((1, n, 3)),
+                         u=np.zeros((1, n, 3)), q_v=qv, h=np.zeros((1, n)),
+                         ids=np.array(cfg.ids), offsets=offsets, dynamics="ideal")
+
+    # agent 7's slot (consensus − (0, 0, 1)) and 6's are on the column axis at (6, 2): inside
+    assert blocked_slots(cfg, ending_at([6.0, 2.0, 2.5])) >= 2
+    assert blocked_slots(cfg, ending_at([20.0, 20.0, 2.5])) == 0
