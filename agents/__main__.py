@@ -88,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
                                      "connect": [*bus.connect, *args.connect]})
     host = ZenohHost(cfg.fleet.name, args.ids, bus, fleet_ids=cfg.ids, inbound_drop=drop)
     links, agents = [], []
+    c = cfg.control
+    log.info("controller: law %s, avoidance %s, %g Hz", c.law, c.scheme, c.rate_hz)
     try:
         for aid in args.ids:
             index = cfg.index_of(aid)

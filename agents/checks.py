@@ -234,6 +234,14 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
                     f"{PX4_STABLE_RATE_1_S:g} 1/s): fine for ideal integrators, but for live "
                     f"vehicles keep k_f ≲ {PX4_STABLE_RATE_1_S / lam_max:.2f} and check with "
                     "`gcs sim --dynamics px4`")
+        m = cfg.simulation.random_graph_edges
+        if m is not None and n > 1 and c.predefined.k_f * n * period >= 2.0:
+            # a graph of unit weights on n nodes has λ_max ≤ n, reached by the densest draws
+            notes.append(
+                f"simulation.random_graph_edges: the random graphs of {m} edges that random "
+                f"starts fly can reach λ_max(L) = {n}, and k_f·{n}·T = "
+                f"{c.predefined.k_f * n * period:.2f} ≥ 2 at {c.rate_hz:g} Hz: such a draw is "
+                f"unstable; keep k_f < {2.0 / (n * period):.1f}")
     if c.avoidance == "barrier":
         notes += _barrier_reach_notes(c)
     return notes

@@ -1,10 +1,14 @@
 # A denser world than the seed's (issue 13): 20 agents, 15 columns, a random connected graph
-# per random start. Two rings of 10 (radius 2 m, at 2 m and 4 m up, turned 18 degrees) form at
-# the centroid of the starts, in a clearing ringed by a forest of 15 columns; the starts are
-# drawn over the whole 14 m square, so most agents cross the forest, through gaps of 1.6-2.3 m
-# between columns whose security distance is 0.5 m. The seed's world otherwise: ideal
-# dynamics, the predefined-time law at 500 Hz (k_f = 10: k_f·λ_max stays well below 2/dt for the
-# densest graphs drawn), agent ellipsoids as in the seed.
+# of 40 edges per random start. Two rings of 10 (radius 2 m, at 1 m below and above the
+# consensus point, turned 18 degrees) form at the centroid of the starts, in a clearing ringed
+# by a forest of 15 columns (7 on a ring of 4.4 m, 8 on one of 6.2 m; 1.4-2.4 m between
+# neighbouring columns' surfaces, each with a security distance of 0.5 m); the starts are drawn
+# over the whole 14 m square, so most agents cross the forest. The centroid of 20 uniform
+# starts varies by about 0.9 m per axis, so in about 1 start in 8 some slot ends inside a
+# column's security distance: there the formation comes in only if its consensus moves (the
+# `blocked_slots` of a Monte-Carlo run). The seed's world otherwise: ideal dynamics, the
+# predefined-time law (32) at 500 Hz (k_f = 10: k_f·λ_max·T stays below 0.25 for the graphs
+# drawn, λ_max ≤ 10.7 over 50 of them), agent ellipsoids as in the seed.
 #   gcs sim configs/dense_world.yaml --monte-carlo 200 --avoidance both --out DIR
 version: 1
 fleet:

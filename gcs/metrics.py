@@ -113,8 +113,8 @@ def switching(t: FloatArray, on: NDArray[np.bool_], gap_s: float = ENCOUNTER_GAP
         starts = np.flatnonzero(a & ~np.concatenate(([False], a[:-1])))
         ends = np.flatnonzero(a & ~np.concatenate((a[1:], [False])))  # last acting sample
         ons += starts.size
-        if starts.size:
-            gaps = t[starts[1:]] - t[ends[:-1]]
+        if starts.size:  # how long it was off: from its first sample off to the next on
+            gaps = t[starts[1:]] - t[ends[:-1] + 1]
             encounters += 1 + int(np.count_nonzero(gaps >= gap_s))
     return ons, encounters
 

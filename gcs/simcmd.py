@@ -36,7 +36,7 @@ def with_avoidance(cfg: FleetConfig, scheme: str) -> FleetConfig:
 def stress_of(args: argparse.Namespace):
     """The `gcs.sim.Stress` of `--late`, `--delay`, `--jitter`, `--no-degrade` (None if none is
     given); ValueError with the CLI's wording on a bad value."""
-    if not (args.late or args.delay or args.jitter or args.no_degrade):
+    if not (args.late or args.delay or args.jitter is not None or args.no_degrade):
         return None
     from gcs.sim import Stress
 
@@ -50,12 +50,12 @@ def _stress_flags(stress: dict | None, seed: int) -> str:
         return ""
     out = ""
     if stress["late_p"] > 0:
-        out += f" --late {stress['late_p']:g}:{stress['late_s']:g}"
+        out += f" --late {stress['late_p']!r}:{stress['late_s']!r}"
     kind, *vals = stress["delay"]
     if kind != "fixed" or vals[0] > 0:
-        out += " --delay " + ":".join([kind, *(f"{v:g}" for v in vals)])
-    if stress["jitter"] > 1:
-        out += f" --jitter {stress['jitter']:g}"
+        out += " --delay " + ":".join([kind, *(repr(float(v)) for v in vals)])
+    # always: a stress that sets nothing else is still the stressed path (`gcs.sim`)
+    out += f" --jitter {stress['jitter']!r}"
     if not stress["degrade"]:
         out += " --no-degrade"
     return out + f" --stress-seed {stress['seed'] + seed}"
@@ -72,6 +72,14 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         stress = stress_of(args)
     except ValueError as exc:
         console.print(f"[bold red]{exc}[/]")
+        return EXIT_USAGE
+    if args.monte_carlo and (args.random_start is not None or args.noise_seed is not None):
+        console.print("[bold red]--random-start and --noise-seed replay one run: each "
+                      "Monte-Carlo run takes its own from its seed (--seed sets the first)[/]")
+        return EXIT_USAGE
+    if not args.monte_carlo and (args.noise or args.keep_start or args.seed is not None):
+        console.print("[bold red]--noise, --keep-start and --seed are of a Monte-Carlo study: "
+                      "give --monte-carlo N (one run: --noise-seed, --random-start)[/]")
         return EXIT_USAGE
     if args.avoidance == "both":
         if not args.monte_carlo:
@@ -125,7 +133,9 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         m["stress"] = stress.describe()
     simrun.write_json(m, out / "metrics.json")
     save_trajectory(r, out / "trajectory.npz")
-    if args.config.resolve() != (out / "config.yaml").resolve():
+    if args.random_start is not None and cfg.simulation.random_graph_edges is not None:
+        _write_flown_config(args.config, cfg, out / "config.yaml")  # its own random graph
+    elif args.config.resolve() != (out / "config.yaml").resolve():
         shutil.copyfile(args.config, out / "config.yaml")  # for `gcs report DIR`
     if not args.no_figures:
         from gcs.figures import write_figures
@@ -136,6 +146,15 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     write_sim_recording(cfg, r, out / "run.rrd")
     summary_table(m, out, console)
     return EXIT_OK
+
+
+def _write_flown_config(src: Path, cfg: FleetConfig, dst: Path) -> None:
+    """The config file `src` with the graph `cfg` flew (a random start's own), for `gcs report`."""
+    import yaml
+
+    data = yaml.safe_load(src.read_text())
+    data["graph"] = {"edges": [[int(a), int(b), float(w)] for a, b, w in cfg.graph.edges]}
+    dst.write_text(yaml.safe_dump(data, sort_keys=False))
 
 
 def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console, stress) -> int:
@@ -199,8 +218,8 @@ def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
             k = s["failed_seeds"][0]
             how = ("" if s["starts"] == "config" else f" --random-start {k}") + (
                 f" --noise-seed {k}" if s["noise"] else "") + _stress_flags(s.get("stress"), k)
-            how += f" --dynamics {s['dynamics']} --duration {s['duration_s']:g}"
-            scheme = f" --avoidance {name}" if name != "seed" or len(studies) > 1 else ""
+            how += f" --dynamics {s['dynamics']} --duration {float(s['duration_s'])!r}"
+            scheme = f" --avoidance {name}"  # always: the config's own may be another
             Console().print(f"replay a failure{f' of {name}' if len(studies) > 1 else ''}: "
                             f"gcs sim {config}{how}{scheme} --out DIR", highlight=False)
 

@@ -52,8 +52,9 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
 
 def blocked_slots(cfg: FleetConfig, r: SimResult) -> int:
     """How many agents' slots, at the end of a run (its consensus point − v_i), lie within the
-    security distance of an obstacle: a formation that cannot come in where it is (the reason a
-    run that neither collides nor stalls misses the tolerance, most often)."""
+    security distance R of an obstacle: there an agent can only come in by crossing R (the
+    seed's scheme sometimes does, the barriers never), so such a run most often misses the
+    tolerance without colliding or stalling."""
     shapes = obstacle_shapes(cfg)
     if not shapes:
         return 0
@@ -109,8 +110,8 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
     starts from a random draw of its seed (or, with `keep_start`, from the config's starts),
     with `noise` flies with estimate noise of that seed, and with `stress` replays a loaded
     machine's timing, drawn from `stress.seed` + its seed (`run_stress`)."""
-    if keep_start and not noise:
-        raise ValueError("keep_start without noise would repeat one run")
+    if keep_start and not noise and stress is None:
+        raise ValueError("keep_start without noise or stress would repeat one run")
     seeds = [seed + i for i in range(runs)]
     tasks = [(cfg, s, dynamics, noise, keep_start, duration_s, stress) for s in seeds]
     outcomes: list[RunOutcome] = []

@@ -424,11 +424,17 @@ def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_pa
     m = json.loads((out / "metrics.json").read_text())
     assert m["collisions"] == [] and m["offboard_losses"] == [], m
     assert m["convergence_time_s"] is not None
+    assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()  # what flew
+    cfg = load(config)
+    body = np.array([a.body_radius_m for a in cfg.agents])
     tracks = _tlog_tracks(out, 7)
     n = min(len(tr) for tr in tracks)
     q = np.stack([tr[:n] for tr in tracks], axis=1)  # (T, 7, 3) as the vehicles reported
     gaps = np.linalg.norm(q[:, :, None] - q[:, None], axis=3) + np.eye(7) * 1e9
-    assert gaps.min() > 0.5, gaps.min()  # 2 × 0.25 m bodies
-    cols = np.array([o["center_xy_m"] for o in data["obstacles"]])
-    to_col = np.linalg.norm(q[:, :, None, :2] - cols[None, None], axis=3) - 0.2
-    assert to_col.min() > 0.25, to_col.min()  # a body off every column's surface
+    assert (gaps > body[:, None] + body[None, :]).all(), gaps.min()  # bodies never touch
+    cols = np.array([o.center_xy_m for o in cfg.obstacles])
+    radii = np.array([o.radius_m for o in cfg.obstacles])
+    to_col = np.linalg.norm(q[:, :, None, :2] - cols[None, None], axis=3) - radii
+    # the barrier holds R = 1.0 m off each column's surface in the agents' estimate; PX4's lag
+    # may carry a vehicle a little past it (0.80 m measured, live): at least half of R
+    assert to_col.min() > 0.5 * cfg.control.security_distance_m, to_col.min()

@@ -148,6 +148,8 @@ def test_the_column_side_query_is_the_general_one_bit_for_bit() -> None:
         got = sset.query(q)
         np.testing.assert_array_equal(got[0], general[0])
     assert taken > 50
+    none = sset.query(np.zeros((0, 3)))  # no points (an agent that senses nobody yet)
+    assert none[0].shape == (0, 3) and none[1].shape == (0, 3, 3)
 
 
 @pytest.mark.parametrize(("verts", "bad"), [

@@ -265,7 +265,7 @@ def test_gcs_sim_noise_monte_carlo_from_the_config_start_and_its_replay(tmp_path
     assert m["noise_seed"] == 5 and m["dynamics"].endswith("+noise")
     assert m["convergence_time_s"] == mc["per_run"][0]["convergence_time_s"]
     p = _gcs("sim", cfg, "--out", str(tmp_path / "bad"), "--monte-carlo", "2", "--keep-start")
-    assert p.returncode == 2 and "keep_start without noise" in p.stdout + p.stderr
+    assert p.returncode == 2 and "keep_start without noise or stress" in p.stdout + p.stderr
 
 
 def test_a_loaded_machines_timing_slows_the_formation_and_never_collides() -> None:
@@ -487,3 +487,34 @@ def test_blocked_slots_counts_slots_inside_an_obstacles_security_distance() -> N
     # agent 7's slot (consensus − (0, 0, 1)) and 6's are on the column axis at (6, 2): inside
     assert blocked_slots(cfg, ending_at([6.0, 2.0, 2.5])) >= 2
     assert blocked_slots(cfg, ending_at([20.0, 20.0, 2.5])) == 0
+
+
+def test_replay_flags_keep_every_stress_exactly_and_chatter_gaps_count_off_time() -> None:
+    from gcs.metrics import switching
+    from gcs.sim import Stress
+    from gcs.simcmd import _stress_flags
+
+    plain = Stress.parse(None, None, True, 2, jitter=1.0).describe()  # still the stressed path
+    assert _stress_flags(plain, 3) == " --jitter 1.0 --stress-seed 5"
+    odd = Stress.parse("0.123456789:0.3", "uniform:0.1:0.4567891", False, 0,
+                       jitter=1.2345678).describe()
+    flags = _stress_flags(odd, 1).split()
+    assert flags[flags.index("--jitter") + 1] == "1.2345678"
+    assert flags[flags.index("--late") + 1] == "0.123456789:0.3"
+    assert "--no-degrade" in flags
+    # 24 samples off at 50 Hz (0.48 s): one encounter; 25 (0.50 s): two
+    t = np.arange(0.0, 3.0, 0.02)
+    on = np.zeros((t.size, 2), bool)
+    on[0:10, 0] = on[34:40, 0] = True
+    on[0:10, 1] = on[35:40, 1] = True
+    assert switching(t, on[:, :1]) == (2, 1)
+    assert switching(t, on[:, 1:]) == (2, 2)
+
+
+def test_gcs_sim_refuses_options_of_the_other_kind_of_run(tmp_path) -> None:
+    cfg = str(CONFIGS / "paper_predefined.yaml")
+    for args in (("--monte-carlo", "2", "--random-start", "1"),
+                 ("--monte-carlo", "2", "--noise-seed", "1"), ("--noise",), ("--keep-start",),
+                 ("--seed", "4"), ("--jitter", "0")):
+        p = _gcs("sim", cfg, "--out", str(tmp_path / "x"), "--no-figures", *args)
+        assert p.returncode == 2, (args, p.stdout[-500:])

@@ -309,7 +309,9 @@ class ObstacleSet:
         """`_columns` where every point is level with every column's span and outside its
         footprint (a flight's usual case: the nearest surface point is on the side), with the
         same arithmetic in a third of its numpy calls, so the same bits. None where any point
-        is not (then `_columns` decides)."""
+        is not (then `_columns` decides), and for no points at all."""
+        if not q.shape[0]:
+            return None
         if self._z_lo > -np.inf or self._z_hi < np.inf:  # as `_columns_fast`: strictly level
             z = q[:, 2]
             if z.min() <= self._z_lo or z.max() >= self._z_hi:
