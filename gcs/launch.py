@@ -175,16 +175,15 @@ def flight_metrics(cfg: FleetConfig, r: SimResult) -> dict:
     are of the commanded velocity the agents sent (not the derivative of reported positions,
     which estimate jumps inflate), and `avoidance_activations` counts h(t) leaving 0."""
     law = cfg.control.law
-    m = run_metrics(
+    # the seed's avoidance acts while h > 0; a barrier flight's beacons carry the nearness of
+    # a barrier, not whether the filter acted, so its switching is not seen from the ground
+    acting = None if cfg.control.scheme == "barrier" else r.h > 0.0
+    return run_metrics(
         law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
-        t=r.t, q=r.q, u=r.u, v=r.v, offsets=r.offsets, h=r.h,
+        t=r.t, q=r.q, u=r.u, v=r.v, offsets=r.offsets, h=r.h, acting=acting,
         radii=np.array([a.body_radius_m for a in cfg.agents]),
         shapes=obstacle_shapes(cfg), ids=cfg.ids,
         tolerance_m=cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m))
-    if cfg.control.scheme == "barrier":  # its beacons' h is the nearness of a barrier, not
-        # whether the filter acted: its switching is not seen from the ground
-        m["avoidance_encounters"] = m["avoidance_switches_per_encounter"] = None
-    return m
 
 
 def _missed_deadlines(ground: Ground, ids: list[int]) -> dict[str, int]:

@@ -140,8 +140,6 @@ def run_metrics(
     tail = t >= t[-1] - REST_WINDOW_S
     at_rest = bool(np.linalg.norm(vel[tail], axis=2).max() < REST_SPEED_M_S)
     finished = bool(err[-1] <= tolerance_m)
-    if acting is None and h is not None:
-        acting = h > 0.0
     ons, enc = switching(t, acting) if acting is not None else (None, None)
     return {
         "law": law,

@@ -44,8 +44,9 @@ def stress_of(args: argparse.Namespace):
                         args.jitter)
 
 
-def _stress_flags(stress: dict | None, seed: int) -> str:
-    """The CLI flags that replay Monte-Carlo run `seed`'s stress (`simrun.run_stress`)."""
+def _stress_flags(stress: dict | None, seed: int | None) -> str:
+    """The CLI flags that replay Monte-Carlo run `seed`'s stress (`simrun.run_stress`); with
+    seed None, the stress without its seed (a study's title)."""
     if not stress:
         return ""
     out = ""
@@ -58,7 +59,7 @@ def _stress_flags(stress: dict | None, seed: int) -> str:
     out += f" --jitter {stress['jitter']!r}"
     if not stress["degrade"]:
         out += " --no-degrade"
-    return out + f" --stress-seed {stress['seed'] + seed}"
+    return out if seed is None else out + f" --stress-seed {stress['seed'] + seed}"
 
 
 def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
@@ -92,20 +93,11 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     for n in feasibility_report(cfg) + reach_notes(cfg, live=False):
         log.warning(n)
     if args.monte_carlo:
-        seed = cfg.simulation.seed if args.seed is None else args.seed
-        with _progress(console) as prog:
-            task = prog.add_task("monte carlo", total=args.monte_carlo)
-            try:
-                mc = simrun.monte_carlo(cfg, args.monte_carlo, seed, args.dynamics,
-                                        jobs=max(1, args.jobs),
-                                        progress=lambda k: prog.update(task, completed=k),
-                                        noise=args.noise, keep_start=args.keep_start,
-                                        duration_s=args.duration, stress=stress)
-            except ValueError as exc:
-                console.print(f"[bold red]{exc}[/]")
-                return EXIT_USAGE
-        simrun.write_json(mc, out / "montecarlo.json")
-        _mc_table({mc['avoidance']: mc}, args.config, console)
+        studies = _studies({cfg.control.scheme: cfg}, args, console, stress)
+        if studies is None:
+            return EXIT_USAGE
+        simrun.write_json(next(iter(studies.values())), out / "montecarlo.json")
+        _mc_table(studies, args.config, console)
         return EXIT_OK
 
     try:
@@ -157,27 +149,41 @@ def _write_flown_config(src: Path, cfg: FleetConfig, dst: Path) -> None:
     dst.write_text(yaml.safe_dump(data, sort_keys=False))
 
 
-def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console, stress) -> int:
-    """The same Monte-Carlo study (starts, seeds, noise) with the seed's avoidance and with
-    the barrier scheme: DIR/montecarlo-<scheme>.json each, one table, closest_approach.png."""
+def _studies(cfgs: dict[str, FleetConfig], args: argparse.Namespace, console: Console,
+             stress) -> dict[str, dict] | None:
+    """The Monte-Carlo study of `args` (starts, seeds, noise, stress, duration) for each config,
+    by name; None (said) on a bad combination."""
     from gcs import simrun
 
-    seed = cfg.simulation.seed if args.seed is None else args.seed
+    first = next(iter(cfgs.values()))
+    seed = first.simulation.seed if args.seed is None else args.seed
     studies = {}
-    for scheme in ("seed", "barrier"):
+    for name, cfg in cfgs.items():
         with _progress(console) as prog:
-            task = prog.add_task(f"monte carlo, {scheme}", total=args.monte_carlo)
+            task = prog.add_task(f"monte carlo, {name}", total=args.monte_carlo)
             try:
-                studies[scheme] = simrun.monte_carlo(
-                    with_avoidance(cfg, scheme), args.monte_carlo, seed, args.dynamics,
-                    jobs=max(1, args.jobs),
+                studies[name] = simrun.monte_carlo(
+                    cfg, args.monte_carlo, seed, args.dynamics, jobs=max(1, args.jobs),
                     progress=lambda k, task=task: prog.update(task, completed=k),
                     noise=args.noise, keep_start=args.keep_start, duration_s=args.duration,
                     stress=stress)
             except ValueError as exc:
                 console.print(f"[bold red]{exc}[/]")
-                return EXIT_USAGE
-        simrun.write_json(studies[scheme], args.out / f"montecarlo-{scheme}.json")
+                return None
+    return studies
+
+
+def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console, stress) -> int:
+    """The same Monte-Carlo study (starts, seeds, noise) with the seed's avoidance and with
+    the barrier scheme: DIR/montecarlo-<scheme>.json each, one table, closest_approach.png."""
+    from gcs import simrun
+
+    studies = _studies({k: with_avoidance(cfg, k) for k in ("seed", "barrier")}, args, console,
+                       stress)
+    if studies is None:
+        return EXIT_USAGE
+    for scheme, study in studies.items():
+        simrun.write_json(study, args.out / f"montecarlo-{scheme}.json")
     _mc_table(studies, args.config, console)
     if not args.no_figures:
         from gcs.figures import closest_approach_figure
@@ -201,7 +207,7 @@ def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
     noise = ", estimate noise" if first["noise"] else ""
     stress = first.get("stress")
     if stress:
-        noise += ", stress" + _stress_flags(stress, 0).split(" --stress-seed")[0]
+        noise += ", stress" + _stress_flags(stress, None)
     t = Table(title=f"Monte Carlo: {first['runs']} runs (seeds {first['first_seed']}–"
                     f"{first['first_seed'] + first['runs'] - 1}), {starts}{noise}, "
                     f"{first['law']} law, {first['dynamics']} dynamics, "

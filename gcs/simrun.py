@@ -46,16 +46,16 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
         m["formation_error_true_final_m"] = float(formation_error(r.q[-1:] + r.offsets)[0])
     m["dynamics"] = r.dynamics
     m["avoidance"] = cfg.control.scheme
-    m["blocked_slots"] = blocked_slots(cfg, r)
+    m["blocked_slots"] = blocked_slots(cfg, r, common["shapes"])
     return m
 
 
-def blocked_slots(cfg: FleetConfig, r: SimResult) -> int:
+def blocked_slots(cfg: FleetConfig, r: SimResult, shapes: list | None = None) -> int:
     """How many agents' slots, at the end of a run (its consensus point − v_i), lie within the
     security distance R of an obstacle: there an agent can only come in by crossing R (the
     seed's scheme sometimes does, the barriers never), so such a run most often misses the
     tolerance without colliding or stalling."""
-    shapes = obstacle_shapes(cfg)
+    shapes = obstacle_shapes(cfg) if shapes is None else shapes
     if not shapes:
         return 0
     slots = r.q_v[-1].mean(axis=0) - r.offsets

@@ -412,13 +412,11 @@ def test_a_stressed_monte_carlo_replays_from_its_printed_command(tmp_path) -> No
     plain = monte_carlo(load(cfg), runs=2, seed=3, duration_s=12.0)
     assert [r["formation_error_final_m"] for r in plain["per_run"]] != \
         [r["formation_error_final_m"] for r in mc["per_run"]]
+    # 12 s is short of t_f = 20 s: no run converges, and the table prints the first's replay
     line = " ".join(p.stdout.split())  # rich wraps the command over lines
-    if "replay a failure" in line:
-        cmd = line.split("replay a failure: gcs sim ")[1].split(" --out DIR")[0].split()
-        assert "--jitter" in cmd and "--stress-seed" in cmd
-    else:  # no failure to replay: the command of run 4 as the table would print it
-        cmd = [cfg, "--random-start", "4", "--jitter", "3", "--late", "0.2:0.1",
-               "--stress-seed", "14", "--duration", "12"]
+    assert "replay a failure: gcs sim " in line, p.stdout[-800:]
+    cmd = line.split("replay a failure: gcs sim ")[1].split(" --out DIR")[0].split()
+    assert "--jitter" in cmd and "--stress-seed" in cmd
     seed = int(cmd[cmd.index("--random-start") + 1])
     p = _gcs("sim", *cmd, "--out", str(tmp_path / "one"), "--no-figures")
     assert p.returncode == 0, p.stderr

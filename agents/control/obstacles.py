@@ -287,10 +287,8 @@ class ObstacleSet:
         the nearest is the one of least radial distance. The simulator's hot path, written
         with as few numpy calls as it takes (x–y as complex numbers); None when it does not
         apply."""
-        if self._z_lo > -np.inf or self._z_hi < np.inf:  # some column is bounded in z
-            z = q[:, 2]  # some point at or beyond some column's end
-            if z.min() <= self._z_lo or z.max() >= self._z_hi:
-                return None
+        if not self._level(q):
+            return None
         d = (q[:, 0] + 1j * q[:, 1])[:, None] - self._circ_w  # (N,K)
         radial = np.abs(d) - self._circ_r
         k = radial.argmin(axis=1)
@@ -305,17 +303,23 @@ class ObstacleSet:
         normal[:, 1] = unit.imag
         return self._circ_idx[k], rad_k, normal
 
+    def _level(self, q: FloatArray) -> bool:
+        """Some points, every one strictly between every column's ends (the columns' fast
+        paths; no points go the general way)."""
+        if not q.shape[0]:
+            return False
+        if self._z_lo == -np.inf and self._z_hi == np.inf:  # no column is bounded in z
+            return True
+        z = q[:, 2]
+        return not (z.min() <= self._z_lo or z.max() >= self._z_hi)
+
     def _columns_side(self, q: FloatArray) -> tuple[FloatArray, FloatArray] | None:
         """`_columns` where every point is level with every column's span and outside its
         footprint (a flight's usual case: the nearest surface point is on the side), with the
         same arithmetic in a third of its numpy calls, so the same bits. None where any point
         is not (then `_columns` decides), and for no points at all."""
-        if not q.shape[0]:
+        if not self._level(q):
             return None
-        if self._z_lo > -np.inf or self._z_hi < np.inf:  # as `_columns_fast`: strictly level
-            z = q[:, 2]
-            if z.min() <= self._z_lo or z.max() >= self._z_hi:
-                return None
         dx = q[:, None, 0] - self._circ_c[None, :, 0]  # (N,K)
         dy = q[:, None, 1] - self._circ_c[None, :, 1]
         r = np.sqrt(dx * dx + dy * dy)
