@@ -98,7 +98,7 @@ class StepOutput(NamedTuple):
     invalid: NDArray[np.bool_]  # (N,) inputs were not finite; command forced to 0
     # (N,) avoidance is changing the command: the seed's h > 0, a barrier's filter or escape
     # moving it by more than ACTING_M_S (what chatter is counted on: gcs.metrics.switching)
-    acting: NDArray[np.bool_] | None = None
+    acting: NDArray[np.bool_]
 
 
 ACTING_M_S = 0.01  # a barrier acts when it moves the command by more than this
