@@ -55,6 +55,8 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         # closing speed, and a shifted position would break the argument (docs/barrier.md)
         lookahead_s=0.0 if c.scheme == "barrier" else c.lookahead_s,
         avoidance=c.scheme,
+        # the barriers meet the lag by judging each barrier nearer by lag × its closing speed
+        lag_s=c.lookahead_s if c.scheme == "barrier" else 0.0,
     )
 
 

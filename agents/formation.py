@@ -146,6 +146,8 @@ class FormationInputs(NamedTuple):
     pos: np.ndarray  # (3,) own position, for `StaleGuard`
     other_ages: np.ndarray  # (M,) s, the age of each of `others`' data
     loop_dt: float  # s since the agent's last period
+    vel: np.ndarray  # (3,) own velocity as the vehicle reports it (the barriers' lag margin)
+    other_vel: np.ndarray  # (M,3) the velocities `others`' beacons carry
 
 
 def solve_formation(agents: list[AgentRuntime]) -> None:
@@ -162,18 +164,20 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         k = max(1, max(len(i.weights) for i in ins))
         m = max(len(i.others) for i in ins)
         nb, wt = np.zeros((n, k, 3)), np.zeros((n, k))
-        op, ok = np.zeros((n, m, 3)), np.zeros((n, m), bool)
+        op, ok, ov = np.zeros((n, m, 3)), np.zeros((n, m), bool), np.zeros((n, m, 3))
         keys = np.full((n, m), -2, np.int64)
         ages = np.full((n, m), np.inf)  # inf: no agent in this column
         for r, i in enumerate(ins):
             nb[r, :len(i.weights)], wt[r, :len(i.weights)] = i.nbrs, i.weights
             op[r, :len(i.others)], ok[r, :len(i.others)] = i.others, True
+            ov[r, :len(i.others)] = i.other_vel
             keys[r, :len(i.others)], ages[r, :len(i.others)] = i.other_keys, i.other_ages
         qv = np.array([i.qv for i in ins])
         seen = np.array([i.seen for i in ins])
         lead = group[0]
+        lag = (np.array([i.vel for i in ins]), ov) if lead.params.lag_s > 0.0 else ()
         chosen = lead.attention.attend(seen, op, ok, keys,
-                                       np.array([i.self_key for i in ins], np.int64))
+                                       np.array([i.self_key for i in ins], np.int64), *lag)
         gate = np.array([i.gate for i in ins])
         # stale data about others caps the speed (StaleGuard)
         held, cap = lead.stale_guard.step(

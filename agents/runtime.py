@@ -366,7 +366,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.flags = (self.flags | FLAG_FORMATION_PAUSED) if paused else \
             (self.flags & ~FLAG_FORMATION_PAUSED)
         self.scale = degrade_scale(oldest, self.loop_dt, self.period)
-        op, keys, op_age = self._others(now_m)
+        op, keys, op_age, op_vel = self._others(now_m)
         pos = tel.pos_enu_m[None, :]
         capped = self.speed_cap < self.stale_guard.speed_bound_m_s  # as of the last period
         # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
@@ -393,7 +393,7 @@ class AgentRuntime(FleetCommands, Landing):
                                self._seen_self(tel, now_m), op, keys,
                                self.key_of[self.agent_id],
                                0.0 if (paused or self.static) else self.scale,
-                               tel.pos_enu_m, op_age, self.loop_dt)
+                               tel.pos_enu_m, op_age, self.loop_dt, tel.vel_enu_m_s, op_vel)
 
     def _seen_self(self, tel, now_m: float) -> np.ndarray:
         """Our position as avoidance judges it: where our velocity takes us over the age of
@@ -412,7 +412,7 @@ class AgentRuntime(FleetCommands, Landing):
         age = now_m - sampled[mine]
         keys = np.array([self.key_of.get(a, -2) for a in ids[mine].tolist()], np.int64)
         return (pos[mine] + (self.params.lookahead_s + np.minimum(age, SILENT_DRIFT_S))[:, None]
-                * vel[mine], keys, age)
+                * vel[mine], keys, age, vel[mine])
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:

@@ -114,7 +114,9 @@ def main() -> None:
     for scheme in args.avoidance:
         cfg = with_avoidance(load(ROOT / "configs/paper_predefined.yaml"), scheme)
         paper[scheme] = min(_timed(lambda cfg=cfg: simulate(cfg)) for _ in range(3))
-        live[scheme] = _live_period_us(cfg)
+        # the live agents fly the live config (its lag margin, for the barriers, included)
+        live[scheme] = _live_period_us(
+            with_avoidance(load(ROOT / "configs/paper_predefined_live.yaml"), scheme))
         print(f"{scheme}: paper run (7 agents, 8 s, dt 1 ms, 1 kHz control): "
               f"{paper[scheme]:.3f} s wall (best of 3; target < 0.5 s); one live agent's "
               f"controller (N = 1, 6 beacons, 5 columns): {live[scheme]:.1f} µs per period "
@@ -147,9 +149,12 @@ def _live_period_us(cfg) -> float:
     keys = shapes.k + np.arange(1, q.shape[0])[None]
     ctrl = latch_start(ControllerState.initial(1), consensus_error(me, nb, wt))
 
+    # the velocities the beacons carry, for the barriers' lag margin (`lookahead_s`)
+    lag = (np.full((1, 3), 0.5), np.full(other.shape, -0.3)) if p.lag_s > 0.0 else ()
+
     def period(t: float) -> None:
         nonlocal ctrl
-        chosen = att.attend(q[:1], other, ok, keys, np.array([shapes.k]))
+        chosen = att.attend(q[:1], other, ok, keys, np.array([shapes.k]), *lag)
         ctrl, _ = control_step(p, ctrl, t, me, nb, wt, chosen)
 
     runs = []

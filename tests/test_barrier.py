@@ -249,3 +249,62 @@ def test_gcs_check_warns_when_sensing_ends_inside_a_barrier() -> None:
     both = notes(avoidance="barrier", sensing_range_m=0.4, security_distance_m=0.5)
     assert len(both) == 2
     assert notes(avoidance="seed", sensing_range_m=0.4, security_distance_m=0.5) == []
+
+
+def _lagged_duel(lag_s: float) -> dict:
+    """Two agents swapping through a column on PX4's measured velocity response (~0.5 s of
+    lag), at 25 Hz and 3 m/s: the barrier as the ideal integrator's argument gives it is
+    reached too late."""
+    cfg = parse({
+        "version": 1, "fleet": {"name": "lagged"},
+        "agents": [{"id": 1, "start_enu_m": [-4, 0.05, 2], "offset_enu_m": [-2.5, 0, 0]},
+                   {"id": 2, "start_enu_m": [4, -0.05, 2], "offset_enu_m": [2.5, 0, 0]}],
+        "graph": {"edges": [[1, 2]]},
+        "control": {"law": "predefined", "predefined": {"k_f": 4.0, "tf_s": 4.0},
+                    "avoidance": "barrier", "lambda": 2.0, "security_distance_m": 0.5,
+                    "lookahead_s": lag_s, "rate_hz": 25.0,
+                    "velocity_limits": {"max_speed_m_s": 3.0}},
+        "obstacles": [{"type": "column", "center_xy_m": [0.0, 0.0], "radius_m": 0.2}],
+        "simulation": {"dt_s": 0.005, "duration_s": 8.0, "dynamics": "px4"},
+    })
+    r = simulate(cfg)
+    return {"closest": float(np.linalg.norm(r.q[:, 0] - r.q[:, 1], axis=1).min()),
+            "column": float(np.linalg.norm(r.q[:, :, :2], axis=2).min()) - 0.2}
+
+
+def test_the_lag_margin_keeps_a_lagging_vehicle_out_of_a_column() -> None:
+    """Without the lag margin a PX4-like vehicle runs on past the barrier into the column
+    (its body, 0.25 m, overlaps the surface); judging each barrier nearer by 0.3 s of its
+    closing speed (`control.lookahead_s`, the live configs' value) keeps it and the other
+    agent clear."""
+    late = _lagged_duel(0.0)
+    assert late["column"] < 0.25, late  # the failure the margin is for
+    kept = _lagged_duel(0.3)
+    assert kept["column"] > 0.3 and kept["closest"] > 0.75, kept
+
+
+def test_the_lag_margin_only_tightens_and_counts_closing_speed_alone() -> None:
+    """h − τ max(0, −ḣ): an agent closing on a column at 2 m/s sees it 0.6 m nearer with
+    τ = 0.3 s, one moving away or along it sees it where it is; two agents closing at 1 m/s
+    each see each other nearer by τ times their relative closing rate; at rest nothing moves."""
+    obstacles = ObstacleSet([column((0.0, 0.0), 0.2)])
+    p = _params()
+    plain = Barriers(obstacles, p.security_m, p.semi_axes_m, p.agent_security,
+                     p.sensing_range_m)
+    lagged = Barriers(obstacles, p.security_m, p.semi_axes_m, p.agent_security,
+                      p.sensing_range_m, lag_s=0.3)
+    pos = np.array([[1.2, 0.0, 2.0], [2.6, 0.0, 2.0]])  # agent 0 1.0 m off the surface
+    base = plain.attend_all(pos)
+    for vel, col_gain in (([[-2.0, 0.0, 0.0], [0.0, 0.0, 0.0]], 0.6),   # at the column
+                          ([[2.0, 0.0, 0.0], [2.0, 0.0, 0.0]], 0.0),    # away, together
+                          ([[0.0, 2.0, 0.0], [0.0, 2.0, 0.0]], 0.0),    # along it
+                          ([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], 0.0)):   # at rest
+        got = lagged.attend_all(pos, np.array(vel))
+        assert (got.h <= base.h + 1e-12).all()
+        assert got.h[0, 0] == pytest.approx(base.h[0, 0] - col_gain)
+        np.testing.assert_array_equal(got.grad, base.grad)
+    closing = lagged.attend_all(pos, np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]))
+    k = obstacles.k
+    rate = float(base.grad[0, k + 1] @ np.array([2.0, 0.0, 0.0]))  # ḣ = ∇h·(v_0 − v_1) < 0
+    assert rate < 0 and closing.h[0, k + 1] == pytest.approx(base.h[0, k + 1] + 0.3 * rate)
+    assert closing.h[1, k] == pytest.approx(base.h[1, k] + 0.3 * rate)  # the same pair

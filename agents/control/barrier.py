@@ -57,28 +57,35 @@ class Barriers:
 
     def __init__(self, obstacles: ObstacleSet, security_m: float,
                  semi_axes_m: tuple[float, float, float], agent_security: float,
-                 sensing_range_m: float):
+                 sensing_range_m: float, lag_s: float = 0.0):
         self.obstacles = obstacles
+        self.lag_s = float(lag_s)
         self.security_m = float(security_m)
         a, b, c = semi_axes_m
         self._e = np.array([1.0 / a**2, 1.0 / b**2, 1.0 / c**2])
         self._agent_edge = float(np.sqrt(1.0 + agent_security**2))
         self.sensing_range_m = float(sensing_range_m)
 
-    def attend_all(self, pos_enu_m: FloatArray) -> Constraints:
-        """Every agent of pos (N,3) senses every other (agent i has key K + i)."""
+    def attend_all(self, pos_enu_m: FloatArray, vel: FloatArray | None = None) -> Constraints:
+        """Every agent of pos (N,3) senses every other (agent i has key K + i); `vel` (N,3),
+        the velocities the vehicles report, for the lag margin (`lag_s`)."""
         n = pos_enu_m.shape[0]
         keys = np.broadcast_to(self.obstacles.k + np.arange(n, dtype=np.int64), (n, n))
         return self._build(pos_enu_m, pos_enu_m[None], ~np.eye(n, dtype=bool), keys,
-                           self.obstacles.k + np.arange(n, dtype=np.int64))
+                           self.obstacles.k + np.arange(n, dtype=np.int64),
+                           vel, None if vel is None else vel[None])
 
     def attend(self, pos_enu_m: FloatArray, other_pos_enu_m: FloatArray,
                other_valid: NDArray[np.bool_], other_key: NDArray[np.int64],
-               self_key: NDArray[np.int64]) -> Constraints:
-        """pos (N,3), other (N,M,3) or (1,M,3) with valid (N,M) and keys (N,M)."""
-        return self._build(pos_enu_m, other_pos_enu_m, other_valid, other_key, self_key)
+               self_key: NDArray[np.int64], vel: FloatArray | None = None,
+               other_vel: FloatArray | None = None) -> Constraints:
+        """pos (N,3), other (N,M,3) or (1,M,3) with valid (N,M) and keys (N,M); vel (N,3) and
+        other_vel like other: the reported velocities, for the lag margin (`lag_s`)."""
+        return self._build(pos_enu_m, other_pos_enu_m, other_valid, other_key, self_key,
+                           vel, other_vel)
 
-    def _build(self, pos, other, valid, other_key, self_key) -> Constraints:
+    def _build(self, pos, other, valid, other_key, self_key, vel=None, other_vel=None
+               ) -> Constraints:
         n, k = pos.shape[0], self.obstacles.k
         m = other.shape[1]
         rng = self.sensing_range_m
@@ -102,6 +109,17 @@ class Barriers:
         top_a = rng * r_e / np.sqrt(np.maximum(dist2, 1e-300)) - self._agent_edge
         grad = np.concatenate([normal, ed / r_e[..., None]], axis=1)
         h = np.concatenate([h_f, h_a], axis=1)
+        if self.lag_s > 0.0 and vel is not None:
+            # a vehicle that follows its command with a lag τ runs on at the velocity it has
+            # for about τ: each barrier is judged nearer by τ times the rate at which that
+            # velocity closes it (nothing for one it opens). h only shrinks, so every
+            # constraint is at least as strict as without; continuous in the velocities
+            rel = np.concatenate([np.broadcast_to(vel[:, None, :], (n, k, 3)),
+                                  vel[:, None, :] - (other_vel if other_vel is not None
+                                                     else np.zeros_like(other))], axis=1)
+            closing = np.maximum(0.0, -(grad * rel).sum(axis=2))
+            # a velocity that is not finite (bad telemetry) adds no margin, and no NaN
+            h = h - self.lag_s * np.where(np.isfinite(closing), closing, 0.0)
         share = np.concatenate([np.ones(k), np.full(m, 0.5)])
         reach = np.concatenate([np.full(k, self.security_m), np.full(m, self._agent_edge)])
         keys = np.concatenate([np.broadcast_to(np.arange(k, dtype=np.int64), (n, k)),
@@ -291,6 +309,8 @@ def sensing_for(obstacles: ObstacleSet, params):
     attended obstacle (`tasks.Attention`) or every barrier (`Barriers`)."""
     from agents.control.tasks import Attention
 
-    kind = Barriers if params.avoidance == "barrier" else Attention
-    return kind(obstacles, params.security_m, params.semi_axes_m, params.agent_security,
-                params.sensing_range_m)
+    if params.avoidance == "barrier":
+        return Barriers(obstacles, params.security_m, params.semi_axes_m, params.agent_security,
+                        params.sensing_range_m, params.lag_s)
+    return Attention(obstacles, params.security_m, params.semi_axes_m, params.agent_security,
+                     params.sensing_range_m)

@@ -57,6 +57,7 @@ class ControlParams:
     one_sided: bool  # avoidance only ever adds separation (not the seed's)
     lookahead_s: float  # obstacles judged at the positions this far ahead (0: the seed)
     avoidance: str = "seed"  # "seed" | "one_sided" | "barrier" (agents.control.barrier)
+    lag_s: float = 0.0  # the barriers' lag margin: τ of the vehicle's velocity response
 
 
 class ControllerState(NamedTuple):
