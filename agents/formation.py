@@ -147,7 +147,7 @@ class FormationInputs(NamedTuple):
     other_ages: np.ndarray  # (M,) s, the age of each of `others`' data
     loop_dt: float  # s since the agent's last period
     vel: np.ndarray  # (3,) own velocity as the vehicle reports it (the barriers' lag margin)
-    other_vel: np.ndarray  # (M,3) the velocities `others`' beacons carry
+    other_vel: np.ndarray  # (M,3) `others`' velocities as their beacons carry them (0 silent)
 
 
 def solve_formation(agents: list[AgentRuntime]) -> None:
@@ -175,7 +175,7 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         qv = np.array([i.qv for i in ins])
         seen = np.array([i.seen for i in ins])
         lead = group[0]
-        lag = (np.array([i.vel for i in ins]), ov) if lead.params.lag_s > 0.0 else ()
+        lag = (np.array([i.vel for i in ins]), ov) if lead.params.barrier_lag_s > 0.0 else ()
         chosen = lead.attention.attend(seen, op, ok, keys,
                                        np.array([i.self_key for i in ins], np.int64), *lag)
         gate = np.array([i.gate for i in ins])

@@ -406,13 +406,15 @@ class AgentRuntime(FleetCommands, Landing):
         """Every other agent ever heard, as an obstacle: fresh or silent, in any lifecycle
         state. Each is carried on by its velocity over its data's age (at most
         SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead. From the bus's
-        `snapshot` (a host builds it once per period for all its agents)."""
+        `snapshot` (a host builds it once per period for all its agents). Also their
+        velocities, for the barriers' lag margin: 0 for one silent longer than that."""
         ids, pos, vel, sampled = self.bus.snapshot()
         mine = ids != self.agent_id
         age = now_m - sampled[mine]
         keys = np.array([self.key_of.get(a, -2) for a in ids[mine].tolist()], np.int64)
+        v = vel[mine]
         return (pos[mine] + (self.params.lookahead_s + np.minimum(age, SILENT_DRIFT_S))[:, None]
-                * vel[mine], keys, age, vel[mine])
+                * v, keys, age, np.where((age > SILENT_DRIFT_S)[:, None], 0.0, v))
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:

@@ -157,7 +157,7 @@ def candidates_for(pos: FloatArray, attention: Attention, params, keys: NDArray[
     fleets: every agent senses every other; large ones: the NEARBY_K nearest (k-d tree)."""
     if params.lookahead_s > 0.0 and vel is not None:
         pos = pos + params.lookahead_s * vel
-    lag = params.lag_s > 0.0 and vel is not None  # the barriers' lag margin
+    lag = params.barrier_lag_s > 0.0 and vel is not None  # the barriers' lag margin
     if pos.shape[0] <= ALL_PAIRS_MAX_N:
         return attention.attend_all(pos, vel) if lag else attention.attend_all(pos)
     n_fixed = attention.obstacles.k
@@ -246,7 +246,7 @@ def simulate(
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
             qv = pos + offsets
             vel = None
-            if params.lookahead_s > 0.0 or params.lag_s > 0.0:  # as the vehicles report it
+            if params.lookahead_s > 0.0 or params.barrier_lag_s > 0.0:  # as vehicles report
                 vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
             cand = candidates_for(pos, attention, params, keys, vel)
             ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
@@ -298,7 +298,10 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     off = ~np.eye(n, dtype=bool)
     other = others[off].reshape(n, n - 1, 3)
     okeys = (attention.obstacles.k + np.broadcast_to(keys, (n, n)))[off].reshape(n, n - 1)
-    lag = (vel, v_seen[off].reshape(n, n - 1, 3)) if params.lag_s > 0.0 else ()
+    lag = ()
+    if params.barrier_lag_s > 0.0:  # a silent agent's vehicle holds: no closing speed
+        v_lag = np.where((age > SILENT_DRIFT_S)[..., None], 0.0, v_seen)
+        lag = (vel, v_lag[off].reshape(n, n - 1, 3))
     chosen = attention.attend(seen_self, other, np.ones((n, n - 1), bool), okeys,
                               attention.obstacles.k + keys, *lag)
     gate = None

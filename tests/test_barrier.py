@@ -308,3 +308,35 @@ def test_the_lag_margin_only_tightens_and_counts_closing_speed_alone() -> None:
     rate = float(base.grad[0, k + 1] @ np.array([2.0, 0.0, 0.0]))  # ḣ = ∇h·(v_0 − v_1) < 0
     assert rate < 0 and closing.h[0, k + 1] == pytest.approx(base.h[0, k + 1] + 0.3 * rate)
     assert closing.h[1, k] == pytest.approx(base.h[1, k] + 0.3 * rate)  # the same pair
+
+
+def test_the_lag_margin_in_every_shape_the_callers_use() -> None:
+    """`attend` with per-row others (N,M,3) gives what `attend_all` gives for the same fleet;
+    others without velocities count as at rest; no fixed obstacles (K = 0) works; a velocity
+    that is not finite adds no margin and no NaN."""
+    p = _params()
+    pos = np.array([[0.0, 0.0, 2.0], [1.8, 0.3, 2.0], [0.5, 2.0, 2.4]])
+    vel = np.array([[1.0, 0.2, 0.0], [-1.0, 0.0, 0.1], [0.0, -0.8, 0.0]])
+    for shapes in ([column((0.9, -1.2), 0.2)], []):
+        sense = Barriers(ObstacleSet(shapes), p.security_m, p.semi_axes_m, p.agent_security,
+                         p.sensing_range_m, lag_s=0.3)
+        k = sense.obstacles.k
+        full = sense.attend_all(pos, vel)
+        idx = np.array([[j for j in range(3) if j != i] for i in range(3)])
+        rows = sense.attend(pos, pos[idx], np.ones((3, 2), bool), k + idx, k + np.arange(3),
+                            vel, vel[idx])
+        for i in range(3):
+            np.testing.assert_allclose(rows.h[i, :k], full.h[i, :k])
+            np.testing.assert_allclose(rows.h[i, k:], full.h[i, k + idx[i]])
+        at_rest = sense.attend(pos, pos[idx], np.ones((3, 2), bool), k + idx, k + np.arange(3),
+                               vel, np.zeros((3, 2, 3)))
+        no_vel = sense.attend(pos, pos[idx], np.ones((3, 2), bool), k + idx, k + np.arange(3),
+                              vel)
+        np.testing.assert_array_equal(no_vel.h, at_rest.h)
+        bad = vel.copy()
+        bad[0] = [np.nan, np.inf, 0.0]
+        got = sense.attend_all(pos, bad)
+        plain = sense.attend_all(pos)
+        assert not np.isnan(got.h).any()
+        np.testing.assert_array_equal(np.isinf(got.h), np.isinf(plain.h))
+        np.testing.assert_array_equal(got.h[0, :k], plain.h[0, :k])

@@ -114,11 +114,12 @@ class Barriers:
             # for about τ: each barrier is judged nearer by τ times the rate at which that
             # velocity closes it (nothing for one it opens). h only shrinks, so every
             # constraint is at least as strict as without; continuous in the velocities
-            rel = np.concatenate([np.broadcast_to(vel[:, None, :], (n, k, 3)),
-                                  vel[:, None, :] - (other_vel if other_vel is not None
-                                                     else np.zeros_like(other))], axis=1)
-            closing = np.maximum(0.0, -(grad * rel).sum(axis=2))
             # a velocity that is not finite (bad telemetry) adds no margin, and no NaN
+            with np.errstate(invalid="ignore"):
+                rel = np.concatenate([np.broadcast_to(vel[:, None, :], (n, k, 3)),
+                                      vel[:, None, :] - (other_vel if other_vel is not None
+                                                         else np.zeros_like(other))], axis=1)
+                closing = np.maximum(0.0, -(grad * rel).sum(axis=2))
             h = h - self.lag_s * np.where(np.isfinite(closing), closing, 0.0)
         share = np.concatenate([np.ones(k), np.full(m, 0.5)])
         reach = np.concatenate([np.full(k, self.security_m), np.full(m, self._agent_edge)])

@@ -59,6 +59,11 @@ class ControlParams:
     avoidance: str = "seed"  # "seed" | "one_sided" | "barrier" (agents.control.barrier)
     lag_s: float = 0.0  # the barriers' lag margin: τ of the vehicle's velocity response
 
+    @property
+    def barrier_lag_s(self) -> float:
+        """The lag margin the sensing takes velocities for: only the barriers have one."""
+        return self.lag_s if self.avoidance == "barrier" else 0.0
+
 
 class ControllerState(NamedTuple):
     e_v0: FloatArray  # (N,3) latched at t0 (predefined law)
