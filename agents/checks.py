@@ -243,8 +243,34 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
                 f"{c.predefined.k_f * n * period:.2f} ≥ 2 at {c.rate_hz:g} Hz: such a draw is "
                 f"unstable; keep k_f < {2.0 / (n * period):.1f}")
     if c.avoidance == "barrier":
-        notes += _barrier_reach_notes(c)
+        notes += _barrier_reach_notes(c) + _blocked_slot_notes(cfg)
     return notes
+
+
+def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
+    """With the barriers, the slots of the formation around its consensus point from the
+    config's own starts (the law keeps it) that lie within an obstacle's security distance: the
+    barrier holds R strictly, so the formation can rest short of its shape there."""
+    from agents.assemble import obstacle_shapes
+    from agents.control.obstacles import ObstacleSet
+
+    shapes = obstacle_shapes(cfg)
+    if not shapes:
+        return []
+    offsets = cfg.offsets_enu_m()
+    slots = virtual_positions(cfg.starts_enu_m(), offsets).mean(axis=0) - offsets
+    signed, _ = ObstacleSet(shapes).query(slots)
+    nearest, dist = signed.argmin(axis=1), signed.min(axis=1)
+    r = cfg.control.security_distance_m
+    inside = [i for i in range(len(slots)) if dist[i] < r]
+    if not inside:
+        return []
+    names = [cfg.obstacles[nearest[i]].name or f"obstacle {nearest[i] + 1}" for i in inside]
+    said = ", ".join(f"agent {cfg.ids[i]} {dist[i]:.2f} m from {nm}"
+                     for i, nm in zip(inside, names, strict=True))
+    return [f"control.security_distance_m: around the consensus point of the config's starts, "
+            f"slots lie inside R = {r:g} m ({said}); the barrier holds R strictly, so the "
+            "formation may rest short of its shape (docs/barrier.md)"]
 
 
 def _barrier_reach_notes(c) -> list[str]:

@@ -8,6 +8,8 @@ from itertools import combinations
 
 import numpy as np
 import pytest
+import yaml
+from conftest import CONFIGS
 
 from agents.assemble import control_params
 from agents.config import parse
@@ -340,3 +342,24 @@ def test_the_lag_margin_in_every_shape_the_callers_use() -> None:
         assert not np.isnan(got.h).any()
         np.testing.assert_array_equal(np.isinf(got.h), np.isinf(plain.h))
         np.testing.assert_array_equal(got.h[0, :k], plain.h[0, :k])
+
+
+def test_gcs_check_names_the_slots_the_config_s_own_start_puts_inside_r() -> None:
+    """The law keeps the consensus point of the starts; a slot there within an obstacle's
+    security distance is one the barrier holds its agent off (the seed's own Section 4.2
+    start has agent 2's slot 0.40 m from o2's surface). With the barriers `gcs check` says
+    which; a smaller R that clears them, or the seed's scheme, says nothing."""
+    from agents.checks import feasibility_report
+
+    data = yaml.safe_load((CONFIGS / "paper_predefined_live.yaml").read_text())
+
+    def notes(**control) -> list[str]:
+        d = {**data, "control": {**data["control"], **control}}
+        return [n for n in feasibility_report(parse(d)) if "slots lie inside R" in n]
+
+    (said,) = notes(avoidance="barrier")
+    for agent, gap in ((2, "0.40"), (6, "0.98"), (7, "0.98")):
+        assert f"agent {agent} {gap} m from o2" in said, said
+    assert "agent 1 " not in said and "agent 5 " not in said
+    assert notes(avoidance="barrier", security_distance_m=0.3) == []
+    assert notes(avoidance="seed") == []
