@@ -414,10 +414,11 @@ def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_pa
     """`control.avoidance: barrier` (issue 13) in the live agents, with the lag margin of the
     config's `lookahead_s` (0.3 s): the seed's scenario (paper_predefined_live.yaml) on the
     mock, judged from the vehicles' own tlogs: no two bodies and no body and column ever touch,
-    no vehicle leaves OFFBOARD. R = 0.95 m instead of the config's 1.0, where the slots of
-    agents 6 and 7 lie 0.98 m from o2's surface, inside R, which the barrier holds strictly.
-    Even at 0.95 m the formation can come to rest short of its shape with slots inside R
-    (docs/barrier.md: a consensus point the barriers' motion moved; `gcs sim` forms at 30.1 s,
+    no vehicle leaves OFFBOARD. Around the consensus point of the starts, agent 2's slot lies
+    0.40 m from o2's surface and those of agents 3, 6 and 7 0.97–0.98 m: inside the config's
+    R = 1.0 m, which the barrier holds strictly; the formation forms only where avoidance on
+    the way moves that point off them. At R = 0.95 m it most often does, but it can come to
+    rest short of its shape with slots inside R (docs/barrier.md; `gcs sim` forms at 30.1 s,
     live 32.7 s on a quiet machine, but a fully loaded CI run rested 0.31 m short): the launch
     then ends with "no formation", which is accepted here only as that documented rest. What
     is held is safety, and a flight that either forms or rests on blocked slots."""
