@@ -247,27 +247,35 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
     return notes
 
 
-def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
-    """With the barriers, the slots of the formation around its consensus point from the
-    config's own starts (the law keeps it) that lie within an obstacle's security distance: the
-    barrier holds R strictly, so the formation can rest short of its shape there."""
+def blocked_slots(cfg: FleetConfig, qv: np.ndarray, shapes: list | None = None
+                  ) -> list[tuple[int, int, float]]:
+    """The slots of the formation around the consensus point of virtual positions qv (N,3)
+    (its mean; the law keeps it) that lie within an obstacle's security distance R, as
+    (agent index, nearest obstacle index, distance from its surface): an agent can reach such
+    a slot only by crossing R, which the barriers never do. `shapes`: the obstacles' shapes
+    (`agents.assemble.obstacle_shapes`), when the caller has them."""
     from agents.assemble import obstacle_shapes
     from agents.control.obstacles import ObstacleSet
 
-    shapes = obstacle_shapes(cfg)
+    shapes = obstacle_shapes(cfg) if shapes is None else shapes
     if not shapes:
         return []
     offsets = cfg.offsets_enu_m()
-    slots = virtual_positions(cfg.starts_enu_m(), offsets).mean(axis=0) - offsets
-    signed, _ = ObstacleSet(shapes).query(slots)
+    signed, _ = ObstacleSet(shapes).query(qv.mean(axis=0) - offsets)
     nearest, dist = signed.argmin(axis=1), signed.min(axis=1)
     r = cfg.control.security_distance_m
-    inside = [i for i in range(len(slots)) if dist[i] < r]
+    return [(i, int(nearest[i]), float(dist[i])) for i in range(len(offsets)) if dist[i] < r]
+
+
+def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
+    """With the barriers, the slots the config's own starts block (`blocked_slots`): the
+    barrier holds R strictly, so the formation can rest short of its shape there."""
+    inside = blocked_slots(cfg, virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m()))
     if not inside:
         return []
-    names = [cfg.obstacles[nearest[i]].name or f"obstacle {nearest[i] + 1}" for i in inside]
-    said = ", ".join(f"agent {cfg.ids[i]} {dist[i]:.2f} m from {nm}"
-                     for i, nm in zip(inside, names, strict=True))
+    r = cfg.control.security_distance_m
+    said = ", ".join(f"agent {cfg.ids[i]} {dist:.2f} m from "
+                     f"{cfg.obstacles[k].name or f'obstacle {k + 1}'}" for i, k, dist in inside)
     return [f"control.security_distance_m: around the consensus point of the config's starts, "
             f"slots lie inside R = {r:g} m ({said}); the barrier holds R strictly, so the "
             "formation may rest short of its shape (docs/barrier.md)"]

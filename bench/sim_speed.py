@@ -150,7 +150,7 @@ def _live_period_us(cfg) -> float:
     ctrl = latch_start(ControllerState.initial(1), consensus_error(me, nb, wt))
 
     # the velocities the beacons carry, for the barriers' lag margin (`lookahead_s`)
-    lag = (np.full((1, 3), 0.5), np.full(other.shape, -0.3)) if p.lag_s > 0.0 else ()
+    lag = (np.full((1, 3), 0.5), np.full(other.shape, -0.3)) if p.barrier_lag_s > 0.0 else ()
 
     def period(t: float) -> None:
         nonlocal ctrl

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from agents.assemble import obstacle_shapes
+from agents.checks import blocked_slots as slots_inside_r
 from agents.config import FleetConfig
-from agents.control.obstacles import ObstacleSet
 from gcs.metrics import formation_error, run_metrics
 from gcs.sim import SimResult, Stress, random_graph, random_starts, simulate
 
@@ -51,16 +51,11 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
 
 
 def blocked_slots(cfg: FleetConfig, r: SimResult, shapes: list | None = None) -> int:
-    """How many agents' slots, at the end of a run (its consensus point − v_i), lie within the
-    security distance R of an obstacle: there an agent can only come in by crossing R (the
-    seed's scheme sometimes does, the barriers never), so such a run most often misses the
-    tolerance without colliding or stalling."""
-    shapes = obstacle_shapes(cfg) if shapes is None else shapes
-    if not shapes:
-        return 0
-    slots = r.q_v[-1].mean(axis=0) - r.offsets
-    signed, _ = ObstacleSet(shapes).query(slots)
-    return int(np.count_nonzero((signed < cfg.control.security_distance_m).any(axis=1)))
+    """How many agents' slots, at the end of a run, lie within the security distance R of an
+    obstacle (`agents.checks.blocked_slots`): there an agent can only come in by crossing R
+    (the seed's scheme sometimes does, the barriers never), so such a run most often misses
+    the tolerance without colliding or stalling."""
+    return len(slots_inside_r(cfg, r.q_v[-1], shapes))
 
 
 def write_json(obj: Any, path: Path) -> None:

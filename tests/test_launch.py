@@ -17,9 +17,8 @@ import pytest
 import yaml
 from conftest import CONFIGS, ROOT
 
-from agents.assemble import obstacle_shapes
+from agents.checks import blocked_slots
 from agents.config import load
-from agents.control.obstacles import ObstacleSet
 
 pytestmark = pytest.mark.slow
 
@@ -436,9 +435,7 @@ def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_pa
         assert "no formation within" in (out / "result.txt").read_text(), p.stderr[-3000:]
         assert m["formation_error_final_m"] < 0.5, m["formation_error_final_m"]
         tr = np.load(out / "trajectory.npz")
-        slots = (tr["q"][-1] + tr["offsets"]).mean(axis=0) - tr["offsets"]
-        signed, _ = ObstacleSet(obstacle_shapes(cfg)).query(slots)
-        assert (signed.min(axis=1) < cfg.control.security_distance_m).any(), signed.min(axis=1)
+        assert blocked_slots(cfg, tr["q"][-1] + tr["offsets"]), tr["q"][-1]
     else:
         assert m["convergence_time_s"] is not None
     assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()  # what flew

@@ -113,8 +113,8 @@ class Barriers:
             # a vehicle that follows its command with a lag τ runs on at the velocity it has
             # for about τ: each barrier is judged nearer by τ times the rate at which that
             # velocity closes it (nothing for one it opens). h only shrinks, so every
-            # constraint is at least as strict as without; continuous in the velocities
-            # a velocity that is not finite (bad telemetry) adds no margin, and no NaN
+            # constraint is at least as strict as without; continuous in the velocities. A
+            # velocity that is not finite (bad telemetry) adds no margin, and no NaN
             with np.errstate(invalid="ignore"):
                 rel = np.concatenate([np.broadcast_to(vel[:, None, :], (n, k, 3)),
                                       vel[:, None, :] - (other_vel if other_vel is not None
