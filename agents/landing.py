@@ -69,10 +69,11 @@ class Landing:
             d = pos[:2] - b.pos_enu_m[:2]
             dist = float(np.hypot(*d))
             if b.pos_enu_m[2] < pos[2] and dist < r:
-                if dist < 1e-3:  # right above: a direction of its own, by id
-                    ang = 2.399963 * self.agent_id  # the golden angle
-                    d, dist = np.array([math.cos(ang), math.sin(ang)]), 1.0
+                if dist < 1e-3:  # right above: a direction of its own, by id, clear of
+                    d, dist = self._aside_direction(pos), 1.0  # the obstacles
                 push += d / dist * (r - dist)
+        if push.any():
+            push = self._keep_off_obstacles(pos, push)
         if not push.any():
             log.info("agent %d: clear of the drones below: landing", self.agent_id)
             self._land_now()
@@ -87,6 +88,50 @@ class Landing:
         lim = self.cfg.runtime.goto_speed_m_s
         speed = float(np.linalg.norm(u))
         self._stream(u * (lim / speed) if speed > lim else u, tel, now_m)
+
+    def _aside_direction(self, pos: np.ndarray) -> np.ndarray:
+        """Right above another drone: the direction to step aside in, its own by id (the
+        golden angle, so that stacked drones part), turned in eighths of a turn to the first
+        whose side-step ends clear of every obstacle's security distance (or, if none does,
+        the one that ends furthest from them)."""
+        base = 2.399963 * self.agent_id
+        best, best_clear = None, -math.inf
+        step = self.land_clearance_m
+        for k in range(8):
+            ang = base + k * math.pi / 4.0
+            d = np.array([math.cos(ang), math.sin(ang)])
+            if not self.obstacles.k:
+                return d
+            end = np.array([pos[0] + step * d[0], pos[1] + step * d[1], pos[2]])
+            clear = float(self.obstacles.query(end[None])[0].min())
+            if clear >= self.cfg.control.security_distance_m:
+                return d
+            if clear > best_clear:
+                best, best_clear = d, clear
+        return best
+
+    def _keep_off_obstacles(self, pos: np.ndarray, push: np.ndarray) -> np.ndarray:
+        """The side-step with its part into any obstacle nearer than its security distance
+        (plus the step's own clearance) taken out: a drone stepping aside never steps into a
+        column."""
+        if not self.obstacles.k:
+            return push
+        signed, normal = self.obstacles.query(pos[None])
+        reach = self.cfg.control.security_distance_m + self.land_clearance_m
+        for s_k, n_k in zip(signed[0].tolist(), normal[0], strict=True):
+            n_xy = n_k[:2]
+            nn = float(np.hypot(*n_xy))
+            if s_k >= reach or nn < 1e-9:
+                continue
+            n_xy = n_xy / nn
+            into = float(push @ n_xy)
+            if into < 0.0:  # towards the obstacle: drop that part
+                size = float(np.hypot(*push))
+                push = push - into * n_xy
+                if float(np.hypot(*push)) < 1e-3 * max(size, 1e-9):  # straight at it: along
+                    side = 1.0 if self.agent_id % 2 else -1.0  # it instead, a side by id
+                    push = side * size * np.array([-n_xy[1], n_xy[0]])
+        return push
 
     def begin_exit(self) -> None:
         """Stopping (SIGTERM/SIGINT, the launcher gone): leave the vehicle in
