@@ -18,6 +18,7 @@ from agents.control import obstacles as geo
 from agents.control.controller import ControlParams
 from agents.control.graph import Csr, adjacency, csr
 from agents.control.limits import VelocityLimits
+from agents.control.tracking import Response, TrackingLaw
 
 if TYPE_CHECKING:
     import scipy.sparse as sp
@@ -41,7 +42,7 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         law=c.law,
         k=c.finite.k,
         k_f=c.predefined.k_f,
-        tf_s=c.predefined.tf_s,
+        tf_s=c.tf_s if c.tf_s is not None else c.predefined.tf_s,
         lam=c.lambda_,
         security_m=c.security_distance_m,
         agent_security=e.security,
@@ -57,7 +58,45 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         avoidance=c.scheme,
         # the barriers meet the lag by judging each barrier nearer by lag × its closing speed
         lag_s=c.lookahead_s if c.scheme == "barrier" else 0.0,
+        tracking=tracking_law(cfg) if c.law == "tracking" else None,
     )
+
+
+def response(cfg: FleetConfig) -> Response:
+    """The vehicles' velocity response as the config gives it (`vehicles.response`)."""
+    return Response(**cfg.vehicles.response.model_dump())
+
+
+PLAN_PAIR_MARGIN = 0.25  # on √(dᵀEd), beyond the avoidance boundary √(1 + R_a²)
+PLAN_OBSTACLE_MARGIN_M = 0.2  # beyond the security distance R
+PLAN_Z_FLOOR_M = 0.5  # planned detours stay above this height
+
+
+def tracking_reference(cfg: FleetConfig, qv0: np.ndarray, shapes: list | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Law tracking: (the consensus point c (3,), the planned detours b (N,3)) of the fleet
+    whose virtual positions at t0 are qv0 (N,3), in the config's agent order. Every agent
+    computes the same from the same agreed qv0."""
+    from agents.control.plan import clear_point, plan_detours
+    from agents.control.tracking import agreed_point
+
+    c = agreed_point(qv0)
+    off = cfg.offsets_enu_m()
+    if not cfg.control.tracking.plan_detours:
+        return c, np.zeros_like(off)
+    shapes = obstacle_shapes(cfg) if shapes is None else shapes
+    level = cfg.control.security_distance_m + PLAN_OBSTACLE_MARGIN_M
+    c = clear_point(c, off, shapes, level, PLAN_Z_FLOOR_M)
+    e = cfg.control.agent_ellipsoid
+    b = plan_detours(np.asarray(qv0) - off, c[None] - off, (e.a_m, e.b_m, e.c_m),
+                     float(np.sqrt(1.0 + e.security**2)) + PLAN_PAIR_MARGIN, shapes, level,
+                     PLAN_Z_FLOOR_M)
+    return c, b
+
+
+def tracking_law(cfg: FleetConfig) -> TrackingLaw:
+    t = cfg.control.tracking
+    return TrackingLaw(response(cfg), t.tf_s, t.k_p, 0.5 / cfg.control.rate_hz)
 
 
 def obstacle_shape(ob) -> geo.Sphere | geo.Extrusion:

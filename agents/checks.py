@@ -63,6 +63,14 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             desc = " | ".join(",".join(map(str, v)) for v in groups.values())
             out.append(("graph.edges", f"the graph is not connected: components {desc}"))
 
+    if cfg.control.law == "tracking":
+        for i, a in enumerate(cfg.agents):
+            if a.static:
+                out.append((f"agents[{i}].static", "law tracking has no static agents (its "
+                            "consensus point is the mean of every agent's start; use the "
+                            "predefined or finite law for the seed's Section 5)"))
+                break
+
     # formation slots: pairs closer than the agents' safety ellipsoid (or touching bodies)
     off = cfg.offsets_enu_m()
     ell = cfg.control.agent_ellipsoid
@@ -196,6 +204,33 @@ def _close_pairs(points: np.ndarray, radius: float) -> list[tuple[int, int]]:
     from scipy.spatial import cKDTree
 
     return sorted(map(tuple, cKDTree(points).query_pairs(radius, output_type="ndarray")))
+
+
+def tracking_min_tf(cfg: FleetConfig) -> tuple[float, int]:
+    """Law tracking: the shortest t_f (s) that the velocity limits and the vehicle model
+    (`vehicles.response`, and PX4's own speed and tilt limits for it) allow from the config's
+    starts, leaving the feedback its share of each limit; and the agent id that sets it."""
+    from agents.assemble import response, tracking_reference, velocity_limits
+    from agents.control.tracking import shortest_tf
+
+    qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
+    c, b = tracking_reference(cfg, qv)  # with the planned detours, as the agents fly it
+    tf, k = shortest_tf(response(cfg), c[None, :] - qv, velocity_limits(cfg.control),
+                        b_enu_m=b)
+    return tf, (cfg.ids[k] if k >= 0 else -1)
+
+
+def tracking_refusal(cfg: FleetConfig) -> str | None:
+    """Why law tracking's t_f cannot be flown from these starts, or None."""
+    if cfg.control.law != "tracking":
+        return None
+    tf, who = tracking_min_tf(cfg)
+    have = cfg.control.tracking.tf_s
+    if have >= tf:
+        return None
+    return (f"control.tracking.tf_s: {have:g} s is shorter than the {tf:.2f} s that the "
+            f"velocity limits and the vehicles' response ({cfg.vehicles.response.model}) allow "
+            f"from these starts (agent {who} sets it); use tf_s ≥ {tf:.2f}")
 
 
 def feasibility_report(cfg: FleetConfig) -> list[str]:

@@ -88,6 +88,21 @@ class PredefinedLaw(_Strict):
     tf_s: PositiveFloat = 4.0
 
 
+class TrackingLawConfig(_Strict):
+    """`law: tracking` (beyond the seed, agents/control/tracking.py): the fleet agrees on the
+    consensus point first, then each agent flies the inverse of `vehicles.response` along a
+    smooth path to its slot, there at t_f."""
+
+    tf_s: PositiveFloat = 4.0
+    k_p: PositiveFloat = 1.0  # local position feedback, 1/s (PX4's response: stable to ~3)
+    # live: how long the agents may take to agree on the consensus point after t0 before they
+    # give up and hold (each agent's motion starts when it has agreed, and still ends at t_f)
+    agree_timeout_s: PositiveFloat = 2.0
+    # plan detours that keep the references clear of each other and of the obstacles
+    # (agents/control/plan.py); false: straight references, avoidance alone
+    plan_detours: bool = True
+
+
 class Ellipsoid(_Strict):
     a_m: PositiveFloat = 0.5
     b_m: PositiveFloat = 0.5
@@ -104,9 +119,10 @@ class VelocityLimitsConfig(_Strict):
 
 
 class ControlConfig(_Strict):
-    law: Literal["finite", "predefined"] = "predefined"
+    law: Literal["finite", "predefined", "tracking"] = "predefined"
     finite: FiniteLaw = FiniteLaw()
     predefined: PredefinedLaw = PredefinedLaw()
+    tracking: TrackingLawConfig = TrackingLawConfig()
     lambda_: PositiveFloat = Field(5.0, alias="lambda")
     security_distance_m: PositiveFloat = 0.5  # R of (14), from an obstacle's surface
     agent_ellipsoid: Ellipsoid = Ellipsoid()
@@ -125,6 +141,14 @@ class ControlConfig(_Strict):
     # many seconds ahead at their present velocities, so that a vehicle that lags its command
     # (PX4: ~0.3–0.5 s) starts braking before the security distance, not at it. 0: the seed
     lookahead_s: Annotated[float, Strict(), Field(ge=0, le=5)] = 0.0
+
+    @property
+    def tf_s(self) -> float | None:
+        """The time set for the formation: the predefined-time or the tracking law's t_f (None
+        for the finite-time law, whose time depends on the start)."""
+        if self.law == "predefined":
+            return self.predefined.tf_s
+        return self.tracking.tf_s if self.law == "tracking" else None
 
     @property
     def scheme(self) -> str:
@@ -195,6 +219,24 @@ class SimulationConfig(_Strict):
         return v
 
 
+class ResponseConfig(_Strict):
+    """The vehicles' velocity response that `law: tracking` inverts. The defaults are PX4's
+    offboard response (multicopter, default gains) as fitted to PX4 SIH (docs/px4-response.md):
+    horizontal velocity PID kp/ki/kd, attitude lag tau_accel_s, linear drag; vertical first
+    order tau_z_s with a dead time. `first-order` is v' = (u − v)/tau_s on every axis;
+    `ideal` flies the command."""
+
+    model: Literal["px4", "first-order", "ideal"] = "px4"
+    kp_xy_1_s: PositiveFloat = 1.8
+    ki_xy_1_s2: PositiveFloat = 0.4
+    kd_xy: Annotated[float, Strict(), Field(ge=0)] = 0.2
+    tau_accel_s: PositiveFloat = 0.246
+    drag_1_s: Annotated[float, Strict(), Field(ge=0)] = 1.054
+    tau_z_s: PositiveFloat = 0.20
+    dead_time_z_s: Annotated[float, Strict(), Field(ge=0, le=1)] = 0.055
+    tau_s: PositiveFloat = 0.3
+
+
 class VehiclesConfig(_Strict):
     """Where each agent's vehicle is and how to reach it."""
 
@@ -218,6 +260,7 @@ class VehiclesConfig(_Strict):
     # keep (leave the vehicle's own setting, PX4's default being RTL: a climb and a flight
     # home straight through the fleet)
     offboard_loss: Literal["hold", "land", "keep"] = "hold"
+    response: ResponseConfig = ResponseConfig()  # what `law: tracking` assumes of the vehicles
 
     def live_tolerance_m(self, tolerance_m: float) -> float:
         return max(tolerance_m, self.tolerance_floor_m)

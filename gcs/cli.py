@@ -227,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
+    from agents.checks import tracking_refusal
     from gcs.launch import launch
     from gcs.reach import reach_findings, too_late
     from gcs.supervise import formation_wait_s
@@ -237,6 +238,10 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     for n in feasibility_report(cfg) + [text for text, _, _ in found]:
         log.warning(n)
     limit = formation_wait_s(cfg, args.duration)  # the launcher's own wait for the formation
+    why = tracking_refusal(cfg)
+    if why:
+        console.print(f"[bold red]refused[/]: {why}; nothing was started", highlight=False)
+        return EXIT_USAGE
     if any(r.diverges or (not args.duration and too_late(r, limit)) for _, _, r in found):
         console.print(f"[bold red]refused[/]: on the live vehicles this plan does not form "
                       f"within the launcher's {limit:g} s (see the warning above; `gcs check "
@@ -362,6 +367,7 @@ def _px4_table(rows: list[dict], title: str) -> None:
 
 
 def _check(cfg: FleetConfig, console: Console) -> int:
+    from agents.checks import tracking_min_tf, tracking_refusal
     from gcs.reach import late_grace_s, reach_findings, too_late
 
     found = reach_findings(cfg)
@@ -369,6 +375,14 @@ def _check(cfg: FleetConfig, console: Console) -> int:
     # refused: a plan that its own simulator cannot bring in by t_f (and a little grace)
     refused = [text for text, kind, r in found if kind == "sim" and
                too_late(r, tf + late_grace_s(tf))]
+    if cfg.control.law == "tracking":
+        min_tf, who = tracking_min_tf(cfg)
+        console.print(f"shortest t_f from these starts: {min_tf:.2f} s (agent {who}; the "
+                      f"velocity limits and the {cfg.vehicles.response.model} response)",
+                      highlight=False)
+        why = tracking_refusal(cfg)
+        if why:
+            refused.append(why)
     notes = feasibility_report(cfg) + [text for text, _, _ in found if text not in refused]
     if refused:
         console.print(f"[bold red]refused[/]: fleet {cfg.fleet.name!r} cannot be flown as "

@@ -70,6 +70,9 @@ def _title(result: SimResult, cfg: FleetConfig, what: str, n_shown: int) -> str:
     law = cfg.control.law
     if law == "predefined":
         law_txt = f"predefined-time law (t_f = {cfg.control.predefined.tf_s:g} s)"
+    elif law == "tracking":
+        law_txt = (f"tracking law (t_f = {cfg.control.tracking.tf_s:g} s, "
+                   f"{cfg.vehicles.response.model} response)")
     else:
         law_txt = f"finite-time law (k = {cfg.control.finite.k:g})"
     n = result.ids.size
@@ -80,7 +83,7 @@ def _title(result: SimResult, cfg: FleetConfig, what: str, n_shown: int) -> str:
 
 
 def _tf(cfg: FleetConfig) -> float | None:
-    return cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
+    return cfg.control.tf_s
 
 
 def _mark_tf(ax, tf: float | None, t_end: float) -> None:

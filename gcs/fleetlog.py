@@ -101,7 +101,7 @@ class FleetLog:
                               np.int64).reshape(-1, 2)
         e = cfg.control.agent_ellipsoid
         self.half = np.array([e.a_m, e.b_m, e.c_m]) * e.security
-        self.tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
+        self.tf = cfg.control.tf_s
         self.labels = [str(i) for i in self.ids]
 
     # ---- once -----------------------------------------------------------------------------------

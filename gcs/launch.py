@@ -179,7 +179,7 @@ def flight_metrics(cfg: FleetConfig, r: SimResult) -> dict:
     # a barrier, not whether the filter acted, so its switching is not seen from the ground
     acting = None if cfg.control.scheme == "barrier" else r.h > 0.0
     return run_metrics(
-        law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
+        law=law, tf_s=cfg.control.tf_s,
         t=r.t, q=r.q, u=r.u, v=r.v, offsets=r.offsets, h=r.h, acting=acting,
         radii=np.array([a.body_radius_m for a in cfg.agents]),
         shapes=obstacle_shapes(cfg), ids=cfg.ids,

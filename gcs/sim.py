@@ -17,11 +17,22 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from agents.assemble import control_params, graph_adjacency, neighbour_table, obstacle_shapes
+from agents.assemble import (
+    control_params,
+    graph_adjacency,
+    neighbour_table,
+    obstacle_shapes,
+    tracking_reference,
+)
 from agents.config import FleetConfig
 from agents.control.barrier import sensing_for
 from agents.control.consensus import consensus_error
-from agents.control.controller import ControllerState, control_step, latch_start
+from agents.control.controller import (
+    ControllerState,
+    control_step,
+    latch_reference,
+    latch_start,
+)
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import StaleGuard, degrade_scale
@@ -208,6 +219,9 @@ def simulate(
     ctrl = ControllerState.initial(n)
     qv = veh.pos_enu_m + offsets if noise is None else veh.pos_enu_m + noise.pos_err + offsets
     ctrl = latch_start(ctrl, consensus_error(qv, qv[nbr_idx], nbr_w))
+    if params.law == "tracking":  # what the live agents agree on before they move
+        c, b = tracking_reference(cfg, qv, shapes.shapes)
+        ctrl = latch_reference(ctrl, qv, c, 0.0, b)
 
     n_rec = n_steps // rec_every + 1
     rec_t = np.empty(n_rec)

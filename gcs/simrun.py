@@ -32,7 +32,7 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     law = cfg.control.law
     tol = cfg.simulation.tolerance_m
     common = dict(
-        law=law, tf_s=cfg.control.predefined.tf_s if law == "predefined" else None,
+        law=law, tf_s=cfg.control.tf_s,
         t=r.t, u=r.u, v=r.v, offsets=r.offsets, h=r.h, acting=r.acting,
         radii=np.array([a.body_radius_m for a in cfg.agents]), shapes=obstacle_shapes(cfg),
         ids=cfg.ids)

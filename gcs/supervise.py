@@ -81,7 +81,7 @@ FENCE_BREACH_M = 0.5  # a reported position this far outside the geofence is a b
 def formation_wait_s(cfg, duration_s: float | None = None) -> float:
     """How long after t0 the launcher waits for the formation: `--duration`, else 2 t_f + 10 s
     (the predefined law), else 50 s."""
-    tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
+    tf = cfg.control.tf_s
     return duration_s or ((tf or 20.0) * 2.0 + 10.0)
 
 

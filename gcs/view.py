@@ -63,7 +63,7 @@ def phase_line(cfg: FleetConfig, ground: Ground, t0: float | None, phase: str) -
     line.append(phase, style="bold cyan")
     if t0 is not None and phase in ("formation", "landing"):
         dt = time.time() - t0
-        tf = cfg.control.predefined.tf_s if cfg.control.law == "predefined" else None
+        tf = cfg.control.tf_s
         line.append(f"   t − t0 = {dt:6.1f} s" + (f" (t_f = {tf:g} s)" if tf else ""))
     err = current_error(cfg, ground)
     if err is not None and phase in ("formation", "start positions"):

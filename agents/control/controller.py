@@ -31,10 +31,11 @@ from agents.control.consensus import (
 from agents.control.hierarchy import hierarchical_velocity
 from agents.control.limits import VelocityLimits, sanitize
 from agents.control.tasks import Chosen
+from agents.control.tracking import TrackingLaw
 from agents.control.transition import TransitionState, transition_update
 
 FloatArray = NDArray[np.float64]
-Law = Literal["finite", "predefined"]
+Law = Literal["finite", "predefined", "tracking"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,7 @@ class ControlParams:
     lookahead_s: float  # obstacles judged at the positions this far ahead (0: the seed)
     avoidance: str = "seed"  # "seed" | "one_sided" | "barrier" (agents.control.barrier)
     lag_s: float = 0.0  # the barriers' lag margin: τ of the vehicle's velocity response
+    tracking: TrackingLaw | None = None  # law "tracking" (agents.control.tracking)
 
     @property
     def barrier_lag_s(self) -> float:
@@ -73,6 +75,12 @@ class ControllerState(NamedTuple):
     offset: FloatArray  # (N,3) hand-over jump being faded out
     offset_t_s: FloatArray  # (N,) when that fade began
     stepped: NDArray[np.bool_]  # (N,) has run at least one period
+    # law "tracking": each agent's motion, from its latched virtual position ref_q0 to the
+    # agreed consensus point ref_c, begun at ref_t0 (s since t0; NaN: not agreed yet, hold)
+    ref_q0: FloatArray
+    ref_c: FloatArray
+    ref_b: FloatArray  # the planned detour (agents.control.plan)
+    ref_t0: FloatArray
     fade_until_s: float = -np.inf  # every fade has ended by then
     all_stepped: bool = False  # every row has run at least one period
 
@@ -86,12 +94,33 @@ class ControllerState(NamedTuple):
             offset=np.zeros((n, 3)),
             offset_t_s=np.full(n, -np.inf),
             stepped=np.zeros(n, bool),
+            ref_q0=np.full((n, 3), np.nan),
+            ref_c=np.full((n, 3), np.nan),
+            ref_b=np.zeros((n, 3)),
+            ref_t0=np.full(n, np.nan),
         )
 
 
 def latch_start(state: ControllerState, e_v0: FloatArray) -> ControllerState:
     """Latch e_v(0) at the common start t0 (32)."""
     return state._replace(e_v0=np.array(e_v0, dtype=np.float64))
+
+
+def latch_reference(state: ControllerState, qv0: FloatArray, c: FloatArray | None = None,
+                    t_start_s: float | FloatArray = np.nan,
+                    b: FloatArray | None = None) -> ControllerState:
+    """Law "tracking": latch the virtual positions qv0 (N,3) the motion starts from (the agent
+    holds there) and, once agreed, the consensus point c (3,) or (N,3), the motion's start
+    t_start_s (s since t0) and the planned detours b (N,3)."""
+    n = state.ref_q0.shape[0]
+    c_rows = np.full((n, 3), np.nan) if c is None else np.broadcast_to(
+        np.asarray(c, np.float64), (n, 3)).copy()
+    t_rows = np.broadcast_to(np.asarray(t_start_s, np.float64), (n,)).copy()
+    if c is None:
+        t_rows[:] = np.nan
+    b_rows = np.zeros((n, 3)) if b is None else np.array(b, np.float64).reshape(n, 3)
+    return state._replace(ref_q0=np.array(qv0, np.float64).reshape(n, 3), ref_c=c_rows,
+                          ref_b=b_rows, ref_t0=t_rows)
 
 
 class StepOutput(NamedTuple):
@@ -110,11 +139,14 @@ class StepOutput(NamedTuple):
 ACTING_M_S = 0.01  # a barrier acts when it moves the command by more than this
 
 
-def formation_velocity(params: ControlParams, e_v: FloatArray, e_v0: FloatArray,
-                       t_s: float) -> FloatArray:
+def formation_velocity(params: ControlParams, e_v: FloatArray, state: ControllerState,
+                       t_s: float, qv_self: FloatArray) -> FloatArray:
     if params.law == "finite":
         return finite_time_velocity(e_v, params.k)
-    return predefined_time_velocity(e_v, e_v0, t_s, params.tf_s, params.k_f)
+    if params.law == "tracking":
+        return params.tracking.velocity(qv_self, state.ref_q0, state.ref_c, state.ref_b,
+                                        state.ref_t0, t_s, params.tracking.lead_s)
+    return predefined_time_velocity(e_v, state.e_v0, t_s, params.tf_s, params.k_f)
 
 
 def control_step(
@@ -134,8 +166,11 @@ def control_step(
     (a silent neighbour) while its avoidance stays on. `speed_cap` (N,) m/s bounds the norm of
     the whole command after the velocity limits (stale data: `agents.formation.age_speed_cap`)."""
     e_v = consensus_error(qv_self, qv_nbrs, weights)
-    u_c = formation_velocity(params, e_v, state.e_v0, t_s)
+    u_c = formation_velocity(params, e_v, state, t_s, qv_self)
     if formation_gate is not None:
+        if params.law == "tracking":  # its loop closes on the agent's own position alone:
+            # no neighbour data's age to slow it for; a pause (0) still stops it
+            formation_gate = (formation_gate > 0.0).astype(np.float64)
         u_c = u_c * formation_gate[:, None]
     if isinstance(chosen, Constraints):  # control.avoidance: barrier
         return _barrier_step(params, state, u_c, e_v, chosen, speed_cap)
@@ -176,7 +211,7 @@ def control_step(
     new_state = ControllerState(
         state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
         state.stepped if state.all_stepped else np.ones_like(state.stepped),
-        fade_until, True,
+        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, fade_until, True,
     )
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
     return new_state, StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
