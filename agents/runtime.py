@@ -55,6 +55,7 @@ from agents.formation import FormationInputs, StaleGuard, degrade_scale, solve_f
 from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
+from agents.tracking_start import TrackingStart
 from agents.wire import (
     FLAG_AVOIDING,
     FLAG_DEGRADED,
@@ -129,6 +130,8 @@ class AgentRuntime(FleetCommands, Landing):
         self.pending: FormationInputs | None = None
         self.degraded_count = 0
         self.degraded_logged_m = -1e9
+        # law tracking: the agreement on the formation's start and the reference it gives
+        self.tracking = TrackingStart(self) if self.params.law == "tracking" else None
         self.failsafe = cfg.vehicles.offboard_loss
         if self.failsafe != "keep" and hasattr(link, "configure_failsafe"):
             link.configure_failsafe(self.failsafe)
@@ -279,8 +282,11 @@ class AgentRuntime(FleetCommands, Landing):
                     np.linalg.norm(self.start - tel.pos_enu_m) < self.cfg.runtime.start_tolerance_m:
                 self._enter(Lifecycle.READY)
         elif s is Lifecycle.FORMATION:
+            if self.tracking is not None and self.t0 is not None:
+                self.tracking.step(tel, now_m, now_w)  # agree on the start (law tracking)
             if self.t0 is not None and now_w < self.t0:
-                self._stream(self._goto(tel.pos_enu_m, self.start), tel, now_m)  # until t0
+                hold = self.start if self.tracking is None else self.tracking.hold_target()
+                self._stream(self._goto(tel.pos_enu_m, hold), tel, now_m)  # until t0
             else:
                 self.pending = self._formation(tel, now_m, now_w)
         elif s is Lifecycle.LANDING:
@@ -386,7 +392,9 @@ class AgentRuntime(FleetCommands, Landing):
         qv = pos + self.offset
         nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
         wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
-        if not self.latched and not paused:
+        if self.tracking is not None:
+            self.tracking.latch(t)  # its reference, once agreed (it holds until then)
+        elif not self.latched and not paused:
             self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt))
             self.latched = True
         return FormationInputs(self.t0 or now_w, t, qv[0], nb[0], wt[0],
@@ -437,4 +445,5 @@ class AgentRuntime(FleetCommands, Landing):
             "compute_ms": self.stats.compute_s.quantiles_ms(),
             "neighbour_age_ms": self.stats.neighbour_age_s.quantiles_ms(),
             "bus": vars(self.bus.stats),
+            **({"agreement": self.tracking.status()} if self.tracking is not None else {}),
         }

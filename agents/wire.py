@@ -6,6 +6,8 @@ Key expressions live under ``fleet/<fleet>/`` so two fleets on one network stay 
 * ``fleet/<fleet>/agent/<id>/status`` — JSON status, a few Hz;
 * ``fleet/<fleet>/cmd``               — JSON fleet commands from the ground station;
 * ``fleet/<fleet>/agent/<id>/ack``    — JSON acknowledgements of those commands;
+* ``fleet/<fleet>/agent/<id>/anchor`` — JSON, the anchors an agent knows while the fleet
+  agrees on the formation's start (`law: tracking`, agents/anchor.py);
 * ``fleet/<fleet>/host/<id>-<id>.../states`` — the beacons of one agent host, batched: the
   records below back to back, one per agent the key names (what agents publish; the single
   ``state`` key is still accepted from other publishers).
@@ -97,6 +99,10 @@ def status_key(fleet: str, agent_id: int | str) -> str:
 
 def ack_key(fleet: str, agent_id: int | str) -> str:
     return f"fleet/{fleet}/agent/{agent_id}/ack"
+
+
+def anchor_key(fleet: str, agent_id: int | str) -> str:
+    return f"fleet/{fleet}/agent/{agent_id}/anchor"
 
 
 def cmd_key(fleet: str) -> str:

@@ -26,6 +26,7 @@ class MemBus:
 
     def __init__(self) -> None:
         self.latest_ = {}
+        self.anchors_ = {}
 
     def publish_state(self, b) -> None:
         self.latest_[b.agent_id] = (b, time.monotonic())
@@ -44,6 +45,12 @@ class MemBus:
 
     def take_commands(self):
         return []
+
+    def publish_anchor(self, msg) -> None:
+        self.anchors_[msg["agent"]] = msg
+
+    def anchors(self):
+        return dict(self.anchors_)
 
 
 class FakeLink:

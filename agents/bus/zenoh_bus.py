@@ -41,6 +41,7 @@ from agents.wire import (
     StateBeacon,
     WireError,
     ack_key,
+    anchor_key,
     batch_key,
     batch_key_ids,
     cmd_key,
@@ -55,6 +56,7 @@ log = logging.getLogger(__name__)
 MAX_FUTURE_S = 1.0  # a stamp further ahead of this host's clock is refused
 MAX_POS_M = 1e5  # beyond this from the datum a reported position is garbage
 MAX_SPEED_M_S = 200.0
+MAX_ANCHOR_BYTES = 65536  # an anchor table is ~60 bytes per agent
 MAX_PENDING_COMMANDS = 64  # per agent; more are dropped (counted) until it catches up
 
 
@@ -112,6 +114,12 @@ class AgentPort:
     def flush(self) -> None:
         self.host.flush()
 
+    def publish_anchor(self, msg: dict[str, Any]) -> None:
+        self.host.publish_anchor(self.agent_id, msg)
+
+    def anchors(self) -> dict[int, Any]:
+        return self.host.anchors()
+
     def take_commands(self) -> list[dict[str, Any]]:
         with self.host.lock:
             out = list(self.commands)
@@ -133,6 +141,7 @@ class ZenohHost:
         self.stats = BusStats()
         self.lock = threading.Lock()
         self._latest: dict[int, tuple[StateBeacon, float]] = {}
+        self._anchors: dict[int, Any] = {}  # agent id → its newest anchor table
         self._version = 0  # bumped at every change of _latest
         self._snap: tuple[int, tuple] | None = None
         self._drop = inbound_drop
@@ -153,6 +162,8 @@ class ZenohHost:
             self.session.declare_subscriber(state_key(fleet, "*"), self._on_single,
                                             allowed_origin=zenoh.Locality.REMOTE),
             self.session.declare_subscriber(cmd_key(fleet), self._on_cmd),
+            self.session.declare_subscriber(anchor_key(fleet, "*"), self._on_anchor,
+                                            allowed_origin=zenoh.Locality.REMOTE),
         ]
         self._thread = threading.Thread(target=self._publish_loop, name="bus-publisher",
                                         daemon=True)
@@ -214,6 +225,26 @@ class ZenohHost:
             return
         self._accept(sample.payload.to_bytes(), {key_id}, time.monotonic(), time.time())
 
+    def _on_anchor(self, sample: zenoh.Sample) -> None:
+        """A remote agent's anchor table: kept newest per agent, by the id in its key (the
+        content is checked by `agents.anchor.Agreement.merge`)."""
+        try:
+            key_id = int(str(sample.key_expr).split("/")[3])
+            payload = sample.payload.to_bytes()
+            if len(payload) > MAX_ANCHOR_BYTES:
+                raise ValueError("too long")
+            msg = json.loads(payload)
+        except (IndexError, ValueError, UnicodeDecodeError):
+            self.stats.dropped_garbled += 1
+            return
+        if key_id in self.ports:
+            return  # our own agent's id from elsewhere: ours is the truth
+        if self.fleet_ids is not None and key_id not in self.fleet_ids:
+            self.stats.dropped_unknown += 1
+            return
+        with self.lock:
+            self._anchors[key_id] = msg
+
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         try:
             cmd = json.loads(sample.payload.to_bytes())
@@ -247,6 +278,16 @@ class ZenohHost:
                 self.stats.outbox_dropped += 1
             self._json.append((key, data))
             self._wake.notify()
+
+    def publish_anchor(self, agent_id: int, msg: dict[str, Any]) -> None:
+        """Seen by the local agents at once; out on Zenoh with the JSON queue."""
+        with self.lock:
+            self._anchors[agent_id] = msg
+        self.publish_json(anchor_key(self.fleet, agent_id), msg)
+
+    def anchors(self) -> dict[int, Any]:
+        with self.lock:
+            return dict(self._anchors)
 
     def flush(self) -> None:
         """Hand this period's beacons to the publisher thread (never blocks on the network)."""

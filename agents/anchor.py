@@ -1,0 +1,131 @@
+"""Agreeing on the formation's start before it moves (`law: tracking`, agents/control/tracking.py).
+
+When an agent enters FORMATION it latches its *anchor*, its virtual position q_v = q + v at
+that moment, and holds there. The anchors are flooded over the graph: every agent publishes
+the table of anchors it knows (`fleet/<fleet>/agent/<id>/anchor`, JSON) and merges the tables
+of its graph neighbours, and only theirs. After as many rounds as the graph's diameter every
+agent holds every anchor, in the config's agent order, to the bit (JSON floats round-trip
+exactly). From that table each computes the same consensus point and plan
+(`agents.assemble.tracking_reference`) and flies its own row of it.
+
+What can go wrong, and what happens:
+- a table for another formation start (another t0) is ignored;
+- a malformed table (not a mapping, unknown ids, non-finite or absurd numbers) is dropped and
+  counted; an anchor for our own id is never taken from anyone (ours is the truth);
+- two neighbours that disagree about an agent's anchor (a liar, or a restarted agent): the
+  first value heard is kept and the conflict is counted and reported in the status; the
+  formation may then be distorted, never unsafe (avoidance runs on top of any reference);
+- an agent that never answers: the table stays incomplete, and the agents hold where they
+  latched (`AgentRuntime` says so after `control.tracking.agree_timeout_s`).
+
+The plan takes a fraction of a second of numpy (`agents.control.plan`); it runs on a worker
+thread, once per agent host for one agreed table (`plan_for`), so that no control period waits
+for it.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+
+MAX_ABS_M = 1e5  # an anchor further than this from the datum is garbage
+
+
+class Agreement:
+    """One agent's side of the flooding for one formation start t0."""
+
+    def __init__(self, fleet_ids: list[int], self_id: int, neighbours: list[int], t0: float,
+                 qv: np.ndarray):
+        self.ids, self.self_id, self.t0 = list(fleet_ids), self_id, float(t0)
+        self.neighbours = set(neighbours)
+        self.known: dict[int, tuple[float, float, float]] = {
+            self_id: tuple(float(x) for x in np.asarray(qv, float).reshape(3))}
+        self.rejected = 0
+        self.conflicts = 0
+        self._seen: dict[int, int] = {}  # neighbour → size of its last table merged
+
+    @property
+    def complete(self) -> bool:
+        return len(self.known) == len(self.ids)
+
+    @property
+    def missing(self) -> list[int]:
+        return [a for a in self.ids if a not in self.known]
+
+    def message(self) -> dict[str, Any]:
+        return {"agent": self.self_id, "t0": self.t0,
+                "known": {str(a): list(v) for a, v in sorted(self.known.items())}}
+
+    def merge(self, sender: int, msg: Any) -> None:
+        """Take a neighbour's table (as it arrived: checked here)."""
+        if sender not in self.neighbours or not isinstance(msg, dict):
+            return
+        if msg.get("agent") != sender or msg.get("t0") != self.t0:
+            return  # another agent's, or another start's
+        table = msg.get("known")
+        if not isinstance(table, dict) or len(table) > len(self.ids):
+            self.rejected += 1
+            return
+        if self._seen.get(sender) == len(table) and self.complete:
+            return
+        parsed: dict[int, tuple[float, float, float]] = {}
+        fleet = set(self.ids)
+        for key, val in table.items():
+            try:
+                aid = int(key)
+                vec = tuple(float(x) for x in val)
+            except (TypeError, ValueError):
+                self.rejected += 1
+                return
+            if aid not in fleet or len(vec) != 3 or \
+                    not all(math.isfinite(x) and abs(x) < MAX_ABS_M for x in vec):
+                self.rejected += 1
+                return
+            parsed[aid] = vec
+        self._seen[sender] = len(table)
+        for aid, vec in parsed.items():
+            have = self.known.get(aid)
+            if have is None:
+                self.known[aid] = vec
+            elif have != vec:
+                self.conflicts += 1  # the first heard stays (our own is never replaced)
+
+    def table(self) -> np.ndarray:
+        """The anchors (N,3) in the fleet's agent order (complete tables only)."""
+        return np.array([self.known[a] for a in self.ids], np.float64)
+
+
+_POOL: ThreadPoolExecutor | None = None
+_PLANS: dict[tuple, Future] = {}
+_LOCK = threading.Lock()
+
+
+def plan_for(cfg, table: np.ndarray) -> Future:
+    """The future (c (3,), b (N,3)) of `agents.assemble.tracking_reference` for an agreed
+    table, computed once per process for one table (the agents of a host share it)."""
+    global _POOL
+    key = (cfg.fleet.name, table.tobytes())
+    with _LOCK:
+        got = _PLANS.get(key)
+        if got is None:
+            if _POOL is None:
+                _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan")
+            if len(_PLANS) > 8:
+                _PLANS.clear()
+            got = _PLANS[key] = _POOL.submit(_plan, cfg, table)
+        return got
+
+
+def _plan(cfg, table: np.ndarray):
+    """The plan, and the profiles a start at t0 flies (built here, not in a control period)."""
+    from agents.assemble import response, tracking_reference
+    from agents.control.tracking import profile_of
+
+    c, b = tracking_reference(cfg, table)
+    for shape in ("septic", "bump"):
+        profile_of(response(cfg), cfg.control.tracking.tf_s, shape)
+    return c, b

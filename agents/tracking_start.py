@@ -1,0 +1,120 @@
+"""One live agent's start of a `law: tracking` formation: agree, plan, then fly the reference.
+
+`AgentRuntime` holds one `TrackingStart` when the law is tracking. From the moment the agent
+enters FORMATION (the ground's start_formation, a couple of seconds before t0) it latches its
+anchor (where it is, as a virtual position) and holds there, floods the anchors
+(`agents.anchor.Agreement`), and once every anchor is known hands the table to the planner
+(`agents.anchor.plan_for`, a worker thread). From t0 on, the controller flies the reference
+from the anchor to the agreed consensus point with the planned detour; a plan ready before t0
+starts at t0 exactly (as `gcs sim` flies it), a later one starts when it is ready and still
+ends at t_f. Until then the law holds the agent at its anchor.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from agents.anchor import Agreement, plan_for
+from agents.control.controller import latch_reference
+
+if TYPE_CHECKING:
+    from agents.runtime import AgentRuntime
+
+log = logging.getLogger(__name__)
+AGREED_PUBLISH_S = 0.5  # once our table is complete, it goes out twice a second
+ALL_PUBLISH_S = 1.0  # ... after every period for this long (neighbours still merging)
+
+
+class TrackingStart:
+    def __init__(self, agent: AgentRuntime):
+        import agents.control.plan  # noqa: F401  (scipy.optimize: ~1 s to import, here at
+        # start rather than on the planner's thread in flight)
+
+        self.agent = agent
+        self.agreement: Agreement | None = None
+        self.plan = None  # Future of (c, b)
+        self.ready_before_t0 = False
+        self.referenced_t0: float | None = None
+        self.sent_m = -math.inf
+        self.complete_m: float | None = None
+        self.warned = False
+        self.error = ""
+        self.began_w = 0.0
+
+    def step(self, tel, now_m: float, now_w: float) -> None:
+        """Every period in FORMATION: latch, merge, publish, plan."""
+        a = self.agent
+        if self.agreement is None or self.agreement.t0 != a.t0:
+            self.agreement = Agreement(a.cfg.ids, a.agent_id, a.neighbours, a.t0,
+                                       tel.pos_enu_m + a.offset)
+            self.plan, self.ready_before_t0, self.referenced_t0 = None, False, None
+            self.sent_m, self.complete_m, self.warned, self.error = -math.inf, None, False, ""
+            self.began_w = now_w
+        ag = self.agreement
+        if not ag.complete:
+            for j, msg in a.bus.anchors().items():
+                if j in ag.neighbours:
+                    ag.merge(j, msg)
+            if ag.complete:
+                self.complete_m = now_m
+        if not ag.complete or now_m - self.complete_m < ALL_PUBLISH_S or \
+                now_m - self.sent_m >= AGREED_PUBLISH_S:
+            a.bus.publish_anchor(ag.message())
+            self.sent_m = now_m
+        if ag.complete and self.plan is None:
+            self.plan = plan_for(a.cfg, ag.table())
+        if self.plan is not None and self.plan.done() and now_w < a.t0:
+            self.ready_before_t0 = True
+        t = now_w - a.t0
+        waited = now_w - max(a.t0, self.began_w)  # from t0, or from when we began, if later
+        if not self.warned and self.referenced_t0 is None and \
+                waited > a.cfg.control.tracking.agree_timeout_s:
+            self.warned = True
+            self.error = (f"formation start not agreed {t:.1f} s after t0 (no anchor from "
+                          f"agents {ag.missing}): holding" if not ag.complete else
+                          f"formation start agreed but not planned {t:.1f} s after t0: holding")
+            log.error("agent %d: %s", a.agent_id, self.error)
+
+    def hold_target(self) -> np.ndarray:
+        """Where the agent holds before t0: its anchor (so that it starts there)."""
+        a = self.agent
+        if self.agreement is None:
+            return a.start
+        return np.array(self.agreement.known[a.agent_id]) - a.offset
+
+    def latch(self, t_s: float) -> None:
+        """At every formation period (t_s since t0): the hold, then the reference once planned."""
+        a = self.agent
+        ag = self.agreement
+        if ag is None:
+            return
+        anchor = np.array(ag.known[a.agent_id])[None]
+        if not a.latched:
+            a.ctrl = latch_reference(a.ctrl, anchor)  # hold at the anchor
+            a.latched = True
+        if self.referenced_t0 == a.t0 or self.plan is None or not self.plan.done():
+            return
+        try:
+            c, b = self.plan.result()
+        except Exception as exc:  # a planner failure: hold (safe), and say so
+            self.referenced_t0 = a.t0
+            self.error = f"planning failed: {exc!r}: holding"
+            log.error("agent %d: %s", a.agent_id, self.error)
+            return
+        start = 0.0 if self.ready_before_t0 else max(0.0, t_s)
+        a.ctrl = latch_reference(a.ctrl, anchor, c, start, b[a.index][None])
+        self.referenced_t0 = a.t0
+        log.info("agent %d: formation start agreed; flying to %s by t_f (from %.2f s)",
+                 a.agent_id, np.round(c - a.offset, 2).tolist(), start)
+
+    def status(self) -> dict[str, Any]:
+        ag = self.agreement
+        if ag is None:
+            return {}
+        return {"known": len(ag.known), "missing": ag.missing, "conflicts": ag.conflicts,
+                "rejected": ag.rejected, "flying": self.referenced_t0 == self.agent.t0,
+                "error": self.error}

@@ -1,0 +1,157 @@
+"""The live agents' agreement on a tracking formation's start (agents/anchor.py,
+agents/tracking_start.py): flooded over the graph, the same table and plan on every agent,
+what a liar, a garbled table and a silent agent do, and the anchors on real Zenoh."""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+
+import numpy as np
+from conftest import CONFIGS
+from test_host import FakeLink, MemBus, _host, _wait
+
+from agents.anchor import Agreement
+from agents.assemble import tracking_reference
+from agents.config import load, parse
+from agents.runtime import AgentRuntime
+from agents.wire import Lifecycle, anchor_key
+from gcs.ground import free_tcp_port
+
+CFG = load(CONFIGS / "paper_tracking_live.yaml")
+
+
+def _fleet(t0: float, skip: set[int] = frozenset(), cfg=CFG):
+    bus = MemBus()
+    agents = [AgentRuntime(cfg, a.id, bus, FakeLink(a.start_enu_m)) for a in cfg.agents
+              if a.id not in skip]
+    for a in agents:
+        a.link.telemetry.vel_enu_m_s = np.zeros(3)
+        a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, t0, True
+    return agents
+
+
+def _round(agents) -> None:
+    for a in agents:
+        a.begin_step()
+        a.pending = None
+        a.end_step()
+
+
+def test_the_fleet_agrees_before_t0_on_one_table_and_one_plan() -> None:
+    """Seven agents, each hearing only its graph neighbours' tables: within the graph's
+    diameter of rounds every one holds all seven anchors, the same to the bit, and the plan
+    each gets is the one `gcs sim` computes from the same starts."""
+    agents = _fleet(time.time() + 60.0)
+    _round(agents)
+    rounds = 1
+    while not all(a.tracking.agreement.complete for a in agents) and rounds < 6:
+        _round(agents)
+        rounds += 1
+    assert rounds <= 3  # the ring of five with two spokes: diameter 3
+    tables = [a.tracking.agreement.table() for a in agents]
+    assert all(np.array_equal(t, tables[0]) for t in tables)
+    np.testing.assert_array_equal(tables[0], CFG.starts_enu_m() + CFG.offsets_enu_m())
+    plans = [a.tracking.plan.result(timeout=30) for a in agents]
+    c0, b0 = tracking_reference(CFG, tables[0])
+    for c, b in plans:
+        assert np.array_equal(c, c0) and np.array_equal(b, b0)
+    # only neighbours were merged: agent 6's first table came from agents 1 and 3 alone
+    assert agents[5].tracking.agreement.neighbours == {1, 3}
+
+
+def test_before_t0_every_agent_holds_its_anchor_and_after_t0_flies_its_own_row() -> None:
+    agents = _fleet(time.time() + 3.0)
+    for _ in range(4):
+        _round(agents)
+    for a in agents:
+        a.tracking.plan.result(timeout=30)
+    _round(agents)  # a period with the plan ready, before t0
+    for a in agents:
+        np.testing.assert_allclose(a.link.sent[-1], 0.0, atol=1e-12)  # at its anchor: still
+    while time.time() < agents[0].t0 + 0.05:
+        time.sleep(0.01)
+    from agents.runtime import solve_formation
+
+    for a in agents:
+        a.begin_step()
+    solve_formation(agents)
+    for a in agents:
+        a.end_step()
+    c, b = agents[0].tracking.plan.result()
+    for a in agents:
+        st = a.ctrl
+        assert st.ref_t0[0] == 0.0  # planned before t0: from t0 exactly, as `gcs sim`
+        np.testing.assert_array_equal(st.ref_c[0], c)
+        np.testing.assert_array_equal(st.ref_b[0], b[a.index])
+        assert a.tracking.status()["flying"]
+
+
+def test_a_garbled_or_foreign_table_is_dropped_and_a_liar_is_counted_not_believed() -> None:
+    ag = Agreement([1, 2, 3], 1, [2], 100.0, np.array([1.0, 0.0, 2.0]))
+    ag.merge(3, {"agent": 3, "t0": 100.0, "known": {"3": [0, 0, 0]}})  # not a neighbour
+    ag.merge(2, {"agent": 2, "t0": 99.0, "known": {"2": [0, 0, 0]}})  # another start
+    assert ag.known.keys() == {1}
+    for bad in ("x", {"agent": 2, "t0": 100.0, "known": {"2": [1, 2]}},
+                {"agent": 2, "t0": 100.0, "known": {"2": [float("nan"), 0, 0]}},
+                {"agent": 2, "t0": 100.0, "known": {"9": [0, 0, 0]}},
+                {"agent": 2, "t0": 100.0, "known": {"two": [0, 0, 0]}},
+                {"agent": 2, "t0": 100.0, "known": {"2": [1e9, 0, 0]}}):
+        ag.merge(2, bad)
+    assert ag.known.keys() == {1} and ag.rejected == 5  # "x" is not even a table
+    ag.merge(2, {"agent": 2, "t0": 100.0, "known": {"1": [5.0, 5.0, 5.0], "2": [2.0, 0, 2],
+                                                     "3": [3.0, 0, 2]}})
+    assert ag.complete and ag.known[1] == (1.0, 0.0, 2.0)  # our own anchor is ours
+    assert ag.conflicts == 1
+    ag.merge(2, {"agent": 2, "t0": 100.0, "known": {"2": [2.5, 0, 2]}})
+    assert ag.known[2] == (2.0, 0.0, 2.0)  # the first heard stays
+
+
+def test_with_an_agent_silent_the_others_hold_at_their_anchors_and_say_why() -> None:
+    """Agent 7 never answers: nobody's table completes, so nobody plans or moves; after the
+    agreement's timeout the agents say which agent is missing. Holding is safe: the seed's
+    avoidance still runs on top of the hold."""
+    data = CFG.model_dump(by_alias=True)
+    data["control"]["tracking"]["agree_timeout_s"] = 0.3
+    agents = _fleet(time.time(), skip={7}, cfg=parse(data))
+    for k in range(5):
+        if k == 4:
+            time.sleep(0.4)  # past the timeout
+        for a in agents:
+            a.begin_step()
+        from agents.runtime import solve_formation
+
+        solve_formation(agents)
+        for a in agents:
+            a.end_step()
+    for a in agents:
+        assert a.tracking.plan is None
+        assert np.abs(a.link.sent[-1]).max() < 1e-9  # held at its anchor
+        st = a.status(a.link.poll(), time.monotonic())["agreement"]
+        assert st["missing"] == [7] and "no anchor from agents [7]" in st["error"]
+
+
+def test_anchors_cross_real_zenoh_and_garbage_is_counted() -> None:
+    fleet = f"anchor-{uuid.uuid4().hex[:6]}"
+    port = free_tcp_port()
+    a = _host(fleet, [1, 2], port, listen=True)
+    b = _host(fleet, [3], port, listen=False)
+    try:
+        time.sleep(0.5)
+        msg = {"agent": 1, "t0": 12.5, "known": {"1": [0.1, 0.2, 1.0 / 3.0]}}
+        a.ports[1].publish_anchor(msg)
+        assert a.ports[2].anchors()[1] == msg  # the host's own agents: at once
+        assert _wait(lambda: 1 in b.anchors())
+        assert b.anchors()[1] == msg  # JSON floats round-trip to the bit
+        before = b.stats.dropped_garbled
+        pub = a.session.declare_publisher(anchor_key(fleet, 2))
+        pub.put(b"{not json")
+        assert _wait(lambda: b.stats.dropped_garbled > before)
+        pub9 = a.session.declare_publisher(anchor_key(fleet, 9))
+        pub9.put(json.dumps({"agent": 9}).encode())
+        assert _wait(lambda: b.stats.dropped_unknown > 0)
+        assert set(b.anchors()) == {1}
+    finally:
+        b.close()
+        a.close()
