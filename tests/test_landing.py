@@ -20,9 +20,9 @@ def test_stepping_aside_from_a_drone_below_never_enters_a_columns_security_dista
         below_xy) -> None:
     """The tracking config's formation has agent 6 2 m above agent 7, 0.85 m from column o2's
     surface. A mock flight landed agent 6 through o2: agent 7 a few centimetres to its west,
-    it stepped east, straight at the column (the side-step ignored the columns). Now, stepping aside at the goto speed until clear of the drone
-    below (kinematically, 0.1 s steps), it keeps R from every column's surface, and it does
-    clear the drone below."""
+    it stepped east, straight at the column (the side-step ignored the columns). Now, stepping
+    aside at the goto speed until clear of the drone below (kinematically, 0.1 s steps), it
+    keeps R from every column's surface, and it does clear the drone below."""
     cfg = load(CONFIGS / "paper_tracking_live.yaml")
     bus = MemBus()
     pos = np.array([4.95, 2.0, 3.2])
