@@ -304,6 +304,10 @@ class RuntimeConfig(_Strict):
     start_tolerance_m: PositiveFloat = 0.3  # at its start position within this: ready
     goto_speed_m_s: PositiveFloat = 1.0
     hold_s: Annotated[float, Strict(), Field(ge=0)] = 3.0  # after convergence (gcs launch)
+    # every command safe to be frozen with for this long (agents/control/freeze.py): a stalled
+    # agent's vehicle flies its last setpoint until PX4's offboard loss (1 s) and then brakes;
+    # its closing speed toward each obstacle and agent is cut so that it reaches none. 0: off
+    freeze_safe_s: Annotated[float, Strict(), Field(ge=0, le=10)] = 0.0
     geofence: Geofence | None = None
 
 

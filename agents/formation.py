@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from agents.control.controller import control_step, stack_states
+from agents.control.freeze import freeze_safe
 
 if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
@@ -199,7 +200,14 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
             state0 = stack_states([a.ctrl for a in group])
         state, out = control_step(lead.params, state0, t, qv, nb, wt, chosen, gate,
                                   speed_cap=cap)
-        for k, (a, u, h) in enumerate(zip(group, out.u, out.h, strict=True)):
+        u_all = out.u
+        hold = lead.cfg.runtime.freeze_safe_s
+        if hold > 0.0:  # safe to be frozen with (agents.control.freeze)
+            pos = np.array([i.pos for i in ins])
+            radii = np.array([a.body_radius for a in group])
+            u_all = freeze_safe(u_all, pos, hold, radii, lead.obstacles,
+                                np.where(ok[..., None], op, np.nan), lead.max_body_radius, ov)
+        for k, (a, u, h) in enumerate(zip(group, u_all, out.h, strict=True)):
             if n > 1:
                 a.set_ctrl_row(state, k)
             else:

@@ -82,6 +82,8 @@ class AgentRuntime(FleetCommands, Landing):
         self.offset = np.array(agent.offset_enu_m, float)
         self.start = np.array(agent.start_enu_m, float)
         self.static = agent.static
+        self.body_radius = agent.body_radius_m
+        self.max_body_radius = max(a.body_radius_m for a in cfg.agents)  # of the others
         self.params = control_params(cfg)
         self.obstacles = ObstacleSet(obstacle_shapes(cfg))
         self.attention = sensing_for(self.obstacles, self.params)  # the seed's or barriers

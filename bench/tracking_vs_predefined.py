@@ -1,6 +1,7 @@
 """The tracking law against the seed's predefined-time law, same starts, on PX4's response.
 
     python bench/tracking_vs_predefined.py [CONFIG] [--runs 50] [--noise] [--kf 1.0]
+                                           [--freeze S]
 
 CONFIG (default configs/paper_tracking_live.yaml, law tracking) is flown from its own start and
 from `--runs` random starts (`gcs.sim.random_starts`, seeds 0..runs-1) twice: as it is, and with
@@ -50,8 +51,11 @@ def as_predefined(cfg: FleetConfig, k_f: float) -> FleetConfig:
 
 
 def one(args: tuple) -> dict:
-    path, seed, law, k_f, noise = args
+    path, seed, law, k_f, noise, freeze = args
     cfg = load(path)
+    if freeze is not None:
+        rt = cfg.runtime.model_copy(update={"freeze_safe_s": freeze})
+        cfg = cfg.model_copy(update={"runtime": rt})
     if seed >= 0:
         cfg = with_starts(cfg, random_starts(cfg, seed))
     min_tf = tracking_min_tf(cfg)[0]
@@ -84,14 +88,18 @@ def main() -> int:
     ap.add_argument("--kf", type=float, default=1.0)
     ap.add_argument("--noise", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--freeze", type=float, default=None,
+                    help="runtime.freeze_safe_s for every run (default: the config's)")
     a = ap.parse_args()
-    jobs = [(a.config, s, law, a.kf, a.noise) for s in range(-1, a.runs)
+    jobs = [(a.config, s, law, a.kf, a.noise, a.freeze) for s in range(-1, a.runs)
             for law in ("tracking", "predefined")]
     with ProcessPoolExecutor(a.workers) as ex:
         rows = list(ex.map(one, jobs))
     tol = rows[0]["tol"]
+    freeze = a.freeze if a.freeze is not None else load(a.config).runtime.freeze_safe_s
     print(f"{a.config}: own start (seed -1) and {a.runs} random starts, noise "
-          f"{'on' if a.noise else 'off'}, judged at tolerance {tol:g} m")
+          f"{'on' if a.noise else 'off'}, freeze_safe_s {freeze:g}, judged at tolerance "
+          f"{tol:g} m")
     for law in ("tracking", "predefined"):
         mine = [r for r in rows if r["law"] == law]
         rand = [r for r in mine if r["seed"] >= 0]

@@ -33,6 +33,7 @@ from agents.control.controller import (
     latch_reference,
     latch_start,
 )
+from agents.control.freeze import freeze_safe
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import StaleGuard, degrade_scale
@@ -215,6 +216,8 @@ def simulate(
     keys = np.arange(n, dtype=np.int64)
     attention = sensing_for(shapes, params)  # the live agents' own: the seed's or barriers
 
+    freeze_s = cfg.runtime.freeze_safe_s
+    radii = np.array([a.body_radius_m for a in cfg.agents])
     noise = EstimateNoise(n, seed=noise_seed) if noise_seed is not None else None
     ctrl = ControllerState.initial(n)
     qv = veh.pos_enu_m + offsets if noise is None else veh.pos_enu_m + noise.pos_err + offsets
@@ -254,6 +257,8 @@ def simulate(
                     stress, attention, nbr_idx, nbr_w, keys, cfg.bus.neighbour_timeout_s, guard)
                 if any_static:
                     u = np.where(static[:, None], 0.0, u)
+                if freeze_s > 0.0:
+                    u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos, u))
                 last_ctrl = t
                 next_ctrl = stress.next_start(rng, t, period)
         elif step % ctrl_every == 0:
@@ -265,6 +270,8 @@ def simulate(
             cand = candidates_for(pos, attention, params, keys, vel)
             ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
             u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
+            if freeze_s > 0.0:  # safe to be frozen with, as the live agents command it
+                u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos, u))
             h, acting = out.h, out.acting
         if step % rec_every == 0 and r < n_rec:
             rec_t[r], rec_q[r], rec_v[r] = t, veh.pos_enu_m, veh.vel_enu_m_s
@@ -286,6 +293,17 @@ def simulate(
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
                      dynamics=model.name if noise is None else f"{model.name}+noise",
                      q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r])
+
+
+def _all_others(pos: FloatArray, u: FloatArray) -> tuple:
+    """For `freeze_safe`: every other agent's position and command per agent (N, N−1, 3),
+    their body radius; nothing for a large fleet (there the cut keeps to the obstacles)."""
+    n = pos.shape[0]
+    if n < 2 or n > ALL_PAIRS_MAX_N:
+        return ()
+    off = ~np.eye(n, dtype=bool)
+    return (np.broadcast_to(pos[None], (n, n, 3))[off].reshape(n, n - 1, 3), None,
+            np.broadcast_to(u[None], (n, n, 3))[off].reshape(n, n - 1, 3))
 
 
 @dataclass

@@ -164,11 +164,14 @@ def test_a_static_agent_is_refused_with_the_tracking_law() -> None:
 
 def test_the_seeds_scenario_forms_at_tf_on_px4s_response() -> None:
     """The bar of issue 14 offline: the seed's 7 agents and 5 columns, PX4's response, t_f = 4 s
-    (configs/paper_tracking_live.yaml): the formation within 0.10 m at t_f + 0.5 s and
-    0.05 m from t_f + 2 s on, no contact, no avoidance needed on the planned references; the
-    command starts at 0. Against it, the seed's own law (32) at the same t_f and its best
-    stable gain on this response (k_f = 1) is still far off at t_f + 0.5 s."""
-    cfg = load(CONFIG)
+    (configs/paper_tracking_live.yaml, without its guard against a stalled host): the formation
+    within 0.10 m at t_f + 0.5 s and 0.05 m from t_f + 2 s on, no contact, no avoidance needed
+    on the planned references; the command starts at 0. Against it, the seed's own law (32) at
+    the same t_f and its best stable gain on this response (k_f = 1) is still far off at t_f +
+    0.5 s."""
+    data = yaml.safe_load(CONFIG.read_text())
+    data["runtime"]["freeze_safe_s"] = 0.0  # the law as designed (the config guards stalls)
+    cfg = parse(data)
     r = simulate(cfg)
     err = formation_error(r.q_v)
     tf = cfg.control.tf_s
@@ -187,6 +190,30 @@ def test_the_seeds_scenario_forms_at_tf_on_px4s_response() -> None:
     data["control"]["predefined"] = {"k_f": 1.0, "tf_s": tf}
     seed = simulate(parse(data))
     assert formation_error(seed.q_v)[np.searchsorted(seed.t, tf + 0.5)] > 0.5
+
+
+def test_commands_safe_to_freeze_with_keep_a_straight_flight_clear() -> None:
+    """`runtime.freeze_safe_s` (agents/control/freeze.py): a command that flown straight for T
+    would reach a column or another agent's straight flight is shortened until it does not; a
+    safe one is left exactly as it is."""
+    from agents.control.freeze import freeze_safe
+    from agents.control.obstacles import ObstacleSet
+
+    obs = ObstacleSet([column((3.0, 0.0), 0.2)])
+    pos = np.array([[0.0, 0.0, 2.0], [0.0, 5.0, 2.0]])
+    u = np.array([[4.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # row 0 straight at the column
+    got = freeze_safe(u, pos, 1.0, np.full(2, 0.25), obs)
+    assert np.array_equal(got[1], u[1])
+    end = pos[0] + got[0] * 1.0
+    assert 0.0 < got[0, 0] < 4.0 and obs.query(end[None])[0].min() >= 0.3 - 1e-9
+    # two agents whose straight flights cross
+    pos2 = np.array([[0.0, 0.0, 2.0], [2.0, 2.0, 2.0]])
+    u2 = np.array([[2.0, 0.0, 0.0], [0.0, -2.0, 0.0]])
+    others = pos2[::-1][:, None, :]
+    got2 = freeze_safe(u2, pos2, 1.0, np.full(2, 0.25), None, others, 0.25, u2[::-1][:, None])
+    t = np.linspace(0, 1, 201)[:, None]
+    gap = np.linalg.norm((pos2[0] + t * got2[0]) - (pos2[1] + t * got2[1]), axis=1)
+    assert gap.min() >= 0.55 - 1e-9 and np.all(np.abs(got2) <= np.abs(u2))
 
 
 def test_every_agent_computes_the_same_plan_from_the_same_table() -> None:
