@@ -10,11 +10,12 @@ exactly). From that table each computes the same consensus point and plan
 
 What can go wrong, and what happens:
 - a table for another formation start (another t0) is ignored;
-- a malformed table (not a mapping, unknown ids, non-finite or absurd numbers) is dropped and
-  counted; an anchor for our own id is never taken from anyone (ours is the truth);
+- a malformed table (not a mapping of ids to three numbers, unknown ids, non-finite numbers,
+  an anchor further than the start tolerance + 0.5 m from that agent's configured start) is
+  dropped and counted; an anchor for our own id is never taken from anyone (ours is the truth);
 - two neighbours that disagree about an agent's anchor (a liar, or a restarted agent): the
-  first value heard is kept and the conflict is counted and reported in the status; the
-  formation may then be distorted, never unsafe (avoidance runs on top of any reference);
+  first value heard is kept, the conflict counted and reported, and the agent does not plan:
+  it holds (agents holding different tables would fly different plans);
 - an agent that never answers: the table stays incomplete, and the agents hold where they
   latched (`AgentRuntime` says so after `control.tracking.agree_timeout_s`).
 
@@ -25,6 +26,7 @@ for it.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -39,8 +41,14 @@ class Agreement:
     """One agent's side of the flooding for one formation start t0."""
 
     def __init__(self, fleet_ids: list[int], self_id: int, neighbours: list[int], t0: float,
-                 qv: np.ndarray):
+                 qv: np.ndarray, expected: np.ndarray | None = None,
+                 tolerance_m: float = math.inf):
         self.ids, self.self_id, self.t0 = list(fleet_ids), self_id, float(t0)
+        # where each agent's anchor can be (its configured start + offset) and how far off:
+        # an anchor further is a lie or garbage
+        self.expected = None if expected is None else {
+            a: np.asarray(e, float) for a, e in zip(self.ids, expected, strict=True)}
+        self.tolerance_m = tolerance_m
         self.neighbours = set(neighbours)
         self.known: dict[int, tuple[float, float, float]] = {
             self_id: tuple(float(x) for x in np.asarray(qv, float).reshape(3))}
@@ -75,15 +83,23 @@ class Agreement:
         parsed: dict[int, tuple[float, float, float]] = {}
         fleet = set(self.ids)
         for key, val in table.items():
-            try:
-                aid = int(key)
-                vec = tuple(float(x) for x in val)
-            except (TypeError, ValueError):
+            if not (isinstance(key, str) and isinstance(val, list) and len(val) == 3 and
+                    all(isinstance(x, int | float) and not isinstance(x, bool) for x in val)):
                 self.rejected += 1
                 return
-            if aid not in fleet or len(vec) != 3 or \
+            try:
+                aid = int(key)
+            except ValueError:
+                self.rejected += 1
+                return
+            vec = (float(val[0]), float(val[1]), float(val[2]))
+            if aid not in fleet or \
                     not all(math.isfinite(x) and abs(x) < MAX_ABS_M for x in vec):
                 self.rejected += 1
+                return
+            if self.expected is not None and \
+                    float(np.linalg.norm(np.array(vec) - self.expected[aid])) > self.tolerance_m:
+                self.rejected += 1  # nowhere near where that agent can be
                 return
             parsed[aid] = vec
         self._seen[sender] = len(table)
@@ -108,7 +124,7 @@ def plan_for(cfg, table: np.ndarray) -> Future:
     """The future (c (3,), b (N,3)) of `agents.assemble.tracking_reference` for an agreed
     table, computed once per process for one table (the agents of a host share it)."""
     global _POOL
-    key = (cfg.fleet.name, table.tobytes())
+    key = (hashlib.sha256(cfg.model_dump_json().encode()).hexdigest(), table.tobytes())
     with _LOCK:
         got = _PLANS.get(key)
         if got is None:
@@ -126,6 +142,8 @@ def _plan(cfg, table: np.ndarray):
     from agents.control.tracking import profile_of
 
     c, b = tracking_reference(cfg, table)
+    if not (np.isfinite(c).all() and np.isfinite(b).all()):
+        raise ValueError("the plan is not finite")
     for shape in ("septic", "bump"):
         profile_of(response(cfg), cfg.control.tracking.tf_s, shape)
     return c, b

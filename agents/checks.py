@@ -109,6 +109,10 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             why = simple_polygon_problem(list(ob.vertices_xy_m))
             if why:
                 out.append((f"obstacles[{k}].vertices_xy_m", why))
+            elif cfg.runtime.freeze_safe_s > 0.0 and not _convex(ob.vertices_xy_m):
+                out.append((f"obstacles[{k}].vertices_xy_m", "runtime.freeze_safe_s needs "
+                            "convex obstacles (its bound follows the nearest face); split this "
+                            "prism into convex ones"))
         if ob.type in ("prism", "column") and ob.z_max_m <= ob.z_min_m:
             out.append((f"obstacles[{k}].z_max_m", "must be above z_min_m"))
         if ob.type == "box" and any(hi <= lo for lo, hi in zip(ob.min_enu_m, ob.max_enu_m,
@@ -206,6 +210,14 @@ def _close_pairs(points: np.ndarray, radius: float) -> list[tuple[int, int]]:
     return sorted(map(tuple, cKDTree(points).query_pairs(radius, output_type="ndarray")))
 
 
+def _convex(vertices) -> bool:
+    """A simple polygon is convex when every turn along it goes the same way."""
+    v = np.asarray(vertices, float)
+    e = np.roll(v, -1, axis=0) - v
+    cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+    return bool(np.all(cross >= -1e-12) or np.all(cross <= 1e-12))
+
+
 def tracking_min_tf(cfg: FleetConfig) -> tuple[float, int]:
     """Law tracking: the shortest t_f (s) that the velocity limits and the vehicle model
     (`vehicles.response`, and PX4's own speed and tilt limits for it) allow from the config's
@@ -279,7 +291,40 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
                 f"unstable; keep k_f < {2.0 / (n * period):.1f}")
     if c.avoidance == "barrier":
         notes += _barrier_reach_notes(c) + _blocked_slot_notes(cfg)
+    if c.law == "tracking":
+        notes += _unsteered_notes(cfg)
     return notes
+
+
+UNSTEERED_WARN_M = 1.5  # a stalled host's vehicle unsteered further than this: say so
+OFFBOARD_LOSS_S = 1.0  # PX4's COM_OF_LOSS_T: the last setpoint is flown this long
+BRAKE_M_S2 = 3.0  # PX4's hold brakes at about MPC_ACC_HOR (3 m/s²)
+
+
+def _unsteered_notes(cfg: FleetConfig) -> list[str]:
+    """Law tracking without `runtime.freeze_safe_s`: how far a vehicle flies unsteered if its
+    agent host stalls at the reference's top speed (the offboard-loss time, then braking)."""
+    if cfg.runtime.freeze_safe_s > 0.0:
+        return []
+    from agents.assemble import response, tracking_reference
+    from agents.control.tracking import profile_of
+
+    qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
+    c, b = tracking_reference(cfg, qv)
+    tf = cfg.control.tracking.tf_s
+    step, det = (profile_of(response(cfg), tf, k) for k in ("septic", "bump"))
+    v = (c[None, None] - qv[None]) * (np.diff(step.phi, axis=1).T / np.diff(step.t)[:, None]
+                                      )[:, None, [0, 0, 1]] + b[None] * \
+        (np.diff(det.phi, axis=1).T / np.diff(det.t)[:, None])[:, None, [0, 0, 1]]
+    top = float(np.linalg.norm(v, axis=2).max())
+    far = top * OFFBOARD_LOSS_S + top * top / (2.0 * BRAKE_M_S2)
+    if far < UNSTEERED_WARN_M:
+        return []
+    return [f"runtime.freeze_safe_s: the references reach {top:.1f} m/s; if the agent host "
+            f"stalls there, its vehicles fly about {far:.1f} m unsteered (PX4's 1 s of "
+            "offboard loss, then braking), and avoidance cannot act; runtime.freeze_safe_s "
+            "(1.7 s at these speeds) keeps every command safe to be frozen with, at the cost "
+            "of the formation at t_f (docs/tracking.md)"]
 
 
 def blocked_slots(cfg: FleetConfig, qv: np.ndarray, shapes: list | None = None

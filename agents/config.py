@@ -94,9 +94,9 @@ class TrackingLawConfig(_Strict):
     smooth path to its slot, there at t_f."""
 
     tf_s: PositiveFloat = 4.0
-    k_p: PositiveFloat = 1.0  # local position feedback, 1/s (PX4's response: stable to ~3)
-    # live: how long the agents may take to agree on the consensus point after t0 before they
-    # give up and hold (each agent's motion starts when it has agreed, and still ends at t_f)
+    k_p: PositiveFloat = 1.0  # local position feedback on the agent's own position, 1/s
+    # live: an agent without every anchor this long after t0 (or after it began agreeing) says
+    # which are missing; it holds until agreed and planned, and for good if planned after t0
     agree_timeout_s: PositiveFloat = 2.0
     # plan detours that keep the references clear of each other and of the obstacles
     # (agents/control/plan.py); false: straight references, avoidance alone
@@ -306,7 +306,8 @@ class RuntimeConfig(_Strict):
     hold_s: Annotated[float, Strict(), Field(ge=0)] = 3.0  # after convergence (gcs launch)
     # every command safe to be frozen with for this long (agents/control/freeze.py): a stalled
     # agent's vehicle flies its last setpoint until PX4's offboard loss (1 s) and then brakes;
-    # its closing speed toward each obstacle and agent is cut so that it reaches none. 0: off
+    # the command's closing speed toward each obstacle and agent is cut so that flown
+    # straight for this long it reaches none (convex obstacles only). 0: off
     freeze_safe_s: Annotated[float, Strict(), Field(ge=0, le=10)] = 0.0
     geofence: Geofence | None = None
 

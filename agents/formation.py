@@ -206,7 +206,7 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
             pos = np.array([i.pos for i in ins])
             radii = np.array([a.body_radius for a in group])
             u_all = freeze_safe(u_all, pos, hold, radii, lead.obstacles,
-                                np.where(ok[..., None], op, np.nan), lead.max_body_radius, ov)
+                                np.where(ok[..., None], op, np.nan), lead.max_body_radius)
         for k, (a, u, h) in enumerate(zip(group, u_all, out.h, strict=True)):
             if n > 1:
                 a.set_ctrl_row(state, k)

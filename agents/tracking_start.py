@@ -5,9 +5,10 @@ enters FORMATION (the ground's start_formation, a couple of seconds before t0) i
 anchor (where it is, as a virtual position) and holds there, floods the anchors
 (`agents.anchor.Agreement`), and once every anchor is known hands the table to the planner
 (`agents.anchor.plan_for`, a worker thread). From t0 on, the controller flies the reference
-from the anchor to the agreed consensus point with the planned detour; a plan ready before t0
-starts at t0 exactly (as `gcs sim` flies it), a later one starts when it is ready and still
-ends at t_f. Until then the law holds the agent at its anchor.
+from the anchor to the agreed consensus point with the planned detour, from t0 exactly (as
+`gcs sim` flies it). It holds the agent at its anchor until then, and for good (saying why in
+its log and status) if the plan is not ready by t0, if agents disagree about an anchor, or if
+the planner fails: the fleet then does not form, and `gcs launch` lands it.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 AGREED_PUBLISH_S = 0.5  # once our table is complete, it goes out twice a second
 ALL_PUBLISH_S = 1.0  # ... after every period for this long (neighbours still merging)
+ANCHOR_SLACK_M = 0.5  # an anchor further than the start tolerance + this from its start: a lie
 
 
 class TrackingStart:
@@ -49,8 +51,10 @@ class TrackingStart:
         """Every period in FORMATION: latch, merge, publish, plan."""
         a = self.agent
         if self.agreement is None or self.agreement.t0 != a.t0:
+            expected = a.cfg.starts_enu_m() + a.cfg.offsets_enu_m()
             self.agreement = Agreement(a.cfg.ids, a.agent_id, a.neighbours, a.t0,
-                                       tel.pos_enu_m + a.offset)
+                                       tel.pos_enu_m + a.offset, expected,
+                                       a.cfg.runtime.start_tolerance_m + ANCHOR_SLACK_M)
             self.plan, self.ready_before_t0, self.referenced_t0 = None, False, None
             self.sent_m, self.complete_m, self.warned, self.error = -math.inf, None, False, ""
             self.began_w = now_w
@@ -65,7 +69,11 @@ class TrackingStart:
                 now_m - self.sent_m >= AGREED_PUBLISH_S:
             a.bus.publish_anchor(ag.message())
             self.sent_m = now_m
-        if ag.complete and self.plan is None:
+        if ag.conflicts and not self.error:
+            self.error = (f"agents disagree about {ag.conflicts} anchor(s): not planning, "
+                          "holding")
+            log.error("agent %d: %s", a.agent_id, self.error)
+        if ag.complete and self.plan is None and not ag.conflicts:
             self.plan = plan_for(a.cfg, ag.table())
         if self.plan is not None and self.plan.done() and now_w < a.t0:
             self.ready_before_t0 = True
@@ -105,7 +113,13 @@ class TrackingStart:
             self.error = f"planning failed: {exc!r}: holding"
             log.error("agent %d: %s", a.agent_id, self.error)
             return
-        start = 0.0 if self.ready_before_t0 else max(0.0, t_s)
+        if not self.ready_before_t0:  # planned after t0: the agents would start apart in time
+            # and on a steeper reference than the limits were checked for; hold instead
+            self.referenced_t0 = a.t0
+            self.error = f"formation start planned {t_s:.2f} s after t0, too late: holding"
+            log.error("agent %d: %s", a.agent_id, self.error)
+            return
+        start = 0.0
         a.ctrl = latch_reference(a.ctrl, anchor, c, start, b[a.index][None])
         self.referenced_t0 = a.t0
         log.info("agent %d: formation start agreed; flying to %s by t_f (from %.2f s)",

@@ -52,12 +52,12 @@ vehicles:
   link: pymavlink
   response: {model: px4}  # PX4's fitted offboard response (docs/px4-response.md)
 runtime:
-  # every command safe to be frozen with for 1.7 s (agents/control/freeze.py): a stalled agent
-  # host's vehicles fly on for PX4's 1 s of offboard loss, then brake from up to 4.5 m/s. With
-  # the host frozen 1.5 s mid-formation, 0 gave a contact with a column and 1.0 s one between
-  # two agents; 1.7 s none. It costs the formation at t_f: in `gcs sim` 0.58 m off at
-  # t_f + 0.5 s instead of 0.0002 m (docs/tracking.md); 0 flies the law as designed
-  freeze_safe_s: 1.7
+  # 0: the law as designed. The references reach 3.0 m/s (commands 4.4): a stalled agent host's
+  # vehicles fly about 4.5 m unsteered (PX4's 1 s of offboard loss, then braking); frozen 1.5 s
+  # mid-formation, agent 3 went into column o2. 1.7 keeps every command safe to be frozen with (agents/control/freeze.py) and
+  # flew that stall without contact, but the formation is then not in by t_f, nor within
+  # gcs launch's 18 s (docs/tracking.md). gcs check and gcs launch warn of it
+  freeze_safe_s: 0.0
   on_exit: land
   start_tolerance_m: 0.3
   goto_speed_m_s: 1.0

@@ -258,7 +258,7 @@ def simulate(
                 if any_static:
                     u = np.where(static[:, None], 0.0, u)
                 if freeze_s > 0.0:
-                    u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos, u))
+                    u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos))
                 last_ctrl = t
                 next_ctrl = stress.next_start(rng, t, period)
         elif step % ctrl_every == 0:
@@ -271,7 +271,7 @@ def simulate(
             ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
             u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
             if freeze_s > 0.0:  # safe to be frozen with, as the live agents command it
-                u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos, u))
+                u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos))
             h, acting = out.h, out.acting
         if step % rec_every == 0 and r < n_rec:
             rec_t[r], rec_q[r], rec_v[r] = t, veh.pos_enu_m, veh.vel_enu_m_s
@@ -295,15 +295,14 @@ def simulate(
                      q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r])
 
 
-def _all_others(pos: FloatArray, u: FloatArray) -> tuple:
-    """For `freeze_safe`: every other agent's position and command per agent (N, N−1, 3),
-    their body radius; nothing for a large fleet (there the cut keeps to the obstacles)."""
+def _all_others(pos: FloatArray) -> tuple:
+    """For `freeze_safe`: every other agent's position per agent (N, N−1, 3); nothing for a
+    large fleet (there the cut keeps to the fixed obstacles)."""
     n = pos.shape[0]
     if n < 2 or n > ALL_PAIRS_MAX_N:
         return ()
     off = ~np.eye(n, dtype=bool)
-    return (np.broadcast_to(pos[None], (n, n, 3))[off].reshape(n, n - 1, 3), None,
-            np.broadcast_to(u[None], (n, n, 3))[off].reshape(n, n - 1, 3))
+    return (np.broadcast_to(pos[None], (n, n, 3))[off].reshape(n, n - 1, 3),)
 
 
 @dataclass

@@ -89,23 +89,89 @@ def test_before_t0_every_agent_holds_its_anchor_and_after_t0_flies_its_own_row()
 
 
 def test_a_garbled_or_foreign_table_is_dropped_and_a_liar_is_counted_not_believed() -> None:
-    ag = Agreement([1, 2, 3], 1, [2], 100.0, np.array([1.0, 0.0, 2.0]))
+    ag = Agreement([1, 2, 3], 1, [2], 100.0, np.array([1.0, 0.0, 2.0]),
+                   np.array([[1.0, 0.0, 2.0], [2.0, 0.0, 2.0], [3.0, 0.0, 2.0]]), 0.8)
     ag.merge(3, {"agent": 3, "t0": 100.0, "known": {"3": [0, 0, 0]}})  # not a neighbour
     ag.merge(2, {"agent": 2, "t0": 99.0, "known": {"2": [0, 0, 0]}})  # another start
     assert ag.known.keys() == {1}
     for bad in ("x", {"agent": 2, "t0": 100.0, "known": {"2": [1, 2]}},
+                {"agent": 2, "t0": 100.0, "known": {"2": "123"}},
+                {"agent": 2, "t0": 100.0, "known": {"2": [True, 0, 2]}},
+                {"agent": 2, "t0": 100.0, "known": {"2": [2.0, 5.0, 2.0]}},  # 5 m off its start
                 {"agent": 2, "t0": 100.0, "known": {"2": [float("nan"), 0, 0]}},
                 {"agent": 2, "t0": 100.0, "known": {"9": [0, 0, 0]}},
                 {"agent": 2, "t0": 100.0, "known": {"two": [0, 0, 0]}},
                 {"agent": 2, "t0": 100.0, "known": {"2": [1e9, 0, 0]}}):
         ag.merge(2, bad)
-    assert ag.known.keys() == {1} and ag.rejected == 5  # "x" is not even a table
-    ag.merge(2, {"agent": 2, "t0": 100.0, "known": {"1": [5.0, 5.0, 5.0], "2": [2.0, 0, 2],
+    assert ag.known.keys() == {1} and ag.rejected == 8  # "x" is not even a table
+    ag.merge(2, {"agent": 2, "t0": 100.0, "known": {"1": [1.5, 0.0, 2.0], "2": [2.0, 0, 2],
                                                      "3": [3.0, 0, 2]}})
     assert ag.complete and ag.known[1] == (1.0, 0.0, 2.0)  # our own anchor is ours
     assert ag.conflicts == 1
     ag.merge(2, {"agent": 2, "t0": 100.0, "known": {"2": [2.5, 0, 2]}})
     assert ag.known[2] == (2.0, 0.0, 2.0)  # the first heard stays
+
+
+def _stepped(agents, rounds: int, pause_s: float = 0.0) -> None:
+    from agents.runtime import solve_formation
+
+    for _ in range(rounds):
+        for a in agents:
+            a.begin_step()
+        solve_formation(agents)
+        for a in agents:
+            a.end_step()
+        time.sleep(pause_s)
+
+
+def test_agents_that_disagree_about_an_anchor_do_not_plan_and_hold() -> None:
+    """A neighbour that lies about agent 1's anchor (within its start's tolerance, so not
+    dropped as absurd): agent 2 hears two values, keeps the first, and neither plans nor
+    moves; it says why."""
+    agents = _fleet(time.time() + 30.0)
+    _stepped(agents, 1)
+    liar = agents[2].tracking.agreement.message()  # agent 3, a neighbour of 2
+    liar["known"]["1"] = [v + 0.2 for v in liar["known"].get("1", CFG.agents[0].start_enu_m)]
+    a2 = agents[1]
+    a2.tracking.agreement.merge(1, agents[0].tracking.agreement.message())
+    a2.tracking.agreement.merge(3, liar)
+    assert a2.tracking.agreement.conflicts >= 1
+    _stepped(agents, 4)
+    assert a2.tracking.plan is None
+    assert "disagree" in a2.status(a2.link.poll(), time.monotonic())["agreement"]["error"]
+
+
+def test_a_plan_ready_only_after_t0_is_not_flown() -> None:
+    """The agents agree when t0 is already past (a start_formation that arrived late): they
+    would start apart in time on a steeper reference than was checked, so they hold, and say
+    so."""
+    agents = _fleet(time.time() - 0.2)
+    _stepped(agents, 5)
+    for a in agents:
+        a.tracking.plan.result(timeout=30)
+    _stepped(agents, 1)
+    for a in agents:
+        assert np.isnan(a.ctrl.ref_t0[0])  # no reference latched: holding at the anchor
+        assert np.abs(a.link.sent[-1]).max() < 1e-9
+        assert "too late: holding" in a.tracking.status()["error"]
+
+
+def test_a_plan_that_is_not_finite_is_not_flown(monkeypatch) -> None:
+    import agents.assemble
+
+    monkeypatch.setattr(agents.assemble, "tracking_reference",
+                        lambda cfg, table, shapes=None: (np.full(3, np.nan),
+                                                         np.zeros((7, 3))))
+    data = CFG.model_dump(by_alias=True)
+    data["fleet"]["name"] = "nan-plan"  # its own cache entry
+    fleet = _fleet(time.time() + 0.8, cfg=parse(data))
+    _stepped(fleet, 5)
+    while time.time() < fleet[0].t0 + 0.05:
+        time.sleep(0.02)
+    _stepped(fleet, 2)
+    for a in fleet:
+        assert np.isnan(a.ctrl.ref_t0[0]) and np.abs(a.link.sent[-1]).max() < 1e-9
+        assert "planning failed" in a.tracking.status()["error"]
 
 
 def test_with_an_agent_silent_the_others_hold_at_their_anchors_and_say_why() -> None:

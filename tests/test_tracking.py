@@ -108,6 +108,8 @@ def test_gcs_check_names_the_shortest_tf_and_refuses_a_shorter_one(tmp_path) -> 
         assert p.returncode == code, p.stdout + p.stderr
         said = " ".join((p.stdout + p.stderr).split())  # rich wraps lines
         assert f"shortest t_f from these starts: {tf:.2f} s (agent 3" in said, said
+        if code == 0:  # and how far a stalled host's vehicles would fly unsteered
+            assert "runtime.freeze_safe_s: the references reach 3.0 m/s" in said, said
     assert "refused" in said and f"use tf_s ≥ {tf:.2f}" in said, said
 
 
@@ -194,32 +196,57 @@ def test_the_seeds_scenario_forms_at_tf_on_px4s_response() -> None:
 
 def test_commands_safe_to_freeze_with_keep_a_straight_flight_clear() -> None:
     """`runtime.freeze_safe_s` (agents/control/freeze.py): a command that flown straight for T
-    would reach a column or another agent's straight flight is shortened until it does not; a
-    safe one is left exactly as it is."""
+    would reach a column, or another agent (each taking half), loses the excess of its closing
+    speed; what is left flown for T stays clear; a command along or away is left as it is, and
+    the cut is continuous (a nearby state gives a nearby command)."""
     from agents.control.freeze import freeze_safe
     from agents.control.obstacles import ObstacleSet
 
     obs = ObstacleSet([column((3.0, 0.0), 0.2)])
-    pos = np.array([[0.0, 0.0, 2.0], [0.0, 5.0, 2.0]])
-    u = np.array([[4.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # row 0 straight at the column
+    pos = np.array([[0.0, 0.3, 2.0], [0.0, 5.0, 2.0]])
+    u = np.array([[4.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # row 0 almost straight at the column
     got = freeze_safe(u, pos, 1.0, np.full(2, 0.25), obs)
     assert np.array_equal(got[1], u[1])
-    end = pos[0] + got[0] * 1.0
-    assert 0.0 < got[0, 0] < 4.0 and obs.query(end[None])[0].min() >= 0.3 - 1e-9
-    # two agents whose straight flights cross
-    pos2 = np.array([[0.0, 0.0, 2.0], [2.0, 2.0, 2.0]])
-    u2 = np.array([[2.0, 0.0, 0.0], [0.0, -2.0, 0.0]])
-    others = pos2[::-1][:, None, :]
-    got2 = freeze_safe(u2, pos2, 1.0, np.full(2, 0.25), None, others, 0.25, u2[::-1][:, None])
-    t = np.linspace(0, 1, 201)[:, None]
+    assert np.linalg.norm(got[0]) <= np.linalg.norm(u[0])
+    t = np.linspace(0.0, 1.0, 401)[:, None]
+    path = pos[0] + t * got[0]
+    assert obs.query(path)[0].min() >= 0.3 - 1e-9
+    nudged = freeze_safe(u, pos + np.array([[1e-4, 0.0, 0.0], [0.0, 0.0, 0.0]]), 1.0,
+                         np.full(2, 0.25), obs)
+    assert np.abs(nudged - got).max() < 1e-2
+    # two agents closing head-on: each keeps to half of the gap over T
+    pos2 = np.array([[0.0, 0.0, 2.0], [2.0, 0.0, 2.0]])
+    u2 = np.array([[2.0, 0.0, 0.0], [-2.0, 0.0, 0.0]])
+    got2 = freeze_safe(u2, pos2, 1.0, np.full(2, 0.25), None, pos2[::-1][:, None, :], 0.25)
     gap = np.linalg.norm((pos2[0] + t * got2[0]) - (pos2[1] + t * got2[1]), axis=1)
     assert gap.min() >= 0.55 - 1e-9 and np.all(np.abs(got2) <= np.abs(u2))
 
 
-def test_every_agent_computes_the_same_plan_from_the_same_table() -> None:
+def test_another_process_computes_the_same_plan_to_the_bit() -> None:
+    """What the agreement rests on: another interpreter (as another agent host would) computes
+    the same consensus point and detours from the same table, to the bit."""
     cfg = load(CONFIG)
     qv = cfg.starts_enu_m() + cfg.offsets_enu_m()
     c1, b1 = tracking_reference(cfg, qv)
-    c2, b2 = tracking_reference(cfg, qv.copy())
-    assert np.array_equal(c1, c2) and np.array_equal(b1, b2)
     assert np.abs(b1).max() > 0.1  # the seed's straight references do conflict
+    code = ("import sys, numpy as np; from agents.config import load; "
+            "from agents.assemble import tracking_reference; "
+            f"cfg = load({str(CONFIG)!r}); qv = cfg.starts_enu_m() + cfg.offsets_enu_m(); "
+            "c, b = tracking_reference(cfg, qv); "
+            "sys.stdout.write(np.concatenate([c, b.ravel()]).tobytes().hex())")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    assert bytes.fromhex(p.stdout) == np.concatenate([c1, b1.ravel()]).tobytes()
+
+
+def test_the_response_defaults_are_px4s_fitted_model() -> None:
+    """Three places hold PX4's fitted numbers (the schema, the law's Response, the mock's
+    model): they agree."""
+    from agents.config import ResponseConfig
+    from sitl_mock.px4model import Px4VelocityModel
+
+    cfg, law, mock = ResponseConfig(), Response(), Px4VelocityModel()
+    for k in ("kp_xy_1_s", "ki_xy_1_s2", "kd_xy", "tau_accel_s", "drag_1_s", "tau_z_s",
+              "dead_time_z_s"):
+        assert getattr(cfg, k) == getattr(law, k) == getattr(mock, k), k

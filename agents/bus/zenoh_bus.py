@@ -234,7 +234,7 @@ class ZenohHost:
             if len(payload) > MAX_ANCHOR_BYTES:
                 raise ValueError("too long")
             msg = json.loads(payload)
-        except (IndexError, ValueError, UnicodeDecodeError):
+        except (IndexError, ValueError, UnicodeDecodeError, RecursionError):
             self.stats.dropped_garbled += 1
             return
         if key_id in self.ports:

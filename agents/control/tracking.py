@@ -152,8 +152,8 @@ def build_profile(resp: Response, duration_s: float, points: int = GRID_POINTS,
         a, adot = rdd + d * rd, rddd + d * rdd
         acc = tau * adot + a  # a_sp, what the tilt limit bounds
         f = acc + kd * rdd  # k_d acts on v̇, as PX4's velocity loop does
-        # kp İ + ki I = F, I(0) = 0: exact for F linear between grid points (a first-order
-        # recurrence, in plain floats: a few ms for the table)
+        # kp İ + ki I = F, I(0) = 0: the exact decay with F by the trapezoid between grid
+        # points (a first-order recurrence, in plain floats: a few ms for the table)
         h = t[1] - t[0]
         rate = ki / kp
         e = math.exp(-rate * h)
