@@ -232,11 +232,19 @@ def tracking_min_tf(cfg: FleetConfig) -> tuple[float, int]:
     return tf, (cfg.ids[k] if k >= 0 else -1)
 
 
-def tracking_refusal(cfg: FleetConfig) -> str | None:
+def tracking_summary(cfg: FleetConfig) -> tuple[str, str | None]:
+    """Law tracking, for `gcs check`: (the line naming the shortest t_f, the refusal or None),
+    from one plan."""
+    tf, who = tracking_min_tf(cfg)
+    return (f"shortest t_f from these starts: {tf:.2f} s (agent {who}; the velocity limits "
+            f"and the {cfg.vehicles.response.model} response)", tracking_refusal(cfg, (tf, who)))
+
+
+def tracking_refusal(cfg: FleetConfig, min_tf: tuple[float, int] | None = None) -> str | None:
     """Why law tracking's t_f cannot be flown from these starts, or None."""
     if cfg.control.law != "tracking":
         return None
-    tf, who = tracking_min_tf(cfg)
+    tf, who = min_tf or tracking_min_tf(cfg)
     have = cfg.control.tracking.tf_s
     if have >= tf:
         return None

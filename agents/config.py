@@ -14,7 +14,6 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import yaml
 from pydantic import (
-    BaseModel,
     BeforeValidator,
     ConfigDict,
     Field,
@@ -23,13 +22,17 @@ from pydantic import (
     field_validator,
 )
 
-# numbers: finite (allow_inf_nan=False on the models), and strict, so `yes` is not 1.0
-Real = Annotated[float, Strict()]
-PositiveFloat = Annotated[float, Strict(), Field(gt=0)]
-PositiveInt = Annotated[int, Strict(), Field(gt=0)]
-Vec3 = tuple[Real, Real, Real]
-Vec2 = tuple[Real, Real]
+from agents.config_base import PositiveFloat, PositiveInt, Real, Vec2, Vec3, _Strict
+from agents.config_live import (
+    BusConfig,
+    Geofence,
+    ResponseConfig,
+    RuntimeConfig,
+    VehiclesConfig,
+)
 
+__all__ = ["BusConfig", "ConfigError", "FleetConfig", "Geofence", "Real", "ResponseConfig",
+           "RuntimeConfig", "VehiclesConfig", "load", "parse"]
 
 class ConfigError(ValueError):
     """A fleet file that cannot be used; `problems` holds (yaml_path, message) pairs."""
@@ -39,10 +42,6 @@ class ConfigError(ValueError):
         self.source = source
         lines = "\n".join(f"  {p}: {m}" if p else f"  {m}" for p, m in problems)
         super().__init__(f"{source}: {len(problems)} problem(s)\n{lines}")
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Datum(_Strict):
@@ -219,106 +218,13 @@ class SimulationConfig(_Strict):
         return v
 
 
-class ResponseConfig(_Strict):
-    """The vehicles' velocity response that `law: tracking` inverts. The defaults are PX4's
-    offboard response (multicopter, default gains) as fitted to PX4 SIH (docs/px4-response.md):
-    horizontal velocity PID kp/ki/kd, attitude lag tau_accel_s, linear drag; vertical first
-    order tau_z_s with a dead time. `first-order` is v' = (u − v)/tau_s on every axis;
-    `ideal` flies the command."""
-
-    model: Literal["px4", "first-order", "ideal"] = "px4"
-    kp_xy_1_s: PositiveFloat = 1.8
-    ki_xy_1_s2: PositiveFloat = 0.4
-    kd_xy: Annotated[float, Strict(), Field(ge=0)] = 0.2
-    tau_accel_s: PositiveFloat = 0.246
-    drag_1_s: Annotated[float, Strict(), Field(ge=0)] = 1.054
-    tau_z_s: PositiveFloat = 0.20
-    dead_time_z_s: Annotated[float, Strict(), Field(ge=0, le=1)] = 0.055
-    tau_s: PositiveFloat = 0.3
-
-
-class VehiclesConfig(_Strict):
-    """Where each agent's vehicle is and how to reach it."""
-
-    backend: Literal["mock", "px4_sitl", "mavlink"] = "mock"
-    link: Literal["pymavlink", "mavsdk"] = "pymavlink"
-    # the agent listens here for its vehicle (PX4 SITL convention: 14540 + instance);
-    # {port} is replaced by base_port + instance (PX4 SITL sends instances from 9 on to
-    # base_port + 9, so at most 10 per machine; the mock gives every vehicle its own port)
-    url: str = "udpin://127.0.0.1:{port}"
-    base_port: int = Field(14540, ge=1, le=65535)
-    first_instance: int = Field(0, ge=0)  # agents[k] flies instance first_instance + k
-    health_timeout_s: PositiveFloat = 30.0
-    vehicle_timeout_s: PositiveFloat = 1.5  # no telemetry for this long: the vehicle is lost
-    mock_boot_time_s: PositiveFloat = 4.0  # the mock's time to pass preflight checks
-    mock_noise_seed: int | None = None  # PX4 SIH-like estimate errors in the mock, seeded; off
-    # the vehicles' own position noise: a live run's formation tolerance is at least this
-    # (PX4 SIH's simulated GPS puts ~0.1-0.3 m under any formation error, docs/px4-response.md)
-    tolerance_floor_m: float = Field(0.0, ge=0.0)
-    # what the agent sets PX4's offboard-loss failsafe to at connect (NAV_RCL_ACT and
-    # COM_OBL_RC_ACT): hold (stay put, where the fleet still sees it), land (in place), or
-    # keep (leave the vehicle's own setting, PX4's default being RTL: a climb and a flight
-    # home straight through the fleet)
-    offboard_loss: Literal["hold", "land", "keep"] = "hold"
-    response: ResponseConfig = ResponseConfig()  # what `law: tracking` assumes of the vehicles
-
-    def live_tolerance_m(self, tolerance_m: float) -> float:
-        return max(tolerance_m, self.tolerance_floor_m)
-
-    def instance_of(self, index: int) -> int:
-        return self.first_instance + index
-
-    def agent_port(self, instance: int) -> int:
-        """The port the vehicle of `instance` sends its onboard link to."""
-        return self.base_port + (instance if self.backend == "mock" else min(instance, 9))
-
-    def url_for(self, index: int) -> str:
-        inst = self.instance_of(index)
-        return self.url.format(port=self.agent_port(inst), instance=inst)
-
-
-class BusConfig(_Strict):
-    """The neighbour bus (Zenoh): endpoints as Zenoh locators, e.g. tcp/127.0.0.1:7447."""
-
-    mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = []
-    connect: list[str] = []
-    multicast_scouting: bool = False
-    # a Zenoh session namespace: every key this fleet's sessions use is under it, so fleets
-    # that share a router or a network never hear each other (`gcs launch` gives each launch
-    # its own, run-<hex>, in the run directory's config.yaml)
-    namespace: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
-    status_hz: PositiveFloat = 4.0
-    neighbour_timeout_s: PositiveFloat = 0.5  # older beacons: the neighbour is silent
-
-
-class Geofence(_Strict):
-    min_enu_m: Vec3
-    max_enu_m: Vec3
-
-
-class RuntimeConfig(_Strict):
-    """The live agent's lifecycle and safety settings."""
-
-    on_exit: Literal["hold", "land"] = "land"  # what SIGTERM/SIGINT leaves the vehicle in
-    start_tolerance_m: PositiveFloat = 0.3  # at its start position within this: ready
-    goto_speed_m_s: PositiveFloat = 1.0
-    hold_s: Annotated[float, Strict(), Field(ge=0)] = 3.0  # after convergence (gcs launch)
-    # every command safe to be frozen with for this long (agents/control/freeze.py): a stalled
-    # agent's vehicle flies its last setpoint until PX4's offboard loss (1 s) and then brakes;
-    # the command's closing speed toward each obstacle and agent is cut so that flown
-    # straight for this long it reaches none (convex obstacles only). 0: off
-    freeze_safe_s: Annotated[float, Strict(), Field(ge=0, le=10)] = 0.0
-    geofence: Geofence | None = None
-
-
 class FleetConfig(_Strict):
     version: Literal[1]
     fleet: FleetInfo
     agents: list[AgentConfig] = Field(min_length=1)
     graph: GraphConfig
     control: ControlConfig = ControlConfig()
-    obstacles: list[Obstacle] = []
+    obstacles: list[Obstacle] = Field(default_factory=list)
     simulation: SimulationConfig = SimulationConfig()
     vehicles: VehiclesConfig = VehiclesConfig()
     bus: BusConfig = BusConfig()

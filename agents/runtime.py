@@ -52,6 +52,7 @@ from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, latch_start, state_row
 from agents.control.obstacles import ObstacleSet
 from agents.formation import FormationInputs, StaleGuard, degrade_scale, solve_formation
+from agents.geofence import fence_command
 from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
@@ -323,26 +324,8 @@ class AgentRuntime(FleetCommands, Landing):
         return u * (lim / speed) if speed > lim else u
 
     def _fence(self, u: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        """The geofence on a command: at or beyond a face no further out, outside it back in
-        at the goto speed (per axis; plain floats: three numbers, every period)."""
-        g = self.cfg.runtime.geofence
-        if g is None:
-            return u
-        px, py, pz = pos.tolist()
-        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
-            return u
-        back = self.cfg.runtime.goto_speed_m_s
-        out = []
-        for p, c, lo, hi in zip((px, py, pz), u.tolist(), g.min_enu_m, g.max_enu_m,
-                                strict=True):
-            if p < lo:
-                c = back  # outside: come back in
-            elif p > hi:
-                c = -back
-            elif (p <= lo and c < 0) or (p >= hi and c > 0):
-                c = 0.0  # at a face: no further
-            out.append(c)
-        return np.array(out)
+        """The geofence on a command (`agents.geofence`)."""
+        return fence_command(self.cfg.runtime, u, pos)
 
     def _formation(self, tel, now_m: float, now_w: float) -> FormationInputs:
         """This period's controller inputs (the bookkeeping of neighbours, pause and

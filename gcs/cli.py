@@ -367,7 +367,7 @@ def _px4_table(rows: list[dict], title: str) -> None:
 
 
 def _check(cfg: FleetConfig, console: Console) -> int:
-    from agents.checks import tracking_min_tf, tracking_refusal
+    from agents.checks import tracking_summary
     from gcs.reach import late_grace_s, reach_findings, too_late
 
     found = reach_findings(cfg)
@@ -375,14 +375,10 @@ def _check(cfg: FleetConfig, console: Console) -> int:
     # refused: a plan that its own simulator cannot bring in by t_f (and a little grace)
     refused = [text for text, kind, r in found if kind == "sim" and
                too_late(r, tf + late_grace_s(tf))]
-    if cfg.control.law == "tracking":
-        min_tf, who = tracking_min_tf(cfg)
-        console.print(f"shortest t_f from these starts: {min_tf:.2f} s (agent {who}; the "
-                      f"velocity limits and the {cfg.vehicles.response.model} response)",
-                      highlight=False)
-        why = tracking_refusal(cfg)
-        if why:
-            refused.append(why)
+    if cfg.control.law == "tracking":  # the shortest t_f, and a refusal below it
+        line, why = tracking_summary(cfg)
+        console.print(line, highlight=False)
+        refused += [why] if why else []
     notes = feasibility_report(cfg) + [text for text, _, _ in found if text not in refused]
     if refused:
         console.print(f"[bold red]refused[/]: fleet {cfg.fleet.name!r} cannot be flown as "
