@@ -218,15 +218,32 @@ def _convex(vertices) -> bool:
     return bool(np.all(cross >= -1e-12) or np.all(cross <= 1e-12))
 
 
+_PLANNED: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _planned(cfg: FleetConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q_v(0), c, b) of the config's own starts: the plan the agents would fly, computed once
+    per config for the checks that all need it (`gcs check` asks three times)."""
+    from agents.assemble import tracking_reference
+
+    key = cfg.model_dump_json()
+    got = _PLANNED.get(key)
+    if got is None:
+        qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
+        if len(_PLANNED) > 8:
+            _PLANNED.clear()
+        got = _PLANNED[key] = (qv, *tracking_reference(cfg, qv))
+    return got
+
+
 def tracking_min_tf(cfg: FleetConfig) -> tuple[float, int]:
     """Law tracking: the shortest t_f (s) that the velocity limits and the vehicle model
     (`vehicles.response`, and PX4's own speed and tilt limits for it) allow from the config's
     starts, leaving the feedback its share of each limit; and the agent id that sets it."""
-    from agents.assemble import response, tracking_reference, velocity_limits
+    from agents.assemble import response, velocity_limits
     from agents.control.tracking import shortest_tf
 
-    qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
-    c, b = tracking_reference(cfg, qv)  # with the planned detours, as the agents fly it
+    qv, c, b = _planned(cfg)  # with the planned detours, as the agents fly it
     tf, k = shortest_tf(response(cfg), c[None, :] - qv, velocity_limits(cfg.control),
                         b_enu_m=b)
     return tf, (cfg.ids[k] if k >= 0 else -1)
@@ -314,16 +331,12 @@ def _unsteered_notes(cfg: FleetConfig) -> list[str]:
     agent host stalls at the reference's top speed (the offboard-loss time, then braking)."""
     if cfg.runtime.freeze_safe_s > 0.0:
         return []
-    from agents.assemble import response, tracking_reference
-    from agents.control.tracking import profile_of
+    from agents.control.tracking import bump, septic
 
-    qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
-    c, b = tracking_reference(cfg, qv)
+    qv, c, b = _planned(cfg)
     tf = cfg.control.tracking.tf_s
-    step, det = (profile_of(response(cfg), tf, k) for k in ("septic", "bump"))
-    v = (c[None, None] - qv[None]) * (np.diff(step.phi, axis=1).T / np.diff(step.t)[:, None]
-                                      )[:, None, [0, 0, 1]] + b[None] * \
-        (np.diff(det.phi, axis=1).T / np.diff(det.t)[:, None])[:, None, [0, 0, 1]]
+    s = np.linspace(0.0, 1.0, 401)[:, None, None]
+    v = ((c[None] - qv) * septic(s)[1] + b * bump(s)[1]) / tf  # the references' velocity
     top = float(np.linalg.norm(v, axis=2).max())
     far = top * OFFBOARD_LOSS_S + top * top / (2.0 * BRAKE_M_S2)
     if far < UNSTEERED_WARN_M:

@@ -41,7 +41,7 @@ def _fly(law: TrackingLaw, model: str, q0, c, dt: float, every: int, t_end: floa
     for k in range(round(t_end / dt)):
         t = k * dt
         if k % every == 0:
-            u = law.velocity(veh.pos_enu_m, q0, c, b, np.zeros(len(q0)), t, law.lead_s)
+            u = law.velocity(veh.pos_enu_m, q0, c, b, np.zeros(len(q0)), t)
         ts.append(t)
         qs.append(veh.pos_enu_m)
         rs.append(law.reference(q0, c, b, 0.0, np.array([t]))[0])

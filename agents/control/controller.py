@@ -145,7 +145,7 @@ def formation_velocity(params: ControlParams, e_v: FloatArray, state: Controller
         return finite_time_velocity(e_v, params.k)
     if params.law == "tracking":
         return params.tracking.velocity(qv_self, state.ref_q0, state.ref_c, state.ref_b,
-                                        state.ref_t0, t_s, params.tracking.lead_s)
+                                        state.ref_t0, t_s)
     return predefined_time_velocity(e_v, state.e_v0, t_s, params.tf_s, params.k_f)
 
 

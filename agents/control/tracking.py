@@ -205,13 +205,14 @@ class TrackingLaw:
         return profile_of(self.response, duration_s, shape)
 
     def velocity(self, qv: FloatArray, q0: FloatArray, c: FloatArray, b: FloatArray,
-                 t_start: FloatArray, t_s: float, lead_s: float = 0.0) -> FloatArray:
+                 t_start: FloatArray, t_s: float, lead_s: float | None = None) -> FloatArray:
         """u_c (N,3) at t_s (since t0) of agents at virtual positions qv (N,3) whose motion
         from q0 (N,3) to c (N,3), with the planned detour b (N,3) (`agents.control.plan`),
         began at t_start (N,) (s since t0; NaN: not agreed yet, the agent holds where it
-        latched) and ends at t_f. The feedforward is read `lead_s` ahead (half a control
-        period: a command held over the period acts, on average, that much late); the
-        feedback compares with the reference at t_s."""
+        latched) and ends at t_f. The feedforward is read `lead_s` ahead (default: the law's,
+        half a control period: a command held over the period acts, on average, that much
+        late); the feedback compares with the reference at t_s."""
+        lead_s = self.lead_s if lead_s is None else lead_s
         u = np.zeros_like(qv)
         ok = np.isfinite(t_start) & np.isfinite(c).all(axis=1)
         for ts in np.unique(t_start[ok]):
