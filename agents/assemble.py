@@ -59,7 +59,16 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         # the barriers meet the lag by judging each barrier nearer by lag × its closing speed
         lag_s=c.lookahead_s if c.scheme == "barrier" else 0.0,
         tracking=tracking_law(cfg) if c.law == "tracking" else None,
+        shift_m=consensus_shift(cfg),
+        keep_rate_1_s=KEEP_RATE_1_S if c.clear_slots and c.law == "predefined" and
+        cfg.obstacles else 0.0,
     )
+
+
+# control.clear_slots: the rate at which each agent repays its displacement by avoidance
+# (agents.control.controller): a time constant of 1 s, shorter than t_f (4 s in the seed's
+# world) and slow beside the vehicles' own response (PX4: ~0.5 s)
+KEEP_RATE_1_S = 1.0
 
 
 def response(cfg: FleetConfig) -> Response:
@@ -92,6 +101,34 @@ def tracking_reference(cfg: FleetConfig, qv0: np.ndarray, shapes: list | None = 
                      float(np.sqrt(1.0 + e.security**2)) + PLAN_PAIR_MARGIN, shapes, level,
                      PLAN_Z_FLOOR_M)
     return c, b
+
+
+def consensus_shift(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
+                    shapes: list | None = None) -> tuple[float, float, float] | None:
+    """`control.clear_slots`: the shift δ (m) that moves the formation's consensus point, the
+    mean of the virtual positions at the starts (the fleet file's, or `starts_enu_m` (N,3)),
+    to the nearest place where every slot is R + 0.2 m clear of the obstacles and above the
+    floor (`agents.control.plan.clear_point`); None when nothing is blocked (the seed's law,
+    to the bit) or the key is off. Every agent computes the same from the same fleet file."""
+    if not cfg.control.clear_slots or cfg.control.law != "predefined":
+        return None
+    shapes = obstacle_shapes(cfg) if shapes is None else shapes
+    if not shapes:
+        return None
+    from agents.control.plan import clear_point
+    from agents.control.tracking import agreed_point
+
+    off = cfg.offsets_enu_m()
+    q0 = cfg.starts_enu_m() if starts_enu_m is None else np.asarray(starts_enu_m, np.float64)
+    c = agreed_point(q0 + off)
+    moved = clear_point(c, off, shapes, cfg.control.security_distance_m +
+                        PLAN_OBSTACLE_MARGIN_M, PLAN_Z_FLOOR_M)
+    d = moved - c
+    if not np.any(d):
+        return None
+    if not np.all(np.isfinite(d)):
+        raise ValueError(f"control.clear_slots: the shift came out non-finite ({d})")
+    return float(d[0]), float(d[1]), float(d[2])
 
 
 def tracking_law(cfg: FleetConfig) -> TrackingLaw:

@@ -9,6 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from agents.checks_tracking import (  # noqa: F401  (re-exported: the checks' one home)
+    _unsteered_notes,
+    tracking_min_tf,
+    tracking_refusal,
+    tracking_summary,
+)
 from agents.config import FleetConfig
 from agents.control import graph as g
 from agents.control.consensus import virtual_positions
@@ -63,6 +69,13 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             desc = " | ".join(",".join(map(str, v)) for v in groups.values())
             out.append(("graph.edges", f"the graph is not connected: components {desc}"))
 
+    if cfg.control.clear_slots and cfg.control.law != "predefined":
+        out.append(("control.clear_slots", "moves the formation along the predefined law's "
+                    "time base: it needs law predefined (law tracking clears its own point: "
+                    "control.tracking.plan_detours)"))
+    elif cfg.control.clear_slots and any(a.static for a in cfg.agents):
+        out.append(("control.clear_slots", "static agents do not move with the formation's "
+                    "shift: turn one of them off"))
     if cfg.control.law == "tracking":
         for i, a in enumerate(cfg.agents):
             if a.static:
@@ -218,58 +231,6 @@ def _convex(vertices) -> bool:
     return bool(np.all(cross >= -1e-12) or np.all(cross <= 1e-12))
 
 
-_PLANNED: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-
-
-def _planned(cfg: FleetConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(q_v(0), c, b) of the config's own starts: the plan the agents would fly, computed once
-    per config for the checks that all need it (`gcs check` asks three times)."""
-    from agents.assemble import tracking_reference
-
-    key = cfg.model_dump_json()
-    got = _PLANNED.get(key)
-    if got is None:
-        qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
-        if len(_PLANNED) > 8:
-            _PLANNED.clear()
-        got = _PLANNED[key] = (qv, *tracking_reference(cfg, qv))
-    return got
-
-
-def tracking_min_tf(cfg: FleetConfig) -> tuple[float, int]:
-    """Law tracking: the shortest t_f (s) that the velocity limits and the vehicle model
-    (`vehicles.response`, and PX4's own speed and tilt limits for it) allow from the config's
-    starts, leaving the feedback its share of each limit; and the agent id that sets it."""
-    from agents.assemble import response, velocity_limits
-    from agents.control.tracking import shortest_tf
-
-    qv, c, b = _planned(cfg)  # with the planned detours, as the agents fly it
-    tf, k = shortest_tf(response(cfg), c[None, :] - qv, velocity_limits(cfg.control),
-                        b_enu_m=b)
-    return tf, (cfg.ids[k] if k >= 0 else -1)
-
-
-def tracking_summary(cfg: FleetConfig) -> tuple[str, str | None]:
-    """Law tracking, for `gcs check`: (the line naming the shortest t_f, the refusal or None),
-    from one plan."""
-    tf, who = tracking_min_tf(cfg)
-    return (f"shortest t_f from these starts: {tf:.2f} s (agent {who}; the velocity limits "
-            f"and the {cfg.vehicles.response.model} response)", tracking_refusal(cfg, (tf, who)))
-
-
-def tracking_refusal(cfg: FleetConfig, min_tf: tuple[float, int] | None = None) -> str | None:
-    """Why law tracking's t_f cannot be flown from these starts, or None."""
-    if cfg.control.law != "tracking":
-        return None
-    tf, who = min_tf or tracking_min_tf(cfg)
-    have = cfg.control.tracking.tf_s
-    if have >= tf:
-        return None
-    return (f"control.tracking.tf_s: {have:g} s is shorter than the {tf:.2f} s that the "
-            f"velocity limits and the vehicles' response ({cfg.vehicles.response.model}) allow "
-            f"from these starts (agent {who} sets it); use tf_s ≥ {tf:.2f}")
-
-
 def feasibility_report(cfg: FleetConfig) -> list[str]:
     """Warnings about a valid file: what the configured limits and rate allow."""
     from agents.assemble import graph_csr, velocity_limits
@@ -284,7 +245,7 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
     period = 1.0 / c.rate_hz
     if c.law == "predefined":
         qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
-        disp = qv.mean(axis=0) - qv
+        disp = qv.mean(axis=0) + _shift(cfg) - qv  # along the same time base
         f = tf_feasibility(disp, c.predefined.tf_s, velocity_limits(c))
         if not f.ok:
             notes.append(
@@ -321,33 +282,6 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
     return notes
 
 
-UNSTEERED_WARN_M = 1.5  # a stalled host's vehicle unsteered further than this: say so
-OFFBOARD_LOSS_S = 1.0  # PX4's COM_OF_LOSS_T: the last setpoint is flown this long
-BRAKE_M_S2 = 3.0  # PX4's hold brakes at about MPC_ACC_HOR (3 m/s²)
-
-
-def _unsteered_notes(cfg: FleetConfig) -> list[str]:
-    """Law tracking without `runtime.freeze_safe_s`: how far a vehicle flies unsteered if its
-    agent host stalls at the reference's top speed (the offboard-loss time, then braking)."""
-    if cfg.runtime.freeze_safe_s > 0.0:
-        return []
-    from agents.control.tracking import bump, septic
-
-    qv, c, b = _planned(cfg)
-    tf = cfg.control.tracking.tf_s
-    s = np.linspace(0.0, 1.0, 401)[:, None, None]
-    v = ((c[None] - qv) * septic(s)[1] + b * bump(s)[1]) / tf  # the references' velocity
-    top = float(np.linalg.norm(v, axis=2).max())
-    far = top * OFFBOARD_LOSS_S + top * top / (2.0 * BRAKE_M_S2)
-    if far < UNSTEERED_WARN_M:
-        return []
-    return [f"runtime.freeze_safe_s: the references reach {top:.1f} m/s; if the agent host "
-            f"stalls there, its vehicles fly about {far:.1f} m unsteered (PX4's 1 s of "
-            "offboard loss, then braking), and avoidance cannot act; runtime.freeze_safe_s "
-            "(1.7 s at these speeds) keeps every command safe to be frozen with, at the cost "
-            "of the formation at t_f (docs/tracking.md)"]
-
-
 def blocked_slots(cfg: FleetConfig, qv: np.ndarray, shapes: list | None = None
                   ) -> list[tuple[int, int, float]]:
     """The slots of the formation around the consensus point of virtual positions qv (N,3)
@@ -368,10 +302,19 @@ def blocked_slots(cfg: FleetConfig, qv: np.ndarray, shapes: list | None = None
     return [(i, int(nearest[i]), float(dist[i])) for i in range(len(offsets)) if dist[i] < r]
 
 
+def _shift(cfg: FleetConfig) -> np.ndarray:
+    from agents.assemble import consensus_shift
+
+    d = consensus_shift(cfg)
+    return np.zeros(3) if d is None else np.array(d)
+
+
 def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
-    """With the barriers, the slots the config's own starts block (`blocked_slots`): the
-    barrier holds R strictly, so the formation can rest short of its shape there."""
-    inside = blocked_slots(cfg, virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m()))
+    """With the barriers, the slots the config's own starts block (`blocked_slots`; after the
+    shift of `control.clear_slots`): the barrier holds R strictly, so the formation can rest
+    short of its shape there."""
+    qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m()) + _shift(cfg)
+    inside = blocked_slots(cfg, qv)
     if not inside:
         return []
     r = cfg.control.security_distance_m
@@ -379,7 +322,9 @@ def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
                      f"{cfg.obstacles[k].name or f'obstacle {k + 1}'}" for i, k, dist in inside)
     return [f"control.security_distance_m: around the consensus point of the config's starts, "
             f"slots lie inside R = {r:g} m ({said}); the barrier holds R strictly, so the "
-            "formation may rest short of its shape (docs/barrier.md)"]
+            "formation may rest short of its shape (docs/barrier.md)" +
+            ("" if cfg.control.clear_slots or cfg.control.law != "predefined" else
+             "; control.clear_slots moves the formation off them")]
 
 
 def _barrier_reach_notes(c) -> list[str]:
@@ -398,3 +343,15 @@ def _barrier_reach_notes(c) -> list[str]:
                    f"barrier ({edge_agent:.2f} m along the ellipsoid's longest axis): with "
                    "avoidance barrier another agent comes into sensing with a jump of the command")
     return out
+
+
+def shift_summary(cfg: FleetConfig) -> str | None:
+    """`control.clear_slots`: how far the formation's consensus point moves, or None."""
+    from agents.assemble import PLAN_OBSTACLE_MARGIN_M, consensus_shift
+
+    shift = consensus_shift(cfg)
+    if shift is None:
+        return None
+    xyz = ", ".join(f"{x:.2f}" for x in shift)
+    return (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by t_f, "
+            f"so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle")

@@ -140,6 +140,12 @@ class ControlConfig(_Strict):
     # many seconds ahead at their present velocities, so that a vehicle that lags its command
     # (PX4: ~0.3–0.5 s) starts braking before the security distance, not at it. 0: the seed
     lookahead_s: Annotated[float, Strict(), Field(ge=0, le=5)] = 0.0
+    # beyond the seed, law predefined: where a slot around the consensus point of the fleet
+    # file's starts lies within R + 0.2 m of an obstacle, every agent adds the same motion
+    # δ(1 − h_p(t)) to its formation velocity, which moves the formation's point by δ to the
+    # nearest place its slots are clear, by t_f (docs/barrier.md); δ = 0 where nothing is
+    # blocked, and the law is then the seed's to the bit
+    clear_slots: bool = False
 
     @property
     def tf_s(self) -> float | None:

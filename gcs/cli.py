@@ -22,7 +22,6 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.logging import RichHandler
-from rich.table import Table
 
 from agents.checks import feasibility_report
 from agents.config import ConfigError, FleetConfig, load
@@ -72,6 +71,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="avoidance scheme (default: control.avoidance of the config): the "
                    "seed's, or every barrier at once (docs/barrier.md); both: a Monte-Carlo "
                    "study of seed and barrier side by side, on the same starts and seeds")
+    s.add_argument("--clear-slots", choices=["on", "off"], help="law predefined: move the "
+                   "formation's consensus point off obstacles that block a slot "
+                   "(control.clear_slots; default: the config's, and off for the seed's scheme "
+                   "in --avoidance both)")
 
     rp = sub.add_parser("report", help="the figures of a run (gcs launch or gcs sim) from its "
                         "directory")
@@ -193,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level, format="%(message)s", datefmt="[%X]",
                         handlers=[RichHandler(console=console, show_path=False)])
     if args.command == "px4-sitl":
-        return _px4_sitl(args, console)
+        from gcs.px4cmd import px4_sitl_command
+
+        return px4_sitl_command(args, console)
     if args.command == "report":
         from gcs.report import report
 
@@ -227,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
-    from agents.checks import tracking_refusal
+    from agents.checks import shift_summary, tracking_refusal
     from gcs.launch import launch
     from gcs.reach import reach_findings, too_late
     from gcs.supervise import formation_wait_s
@@ -242,6 +247,9 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     if why:
         console.print(f"[bold red]refused[/]: {why}; nothing was started", highlight=False)
         return EXIT_USAGE
+    line = shift_summary(cfg)
+    if line:
+        console.print(line, highlight=False)
     if any(r.diverges or (not args.duration and too_late(r, limit)) for _, _, r in found):
         console.print(f"[bold red]refused[/]: on the live vehicles this plan does not form "
                       f"within the launcher's {limit:g} s (see the warning above; `gcs check "
@@ -317,57 +325,8 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
     return EXIT_OK
 
 
-def _px4_sitl(args: argparse.Namespace, console: Console) -> int:
-    from gcs import px4sitl
-
-    if args.action == "stop":
-        n = px4sitl.stop(args.workdir)
-        console.print(f"stopped {n} PX4 instance(s) from {args.workdir}")
-        return EXIT_OK
-    if args.action == "status":
-        rows = px4sitl.status(args.workdir)
-        _px4_table(rows, f"PX4 SITL instances in {args.workdir}")
-        return EXIT_OK if rows and all(r["running"] for r in rows) else 1
-    cfg = None
-    if args.config is not None:
-        try:
-            cfg = load(args.config)
-        except ConfigError as exc:
-            console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
-            return EXIT_USAGE
-    count = args.count or (len(cfg.agents) if cfg else None)
-    if not count or count < 1:
-        console.print("[red]how many instances? `gcs px4-sitl start N` or --config FLEET[/]")
-        return EXIT_USAGE
-    first = args.first_instance if args.first_instance is not None else \
-        (cfg.vehicles.first_instance if cfg else 0)
-    try:
-        with console.status(f"starting {count} PX4 SITL instance(s), waiting until ready"):
-            rows = px4sitl.start(count, args.workdir, first_instance=first, cfg=cfg,
-                                 px4_bin=args.px4_bin, timeout_s=args.timeout)
-    except px4sitl.Px4Error as exc:
-        console.print(f"[bold red]PX4 SITL[/]: {exc}", highlight=False)
-        return EXIT_FAILED
-    _px4_table([{**r, "running": True} for r in rows], "PX4 SITL ready")
-    console.print(f"stop them with: gcs px4-sitl stop --workdir {args.workdir}")
-    return EXIT_OK
-
-
-def _px4_table(rows: list[dict], title: str) -> None:
-    t = Table(title=title)
-    for c in ("instance", "system id", "offboard link", "pid", "running", "home (lat, lon, alt)",
-              "dir"):
-        t.add_column(c)
-    for r in rows:
-        t.add_row(str(r["instance"]), str(r["sysid"]), f"udpin://127.0.0.1:{r['offboard_port']}",
-                  str(r["pid"]), "yes" if r["running"] else "[red]no[/]",
-                  ", ".join(f"{v:.6f}" for v in r["home"][:2]) + f", {r['home'][2]:.1f}",
-                  r["dir"])
-    Console().print(t)
-
-
 def _check(cfg: FleetConfig, console: Console) -> int:
-    from agents.checks import tracking_summary
+    from agents.checks import shift_summary, tracking_summary
     from gcs.reach import late_grace_s, reach_findings, too_late
 
     found = reach_findings(cfg)
@@ -375,6 +334,9 @@ def _check(cfg: FleetConfig, console: Console) -> int:
     # refused: a plan that its own simulator cannot bring in by t_f (and a little grace)
     refused = [text for text, kind, r in found if kind == "sim" and
                too_late(r, tf + late_grace_s(tf))]
+    line = shift_summary(cfg)
+    if line:
+        console.print(line, highlight=False)
     if cfg.control.law == "tracking":  # the shortest t_f, and a refusal below it
         line, why = tracking_summary(cfg)
         console.print(line, highlight=False)

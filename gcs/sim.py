@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from agents.assemble import (
+    consensus_shift,
     control_params,
     graph_adjacency,
     neighbour_table,
@@ -201,6 +202,8 @@ def simulate(
     (late periods, old neighbour data: `Stress`)."""
     params = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
+    if starts_enu_m is not None and cfg.control.clear_slots:  # the shift from these starts
+        params = replace(params, shift_m=consensus_shift(cfg, starts_enu_m, shapes.shapes))
     n = len(cfg.agents)
     dt = cfg.simulation.dt_s
     duration = duration_s if duration_s is not None else cfg.simulation.duration_s

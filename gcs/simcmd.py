@@ -27,10 +27,18 @@ def _progress(console: Console) -> Progress:
                     console=console, transient=True)
 
 
-def with_avoidance(cfg: FleetConfig, scheme: str) -> FleetConfig:
-    """`cfg` with `control.avoidance` set to `scheme` (same starts, seeds and world)."""
-    return cfg.model_copy(update={"control": cfg.control.model_copy(
-        update={"avoidance": scheme})})
+def with_avoidance(cfg: FleetConfig, scheme: str, clear_slots: bool | None = None
+                   ) -> FleetConfig:
+    """`cfg` with `control.avoidance` set to `scheme` (same starts, seeds and world), and
+    `control.clear_slots` to `clear_slots` unless None."""
+    update: dict = {"avoidance": scheme}
+    if clear_slots is not None:
+        update["clear_slots"] = clear_slots
+    return cfg.model_copy(update={"control": cfg.control.model_copy(update=update)})
+
+
+def _clear_flag(args: argparse.Namespace) -> bool | None:
+    return None if args.clear_slots is None else args.clear_slots == "on"
 
 
 def stress_of(args: argparse.Namespace):
@@ -88,8 +96,8 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
                           "--monte-carlo N[/]")
             return EXIT_USAGE
         return _compare(cfg, args, console, stress)
-    if args.avoidance:
-        cfg = with_avoidance(cfg, args.avoidance)
+    if args.avoidance or args.clear_slots:
+        cfg = with_avoidance(cfg, args.avoidance or cfg.control.avoidance, _clear_flag(args))
     for n in feasibility_report(cfg) + reach_notes(cfg, live=False):
         log.warning(n)
     if args.monte_carlo:
@@ -178,8 +186,11 @@ def _compare(cfg: FleetConfig, args: argparse.Namespace, console: Console, stres
     the barrier scheme: DIR/montecarlo-<scheme>.json each, one table, closest_approach.png."""
     from gcs import simrun
 
-    studies = _studies({k: with_avoidance(cfg, k) for k in ("seed", "barrier")}, args, console,
-                       stress)
+    # the seed's scheme as it is (no shift unless --clear-slots on); the barriers with the
+    # config's clear_slots unless --clear-slots says otherwise
+    clear = _clear_flag(args)
+    studies = _studies({"seed": with_avoidance(cfg, "seed", bool(clear)),
+                        "barrier": with_avoidance(cfg, "barrier", clear)}, args, console, stress)
     if studies is None:
         return EXIT_USAGE
     for scheme, study in studies.items():
@@ -196,7 +207,7 @@ MC_ROWS = ("converged", "convergence_rate", "collisions", "deadlocks", "converge
            "convergence_time_p95_s", "convergence_time_max_s", "min_agent_distance_m",
            "min_obstacle_clearance_m", "max_accel_p99_m_s2", "max_accel_m_s2",
            "switches_per_encounter_p50", "switches_per_encounter_max", "runs_with_blocked_slots",
-           "failed_with_blocked_slots")
+           "failed_with_blocked_slots", "runs_shifted")
 
 
 def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
@@ -214,7 +225,8 @@ def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
                     f"{first['duration_s']:g} s each")
     t.add_column("metric")
     for name in studies:
-        t.add_column(f"avoidance {name}", justify="right")
+        shifted = " + clear slots" if studies[name].get("clear_slots") else ""
+        t.add_column(f"avoidance {name}{shifted}", justify="right")
     for k in MC_ROWS:
         t.add_row(k, *(_fmt(s[k]) for s in studies.values()))
     t.add_row("failed runs", *(str(len(s["failed_seeds"])) for s in studies.values()))
@@ -226,6 +238,7 @@ def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:
                 f" --noise-seed {k}" if s["noise"] else "") + _stress_flags(s.get("stress"), k)
             how += f" --dynamics {s['dynamics']} --duration {float(s['duration_s'])!r}"
             scheme = f" --avoidance {name}"  # always: the config's own may be another
+            scheme += " --clear-slots " + ("on" if s.get("clear_slots") else "off")
             Console().print(f"replay a failure{f' of {name}' if len(studies) > 1 else ''}: "
                             f"gcs sim {config}{how}{scheme} --out DIR", highlight=False)
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.assemble import obstacle_shapes
+from agents.assemble import consensus_shift, obstacle_shapes
 from agents.checks import blocked_slots as slots_inside_r
 from agents.config import FleetConfig
 from gcs.metrics import formation_error, run_metrics
@@ -47,6 +47,8 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     m["dynamics"] = r.dynamics
     m["avoidance"] = cfg.control.scheme
     m["blocked_slots"] = blocked_slots(cfg, r, common["shapes"])
+    shift = consensus_shift(cfg, r.q[0], common["shapes"])  # as the run's agents computed it
+    m["consensus_shift_m"] = None if shift is None else [round(x, 4) for x in shift]
     return m
 
 
@@ -134,6 +136,8 @@ def monte_carlo(cfg: FleetConfig, runs: int, seed: int, dynamics: str | None = N
         "law": cfg.control.law,
         "dynamics": dynamics or cfg.simulation.dynamics,
         "avoidance": cfg.control.scheme,
+        "clear_slots": cfg.control.clear_slots,
+        "runs_shifted": sum(1 for o in outcomes if o.metrics["consensus_shift_m"] is not None),
         "noise": noise,
         "stress": None if stress is None else stress.describe(),
         "duration_s": duration_s if duration_s is not None else cfg.simulation.duration_s,

@@ -424,6 +424,7 @@ def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_pa
     data = yaml.safe_load((CONFIGS / "paper_predefined_live.yaml").read_text())
     data["control"]["avoidance"] = "barrier"
     data["control"]["security_distance_m"] = 0.95
+    data["control"]["clear_slots"] = True  # the formation's point moved off o2, and kept
     config = tmp_path / "barrier_live.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
     out = tmp_path / "run"
@@ -439,6 +440,7 @@ def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_pa
     else:
         assert m["convergence_time_s"] is not None
     assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()  # what flew
+    assert "consensus point moves by (-1.11, -0.52, 0.00) m" in p.stdout + p.stderr
     body = np.array([a.body_radius_m for a in cfg.agents])
     tracks = _tlog_tracks(out, 7)
     n = min(len(tr) for tr in tracks)

@@ -27,6 +27,7 @@ from agents.control.consensus import (
     consensus_error,
     finite_time_velocity,
     predefined_time_velocity,
+    tbg_scalar,
 )
 from agents.control.hierarchy import hierarchical_velocity
 from agents.control.limits import VelocityLimits, sanitize
@@ -60,6 +61,13 @@ class ControlParams:
     avoidance: str = "seed"  # "seed" | "one_sided" | "barrier" (agents.control.barrier)
     lag_s: float = 0.0  # the barriers' lag margin: τ of the vehicle's velocity response
     tracking: TrackingLaw | None = None  # law "tracking" (agents.control.tracking)
+    # law "predefined", `control.clear_slots`: the formation's consensus point moves by this
+    # (m) along the law's own time base, δ(1 − h_p(t)); None: it stays (the seed's law)
+    shift_m: tuple[float, float, float] | None = None
+    # ... and the point kept: each agent repays, at this rate (1/s), what avoidance and the
+    # limits made its commands depart from the law by, which is what moves the point (the
+    # law keeps the mean of the virtual positions only while every agent flies it). 0: off
+    keep_rate_1_s: float = 0.0
 
     @property
     def barrier_lag_s(self) -> float:
@@ -81,6 +89,11 @@ class ControllerState(NamedTuple):
     ref_c: FloatArray
     ref_b: FloatArray  # the planned detour (agents.control.plan)
     ref_t0: FloatArray
+    # `keep_rate_1_s` > 0: each agent's displacement by avoidance and the limits, not yet
+    # repaid (m), the rate it was being displaced at over the last period, and when that began
+    keep_p: FloatArray | None = None
+    keep_a: FloatArray | None = None
+    keep_t: FloatArray | None = None
     fade_until_s: float = -np.inf  # every fade has ended by then
     all_stepped: bool = False  # every row has run at least one period
 
@@ -98,6 +111,9 @@ class ControllerState(NamedTuple):
             ref_c=np.full((n, 3), np.nan),
             ref_b=np.zeros((n, 3)),
             ref_t0=np.full(n, np.nan),
+            keep_p=np.zeros((n, 3)),
+            keep_a=np.zeros((n, 3)),
+            keep_t=np.full(n, np.nan),
         )
 
 
@@ -146,7 +162,10 @@ def formation_velocity(params: ControlParams, e_v: FloatArray, state: Controller
     if params.law == "tracking":
         return params.tracking.velocity(qv_self, state.ref_q0, state.ref_c, state.ref_b,
                                         state.ref_t0, t_s)
-    return predefined_time_velocity(e_v, state.e_v0, t_s, params.tf_s, params.k_f)
+    u_c = predefined_time_velocity(e_v, state.e_v0, t_s, params.tf_s, params.k_f)
+    if params.shift_m is not None:  # the same for every agent, so it cancels in e_v (23)
+        u_c = u_c - tbg_scalar(float(t_s), params.tf_s)[1] * np.asarray(params.shift_m)
+    return u_c
 
 
 def control_step(
@@ -165,15 +184,20 @@ def control_step(
     `formation_gate` (N,) scales the formation velocity: 0 stops an agent's formation motion
     (a silent neighbour) while its avoidance stays on. `speed_cap` (N,) m/s bounds the norm of
     the whole command after the velocity limits (stale data: `agents.formation.age_speed_cap`)."""
+    keep = None
     e_v = consensus_error(qv_self, qv_nbrs, weights)
     u_c = formation_velocity(params, e_v, state, t_s, qv_self)
+    if params.keep_rate_1_s > 0.0:  # the repayment, part of the formation velocity
+        keep = _repayment(params, state, t_s)
+        u_c = u_c + keep[1]
     if formation_gate is not None:
         if params.law == "tracking":  # its loop closes on the agent's own position alone:
             # no neighbour data's age to slow it for; a pause (0) still stops it
             formation_gate = (formation_gate > 0.0).astype(np.float64)
         u_c = u_c * formation_gate[:, None]
     if isinstance(chosen, Constraints):  # control.avoidance: barrier
-        return _barrier_step(params, state, u_c, e_v, chosen, speed_cap)
+        state, out = _barrier_step(params, state, u_c, e_v, chosen, speed_cap)
+        return _kept(state, out, keep, formation_gate, t_s), out
 
     has = chosen.key >= 0
     n_has = np.count_nonzero(has)
@@ -211,10 +235,51 @@ def control_step(
     new_state = ControllerState(
         state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
         state.stepped if state.all_stepped else np.ones_like(state.stepped),
-        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, fade_until, True,
+        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, state.keep_p, state.keep_a,
+        state.keep_t, fade_until, True,
     )
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
-    return new_state, StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
+    out = StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
+    return _kept(new_state, out, keep, formation_gate, t_s), out
+
+
+KEEP_MAX_M_S = 1.0  # the repayment's speed is capped here (a long-held agent repays slowly)
+KEEP_MAX_M = 3.0  # and what is owed: an agent held for long owes no more than this
+
+
+def _repayment(params: ControlParams, state: ControllerState, t_s: float
+               ) -> tuple[FloatArray, FloatArray]:
+    """(the displacement not yet repaid, P (N,3), as of t_s; the repayment −κP, its speed
+    capped at KEEP_MAX_M_S). P integrates the last period's displacement rate over the time
+    it was held (the period may have run late)."""
+    held = t_s - state.keep_t
+    p = state.keep_p
+    if np.isfinite(held).any():
+        p = p + state.keep_a * np.where(np.isfinite(held), np.maximum(held, 0.0), 0.0)[:, None]
+        owed = np.linalg.norm(p, axis=1)
+        if (owed > KEEP_MAX_M).any():
+            p = p * np.where(owed > KEEP_MAX_M, KEEP_MAX_M / np.maximum(owed, 1e-12),
+                             1.0)[:, None]
+    r = -params.keep_rate_1_s * p
+    speed = np.linalg.norm(r, axis=1)
+    over = speed > KEEP_MAX_M_S
+    if over.any():
+        r = r * np.where(over, KEEP_MAX_M_S / np.maximum(speed, 1e-12), 1.0)[:, None]
+    return p, r
+
+
+def _kept(state: ControllerState, out: StepOutput, keep, gate: FloatArray | None,
+          t_s: float) -> ControllerState:
+    """The state with this period's displacement rate: the command's departure from the
+    formation velocity it was given, plus the repayment asked (so a repayment flown in full
+    shrinks P, and one that avoidance blocks leaves it as it is: no wind-up). Exactly 0 while
+    nothing departs from the law."""
+    if keep is None:
+        return state
+    r = keep[1] if gate is None else keep[1] * gate[:, None]
+    a = out.u - out.u_c + r
+    n = a.shape[0]
+    return state._replace(keep_p=keep[0], keep_a=a, keep_t=np.full(n, float(t_s)))
 
 
 def _finish(params: ControlParams, u_raw: FloatArray, speed_cap: FloatArray | None

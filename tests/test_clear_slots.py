@@ -1,0 +1,166 @@
+"""`control.clear_slots` (agents/assemble.py `consensus_shift`, agents/control/controller.py):
+the formation's consensus point moved off obstacles that block a slot, along the predefined
+law's own time base, and kept there against the displacement avoidance gives the agents; the
+seed's law to the bit where nothing is blocked and nothing departs from it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from conftest import CONFIGS
+
+from agents.assemble import consensus_shift, control_params, obstacle_shapes
+from agents.config import ConfigError, parse
+from agents.control.controller import (
+    KEEP_MAX_M,
+    KEEP_MAX_M_S,
+    ControllerState,
+    _repayment,
+    control_step,
+    latch_start,
+)
+from agents.control.obstacles import ObstacleSet
+from agents.control.tasks import Chosen
+from gcs.metrics import formation_error
+from gcs.sim import simulate
+
+
+def _cfg(name: str = "paper_predefined.yaml", **control):
+    data = yaml.safe_load((CONFIGS / name).read_text())
+    data["control"] = {**data["control"], **control}
+    return parse(data)
+
+
+def _slot_clearance(cfg, point: np.ndarray) -> float:
+    signed, _ = ObstacleSet(obstacle_shapes(cfg)).query(point - cfg.offsets_enu_m())
+    return float(signed.min())
+
+
+def test_the_shift_clears_the_seeds_own_start_and_is_none_where_nothing_is_blocked() -> None:
+    """The seed's Section 4.2 start puts agent 2's slot 0.40 m from o2 (R = 0.5 m): the shift
+    moves the point to where every slot is R + 0.2 m clear. With the columns 50 m away there
+    is nothing to clear: no shift, and the key is off unless asked for."""
+    cfg = _cfg(clear_slots=True)
+    c = (cfg.starts_enu_m() + cfg.offsets_enu_m()).mean(axis=0)
+    assert _slot_clearance(cfg, c) < 0.45
+    d = np.array(consensus_shift(cfg))
+    assert 0.1 < np.linalg.norm(d) < 1.0
+    assert _slot_clearance(cfg, c + d) == pytest.approx(0.7, abs=0.02)
+    assert consensus_shift(_cfg()) is None  # off by default
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    for ob in data["obstacles"]:
+        ob["center_xy_m"] = [ob["center_xy_m"][0] + 50.0, ob["center_xy_m"][1]]
+    data["control"]["clear_slots"] = True
+    assert consensus_shift(parse(data)) is None
+
+
+@pytest.mark.parametrize("avoidance", ["seed", "barrier"])
+def test_where_nothing_departs_from_the_law_the_run_is_the_seeds_to_the_bit(avoidance) -> None:
+    """Columns far from every path: the repayment is armed (the world has obstacles) but
+    nothing ever displaces an agent, so it stays exactly 0 and the run is bit for bit the
+    run without the key."""
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    for ob in data["obstacles"]:
+        ob["center_xy_m"] = [ob["center_xy_m"][0] + 50.0, ob["center_xy_m"][1]]
+    data["control"]["avoidance"] = avoidance
+    data["agents"] = [data["agents"][i] for i in (0, 2, 4)]  # three whose paths do not meet
+    data["graph"]["edges"] = [[1, 3], [3, 5]]
+    off = parse(data)
+    data["control"]["clear_slots"] = True
+    on = parse(data)
+    assert control_params(on).keep_rate_1_s > 0 and control_params(on).shift_m is None
+    a, b = simulate(off, duration_s=2.0), simulate(on, duration_s=2.0)
+    assert not a.acting.any()
+    np.testing.assert_array_equal(a.u, b.u)
+    np.testing.assert_array_equal(a.q, b.q)
+
+
+@pytest.mark.parametrize("avoidance", ["seed", "barrier"])
+def test_the_seeds_start_forms_by_t_f_with_every_slot_clear(avoidance) -> None:
+    """From the seed's start (agent 2's slot 0.40 m from o2) on ideal dynamics: velocities 0
+    at t = 0, the formation in place by t_f + 0.5 s, no slot inside R at the end (without
+    the key, the barrier holds agent 2 off its slot), and no command jump (the largest
+    change per 1 ms period)."""
+    cfg = _cfg(clear_slots=True, avoidance=avoidance)
+    r = simulate(cfg, duration_s=5.0)
+    assert not r.u[0].any()
+    k = int(np.searchsorted(r.t, cfg.control.tf_s + 0.5))
+    assert formation_error(r.q_v[k:k + 1])[0] < 0.05
+    clear = _slot_clearance(cfg, r.q_v[-1].mean(axis=0))
+    assert clear > cfg.control.security_distance_m - 0.01, clear
+    jump = np.abs(np.diff(r.u, axis=0)).max()
+    assert jump < 1.0, jump
+
+
+def test_the_repayment_integrates_what_was_flown_off_the_law_and_is_capped() -> None:
+    """P grows by the last period's departure times the time it was held (a late period
+    counts in full), the repayment is −κP at most KEEP_MAX_M_S, and P at most KEEP_MAX_M."""
+    p = control_params(_cfg(clear_slots=True))
+    st = ControllerState.initial(2)
+    st = st._replace(keep_a=np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.0]]), keep_t=np.zeros(2))
+    owed, r = _repayment(p, st, 0.5)
+    np.testing.assert_allclose(owed, [[0.1, 0, 0], [0, 0, 0]])
+    np.testing.assert_allclose(r, -p.keep_rate_1_s * owed)
+    assert not r[1].any()
+    st = st._replace(keep_a=np.array([[50.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+    owed, r = _repayment(p, st, 2.0)
+    assert np.linalg.norm(owed[0]) == pytest.approx(KEEP_MAX_M)
+    assert np.linalg.norm(r[0]) == pytest.approx(min(KEEP_MAX_M_S, p.keep_rate_1_s * KEEP_MAX_M))
+
+
+def test_a_limited_agent_owes_what_the_limit_took_and_repays_it_at_the_limit() -> None:
+    """An agent whose command is clipped by its velocity limit owes what the limit took (at
+    most KEEP_MAX_M); once nothing pulls it repays that at the speed the limit leaves, the part
+    of the repayment the limit takes is not owed again (no wind-up)."""
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    data["control"].update(clear_slots=True, velocity_limits={"max_speed_m_s": 0.5})
+    data["runtime"] = {**data.get("runtime", {}), "goto_speed_m_s": 0.5}
+    cfg = parse(data)
+    p = control_params(cfg)
+    none = Chosen.none(1)
+    qv = np.zeros((1, 3))
+
+    def step(st, t, target):
+        nb = (qv + target)[:, None, :]
+        return control_step(p, st, t, qv, nb, np.ones((1, 1)), none)
+
+    st = latch_start(ControllerState.initial(1), np.array([[0.0, 0.0, 0.0]]))
+    st = st._replace(e_v0=np.zeros((1, 3)))
+    for k in range(5):  # pulled at k_f·2 m = 40 m/s, flown at 0.5: the debt grows
+        st, out = step(st, 5.0 + 0.1 * k, np.array([[2.0, 0.0, 0.0]]))
+    grown = float(np.linalg.norm(_repayment(p, st, 5.5)[0]))
+    assert grown == pytest.approx(KEEP_MAX_M)  # 39.5 m/s × 0.5 s owed, capped
+    for k in range(30):  # nothing pulls any more: the repayment, flown at the 0.5 m/s limit,
+        st, out = step(st, 5.5 + 0.1 * k, np.zeros((1, 3)))  # shrinks it by 0.5 m a second
+        np.testing.assert_allclose(out.u, [[0.5, 0.0, 0.0]])
+    left = float(np.linalg.norm(_repayment(p, st, 8.5)[0]))
+    assert left == pytest.approx(grown - 0.5 * 3.0, abs=1e-6)
+
+
+def test_clear_slots_is_refused_off_the_predefined_law_and_beside_static_agents() -> None:
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    data["control"]["clear_slots"] = True
+    data["control"]["law"] = "finite"
+    with pytest.raises(ConfigError, match=r"control\.clear_slots: .*needs law predefined"):
+        parse(data)
+    data["control"]["law"] = "predefined"
+    data["agents"][0]["static"] = True
+    with pytest.raises(ConfigError, match=r"control\.clear_slots: static agents"):
+        parse(data)
+
+
+def test_gcs_check_says_how_far_the_point_moves(tmp_path) -> None:
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    data["control"].update(clear_slots=True, avoidance="barrier")
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = subprocess.run([sys.executable, "-m", "gcs", "check", str(path)], capture_output=True,
+                         text=True, timeout=120)
+    said = out.stdout + out.stderr
+    assert out.returncode == 0, said
+    assert "consensus point moves by (0.10, -0.28, 0.00) m" in said, said
+    assert "slots lie inside R" not in said  # the shift clears them
