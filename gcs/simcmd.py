@@ -133,8 +133,9 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         m["stress"] = stress.describe()
     simrun.write_json(m, out / "metrics.json")
     save_trajectory(r, out / "trajectory.npz")
-    if args.random_start is not None and cfg.simulation.random_graph_edges is not None:
-        _write_flown_config(args.config, cfg, out / "config.yaml")  # its own random graph
+    graph = args.random_start is not None and cfg.simulation.random_graph_edges is not None
+    if graph or args.avoidance or args.clear_slots:  # its own random graph, or the scheme
+        _write_flown_config(args.config, cfg, out / "config.yaml", graph)  # the flags chose
     elif args.config.resolve() != (out / "config.yaml").resolve():
         shutil.copyfile(args.config, out / "config.yaml")  # for `gcs report DIR`
     if not args.no_figures:
@@ -148,12 +149,16 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     return EXIT_OK
 
 
-def _write_flown_config(src: Path, cfg: FleetConfig, dst: Path) -> None:
-    """The config file `src` with the graph `cfg` flew (a random start's own), for `gcs report`."""
+def _write_flown_config(src: Path, cfg: FleetConfig, dst: Path, graph: bool) -> None:
+    """The config file `src` with the avoidance `cfg` flew (`--avoidance`, `--clear-slots`)
+    and, if `graph`, its graph (a random start's own), for `gcs report`."""
     import yaml
 
     data = yaml.safe_load(src.read_text())
-    data["graph"] = {"edges": [[int(a), int(b), float(w)] for a, b, w in cfg.graph.edges]}
+    if graph:
+        data["graph"] = {"edges": [[int(a), int(b), float(w)] for a, b, w in cfg.graph.edges]}
+    data["control"] = {**data.get("control", {}), "avoidance": cfg.control.avoidance,
+                       "clear_slots": cfg.control.clear_slots}
     dst.write_text(yaml.safe_dump(data, sort_keys=False))
 
 

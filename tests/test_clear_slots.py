@@ -5,6 +5,7 @@ seed's law to the bit where nothing is blocked and nothing departs from it."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -164,3 +165,20 @@ def test_gcs_check_says_how_far_the_point_moves(tmp_path) -> None:
     assert out.returncode == 0, said
     assert "consensus point moves by (0.10, -0.28, 0.00) m" in said, said
     assert "slots lie inside R" not in said  # the shift clears them
+
+
+def test_gcs_sim_records_the_scheme_its_flags_chose_for_gcs_report(tmp_path) -> None:
+    """`--avoidance` and `--clear-slots` override the file; DIR/config.yaml (what `gcs report`
+    reads) says what flew, and so does metrics.json."""
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "gcs", "sim", str(CONFIGS / "paper_predefined.yaml"),
+                        "--avoidance", "barrier", "--clear-slots", "on", "--duration", "0.3",
+                        "--no-figures", "--out", str(out)], capture_output=True, text=True,
+                       timeout=180)
+    assert p.returncode == 0, p.stdout + p.stderr
+    flown = yaml.safe_load((out / "config.yaml").read_text())["control"]
+    assert flown["avoidance"] == "barrier" and flown["clear_slots"] is True
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["avoidance"] == "barrier"
+    np.testing.assert_allclose(m["consensus_shift_m"], consensus_shift(_cfg(clear_slots=True)),
+                               atol=1e-4)
