@@ -75,7 +75,7 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
                     "control.tracking.plan_detours)"))
     elif cfg.control.clear_slots and any(a.static for a in cfg.agents):
         out.append(("control.clear_slots", "static agents do not move with the formation's "
-                    "shift: turn one of them off"))
+                    "shift: remove `static: true` or turn control.clear_slots off"))
     if cfg.control.law == "tracking":
         for i, a in enumerate(cfg.agents):
             if a.static:
@@ -346,12 +346,20 @@ def _barrier_reach_notes(c) -> list[str]:
 
 
 def shift_summary(cfg: FleetConfig) -> str | None:
-    """`control.clear_slots`: how far the formation's consensus point moves, or None."""
+    """`control.clear_slots`: how far the formation's consensus point moves, or None when the
+    key does nothing (off, or no obstacles)."""
     from agents.assemble import PLAN_OBSTACLE_MARGIN_M, consensus_shift
 
-    shift = consensus_shift(cfg)
-    if shift is None:
+    c = cfg.control
+    if not c.clear_slots or c.law != "predefined" or not cfg.obstacles:
         return None
+    shift = consensus_shift(cfg)
+    repay = "; each agent repays what avoidance and the limits move it off the law by"
+    if shift is None:
+        return ("control.clear_slots: no slot lies within R + "
+                f"{PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle around the starts' consensus "
+                "point: no shift" + repay)
     xyz = ", ".join(f"{x:.2f}" for x in shift)
     return (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by t_f, "
-            f"so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle")
+            f"so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle" +
+            repay)

@@ -143,8 +143,10 @@ class ControlConfig(_Strict):
     # beyond the seed, law predefined: where a slot around the consensus point of the fleet
     # file's starts lies within R + 0.2 m of an obstacle, every agent adds the same motion
     # δ(1 − h_p(t)) to its formation velocity, which moves the formation's point by δ to the
-    # nearest place its slots are clear, by t_f (docs/barrier.md); δ = 0 where nothing is
-    # blocked, and the law is then the seed's to the bit
+    # nearest place its slots are clear, by t_f; and (in a world with obstacles) each agent
+    # repays what avoidance and the limits made its commands depart from the law by
+    # (docs/barrier.md). Where nothing is blocked and no command departs from the law, the
+    # seed's law to the bit
     clear_slots: bool = False
 
     @property

@@ -14,7 +14,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from agents.checks import feasibility_report
-from agents.config import FleetConfig
+from agents.config import ConfigError, FleetConfig
 from gcs.trajectory import save_trajectory
 
 log = logging.getLogger("gcs")
@@ -34,7 +34,12 @@ def with_avoidance(cfg: FleetConfig, scheme: str, clear_slots: bool | None = Non
     update: dict = {"avoidance": scheme}
     if clear_slots is not None:
         update["clear_slots"] = clear_slots
-    return cfg.model_copy(update={"control": cfg.control.model_copy(update=update)})
+    flown = cfg.model_copy(update={"control": cfg.control.model_copy(update=update)})
+    if clear_slots:  # checked as the file would be (law predefined, no static agents)
+        from agents.config import parse
+
+        parse(flown.model_dump(by_alias=True, mode="json"), "--clear-slots on")
+    return flown
 
 
 def _clear_flag(args: argparse.Namespace) -> bool | None:
@@ -90,6 +95,12 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         console.print("[bold red]--noise, --keep-start and --seed are of a Monte-Carlo study: "
                       "give --monte-carlo N (one run: --noise-seed, --random-start)[/]")
         return EXIT_USAGE
+    if args.clear_slots == "on":
+        try:
+            with_avoidance(cfg, cfg.control.avoidance, True)
+        except ConfigError as exc:
+            console.print(f"[bold red]invalid[/] {exc}", highlight=False)
+            return EXIT_USAGE
     if args.avoidance == "both":
         if not args.monte_carlo:
             console.print("[bold red]--avoidance both compares Monte-Carlo studies: give "

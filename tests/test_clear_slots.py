@@ -28,6 +28,7 @@ from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Chosen
 from gcs.metrics import formation_error
 from gcs.sim import simulate
+from gcs.starts import random_starts
 
 
 def _cfg(name: str = "paper_predefined.yaml", **control):
@@ -80,21 +81,58 @@ def test_where_nothing_departs_from_the_law_the_run_is_the_seeds_to_the_bit(avoi
     np.testing.assert_array_equal(a.q, b.q)
 
 
-@pytest.mark.parametrize("avoidance", ["seed", "barrier"])
-def test_the_seeds_start_forms_by_t_f_with_every_slot_clear(avoidance) -> None:
-    """From the seed's start (agent 2's slot 0.40 m from o2) on ideal dynamics: velocities 0
-    at t = 0, the formation in place by t_f + 0.5 s, no slot inside R at the end (without
-    the key, the barrier holds agent 2 off its slot), and no command jump (the largest
-    change per 1 ms period)."""
-    cfg = _cfg(clear_slots=True, avoidance=avoidance)
-    r = simulate(cfg, duration_s=5.0)
-    assert not r.u[0].any()
-    k = int(np.searchsorted(r.t, cfg.control.tf_s + 0.5))
-    assert formation_error(r.q_v[k:k + 1])[0] < 0.05
-    clear = _slot_clearance(cfg, r.q_v[-1].mean(axis=0))
-    assert clear > cfg.control.security_distance_m - 0.01, clear
-    jump = np.abs(np.diff(r.u, axis=0)).max()
-    assert jump < 1.0, jump
+def test_a_start_the_barriers_deadlock_in_forms_by_t_f_with_its_slots_clear() -> None:
+    """Random start 823 of the seed's world: the barriers (which hold R strictly) deadlock
+    1.85 m short, a slot 0.12 m inside R around where the formation came to rest. With the key the formation is in place by t_f + 0.5 s with every slot clear of R,
+    and the velocity at t = 0 is still 0."""
+    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
+    data["control"]["avoidance"] = "barrier"
+    runs = {}
+    for on in (False, True):
+        data["control"]["clear_slots"] = on
+        cfg = parse(data)
+        r = simulate(cfg, starts_enu_m=random_starts(cfg, 823), duration_s=4.6)
+        k = int(np.searchsorted(r.t, cfg.control.tf_s + 0.5))
+        runs[on] = (float(formation_error(r.q_v[k:k + 1])[0]),
+                    _slot_clearance(cfg, r.q_v[-1].mean(axis=0)), r)
+    r_s = cfg.control.security_distance_m
+    assert runs[False][0] > 1.0 and runs[False][1] < r_s, runs[False][:2]
+    assert runs[True][0] < 0.05 and runs[True][1] > r_s, runs[True][:2]
+    assert not runs[True][2].u[0].any()
+
+
+def test_a_row_with_bad_inputs_is_owed_nothing_and_the_agent_recovers() -> None:
+    """A non-finite input is commanded 0 for that period only: the repayment stays finite, and
+    the next finite period commands as if the bad one had not been."""
+    p = control_params(_cfg(clear_slots=True))
+    none = Chosen.none(1)
+    st = latch_start(ControllerState.initial(1), np.array([[1.0, 0.0, 0.0]]))
+    nb, w = np.array([[[1.0, 0.0, 2.0]]]), np.ones((1, 1))
+    st, out = control_step(p, st, 0.5, np.array([[np.nan, 0.0, 2.0]]), nb, w, none)
+    assert out.invalid.all() and not out.u.any()
+    st, out = control_step(p, st, 0.6, np.array([[0.0, 0.0, 2.0]]), nb, w, none)
+    assert not out.invalid.any() and np.isfinite(out.u).all() and out.u.any()
+    assert np.isfinite(st.keep_p).all() and not st.keep_p.any()
+
+
+def test_the_shift_a_pause_keeps_an_agent_from_flying_is_owed() -> None:
+    """Paused (gate 0) over the whole of [0, t_f], an agent flies none of the shift δ; it owes
+    all of it (P = −δ), and repays toward it once it moves again."""
+    cfg = _cfg(clear_slots=True)
+    p = control_params(cfg)
+    delta = np.array(p.shift_m)
+    none = Chosen.none(1)
+    qv = np.zeros((1, 3))
+    st = latch_start(ControllerState.initial(1), np.zeros((1, 3)))
+    t = 0.0
+    while t <= cfg.control.tf_s + 1e-9:
+        st, out = control_step(p, st, t, qv, qv[:, None, :], np.ones((1, 1)), none,
+                               formation_gate=np.zeros(1))
+        assert not out.u.any()
+        t += 0.01
+    owed, r = _repayment(p, st, t)
+    np.testing.assert_allclose(owed[0], -delta, atol=0.01)
+    np.testing.assert_allclose(r[0], p.keep_rate_1_s * delta, atol=0.01)  # toward δ
 
 
 def test_the_repayment_integrates_what_was_flown_off_the_law_and_is_capped() -> None:

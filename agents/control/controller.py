@@ -162,10 +162,7 @@ def formation_velocity(params: ControlParams, e_v: FloatArray, state: Controller
     if params.law == "tracking":
         return params.tracking.velocity(qv_self, state.ref_q0, state.ref_c, state.ref_b,
                                         state.ref_t0, t_s)
-    u_c = predefined_time_velocity(e_v, state.e_v0, t_s, params.tf_s, params.k_f)
-    if params.shift_m is not None:  # the same for every agent, so it cancels in e_v (23)
-        u_c = u_c - tbg_scalar(float(t_s), params.tf_s)[1] * np.asarray(params.shift_m)
-    return u_c
+    return predefined_time_velocity(e_v, state.e_v0, t_s, params.tf_s, params.k_f)
 
 
 def control_step(
@@ -187,8 +184,12 @@ def control_step(
     keep = None
     e_v = consensus_error(qv_self, qv_nbrs, weights)
     u_c = formation_velocity(params, e_v, state, t_s, qv_self)
+    shift = None
+    if params.shift_m is not None:  # the same for every agent, so it cancels in e_v (23)
+        shift = -tbg_scalar(float(t_s), params.tf_s)[1] * np.asarray(params.shift_m)
+        u_c = u_c + shift
     if params.keep_rate_1_s > 0.0:  # the repayment, part of the formation velocity
-        keep = _repayment(params, state, t_s)
+        keep = (*_repayment(params, state, t_s), shift)
         u_c = u_c + keep[1]
     if formation_gate is not None:
         if params.law == "tracking":  # its loop closes on the agent's own position alone:
@@ -252,6 +253,10 @@ def _repayment(params: ControlParams, state: ControllerState, t_s: float
     """(the displacement not yet repaid, P (N,3), as of t_s; the repayment −κP, its speed
     capped at KEEP_MAX_M_S). P integrates the last period's displacement rate over the time
     it was held (the period may have run late)."""
+    if state.keep_p is None:  # a state built without them owes nothing
+        n = state.e_v0.shape[0]
+        state = state._replace(keep_p=np.zeros((n, 3)), keep_a=np.zeros((n, 3)),
+                               keep_t=np.full(n, np.nan))
     held = t_s - state.keep_t
     p = state.keep_p
     if np.isfinite(held).any():
@@ -272,14 +277,22 @@ def _kept(state: ControllerState, out: StepOutput, keep, gate: FloatArray | None
           t_s: float) -> ControllerState:
     """The state with this period's displacement rate: the command's departure from the
     formation velocity it was given, plus the repayment asked (so a repayment flown in full
-    shrinks P, and one that avoidance blocks leaves it as it is: no wind-up). Exactly 0 while
-    nothing departs from the law."""
+    shrinks P, and one that avoidance blocks leaves it as it is: the repayment does not wind
+    up), less the part of the shift that a pause or slow-down (`gate`) kept it from flying
+    (owed: the shift is the fleet's, not the law's). Exactly 0 while nothing departs from the
+    law. A row whose inputs were not finite (commanded 0 this period) is owed nothing for it."""
     if keep is None:
         return state
-    r = keep[1] if gate is None else keep[1] * gate[:, None]
+    p, r, shift = keep
+    if gate is not None:
+        r = r * gate[:, None]
     a = out.u - out.u_c + r
+    if gate is not None and shift is not None:
+        a = a - (1.0 - gate)[:, None] * shift
+    if out.invalid.any() or not np.isfinite(a).all():
+        a = np.where(out.invalid[:, None] | ~np.isfinite(a), 0.0, a)
     n = a.shape[0]
-    return state._replace(keep_p=keep[0], keep_a=a, keep_t=np.full(n, float(t_s)))
+    return state._replace(keep_p=p, keep_a=a, keep_t=np.full(n, float(t_s)))
 
 
 def _finish(params: ControlParams, u_raw: FloatArray, speed_cap: FloatArray | None
@@ -328,7 +341,9 @@ def _stack_tuple(parts: list, cls):
     for name in cls._fields:
         vals = [getattr(p, name) for p in parts]
         v0 = vals[0]
-        if isinstance(v0, tuple):  # a nested state (TransitionState)
+        if all(v is None for v in vals):  # an optional part no row has
+            out[name] = None
+        elif isinstance(v0, tuple):  # a nested state (TransitionState)
             out[name] = _stack_tuple(vals, type(v0))
         elif isinstance(v0, np.ndarray):
             out[name] = np.concatenate(vals, axis=0)
