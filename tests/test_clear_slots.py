@@ -83,8 +83,9 @@ def test_where_nothing_departs_from_the_law_the_run_is_the_seeds_to_the_bit(avoi
 
 def test_a_start_the_barriers_deadlock_in_forms_by_t_f_with_its_slots_clear() -> None:
     """Random start 823 of the seed's world: the barriers (which hold R strictly) deadlock
-    1.85 m short, a slot 0.12 m inside R around where the formation came to rest. With the key the formation is in place by t_f + 0.5 s with every slot clear of R,
-    and the velocity at t = 0 is still 0."""
+    1.85 m short, a slot 0.12 m inside R around where the formation came to rest. With the
+    key the formation is in place by t_f + 0.5 s with every slot clear of R, and the velocity
+    at t = 0 is still 0."""
     data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
     data["control"]["avoidance"] = "barrier"
     runs = {}
