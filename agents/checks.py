@@ -324,7 +324,8 @@ def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
             f"slots lie inside R = {r:g} m ({said}); the barrier holds R strictly, so the "
             "formation may rest short of its shape (docs/barrier.md)" +
             ("" if cfg.control.clear_slots or cfg.control.law != "predefined" else
-             "; control.clear_slots moves the formation off them")]
+             "; control.clear_slots moves the formation's point off them, though it is no "
+             "net gain in the worlds measured")]
 
 
 def _barrier_reach_notes(c) -> list[str]:

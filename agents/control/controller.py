@@ -89,8 +89,9 @@ class ControllerState(NamedTuple):
     ref_c: FloatArray
     ref_b: FloatArray  # the planned detour (agents.control.plan)
     ref_t0: FloatArray
-    # `keep_rate_1_s` > 0: each agent's displacement by avoidance and the limits, not yet
-    # repaid (m), the rate it was being displaced at over the last period, and when that began
+    # `keep_rate_1_s` > 0: what each agent owes, not yet repaid (m: its commands' departure
+    # from the law, and the shift a pause kept it from flying), the rate it was owing at over
+    # the last period, and when that period began
     keep_p: FloatArray | None = None
     keep_a: FloatArray | None = None
     keep_t: FloatArray | None = None
