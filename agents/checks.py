@@ -303,27 +303,10 @@ def blocked_slots(cfg: FleetConfig, qv: np.ndarray, shapes: list | None = None
 
 
 def _shift(cfg: FleetConfig) -> np.ndarray:
-    """`control.clear_slots`' δ from the config's starts (zeros when none)."""
-    d = _config_shift(cfg)
-    return np.zeros(3) if d is None else np.array(d)
-
-
-_SHIFTS: dict[str, tuple[float, float, float] | None] = {}
-
-
-def _config_shift(cfg: FleetConfig) -> tuple[float, float, float] | None:
-    """`agents.assemble.consensus_shift` of the config's own starts, once per config for the
-    checks that all need it (`gcs check` asks three times)."""
     from agents.assemble import consensus_shift
 
-    if not cfg.control.clear_slots:
-        return None
-    key = cfg.model_dump_json()
-    if key not in _SHIFTS:
-        if len(_SHIFTS) > 8:
-            _SHIFTS.clear()
-        _SHIFTS[key] = consensus_shift(cfg)
-    return _SHIFTS[key]
+    d = consensus_shift(cfg)
+    return np.zeros(3) if d is None else np.array(d)
 
 
 def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
@@ -366,12 +349,12 @@ def _barrier_reach_notes(c) -> list[str]:
 def shift_summary(cfg: FleetConfig) -> str | None:
     """`control.clear_slots`: how far the formation's consensus point moves, or None when the
     key does nothing (off, or no obstacles)."""
-    from agents.assemble import PLAN_OBSTACLE_MARGIN_M
+    from agents.assemble import PLAN_OBSTACLE_MARGIN_M, consensus_shift
 
     c = cfg.control
     if not c.clear_slots or c.law != "predefined" or not cfg.obstacles:
         return None
-    shift = _config_shift(cfg)
+    shift = consensus_shift(cfg)
     repay = "; each agent repays what avoidance and the limits move it off the law by"
     if shift is None:
         return ("control.clear_slots: no slot lies within R + "

@@ -92,9 +92,9 @@ class ControllerState(NamedTuple):
     # `keep_rate_1_s` > 0: what each agent owes, not yet repaid (m: its commands' departure
     # from the law, and the shift a pause kept it from flying), the rate it was owing at over
     # the last period, and when that period began
-    keep_p: FloatArray
-    keep_a: FloatArray
-    keep_t: FloatArray
+    keep_p: FloatArray | None = None
+    keep_a: FloatArray | None = None
+    keep_t: FloatArray | None = None
     fade_until_s: float = -np.inf  # every fade has ended by then
     all_stepped: bool = False  # every row has run at least one period
 
@@ -254,6 +254,10 @@ def _repayment(params: ControlParams, state: ControllerState, t_s: float
     """(the displacement not yet repaid, P (N,3), as of t_s; the repayment −κP, its speed
     capped at KEEP_MAX_M_S). P integrates the last period's displacement rate over the time
     it was held (the period may have run late)."""
+    if state.keep_p is None:  # a state built without them owes nothing
+        n = state.e_v0.shape[0]
+        state = state._replace(keep_p=np.zeros((n, 3)), keep_a=np.zeros((n, 3)),
+                               keep_t=np.full(n, np.nan))
     held = t_s - state.keep_t
     p = state.keep_p
     if np.isfinite(held).any():
@@ -338,7 +342,9 @@ def _stack_tuple(parts: list, cls):
     for name in cls._fields:
         vals = [getattr(p, name) for p in parts]
         v0 = vals[0]
-        if isinstance(v0, tuple):  # a nested state (TransitionState)
+        if all(v is None for v in vals):  # an optional part no row has
+            out[name] = None
+        elif isinstance(v0, tuple):  # a nested state (TransitionState)
             out[name] = _stack_tuple(vals, type(v0))
         elif isinstance(v0, np.ndarray):
             out[name] = np.concatenate(vals, axis=0)
