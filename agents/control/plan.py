@@ -41,6 +41,7 @@ SAMPLES = 33  # instants along the motion that the plan checks
 # 0.2 s for the seed's scenario, the same plan as to 1e-5 within 2 cm
 OPTIONS = {"maxiter": 400, "gtol": 1e-3}
 SHORTFALL_OK = 1e-4  # m² of summed shortfall: a plan this close is taken
+SHORTFALL_M = 0.01  # clear_point: a slot this little inside the level counts as clear
 REG = 1e-2  # weight of Σ‖b‖² against the penalty (m² against m² of shortfall)
 
 
@@ -119,16 +120,39 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
     return best.x.reshape(n, 3)
 
 
+# clear_point's search where the descent from c stays short: shifts on a grid this fine
+# horizontally and vertically, this far from c (m); the nearest that clears every slot is
+# refined by the descent (0.2 s for the live config's 7 agents and 5 columns)
+SEARCH_STEP_M = 0.25
+SEARCH_Z_STEP_M = 0.5
+SEARCH_XY_M = 6.0
+SEARCH_Z_M = 1.5
+
+
 def clear_point(c: FloatArray, offsets: FloatArray, shapes: list, level: float,
                 z_floor_m: float | None = None) -> FloatArray:
     """The consensus point moved off obstacles: the point nearest to c (3,) at which every
     slot c − v_i (offsets (N,3)) is at least `level` from every obstacle's surface (and above
-    `z_floor_m`); c itself, to the bit, where no slot is nearer. Found like the detours, by
-    BFGS on a penalty from c, so every agent moves it alike. A formation that fits
-    nowhere near comes as close as the penalty's balance leaves it (the avoidance task still
-    holds each agent off)."""
+    `z_floor_m`); c itself, to the bit, where no slot is nearer. Found by BFGS on a penalty
+    from c; where that stays short (a local minimum between obstacles: in the live config's
+    world, in 196 of 200 random starts), from the nearest clear shift of a grid around c
+    (`SEARCH_*`). Deterministic, so every agent moves it alike. A formation that fits nowhere
+    in the grid comes as close as the penalty's balance leaves it from the grid's least short
+    shift (the avoidance task still holds each agent off)."""
     c = np.asarray(c, np.float64)
     offsets = np.asarray(offsets, np.float64)
+    obs = ObstacleSet(shapes)
+
+    def shortfall(x: FloatArray) -> FloatArray:
+        """(K,) the largest shortfall of any slot, for shifts x (K,3)."""
+        slots = (c[None] + x)[:, None, :] - offsets[None]  # (K, N, 3)
+        worst = np.zeros(x.shape[0])
+        if obs.k:
+            signed = obs.query(slots.reshape(-1, 3))[0].reshape(x.shape[0], -1)
+            worst = np.maximum(worst, (level - signed).max(axis=1))
+        if z_floor_m is not None:
+            worst = np.maximum(worst, (z_floor_m - slots[..., 2]).max(axis=1))
+        return np.maximum(worst, 0.0)
 
     def cost(x: FloatArray) -> tuple[float, FloatArray]:
         slots = (c + x)[None] - offsets
@@ -151,7 +175,43 @@ def clear_point(c: FloatArray, offsets: FloatArray, shapes: list, level: float,
     if f0 == 0.0:
         return c.copy()
     res = minimize(cost, np.zeros(3), jac=True, method="BFGS", options=OPTIONS)
-    return c + res.x
+    if shortfall(res.x[None])[0] <= SHORTFALL_M:
+        return c + res.x
+    pick, least = _search(shortfall)
+    other = minimize(cost, pick, jac=True, method="BFGS", options=OPTIONS)
+    found = shortfall(np.stack([other.x, res.x]))
+    if found[0] <= SHORTFALL_M:
+        return c + other.x  # the grid's nearest clear shift, brought in to the level
+    if least == 0.0:
+        return c + pick  # the descent left the clear region: the grid's own shift
+    return c + (other.x if found[0] <= found[1] else res.x)
+
+
+def _search(shortfall) -> tuple[FloatArray, float]:
+    """The grid's nearest shift whose shortfall is 0, or its least short (nearest first among
+    equals), and that shortfall. Horizontal slices in order of height, so that the search
+    stops at the first slice no nearer than a clear shift already found."""
+    xy = np.arange(-SEARCH_XY_M, SEARCH_XY_M + 1e-9, SEARCH_STEP_M)
+    zs = np.arange(-SEARCH_Z_M, SEARCH_Z_M + 1e-9, SEARCH_Z_STEP_M)
+    zs = zs[np.argsort(np.abs(zs), kind="stable")]
+    gx, gy = (a.ravel() for a in np.meshgrid(xy, xy, indexing="ij"))
+    best, best_d, least, least_x = None, np.inf, np.inf, None
+    for z in zs:
+        if abs(z) >= best_d:
+            break
+        grid = np.stack([gx, gy, np.full(gx.size, z)], axis=1)
+        short = shortfall(grid)
+        dist = np.linalg.norm(grid, axis=1)
+        clear = short == 0.0
+        if clear.any():
+            k = int(np.argmin(np.where(clear, dist, np.inf)))
+            if dist[k] < best_d:
+                best, best_d = grid[k], dist[k]
+        elif best is None:
+            k = int(np.lexsort((dist, short))[0])
+            if short[k] < least:
+                least, least_x = float(short[k]), grid[k]
+    return (best, 0.0) if best is not None else (least_x, least)
 
 
 def planned_clearance(q0: FloatArray, slots: FloatArray, b: FloatArray,
