@@ -9,6 +9,11 @@ from pydantic import Field, Strict
 
 from agents.config_base import PositiveFloat, Vec3, _Strict
 
+# the formation tolerance of vehicles with PX4 SIH's estimate noise (or the mock's model of it,
+# `sitl_mock.noise`): their reported positions wander 0.1-0.3 m about the truth, and a fleet
+# holding its formation on PX4 SIH reports 0.2-0.3 m (docs/px4-sitl.md); as configs/px4_sitl.yaml
+NOISE_FLOOR_M = 0.4
+
 
 class ResponseConfig(_Strict):
     """The vehicles' velocity response that `law: tracking` inverts. The defaults are PX4's
@@ -53,8 +58,13 @@ class VehiclesConfig(_Strict):
     offboard_loss: Literal["hold", "land", "keep"] = "hold"
     response: ResponseConfig = ResponseConfig()  # what `law: tracking` assumes of the vehicles
 
-    def live_tolerance_m(self, tolerance_m: float) -> float:
-        return max(tolerance_m, self.tolerance_floor_m)
+    def live_tolerance_m(self, tolerance_m: float, noisy: bool | None = None) -> float:
+        """The tolerance a live run is judged at: at least `tolerance_floor_m`, and at least
+        NOISE_FLOOR_M where the vehicles' estimates are noisy (`noisy`; by default, where the
+        mock's PX4 SIH-like noise is on: `mock_noise_seed`)."""
+        if noisy is None:
+            noisy = self.backend == "mock" and self.mock_noise_seed is not None
+        return max(tolerance_m, self.tolerance_floor_m, NOISE_FLOOR_M if noisy else 0.0)
 
     def instance_of(self, index: int) -> int:
         return self.first_instance + index

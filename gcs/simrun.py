@@ -27,7 +27,8 @@ log = logging.getLogger(__name__)
 
 def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     """A run's metrics. With estimate noise, the formation is judged as a live run judges it:
-    on the positions the vehicles report, with the live tolerance (`vehicles.tolerance_floor_m`);
+    on the positions the vehicles report, with the live tolerance of noisy vehicles
+    (`VehiclesConfig.live_tolerance_m`: at least 0.4 m);
     distances, clearances and collisions stay those of the true motion."""
     law = cfg.control.law
     tol = cfg.simulation.tolerance_m
@@ -38,7 +39,8 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
         ids=cfg.ids)
     m = run_metrics(q=r.q, tolerance_m=tol, **common)
     if r.q_est is not None:
-        seen = run_metrics(q=r.q_est, tolerance_m=cfg.vehicles.live_tolerance_m(tol), **common)
+        seen = run_metrics(q=r.q_est, tolerance_m=cfg.vehicles.live_tolerance_m(tol, noisy=True),
+                           **common)
         for k in ("tolerance_m", "formation_error_initial_m", "formation_error_at_tf_m",
                   "formation_error_final_m", "convergence_time_s", "consensus_point_m",
                   "deadlocked"):

@@ -12,6 +12,7 @@ import yaml
 from conftest import CONFIGS
 
 from agents.config import load, parse
+from agents.config_live import NOISE_FLOOR_M
 from gcs.sim import random_starts, simulate
 from gcs.simrun import metrics_of, monte_carlo
 
@@ -230,7 +231,11 @@ def test_estimate_noise_is_seeded_and_the_formation_is_judged_on_what_the_vehicl
     assert 0.05 < np.median(off) < 0.8
     assert simulate(cfg, duration_s=0.5).q_est is None
     m = metrics_of(cfg, a)
-    assert m["tolerance_m"] == cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
+    assert m["tolerance_m"] == cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m, True) \
+        == NOISE_FLOOR_M
+    # a live mock fleet with its noise on is judged alike
+    noisy = cfg.vehicles.model_copy(update={"mock_noise_seed": 1})
+    assert noisy.live_tolerance_m(0.05) == NOISE_FLOOR_M > cfg.vehicles.live_tolerance_m(0.05)
     true_err = np.linalg.norm(a.q_v[-1] - a.q_v[-1].mean(axis=0), axis=1).max()
     assert m["formation_error_true_final_m"] == pytest.approx(true_err)
     seen = a.q_est[-1] + a.offsets
@@ -263,6 +268,8 @@ def test_gcs_sim_noise_monte_carlo_from_the_config_start_and_its_replay(tmp_path
     assert p.returncode == 0, p.stderr
     m = json.loads((tmp_path / "one" / "metrics.json").read_text())
     assert m["noise_seed"] == 5 and m["dynamics"].endswith("+noise")
+    # judged as a live run with the mock's noise is: at the noisy vehicles' 0.4 m floor
+    assert m["tolerance_m"] == NOISE_FLOOR_M == 0.4
     assert m["convergence_time_s"] == mc["per_run"][0]["convergence_time_s"]
     p = _gcs("sim", cfg, "--out", str(tmp_path / "bad"), "--monte-carlo", "2", "--keep-start")
     assert p.returncode == 2 and "keep_start without noise or stress" in p.stdout + p.stderr
