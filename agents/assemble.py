@@ -59,16 +59,8 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         # the barriers meet the lag by judging each barrier nearer by lag × its closing speed
         lag_s=c.lookahead_s if c.scheme == "barrier" else 0.0,
         tracking=tracking_law(cfg) if c.law == "tracking" else None,
-        shift_m=consensus_shift(cfg),
-        keep_rate_1_s=KEEP_RATE_1_S if c.clear_slots and c.law == "predefined" and
-        cfg.obstacles else 0.0,
+        **dict(zip(("shift_m", "pin_m"), shift_and_target(cfg), strict=True)),
     )
-
-
-# control.clear_slots: the rate at which each agent repays its displacement by avoidance
-# (agents.control.controller): a time constant of 1 s, shorter than t_f (4 s in the seed's
-# world) and slow beside the vehicles' own response (PX4: ~0.5 s)
-KEEP_RATE_1_S = 1.0
 
 
 def response(cfg: FleetConfig) -> Response:
@@ -110,11 +102,21 @@ def consensus_shift(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
     to the nearest place where every slot is R + 0.2 m clear of the obstacles and above the
     floor (`agents.control.plan.clear_point`); None when nothing is blocked (the seed's law,
     to the bit) or the key is off. Every agent computes the same from the same fleet file."""
+    return shift_and_target(cfg, starts_enu_m, shapes)[0]
+
+
+Vec = tuple[float, float, float]
+
+
+def shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
+                     shapes: list | None = None) -> tuple[Vec, Vec] | tuple[None, None]:
+    """`consensus_shift` δ and the point c + δ the shifted formation is pinned to, or
+    (None, None) where nothing is shifted."""
     if not cfg.control.clear_slots or cfg.control.law != "predefined":
-        return None
+        return None, None
     shapes = obstacle_shapes(cfg) if shapes is None else shapes
     if not shapes:
-        return None
+        return None, None
     from agents.control.plan import clear_point
     from agents.control.tracking import agreed_point
 
@@ -125,10 +127,11 @@ def consensus_shift(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
                         PLAN_OBSTACLE_MARGIN_M, PLAN_Z_FLOOR_M)
     d = moved - c
     if not np.any(d):
-        return None
+        return None, None
     if not np.all(np.isfinite(d)):
         raise ValueError(f"control.clear_slots: the shift came out non-finite ({d})")
-    return float(d[0]), float(d[1]), float(d[2])
+    return (float(d[0]), float(d[1]), float(d[2])), (float(moved[0]), float(moved[1]),
+                                                    float(moved[2]))
 
 
 def tracking_law(cfg: FleetConfig) -> TrackingLaw:

@@ -355,12 +355,11 @@ def shift_summary(cfg: FleetConfig) -> str | None:
     if not c.clear_slots or c.law != "predefined" or not cfg.obstacles:
         return None
     shift = consensus_shift(cfg)
-    repay = "; each agent repays what avoidance and the limits move it off the law by"
     if shift is None:
         return ("control.clear_slots: no slot lies within R + "
                 f"{PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle around the starts' consensus "
-                "point: no shift" + repay)
+                "point: no shift (the seed's law)")
     xyz = ", ".join(f"{x:.2f}" for x in shift)
     return (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by t_f, "
-            f"so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle" +
-            repay)
+            f"so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle, "
+            "and each agent is held to its share of that motion")

@@ -143,10 +143,9 @@ class ControlConfig(_Strict):
     # beyond the seed, law predefined: where a slot around the consensus point of the fleet
     # file's starts lies within R + 0.2 m of an obstacle, every agent adds the same motion
     # δ(1 − h_p(t)) to its formation velocity, which moves the formation's point by δ to the
-    # nearest place its slots are clear, by t_f; and (in a world with obstacles) each agent
-    # repays what avoidance and the limits made its commands depart from the law by
-    # (docs/barrier.md). Where nothing is blocked and no command departs from the law, the
-    # seed's law to the bit
+    # nearest place its slots are clear, by t_f, and pulls itself (gain k_f) to where that
+    # shifted law would have it, so that avoidance, the limits and late periods do not move
+    # the point back (docs/barrier.md). Where nothing is blocked, the seed's law to the bit
     clear_slots: bool = False
 
     @property

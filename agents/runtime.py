@@ -380,7 +380,7 @@ class AgentRuntime(FleetCommands, Landing):
         if self.tracking is not None:
             self.tracking.latch(t)  # its reference, once agreed (it holds until then)
         elif not self.latched and not paused:
-            self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt))
+            self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt), qv)
             self.latched = True
         return FormationInputs(self.t0 or now_w, t, qv[0], nb[0], wt[0],
                                self._seen_self(tel, now_m), op, keys,

@@ -147,7 +147,7 @@ def _live_period_us(cfg) -> float:
     other = q[None, 1:]
     ok = np.ones((1, other.shape[1]), bool)
     keys = shapes.k + np.arange(1, q.shape[0])[None]
-    ctrl = latch_start(ControllerState.initial(1), consensus_error(me, nb, wt))
+    ctrl = latch_start(ControllerState.initial(1), consensus_error(me, nb, wt), me)
 
     # the velocities the beacons carry, for the barriers' lag margin (`lookahead_s`)
     lag = (np.full((1, 3), 0.5), np.full(other.shape, -0.3)) if p.barrier_lag_s > 0.0 else ()

@@ -18,11 +18,11 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from agents.assemble import (
-    consensus_shift,
     control_params,
     graph_adjacency,
     neighbour_table,
     obstacle_shapes,
+    shift_and_target,
     tracking_reference,
 )
 from agents.config import FleetConfig
@@ -203,7 +203,8 @@ def simulate(
     params = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
     if starts_enu_m is not None and cfg.control.clear_slots:  # the shift from these starts
-        params = replace(params, shift_m=consensus_shift(cfg, starts_enu_m, shapes.shapes))
+        shift, target = shift_and_target(cfg, starts_enu_m, shapes.shapes)
+        params = replace(params, shift_m=shift, pin_m=target)
     n = len(cfg.agents)
     dt = cfg.simulation.dt_s
     duration = duration_s if duration_s is not None else cfg.simulation.duration_s
@@ -226,7 +227,7 @@ def simulate(
     noise = EstimateNoise(n, seed=noise_seed) if noise_seed is not None else None
     ctrl = ControllerState.initial(n)
     qv = veh.pos_enu_m + offsets if noise is None else veh.pos_enu_m + noise.pos_err + offsets
-    ctrl = latch_start(ctrl, consensus_error(qv, qv[nbr_idx], nbr_w))
+    ctrl = latch_start(ctrl, consensus_error(qv, qv[nbr_idx], nbr_w), qv)
     if params.law == "tracking":  # what the live agents agree on before they move
         c, b = tracking_reference(cfg, qv, shapes.shapes)
         ctrl = latch_reference(ctrl, qv, c, 0.0, b)

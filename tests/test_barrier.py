@@ -96,7 +96,7 @@ def test_nothing_near_gives_the_seeds_formation_velocity_bit_for_bit() -> None:
     pos = np.array([[0.0, 0.0, 2.0], [6.0, 0.0, 2.0]])
     qv = pos + np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
     nb, w = qv[[1, 0]][:, None, :], np.ones((2, 1))
-    st = latch_start(ControllerState.initial(2), qv[[1, 0]] - qv)
+    st = latch_start(ControllerState.initial(2), qv[[1, 0]] - qv, qv)
     for t in (0.0, 0.7, 2.5):
         st, out = control_step(p, st, t, qv, nb, w, sense.attend_all(pos))
         np.testing.assert_array_equal(out.u, p.limits.saturate(out.u_c))

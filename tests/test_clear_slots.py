@@ -1,7 +1,8 @@
 """`control.clear_slots` (agents/assemble.py `consensus_shift`, agents/control/controller.py):
 the formation's consensus point moved off obstacles that block a slot, along the predefined
-law's own time base, and kept there against the displacement avoidance gives the agents; the
-seed's law to the bit where nothing is blocked and nothing departs from it."""
+law's own time base, and held there (each agent pinned to where the shifted law would have
+it) against what avoidance, the limits and late periods do to the mean; the seed's law to the
+bit where nothing is blocked."""
 
 from __future__ import annotations
 
@@ -14,18 +15,20 @@ import pytest
 import yaml
 from conftest import CONFIGS
 
-from agents.assemble import consensus_shift, control_params, obstacle_shapes
-from agents.config import ConfigError, parse
-from agents.control.controller import (
-    KEEP_MAX_M,
-    KEEP_MAX_M_S,
-    ControllerState,
-    _repayment,
-    control_step,
-    latch_start,
+from agents.assemble import (
+    PLAN_OBSTACLE_MARGIN_M,
+    PLAN_Z_FLOOR_M,
+    consensus_shift,
+    control_params,
+    obstacle_shapes,
 )
+from agents.config import ConfigError, parse
+from agents.control.consensus import tbg_scalar
+from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
+from agents.control.plan import SHORTFALL_M, clear_point
 from agents.control.tasks import Chosen
+from agents.control.tracking import agreed_point
 from gcs.metrics import formation_error
 from gcs.sim import simulate
 from gcs.starts import random_starts
@@ -62,9 +65,8 @@ def test_the_shift_clears_the_seeds_own_start_and_is_none_where_nothing_is_block
 
 @pytest.mark.parametrize("avoidance", ["seed", "barrier"])
 def test_where_nothing_departs_from_the_law_the_run_is_the_seeds_to_the_bit(avoidance) -> None:
-    """Columns far from every path: the repayment is armed (the world has obstacles) but
-    nothing ever displaces an agent, so it stays exactly 0 and the run is bit for bit the
-    run without the key."""
+    """Columns far from every path: no slot is blocked, so the key neither shifts nor pins,
+    and the run is bit for bit the run without it."""
     data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
     for ob in data["obstacles"]:
         ob["center_xy_m"] = [ob["center_xy_m"][0] + 50.0, ob["center_xy_m"][1]]
@@ -74,7 +76,7 @@ def test_where_nothing_departs_from_the_law_the_run_is_the_seeds_to_the_bit(avoi
     off = parse(data)
     data["control"]["clear_slots"] = True
     on = parse(data)
-    assert control_params(on).keep_rate_1_s > 0 and control_params(on).shift_m is None
+    assert control_params(on).shift_m is None and control_params(on).pin_m is None
     a, b = simulate(off, duration_s=2.0), simulate(on, duration_s=2.0)
     assert not a.acting.any()
     np.testing.assert_array_equal(a.u, b.u)
@@ -102,83 +104,77 @@ def test_a_start_the_barriers_deadlock_in_forms_by_t_f_with_its_slots_clear() ->
     assert not runs[True][2].u[0].any()
 
 
-def test_a_row_with_bad_inputs_is_owed_nothing_and_the_agent_recovers() -> None:
-    """A non-finite input is commanded 0 for that period only: the repayment stays finite, and
-    the next finite period commands as if the bad one had not been."""
-    p = control_params(_cfg(clear_slots=True))
+def _pinned():
+    """The seed's world with the key, its params (shifted and pinned), and one agent at the
+    origin latched there with its neighbour on it (e_v = 0)."""
+    cfg = _cfg(clear_slots=True)
+    p = control_params(cfg)
+    assert p.shift_m is not None and p.pin_m is not None
+    qv = np.zeros((1, 3))
+    st = latch_start(ControllerState.initial(1), np.zeros((1, 3)), qv)
+    return cfg, p, st, qv
+
+
+def test_on_the_shifted_laws_path_the_pin_adds_nothing_and_off_it_pulls_back_at_k_f() -> None:
+    """The pin is exactly 0 where the shifted law would have the agent (it is feedback only:
+    the velocity at t = 0 stays 0) and −k_f times the displacement off that path."""
+    cfg, p, st, _ = _pinned()
+    none, w = Chosen.none(1), np.ones((1, 1))
+    target = np.array(p.pin_m)
+    for t in (0.0, 1.0, 2.5, cfg.control.tf_s + 1.0):
+        h, dh = tbg_scalar(t, p.tf_s)
+        on_path = ((1.0 - h) * target)[None]
+        _, out = control_step(p, st, t, on_path, on_path[:, None, :], w, none)
+        np.testing.assert_allclose(out.u, -dh * np.array(p.shift_m)[None], atol=1e-12)
+        off = on_path + np.array([[0.0, 0.05, 0.0]])
+        _, out2 = control_step(p, st, t, off, off[:, None, :], w, none)
+        np.testing.assert_allclose(out2.u - out.u, [[0.0, -0.05 * p.k_f, 0.0]], atol=1e-9)
+
+
+def test_a_row_with_bad_inputs_is_commanded_zero_for_that_period_only() -> None:
+    """A non-finite input is commanded 0 for that period only; the next finite period commands
+    as if the bad one had not been."""
+    _, p, st, qv = _pinned()
     none = Chosen.none(1)
-    st = latch_start(ControllerState.initial(1), np.array([[1.0, 0.0, 0.0]]))
     nb, w = np.array([[[1.0, 0.0, 2.0]]]), np.ones((1, 1))
     st, out = control_step(p, st, 0.5, np.array([[np.nan, 0.0, 2.0]]), nb, w, none)
     assert out.invalid.all() and not out.u.any()
+    _, fresh = control_step(p, latch_start(ControllerState.initial(1), np.zeros((1, 3)), qv),
+                            0.6, np.array([[0.0, 0.0, 2.0]]), nb, w, none)
     st, out = control_step(p, st, 0.6, np.array([[0.0, 0.0, 2.0]]), nb, w, none)
-    assert not out.invalid.any() and np.isfinite(out.u).all() and out.u.any()
-    assert np.isfinite(st.keep_p).all() and not st.keep_p.any()
+    assert not out.invalid.any() and out.u.any()
+    np.testing.assert_array_equal(out.u, fresh.u)
 
 
-def test_the_shift_a_pause_keeps_an_agent_from_flying_is_owed() -> None:
-    """Paused (gate 0) over the whole of [0, t_f], an agent flies none of the shift δ; it owes
-    all of it (P = −δ), and repays toward it once it moves again."""
-    cfg = _cfg(clear_slots=True)
-    p = control_params(cfg)
-    delta = np.array(p.shift_m)
-    none = Chosen.none(1)
-    qv = np.zeros((1, 3))
-    st = latch_start(ControllerState.initial(1), np.zeros((1, 3)))
+def test_an_agent_paused_through_t_f_is_pulled_to_its_shifted_slot_once_it_moves() -> None:
+    """Paused (gate 0) over the whole of [0, t_f], an agent flies none of the shift δ; once it
+    moves again the pin pulls it the whole way, k_f δ (its neighbour on it: e_v = 0)."""
+    cfg, p, st, qv = _pinned()
+    none, w = Chosen.none(1), np.ones((1, 1))
     t = 0.0
     while t <= cfg.control.tf_s + 1e-9:
-        st, out = control_step(p, st, t, qv, qv[:, None, :], np.ones((1, 1)), none,
+        st, out = control_step(p, st, t, qv, qv[:, None, :], w, none,
                                formation_gate=np.zeros(1))
         assert not out.u.any()
         t += 0.01
-    owed, r = _repayment(p, st, t)
-    np.testing.assert_allclose(owed[0], -delta, atol=0.01)
-    np.testing.assert_allclose(r[0], p.keep_rate_1_s * delta, atol=0.01)  # toward δ
+    _, out = control_step(p, st, t, qv, qv[:, None, :], w, none)
+    np.testing.assert_allclose(out.u[0], p.k_f * np.array(p.pin_m), atol=1e-9)
 
 
-def test_the_repayment_integrates_what_was_flown_off_the_law_and_is_capped() -> None:
-    """P grows by the last period's departure times the time it was held (a late period
-    counts in full), the repayment is −κP at most KEEP_MAX_M_S, and P at most KEEP_MAX_M."""
-    p = control_params(_cfg(clear_slots=True))
-    st = ControllerState.initial(2)
-    st = st._replace(keep_a=np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.0]]), keep_t=np.zeros(2))
-    owed, r = _repayment(p, st, 0.5)
-    np.testing.assert_allclose(owed, [[0.1, 0, 0], [0, 0, 0]])
-    np.testing.assert_allclose(r, -p.keep_rate_1_s * owed)
-    assert not r[1].any()
-    st = st._replace(keep_a=np.array([[50.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
-    owed, r = _repayment(p, st, 2.0)
-    assert np.linalg.norm(owed[0]) == pytest.approx(KEEP_MAX_M)
-    assert np.linalg.norm(r[0]) == pytest.approx(min(KEEP_MAX_M_S, p.keep_rate_1_s * KEEP_MAX_M))
-
-
-def test_a_limited_agent_owes_what_the_limit_took_and_repays_it_at_the_limit() -> None:
-    """An agent whose command is clipped by its velocity limit owes what the limit took (at
-    most KEEP_MAX_M); once nothing pulls it repays that at the speed the limit leaves, the part
-    of the repayment the limit takes is not owed again (no wind-up)."""
-    data = yaml.safe_load((CONFIGS / "paper_predefined.yaml").read_text())
-    data["control"].update(clear_slots=True, velocity_limits={"max_speed_m_s": 0.5})
-    data["runtime"] = {**data.get("runtime", {}), "goto_speed_m_s": 0.5}
-    cfg = parse(data)
-    p = control_params(cfg)
-    none = Chosen.none(1)
-    qv = np.zeros((1, 3))
-
-    def step(st, t, target):
-        nb = (qv + target)[:, None, :]
-        return control_step(p, st, t, qv, nb, np.ones((1, 1)), none)
-
-    st = latch_start(ControllerState.initial(1), np.array([[0.0, 0.0, 0.0]]))
-    st = st._replace(e_v0=np.zeros((1, 3)))
-    for k in range(5):  # pulled at k_f·2 m = 40 m/s, flown at 0.5: the debt grows
-        st, out = step(st, 5.0 + 0.1 * k, np.array([[2.0, 0.0, 0.0]]))
-    grown = float(np.linalg.norm(_repayment(p, st, 5.5)[0]))
-    assert grown == pytest.approx(KEEP_MAX_M)  # 39.5 m/s × 0.5 s owed, capped
-    for k in range(30):  # nothing pulls any more: the repayment, flown at the 0.5 m/s limit,
-        st, out = step(st, 5.5 + 0.1 * k, np.zeros((1, 3)))  # shrinks it by 0.5 m a second
-        np.testing.assert_allclose(out.u, [[0.5, 0.0, 0.0]])
-    left = float(np.linalg.norm(_repayment(p, st, 8.5)[0]))
-    assert left == pytest.approx(grown - 0.5 * 3.0, abs=1e-6)
+def test_the_clear_point_is_found_where_the_descent_from_the_mean_stops_between_columns() -> None:
+    """Random start 5 of the live config (R = 1 m, 7 slots among 5 columns): the descent from
+    the starts' mean stops 0.2 m short between two columns; the search finds the nearest shift
+    at which every slot is R + 0.2 m clear (within SHORTFALL_M), 2.3 m away."""
+    cfg = _cfg("paper_predefined_live.yaml", clear_slots=True)
+    off = cfg.offsets_enu_m()
+    c = agreed_point(random_starts(cfg, 5) + off)
+    shapes = obstacle_shapes(cfg)
+    level = cfg.control.security_distance_m + PLAN_OBSTACLE_MARGIN_M
+    x = clear_point(c, off, shapes, level, PLAN_Z_FLOOR_M)
+    clearance = ObstacleSet(shapes).query(x[None] - off)[0].min()
+    assert clearance >= level - SHORTFALL_M
+    assert 2.0 < np.linalg.norm(x - c) < 2.6
+    np.testing.assert_array_equal(clear_point(c, off, shapes, level, PLAN_Z_FLOOR_M), x)
 
 
 def test_clear_slots_is_refused_off_the_predefined_law_and_beside_static_agents() -> None:

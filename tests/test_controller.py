@@ -70,7 +70,7 @@ def _chosen(key: int, jac, e_o: float) -> Chosen:
 def _switch_run(handover_s: float) -> np.ndarray:
     """Obstacle 0 inside the security distance for 0.3 s (h reaches 1), then obstacle 1."""
     p = _params(handover_s=handover_s)
-    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]), np.zeros((1, 3)))
     qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
     us = []
     for k in range(600):
@@ -142,7 +142,7 @@ def test_a_switch_while_not_avoiding_leaves_the_formation_velocity_alone() -> No
     """The attended obstacle changes identity with h = 0 (both outside the security distance):
     J does not enter the command, so nothing is faded and u is u_c exactly."""
     p = _params(handover_s=0.2)
-    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]), np.zeros((1, 3)))
     qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
     for k in range(200):
         ch = _chosen(k % 2, [0.0, 1.0, 0.0] if k % 2 else [1.0, 0.0, 0.0], 0.3)
@@ -155,7 +155,7 @@ def test_an_obstacle_lost_from_sensing_mid_avoidance_is_faded_out() -> None:
     """Avoiding (h = 1), the obstacle drops out of sensing (key −1): h falls to 0 with it, and
     the command's jump back to u_c is faded out, not taken in one period."""
     p = _params(handover_s=0.2)
-    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]), np.zeros((1, 3)))
     qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
     us = []
     for k in range(600):
@@ -171,7 +171,7 @@ def test_h_handed_out_cannot_change_the_controllers_state() -> None:
     """out.h may be the transition's own target array once settled: it is read-only, so a
     caller cannot change the controller's state through it."""
     p = _params()
-    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]), np.zeros((1, 3)))
     qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
     for k in range(400):  # inside the security distance: h ramps to 1 and settles there
         st_, out = control_step(p, st_, k * 1e-3, qv, nb, w, _chosen(0, [1.0, 0.0, 0.0], -0.1))
@@ -185,7 +185,7 @@ def test_the_period_avoidance_ends_still_uses_the_hierarchy(t_d_s: float) -> Non
     """The period in which the obstacle leaves the security distance reports the h of that
     instant (1 when t_d = 0, the ramp's start otherwise) and its command, as before the ramp."""
     p = _params(t_d_s=t_d_s)
-    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]))
+    st_ = latch_start(ControllerState.initial(1), np.array([[3.0, 0.0, 0.0]]), np.zeros((1, 3)))
     qv, nb, w = np.zeros((1, 3)), np.array([[[3.0, 0.0, 0.0]]]), np.ones((1, 1))
     for k in range(400):
         st_, out = control_step(p, st_, k * 1e-3, qv, nb, w, _chosen(0, [1.0, 0.0, 0.0], -0.1))

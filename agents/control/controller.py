@@ -64,10 +64,12 @@ class ControlParams:
     # law "predefined", `control.clear_slots`: the formation's consensus point moves by this
     # (m) along the law's own time base, δ(1 − h_p(t)); None: it stays (the seed's law)
     shift_m: tuple[float, float, float] | None = None
-    # ... and the point kept: each agent repays, at this rate (1/s), what avoidance and the
-    # limits made its commands depart from the law by, which is what moves the point (the
-    # law keeps the mean of the virtual positions only while every agent flies it). 0: off
-    keep_rate_1_s: float = 0.0
+    # ... and held there: the law keeps the mean of the virtual positions only while every
+    # agent flies it (avoidance, the limits and late periods move it), so each virtual agent
+    # is pulled, with the gain k_f, to where the shifted law would have it,
+    # h_p(t) q_vi(0) + (1 − h_p(t)) c*, c* = c + δ being this point (m): pinning, c* one more
+    # neighbour of weight 1. Exactly 0 while every agent flies the law. None: no pin
+    pin_m: tuple[float, float, float] | None = None
 
     @property
     def barrier_lag_s(self) -> float:
@@ -89,12 +91,6 @@ class ControllerState(NamedTuple):
     ref_c: FloatArray
     ref_b: FloatArray  # the planned detour (agents.control.plan)
     ref_t0: FloatArray
-    # `keep_rate_1_s` > 0: what each agent owes, not yet repaid (m: its commands' departure
-    # from the law, and the shift a pause kept it from flying), the rate it was owing at over
-    # the last period, and when that period began
-    keep_p: FloatArray | None = None
-    keep_a: FloatArray | None = None
-    keep_t: FloatArray | None = None
     fade_until_s: float = -np.inf  # every fade has ended by then
     all_stepped: bool = False  # every row has run at least one period
 
@@ -112,15 +108,14 @@ class ControllerState(NamedTuple):
             ref_c=np.full((n, 3), np.nan),
             ref_b=np.zeros((n, 3)),
             ref_t0=np.full(n, np.nan),
-            keep_p=np.zeros((n, 3)),
-            keep_a=np.zeros((n, 3)),
-            keep_t=np.full(n, np.nan),
         )
 
 
-def latch_start(state: ControllerState, e_v0: FloatArray) -> ControllerState:
-    """Latch e_v(0) at the common start t0 (32)."""
-    return state._replace(e_v0=np.array(e_v0, dtype=np.float64))
+def latch_start(state: ControllerState, e_v0: FloatArray, qv0: FloatArray) -> ControllerState:
+    """Latch e_v(0) at the common start t0 (32), and the virtual positions qv0 (N,3) there
+    (what `ControlParams.pin_m` pins each agent's motion from)."""
+    e_v0 = np.array(e_v0, dtype=np.float64)
+    return state._replace(e_v0=e_v0, ref_q0=np.array(qv0, np.float64).reshape(e_v0.shape))
 
 
 def latch_reference(state: ControllerState, qv0: FloatArray, c: FloatArray | None = None,
@@ -182,24 +177,21 @@ def control_step(
     `formation_gate` (N,) scales the formation velocity: 0 stops an agent's formation motion
     (a silent neighbour) while its avoidance stays on. `speed_cap` (N,) m/s bounds the norm of
     the whole command after the velocity limits (stale data: `agents.formation.age_speed_cap`)."""
-    keep = None
     e_v = consensus_error(qv_self, qv_nbrs, weights)
     u_c = formation_velocity(params, e_v, state, t_s, qv_self)
-    shift = None
     if params.shift_m is not None:  # the same for every agent, so it cancels in e_v (23)
-        shift = -tbg_scalar(float(t_s), params.tf_s)[1] * np.asarray(params.shift_m)
-        u_c = u_c + shift
-    if params.keep_rate_1_s > 0.0:  # the repayment, part of the formation velocity
-        keep = (*_repayment(params, state, t_s), shift)
-        u_c = u_c + keep[1]
+        h_p, dh_p = tbg_scalar(float(t_s), params.tf_s)
+        u_c = u_c - dh_p * np.asarray(params.shift_m)
+        if params.pin_m is not None:
+            ref = h_p * state.ref_q0 + (1.0 - h_p) * np.asarray(params.pin_m)
+            u_c = u_c + params.k_f * (ref - qv_self)
     if formation_gate is not None:
         if params.law == "tracking":  # its loop closes on the agent's own position alone:
             # no neighbour data's age to slow it for; a pause (0) still stops it
             formation_gate = (formation_gate > 0.0).astype(np.float64)
         u_c = u_c * formation_gate[:, None]
     if isinstance(chosen, Constraints):  # control.avoidance: barrier
-        state, out = _barrier_step(params, state, u_c, e_v, chosen, speed_cap)
-        return _kept(state, out, keep, formation_gate, t_s), out
+        return _barrier_step(params, state, u_c, e_v, chosen, speed_cap)
 
     has = chosen.key >= 0
     n_has = np.count_nonzero(has)
@@ -237,63 +229,11 @@ def control_step(
     new_state = ControllerState(
         state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
         state.stepped if state.all_stepped else np.ones_like(state.stepped),
-        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, state.keep_p, state.keep_a,
-        state.keep_t, fade_until, True,
+        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, fade_until, True,
     )
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
     out = StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
-    return _kept(new_state, out, keep, formation_gate, t_s), out
-
-
-KEEP_MAX_M_S = 1.0  # the repayment's speed is capped here (a long-held agent repays slowly)
-KEEP_MAX_M = 3.0  # and what is owed: an agent held for long owes no more than this
-
-
-def _repayment(params: ControlParams, state: ControllerState, t_s: float
-               ) -> tuple[FloatArray, FloatArray]:
-    """(the displacement not yet repaid, P (N,3), as of t_s; the repayment −κP, its speed
-    capped at KEEP_MAX_M_S). P integrates the last period's displacement rate over the time
-    it was held (the period may have run late)."""
-    if state.keep_p is None:  # a state built without them owes nothing
-        n = state.e_v0.shape[0]
-        state = state._replace(keep_p=np.zeros((n, 3)), keep_a=np.zeros((n, 3)),
-                               keep_t=np.full(n, np.nan))
-    held = t_s - state.keep_t
-    p = state.keep_p
-    if np.isfinite(held).any():
-        p = p + state.keep_a * np.where(np.isfinite(held), np.maximum(held, 0.0), 0.0)[:, None]
-        owed = np.linalg.norm(p, axis=1)
-        if (owed > KEEP_MAX_M).any():
-            p = p * np.where(owed > KEEP_MAX_M, KEEP_MAX_M / np.maximum(owed, 1e-12),
-                             1.0)[:, None]
-    r = -params.keep_rate_1_s * p
-    speed = np.linalg.norm(r, axis=1)
-    over = speed > KEEP_MAX_M_S
-    if over.any():
-        r = r * np.where(over, KEEP_MAX_M_S / np.maximum(speed, 1e-12), 1.0)[:, None]
-    return p, r
-
-
-def _kept(state: ControllerState, out: StepOutput, keep, gate: FloatArray | None,
-          t_s: float) -> ControllerState:
-    """The state with this period's displacement rate: the command's departure from the
-    formation velocity it was given, plus the repayment asked (so a repayment flown in full
-    shrinks P, and one that avoidance blocks leaves it as it is: the repayment does not wind
-    up), less the part of the shift that a pause or slow-down (`gate`) kept it from flying
-    (owed: the shift is the fleet's, not the law's). Exactly 0 while nothing departs from the
-    law. A row whose inputs were not finite (commanded 0 this period) is owed nothing for it."""
-    if keep is None:
-        return state
-    p, r, shift = keep
-    if gate is not None:
-        r = r * gate[:, None]
-    a = out.u - out.u_c + r
-    if gate is not None and shift is not None:
-        a = a - (1.0 - gate)[:, None] * shift
-    if out.invalid.any() or not np.isfinite(a).all():
-        a = np.where(out.invalid[:, None] | ~np.isfinite(a), 0.0, a)
-    n = a.shape[0]
-    return state._replace(keep_p=p, keep_a=a, keep_t=np.full(n, float(t_s)))
+    return new_state, out
 
 
 def _finish(params: ControlParams, u_raw: FloatArray, speed_cap: FloatArray | None
