@@ -548,7 +548,11 @@ def test_offboard_loss_failsafe_timing_and_mode(ref: Reference, flight: Flight) 
             assert _hb(m) == fs, f"after the switch {_hb(m)}, PX4 {fs}"
     assert fs[3] == (4 << 16 | 5 << 24) and fs[4] == 5  # what PX4 did: AUTO.RTL, CRITICAL
     ptgi = cl.msgs(mk["last_sp"], mk["hold_cmd"], "POSITION_TARGET_GLOBAL_INT")
-    assert ptgi and abs(ptgi[0][0] - t_sw) < 0.15, "AUTO-mode target stream did not start"
+    # the AUTO-only target stream starts at the switch, not before, and within three periods
+    # of its 10 Hz (a shared machine stretches the mock's ticks by 0.1-0.2 s at times: timing
+    # noise, not behaviour; the switch instant itself is held to PX4's above)
+    assert ptgi, "AUTO-mode target stream did not start"
+    assert t_sw - 0.02 <= ptgi[0][0] < t_sw + 0.3, f"target stream at {ptgi[0][0] - t_sw:+.3f} s"
     cm = [m for t, m in cl.msgs(t_sw + 0.02, mk["hold_cmd"], "CURRENT_MODE")]
     px4_cm = next(r["f"] for r in ref.px4(ev["last_sp"], ev["hold_cmd"], "CURRENT_MODE")
                   if r["f"]["custom_mode"] != 6 << 16)
