@@ -303,10 +303,27 @@ def blocked_slots(cfg: FleetConfig, qv: np.ndarray, shapes: list | None = None
 
 
 def _shift(cfg: FleetConfig) -> np.ndarray:
+    """`control.clear_slots`' δ from the config's starts (zeros when none)."""
+    d = _config_shift(cfg)
+    return np.zeros(3) if d is None else np.array(d)
+
+
+_SHIFTS: dict[str, tuple[float, float, float] | None] = {}
+
+
+def _config_shift(cfg: FleetConfig) -> tuple[float, float, float] | None:
+    """`agents.assemble.consensus_shift` of the config's own starts, once per config for the
+    checks that all need it (`gcs check` asks three times; each may search a grid)."""
     from agents.assemble import consensus_shift
 
-    d = consensus_shift(cfg)
-    return np.zeros(3) if d is None else np.array(d)
+    if not cfg.control.clear_slots:
+        return None
+    key = cfg.model_dump_json()
+    if key not in _SHIFTS:
+        if len(_SHIFTS) > 8:
+            _SHIFTS.clear()
+        _SHIFTS[key] = consensus_shift(cfg)
+    return _SHIFTS[key]
 
 
 def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
@@ -349,12 +366,12 @@ def _barrier_reach_notes(c) -> list[str]:
 def shift_summary(cfg: FleetConfig) -> str | None:
     """`control.clear_slots`: how far the formation's consensus point moves, or None when the
     key does nothing (off, or no obstacles)."""
-    from agents.assemble import PLAN_OBSTACLE_MARGIN_M, consensus_shift
+    from agents.assemble import PLAN_OBSTACLE_MARGIN_M
 
     c = cfg.control
     if not c.clear_slots or c.law != "predefined" or not cfg.obstacles:
         return None
-    shift = consensus_shift(cfg)
+    shift = _config_shift(cfg)
     if shift is None:
         return ("control.clear_slots: no slot lies within R + "
                 f"{PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle around the starts' consensus "
