@@ -134,6 +134,33 @@ def shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
                                                     float(moved[2]))
 
 
+def shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | None = None,
+                    shapes: list | None = None) -> np.ndarray:
+    """`control.clear_slots`: the detours b (N,3) that keep the shifted law's straight paths
+    (each agent from its start to its slot around the point `target`, along 1 − h_p) clear
+    of the obstacles and of each other (`agents.control.plan.plan_detours`), in the config's
+    agent order. Every agent computes the same from the same fleet file."""
+    from agents.control.consensus import time_base_generator
+    from agents.control.plan import plan_detours
+
+    shapes = obstacle_shapes(cfg) if shapes is None else shapes
+    off = cfg.offsets_enu_m()
+    q0 = cfg.starts_enu_m() if starts_enu_m is None else np.asarray(starts_enu_m, np.float64)
+    e = cfg.control.agent_ellipsoid
+    return plan_detours(q0, np.asarray(target)[None] - off, (e.a_m, e.b_m, e.c_m),
+                        float(np.sqrt(1.0 + e.security**2)) + PLAN_PAIR_MARGIN, shapes,
+                        cfg.control.security_distance_m + PLAN_OBSTACLE_MARGIN_M,
+                        PLAN_Z_FLOOR_M, lambda s: 1.0 - time_base_generator(s, 1.0)[0])
+
+
+def pinned_detours(cfg: FleetConfig, params: ControlParams) -> dict[int, np.ndarray] | None:
+    """A live agent's table of every agent's `shifted_detours` by id, for the law pinned to
+    `params.pin_m` (None: no pin)."""
+    if params.pin_m is None:
+        return None
+    return dict(zip(cfg.ids, shifted_detours(cfg, params.pin_m), strict=True))
+
+
 def tracking_law(cfg: FleetConfig) -> TrackingLaw:
     t = cfg.control.tracking
     return TrackingLaw(response(cfg), t.tf_s, t.k_p, 0.5 / cfg.control.rate_hz)

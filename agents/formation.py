@@ -16,6 +16,7 @@ import numpy as np
 
 from agents.control.controller import control_step, stack_states
 from agents.control.freeze import freeze_safe
+from agents.control.tracking import bump
 
 if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
@@ -213,3 +214,12 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
             else:
                 a.ctrl = state
             a.complete(u, float(h))
+
+
+def detour_at(detours: dict[int, np.ndarray] | None, agent_id: int, t_s: float,
+              tf_s: float) -> np.ndarray | float:
+    """ψ(t/t_f) b of an agent's planned detour (`agents.assemble.pinned_detours`), which the
+    pinned law takes its virtual position less (`ControlParams.pin_m`); 0 without one."""
+    if detours is None:
+        return 0.0
+    return float(bump(np.asarray(t_s / tf_s))[0]) * detours[agent_id]

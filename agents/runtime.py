@@ -44,14 +44,20 @@ from typing import Any
 
 import numpy as np
 
-from agents.assemble import control_params, graph_csr, obstacle_shapes
+from agents.assemble import control_params, graph_csr, obstacle_shapes, pinned_detours
 from agents.commands import FleetCommands
 from agents.config import FleetConfig
 from agents.control.barrier import sensing_for
 from agents.control.consensus import consensus_error
 from agents.control.controller import ControllerState, latch_start, state_row
 from agents.control.obstacles import ObstacleSet
-from agents.formation import FormationInputs, StaleGuard, degrade_scale, solve_formation
+from agents.formation import (
+    FormationInputs,
+    StaleGuard,
+    degrade_scale,
+    detour_at,
+    solve_formation,
+)
 from agents.geofence import fence_command
 from agents.landing import Landing
 from agents.loopstats import LoopStats
@@ -86,6 +92,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.body_radius = agent.body_radius_m
         self.max_body_radius = max(a.body_radius_m for a in cfg.agents)  # of the others
         self.params = control_params(cfg)
+        self.detours = pinned_detours(cfg, self.params)  # clear_slots: every agent's, by id
         self.obstacles = ObstacleSet(obstacle_shapes(cfg))
         self.attention = sensing_for(self.obstacles, self.params)  # the seed's or barriers
         adj = graph_csr(cfg)
@@ -345,7 +352,7 @@ class AgentRuntime(FleetCommands, Landing):
             self.stats.neighbour_age_s.append(age)
             self.nbr_age_s = max(self.nbr_age_s, age)
             oldest = max(oldest, age)
-            qv_n.append(got[0].qv_enu_m)
+            qv_n.append(got[0].qv_enu_m - detour_at(self.detours, j, t, self.params.tf_s))
             w.append(wj)
         paused = bool(held)
         if paused and held != self.paused_by:
@@ -374,13 +381,14 @@ class AgentRuntime(FleetCommands, Landing):
                             self.degraded_count)
         elif self.scale > DEGRADED_OFF and not capped:
             self.flags &= ~FLAG_DEGRADED
-        qv = pos + self.offset
+        qv = pos + self.offset - detour_at(self.detours, self.agent_id, t, self.params.tf_s)
         nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
         wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
         if self.tracking is not None:
             self.tracking.latch(t)  # its reference, once agreed (it holds until then)
         elif not self.latched and not paused:
-            self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt), qv)
+            self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt), qv, None if
+                                    self.detours is None else self.detours[self.agent_id])
             self.latched = True
         return FormationInputs(self.t0 or now_w, t, qv[0], nb[0], wt[0],
                                self._seen_self(tel, now_m), op, keys,

@@ -23,6 +23,7 @@ from agents.assemble import (
     neighbour_table,
     obstacle_shapes,
     shift_and_target,
+    shifted_detours,
     tracking_reference,
 )
 from agents.config import FleetConfig
@@ -37,6 +38,7 @@ from agents.control.controller import (
 from agents.control.freeze import freeze_safe
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
+from agents.control.tracking import bump
 from agents.formation import StaleGuard, degrade_scale
 from agents.runtime import SILENT_DRIFT_S
 from gcs.starts import random_graph, random_starts
@@ -205,6 +207,7 @@ def simulate(
     if starts_enu_m is not None and cfg.control.clear_slots:  # the shift from these starts
         shift, target = shift_and_target(cfg, starts_enu_m, shapes.shapes)
         params = replace(params, shift_m=shift, pin_m=target)
+
     n = len(cfg.agents)
     dt = cfg.simulation.dt_s
     duration = duration_s if duration_s is not None else cfg.simulation.duration_s
@@ -215,6 +218,10 @@ def simulate(
     model = make_dynamics(dynamics or cfg.simulation.dynamics)
     q0 = cfg.starts_enu_m() if starts_enu_m is None else np.asarray(starts_enu_m, np.float64)
     veh = model.init(q0)
+    # clear_slots: the pinned paths' planned detours; the controllers take every virtual
+    # position less its agent's ψ(t/t_f) b (`ControlParams.pin_m`)
+    detours = None if params.pin_m is None else shifted_detours(cfg, params.pin_m, q0,
+                                                                shapes.shapes)
     offsets = cfg.offsets_enu_m()
     static = np.array([a.static for a in cfg.agents])
     any_static = bool(static.any())
@@ -227,7 +234,7 @@ def simulate(
     noise = EstimateNoise(n, seed=noise_seed) if noise_seed is not None else None
     ctrl = ControllerState.initial(n)
     qv = veh.pos_enu_m + offsets if noise is None else veh.pos_enu_m + noise.pos_err + offsets
-    ctrl = latch_start(ctrl, consensus_error(qv, qv[nbr_idx], nbr_w), qv)
+    ctrl = latch_start(ctrl, consensus_error(qv, qv[nbr_idx], nbr_w), qv, detours)
     if params.law == "tracking":  # what the live agents agree on before they move
         c, b = tracking_reference(cfg, qv, shapes.shapes)
         ctrl = latch_reference(ctrl, qv, c, 0.0, b)
@@ -260,7 +267,8 @@ def simulate(
             if t + 1e-9 >= next_ctrl:
                 ctrl, u, h, acting = _stressed_period(
                     params, ctrl, t, t - last_ctrl, period, pos, vel, offsets, hist, rng,
-                    stress, attention, nbr_idx, nbr_w, keys, cfg.bus.neighbour_timeout_s, guard)
+                    stress, attention, nbr_idx, nbr_w, keys, cfg.bus.neighbour_timeout_s, guard,
+                    detours)
                 if any_static:
                     u = np.where(static[:, None], 0.0, u)
                 if freeze_s > 0.0:
@@ -269,7 +277,7 @@ def simulate(
                 next_ctrl = stress.next_start(rng, t, period)
         elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
-            qv = pos + offsets
+            qv = pos + offsets if detours is None else pos + offsets - _detour(t, params) * detours
             vel = None
             if params.lookahead_s > 0.0 or params.barrier_lag_s > 0.0:  # as vehicles report
                 vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
@@ -317,8 +325,13 @@ class _Guard:
     held: FloatArray  # (N,) each agent's held excess age
 
 
+def _detour(t_s: float, params) -> float:
+    """ψ(t/t_f) of the pinned paths' planned detours (`ControlParams.pin_m`)."""
+    return float(bump(np.asarray(t_s / params.tf_s))[0])
+
+
 def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, rng, stress,
-                     attention, nbr_idx, nbr_w, keys, timeout_s, guard=None):
+                     attention, nbr_idx, nbr_w, keys, timeout_s, guard=None, detours=None):
     """One control period of every agent on old data, as the live agents compute it
     (`AgentRuntime._formation`, `_others`, `solve_formation`)."""
     n = pos.shape[0]
@@ -328,6 +341,9 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     qv_self = pos + offsets
     rows = np.arange(n)[:, None]
     qv_nbrs = p_seen[rows, nbr_idx] + offsets[nbr_idx]  # (N, K, 3)
+    if detours is not None:  # less the planned detours, as the agents take them
+        psi = _detour(t, params)
+        qv_self, qv_nbrs = qv_self - psi * detours, qv_nbrs - psi * detours[nbr_idx]
     nbr_age = age[rows, nbr_idx]
     ahead = params.lookahead_s
     seen_self = pos + ahead * vel

@@ -131,6 +131,30 @@ def test_on_the_shifted_laws_path_the_pin_adds_nothing_and_off_it_pulls_back_at_
         np.testing.assert_allclose(out2.u - out.u, [[0.0, -0.05 * p.k_f, 0.0]], atol=1e-9)
 
 
+def test_a_live_start_among_the_columns_forms_by_t_f_on_its_planned_detours() -> None:
+    """Random start 1 of the live config (PX4-like response, R = 1 m, 5 columns): the barriers
+    alone leave two slots inside R around where the formation rests, 0.14 m off at 26 s. With
+    the key the point moves 2.5 m clear, the paths to it are planned round the columns and
+    each other, and the formation is within its 0.05 m tolerance before t_f = 20 s, with
+    every slot clear, no contact and the velocity 0 at t = 0."""
+    runs = {}
+    for on in (False, True):
+        cfg = _cfg("paper_predefined_live.yaml", avoidance="barrier", clear_slots=on)
+        r = simulate(cfg, starts_enu_m=random_starts(cfg, 1), duration_s=21.0 if on else 26.0)
+        err = formation_error(r.q_v)
+        runs[on] = (float(err[-1]), _slot_clearance(cfg, r.q_v[-1].mean(axis=0)), r, err)
+    r_s = cfg.control.security_distance_m
+    assert runs[False][0] > cfg.simulation.tolerance_m and runs[False][1] < r_s, runs[False][:2]
+    err, r = runs[True][3], runs[True][2]
+    k = int(np.searchsorted(r.t, cfg.control.tf_s))
+    assert err[k:].max() <= cfg.simulation.tolerance_m, err[k:].max()
+    assert runs[True][1] > r_s
+    assert not r.u[0].any()
+    gaps = np.linalg.norm(r.q[:, :, None] - r.q[:, None], axis=3) + 1e3 * np.eye(7)
+    assert gaps.min() > 2 * cfg.agents[0].body_radius_m
+    assert ObstacleSet(obstacle_shapes(cfg)).query(r.q.reshape(-1, 3))[0].min() > 0.5
+
+
 def test_a_row_with_bad_inputs_is_commanded_zero_for_that_period_only() -> None:
     """A non-finite input is commanded 0 for that period only; the next finite period commands
     as if the bad one had not been."""

@@ -32,7 +32,7 @@ from agents.control.consensus import (
 from agents.control.hierarchy import hierarchical_velocity
 from agents.control.limits import VelocityLimits, sanitize
 from agents.control.tasks import Chosen
-from agents.control.tracking import TrackingLaw
+from agents.control.tracking import TrackingLaw, bump
 from agents.control.transition import TransitionState, transition_update
 
 FloatArray = NDArray[np.float64]
@@ -68,7 +68,10 @@ class ControlParams:
     # agent flies it (avoidance, the limits and late periods move it), so each virtual agent
     # is pulled, with the gain k_f, to where the shifted law would have it,
     # h_p(t) q_vi(0) + (1 − h_p(t)) c*, c* = c + δ being this point (m): pinning, c* one more
-    # neighbour of weight 1. Exactly 0 while every agent flies the law. None: no pin
+    # neighbour of weight 1. Exactly 0 while every agent flies the law. With it, the planned
+    # detours ψ(t/t_f) b_i of those paths (`ControllerState.ref_b`): the callers give every
+    # virtual position less its agent's detour, and the command gets the detour's velocity.
+    # None: no pin
     pin_m: tuple[float, float, float] | None = None
 
     @property
@@ -111,11 +114,15 @@ class ControllerState(NamedTuple):
         )
 
 
-def latch_start(state: ControllerState, e_v0: FloatArray, qv0: FloatArray) -> ControllerState:
-    """Latch e_v(0) at the common start t0 (32), and the virtual positions qv0 (N,3) there
-    (what `ControlParams.pin_m` pins each agent's motion from)."""
+def latch_start(state: ControllerState, e_v0: FloatArray, qv0: FloatArray,
+                detours: FloatArray | None = None) -> ControllerState:
+    """Latch e_v(0) at the common start t0 (32), the virtual positions qv0 (N,3) there (what
+    `ControlParams.pin_m` pins each agent's motion from) and its planned detours b (N,3)
+    (`agents.assemble.shifted_detours`; none: straight)."""
     e_v0 = np.array(e_v0, dtype=np.float64)
-    return state._replace(e_v0=e_v0, ref_q0=np.array(qv0, np.float64).reshape(e_v0.shape))
+    b = np.zeros_like(e_v0) if detours is None else np.array(detours, np.float64)
+    return state._replace(e_v0=e_v0, ref_q0=np.array(qv0, np.float64).reshape(e_v0.shape),
+                          ref_b=b.reshape(e_v0.shape))
 
 
 def latch_reference(state: ControllerState, qv0: FloatArray, c: FloatArray | None = None,
@@ -182,9 +189,12 @@ def control_step(
     if params.shift_m is not None:  # the same for every agent, so it cancels in e_v (23)
         h_p, dh_p = tbg_scalar(float(t_s), params.tf_s)
         u_c = u_c - dh_p * np.asarray(params.shift_m)
-        if params.pin_m is not None:
+        if params.pin_m is not None:  # qv_self, qv_nbrs: less their planned detours ψ b
             ref = h_p * state.ref_q0 + (1.0 - h_p) * np.asarray(params.pin_m)
             u_c = u_c + params.k_f * (ref - qv_self)
+            if state.ref_b.any():  # and the detour's own velocity, ψ̇ b
+                dpsi = bump(np.asarray(float(t_s) / params.tf_s))[1] / params.tf_s
+                u_c = u_c + float(dpsi) * state.ref_b
     if formation_gate is not None:
         if params.law == "tracking":  # its loop closes on the agent's own position alone:
             # no neighbour data's age to slow it for; a pause (0) still stops it

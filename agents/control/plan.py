@@ -52,13 +52,14 @@ def _levels(val0: FloatArray, val1: FloatArray, level: float) -> FloatArray:
 
 def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, float, float],
                  pair_level: float, shapes: list, obstacle_level: float,
-                 z_floor_m: float | None = None) -> FloatArray:
-    """The detours b (N,3), m, of agents moving from q0 (N,3) to their slots (N,3)."""
+                 z_floor_m: float | None = None, profile=None) -> FloatArray:
+    """The detours b (N,3), m, of agents moving from q0 (N,3) to their slots (N,3), along
+    the septic step φ(s), or `profile(s)` (the share of the way done at s, 0 to 1)."""
     q0 = np.asarray(q0, np.float64)
     slots = np.asarray(slots, np.float64)
     n = q0.shape[0]
     s = np.linspace(0.0, 1.0, SAMPLES)[1:-1]
-    phi, psi = septic(s)[0], bump(s)[0]
+    phi, psi = (septic(s)[0] if profile is None else profile(s)), bump(s)[0]
     base = q0[None] + (slots - q0)[None] * phi[:, None, None]  # (K, N, 3)
     emat = 1.0 / np.square(np.asarray(semi_axes_m, np.float64))
     iu, ju = np.triu_indices(n, 1)
