@@ -59,7 +59,7 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         # the barriers meet the lag by judging each barrier nearer by lag × its closing speed
         lag_s=c.lookahead_s if c.scheme == "barrier" else 0.0,
         tracking=tracking_law(cfg) if c.law == "tracking" else None,
-        **dict(zip(("shift_m", "pin_m"), shift_and_target(cfg), strict=True)),
+        pin_m=shift_and_target(cfg)[1],
     )
 
 

@@ -205,8 +205,7 @@ def simulate(
     params = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
     if starts_enu_m is not None and cfg.control.clear_slots:  # the shift from these starts
-        shift, target = shift_and_target(cfg, starts_enu_m, shapes.shapes)
-        params = replace(params, shift_m=shift, pin_m=target)
+        params = replace(params, pin_m=shift_and_target(cfg, starts_enu_m, shapes.shapes)[1])
 
     n = len(cfg.agents)
     dt = cfg.simulation.dt_s

@@ -20,10 +20,13 @@ from agents.assemble import (
     PLAN_Z_FLOOR_M,
     consensus_shift,
     control_params,
+    graph_adjacency,
+    neighbour_table,
     obstacle_shapes,
 )
 from agents.config import ConfigError, parse
-from agents.control.consensus import tbg_scalar
+from agents.control.barrier import sensing_for
+from agents.control.consensus import consensus_error, tbg_scalar
 from agents.control.controller import ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.plan import SHORTFALL_M, clear_point
@@ -76,7 +79,7 @@ def test_where_nothing_departs_from_the_law_the_run_is_the_seeds_to_the_bit(avoi
     off = parse(data)
     data["control"]["clear_slots"] = True
     on = parse(data)
-    assert control_params(on).shift_m is None and control_params(on).pin_m is None
+    assert control_params(on).pin_m is None
     a, b = simulate(off, duration_s=2.0), simulate(on, duration_s=2.0)
     assert not a.acting.any()
     np.testing.assert_array_equal(a.u, b.u)
@@ -109,33 +112,65 @@ def _pinned():
     origin latched there with its neighbour on it (e_v = 0)."""
     cfg = _cfg(clear_slots=True)
     p = control_params(cfg)
-    assert p.shift_m is not None and p.pin_m is not None
+    assert p.pin_m is not None
     qv = np.zeros((1, 3))
     st = latch_start(ControllerState.initial(1), np.zeros((1, 3)), qv)
     return cfg, p, st, qv
 
 
-def test_on_the_shifted_laws_path_the_pin_adds_nothing_and_off_it_pulls_back_at_k_f() -> None:
-    """The pin is exactly 0 where the shifted law would have the agent (it is feedback only:
-    the velocity at t = 0 stays 0) and −k_f times the displacement off that path."""
-    cfg, p, st, _ = _pinned()
-    none, w = Chosen.none(1), np.ones((1, 1))
-    target = np.array(p.pin_m)
-    for t in (0.0, 1.0, 2.5, cfg.control.tf_s + 1.0):
-        h, dh = tbg_scalar(t, p.tf_s)
-        on_path = ((1.0 - h) * target)[None]
-        _, out = control_step(p, st, t, on_path, on_path[:, None, :], w, none)
-        np.testing.assert_allclose(out.u, -dh * np.array(p.shift_m)[None], atol=1e-12)
-        off = on_path + np.array([[0.0, 0.05, 0.0]])
-        _, out2 = control_step(p, st, t, off, off[:, None, :], w, none)
-        np.testing.assert_allclose(out2.u - out.u, [[0.0, -0.05 * p.k_f, 0.0]], atol=1e-9)
+def test_ideal_vehicles_fly_the_shifted_straight_paths_and_the_pin_pulls_back_at_k_f() -> None:
+    """The seed's seven agents on their own graph (not complete: (32)'s feed-forward alone
+    would not take them straight), ideal vehicles, nothing avoided: every virtual agent flies
+    r_i(t) = h_p q_vi(0) + (1 − h_p) c* to within the Euler step's error, ends at c*, starts
+    with velocity 0; and one displaced off its path is pulled back at k_f."""
+    cfg = _cfg(clear_slots=True)
+    p = control_params(cfg)
+    c = np.array(p.pin_m)
+    qv0 = cfg.starts_enu_m() + cfg.offsets_enu_m()
+    nbr, w = neighbour_table(graph_adjacency(cfg))
+    st = latch_start(ControllerState.initial(7), consensus_error(qv0, qv0[nbr], w), qv0)
+    qv, dt, worst, none = qv0.copy(), 1e-3, 0.0, Chosen.none(7)
+    for k in range(round((p.tf_s + 0.5) / dt)):
+        t = k * dt
+        h = tbg_scalar(t, p.tf_s)[0]
+        worst = max(worst, float(np.abs(qv - (h * qv0 + (1.0 - h) * c)).max()))
+        st, out = control_step(p, st, t, qv, qv[nbr], w, none)
+        if k == 0:
+            assert not out.u.any()
+        qv = qv + dt * out.u
+    assert worst < 1e-3, worst
+    np.testing.assert_allclose(qv, np.broadcast_to(c, qv.shape), atol=1e-3)
+    off = qv + np.array([[0.0, 0.05, 0.0]] + [[0.0, 0.0, 0.0]] * 6)
+    _, a = control_step(p, st, p.tf_s + 1.0, qv, qv[nbr], w, none)
+    _, b = control_step(p, st, p.tf_s + 1.0, off, off[nbr], w, none)
+    np.testing.assert_allclose((b.u - a.u)[0], [0.0, -0.05 * p.k_f * (1.0 + w[0].sum()), 0.0],
+                               atol=1e-9)  # the pin's k_f and the consensus' k_f Σ a_1j
+
+
+def test_an_agent_not_latched_yet_is_not_pinned_and_its_avoidance_stays() -> None:
+    """Before its formation starts (paused: ref_q0 not latched) the pin adds nothing, so an
+    agent inside a column's security distance is still pushed out (a NaN reference would have
+    commanded it 0, avoidance and all)."""
+    cfg = _cfg(clear_slots=True, avoidance="barrier")
+    p = control_params(cfg)
+    st = ControllerState.initial(1)
+    o2 = np.array(cfg.obstacles[1].center_xy_m)
+    pos = np.array([[o2[0] - 0.55, o2[1], 2.0]])  # 0.35 m from o2's surface, inside R = 0.5
+    qv = pos + cfg.offsets_enu_m()[:1]
+    sense = sensing_for(ObstacleSet(obstacle_shapes(cfg)), p)
+    chosen = sense.attend(pos, np.zeros((1, 0, 3)), np.zeros((1, 0), bool),
+                          np.zeros((1, 0), np.int64), np.array([sense.obstacles.k]))
+    _, out = control_step(p, st, 1.0, qv, qv[:, None, :], np.ones((1, 1)), chosen,
+                          formation_gate=np.zeros(1))
+    assert not out.invalid.any()
+    assert out.u[0, 0] < -0.01, out.u  # away from o2
 
 
 def test_a_live_start_among_the_columns_forms_by_t_f_on_its_planned_detours() -> None:
     """Random start 1 of the live config (PX4-like response, R = 1 m, 5 columns): the barriers
     alone leave two slots inside R around where the formation rests, 0.14 m off at 26 s. With
     the key the point moves 2.5 m clear, the paths to it are planned round the columns and
-    each other, and the formation is within its 0.05 m tolerance before t_f = 20 s, with
+    each other, and the formation is within its 0.05 m tolerance from t_f = 20 s on, with
     every slot clear, no contact and the velocity 0 at t = 0."""
     runs = {}
     for on in (False, True):
@@ -171,8 +206,9 @@ def test_a_row_with_bad_inputs_is_commanded_zero_for_that_period_only() -> None:
 
 
 def test_an_agent_paused_through_t_f_is_pulled_to_its_shifted_slot_once_it_moves() -> None:
-    """Paused (gate 0) over the whole of [0, t_f], an agent flies none of the shift δ; once it
-    moves again the pin pulls it the whole way, k_f δ (its neighbour on it: e_v = 0)."""
+    """Paused (gate 0) over the whole of [0, t_f], an agent (latched at the origin) flies none
+    of the way to c*; once it moves again the pin pulls it the whole way, k_f c* (its
+    neighbour on it: e_v = 0)."""
     cfg, p, st, qv = _pinned()
     none, w = Chosen.none(1), np.ones((1, 1))
     t = 0.0

@@ -61,17 +61,16 @@ class ControlParams:
     avoidance: str = "seed"  # "seed" | "one_sided" | "barrier" (agents.control.barrier)
     lag_s: float = 0.0  # the barriers' lag margin: τ of the vehicle's velocity response
     tracking: TrackingLaw | None = None  # law "tracking" (agents.control.tracking)
-    # law "predefined", `control.clear_slots`: the formation's consensus point moves by this
-    # (m) along the law's own time base, δ(1 − h_p(t)); None: it stays (the seed's law)
-    shift_m: tuple[float, float, float] | None = None
-    # ... and held there: the law keeps the mean of the virtual positions only while every
-    # agent flies it (avoidance, the limits and late periods move it), so each virtual agent
-    # is pulled, with the gain k_f, to where the shifted law would have it,
-    # h_p(t) q_vi(0) + (1 − h_p(t)) c*, c* = c + δ being this point (m): pinning, c* one more
-    # neighbour of weight 1. Exactly 0 while every agent flies the law. With it, the planned
-    # detours ψ(t/t_f) b_i of those paths (`ControllerState.ref_b`): the callers give every
-    # virtual position less its agent's detour, and the command gets the detour's velocity.
-    # None: no pin
+    # law "predefined", `control.clear_slots`: the point c* (m) the formation is moved to, off
+    # the obstacles that block a slot around the consensus point c of the starts (None: the
+    # seed's law). Each virtual agent then flies the straight path of the shifted problem,
+    # r_i(t) = h_p(t) q_vi(0) + (1 − h_p(t)) c*: the law's feed-forward −ḣ_p e_vi(0) becomes
+    # that path's ṙ_i = ḣ_p (q_vi(0) − c*), and a pin k_f (r_i − q_vi) (c* one more neighbour
+    # of weight 1) holds the mean, which the law keeps only while every agent flies it
+    # (avoidance, the limits and late periods move it). The feedback k_f (e_v − h_p e_v(0))
+    # stays; on r every feedback term is 0. With it, the planned detours ψ(t/t_f) b_i of those
+    # paths (`ControllerState.ref_b`): the callers give every virtual position less its
+    # agent's detour, and the command gets the detour's velocity ψ̇ b_i
     pin_m: tuple[float, float, float] | None = None
 
     @property
@@ -186,15 +185,8 @@ def control_step(
     the whole command after the velocity limits (stale data: `agents.formation.age_speed_cap`)."""
     e_v = consensus_error(qv_self, qv_nbrs, weights)
     u_c = formation_velocity(params, e_v, state, t_s, qv_self)
-    if params.shift_m is not None:  # the same for every agent, so it cancels in e_v (23)
-        h_p, dh_p = tbg_scalar(float(t_s), params.tf_s)
-        u_c = u_c - dh_p * np.asarray(params.shift_m)
-        if params.pin_m is not None:  # qv_self, qv_nbrs: less their planned detours ψ b
-            ref = h_p * state.ref_q0 + (1.0 - h_p) * np.asarray(params.pin_m)
-            u_c = u_c + params.k_f * (ref - qv_self)
-            if state.ref_b.any():  # and the detour's own velocity, ψ̇ b
-                dpsi = bump(np.asarray(float(t_s) / params.tf_s))[1] / params.tf_s
-                u_c = u_c + float(dpsi) * state.ref_b
+    if params.pin_m is not None:  # qv_self, qv_nbrs: less their planned detours ψ b
+        u_c = u_c + _pinned(params, state, t_s, qv_self)
     if formation_gate is not None:
         if params.law == "tracking":  # its loop closes on the agent's own position alone:
             # no neighbour data's age to slow it for; a pause (0) still stops it
@@ -244,6 +236,22 @@ def control_step(
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
     out = StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
     return new_state, out
+
+
+def _pinned(params: ControlParams, state: ControllerState, t_s: float, qv_self: FloatArray
+            ) -> FloatArray:
+    """What `ControlParams.pin_m` adds to the law (32): its feed-forward swapped for the
+    shifted straight path's, the pin, the detour's velocity. 0 for a row not latched yet
+    (ref_q0 NaN: an agent that holds, paused, before its formation starts)."""
+    h_p, dh_p = tbg_scalar(float(t_s), params.tf_s)
+    c = np.asarray(params.pin_m)
+    ref = h_p * state.ref_q0 + (1.0 - h_p) * c
+    add = dh_p * (state.e_v0 + state.ref_q0 - c) + params.k_f * (ref - qv_self)
+    if state.ref_b.any():
+        add = add + float(bump(np.asarray(float(t_s) / params.tf_s))[1] / params.tf_s) * \
+            state.ref_b
+    latched = np.isfinite(state.ref_q0).all(axis=1)
+    return add if latched.all() else np.where(latched[:, None], add, 0.0)
 
 
 def _finish(params: ControlParams, u_raw: FloatArray, speed_cap: FloatArray | None
