@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -108,10 +108,33 @@ def consensus_shift(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
 Vec = tuple[float, float, float]
 
 
+_CLEARED: dict[tuple, Any] = {}  # per process: a grid search and a plan cost ~0.5 s
+
+
+def _memo(kind: str, cfg: FleetConfig, starts_enu_m, compute):
+    """`compute()` once per config, starts and kind in this process (an agent host's agents,
+    and a Monte-Carlo run's simulator, metrics and start draw, all ask for the same)."""
+    key = (kind, cfg.model_dump_json(),
+           None if starts_enu_m is None else np.asarray(starts_enu_m, np.float64).tobytes())
+    if key not in _CLEARED:
+        if len(_CLEARED) > 32:
+            _CLEARED.clear()
+        _CLEARED[key] = compute()
+    return _CLEARED[key]
+
+
 def shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
                      shapes: list | None = None) -> tuple[Vec, Vec] | tuple[None, None]:
     """`consensus_shift` δ and the point c + δ the shifted formation is pinned to, or
     (None, None) where nothing is shifted."""
+    if not cfg.control.clear_slots or cfg.control.law != "predefined":
+        return None, None
+    return _memo("target", cfg, starts_enu_m, lambda: _shift_and_target(cfg, starts_enu_m,
+                                                                        shapes))
+
+
+def _shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None,
+                      shapes: list | None) -> tuple[Vec, Vec] | tuple[None, None]:
     if not cfg.control.clear_slots or cfg.control.law != "predefined":
         return None, None
     shapes = obstacle_shapes(cfg) if shapes is None else shapes
@@ -140,6 +163,12 @@ def shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | No
     (each agent from its start to its slot around the point `target`, along 1 − h_p) clear
     of the obstacles and of each other (`agents.control.plan.plan_detours`), in the config's
     agent order. Every agent computes the same from the same fleet file."""
+    return _memo(("detours", tuple(target)), cfg, starts_enu_m,
+                 lambda: _shifted_detours(cfg, target, starts_enu_m, shapes)).copy()
+
+
+def _shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | None,
+                     shapes: list | None) -> np.ndarray:
     from agents.control.consensus import time_base_generator
     from agents.control.plan import plan_detours
 

@@ -254,18 +254,22 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
                 f"allow {f.allowed_speed_m_s:.2f} m/s along its path; t_f ≥ {f.min_tf_s:.2f} s "
                 "keeps the predefined-time guarantee from these starts")
         if lam_max is not None:
-            rate = c.predefined.k_f * lam_max  # 1/s, the fastest consensus mode
+            # 1/s, the fastest consensus mode; clear_slots' pin adds k_f to every mode
+            pin = 1.0 if _config_shift(cfg) is not None else 0.0
+            modes = lam_max + pin
+            name = "k_f·(λ_max(L) + 1), the pin's k_f with it," if pin else "k_f·λ_max(L)"
+            rate = c.predefined.k_f * modes
             if rate * period >= 2.0:
                 notes.append(
-                    f"control.predefined.k_f: k_f·λ_max(L)·T = {rate * period:.2f} ≥ 2 at "
+                    f"control.predefined.k_f: {name} × T = {rate * period:.2f} ≥ 2 at "
                     f"{c.rate_hz:g} Hz: the discrete loop is unstable; keep k_f < "
-                    f"{2.0 / (lam_max * period):.1f}")
+                    f"{2.0 / (modes * period):.1f}")
             if rate > PX4_STABLE_RATE_1_S:
                 notes.append(
-                    f"control.predefined.k_f: k_f·λ_max(L) = {rate:.1f} 1/s is faster than a "
+                    f"control.predefined.k_f: {name} = {rate:.1f} 1/s is faster than a "
                     f"PX4 multirotor's velocity loop follows (it oscillates above about "
                     f"{PX4_STABLE_RATE_1_S:g} 1/s): fine for ideal integrators, but for live "
-                    f"vehicles keep k_f ≲ {PX4_STABLE_RATE_1_S / lam_max:.2f} and check with "
+                    f"vehicles keep k_f ≲ {PX4_STABLE_RATE_1_S / modes:.2f} and check with "
                     "`gcs sim --dynamics px4`")
         m = cfg.simulation.random_graph_edges
         if m is not None and n > 1 and c.predefined.k_f * n * period >= 2.0:
@@ -341,8 +345,7 @@ def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:
             f"slots lie inside R = {r:g} m ({said}); the barrier holds R strictly, so the "
             "formation may rest short of its shape (docs/barrier.md)" +
             ("" if cfg.control.clear_slots or cfg.control.law != "predefined" else
-             "; control.clear_slots moves the formation's point off them, though it is no "
-             "net gain in the worlds measured")]
+             "; control.clear_slots moves the formation's point off them (docs/barrier.md)")]
 
 
 def _barrier_reach_notes(c) -> list[str]:

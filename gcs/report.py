@@ -44,6 +44,8 @@ def report(run_dir: Path, config: Path | None, out: Path | None, console: Consol
     tol = cfg.simulation.tolerance_m
     if r.live:
         tol = cfg.vehicles.live_tolerance_m(tol)
+    elif r.dynamics.endswith("+noise"):  # `gcs sim` with estimate noise, judged as it was
+        tol = cfg.vehicles.live_tolerance_m(tol, noisy=True)
     from gcs.figures import write_figures
 
     paths = write_figures(r, cfg, out or run_dir, tolerance_m=tol)

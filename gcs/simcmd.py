@@ -152,7 +152,7 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     if not args.no_figures:
         from gcs.figures import write_figures
 
-        write_figures(r, cfg, out)
+        write_figures(r, cfg, out, tolerance_m=m["tolerance_m"])  # as judged: noisy, 0.4 m
     from gcs.fleetlog import write_sim_recording
 
     write_sim_recording(cfg, r, out / "run.rrd")
