@@ -414,17 +414,16 @@ def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_pa
     config's `lookahead_s` (0.3 s): the seed's scenario (paper_predefined_live.yaml) on the
     mock, judged from the vehicles' own tlogs: no two bodies and no body and column ever touch,
     no vehicle leaves OFFBOARD. Around the consensus point of the starts, agent 2's slot lies
-    0.40 m from o2's surface and those of agents 3, 6 and 7 0.97–0.98 m: inside the config's
-    R = 1.0 m, which the barrier holds strictly; the formation forms only where avoidance on
-    the way moves that point off them. At R = 0.95 m it most often does, but it can come to
-    rest short of its shape with slots inside R (docs/barrier.md; `gcs sim` forms at 30.1 s,
-    live 32.7 s on a quiet machine, but a fully loaded CI run rested 0.31 m short): the launch
-    then ends with "no formation", which is accepted here only as that documented rest. What
-    is held is safety, and a flight that either forms or rests on blocked slots."""
+    0.40 m from o2's surface and those of agents 3, 6 and 7 0.97–0.98 m: inside R, which the
+    barrier holds strictly. With `clear_slots` the point moves 2.5 m off them and each agent
+    is pinned to its planned path there (docs/barrier.md, "Clearing the slots"). Should the
+    formation still come to rest short of its shape with slots inside R, the launch ends
+    with "no formation", which is accepted here only as that documented rest. What is held is
+    safety, and a flight that either forms or rests on blocked slots."""
     data = yaml.safe_load((CONFIGS / "paper_predefined_live.yaml").read_text())
     data["control"]["avoidance"] = "barrier"
     data["control"]["security_distance_m"] = 0.95
-    data["control"]["clear_slots"] = True  # the formation's point moved off o2, and kept
+    data["control"]["clear_slots"] = True  # the formation's point moved off o2, and held
     config = tmp_path / "barrier_live.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
     out = tmp_path / "run"
@@ -440,7 +439,7 @@ def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_pa
     else:
         assert m["convergence_time_s"] is not None
     assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()  # what flew
-    assert "consensus point moves by (-1.11, -0.52, 0.00) m" in p.stdout + p.stderr
+    assert "consensus point moves by (0.25, -2.50, 0.00) m" in p.stdout + p.stderr
     body = np.array([a.body_radius_m for a in cfg.agents])
     tracks = _tlog_tracks(out, 7)
     n = min(len(tr) for tr in tracks)
