@@ -190,6 +190,20 @@ def pinned_detours(cfg: FleetConfig, params: ControlParams) -> dict[int, np.ndar
     return dict(zip(cfg.ids, shifted_detours(cfg, params.pin_m), strict=True))
 
 
+def planned_obstacle_clearance(cfg: FleetConfig) -> float:
+    """`control.clear_slots`: the nearest the planned paths from the config's starts come to
+    an obstacle's surface (m; inf with nothing shifted)."""
+    from agents.control.plan import planned_clearance
+
+    target = shift_and_target(cfg)[1]
+    if target is None:
+        return float("inf")
+    e = cfg.control.agent_ellipsoid
+    return planned_clearance(cfg.starts_enu_m(), np.asarray(target)[None] - cfg.offsets_enu_m(),
+                             shifted_detours(cfg, target), (e.a_m, e.b_m, e.c_m),
+                             obstacle_shapes(cfg))[1]
+
+
 def tracking_law(cfg: FleetConfig) -> TrackingLaw:
     t = cfg.control.tracking
     return TrackingLaw(response(cfg), t.tf_s, t.k_p, 0.5 / cfg.control.rate_hz)

@@ -380,6 +380,11 @@ def shift_summary(cfg: FleetConfig) -> str | None:
                 f"{PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle around the starts' consensus "
                 "point: no shift (the seed's law)")
     xyz = ", ".join(f"{x:.2f}" for x in shift)
-    return (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by t_f, "
+    said = (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by t_f, "
             f"so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle, "
             "and each agent is held to its share of that motion")
+    from agents.assemble import planned_obstacle_clearance
+
+    return (said + f"; its planned paths keep {planned_obstacle_clearance(cfg):.2f} m from "
+            "the obstacles' surfaces (the less, the likelier the formation rests short of its "
+            "shape: docs/barrier.md)")

@@ -23,6 +23,7 @@ from agents.assemble import (
     graph_adjacency,
     neighbour_table,
     obstacle_shapes,
+    planned_obstacle_clearance,
 )
 from agents.config import ConfigError, parse
 from agents.control.barrier import sensing_for
@@ -259,6 +260,8 @@ def test_gcs_check_says_how_far_the_point_moves(tmp_path) -> None:
     said = out.stdout + out.stderr
     assert out.returncode == 0, said
     assert "consensus point moves by (0.10, -0.28, 0.00) m" in said, said
+    near = planned_obstacle_clearance(parse(data))
+    assert 0.0 < near < 10.0 and f"its planned paths keep {near:.2f} m from" in said, said
     assert "slots lie inside R" not in said  # the shift clears them
 
 
