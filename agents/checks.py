@@ -255,9 +255,11 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
                 "keeps the predefined-time guarantee from these starts")
         if lam_max is not None:
             # 1/s, the fastest consensus mode; clear_slots' pin adds k_f to every mode
-            pin = 1.0 if _config_shift(cfg) is not None else 0.0
+            from agents.control.controller import PIN_WEIGHT
+
+            pin = PIN_WEIGHT if _config_shift(cfg) is not None else 0.0
             modes = lam_max + pin
-            name = "k_f·(λ_max(L) + 1), the pin's k_f with it," if pin else "k_f·λ_max(L)"
+            name = f"k_f·(λ_max(L) + {pin:g}), the pin with it," if pin else "k_f·λ_max(L)"
             rate = c.predefined.k_f * modes
             if rate * period >= 2.0:
                 notes.append(

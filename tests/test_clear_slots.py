@@ -28,7 +28,7 @@ from agents.assemble import (
 from agents.config import ConfigError, parse
 from agents.control.barrier import sensing_for
 from agents.control.consensus import consensus_error, tbg_scalar
-from agents.control.controller import ControllerState, control_step, latch_start
+from agents.control.controller import PIN_WEIGHT, ControllerState, control_step, latch_start
 from agents.control.obstacles import ObstacleSet
 from agents.control.plan import SHORTFALL_M, clear_point
 from agents.control.tasks import Chosen
@@ -119,11 +119,12 @@ def _pinned():
     return cfg, p, st, qv
 
 
-def test_ideal_vehicles_fly_the_shifted_straight_paths_and_the_pin_pulls_back_at_k_f() -> None:
+def test_ideal_vehicles_fly_the_shifted_straight_paths_and_a_displaced_one_is_pulled_back() -> None:
     """The seed's seven agents on their own graph (not complete: (32)'s feed-forward alone
     would not take them straight), ideal vehicles, nothing avoided: every virtual agent flies
     r_i(t) = h_p q_vi(0) + (1 − h_p) c* to within the Euler step's error, ends at c*, starts
-    with velocity 0; and one displaced off its path is pulled back at k_f."""
+    with velocity 0; and one displaced off its path is pulled back by the pin and its
+    neighbours."""
     cfg = _cfg(clear_slots=True)
     p = control_params(cfg)
     c = np.array(p.pin_m)
@@ -144,8 +145,8 @@ def test_ideal_vehicles_fly_the_shifted_straight_paths_and_the_pin_pulls_back_at
     off = qv + np.array([[0.0, 0.05, 0.0]] + [[0.0, 0.0, 0.0]] * 6)
     _, a = control_step(p, st, p.tf_s + 1.0, qv, qv[nbr], w, none)
     _, b = control_step(p, st, p.tf_s + 1.0, off, off[nbr], w, none)
-    np.testing.assert_allclose((b.u - a.u)[0], [0.0, -0.05 * p.k_f * (1.0 + w[0].sum()), 0.0],
-                               atol=1e-9)  # the pin's k_f and the consensus' k_f Σ a_1j
+    pull = -0.05 * p.k_f * (PIN_WEIGHT + w[0].sum())  # the pin's and the consensus' k_f Σ a_1j
+    np.testing.assert_allclose((b.u - a.u)[0], [0.0, pull, 0.0], atol=1e-9)
 
 
 def test_an_agent_not_latched_yet_is_not_pinned_and_its_avoidance_stays() -> None:
@@ -208,7 +209,7 @@ def test_a_row_with_bad_inputs_is_commanded_zero_for_that_period_only() -> None:
 
 def test_an_agent_paused_through_t_f_is_pulled_to_its_shifted_slot_once_it_moves() -> None:
     """Paused (gate 0) over the whole of [0, t_f], an agent (latched at the origin) flies none
-    of the way to c*; once it moves again the pin pulls it the whole way, k_f c* (its
+    of the way to c*; once it moves again the pin pulls it the whole way, PIN_WEIGHT × k_f c* (its
     neighbour on it: e_v = 0)."""
     cfg, p, st, qv = _pinned()
     none, w = Chosen.none(1), np.ones((1, 1))
@@ -219,7 +220,7 @@ def test_an_agent_paused_through_t_f_is_pulled_to_its_shifted_slot_once_it_moves
         assert not out.u.any()
         t += 0.01
     _, out = control_step(p, st, t, qv, qv[:, None, :], w, none)
-    np.testing.assert_allclose(out.u[0], p.k_f * np.array(p.pin_m), atol=1e-9)
+    np.testing.assert_allclose(out.u[0], PIN_WEIGHT * p.k_f * np.array(p.pin_m), atol=1e-9)
 
 
 def test_the_clear_point_is_found_where_the_descent_from_the_mean_stops_between_columns() -> None:

@@ -65,8 +65,8 @@ class ControlParams:
     # the obstacles that block a slot around the consensus point c of the starts (None: the
     # seed's law). Each virtual agent then flies the straight path of the shifted problem,
     # r_i(t) = h_p(t) q_vi(0) + (1 − h_p(t)) c*: the law's feed-forward −ḣ_p e_vi(0) becomes
-    # that path's ṙ_i = ḣ_p (q_vi(0) − c*), and a pin k_f (r_i − q_vi) (c* one more neighbour
-    # of weight 1) holds the mean, which the law keeps only while every agent flies it
+    # that path's ṙ_i = ḣ_p (q_vi(0) − c*), and a pin ½ k_f (r_i − q_vi) (c* one more neighbour
+    # of weight `PIN_WEIGHT`) holds the mean, which the law keeps only while every agent flies it
     # (avoidance, the limits and late periods move it). The feedback k_f (e_v − h_p e_v(0))
     # stays; on r every feedback term is 0. With it, the planned detours ψ(t/t_f) b_i of those
     # paths (`ControllerState.ref_b`): the callers give every virtual position less its
@@ -238,6 +238,13 @@ def control_step(
     return new_state, out
 
 
+# the pin's weight beside the graph's (c* one more neighbour): it adds k_f × this to every mode
+# of the loop. 1 put the live config's fastest at 6.2 1/s, above the ~6 1/s PX4's velocity
+# loop follows (checks.PX4_STABLE_RATE_1_S), and a live flight hovered 1-7 cm about its shape,
+# 0.26 m/s rms; ½ (5.7 1/s) formed (docs/barrier.md)
+PIN_WEIGHT = 0.5
+
+
 def _pinned(params: ControlParams, state: ControllerState, t_s: float, qv_self: FloatArray
             ) -> FloatArray:
     """What `ControlParams.pin_m` adds to the law (32): its feed-forward swapped for the
@@ -246,7 +253,7 @@ def _pinned(params: ControlParams, state: ControllerState, t_s: float, qv_self: 
     h_p, dh_p = tbg_scalar(float(t_s), params.tf_s)
     c = np.asarray(params.pin_m)
     ref = h_p * state.ref_q0 + (1.0 - h_p) * c
-    add = dh_p * (state.e_v0 + state.ref_q0 - c) + params.k_f * (ref - qv_self)
+    add = dh_p * (state.e_v0 + state.ref_q0 - c) + PIN_WEIGHT * params.k_f * (ref - qv_self)
     if state.ref_b.any():
         add = add + float(bump(np.asarray(float(t_s) / params.tf_s))[1] / params.tf_s) * \
             state.ref_b
