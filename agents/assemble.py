@@ -135,8 +135,6 @@ def shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
 
 def _shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None,
                       shapes: list | None) -> tuple[Vec, Vec] | tuple[None, None]:
-    if not cfg.control.clear_slots or cfg.control.law != "predefined":
-        return None, None
     shapes = obstacle_shapes(cfg) if shapes is None else shapes
     if not shapes:
         return None, None
