@@ -48,7 +48,8 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
         track = list(w.track)
         with g.lock:  # the loop's health as the agents reported it, over the formation
             health = {i: {k: g.status.get(i, {}).get(k) for k in ("degraded",
-                                                                   "missed_deadlines")}
+                                                                   "missed_deadlines",
+                                                                   "periods")}
                       for i in ids}
         g.send("land")
         g.wait_states(ids, "LANDED", 60)
@@ -76,7 +77,15 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
                     tolerance_m=cfg.simulation.tolerance_m)
     return {"metrics": m, "t": grid, "err": formation_error(q + offsets[None]), "start": start,
             "cfg": cfg, "window": window, "health": health,
-            "degraded": sum(int(h["degraded"] or 0) for h in health.values())}
+            "degraded": sum(int(h["degraded"] or 0) for h in health.values()),
+            "late_share": late_share(health)}
+
+
+def late_share(health: dict) -> float:
+    """The share of the agents' control periods that missed their deadline (0 to 1)."""
+    missed = sum(int(h["missed_deadlines"] or 0) for h in health.values())
+    periods = sum(int(h["periods"] or 0) for h in health.values())
+    return missed / periods if periods else 0.0
 
 
 def compare(live: dict) -> dict:

@@ -149,7 +149,10 @@ def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> Non
     if m["tf_s"] is not None:
         assert m["convergence_time_s"] <= m["tf_s"] + 2.0
     allowed = 2.0 if m["tf_s"] is not None else 3.0
-    if live["degraded"]:  # slowed on purpose by late data or periods (see below): 6 s
+    # the simulator's periods are all on time: a live loop that missed more than 2 % of its
+    # deadlines (a CI run beside the other worker: 89 per agent, gap 0.16 m) flew another timing
+    late = live["degraded"] > 0 or live["late_share"] > 0.02
+    if late:  # slowed on purpose by late data or periods (see below): 6 s
         allowed = 6.0
     assert abs(m["convergence_time_s"] - cmp_["sim"]["convergence_time_s"]) <= allowed, \
         (live["health"], cmp_)
@@ -157,6 +160,7 @@ def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> Non
     # centimetres sensitive to timing, so the test allows 0.15 m (the note has the numbers).
     # On a loaded machine (the other xdist worker flies too) an agent whose data or loop ran
     # late slows its formation on purpose (`degrade_scale`), and the curve leaves the
-    # simulator's, which has no such delays: then 0.4 m, with the slowdown reported
-    limit = 0.15 if live["degraded"] == 0 else 0.4
+    # simulator's, which has no such delays: then 0.4 m, with the slowdown reported (and so
+    # where the loop itself ran late)
+    limit = 0.4 if late else 0.15
     assert cmp_["max_gap_m"] < limit, (live["health"], cmp_)
