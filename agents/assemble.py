@@ -100,8 +100,11 @@ def consensus_shift(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
     """`control.clear_slots`: the shift δ (m) that moves the formation's consensus point, the
     mean of the virtual positions at the starts (the fleet file's, or `starts_enu_m` (N,3)),
     to the nearest place where every slot is R + 0.2 m clear of the obstacles and above the
-    floor (`agents.control.plan.clear_point`); None when nothing is blocked (the seed's law,
-    to the bit) or the key is off. Every agent computes the same from the same fleet file."""
+    floor (`agents.control.plan.clear_point`): (0, 0, 0) where none is blocked but a straight
+    path to a slot comes within sensing range of an obstacle, since avoidance may then move
+    the point, and the law pins it where it is. None where no obstacle is that near (the
+    seed's law, to the bit) or the key is off. Every agent computes the same from the same
+    fleet file."""
     return shift_and_target(cfg, starts_enu_m, shapes)[0]
 
 
@@ -125,8 +128,8 @@ def _memo(kind: str, cfg: FleetConfig, starts_enu_m, compute):
 
 def shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None = None,
                      shapes: list | None = None) -> tuple[Vec, Vec] | tuple[None, None]:
-    """`consensus_shift` δ and the point c + δ the shifted formation is pinned to, or
-    (None, None) where nothing is shifted."""
+    """`consensus_shift` δ and the point c + δ the formation is pinned to, or (None, None)
+    where nothing is pinned."""
     if not cfg.control.clear_slots or cfg.control.law != "predefined":
         return None, None
     return _memo("target", cfg, starts_enu_m, lambda: _shift_and_target(cfg, starts_enu_m,
@@ -147,12 +150,24 @@ def _shift_and_target(cfg: FleetConfig, starts_enu_m: np.ndarray | None,
     moved = clear_point(c, off, shapes, cfg.control.security_distance_m +
                         PLAN_OBSTACLE_MARGIN_M, PLAN_Z_FLOOR_M)
     d = moved - c
-    if not np.any(d):
+    if not np.any(d) and not _within_reach(q0, c[None] - off, shapes,
+                                           cfg.control.sensing_range_m):
         return None, None
     if not np.all(np.isfinite(d)):
         raise ValueError(f"control.clear_slots: the shift came out non-finite ({d})")
     return (float(d[0]), float(d[1]), float(d[2])), (float(moved[0]), float(moved[1]),
                                                     float(moved[2]))
+
+
+def _within_reach(q0: np.ndarray, slots: np.ndarray, shapes: list, reach_m: float) -> bool:
+    """Whether any straight path from a start (N,3) to its slot (N,3) comes within `reach_m`
+    of an obstacle's surface (sampled every 5 cm at most)."""
+    from agents.control.obstacles import ObstacleSet
+
+    steps = max(2, int(np.ceil(float(np.linalg.norm(slots - q0, axis=1).max()) / 0.05)) + 1)
+    s = np.linspace(0.0, 1.0, steps)[:, None, None]
+    signed = ObstacleSet(shapes).query((q0[None] + s * (slots - q0)[None]).reshape(-1, 3))[0]
+    return bool(signed.min() < reach_m)
 
 
 def shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | None = None,
@@ -177,7 +192,21 @@ def _shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | N
     return plan_detours(q0, np.asarray(target)[None] - off, (e.a_m, e.b_m, e.c_m),
                         float(np.sqrt(1.0 + e.security**2)) + PLAN_PAIR_MARGIN, shapes,
                         cfg.control.security_distance_m + PLAN_OBSTACLE_MARGIN_M,
-                        PLAN_Z_FLOOR_M, lambda s: 1.0 - time_base_generator(s, 1.0)[0])
+                        PLAN_Z_FLOOR_M, lambda s: 1.0 - time_base_generator(s, 1.0)[0],
+                        plan_box(cfg))
+
+
+PLAN_FENCE_MARGIN_M = 1.0  # planned detours keep this far inside runtime.geofence
+
+
+def plan_box(cfg: FleetConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box planned detours stay in: `runtime.geofence` less PLAN_FENCE_MARGIN_M (the fence
+    itself clips every command, so a plan beyond it would only be flown short)."""
+    g = cfg.runtime.geofence
+    if g is None:
+        return None
+    return (np.asarray(g.min_enu_m, np.float64) + PLAN_FENCE_MARGIN_M,
+            np.asarray(g.max_enu_m, np.float64) - PLAN_FENCE_MARGIN_M)
 
 
 def pinned_detours(cfg: FleetConfig, params: ControlParams) -> dict[int, np.ndarray] | None:

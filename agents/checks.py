@@ -378,13 +378,17 @@ def shift_summary(cfg: FleetConfig) -> str | None:
         return None
     shift = _config_shift(cfg)
     if shift is None:
-        return ("control.clear_slots: no slot lies within R + "
+        return ("control.clear_slots: no obstacle lies within sensing range of the straight "
+                "paths to the slots: nothing moved or pinned (the seed's law)")
+    if not any(shift):
+        said = ("control.clear_slots: no slot lies within R + "
                 f"{PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle around the starts' consensus "
-                "point: no shift (the seed's law)")
-    xyz = ", ".join(f"{x:.2f}" for x in shift)
-    said = (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by t_f, "
-            f"so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle, "
-            "and each agent is held to its share of that motion")
+                "point: it stays there, and each agent is held to its straight path to it")
+    else:
+        xyz = ", ".join(f"{x:.2f}" for x in shift)
+        said = (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by "
+                f"t_f, so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an "
+                "obstacle, and each agent is held to its share of that motion")
     from agents.assemble import planned_obstacle_clearance
 
     return (said + f"; its planned paths keep {planned_obstacle_clearance(cfg):.2f} m from "

@@ -223,7 +223,7 @@ MC_ROWS = ("converged", "convergence_rate", "collisions", "deadlocks", "converge
            "convergence_time_p95_s", "convergence_time_max_s", "min_agent_distance_m",
            "min_obstacle_clearance_m", "max_accel_p99_m_s2", "max_accel_m_s2",
            "switches_per_encounter_p50", "switches_per_encounter_max", "runs_with_blocked_slots",
-           "failed_with_blocked_slots", "runs_shifted")
+           "failed_with_blocked_slots", "runs_shifted", "runs_pinned")
 
 
 def _mc_table(studies: dict[str, dict], config: Path, console: Console) -> None:

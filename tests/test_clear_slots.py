@@ -281,3 +281,47 @@ def test_gcs_sim_records_the_scheme_its_flags_chose_for_gcs_report(tmp_path) -> 
     assert m["avoidance"] == "barrier"
     np.testing.assert_allclose(m["consensus_shift_m"], consensus_shift(_cfg(clear_slots=True)),
                                atol=1e-4)
+
+
+def test_a_point_nothing_blocks_is_pinned_where_avoidance_would_move_it() -> None:
+    """Dense world, random start 73: no slot around the starts' consensus point is blocked, but
+    the paths run through the forest. Unpinned, avoidance moved the mean 2.3 m, until two
+    slots lay 0.34 and 0.38 m from columns, and the formation rested 1.83 m short (measured:
+    `gcs sim configs/dense_world.yaml --random-start 73 --avoidance barrier`); pinned where it
+    is, the formation comes in by t_f with no contact."""
+    from gcs.sim import random_graph
+
+    cfg = _cfg("dense_world.yaml", avoidance="barrier", clear_slots=True)
+    q0 = random_starts(cfg, 73)
+    cfg = random_graph(cfg, 73)
+    assert consensus_shift(cfg, q0) == (0.0, 0.0, 0.0)
+    r = simulate(cfg, starts_enu_m=q0)
+    err = formation_error(r.q_v)
+    tf = cfg.control.tf_s
+    assert err[r.t >= tf].max() < 0.05, err[r.t >= tf].max()
+    assert _slot_clearance(cfg, r.q_v[-1].mean(axis=0)) > cfg.control.security_distance_m
+    gaps = np.linalg.norm(r.q[:, :, None] - r.q[:, None], axis=3) + 1e3 * np.eye(r.q.shape[1])
+    assert gaps.min() > 0.5
+
+
+def test_planned_detours_keep_inside_the_geofence_less_its_margin() -> None:
+    """The live config's own start: unbounded, agent 6's planned detour climbed to 7.14 m,
+    0.86 m under the geofence's 8 m, where the fence would clip the command; the plan keeps
+    1 m inside every face that the start and the slot are inside."""
+    from agents.assemble import PLAN_FENCE_MARGIN_M, plan_box, shift_and_target, shifted_detours
+    from agents.control.consensus import time_base_generator
+    from agents.control.tracking import bump
+
+    cfg = _cfg("paper_predefined_live.yaml")
+    target = shift_and_target(cfg)[1]
+    b = shifted_detours(cfg, target)
+    q0, slots = cfg.starts_enu_m(), np.asarray(target)[None] - cfg.offsets_enu_m()
+    s = np.linspace(0.0, 1.0, 401)
+    share = 1.0 - time_base_generator(s, 1.0)[0]
+    p = q0[None] + (slots - q0)[None] * share[:, None, None] + \
+        b[None] * bump(s)[0][:, None, None]
+    lo, hi = plan_box(cfg)
+    fence = cfg.runtime.geofence
+    assert np.allclose(hi, np.asarray(fence.max_enu_m) - PLAN_FENCE_MARGIN_M)
+    assert p[..., 2].max() > 6.5  # the plan does climb over the others
+    assert np.all(p <= hi + 0.02) and np.all(p >= lo - 0.02), (p.min((0, 1)), p.max((0, 1)))

@@ -52,9 +52,11 @@ def _levels(val0: FloatArray, val1: FloatArray, level: float) -> FloatArray:
 
 def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, float, float],
                  pair_level: float, shapes: list, obstacle_level: float,
-                 z_floor_m: float | None = None, profile=None) -> FloatArray:
+                 z_floor_m: float | None = None, profile=None,
+                 box: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
     """The detours b (N,3), m, of agents moving from q0 (N,3) to their slots (N,3), along
-    the septic step φ(s), or `profile(s)` (the share of the way done at s, 0 to 1)."""
+    the septic step φ(s), or `profile(s)` (the share of the way done at s, 0 to 1); inside
+    `box` (its corners (3,), and (3,): a geofence less a margin) where given."""
     q0 = np.asarray(q0, np.float64)
     slots = np.asarray(slots, np.float64)
     n = q0.shape[0]
@@ -73,6 +75,10 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
         else None  # (N, K)
     z_tgt = None if z_floor_m is None else np.minimum(z_floor_m,
                                                       np.minimum(q0[:, 2], slots[:, 2]))
+
+    if box is not None:  # each face held where the start and the slot are inside it
+        lo = np.minimum(np.asarray(box[0], np.float64)[None], np.minimum(q0, slots))
+        hi = np.maximum(np.asarray(box[1], np.float64)[None], np.maximum(q0, slots))
 
     def cost(x: FloatArray) -> tuple[float, FloatArray]:
         b = x.reshape(n, 3)
@@ -101,6 +107,11 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
             if short.any():
                 f += float((short * short).sum())
                 g[:, 2] -= (2.0 * short * psi[:, None]).sum(axis=0)
+        if box is not None:
+            below, above = np.maximum(lo[None] - p, 0.0), np.maximum(p - hi[None], 0.0)
+            if below.any() or above.any():  # (K, N, 3)
+                f += float((below * below).sum() + (above * above).sum())
+                g += np.einsum("knc,k->nc", 2.0 * (above - below), psi)
         return f, g.ravel()
 
     f0, _ = cost(np.zeros(3 * n))
