@@ -134,18 +134,20 @@ class ControlConfig(_Strict):
     velocity_limits: VelocityLimitsConfig = VelocityLimitsConfig()
     # "seed" (also "paper"): the seed's one obstacle at a time with the transition h(t);
     # "one_sided": the same, letting formation motion that gains separation through;
-    # "barrier": every nearby obstacle and agent at once, with a shared escape (docs/barrier.md)
-    avoidance: Literal["seed", "paper", "one_sided", "barrier"] = "paper"
+    # "barrier" (the default): every nearby obstacle and agent at once, with a shared escape
+    # (docs/barrier.md)
+    avoidance: Literal["seed", "paper", "one_sided", "barrier"] = "barrier"
     # beyond the seed: judge every obstacle where the agent (and the other agent) will be this
     # many seconds ahead at their present velocities, so that a vehicle that lags its command
     # (PX4: ~0.3–0.5 s) starts braking before the security distance, not at it. 0: the seed
     lookahead_s: Annotated[float, Strict(), Field(ge=0, le=5)] = 0.0
     # beyond the seed, law predefined: where a slot around the consensus point of the fleet
-    # file's starts lies within R + 0.2 m of an obstacle, every agent adds the same motion
-    # δ(1 − h_p(t)) to its formation velocity, which moves the formation's point by δ to the
-    # nearest place its slots are clear, by t_f, and pulls itself (gain k_f) to where that
-    # shifted law would have it, so that avoidance, the limits and late periods do not move
-    # the point back (docs/barrier.md). Where nothing is blocked, the seed's law to the bit
+    # file's starts lies within R + 0.2 m of an obstacle, the formation's point moves by δ to
+    # the nearest place its slots are clear, by t_f, each agent on a planned path and pinned
+    # to it (gain k_f/2), so that avoidance, the limits and late periods do not move the point
+    # back; where none is blocked but an obstacle is within sensing range of the straight
+    # paths, the point is pinned where it is (docs/barrier.md). With no obstacle that near,
+    # the seed's law to the bit
     clear_slots: bool = False
 
     @property

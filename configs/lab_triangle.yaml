@@ -19,6 +19,7 @@ graph:
   edges: [[1, 2], [2, 3], [3, 1]]
 control:
   law: finite
+  avoidance: barrier  # every nearby obstacle and agent at once (docs/barrier.md)
   finite: {k: 0.3}
   lambda: 2.0
   security_distance_m: 0.6

@@ -26,6 +26,7 @@ graph:
   edges: [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1], [6, 1], [6, 3], [7, 2], [7, 4]]
 control:
   law: finite
+  avoidance: seed  # the seed's own scheme: this file reproduces its figures (ours: --avoidance barrier)
   predefined: {k_f: 20.0, tf_s: 4.0}
   finite: {k: 0.5}
   lambda: 5.0

@@ -20,6 +20,9 @@ graph:
   edges: [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1], [6, 1], [6, 3], [7, 2], [7, 4]]
 control:
   law: finite
+  # the seed's scheme: agent 5's slot lies 0.46 m from column o2, inside R, which the barrier
+  # holds strictly (it would stop 0.44 m short), and clear_slots needs the predefined time base
+  avoidance: seed
   predefined: {k_f: 1.0, tf_s: 20.0}
   finite: {k: 0.3}
   lambda: 2.0

@@ -22,6 +22,7 @@ graph:
   edges: [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1]]
 control:
   law: predefined
+  avoidance: seed  # the seed's own scheme: this file reproduces its figures (ours: --avoidance barrier)
   predefined: {k_f: 20.0, tf_s: 4.0}
   lambda: 5.0
   security_distance_m: 0.5

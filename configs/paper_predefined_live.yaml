@@ -28,6 +28,8 @@ graph:
   edges: [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1], [6, 1], [6, 3], [7, 2], [7, 4]]
 control:
   law: predefined
+  avoidance: barrier  # every nearby obstacle and agent at once (docs/barrier.md)
+  clear_slots: true  # the consensus point moved off the columns that block a slot
   predefined: {k_f: 1.0, tf_s: 20.0}
   finite: {k: 0.5}
   lambda: 2.0

@@ -26,6 +26,9 @@ graph:
   edges: [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1], [6, 1], [6, 3], [7, 2], [7, 4]]
 control:
   law: tracking
+  # the seed's scheme: on the planned references it never acts; the barriers' filter does,
+  # and the formation comes at 4.76 s, not 3.52 s (`gcs sim ... --avoidance barrier`)
+  avoidance: seed
   tracking: {tf_s: 4.0, k_p: 1.0}
   lambda: 5.0
   security_distance_m: 0.5

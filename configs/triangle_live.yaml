@@ -13,6 +13,7 @@ graph:
   edges: [[1, 2], [2, 3], [3, 1]]
 control:
   law: predefined
+  avoidance: barrier  # every nearby obstacle and agent at once (docs/barrier.md)
   predefined: {k_f: 0.8, tf_s: 8.0}
   finite: {k: 0.3}
   rate_hz: 25  # setpoints as MAVSDK streams them (20 Hz; PX4 wants > 2): see docs/performance.md

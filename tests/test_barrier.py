@@ -357,9 +357,10 @@ def test_gcs_check_names_the_slots_the_config_s_own_start_puts_inside_r() -> Non
         d = {**data, "control": {**data["control"], **control}}
         return [n for n in feasibility_report(parse(d)) if "slots lie inside R" in n]
 
-    (said,) = notes(avoidance="barrier")
+    (said,) = notes(avoidance="barrier", clear_slots=False)
     for agent, gap in ((2, "0.40"), (6, "0.98"), (7, "0.98")):
         assert f"agent {agent} {gap} m from o2" in said, said
     assert "agent 1 " not in said and "agent 5 " not in said
-    assert notes(avoidance="barrier", security_distance_m=0.3) == []
+    assert notes(avoidance="barrier", security_distance_m=0.3, clear_slots=False) == []
     assert notes(avoidance="seed") == []
+    assert notes() == []  # as shipped: the barriers, and clear_slots moves the point off o2

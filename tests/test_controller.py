@@ -32,7 +32,7 @@ def _crossing_config(dt: float, law: str = "predefined") -> dict:
         ],
         "graph": {"edges": [[1, 2], [2, 3], [3, 1]]},
         "control": {"law": law, "predefined": {"k_f": 5.0, "tf_s": 4.0}, "finite": {"k": 0.8},
-                    "rate_hz": 1.0 / dt},
+                    "rate_hz": 1.0 / dt, "avoidance": "seed"},
         "obstacles": [{"type": "column", "center_xy_m": [2.0, -0.4], "radius_m": 0.2}],
         "simulation": {"dt_s": dt, "duration_s": 6.0},
     }

@@ -96,7 +96,9 @@ def test_the_numpy_csr_is_scipys_adjacency(n: int, data) -> None:
 
 def test_a_live_agent_never_imports_scipy() -> None:
     """An agent (its config checked, its runtime built, one step flown), a launcher's checks
-    and the dashboard's layout run without scipy: each would pay about 0.2 s of CPU at start."""
+    and the dashboard's layout run without scipy: each would pay about 0.2 s of CPU at start.
+    (`control.clear_slots`, on in the live config, does need it: its point and plan, computed
+    once per process before take-off, cost about 1.5 s of CPU with the import.)"""
     import subprocess
     import sys
 
@@ -109,6 +111,8 @@ from agents.checks import feasibility_report
 from gcs.reach import reach_notes
 import test_host as th
 cfg = load(CONFIGS / 'paper_predefined_live.yaml')
+cfg = cfg.model_copy(update={'control': cfg.control.model_copy(update={'clear_slots': False})})
+th.CFG = cfg
 feasibility_report(cfg); reach_notes(cfg, sim=False, fixes=False)
 agents = th._fleet([a.start_enu_m for a in th.CFG.agents], time.time() - 1.0)
 from agents.host import _period

@@ -179,7 +179,8 @@ def test_a_silent_agent_stays_an_obstacle_and_a_held_neighbour_pauses_the_format
     assert {a1.key_of[j] for j in (2, 3, 4, 5, 6, 7)} <= keys
     k2 = list(ins.other_keys).index(a1.key_of[2])
     drift = ins.others[k2] - b2.pos_enu_m
-    np.testing.assert_allclose(drift, (1.0 + CFG.control.lookahead_s) * b2.vel_enu_m_s)
+    # (the look-ahead of the seed's scheme; the barriers take it as their lag margin instead)
+    np.testing.assert_allclose(drift, (1.0 + a1.params.lookahead_s) * b2.vel_enu_m_s)
 
 
 def _host(fleet, ids, port, listen: bool, namespace: str | None = None):

@@ -118,6 +118,21 @@ def _tlog_tracks(out: Path, n: int) -> list[np.ndarray]:
             for ts, ps in raw]
 
 
+RTL, LOITER = (4 << 16) | (5 << 24), (4 << 16) | (3 << 24)  # PX4 AUTO.RTL, AUTO.LOITER
+
+
+def _tlog_modes(out: Path, sysid: int) -> set[int]:
+    """Every custom_mode vehicle `sysid`'s HEARTBEATs reported in its tlog."""
+    from pymavlink import mavutil
+
+    t = mavutil.mavlink_connection(str(out / "tlogs" / f"vehicle-{sysid}.tlog"))
+    modes = set()
+    while (m := t.recv_match(type="HEARTBEAT")) is not None:
+        if m.get_srcSystem() == sysid and m.get_srcComponent() == 1:
+            modes.add(m.custom_mode)
+    return modes
+
+
 def test_invalid_config_is_refused_before_anything_starts(tmp_path) -> None:
     data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
     data["graph"]["edges"] = [[1, 2]]
@@ -330,9 +345,12 @@ def test_a_frozen_agent_host_is_avoided_holds_and_takes_its_vehicles_back(tmp_pa
     # only the frozen host's vehicles left OFFBOARD (the hold), each at most once
     lost = [sysid for _, sysid in m["offboard_losses"]]
     assert set(lost) <= {2, 4, 6} and len(lost) == len(set(lost)), m["offboard_losses"]
-    tracks = _tlog_tracks(out, 7)
-    for k in (1, 3, 5):  # no RTL climb (RTL_RETURN_ALT would take them far higher)
-        assert tracks[k][:, 2].max() < 6.0
+    # the frozen host's vehicles held: none ever flew PX4's RTL (which climbs and flies home
+    # through the fleet). Their height alone cannot tell: agent 6's planned detour climbs to 7 m
+    for sysid in (2, 4, 6):
+        modes = _tlog_modes(out, sysid)
+        assert RTL not in modes and (sysid not in lost or LOITER in modes), \
+            (sysid, sorted(hex(m) for m in modes))
 
 
 @pytest.mark.slow

@@ -249,7 +249,7 @@ def test_lookahead_starts_avoiding_before_the_security_distance_on_px4_dynamics(
     live world without it, measured: not within 26 s, closest approach 0.94 m)."""
     ms = {}
     for ahead in (0.0, 0.3):
-        cfg = parse(_live_world(lookahead_s=ahead))
+        cfg = parse(_live_world(lookahead_s=ahead, avoidance="seed", clear_slots=False))
         ms[ahead] = metrics_of(cfg, simulate(cfg, dynamics="px4"))
     assert all(m["collisions"] == [] for m in ms.values())
     assert ms[0.3]["convergence_time_s"] is not None, ms[0.3]
@@ -275,21 +275,28 @@ def test_gcs_sim_noise_monte_carlo_from_the_config_start_and_its_replay(tmp_path
     assert p.returncode == 2 and "keep_start without noise or stress" in p.stdout + p.stderr
 
 
+def _seed_scheme():
+    """The live config with the seed's avoidance (and no shift of its point)."""
+    return parse(_live_world(avoidance="seed", clear_slots=False))
+
+
+def _stressed(cfg, delay: str, seed: int, degrade: bool) -> dict:
+    """30 s of the config with 30 % of its periods 0.3 s late and neighbour data `delay` old."""
+    from gcs.sim import Stress
+
+    return metrics_of(cfg, simulate(cfg, duration_s=30.0,
+                                    stress=Stress.parse("0.3:0.3", delay, degrade, seed=seed)))
+
+
 def test_a_loaded_machines_timing_slows_the_formation_and_never_collides() -> None:
     """`gcs sim --late 0.3:0.3 --delay uniform:0.1:0.45` (issue 11): 30 % of the control periods
     300 ms late, neighbour data 0.1-0.45 s old (within the 0.5 s neighbour timeout). With the
     agents' degradation the formation is slowed and no body touches another or a column; with
-    the seed's fixed gains the same timing (same draws) drives agents into each other and into
-    a column."""
-    from gcs.sim import Stress
-
-    cfg = load(CONFIGS / "paper_predefined_live.yaml")
-    out = {}
-    for degrade in (True, False):
-        stress = Stress.parse("0.3:0.3", "uniform:0.1:0.45", degrade, seed=0)
-        r = simulate(cfg, duration_s=30.0, stress=stress)
-        out[degrade] = metrics_of(cfg, r)
-    safe, fixed = out[True], out[False]
+    the seed's scheme and fixed gains the same timing (same draws) drives agents into each
+    other and into a column. (The config's barriers with fixed gains: no contact here, closest
+    0.89 m; the next test's older data is where they need the degradation too.)"""
+    safe = _stressed(load(CONFIGS / "paper_predefined_live.yaml"), "uniform:0.1:0.45", 0, True)
+    fixed = _stressed(_seed_scheme(), "uniform:0.1:0.45", 0, False)
     assert safe["collisions"] == [], safe["collisions"]
     assert safe["min_obstacle_clearance_m"] > 0.2 and safe["min_agent_distance_m"] > 0.6
     assert safe["formation_error_final_m"] < safe["formation_error_initial_m"]
@@ -305,16 +312,11 @@ def test_data_older_than_the_neighbour_timeout_caps_the_speed_and_never_collides
     resumes) or exponentially distributed: the degradation of the gain alone let two agents
     touch here (0.155 m at 21.6 s, uniform:0.2:0.8, seed 0); the speed cap on stale data
     (`age_speed_cap`, avoidance included) keeps every body apart, and the formation still
-    closes in; without any degradation the same draws collide."""
-    from gcs.sim import Stress
-
-    cfg = load(CONFIGS / "paper_predefined_live.yaml")
-    out = {}
-    for degrade in (True, False):
-        r = simulate(cfg, duration_s=30.0,
-                     stress=Stress.parse("0.3:0.3", delay, degrade, seed=seed))
-        out[degrade] = metrics_of(cfg, r)
-    safe, fixed = out[True], out[False]
+    closes in; without any degradation the same draws collide, with the seed's scheme and
+    (uniform:0.2:0.8, measured: 0.28 and 0.41 m) with the config's barriers, which then judge
+    stale positions."""
+    safe = _stressed(load(CONFIGS / "paper_predefined_live.yaml"), delay, seed, True)
+    fixed = _stressed(_seed_scheme(), delay, seed, False)
     assert safe["collisions"] == [], safe["collisions"]
     assert safe["min_agent_distance_m"] > 0.9 and safe["min_obstacle_clearance_m"] > 0.2
     assert safe["formation_error_final_m"] < 0.9 * safe["formation_error_initial_m"]
