@@ -164,10 +164,14 @@ def _within_reach(q0: np.ndarray, slots: np.ndarray, shapes: list, reach_m: floa
     of an obstacle's surface (sampled every 5 cm at most)."""
     from agents.control.obstacles import ObstacleSet
 
-    steps = max(2, int(np.ceil(float(np.linalg.norm(slots - q0, axis=1).max()) / 0.05)) + 1)
-    s = np.linspace(0.0, 1.0, steps)[:, None, None]
-    signed = ObstacleSet(shapes).query((q0[None] + s * (slots - q0)[None]).reshape(-1, 3))[0]
-    return bool(signed.min() < reach_m)
+    obs = ObstacleSet(shapes)
+    for k in range(0, len(q0), 64):  # a block of agents at a time: bounded memory at any N
+        a, b = q0[k:k + 64], slots[k:k + 64]
+        steps = max(2, int(np.ceil(float(np.linalg.norm(b - a, axis=1).max()) / 0.05)) + 1)
+        s = np.linspace(0.0, 1.0, steps)[:, None, None]
+        if obs.query((a[None] + s * (b - a)[None]).reshape(-1, 3))[0].min() < reach_m:
+            return True
+    return False
 
 
 def shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | None = None,

@@ -383,7 +383,7 @@ def shift_summary(cfg: FleetConfig) -> str | None:
     if not any(shift):
         said = ("control.clear_slots: no slot lies within R + "
                 f"{PLAN_OBSTACLE_MARGIN_M:g} m of an obstacle around the starts' consensus "
-                "point: it stays there, and each agent is held to its straight path to it")
+                "point: it stays there, and each agent is held to its planned path to it")
     else:
         xyz = ", ".join(f"{x:.2f}" for x in shift)
         said = (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by "

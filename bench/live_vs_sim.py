@@ -43,14 +43,14 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
         g, w = f["ground"], f["watcher"]
         t0 = fly_to_formation(g, ids)
         time.sleep(max(0.0, t0 - time.time()))
+        with g.lock:  # the loop's counters at t0: the health below is of the formation alone
+            before = {i: dict(g.status.get(i, {})) for i in ids}
         start = np.array([w.pos[i + 1] for i in range(len(ids))])  # system id = index + 1
         time.sleep(window)
         track = list(w.track)
         with g.lock:  # the loop's health as the agents reported it, over the formation
-            health = {i: {k: g.status.get(i, {}).get(k) for k in ("degraded",
-                                                                   "missed_deadlines",
-                                                                   "periods")}
-                      for i in ids}
+            health = {i: {k: (g.status.get(i, {}).get(k) or 0) - (before[i].get(k) or 0)
+                          for k in ("degraded", "missed_deadlines", "periods")} for i in ids}
         g.send("land")
         g.wait_states(ids, "LANDED", 60)
     # resample the telemetry on a 20 ms grid from t0 (latest sample of each vehicle)
@@ -82,7 +82,8 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
 
 
 def late_share(health: dict) -> float:
-    """The share of the agents' control periods that missed their deadline (0 to 1)."""
+    """The share of the agents' control periods over the formation that missed their
+    deadline (0 to 1)."""
     missed = sum(int(h["missed_deadlines"] or 0) for h in health.values())
     periods = sum(int(h["periods"] or 0) for h in health.values())
     return missed / periods if periods else 0.0
@@ -90,7 +91,9 @@ def late_share(health: dict) -> float:
 
 def compare(live: dict) -> dict:
     cfg = live["cfg"]
-    r = simulate(cfg, starts_enu_m=live["start"], duration_s=live["window"])
+    # the live agents computed clear_slots' point and plan from the file's starts
+    r = simulate(cfg, starts_enu_m=live["start"], duration_s=live["window"],
+                 plan_from_file=True)
     sim_m = metrics_of(cfg, r)
     sim_err = formation_error(r.q_v)
     gap = np.abs(np.interp(live["t"], r.t, sim_err) - live["err"])

@@ -6,7 +6,7 @@
 # over the whole 14 m square, so most agents cross the forest. The centroid of 20 uniform
 # starts varies by about 0.9 m per axis, so in about 1 start in 8 some slot ends inside a
 # column's security distance: there the formation comes in only if its consensus moves (the
-# `blocked_slots` of a Monte-Carlo run). The seed's world otherwise: ideal dynamics, the
+# `blocked_slots` of a Monte-Carlo run). Otherwise as in the seed's world: ideal dynamics, the
 # predefined-time law (32) at 500 Hz (k_f = 10: k_f·λ_max·T stays below 0.25 for the graphs
 # drawn, λ_max ≤ 10.7 over 50 of them), agent ellipsoids as in the seed.
 #   gcs sim configs/dense_world.yaml --monte-carlo 200 --avoidance both --out DIR
@@ -39,6 +39,7 @@ graph:   # two rings joined by five rungs; random starts draw their own (random_
   edges: [[1,2], [2,3], [3,4], [4,5], [5,6], [6,7], [7,8], [8,9], [9,10], [10,1], [11,12], [12,13], [13,14], [14,15], [15,16], [16,17], [17,18], [18,19], [19,20], [20,11], [1,11], [3,13], [5,15], [7,17], [9,19]]
 control:
   law: predefined
+  avoidance: barrier  # the study's flags choose: --avoidance both runs the seed's beside it
   predefined: {k_f: 10.0, tf_s: 6.0}
   lambda: 5.0
   security_distance_m: 0.5

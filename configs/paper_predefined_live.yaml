@@ -7,7 +7,10 @@
 # World and graph as in paper_predefined.yaml. For PX4's estimate errors (0.1-0.2 m per
 # vehicle, so up to ~0.6 m between two) the margins are wider than the seed's: agents'
 # ellipsoid a = b = 0.8 m (avoidance from 1.5 m side by side), R = 1.0 m from the columns, and
-# obstacles are judged 0.3 s ahead (`lookahead_s`, beyond the seed). Swept with
+# `lookahead_s: 0.3` (beyond the seed: the barriers' lag margin; under the seed's scheme,
+# obstacles judged 0.3 s ahead). Avoidance: the barriers, with `clear_slots` moving the
+# formation's point off the four slots its own start puts inside R (docs/barrier.md). Swept,
+# under the seed's scheme, with
 # `gcs sim configs/px4_sitl.yaml --monte-carlo 24 --noise --keep-start` (24 noise seeds):
 # 1 run with a true contact instead of 6 (a = 0.5 m, R = 0.9 m, no look-ahead), smallest
 # column clearance 0.52 m instead of 0.15 m. R = 1.1 m would not fit the formation: agents 1,

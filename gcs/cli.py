@@ -72,9 +72,9 @@ def _parser() -> argparse.ArgumentParser:
                    "seed's, or every barrier at once (docs/barrier.md); both: a Monte-Carlo "
                    "study of seed and barrier side by side, on the same starts and seeds")
     s.add_argument("--clear-slots", choices=["on", "off"], help="law predefined: move the "
-                   "formation's consensus point off obstacles that block a slot "
-                   "(control.clear_slots; default: the config's, and off for the seed's scheme "
-                   "in --avoidance both)")
+                   "formation's consensus point off obstacles that block a slot, and pin it "
+                   "where obstacles are near the paths (control.clear_slots; default: the "
+                   "config's, and off for the seed's scheme in --avoidance both)")
 
     rp = sub.add_parser("report", help="the figures of a run (gcs launch or gcs sim) from its "
                         "directory")

@@ -194,8 +194,13 @@ def simulate(
     progress: Callable[[float], None] | None = None,
     noise_seed: int | None = None,
     stress: Stress | None = None,
+    plan_from_file: bool = False,
 ) -> SimResult:
     """Run the whole fleet of `cfg` from its start positions (or `starts_enu_m`).
+
+    `control.clear_slots`' point and plan come from the starts flown, as the agents of a fleet
+    file with those starts would compute them, or with `plan_from_file` from the file's own
+    starts, as live agents that began a little off them do (`bench/live_vs_sim.py`).
 
     `noise_seed` turns on the mock's PX4 SIH-like estimate errors (`sitl_mock.noise`): the
     controllers see the truth plus each vehicle's position error, and each vehicle flies its
@@ -204,7 +209,8 @@ def simulate(
     (late periods, old neighbour data: `Stress`)."""
     params = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
-    if starts_enu_m is not None and cfg.control.clear_slots:  # the shift from these starts
+    plan_q0 = None if plan_from_file else starts_enu_m
+    if plan_q0 is not None and cfg.control.clear_slots:  # the shift from these starts
         params = replace(params, pin_m=shift_and_target(cfg, starts_enu_m, shapes.shapes)[1])
 
     n = len(cfg.agents)
@@ -219,7 +225,7 @@ def simulate(
     veh = model.init(q0)
     # clear_slots: the pinned paths' planned detours; the controllers take every virtual
     # position less its agent's ψ(t/t_f) b (`ControlParams.pin_m`)
-    detours = None if params.pin_m is None else shifted_detours(cfg, params.pin_m, q0,
+    detours = None if params.pin_m is None else shifted_detours(cfg, params.pin_m, plan_q0,
                                                                 shapes.shapes)
     offsets = cfg.offsets_enu_m()
     static = np.array([a.static for a in cfg.agents])

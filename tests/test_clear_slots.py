@@ -49,7 +49,7 @@ def _slot_clearance(cfg, point: np.ndarray) -> float:
     return float(signed.min())
 
 
-def test_the_shift_clears_the_seeds_own_start_and_is_none_where_nothing_is_blocked() -> None:
+def test_the_shift_clears_the_seeds_own_start_and_is_none_with_no_obstacle_near() -> None:
     """The seed's Section 4.2 start puts agent 2's slot 0.40 m from o2 (R = 0.5 m): the shift
     moves the point to where every slot is R + 0.2 m clear. With the columns 50 m away there
     is nothing to clear: no shift, and the key is off unless asked for."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -118,18 +119,21 @@ def _tlog_tracks(out: Path, n: int) -> list[np.ndarray]:
             for ts, ps in raw]
 
 
-RTL, LOITER = (4 << 16) | (5 << 24), (4 << 16) | (3 << 24)  # PX4 AUTO.RTL, AUTO.LOITER
+# PX4's custom_mode: main mode in bits 16-23, sub mode in 24-31
+OFFBOARD, RTL, LOITER = 6 << 16, (4 << 16) | (5 << 24), (4 << 16) | (3 << 24)
 
 
-def _tlog_modes(out: Path, sysid: int) -> set[int]:
-    """Every custom_mode vehicle `sysid`'s HEARTBEATs reported in its tlog."""
+def _tlog_modes(out: Path, sysid: int) -> list[int]:
+    """The custom_modes vehicle `sysid`'s HEARTBEATs reported in its tlog, each change once,
+    in order."""
     from pymavlink import mavutil
 
     t = mavutil.mavlink_connection(str(out / "tlogs" / f"vehicle-{sysid}.tlog"))
-    modes = set()
+    modes: list[int] = []
     while (m := t.recv_match(type="HEARTBEAT")) is not None:
-        if m.get_srcSystem() == sysid and m.get_srcComponent() == 1:
-            modes.add(m.custom_mode)
+        if m.get_srcSystem() == sysid and m.get_srcComponent() == 1 and \
+                (not modes or modes[-1] != m.custom_mode):
+            modes.append(m.custom_mode)
     return modes
 
 
@@ -349,8 +353,9 @@ def test_a_frozen_agent_host_is_avoided_holds_and_takes_its_vehicles_back(tmp_pa
     # through the fleet). Their height alone cannot tell: agent 6's planned detour climbs to 7 m
     for sysid in (2, 4, 6):
         modes = _tlog_modes(out, sysid)
-        assert RTL not in modes and (sysid not in lost or LOITER in modes), \
-            (sysid, sorted(hex(m) for m in modes))
+        left = [b for a, b in itertools.pairwise(modes) if a == OFFBOARD]
+        assert RTL not in modes and (sysid not in lost or left[0] == LOITER), \
+            (sysid, [hex(m) for m in modes])
 
 
 @pytest.mark.slow
