@@ -31,8 +31,9 @@ def fleet_table(cfg: FleetConfig, ground: Ground, t0: float | None) -> Table:
         status = {i: dict(ground.status.get(i, {})) for i in cfg.ids}
     t = Table(title=f"fleet {cfg.fleet.name}", title_justify="left")
     for col in ("agent", "state", "mode", "armed", "position ENU (m)", "neighbours",
-                "avoiding", "note"):
-        t.add_column(col)
+                "avoiding"):  # never broken across lines: a narrow terminal wraps the note
+        t.add_column(col, no_wrap=True)
+    t.add_column("note", overflow="fold")
     for i in cfg.ids:
         s = status[i]
         ages = s.get("neighbour_age_s") or {}

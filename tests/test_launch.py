@@ -223,7 +223,7 @@ def test_ctrl_c_mid_formation_lands_the_fleet_and_leaves_nothing_running(tmp_pat
     st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", str(out)],
                         capture_output=True, text=True, timeout=30, cwd=ROOT)
     assert st.returncode == 0, st.stderr
-    assert st.stdout.count("FORMATION") == 3
+    assert st.stdout.count("FORMATION") == 3, st.stdout
     hold = subprocess.run([sys.executable, "-m", "gcs.cli", "hold", str(out)],
                           capture_output=True, text=True, timeout=30, cwd=ROOT)
     assert hold.returncode == 0, hold.stdout + hold.stderr
