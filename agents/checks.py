@@ -314,22 +314,12 @@ def _shift(cfg: FleetConfig) -> np.ndarray:
     return np.zeros(3) if d is None else np.array(d)
 
 
-_SHIFTS: dict[str, tuple[float, float, float] | None] = {}
-
-
 def _config_shift(cfg: FleetConfig) -> tuple[float, float, float] | None:
-    """`agents.assemble.consensus_shift` of the config's own starts, once per config for the
-    checks that all need it (`gcs check` asks three times; each may search a grid)."""
+    """`agents.assemble.consensus_shift` of the config's own starts (computed once per process:
+    `gcs check` asks three times, and each may search a grid)."""
     from agents.assemble import consensus_shift
 
-    if not cfg.control.clear_slots:
-        return None
-    key = cfg.model_dump_json()
-    if key not in _SHIFTS:
-        if len(_SHIFTS) > 8:
-            _SHIFTS.clear()
-        _SHIFTS[key] = consensus_shift(cfg)
-    return _SHIFTS[key]
+    return consensus_shift(cfg)
 
 
 def _blocked_slot_notes(cfg: FleetConfig) -> list[str]:

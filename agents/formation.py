@@ -216,10 +216,16 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
             a.complete(u, float(h))
 
 
+def detour_share(t_s: float, tf_s: float) -> float:
+    """ψ(t/t_f): how much of its planned detour b an agent of the pinned law is off its
+    straight path at t (the live agents and `gcs sim` alike)."""
+    return float(bump(np.asarray(t_s / tf_s))[0])
+
+
 def detour_at(detours: dict[int, np.ndarray] | None, agent_id: int, t_s: float,
               tf_s: float) -> np.ndarray | float:
     """ψ(t/t_f) b of an agent's planned detour (`agents.assemble.pinned_detours`), which the
     pinned law takes its virtual position less (`ControlParams.pin_m`); 0 without one."""
     if detours is None:
         return 0.0
-    return float(bump(np.asarray(t_s / tf_s))[0]) * detours[agent_id]
+    return detour_share(t_s, tf_s) * detours[agent_id]

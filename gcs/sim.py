@@ -38,8 +38,7 @@ from agents.control.controller import (
 from agents.control.freeze import freeze_safe
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
-from agents.control.tracking import bump
-from agents.formation import StaleGuard, degrade_scale
+from agents.formation import StaleGuard, degrade_scale, detour_share
 from agents.runtime import SILENT_DRIFT_S
 from gcs.starts import random_graph, random_starts
 from gcs.trajectory import SimResult
@@ -282,7 +281,8 @@ def simulate(
                 next_ctrl = stress.next_start(rng, t, period)
         elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
-            qv = pos + offsets if detours is None else pos + offsets - _detour(t, params) * detours
+            qv = pos + offsets if detours is None else \
+                pos + offsets - detour_share(t, params.tf_s) * detours
             vel = None
             if params.lookahead_s > 0.0 or params.barrier_lag_s > 0.0:  # as vehicles report
                 vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
@@ -330,11 +330,6 @@ class _Guard:
     held: FloatArray  # (N,) each agent's held excess age
 
 
-def _detour(t_s: float, params) -> float:
-    """ψ(t/t_f) of the pinned paths' planned detours (`ControlParams.pin_m`)."""
-    return float(bump(np.asarray(t_s / params.tf_s))[0])
-
-
 def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, rng, stress,
                      attention, nbr_idx, nbr_w, keys, timeout_s, guard=None, detours=None):
     """One control period of every agent on old data, as the live agents compute it
@@ -347,7 +342,7 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     rows = np.arange(n)[:, None]
     qv_nbrs = p_seen[rows, nbr_idx] + offsets[nbr_idx]  # (N, K, 3)
     if detours is not None:  # less the planned detours, as the agents take them
-        psi = _detour(t, params)
+        psi = detour_share(t, params.tf_s)
         qv_self, qv_nbrs = qv_self - psi * detours, qv_nbrs - psi * detours[nbr_idx]
     nbr_age = age[rows, nbr_idx]
     ahead = params.lookahead_s
