@@ -1,7 +1,8 @@
 """The formation controller of one agent host's period, batched, and its safe degradation.
 
-`AgentRuntime` gathers each agent's inputs (`FormationInputs`: its virtual position, its usable
-neighbours, every other agent as an obstacle, its gain factor); `solve_formation` runs the
+`formation_inputs` gathers an agent's inputs for the period (`FormationInputs`: its virtual
+position, its usable neighbours, every other agent as an obstacle, its gain factor, with the
+bookkeeping of pauses and degradation on the `AgentRuntime`); `solve_formation` runs the
 seed's controller for all of them in one `control_step` call — the cost of 7 rows is about
 that of 1 — and hands each agent its command. `degrade_scale` is the gain factor that keeps
 the loop's delay margin when data or the loop run late.
@@ -9,17 +10,26 @@ the loop's delay margin when data or the loop run late.
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from agents.control.controller import control_step, stack_states
+from agents.control.consensus import consensus_error
+from agents.control.controller import control_step, latch_start, stack_states
 from agents.control.freeze import freeze_safe
 from agents.control.tracking import bump
+from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, Lifecycle
 
 if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
+
+log = logging.getLogger(__name__)
+SILENT_DRIFT_S = 1.0  # a silent agent's last velocity is carried on this long, then it stops
+# the degraded flag's hysteresis (formation gain factor below ON sets it, above OFF clears it)
+# and how often the slow-down is said in the log
+DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
 
 # The delay margin of the formation loop (see `degrade_scale`): the vehicle's own lag on a
 # velocity command (PX4's fitted response: 10 % of a step at about 0.26 s, then a rise with
@@ -229,3 +239,90 @@ def detour_at(detours: dict[int, np.ndarray] | None, agent_id: int, t_s: float,
     if detours is None:
         return 0.0
     return detour_share(t_s, tf_s) * detours[agent_id]
+
+
+def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
+                     ) -> FormationInputs:
+    """This period's controller inputs (the bookkeeping of neighbours, pause and
+    degradation done here; the controller itself runs in `solve_formation`)."""
+    t = now_w - (a.t0 or now_w)
+    latest = a.bus.latest()
+    timeout = a.cfg.bus.neighbour_timeout_s
+    qv_n, w, held = [], [], []
+    oldest = max(0.0, now_m - tel.last_position_s)  # our own position's age counts too
+    for j, wj in zip(a.neighbours, a.weights, strict=True):
+        got = latest.get(j)
+        if got is None or now_m - got[1] > timeout or \
+                got[0].lifecycle is not Lifecycle.FORMATION:
+            held.append(j)  # silent, or not flying the formation (fault, hold, landing)
+            continue
+        age = now_m - got[1]
+        a.stats.neighbour_age_s.append(age)
+        a.nbr_age_s = max(a.nbr_age_s, age)
+        oldest = max(oldest, age)
+        qv_n.append(got[0].qv_enu_m - detour_at(a.detours, j, t, a.params.tf_s))
+        w.append(wj)
+    paused = bool(held)
+    if paused and held != a.paused_by:
+        log.warning("agent %d: neighbour(s) %s silent or not in formation: formation "
+                    "paused", a.agent_id, held)
+    elif not paused and a.flags & FLAG_FORMATION_PAUSED:
+        log.info("agent %d: neighbours back: formation resumed", a.agent_id)
+    a.paused_by = held
+    a.flags = (a.flags | FLAG_FORMATION_PAUSED) if paused else \
+        (a.flags & ~FLAG_FORMATION_PAUSED)
+    a.scale = degrade_scale(oldest, a.loop_dt, a.period)
+    op, keys, op_age, op_vel = _others(a, now_m)
+    pos = tel.pos_enu_m[None, :]
+    capped = a.speed_cap < a.stale_guard.speed_bound_m_s  # as of the last period
+    # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
+    # DEGRADED_OFF; said in the log at most every DEGRADED_LOG_S
+    if (a.scale < DEGRADED_ON or capped) and not a.flags & FLAG_DEGRADED:
+        a.flags |= FLAG_DEGRADED
+        a.degraded_count += 1
+        if now_m - a.degraded_logged_m >= DEGRADED_LOG_S:
+            a.degraded_logged_m = now_m
+            log.warning("agent %d: data %.0f ms old, loop period %.0f ms: formation slowed "
+                        "to %.0f %%, speed cap %s (%d times so far)",
+                        a.agent_id, oldest * 1e3, a.loop_dt * 1e3, a.scale * 100,
+                        f"{a.speed_cap:.2f} m/s" if capped else "none",
+                        a.degraded_count)
+    elif a.scale > DEGRADED_OFF and not capped:
+        a.flags &= ~FLAG_DEGRADED
+    qv = pos + a.offset - detour_at(a.detours, a.agent_id, t, a.params.tf_s)
+    nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
+    wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
+    if a.tracking is not None:
+        a.tracking.latch(t)  # its reference, once agreed (it holds until then)
+    elif not a.latched and not paused:
+        a.ctrl = latch_start(a.ctrl, consensus_error(qv, nb, wt), qv, None if
+                                a.detours is None else a.detours[a.agent_id])
+        a.latched = True
+    return FormationInputs(a.t0 or now_w, t, qv[0], nb[0], wt[0],
+                           _seen_self(a, tel, now_m), op, keys,
+                           a.key_of[a.agent_id],
+                           0.0 if (paused or a.static) else a.scale,
+                           tel.pos_enu_m, op_age, a.loop_dt, tel.vel_enu_m_s, op_vel)
+
+
+def _seen_self(a: AgentRuntime, tel, now_m: float) -> np.ndarray:
+    """Our position as avoidance judges it: where our velocity takes us over the age of
+    the position and the look-ahead."""
+    ahead = a.params.lookahead_s + min(max(0.0, now_m - tel.last_position_s),
+                                          SILENT_DRIFT_S)
+    return tel.pos_enu_m + ahead * tel.vel_enu_m_s
+
+
+def _others(a: AgentRuntime, now_m: float):
+    """Every other agent ever heard, as an obstacle: fresh or silent, in any lifecycle
+    state. Each is carried on by its velocity over its data's age (at most
+    SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead. From the bus's
+    `snapshot` (a host builds it once per period for all its agents). Also their
+    velocities, for the barriers' lag margin: 0 for one silent longer than that."""
+    ids, pos, vel, sampled = a.bus.snapshot()
+    mine = ids != a.agent_id
+    age = now_m - sampled[mine]
+    keys = np.array([a.key_of.get(j, -2) for j in ids[mine].tolist()], np.int64)
+    v = vel[mine]
+    return (pos[mine] + (a.params.lookahead_s + np.minimum(age, SILENT_DRIFT_S))[:, None]
+            * v, keys, age, np.where((age > SILENT_DRIFT_S)[:, None], 0.0, v))

@@ -48,14 +48,13 @@ from agents.assemble import control_params, graph_csr, obstacle_shapes, pinned_d
 from agents.commands import FleetCommands
 from agents.config import FleetConfig
 from agents.control.barrier import sensing_for
-from agents.control.consensus import consensus_error
-from agents.control.controller import ControllerState, latch_start, state_row
+from agents.control.controller import ControllerState, state_row
 from agents.control.obstacles import ObstacleSet
 from agents.formation import (
+    SILENT_DRIFT_S,
     FormationInputs,
     StaleGuard,
-    degrade_scale,
-    detour_at,
+    formation_inputs,
     solve_formation,
 )
 from agents.geofence import fence_command
@@ -65,7 +64,6 @@ from agents.ports import NeighbourBus, VehicleLink
 from agents.tracking_start import TrackingStart
 from agents.wire import (
     FLAG_AVOIDING,
-    FLAG_DEGRADED,
     FLAG_FORMATION_PAUSED,
     FLAG_RECLAIMING,
     FLAG_VEHICLE_LOST,
@@ -75,10 +73,8 @@ from agents.wire import (
 
 log = logging.getLogger(__name__)
 OFFBOARD_PRESTREAM_S = 1.2  # PX4 wants setpoints for > 1 s at > 2 Hz before OFFBOARD
-SILENT_DRIFT_S = 1.0  # a silent agent's last velocity is carried on this long, then it stops
 STALL_S = 0.8  # a gap between two periods this long: PX4 may have declared offboard loss
 RECLAIM_WINDOW_S = 15.0  # after our own stall, a vehicle found out of OFFBOARD is taken back
-DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
 
 
 class AgentRuntime(FleetCommands, Landing):
@@ -298,7 +294,7 @@ class AgentRuntime(FleetCommands, Landing):
                 hold = self.start if self.tracking is None else self.tracking.hold_target()
                 self._stream(self._goto(tel.pos_enu_m, hold), tel, now_m)  # until t0
             else:
-                self.pending = self._formation(tel, now_m, now_w)
+                self.pending = formation_inputs(self, tel, now_m, now_w)
         elif s is Lifecycle.LANDING:
             self._landing(tel, now_m)
 
@@ -333,89 +329,6 @@ class AgentRuntime(FleetCommands, Landing):
     def _fence(self, u: np.ndarray, pos: np.ndarray) -> np.ndarray:
         """The geofence on a command (`agents.geofence`)."""
         return fence_command(self.cfg.runtime, u, pos)
-
-    def _formation(self, tel, now_m: float, now_w: float) -> FormationInputs:
-        """This period's controller inputs (the bookkeeping of neighbours, pause and
-        degradation done here; the controller itself runs in `solve_formation`)."""
-        t = now_w - (self.t0 or now_w)
-        latest = self.bus.latest()
-        timeout = self.cfg.bus.neighbour_timeout_s
-        qv_n, w, held = [], [], []
-        oldest = max(0.0, now_m - tel.last_position_s)  # our own position's age counts too
-        for j, wj in zip(self.neighbours, self.weights, strict=True):
-            got = latest.get(j)
-            if got is None or now_m - got[1] > timeout or \
-                    got[0].lifecycle is not Lifecycle.FORMATION:
-                held.append(j)  # silent, or not flying the formation (fault, hold, landing)
-                continue
-            age = now_m - got[1]
-            self.stats.neighbour_age_s.append(age)
-            self.nbr_age_s = max(self.nbr_age_s, age)
-            oldest = max(oldest, age)
-            qv_n.append(got[0].qv_enu_m - detour_at(self.detours, j, t, self.params.tf_s))
-            w.append(wj)
-        paused = bool(held)
-        if paused and held != self.paused_by:
-            log.warning("agent %d: neighbour(s) %s silent or not in formation: formation "
-                        "paused", self.agent_id, held)
-        elif not paused and self.flags & FLAG_FORMATION_PAUSED:
-            log.info("agent %d: neighbours back: formation resumed", self.agent_id)
-        self.paused_by = held
-        self.flags = (self.flags | FLAG_FORMATION_PAUSED) if paused else \
-            (self.flags & ~FLAG_FORMATION_PAUSED)
-        self.scale = degrade_scale(oldest, self.loop_dt, self.period)
-        op, keys, op_age, op_vel = self._others(now_m)
-        pos = tel.pos_enu_m[None, :]
-        capped = self.speed_cap < self.stale_guard.speed_bound_m_s  # as of the last period
-        # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
-        # DEGRADED_OFF; said in the log at most every DEGRADED_LOG_S
-        if (self.scale < DEGRADED_ON or capped) and not self.flags & FLAG_DEGRADED:
-            self.flags |= FLAG_DEGRADED
-            self.degraded_count += 1
-            if now_m - self.degraded_logged_m >= DEGRADED_LOG_S:
-                self.degraded_logged_m = now_m
-                log.warning("agent %d: data %.0f ms old, loop period %.0f ms: formation slowed "
-                            "to %.0f %%, speed cap %s (%d times so far)",
-                            self.agent_id, oldest * 1e3, self.loop_dt * 1e3, self.scale * 100,
-                            f"{self.speed_cap:.2f} m/s" if capped else "none",
-                            self.degraded_count)
-        elif self.scale > DEGRADED_OFF and not capped:
-            self.flags &= ~FLAG_DEGRADED
-        qv = pos + self.offset - detour_at(self.detours, self.agent_id, t, self.params.tf_s)
-        nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
-        wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
-        if self.tracking is not None:
-            self.tracking.latch(t)  # its reference, once agreed (it holds until then)
-        elif not self.latched and not paused:
-            self.ctrl = latch_start(self.ctrl, consensus_error(qv, nb, wt), qv, None if
-                                    self.detours is None else self.detours[self.agent_id])
-            self.latched = True
-        return FormationInputs(self.t0 or now_w, t, qv[0], nb[0], wt[0],
-                               self._seen_self(tel, now_m), op, keys,
-                               self.key_of[self.agent_id],
-                               0.0 if (paused or self.static) else self.scale,
-                               tel.pos_enu_m, op_age, self.loop_dt, tel.vel_enu_m_s, op_vel)
-
-    def _seen_self(self, tel, now_m: float) -> np.ndarray:
-        """Our position as avoidance judges it: where our velocity takes us over the age of
-        the position and the look-ahead."""
-        ahead = self.params.lookahead_s + min(max(0.0, now_m - tel.last_position_s),
-                                              SILENT_DRIFT_S)
-        return tel.pos_enu_m + ahead * tel.vel_enu_m_s
-
-    def _others(self, now_m: float):
-        """Every other agent ever heard, as an obstacle: fresh or silent, in any lifecycle
-        state. Each is carried on by its velocity over its data's age (at most
-        SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead. From the bus's
-        `snapshot` (a host builds it once per period for all its agents). Also their
-        velocities, for the barriers' lag margin: 0 for one silent longer than that."""
-        ids, pos, vel, sampled = self.bus.snapshot()
-        mine = ids != self.agent_id
-        age = now_m - sampled[mine]
-        keys = np.array([self.key_of.get(a, -2) for a in ids[mine].tolist()], np.int64)
-        v = vel[mine]
-        return (pos[mine] + (self.params.lookahead_s + np.minimum(age, SILENT_DRIFT_S))[:, None]
-                * v, keys, age, np.where((age > SILENT_DRIFT_S)[:, None], 0.0, v))
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:

@@ -38,8 +38,7 @@ from agents.control.controller import (
 from agents.control.freeze import freeze_safe
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
-from agents.formation import StaleGuard, degrade_scale, detour_share
-from agents.runtime import SILENT_DRIFT_S
+from agents.formation import SILENT_DRIFT_S, StaleGuard, degrade_scale, detour_share
 from gcs.starts import random_graph, random_starts
 from gcs.trajectory import SimResult
 from sitl_mock.dynamics import make_dynamics
@@ -65,8 +64,8 @@ class Stress:
     others as the live agent does: their old position carried on by their old velocity over
     the age and the look-ahead. `degrade` puts the live agents' `degrade_scale` on the
     formation gain and pauses an agent's formation while a neighbour's data is older than
-    `bus.neighbour_timeout_s` (as `AgentRuntime._formation` does); without it the gains are the
-    seed's, fixed."""
+    `bus.neighbour_timeout_s` (as `agents.formation.formation_inputs` does); without it the
+    gains are the seed's, fixed."""
 
     late_p: float = 0.0
     late_s: float = 0.0
@@ -333,7 +332,7 @@ class _Guard:
 def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, rng, stress,
                      attention, nbr_idx, nbr_w, keys, timeout_s, guard=None, detours=None):
     """One control period of every agent on old data, as the live agents compute it
-    (`AgentRuntime._formation`, `_others`, `solve_formation`)."""
+    (`agents.formation.formation_inputs`, `_others`, `solve_formation`)."""
     n = pos.shape[0]
     ages = stress.ages(rng, (n, n))
     np.fill_diagonal(ages, 0.0)  # an agent's own position: fresh
@@ -363,7 +362,7 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
         gate = np.array([0.0 if a > timeout_s else degrade_scale(float(a), loop_dt, period)
                          for a in oldest])
     cap = None
-    if guard is not None:  # the live agents' speed cap on stale data (AgentRuntime._formation)
+    if guard is not None:  # the live agents' speed cap on stale data (`formation_inputs`)
         guard.held, cap = guard.stale.step(pos, other, age[off].reshape(n, n - 1), guard.held,
                                            loop_dt)
     ctrl, out = control_step(params, ctrl, t, qv_self, qv_nbrs, nbr_w, chosen, gate,

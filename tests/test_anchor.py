@@ -72,7 +72,7 @@ def test_before_t0_every_agent_holds_its_anchor_and_after_t0_flies_its_own_row()
         np.testing.assert_allclose(a.link.sent[-1], 0.0, atol=1e-12)  # at its anchor: still
     while time.time() < agents[0].t0 + 0.05:
         time.sleep(0.01)
-    from agents.runtime import solve_formation
+    from agents.formation import solve_formation
 
     for a in agents:
         a.begin_step()
@@ -113,7 +113,7 @@ def test_a_garbled_or_foreign_table_is_dropped_and_a_liar_is_counted_not_believe
 
 
 def _stepped(agents, rounds: int, pause_s: float = 0.0) -> None:
-    from agents.runtime import solve_formation
+    from agents.formation import solve_formation
 
     for _ in range(rounds):
         for a in agents:
@@ -186,7 +186,7 @@ def test_with_an_agent_silent_the_others_hold_at_their_anchors_and_say_why() -> 
             time.sleep(0.4)  # past the timeout
         for a in agents:
             a.begin_step()
-        from agents.runtime import solve_formation
+        from agents.formation import solve_formation
 
         solve_formation(agents)
         for a in agents:

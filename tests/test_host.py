@@ -12,8 +12,9 @@ from conftest import CONFIGS
 
 from agents.config import BusConfig, load
 from agents.control.controller import ControllerState, split_state, stack_states
+from agents.formation import degrade_scale, solve_formation
 from agents.ports import BusStats, Telemetry, snapshot_of
-from agents.runtime import AgentRuntime, degrade_scale, solve_formation
+from agents.runtime import AgentRuntime
 from agents.wire import Lifecycle, StateBeacon, batch_key, encode_state
 from gcs.ground import free_tcp_port
 from gcs.tlog import mavlink_frames

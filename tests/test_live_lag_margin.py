@@ -10,7 +10,8 @@ import numpy as np
 from test_host import CFG, FakeLink, MemBus
 
 from agents.config import parse
-from agents.runtime import AgentRuntime, solve_formation
+from agents.formation import solve_formation
+from agents.runtime import AgentRuntime
 from agents.wire import Lifecycle
 
 
