@@ -40,6 +40,7 @@ graph:   # two rings joined by five rungs; random starts draw their own (random_
 control:
   law: predefined
   avoidance: barrier  # the study's flags choose: --avoidance both runs the seed's beside it
+  clear_slots: true  # 200 of 200 random starts form (docs/barrier.md); the barrier alone 193
   predefined: {k_f: 10.0, tf_s: 6.0}
   lambda: 5.0
   security_distance_m: 0.5

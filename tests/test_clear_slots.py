@@ -287,8 +287,8 @@ def test_a_point_nothing_blocks_is_pinned_where_avoidance_would_move_it() -> Non
     """Dense world, random start 73: no slot around the starts' consensus point is blocked, but
     the paths run through the forest. Unpinned, avoidance moved the mean 2.3 m, until two
     slots lay 0.34 and 0.38 m from columns, and the formation rested 1.83 m short (measured:
-    `gcs sim configs/dense_world.yaml --random-start 73 --avoidance barrier`); pinned where it
-    is, the formation comes in by t_f with no contact."""
+    `gcs sim configs/dense_world.yaml --random-start 73 --avoidance barrier --clear-slots
+    off`); pinned where it is, the formation comes in by t_f with no contact."""
     from gcs.sim import random_graph
 
     cfg = _cfg("dense_world.yaml", avoidance="barrier", clear_slots=True)
