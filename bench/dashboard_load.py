@@ -12,6 +12,10 @@ the .rrd's size per minute.
 
 from __future__ import annotations
 
+import agents as _threads  # noqa: F401  (before numpy: its BLAS threads, agents/__init__.py)
+
+# isort: split
+
 import argparse
 import json
 import subprocess

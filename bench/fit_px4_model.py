@@ -17,6 +17,10 @@ from one sample to the next; its velocity is compared with PX4's estimate at eve
 
 from __future__ import annotations
 
+import agents as _threads  # noqa: F401  (before numpy: its BLAS threads, agents/__init__.py)
+
+# isort: split
+
 import argparse
 import os
 import sys

@@ -10,6 +10,10 @@ config's `simulation.dynamics`), and the largest gap between the two formation-e
 
 from __future__ import annotations
 
+import agents as _threads  # noqa: F401  (before numpy: its BLAS threads, agents/__init__.py)
+
+# isort: split
+
 import argparse
 import json
 import sys

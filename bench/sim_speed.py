@@ -15,6 +15,10 @@ Targets (issue 2): the paper run under 0.5 s; 1,000 agents at dt = 10 ms faster 
 
 from __future__ import annotations
 
+import agents as _threads  # noqa: F401  (before numpy: its BLAS threads, agents/__init__.py)
+
+# isort: split
+
 import argparse
 import time
 from pathlib import Path

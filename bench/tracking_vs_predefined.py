@@ -20,6 +20,10 @@ anyway and counted apart.
 
 from __future__ import annotations
 
+import agents as _threads  # noqa: F401  (before numpy: its BLAS threads, agents/__init__.py)
+
+# isort: split
+
 import argparse
 import sys
 from concurrent.futures import ProcessPoolExecutor

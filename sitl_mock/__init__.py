@@ -1,1 +1,3 @@
-"""PX4-like simulated vehicles: pure dynamics models and (later) a MAVLink server around them."""
+"""PX4-like simulated vehicles: pure dynamics models and a MAVLink server around them."""
+
+import agents  # noqa: F401  (first: it sets numpy's BLAS threads before numpy loads)

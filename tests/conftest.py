@@ -3,6 +3,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import agents  # noqa: F401  (before anything that loads numpy: it sets numpy's BLAS threads)
+
+# isort: split
 import pytest
 from hypothesis import HealthCheck, settings
 
