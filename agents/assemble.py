@@ -91,7 +91,7 @@ def tracking_reference(cfg: FleetConfig, qv0: np.ndarray, shapes: list | None = 
     e = cfg.control.agent_ellipsoid
     b = plan_detours(np.asarray(qv0) - off, c[None] - off, (e.a_m, e.b_m, e.c_m),
                      float(np.sqrt(1.0 + e.security**2)) + PLAN_PAIR_MARGIN, shapes, level,
-                     PLAN_Z_FLOOR_M)
+                     PLAN_Z_FLOOR_M)[:, 0]  # one window: the tracking law's single bump
     return c, b
 
 
@@ -176,18 +176,27 @@ def _within_reach(q0: np.ndarray, slots: np.ndarray, shapes: list, reach_m: floa
 
 def shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | None = None,
                     shapes: list | None = None) -> np.ndarray:
-    """`control.clear_slots`: the detours b (N,3) that keep the shifted law's straight paths
-    (each agent from its start to its slot around the point `target`, along 1 − h_p) clear
-    of the obstacles and of each other (`agents.control.plan.plan_detours`), in the config's
-    agent order. Every agent computes the same from the same fleet file."""
+    """`control.clear_slots`: the detours b (N,K,3) on the windows
+    `agents.control.tracking.PIN_WINDOWS` that keep the shifted law's straight paths (each
+    agent from its start to its slot around the point `target`, along `pinned_progress`)
+    clear of the obstacles and of each other (`agents.control.plan.plan_detours`), in the
+    config's agent order. Every agent computes the same from the same fleet file."""
     return _memo(("detours", tuple(target)), cfg, starts_enu_m,
                  lambda: _shifted_detours(cfg, target, starts_enu_m, shapes)).copy()
 
 
+def pinned_progress(s: np.ndarray) -> np.ndarray:
+    """The share 1 − h_p(s) of its straight path that an agent of the pinned law has flown at
+    s = t/t_f (the time base generator of the law (32))."""
+    from agents.control.consensus import time_base_generator
+
+    return 1.0 - time_base_generator(s, 1.0)[0]
+
+
 def _shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | None,
                      shapes: list | None) -> np.ndarray:
-    from agents.control.consensus import time_base_generator
     from agents.control.plan import plan_detours
+    from agents.control.tracking import PIN_WINDOWS
 
     shapes = obstacle_shapes(cfg) if shapes is None else shapes
     off = cfg.offsets_enu_m()
@@ -196,8 +205,8 @@ def _shifted_detours(cfg: FleetConfig, target: Vec, starts_enu_m: np.ndarray | N
     return plan_detours(q0, np.asarray(target)[None] - off, (e.a_m, e.b_m, e.c_m),
                         float(np.sqrt(1.0 + e.security**2)) + PLAN_PAIR_MARGIN, shapes,
                         cfg.control.security_distance_m + PLAN_OBSTACLE_MARGIN_M,
-                        PLAN_Z_FLOOR_M, lambda s: 1.0 - time_base_generator(s, 1.0)[0],
-                        plan_box(cfg))
+                        PLAN_Z_FLOOR_M, pinned_progress, plan_box(cfg), PIN_WINDOWS,
+                        (PLAN_PAIR_MARGIN, PLAN_OBSTACLE_MARGIN_M))
 
 
 PLAN_FENCE_MARGIN_M = 1.0  # planned detours keep this far inside runtime.geofence
@@ -225,6 +234,7 @@ def planned_obstacle_clearance(cfg: FleetConfig) -> float:
     """`control.clear_slots`: the nearest the planned paths from the config's starts come to
     an obstacle's surface (m; inf with nothing shifted)."""
     from agents.control.plan import planned_clearance
+    from agents.control.tracking import PIN_WINDOWS
 
     target = shift_and_target(cfg)[1]
     if target is None:
@@ -232,7 +242,8 @@ def planned_obstacle_clearance(cfg: FleetConfig) -> float:
     e = cfg.control.agent_ellipsoid
     return planned_clearance(cfg.starts_enu_m(), np.asarray(target)[None] - cfg.offsets_enu_m(),
                              shifted_detours(cfg, target), (e.a_m, e.b_m, e.c_m),
-                             obstacle_shapes(cfg))[1]
+                             obstacle_shapes(cfg), profile=pinned_progress,
+                             windows=PIN_WINDOWS)[1]
 
 
 def tracking_law(cfg: FleetConfig) -> TrackingLaw:

@@ -19,7 +19,7 @@ import numpy as np
 from agents.control.consensus import consensus_error
 from agents.control.controller import control_step, latch_start, stack_states
 from agents.control.freeze import freeze_safe
-from agents.control.tracking import bump
+from agents.control.tracking import detour_weights
 from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, Lifecycle
 
 if TYPE_CHECKING:
@@ -226,19 +226,20 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
             a.complete(u, float(h))
 
 
-def detour_share(t_s: float, tf_s: float) -> float:
-    """ψ(t/t_f): how much of its planned detour b an agent of the pinned law is off its
-    straight path at t (the live agents and `gcs sim` alike)."""
-    return float(bump(np.asarray(t_s / tf_s))[0])
+def detour_share(t_s: float, tf_s: float) -> np.ndarray:
+    """ψ_k(t/t_f) (K,): how much of each window's row of its planned detour b (K,3) an agent
+    of the pinned law is off its straight path at t (the live agents and `gcs sim` alike)."""
+    return detour_weights(t_s / tf_s)[0]
 
 
 def detour_at(detours: dict[int, np.ndarray] | None, agent_id: int, t_s: float,
               tf_s: float) -> np.ndarray | float:
-    """ψ(t/t_f) b of an agent's planned detour (`agents.assemble.pinned_detours`), which the
-    pinned law takes its virtual position less (`ControlParams.pin_m`); 0 without one."""
+    """Σ_k ψ_k(t/t_f) b_k of an agent's planned detour (`agents.assemble.pinned_detours`),
+    which the pinned law takes its virtual position less (`ControlParams.pin_m`); 0 without
+    one."""
     if detours is None:
         return 0.0
-    return detour_share(t_s, tf_s) * detours[agent_id]
+    return detour_share(t_s, tf_s) @ detours[agent_id]
 
 
 def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float

@@ -221,8 +221,8 @@ def simulate(
     model = make_dynamics(dynamics or cfg.simulation.dynamics)
     q0 = cfg.starts_enu_m() if starts_enu_m is None else np.asarray(starts_enu_m, np.float64)
     veh = model.init(q0)
-    # clear_slots: the pinned paths' planned detours; the controllers take every virtual
-    # position less its agent's ψ(t/t_f) b (`ControlParams.pin_m`)
+    # clear_slots: the pinned paths' planned detours (N,K,3); the controllers take every
+    # virtual position less its agent's Σ_k ψ_k(t/t_f) b_k (`ControlParams.pin_m`)
     detours = None if params.pin_m is None else shifted_detours(cfg, params.pin_m, plan_q0,
                                                                 shapes.shapes)
     offsets = cfg.offsets_enu_m()
@@ -281,7 +281,7 @@ def simulate(
         elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
             qv = pos + offsets if detours is None else \
-                pos + offsets - detour_share(t, params.tf_s) * detours
+                pos + offsets - detour_share(t, params.tf_s) @ detours
             vel = None
             if params.lookahead_s > 0.0 or params.barrier_lag_s > 0.0:  # as vehicles report
                 vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
@@ -341,8 +341,8 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     rows = np.arange(n)[:, None]
     qv_nbrs = p_seen[rows, nbr_idx] + offsets[nbr_idx]  # (N, K, 3)
     if detours is not None:  # less the planned detours, as the agents take them
-        psi = detour_share(t, params.tf_s)
-        qv_self, qv_nbrs = qv_self - psi * detours, qv_nbrs - psi * detours[nbr_idx]
+        b = detour_share(t, params.tf_s) @ detours  # (N, 3)
+        qv_self, qv_nbrs = qv_self - b, qv_nbrs - b[nbr_idx]
     nbr_age = age[rows, nbr_idx]
     ahead = params.lookahead_s
     seen_self = pos + ahead * vel

@@ -132,7 +132,7 @@ def test_detours_part_two_agents_that_would_meet_head_on_and_leave_clear_paths_s
     assert straight < 0.01
     apart = np.array([[0.0, 0.0, 2.0], [0.0, 6.0, 2.0]])
     b_apart = plan_detours(apart, apart + np.array([4.0, 0.0, 0.0]), axes, level, [], 0.7, 0.5)
-    assert np.array_equal(b_apart, np.zeros((2, 3)))
+    assert np.array_equal(b_apart, np.zeros((2, 1, 3)))  # one window
 
 
 def test_detours_go_round_a_column_in_the_way() -> None:

@@ -32,7 +32,7 @@ from agents.control.consensus import (
 from agents.control.hierarchy import hierarchical_velocity
 from agents.control.limits import VelocityLimits, sanitize
 from agents.control.tasks import Chosen
-from agents.control.tracking import TrackingLaw, bump
+from agents.control.tracking import PIN_WINDOWS, TrackingLaw, detour_weights
 from agents.control.transition import TransitionState, transition_update
 
 FloatArray = NDArray[np.float64]
@@ -68,9 +68,10 @@ class ControlParams:
     # that path's ṙ_i = ḣ_p (q_vi(0) − c*), and a pin ½ k_f (r_i − q_vi) (c* one more neighbour
     # of weight `PIN_WEIGHT`) holds the mean, which the law keeps only while every agent flies it
     # (avoidance, the limits and late periods move it). The feedback k_f (e_v − h_p e_v(0))
-    # stays; on r every feedback term is 0. With it, the planned detours ψ(t/t_f) b_i of those
-    # paths (`ControllerState.ref_b`): the callers give every virtual position less its
-    # agent's detour, and the command gets the detour's velocity ψ̇ b_i
+    # stays; on r every feedback term is 0. With it, the planned detours Σ_k ψ_k(t/t_f) b_ik
+    # of those paths (`ControllerState.pin_b`, on the windows `tracking.PIN_WINDOWS`): the
+    # callers give every virtual position less its agent's detour, and the command gets the
+    # detour's velocity Σ_k ψ̇_k b_ik
     pin_m: tuple[float, float, float] | None = None
 
     @property
@@ -93,6 +94,8 @@ class ControllerState(NamedTuple):
     ref_c: FloatArray
     ref_b: FloatArray  # the planned detour (agents.control.plan)
     ref_t0: FloatArray
+    # `ControlParams.pin_m`: each agent's planned detour (N,K,3) on `tracking.PIN_WINDOWS`
+    pin_b: FloatArray
     fade_until_s: float = -np.inf  # every fade has ended by then
     all_stepped: bool = False  # every row has run at least one period
 
@@ -110,18 +113,20 @@ class ControllerState(NamedTuple):
             ref_c=np.full((n, 3), np.nan),
             ref_b=np.zeros((n, 3)),
             ref_t0=np.full(n, np.nan),
+            pin_b=np.zeros((n, len(PIN_WINDOWS), 3)),
         )
 
 
 def latch_start(state: ControllerState, e_v0: FloatArray, qv0: FloatArray,
                 detours: FloatArray | None = None) -> ControllerState:
     """Latch e_v(0) at the common start t0 (32), the virtual positions qv0 (N,3) there (what
-    `ControlParams.pin_m` pins each agent's motion from) and its planned detours b (N,3)
+    `ControlParams.pin_m` pins each agent's motion from) and its planned detours b (N,K,3)
     (`agents.assemble.shifted_detours`; none: straight)."""
     e_v0 = np.array(e_v0, dtype=np.float64)
-    b = np.zeros_like(e_v0) if detours is None else np.array(detours, np.float64)
+    b = np.zeros_like(state.pin_b) if detours is None else \
+        np.array(detours, np.float64).reshape(state.pin_b.shape)
     return state._replace(e_v0=e_v0, ref_q0=np.array(qv0, np.float64).reshape(e_v0.shape),
-                          ref_b=b.reshape(e_v0.shape))
+                          pin_b=b)
 
 
 def latch_reference(state: ControllerState, qv0: FloatArray, c: FloatArray | None = None,
@@ -231,7 +236,7 @@ def control_step(
     new_state = ControllerState(
         state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
         state.stepped if state.all_stepped else np.ones_like(state.stepped),
-        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, fade_until, True,
+        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, state.pin_b, fade_until, True,
     )
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
     out = StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
@@ -254,9 +259,9 @@ def _pinned(params: ControlParams, state: ControllerState, t_s: float, qv_self: 
     c = np.asarray(params.pin_m)
     ref = h_p * state.ref_q0 + (1.0 - h_p) * c
     add = dh_p * (state.e_v0 + state.ref_q0 - c) + PIN_WEIGHT * params.k_f * (ref - qv_self)
-    if state.ref_b.any():
-        add = add + float(bump(np.asarray(float(t_s) / params.tf_s))[1] / params.tf_s) * \
-            state.ref_b
+    if state.pin_b.any():
+        rate = detour_weights(float(t_s) / params.tf_s)[1] / params.tf_s  # (K,) dψ_k/dt
+        add = add + np.einsum("k,nkc->nc", rate, state.pin_b)
     latched = np.isfinite(state.ref_q0).all(axis=1)
     return add if latched.all() else np.where(latched[:, None], add, 0.0)
 

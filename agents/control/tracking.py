@@ -129,6 +129,27 @@ def bump(s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]
 
 SHAPES = {"septic": septic, "bump": bump}
 
+# A planned detour is Σ_k ψ((s − a_k)/(b_k − a_k)) b_k over windows [a_k, b_k] of s = t/t_f:
+# one bump over the whole motion (law tracking), or three overlapping ones (the pinned law of
+# `control.clear_slots`), so that a path can leave a column on one side early and come back
+# late on another, which one bump (its largest excursion always at s = ½) cannot. No window's
+# peak lies on another's edge: windows [0, ½], [¼, ¾], [½, 1] stopped the detour at s = ¼, ½
+# and ¾ (every weight there at a peak or an edge), and on the live config's 30 random starts
+# formed at p50 20.9 s with command accelerations to 24 m/s²; these at 19.1 s and 7 m/s²
+ONE_WINDOW = ((0.0, 1.0),)
+PIN_WINDOWS = ((0.0, 0.6), (0.2, 0.8), (0.4, 1.0))
+
+
+def detour_weights(s: FloatArray, windows=PIN_WINDOWS) -> tuple[FloatArray, FloatArray]:
+    """(the weights ψ_k (..., K) of a detour's windows at s, their derivatives in s): each
+    is 0 with its first three derivatives outside its window, so the detour is too at both
+    ends of the motion."""
+    s = np.asarray(s, np.float64)[..., None]
+    a = np.array([w[0] for w in windows])
+    width = np.array([w[1] - w[0] for w in windows])
+    w, dw = bump((s - a) / width)[:2]
+    return w, dw / width
+
 
 def build_profile(resp: Response, duration_s: float, points: int = GRID_POINTS,
                   shape: str = "septic") -> Profile:
