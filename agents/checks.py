@@ -379,8 +379,11 @@ def shift_summary(cfg: FleetConfig) -> str | None:
         said = (f"control.clear_slots: the formation's consensus point moves by ({xyz}) m by "
                 f"t_f, so that no slot lies within R + {PLAN_OBSTACLE_MARGIN_M:g} m of an "
                 "obstacle, and each agent is held to its share of that motion")
-    from agents.assemble import planned_obstacle_clearance
+    from agents.assemble import obstacle_shapes, planned_obstacle_clearance
+    from agents.control.obstacles import ObstacleSet
 
+    starts = float(ObstacleSet(obstacle_shapes(cfg)).query(cfg.starts_enu_m())[0].min())
     return (said + f"; its planned paths keep {planned_obstacle_clearance(cfg):.2f} m from "
-            "the obstacles' surfaces (the less, the likelier the formation rests short of its "
-            "shape: docs/barrier.md)")
+            f"the obstacles' surfaces, its starts {starts:.2f} m (a path keeps R, or as much "
+            "as its start and slot allow; the less, the likelier the formation rests short of "
+            "its shape: docs/barrier.md)")

@@ -264,6 +264,8 @@ def test_gcs_check_says_how_far_the_point_moves(tmp_path) -> None:
     assert "consensus point moves by (0.10, -0.28, 0.00) m" in said, said
     near = planned_obstacle_clearance(parse(data))
     assert 0.0 < near < 10.0 and f"its planned paths keep {near:.2f} m from" in said, said
+    starts = ObstacleSet(obstacle_shapes(parse(data))).query(parse(data).starts_enu_m())[0]
+    assert f", its starts {starts.min():.2f} m" in said, said  # what a path's level is held to
     assert "slots lie inside R" not in said  # the shift clears them
 
 
