@@ -34,6 +34,7 @@ keeps the fleet safe: the avoidance task (`control.avoidance`) still runs on top
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
@@ -102,8 +103,8 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
     geofence less a margin) where given. With `hard_gap` (the pair's and the obstacles'),
     a shortfall that deep under `pair_level` and `obstacle_level` (the avoidance's own
     boundaries: the barrier does not let an agent pass there, so a plan through a gap
-    narrower than that is no plan) weighs HARD_WEIGHT times more, so the descent takes the
-    way round instead."""
+    narrower than that is no plan) weighs 1 + HARD_WEIGHT times as much, so the descent
+    takes the way round instead."""
     q0 = np.asarray(q0, np.float64)
     slots = np.asarray(slots, np.float64)
     n, nk = q0.shape[0], len(windows)
@@ -119,8 +120,10 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
     sample(_samples(profile) if hard_gap is not None else np.linspace(0.0, 1.0, SAMPLES)[1:-1])
     emat = 1.0 / np.square(np.asarray(semi_axes_m, np.float64))
     iu, ju = np.triu_indices(n, 1)
-    signs = np.zeros((iu.size, n))  # a pair's derivative goes to i as it is, to j negated
-    signs[np.arange(iu.size), iu], signs[np.arange(iu.size), ju] = 1.0, -1.0
+    # (N, P): a pair's derivative goes to i as it is, to j negated (sparse: 2 of N per pair)
+    to_agents = sp.csr_matrix((np.r_[np.ones(iu.size), -np.ones(iu.size)],
+                               (np.r_[iu, ju], np.r_[np.arange(iu.size), np.arange(iu.size)])),
+                              shape=(n, iu.size))
 
     def pair_val(d):
         return np.sqrt(np.einsum("...k,k,...k->...", d, emat, d))
@@ -157,7 +160,8 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
             if dfdv is not None:
                 f += fp
                 dv = (dfdv / v)[..., None] * (d * emat)  # ∂/∂p_i; −that for p_j
-                gp += np.einsum("spc,pn->snc", dv, signs)
+                gp += (to_agents @ dv.transpose(1, 0, 2).reshape(iu.size, -1)).reshape(
+                    n, *dv.shape[::2]).transpose(1, 0, 2)
         if obs_tgt is not None:
             signed, normal = obs.query(p.reshape(-1, 3))
             fo, dfdv = _penalty(signed.reshape(*p.shape[:2], -1), obs_tgt[None],
@@ -181,10 +185,12 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
     f0, _ = cost(np.zeros(3 * n * nk))
     if f0 == 0.0:  # nothing conflicts: the straight references
         return np.zeros((n, nk, 3))
+
     def descend(x0: FloatArray):
         return minimize(cost, x0.ravel(), jac=True, method="BFGS", options=OPTIONS)
 
     best = descend(np.zeros(3 * n * nk))
+
     def cuts(x: FloatArray, wts: FloatArray, base: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(S, N): where an agent is deeper than ROUTE_DEEP_M under a hard level (an obstacle's
         or a pair's); (N,): the agents that are so under an obstacle's."""
