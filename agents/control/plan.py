@@ -110,11 +110,16 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
     n, nk = q0.shape[0], len(windows)
     at: dict[str, FloatArray] = {}
 
-    def sample(s: FloatArray) -> None:
-        """Check the plan at the instants s: the straight paths and the windows' weights."""
+    def instants(s: FloatArray) -> dict[str, FloatArray]:
+        """At the instants s: the shares of the way, the windows' weights (S, K) and the
+        straight paths (S, N, 3)."""
         phi = septic(s)[0] if profile is None else profile(s)
-        at.update(s=s, phi=phi, wts=detour_weights(s, windows)[0],  # (S, K)
-                  base=q0[None] + (slots - q0)[None] * phi[:, None, None])  # (S, N, 3)
+        return {"s": s, "phi": phi, "wts": detour_weights(s, windows)[0],
+                "base": q0[None] + (slots - q0)[None] * phi[:, None, None]}
+
+    def sample(s: FloatArray) -> None:
+        """Check the plan at the instants s from now on."""
+        at.update(instants(s))
 
     # the tracking law's plan as before (evenly in s); with `hard_gap`, `_samples`
     sample(_samples(profile) if hard_gap is not None else np.linspace(0.0, 1.0, SAMPLES)[1:-1])
@@ -234,9 +239,8 @@ def plan_detours(q0: FloatArray, slots: FloatArray, semi_axes_m: tuple[float, fl
     # instants are checked too from then on, and the agents it cuts deep are routed round
     # (`agents.control.route`) for a second descent, the better of the two kept
     fine = np.linspace(0.0, 1.0, FINE)[1:-1]
-    phi_f = septic(fine)[0] if profile is None else profile(fine)
-    wts_f = detour_weights(fine, windows)[0]
-    base_f = q0[None] + (slots - q0)[None] * phi_f[:, None, None]
+    check = instants(fine)
+    wts_f, base_f = check["wts"], check["base"]
     grid = None
     cut, routed = cuts(best.x, wts_f, base_f)
     kept, kept_cut = best.x, int(cut.sum())  # the plan that cuts the fewest fine instants
