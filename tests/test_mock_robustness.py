@@ -322,15 +322,23 @@ def test_flooding_one_vehicle_does_not_disturb_another() -> None:
         hb_gap = max(np.diff(hb))
         gpi_hz = (len(gpi) - 1) / (gpi[-1] - gpi[0])
         gpi_gap = max(np.diff(gpi))
+        # the mock's own stamps: how it sent, without this process's scheduling on a busy host
+        # (CI once saw one 578 ms gap at receipt, 50.0 Hz on average)
+        sent_gaps = np.diff([m.time_boot_ms / 1e3 for ts, m in e1.history["GLOBAL_POSITION_INT"]
+                             if a <= ts <= b])
         print(f"\nisolation: flood of {sent} datagrams to vehicle 0 in {flood_s:.0f} s "
               f"({sent / flood_s:.0f}/s, kernel dropped {drops}), mock CPU {cpu:.0f} %; "
               f"vehicle 1 over {span:.1f} s: {len(hb)} heartbeats (max gap {hb_gap:.2f} s), "
-              f"GLOBAL_POSITION_INT {gpi_hz:.1f} Hz (max gap {gpi_gap * 1e3:.0f} ms), "
+              f"GLOBAL_POSITION_INT {gpi_hz:.1f} Hz (max gap {gpi_gap * 1e3:.0f} ms at receipt; "
+              f"as sent: p99 {np.percentile(sent_gaps, 99) * 1e3:.0f} ms, "
+              f"max {sent_gaps.max() * 1e3:.0f} ms), "
               f"took off in {t_up:.1f} s, flew {moved[0]:.2f} m north in {dt:.1f} s at 1 m/s")
         assert proc.poll() is None
         assert sent > 0.8 * rate * flood_s
         assert abs(len(hb) - span) <= 1.5 and hb_gap < 1.5, hb
-        assert 45.0 < gpi_hz < 55.0 and gpi_gap < 0.25
+        assert 45.0 < gpi_hz < 55.0
+        # starved by the flood, every gap would grow; one stall of the host is not starvation
+        assert np.percentile(sent_gaps, 99) < 0.06 and sent_gaps.max() < 1.0, sent_gaps
         assert t_up < 8.0, "the takeoff was slowed down"
         assert 1.5 < moved[0] < 3.3 and abs(moved[1]) < 0.3, moved
         # vehicle 0 itself survived it
