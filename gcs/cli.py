@@ -101,6 +101,9 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--agent-processes", type=int, default=1, metavar="K",
                     help="agent hosts to run the agents in (default 1: one process for the "
                     "fleet, the cheapest; the fleet's size: one process per drone)")
+    la.add_argument("--random-start", type=int, metavar="S",
+                    help="fly random start S of simulation.start_box (and its random graph, "
+                    "if the config draws them): the start `gcs sim CONFIG --random-start S` flies")
     _viewer_args(la)
     la.add_argument("--no-dashboard", action="store_true",
                     help="no Rerun dashboard and no DIR/run.rrd")
@@ -235,15 +238,30 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     from agents.checks import shift_summary, tracking_refusal
     from gcs.launch import launch
     from gcs.reach import reach_findings, too_late
+    from gcs.starts import takeoff_refusal
     from gcs.supervise import formation_wait_s
     from gcs.view import LiveView
 
     out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if args.random_start is not None:
+        import yaml
+
+        from gcs.starts import random_start_config
+
+        try:
+            cfg = random_start_config(cfg, yaml.safe_load(args.config.read_text()),
+                                      args.random_start, str(args.config))[0]
+        except (ValueError, RuntimeError, ConfigError) as exc:
+            console.print(f"[bold red]cannot draw random start {args.random_start}[/]: {exc}; "
+                          "nothing was started", highlight=False)
+            return EXIT_USAGE
+        console.print(f"random start {args.random_start}: the start `gcs sim {args.config} "
+                      f"--random-start {args.random_start}` flies", highlight=False)
     found = reach_findings(cfg, sim=False, fixes=False)
     for n in feasibility_report(cfg) + [text for text, _, _ in found]:
         log.warning(n)
     limit = formation_wait_s(cfg, args.duration)  # the launcher's own wait for the formation
-    why = tracking_refusal(cfg)
+    why = tracking_refusal(cfg) or takeoff_refusal(cfg)
     if why:
         console.print(f"[bold red]refused[/]: {why}; nothing was started", highlight=False)
         return EXIT_USAGE
@@ -263,7 +281,8 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         console.print("[red]--agent-processes must be at least 1[/]")
         return 2
     kw = {"duration_s": args.duration, "no_land": args.no_land, "dashboard": dash,
-          "link": args.link, "agent_processes": args.agent_processes}
+          "link": args.link, "agent_processes": args.agent_processes,
+          "random_start": args.random_start}
     if args.headless:
         code = launch(args.config, out, **kw)
     else:
@@ -328,6 +347,7 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
 def _check(cfg: FleetConfig, console: Console) -> int:
     from agents.checks import shift_summary, tracking_summary
     from gcs.reach import late_grace_s, reach_findings, too_late
+    from gcs.starts import takeoff_refusal
 
     found = reach_findings(cfg)
     tf = cfg.control.predefined.tf_s
@@ -341,6 +361,8 @@ def _check(cfg: FleetConfig, console: Console) -> int:
         line, why = tracking_summary(cfg)
         console.print(line, highlight=False)
         refused += [why] if why else []
+    why = takeoff_refusal(cfg)  # `gcs launch` refuses it: the mock's vehicles would touch
+    refused += [why] if why else []
     notes = feasibility_report(cfg) + [text for text, _, _ in found if text not in refused]
     if refused:
         console.print(f"[bold red]refused[/]: fleet {cfg.fleet.name!r} cannot be flown as "

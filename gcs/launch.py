@@ -37,6 +37,7 @@ from gcs import state
 from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.metrics import run_metrics
 from gcs.portclaim import PortClaims
+from gcs.starts import random_start_config
 from gcs.supervise import (
     LAND_WAIT_S,
     MissionFailed,
@@ -219,14 +220,18 @@ def launch(config: Path, out: Path, **kw) -> int:
 def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = True,
             duration_s: float | None = None, no_land: bool = False, view=None,
             dashboard: dict | None = None, link: str | None = None,
-            agent_processes: int = 1) -> int:
+            agent_processes: int = 1, random_start: int | None = None) -> int:
     """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status.
 
     `dashboard`: start `gcs dashboard` beside the fleet, recording DIR/run.rrd, with these
     options (`web`, `viewer`, `web_port`, `grpc_port`); None: no dashboard. `link` overrides
     the config's `vehicles.link`. `agent_processes`: how many agent hosts run the agents
-    (1: one process for the whole fleet, the cheapest; the fleet's size: one per drone)."""
+    (1: one process for the whole fleet, the cheapest; the fleet's size: one per drone).
+    `random_start`: fly that random start of the config's start box (`gcs.starts`)."""
     cfg = load(config)
+    data = yaml.safe_load(Path(config).read_text())
+    if random_start is not None:
+        cfg, data = random_start_config(cfg, data, random_start, str(config))
     out.mkdir(parents=True, exist_ok=True)
     # a run directory used again: nothing of the last run may pass for this one's
     for old in ("metrics.json", "trajectory.npz", "result.txt",
@@ -234,7 +239,6 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         (out / old).unlink(missing_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     (out / "tlogs").mkdir(exist_ok=True)
-    data = yaml.safe_load(Path(config).read_text())
     if link is not None:
         data.setdefault("vehicles", {})["link"] = link
     ids, n = cfg.ids, len(cfg.ids)
@@ -419,6 +423,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                 "t0_unix_s": t0, "offboard_losses": lost,
                                 "agent_processes": len(groups),
                                 "missed_deadlines": _missed_deadlines(ground, ids)})
+                if random_start is not None:
+                    metrics["random_start_seed"] = random_start  # as `gcs sim` records it
                 (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
                                                              allow_nan=False) + "\n")
             if flight is not None:  # the flight that metrics.json judges, for `gcs report DIR`

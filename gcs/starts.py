@@ -1,12 +1,17 @@
-"""Random starts and random graphs for `gcs sim`'s studies (re-exported by gcs.sim)."""
+"""Random starts and random graphs for `gcs sim`'s studies (re-exported by gcs.sim), the
+same starts for `gcs launch --random-start`, and whether the mock's vehicles can take off for
+a config's starts."""
 
 from __future__ import annotations
+
+import copy
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.assemble import control_params, obstacle_shapes
-from agents.config import FleetConfig
+from agents.config import FleetConfig, parse
 
 FloatArray = NDArray[np.float64]
 
@@ -69,3 +74,38 @@ def random_starts(cfg: FleetConfig, seed: int, max_draws: int = 10_000) -> Float
             continue
         return q
     raise RuntimeError(f"no collision-free start found in {max_draws} draws; enlarge start_box")
+
+
+def random_start_config(cfg: FleetConfig, data: dict[str, Any], seed: int, source: str
+                        ) -> tuple[FleetConfig, dict[str, Any]]:
+    """The fleet file `data` (of `cfg`) with the starts and graph of random start `seed`,
+    those `gcs sim --random-start seed` flies, validated as a file is; and that file's data."""
+    starts = random_starts(cfg, seed)
+    data = copy.deepcopy(data)
+    by_id = {a.id: k for k, a in enumerate(cfg.agents)}
+    for a in data["agents"]:
+        a["start_enu_m"] = [float(x) for x in starts[by_id[a["id"]]]]
+    if cfg.simulation.random_graph_edges is not None:
+        data["graph"]["edges"] = [[a, b, w] for a, b, w in random_graph(cfg, seed).graph.edges]
+    return parse(data, f"{source} (random start {seed})"), data
+
+
+def takeoff_refusal(cfg: FleetConfig) -> str | None:
+    """Why the mock's vehicles cannot take off for these starts, or None. The mock stands
+    each vehicle on the ground below its agent's start, and an agent climbs straight up to
+    its start's height (`agents.runtime`'s take-off, not avoided): two starts closer across
+    than their bodies put two vehicles in contact on the ground and in the climb, however far
+    apart in height the starts are."""
+    if cfg.vehicles.backend != "mock":
+        return None  # PX4 SITL's and real vehicles' homes are where they stand
+    starts, ids = cfg.starts_enu_m(), cfg.ids
+    radii = np.array([a.body_radius_m for a in cfg.agents])
+    across = np.linalg.norm(starts[:, None, :2] - starts[None, :, :2], axis=2)
+    touch = np.triu(across < radii[:, None] + radii[None, :], 1)
+    if not touch.any():
+        return None
+    pairs = ", ".join(f"{ids[i]} and {ids[j]} ({across[i, j]:.2f} m)"
+                      for i, j in zip(*np.nonzero(touch), strict=True))
+    return (f"agents {pairs}: starts closer across than their bodies; the mock stands each "
+            f"vehicle below its start and it climbs straight up, so those vehicles touch on the "
+            f"ground and in the climb (move them apart across by the sum of their body radii)")

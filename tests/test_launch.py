@@ -18,7 +18,6 @@ import pytest
 import yaml
 from conftest import CONFIGS, ROOT
 
-from agents.checks import blocked_slots
 from agents.config import load
 
 pytestmark = pytest.mark.slow
@@ -430,48 +429,3 @@ def test_an_agent_fault_stops_the_mission_within_2_s_and_lands_every_vehicle(tmp
     for i in (1, 3):
         assert f"agent {i}: LANDING -> LANDED" in log
     assert _children_gone(_descendants_of_run(out))
-
-
-def test_the_barrier_scheme_flies_the_seeds_scenario_live_without_contact(tmp_path) -> None:
-    """`control.avoidance: barrier` (issue 13) in the live agents, with the lag margin of the
-    config's `lookahead_s` (0.3 s): the seed's scenario (paper_predefined_live.yaml) on the
-    mock, judged from the vehicles' own tlogs: no two bodies and no body and column ever touch,
-    no vehicle leaves OFFBOARD. Around the consensus point of the starts, agent 2's slot lies
-    0.40 m from o2's surface and those of agents 3, 6 and 7 0.97–0.98 m: inside R, which the
-    barrier holds strictly. With `clear_slots` the point moves 2.5 m off them and each agent
-    is pinned to its planned path there (docs/barrier.md, "Clearing the slots"). Should the
-    formation still come to rest short of its shape with slots inside R, the launch ends
-    with "no formation", which is accepted here only as that documented rest. What is held is
-    safety, and a flight that either forms or rests on blocked slots."""
-    data = yaml.safe_load((CONFIGS / "paper_predefined_live.yaml").read_text())
-    data["control"]["avoidance"] = "barrier"
-    data["control"]["security_distance_m"] = 0.95
-    data["control"]["clear_slots"] = True  # the formation's point moved off o2, and held
-    config = tmp_path / "barrier_live.yaml"
-    config.write_text(yaml.safe_dump(data, sort_keys=False))
-    out = tmp_path / "run"
-    p = _launch(config, out, "--no-dashboard", timeout=300)
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["collisions"] == [] and m["offboard_losses"] == [], m
-    cfg = load(config)
-    if p.returncode != 0:  # only the documented rest: short of the shape, with blocked slots
-        assert "no formation within" in (out / "result.txt").read_text(), p.stderr[-3000:]
-        assert m["formation_error_final_m"] < 0.5, m["formation_error_final_m"]
-        tr = np.load(out / "trajectory.npz")
-        assert blocked_slots(cfg, tr["q"][-1] + tr["offsets"]), tr["q"][-1]
-    else:
-        assert m["convergence_time_s"] is not None
-    assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()  # what flew
-    assert "consensus point moves by (0.25, -2.50, 0.00) m" in p.stdout + p.stderr
-    body = np.array([a.body_radius_m for a in cfg.agents])
-    tracks = _tlog_tracks(out, 7)
-    n = min(len(tr) for tr in tracks)
-    q = np.stack([tr[:n] for tr in tracks], axis=1)  # (T, 7, 3) as the vehicles reported
-    gaps = np.linalg.norm(q[:, :, None] - q[:, None], axis=3) + np.eye(7) * 1e9
-    assert (gaps > body[:, None] + body[None, :]).all(), gaps.min()  # bodies never touch
-    cols = np.array([o.center_xy_m for o in cfg.obstacles])
-    radii = np.array([o.radius_m for o in cfg.obstacles])
-    to_col = np.linalg.norm(q[:, :, None, :2] - cols[None, None], axis=3) - radii
-    # the barrier holds R = 0.95 m off each column's surface in the agents' estimate; PX4's
-    # lag may carry a vehicle a little past it (0.80 m at R = 1.0 measured, live): half of R
-    assert to_col.min() > 0.5 * cfg.control.security_distance_m, to_col.min()

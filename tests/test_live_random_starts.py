@@ -1,0 +1,110 @@
+"""Issue 13 on the live stack: the seed's scenario and random starts flown by `gcs launch` (real
+mock, agent processes, Zenoh, UDP), judged from the vehicles' own tlogs."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from conftest import CONFIGS
+from test_launch import _start_launch, _tlog_tracks
+
+from agents.config import load
+from gcs.starts import random_start_config, takeoff_refusal
+
+pytestmark = pytest.mark.slow
+
+CONFIG = CONFIGS / "paper_predefined_live.yaml"
+STARTS = 10  # random starts flown, the first that the mock can take off for
+AT_ONCE = 3  # launches flying side by side (each with its own ports and bus namespace)
+
+
+def _flyable_starts(count: int) -> list[int]:
+    """The first `count` random starts whose vehicles the mock can stand apart (the others
+    `gcs launch --random-start` refuses: `test_a_start_whose_vehicles_touch_is_refused`)."""
+    cfg, data = load(CONFIG), yaml.safe_load(CONFIG.read_text())
+    seeds, s = [], 0
+    while len(seeds) < count:
+        if takeoff_refusal(random_start_config(cfg, data, s, str(CONFIG))[0]) is None:
+            seeds.append(s)
+        s += 1
+    return seeds
+
+
+def _judge(out: Path) -> str:
+    """One flight's safety from its tlogs, the whole flight (take-off and landing too): no
+    two bodies and no body and column ever touch; a line of what it measured."""
+    cfg = load(out / "config.yaml")
+    n = len(cfg.agents)
+    body = np.array([a.body_radius_m for a in cfg.agents])
+    tracks = _tlog_tracks(out, n)
+    k = min(len(tr) for tr in tracks)
+    q = np.stack([tr[:k] for tr in tracks], axis=1)  # (T, N, 3) as the vehicles reported
+    gaps = np.linalg.norm(q[:, :, None] - q[:, None], axis=3) - body[:, None] - body[None, :]
+    gaps += np.eye(n) * 1e9
+    cols = np.array([o.center_xy_m for o in cfg.obstacles])
+    radii = np.array([o.radius_m for o in cfg.obstacles])
+    to_col = np.linalg.norm(q[:, :, None, :2] - cols[None, None], axis=3) - radii - body[:, None]
+    assert gaps.min() > 0.0, (out.name, gaps.min())  # bodies never touch
+    assert to_col.min() > 0.0, (out.name, to_col.min())  # nor a column
+    # the barrier holds R off each column's surface in the agents' estimate; PX4's lag may
+    # carry a vehicle a little past it (0.80 m at R = 1.0 measured live): half of R at least
+    surface = to_col + body[:, None]
+    assert surface.min() > 0.5 * cfg.control.security_distance_m, (out.name, surface.min())
+    return f"bodies {gaps.min():.2f} m apart at the closest, {surface.min():.2f} m off a column"
+
+
+@pytest.mark.xdist_group("heavy")  # three fleets at once load the machine on purpose
+def test_the_seeds_scenario_and_10_random_starts_fly_live_without_contact(tmp_path) -> None:
+    """The README's main config as shipped (the barriers, `clear_slots`) and 10 random starts
+    of its start box, `gcs launch CONFIG --random-start S` (the start `gcs sim CONFIG
+    --random-start S` flies: 200 of 200 stressed starts form in the simulator, 0 contacts),
+    three launches at a time: each forms and lands (exit 0), no vehicle leaves OFFBOARD, and
+    its tlogs show no contact from the take-off to the landing."""
+    runs = [("seed", ())] + [(f"start-{s}", ("--random-start", str(s)))
+                             for s in _flyable_starts(STARTS)]
+    flying: list[tuple[str, float, object]] = []
+    lines = []
+    while runs or flying:
+        while runs and len(flying) < AT_ONCE:
+            name, extra = runs.pop(0)
+            flying.append((name, time.monotonic(),
+                           _start_launch(CONFIG, tmp_path / name, "--no-dashboard", *extra)))
+            time.sleep(1.0)
+        for name, t_start, p in list(flying):
+            if p.poll() is None:
+                continue
+            flying.remove((name, t_start, p))
+            said, err = p.communicate()
+            out = tmp_path / name
+            assert p.returncode == 0, (name, (out / "result.txt").read_text(), err[-3000:])
+            m = json.loads((out / "metrics.json").read_text())
+            assert m["collisions"] == [] and m["offboard_losses"] == [], (name, m)
+            assert m["convergence_time_s"] is not None, (name, m)
+            if name != "seed":
+                assert m["random_start_seed"] == int(name.split("-")[1])
+            # what flew: the barriers, and the formation's point planned by clear_slots
+            assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()
+            assert "control.clear_slots: " in said + err, name
+            lines.append(f"{name}: formed at {m['convergence_time_s']:.1f} s, {_judge(out)}, "
+                         f"flight {time.monotonic() - t_start:.0f} s")
+        time.sleep(0.5)
+    print("\n" + "\n".join(lines))
+
+
+def test_a_start_whose_vehicles_touch_is_refused(tmp_path) -> None:
+    """Random start 5 of the main config puts agents 1 and 6 0.30 m apart across: the mock
+    would stand their vehicles in contact. `gcs launch` refuses it and starts nothing."""
+    from test_launch import _launch
+
+    out = tmp_path / "run"
+    p = _launch(CONFIG, out, "--random-start", "5", timeout=60)
+    assert p.returncode == 2, p.stderr[-2000:]
+    said = " ".join((p.stdout + p.stderr).split())
+    assert "refused: agents 1 and 6 (0.30 m): starts closer across than their bodies" in said
+    assert "nothing was started" in said
+    assert not (out / "tlogs").exists()
