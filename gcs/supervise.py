@@ -16,7 +16,7 @@ import numpy as np
 from gcs.ground import Ground
 
 if TYPE_CHECKING:
-    from gcs.launch import Fleet
+    from gcs.procs import Fleet
     from gcs.tlog import TlogRecorder
 
 log = logging.getLogger("gcs.launch")
