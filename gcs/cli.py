@@ -84,6 +84,8 @@ def _parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("check", help="validate a config and report what will not work")
     c.add_argument("config", type=Path)
+    c.add_argument("--random-start", type=int, metavar="S",
+                   help="check random start S (what `gcs launch --random-start S` would fly)")
 
     la = sub.add_parser("launch", help="fly a fleet from its config: vehicles, agents, mission")
     la.add_argument("config", type=Path)
@@ -217,8 +219,19 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
         return EXIT_USAGE
+    if args.command in ("check", "launch") and args.random_start is not None:
+        from gcs.starts import random_start_of_file
+
+        try:
+            cfg = random_start_of_file(cfg, args.config, args.random_start)
+        except ValueError as exc:
+            console.print(f"[bold red]cannot fly random start {args.random_start}[/]: {exc}; "
+                          "nothing was started", highlight=False)
+            return EXIT_USAGE
+        console.print(f"random start {args.random_start}: the start `gcs sim {args.config} "
+                      f"--random-start {args.random_start}` flies", highlight=False)
     if args.command == "check":
-        return _check(cfg, console)
+        return _check(cfg, console, args.random_start)
     if args.command == "sim":
         from gcs.simcmd import run_sim
 
@@ -243,25 +256,11 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     from gcs.view import LiveView
 
     out = args.out or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if args.random_start is not None:
-        import yaml
-
-        from gcs.starts import random_start_config
-
-        try:
-            cfg = random_start_config(cfg, yaml.safe_load(args.config.read_text()),
-                                      args.random_start, str(args.config))[0]
-        except (ValueError, RuntimeError, ConfigError) as exc:
-            console.print(f"[bold red]cannot draw random start {args.random_start}[/]: {exc}; "
-                          "nothing was started", highlight=False)
-            return EXIT_USAGE
-        console.print(f"random start {args.random_start}: the start `gcs sim {args.config} "
-                      f"--random-start {args.random_start}` flies", highlight=False)
     found = reach_findings(cfg, sim=False, fixes=False)
     for n in feasibility_report(cfg) + [text for text, _, _ in found]:
         log.warning(n)
     limit = formation_wait_s(cfg, args.duration)  # the launcher's own wait for the formation
-    why = tracking_refusal(cfg) or takeoff_refusal(cfg)
+    why = tracking_refusal(cfg) or takeoff_refusal(cfg, args.random_start)
     if why:
         console.print(f"[bold red]refused[/]: {why}; nothing was started", highlight=False)
         return EXIT_USAGE
@@ -344,7 +343,7 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
     return EXIT_OK
 
 
-def _check(cfg: FleetConfig, console: Console) -> int:
+def _check(cfg: FleetConfig, console: Console, random_start: int | None = None) -> int:
     from agents.checks import shift_summary, tracking_summary
     from gcs.reach import late_grace_s, reach_findings, too_late
     from gcs.starts import takeoff_refusal
@@ -361,8 +360,8 @@ def _check(cfg: FleetConfig, console: Console) -> int:
         line, why = tracking_summary(cfg)
         console.print(line, highlight=False)
         refused += [why] if why else []
-    why = takeoff_refusal(cfg)  # `gcs launch` refuses it: the mock's vehicles would touch
-    refused += [why] if why else []
+    why = takeoff_refusal(cfg, random_start)  # `gcs launch` refuses it (`gcs sim` flies it)
+    refused += [f"gcs launch: {why}"] if why else []
     notes = feasibility_report(cfg) + [text for text, _, _ in found if text not in refused]
     if refused:
         console.print(f"[bold red]refused[/]: fleet {cfg.fleet.name!r} cannot be flown as "

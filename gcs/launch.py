@@ -29,7 +29,7 @@ import yaml
 import zenoh
 
 from agents.assemble import obstacle_shapes
-from agents.config import FleetConfig, load
+from agents.config import ConfigError, FleetConfig, load
 from gcs import state
 from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.metrics import run_metrics
@@ -169,7 +169,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     cfg = load(config)
     data = yaml.safe_load(Path(config).read_text())
     if random_start is not None:
-        cfg, data = random_start_config(cfg, data, random_start, str(config))
+        try:
+            cfg, data = random_start_config(cfg, data, random_start, str(config))
+        except (ValueError, RuntimeError, ConfigError) as exc:
+            raise MissionFailed(f"random start {random_start}: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
     # a run directory used again: nothing of the last run may pass for this one's
     for old in ("metrics.json", "trajectory.npz", "result.txt",

@@ -29,6 +29,15 @@ def px4_sitl_command(args: argparse.Namespace, console: Console) -> int:
         except ConfigError as exc:
             console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
             return EXIT_USAGE
+    if cfg is not None:
+        from gcs.starts import touching_columns
+
+        pairs = touching_columns(cfg)  # the homes go below the starts
+        if pairs:
+            console.print(f"[bold red]refused[/]: agents {pairs}: starts closer across than "
+                          "their bodies; their instances' homes (below the starts) would "
+                          "touch; nothing was started", highlight=False)
+            return EXIT_USAGE
     count = args.count or (len(cfg.agents) if cfg else None)
     if not count or count < 1:
         console.print("[red]how many instances? `gcs px4-sitl start N` or --config FLEET[/]")

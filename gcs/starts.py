@@ -5,13 +5,15 @@ a config's starts."""
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
 from agents.assemble import control_params, obstacle_shapes
-from agents.config import FleetConfig, parse
+from agents.config import ConfigError, FleetConfig, parse
 
 FloatArray = NDArray[np.float64]
 
@@ -90,22 +92,48 @@ def random_start_config(cfg: FleetConfig, data: dict[str, Any], seed: int, sourc
     return parse(data, f"{source} (random start {seed})"), data
 
 
-def takeoff_refusal(cfg: FleetConfig) -> str | None:
-    """Why the mock's vehicles cannot take off for these starts, or None. The mock stands
-    each vehicle on the ground below its agent's start, and an agent climbs straight up to
-    its start's height (`agents.runtime`'s take-off, not avoided): two starts closer across
-    than their bodies put two vehicles in contact on the ground and in the climb, however far
-    apart in height the starts are."""
+def random_start_of_file(cfg: FleetConfig, path: str | Path, seed: int) -> FleetConfig:
+    """The config of file `path` (`cfg`) with random start `seed` for `gcs launch|check
+    --random-start`; ValueError says why it cannot be had: no start box, no start found, or
+    vehicles a launch cannot put there (PX4 SITL stands under the file's own starts, real
+    vehicles where they were put, and the flight to a start is not avoided)."""
     if cfg.vehicles.backend != "mock":
-        return None  # PX4 SITL's and real vehicles' homes are where they stand
-    starts, ids = cfg.starts_enu_m(), cfg.ids
+        raise ValueError(f"--random-start flies the mock only (its vehicles stand below the "
+                         f"drawn starts); vehicles.backend is {cfg.vehicles.backend!r}")
+    try:
+        return random_start_config(cfg, yaml.safe_load(Path(path).read_text()), seed,
+                                   str(path))[0]
+    except (RuntimeError, ConfigError) as exc:
+        raise ValueError(str(exc)) from None
+
+
+def touching_columns(cfg: FleetConfig) -> str | None:
+    """The pairs of agents whose starts are closer across than the sum of their bodies, as
+    "1 and 6 (0.30 m)", or None. Vehicles that stand below their starts (the mock always;
+    PX4 SITL started with `gcs px4-sitl start --config`) and climb straight up to them (the
+    first leg of `agents.runtime`'s take-off, not avoided) are then in contact on the ground
+    and in the climb, however far apart in height the starts are."""
+    starts = cfg.starts_enu_m()
     radii = np.array([a.body_radius_m for a in cfg.agents])
     across = np.linalg.norm(starts[:, None, :2] - starts[None, :, :2], axis=2)
     touch = np.triu(across < radii[:, None] + radii[None, :], 1)
     if not touch.any():
         return None
-    pairs = ", ".join(f"{ids[i]} and {ids[j]} ({across[i, j]:.2f} m)"
-                      for i, j in zip(*np.nonzero(touch), strict=True))
-    return (f"agents {pairs}: starts closer across than their bodies; the mock stands each "
-            f"vehicle below its start and it climbs straight up, so those vehicles touch on the "
-            f"ground and in the climb (move them apart across by the sum of their body radii)")
+    ids = cfg.ids
+    return ", ".join(f"{ids[i]} and {ids[j]} ({across[i, j]:.2f} m)"
+                     for i, j in zip(*np.nonzero(touch), strict=True))
+
+
+def takeoff_refusal(cfg: FleetConfig, random_start: int | None = None) -> str | None:
+    """Why `gcs launch` cannot fly these starts on vehicles that stand below them, or None
+    (`touching_columns`; real vehicles, `mavlink`, stand where they were put)."""
+    if cfg.vehicles.backend == "mavlink":
+        return None
+    pairs = touching_columns(cfg)
+    if pairs is None:
+        return None
+    fix = (f"draw another --random-start than {random_start}" if random_start is not None
+           else "put them at least the sum of their body radii apart across")
+    return (f"agents {pairs}: starts closer across than their bodies; the vehicles stand "
+            f"below their starts (the mock; PX4 SITL from `gcs px4-sitl start --config`) and "
+            f"climb straight up, so they would touch on the ground and in the climb ({fix})")

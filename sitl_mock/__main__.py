@@ -73,6 +73,12 @@ def main(argv: list[str] | None = None) -> int:
         d = cfg.fleet.datum
         datum = (d.lat_deg, d.lon_deg, d.alt_m)
         spawns = cfg.starts_enu_m()
+        from gcs.starts import touching_columns
+
+        pairs = touching_columns(cfg)
+        if pairs:  # `gcs launch` refuses these starts; standing alone, the mock says so
+            print(f"sitl-mock: warning: agents {pairs}: starts closer across than their "
+                  "bodies: their vehicles stand in contact below them", file=sys.stderr)
         own_ports = own_ports or cfg.vehicles.backend == "mock"  # VehiclesConfig.agent_port
     if args.home:
         try:

@@ -372,21 +372,24 @@ def test_stale_beacons_cap_the_live_agents_commands() -> None:
     # 12 s into the 20 s formation: the law asks more than the cap allows
     agents = _fleet(np.array([a.start_enu_m for a in CFG.agents]), time.time() - 12.0)
     bus = agents[0].bus
+    seen = np.zeros(len(agents))
     for _ in range(2):
         now = time.monotonic()
         bus.latest_ = {aid: (b, now - 0.4) for aid, (b, _) in bus.latest_.items()}
-        seen = []
-        for a in agents:
+        for k, a in enumerate(agents):
             a.begin_step()
             # the age each agent read: 0.4 s, and the time this process took to get there
-            # (tens of ms on a loaded machine)
-            seen.append(float(a.pending.other_ages[np.isfinite(a.pending.other_ages)].max()))
+            # (tens of ms on a loaded machine); the guard holds the larger of the two passes
+            ages = a.pending.other_ages
+            seen[k] = max(seen[k], float(ages[np.isfinite(ages)].max()))
         solve_formation(agents)
-    assert max(seen) > 0.4 - 1e-9
     speeds = [float(np.linalg.norm(a.link.sent[-1])) for a in agents]
     for a, v, age in zip(agents, speeds, seen, strict=True):
-        want = avoidance_margin(CFG) / (2 * (age - NOMINAL_DATA_AGE_S))
-        assert a.speed_cap == pytest.approx(want, rel=0.05)
+        assert a.age_held == pytest.approx(age - NOMINAL_DATA_AGE_S, abs=0.02)
+        want = avoidance_margin(CFG) / (2 * a.age_held)
+        assert want == pytest.approx(avoidance_margin(CFG) / (2 * (0.4 - NOMINAL_DATA_AGE_S)),
+                                     rel=0.25)  # 0.4 s old, give or take this process's delays
+        assert a.speed_cap == pytest.approx(want, rel=1e-9)
         assert v <= a.speed_cap + 1e-9
         assert a.status(a.link.telemetry, time.monotonic())["speed_cap_m_s"] == \
             pytest.approx(a.speed_cap, abs=1e-3)

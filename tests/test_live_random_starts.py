@@ -4,14 +4,16 @@ mock, agent processes, Zenoh, UDP), judged from the vehicles' own tlogs."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-from conftest import CONFIGS
-from test_launch import _start_launch, _tlog_tracks
+from conftest import CONFIGS, ROOT
+from test_launch import _tlog_tracks
 
 from agents.config import load
 from gcs.starts import random_start_config, takeoff_refusal
@@ -25,7 +27,7 @@ AT_ONCE = 3  # launches flying side by side (each with its own ports and bus nam
 
 def _flyable_starts(count: int) -> list[int]:
     """The first `count` random starts whose vehicles the mock can stand apart (the others
-    `gcs launch --random-start` refuses: `test_a_start_whose_vehicles_touch_is_refused`)."""
+    `gcs launch --random-start` refuses: tests/test_starts.py)."""
     cfg, data = load(CONFIG), yaml.safe_load(CONFIG.read_text())
     seeds, s = [], 0
     while len(seeds) < count:
@@ -67,44 +69,46 @@ def test_the_seeds_scenario_and_10_random_starts_fly_live_without_contact(tmp_pa
     its tlogs show no contact from the take-off to the landing."""
     runs = [("seed", ())] + [(f"start-{s}", ("--random-start", str(s)))
                              for s in _flyable_starts(STARTS)]
-    flying: list[tuple[str, float, object]] = []
+    flying: list[tuple[str, float, subprocess.Popen]] = []
     lines = []
-    while runs or flying:
-        while runs and len(flying) < AT_ONCE:
-            name, extra = runs.pop(0)
-            flying.append((name, time.monotonic(),
-                           _start_launch(CONFIG, tmp_path / name, "--no-dashboard", *extra)))
-            time.sleep(1.0)
-        for name, t_start, p in list(flying):
-            if p.poll() is None:
-                continue
-            flying.remove((name, t_start, p))
-            said, err = p.communicate()
-            out = tmp_path / name
-            assert p.returncode == 0, (name, (out / "result.txt").read_text(), err[-3000:])
-            m = json.loads((out / "metrics.json").read_text())
-            assert m["collisions"] == [] and m["offboard_losses"] == [], (name, m)
-            assert m["convergence_time_s"] is not None, (name, m)
-            if name != "seed":
-                assert m["random_start_seed"] == int(name.split("-")[1])
-            # what flew: the barriers, and the formation's point planned by clear_slots
-            assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()
-            assert "control.clear_slots: " in said + err, name
-            lines.append(f"{name}: formed at {m['convergence_time_s']:.1f} s, {_judge(out)}, "
-                         f"flight {time.monotonic() - t_start:.0f} s")
-        time.sleep(0.5)
+    try:
+        while runs or flying:
+            while runs and len(flying) < AT_ONCE:
+                name, extra = runs.pop(0)
+                with open(tmp_path / f"{name}.out", "w") as said:  # not a pipe: never fills
+                    p = subprocess.Popen([sys.executable, "-m", "gcs.cli", "launch", str(CONFIG),
+                                          "--headless", "--no-figures", "--no-dashboard",
+                                          "--out", str(tmp_path / name), *extra],
+                                         stdout=said, stderr=subprocess.STDOUT, cwd=ROOT)
+                flying.append((name, time.monotonic(), p))
+                time.sleep(1.0)
+            for name, t_start, p in list(flying):
+                if p.poll() is None:
+                    # the launcher's own wait is 2 t_f + 10 s of formation, then the landing
+                    assert time.monotonic() - t_start < 240, f"{name} still flying after 240 s"
+                    continue
+                flying.remove((name, t_start, p))
+                lines.append(_check_flight(tmp_path, name, p.returncode, t_start))
+            time.sleep(0.5)
+    finally:
+        for _, _, p in flying:
+            p.kill()
+            p.wait()
     print("\n" + "\n".join(lines))
 
 
-def test_a_start_whose_vehicles_touch_is_refused(tmp_path) -> None:
-    """Random start 5 of the main config puts agents 1 and 6 0.30 m apart across: the mock
-    would stand their vehicles in contact. `gcs launch` refuses it and starts nothing."""
-    from test_launch import _launch
-
-    out = tmp_path / "run"
-    p = _launch(CONFIG, out, "--random-start", "5", timeout=60)
-    assert p.returncode == 2, p.stderr[-2000:]
-    said = " ".join((p.stdout + p.stderr).split())
-    assert "refused: agents 1 and 6 (0.30 m): starts closer across than their bodies" in said
-    assert "nothing was started" in said
-    assert not (out / "tlogs").exists()
+def _check_flight(tmp_path: Path, name: str, code: int, t_start: float) -> str:
+    """One finished launch: its exit, metrics and tlogs; a line of what it measured."""
+    out = tmp_path / name
+    said = (tmp_path / f"{name}.out").read_text()
+    assert code == 0, (name, said[-3000:])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == [] and m["offboard_losses"] == [], (name, m)
+    assert m["convergence_time_s"] is not None, (name, m)
+    if name != "seed":
+        assert m["random_start_seed"] == int(name.split("-")[1])
+    # what flew: the barriers, and the formation's point planned by clear_slots
+    assert "avoidance barrier" in (out / "logs" / "agents-1.log").read_text()
+    assert "control.clear_slots: " in said, name
+    return (f"{name}: formed at {m['convergence_time_s']:.1f} s, {_judge(out)}, "
+            f"flight {time.monotonic() - t_start:.0f} s")

@@ -104,3 +104,23 @@ def test_cli_start_without_a_build_fails_clearly(monkeypatch, capsys) -> None:
     monkeypatch.delenv("PX4_BIN", raising=False)
     monkeypatch.delenv("PX4_DIR", raising=False)
     assert main(["px4-sitl", "start", "2", "--workdir", "/tmp/never-started"]) == 1
+
+
+def test_cli_start_refuses_homes_that_would_touch(tmp_path: Path, capsys) -> None:
+    """`--config` puts each instance's home below its agent's start: two starts 0.30 m apart
+    across (2 m apart in height) would stand two vehicles in contact; nothing is started."""
+    import yaml
+
+    from gcs.cli import main
+
+    data = yaml.safe_load((CONFIGS / "px4_sitl.yaml").read_text())
+    x, y, z = data["agents"][0]["start_enu_m"]
+    data["agents"][1]["start_enu_m"] = [x + 0.3, y, z + 2.0]
+    config = tmp_path / "touch.yaml"
+    config.write_text(yaml.safe_dump(data, sort_keys=False))
+    work = tmp_path / "work"
+    code = main(["px4-sitl", "start", "--config", str(config), "--workdir", str(work)])
+    got = capsys.readouterr()
+    said = " ".join((got.out + got.err).split())
+    assert code == 2 and "refused: agents 1 and 2 (0.30 m)" in said, said
+    assert not work.exists()
