@@ -169,6 +169,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     cfg = load(config)
     data = yaml.safe_load(Path(config).read_text())
     if random_start is not None:
+        if cfg.vehicles.backend != "mock":  # the others stand where they were put
+            raise MissionFailed("--random-start flies the mock only")
         try:
             cfg, data = random_start_config(cfg, data, random_start, str(config))
         except (ValueError, RuntimeError, ConfigError) as exc:
