@@ -20,13 +20,17 @@ graph:
   edges: [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1], [6, 1], [6, 3], [7, 2], [7, 4]]
 control:
   law: finite
-  # the seed's scheme: agent 5's slot lies 0.46 m from column o2, inside R, which the barrier
-  # holds strictly (it would stop 0.44 m short), and clear_slots needs the predefined time base
-  avoidance: seed
+  # the barriers (docs/barrier.md). Around the starts' consensus point agent 2's slot lies
+  # 0.40 m from column o2's surface, so R is 0.38 m: the barrier holds R strictly, and at the
+  # seed scheme's 0.9 m it would hold the formation short (clear_slots needs the predefined
+  # law's time base). The seed's scheme here came 0.55 m close (centres, contact < 0.5 m) in
+  # `gcs sim` and into a contact live in CI (agents 2 and 5 0.44 m apart at 4.7 s)
+  avoidance: barrier
   predefined: {k_f: 1.0, tf_s: 20.0}
   finite: {k: 0.3}
   lambda: 2.0
-  security_distance_m: 0.9
+  security_distance_m: 0.38
+  lookahead_s: 0.3  # the barriers' lag margin, as in paper_predefined_live.yaml
   agent_ellipsoid: {a_m: 0.5, b_m: 0.5, c_m: 1.0, security: 1.6}
   transition_s: 0.2
   sensing_range_m: 3.0

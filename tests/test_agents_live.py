@@ -132,10 +132,11 @@ def test_paper_live_configs_converge_as_the_simulator_predicts(name: str) -> Non
     (finite time: within 3 s of `gcs sim --dynamics px4` from the same start), no collisions,
     judged from the vehicles' telemetry; the formation-error curve close to the simulator's.
 
-    The finite-time scenario ends with agent 5's slot 0.46 m from column o2, inside its 0.9 m
-    security distance: the last centimetres are a balance of avoidance and formation, which the
-    live loop's ~20 ms of telemetry and neighbour delay can stretch. Measured on a quiet machine
-    (sim 17.76 s): live 17.1, 17.5, 18.0 s, and once a 2 s stall at 0.19 m before converging."""
+    The finite-time config flies the barriers at R = 0.38 m, just inside the 0.40 m that agent
+    2's slot lies from column o2 (on the seed's scheme at R = 0.9 m, the slot inside R, it had
+    converged at 17.1-18.0 s live against the simulator's 17.76 s, and once, in CI, brought
+    agents 2 and 5 into contact). Measured on a quiet machine: live 15.84 s against the
+    simulator's 15.68 s, the curves at most 0.037 m apart."""
     import sys
 
     sys.path.insert(0, str(CONFIGS.parent / "bench"))
