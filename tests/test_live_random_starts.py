@@ -15,7 +15,9 @@ import yaml
 from conftest import CONFIGS, ROOT
 from test_launch import _tlog_tracks
 
+from agents.assemble import obstacle_shapes
 from agents.config import load
+from gcs.metrics import collisions
 from gcs.starts import random_start_config, takeoff_refusal
 
 pytestmark = pytest.mark.slow
@@ -38,26 +40,22 @@ def _flyable_starts(count: int) -> list[int]:
 
 
 def _judge(out: Path) -> str:
-    """One flight's safety from its tlogs, the whole flight (take-off and landing too): no
-    two bodies and no body and column ever touch; a line of what it measured."""
+    """One flight's safety from its tlogs, the whole flight (take-off and landing too), judged
+    as `metrics.json` and `gcs sim` judge contacts (`gcs.metrics.collisions`): no two bodies and
+    no body and column ever touch; a line of what it measured."""
     cfg = load(out / "config.yaml")
-    n = len(cfg.agents)
     body = np.array([a.body_radius_m for a in cfg.agents])
-    tracks = _tlog_tracks(out, n)
+    tracks = _tlog_tracks(out, len(cfg.agents))
     k = min(len(tr) for tr in tracks)
     q = np.stack([tr[:k] for tr in tracks], axis=1)  # (T, N, 3) as the vehicles reported
-    gaps = np.linalg.norm(q[:, :, None] - q[:, None], axis=3) - body[:, None] - body[None, :]
-    gaps += np.eye(n) * 1e9
-    cols = np.array([o.center_xy_m for o in cfg.obstacles])
-    radii = np.array([o.radius_m for o in cfg.obstacles])
-    to_col = np.linalg.norm(q[:, :, None, :2] - cols[None, None], axis=3) - radii - body[:, None]
-    assert gaps.min() > 0.0, (out.name, gaps.min())  # bodies never touch
-    assert to_col.min() > 0.0, (out.name, to_col.min())  # nor a column
+    contacts, centres, surface = collisions(np.arange(k) * 0.1, q, body, obstacle_shapes(cfg),
+                                            cfg.ids)
+    assert [c for c in contacts if c["kind"] == "agents"] == [], (out.name, contacts)
+    assert [c for c in contacts if c["kind"] == "obstacle"] == [], (out.name, contacts)
     # the barrier holds R off each column's surface in the agents' estimate; PX4's lag may
     # carry a vehicle a little past it (0.80 m at R = 1.0 measured live): half of R at least
-    surface = to_col + body[:, None]
-    assert surface.min() > 0.5 * cfg.control.security_distance_m, (out.name, surface.min())
-    return f"bodies {gaps.min():.2f} m apart at the closest, {surface.min():.2f} m off a column"
+    assert surface > 0.5 * cfg.control.security_distance_m, (out.name, surface)
+    return f"centres {centres:.2f} m apart at the closest, {surface:.2f} m off a column"
 
 
 @pytest.mark.xdist_group("heavy")  # three fleets at once load the machine on purpose
