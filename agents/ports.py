@@ -74,6 +74,7 @@ class Telemetry:
     connected: bool = False
     last_rx_s: float = -1.0  # time.monotonic() of the newest message
     last_position_s: float = -1.0
+    position_boot_ms: int = -1  # the vehicle's own stamp of that position (-1: not known)
     system_id: int = 0
     armed: bool = False
     mode: str = ""  # "OFFBOARD", "AUTO.LOITER", ...

@@ -14,6 +14,7 @@ import sys
 
 import numpy as np
 
+from sitl_mock.dynamics import make_dynamics
 from sitl_mock.server import MockServer, Ports
 
 log = logging.getLogger("sitl_mock")
@@ -32,6 +33,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--grid-spacing", type=float, default=2.0, help="metres between vehicles "
                    "on the default spawn grid")
     p.add_argument("--dynamics", default="px4", choices=["px4", "first-order", "ideal"])
+    p.add_argument("--airframe", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter of the dynamics model other than its default, e.g. "
+                   "tau_accel_s=0.4 (px4: tau_accel_s, drag_1_s, tau_z_s, dead_time_z_s, ...; "
+                   "first-order: tau_s)")
     p.add_argument("--boot-time", type=float, default=4.0,
                    help="seconds until preflight checks pass (PX4 SIH: 4–7)")
     p.add_argument("--onboard-port", type=int, default=14580)
@@ -114,13 +119,27 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             print(f"sitl-mock: --param {item!r}: want NAME=NUMBER", file=sys.stderr)
             return 2
+    airframe = {}
+    for item in args.airframe:
+        name, _, value = item.partition("=")
+        try:
+            airframe[name.strip()] = float(value)
+        except ValueError:
+            print(f"sitl-mock: --airframe {item!r}: want NAME=NUMBER", file=sys.stderr)
+            return 2
+    try:
+        make_dynamics(args.dynamics, **airframe)
+    except (TypeError, ValueError) as exc:
+        print(f"sitl-mock: --airframe: {exc}", file=sys.stderr)
+        return 2
     ports = Ports(args.onboard_port, args.onboard_target, args.gcs_port, args.gcs_target,
                   args.bind, args.target_host,
                   target_cap=None if own_ports else 9)
     try:
         server = MockServer(spawns, datum, first_instance=args.first_instance, ports=ports,
                             dynamics=args.dynamics, boot_time_s=args.boot_time,
-                            signing_keys=keys, params=params, noise_seed=args.noise_seed)
+                            signing_keys=keys, params=params, noise_seed=args.noise_seed,
+                            airframe=airframe)
     except OSError as exc:
         print(f"sitl-mock: cannot open the vehicles' ports: {exc}", file=sys.stderr)
         return 1

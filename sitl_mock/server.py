@@ -83,7 +83,7 @@ class MockServer(MessageHandling):
                  first_instance: int = 0, ports: Ports | None = None, dynamics: str = "px4",
                  boot_time_s: float = 4.0, physics_hz: float = 100.0,
                  signing_keys: dict[int, bytes] | None = None, params: dict | None = None,
-                 noise_seed: int | None = None):
+                 noise_seed: int | None = None, airframe: dict[str, float] | None = None):
         self.datum = datum
         self.ports = ports or Ports()
         self.noise: EstimateNoise | None = None  # set below: PX4 SIH-like estimate errors
@@ -91,9 +91,11 @@ class MockServer(MessageHandling):
         # the exact solution of PX4's horizontal loop per tick (RK4 in one step where the tilt
         # limit acts; the simulator's 2 ms RK4 sub-steps would cost 5x the CPU for an accuracy
         # far below the fitted model's own error)
+        # `airframe`: the model's own parameters other than its defaults (another vehicle's
+        # response: a heavier frame's lag, more drag), e.g. {"tau_accel_s": 0.4}
         self.model = make_dynamics(dynamics, **({"max_substep_s": 1.0 / physics_hz,
                                                  "horizontal": "exact"}
-                                               if dynamics == "px4" else {}))
+                                               if dynamics == "px4" else {}), **(airframe or {}))
         spawns = np.array(spawns_enu_m, dtype=float).reshape(-1, 3)
         spawns[:, 2] = 0.0  # vehicles start on the ground
         self.state = self.model.init(spawns)

@@ -199,8 +199,8 @@ class PymavlinkLink(FailsafeParams):
             # integers on the wire: always finite
             tel.pos_enu_m = np.array(self._plane.to_enu(m.lat * 1e-7, m.lon * 1e-7,
                                                         m.alt * 1e-3))
-            tel.vel_enu_m_s = np.array((m.vy * 0.01, m.vx * 0.01, m.vz * -0.01))
-            tel.last_position_s = now
+            tel.vel_enu_m_s = np.array((_cm_s(m.vy), _cm_s(m.vx), -_cm_s(m.vz)))
+            tel.last_position_s, tel.position_boot_ms = now, m.time_boot_ms
         elif t == "SYS_STATUS":
             h = m.onboard_control_sensors_health
             tel.armable = bool(h & PREARM_CHECK) and bool(h & SENSOR_GPS)
@@ -270,3 +270,12 @@ class PymavlinkLink(FailsafeParams):
             self.conn.close()
         except OSError:
             pass
+
+
+def _cm_s(n: int) -> float:
+    """A GLOBAL_POSITION_INT velocity (cm/s, an integer) in m/s, unbiased. PX4 packs it by a C
+    cast, which truncates toward zero: a reading n ≠ 0 stands for [n, n ± 1) cm/s, whose centre
+    is half a count further out (a bias of 5 mm/s otherwise: 5 % of a slow manoeuvre's speed,
+    enough to skew a fit of the vehicle's response, agents/identify.py)."""
+    return 0.01 * (n + 0.5 * ((n > 0) - (n < 0)))
+
