@@ -65,7 +65,8 @@ def control_params(cfg: FleetConfig) -> ControlParams:
 
 def response(cfg: FleetConfig) -> Response:
     """The vehicles' velocity response as the config gives it (`vehicles.response`)."""
-    return Response(**cfg.vehicles.response.model_dump())
+    return Response(**cfg.vehicles.response.model_dump(
+        exclude={"identify", "identify_amplitude_m_s"}))
 
 
 PLAN_PAIR_MARGIN = 0.25  # on √(dᵀEd), beyond the avoidance boundary √(1 + R_a²)

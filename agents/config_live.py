@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field, Strict
+from pydantic import Field, Strict, field_validator
 
 from agents.config_base import PositiveFloat, Vec3, _Strict
 
@@ -13,6 +13,11 @@ from agents.config_base import PositiveFloat, Vec3, _Strict
 # `sitl_mock.noise`): their reported positions wander 0.1-0.3 m about the truth, and a fleet
 # holding its formation on PX4 SIH reports 0.2-0.3 m (docs/px4-sitl.md); as configs/px4_sitl.yaml
 NOISE_FLOOR_M = 0.4
+# the parameters `vehicles.mock_airframe` may set: the mock's px4 dynamics model's
+# (sitl_mock/px4model.py); each > 0, the dead time ≥ 0
+MOCK_AIRFRAME_PARAMS = ("kp_xy_1_s", "ki_xy_1_s2", "kd_xy", "tau_accel_s", "drag_1_s",
+                        "tilt_max_deg", "tau_z_s", "dead_time_z_s", "xy_vel_max_m_s",
+                        "z_vel_max_up_m_s", "z_vel_max_dn_m_s")
 
 
 class ResponseConfig(_Strict):
@@ -20,9 +25,14 @@ class ResponseConfig(_Strict):
     offboard response (multicopter, default gains) as fitted to PX4 SIH (docs/px4-response.md):
     horizontal velocity PID kp/ki/kd, attitude lag tau_accel_s, linear drag; vertical first
     order tau_z_s with a dead time. `first-order` is v' = (u − v)/tau_s on every axis;
-    `ideal` flies the command."""
+    `ideal` flies the command. `identify`: each agent measures its own vehicle's response at
+    its start instead, before it reports ready (a doublet of `identify_amplitude_m_s`
+    horizontally, then vertically, and a fit of this model family: agents/identify.py); these
+    numbers are then the starting guess, and what is flown if the fit does not hold up."""
 
     model: Literal["px4", "first-order", "ideal"] = "px4"
+    identify: bool = False
+    identify_amplitude_m_s: Annotated[float, Strict(), Field(gt=0, le=1.0)] = 0.5
     kp_xy_1_s: PositiveFloat = 1.8
     ki_xy_1_s2: PositiveFloat = 0.4
     kd_xy: Annotated[float, Strict(), Field(ge=0)] = 0.2
@@ -48,6 +58,10 @@ class VehiclesConfig(_Strict):
     vehicle_timeout_s: PositiveFloat = 1.5  # no telemetry for this long: the vehicle is lost
     mock_boot_time_s: PositiveFloat = 4.0  # the mock's time to pass preflight checks
     mock_noise_seed: int | None = None  # PX4 SIH-like estimate errors in the mock, seeded; off
+    # the mock's vehicles fly this response rather than PX4's fitted one (parameters of the
+    # mock's dynamics model, `python -m sitl_mock --airframe`: e.g. {tau_accel_s: 0.4} for a
+    # heavier frame); what `response.identify` measures
+    mock_airframe: dict[str, float] = Field(default_factory=dict)
     # the vehicles' own position noise: a live run's formation tolerance is at least this
     # (PX4 SIH's simulated GPS puts ~0.1-0.3 m under any formation error, docs/px4-response.md)
     tolerance_floor_m: float = Field(0.0, ge=0.0)
@@ -57,6 +71,18 @@ class VehiclesConfig(_Strict):
     # home straight through the fleet)
     offboard_loss: Literal["hold", "land", "keep"] = "hold"
     response: ResponseConfig = ResponseConfig()  # what `law: tracking` assumes of the vehicles
+
+    @field_validator("mock_airframe")
+    @classmethod
+    def _airframe(cls, v: dict[str, float]) -> dict[str, float]:
+        for k, x in v.items():
+            if k not in MOCK_AIRFRAME_PARAMS:
+                raise ValueError(f"unknown parameter {k!r}; the mock's model has "
+                                 f"{', '.join(MOCK_AIRFRAME_PARAMS)}")
+            low_ok = x >= 0.0 if k in ("dead_time_z_s", "kd_xy", "drag_1_s") else x > 0.0
+            if not (low_ok and x < 1e6) or (k == "tilt_max_deg" and x >= 90.0):
+                raise ValueError(f"{k}: {x} is out of range")
+        return v
 
     def live_tolerance_m(self, tolerance_m: float, noisy: bool | None = None) -> float:
         """The tolerance a live run is judged at: at least `tolerance_floor_m`, and at least

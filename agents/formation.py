@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -162,6 +163,28 @@ class FormationInputs(NamedTuple):
     other_vel: np.ndarray  # (M,3) `others`' velocities as their beacons carry them (0 silent)
 
 
+_GROUP_PARAMS: dict[tuple, Any] = {}
+
+
+def _group_params(group: list[AgentRuntime]):
+    """The controller's parameters for one batched call: the first agent's, with each row's
+    own tracking response where the agents fly different ones (identified at take-off)."""
+    lead = group[0].params
+    if lead.tracking is None:
+        return lead
+    rows = tuple(a.params.tracking.response for a in group)
+    if all(r == lead.tracking.response for r in rows):
+        return lead
+    key = (id(lead), rows)
+    got = _GROUP_PARAMS.get(key)
+    if got is None or got[0] is not lead:  # (an id is only unique among live objects)
+        if len(_GROUP_PARAMS) > 32:
+            _GROUP_PARAMS.clear()
+        got = _GROUP_PARAMS[key] = (lead, replace(lead, tracking=replace(
+            lead.tracking, row_responses=rows)))
+    return got[1]
+
+
 def solve_formation(agents: list[AgentRuntime]) -> None:
     """The formation command of every agent with `pending` inputs, in one batched
     `control_step` per common t0 (an agent host steps all its agents at once: the controller
@@ -209,7 +232,7 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
             state0 = last
         else:
             state0 = stack_states([a.ctrl for a in group])
-        state, out = control_step(lead.params, state0, t, qv, nb, wt, chosen, gate,
+        state, out = control_step(_group_params(group), state0, t, qv, nb, wt, chosen, gate,
                                   speed_cap=cap)
         u_all = out.u
         hold = lead.cfg.runtime.freeze_safe_s

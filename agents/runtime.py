@@ -58,6 +58,7 @@ from agents.formation import (
     solve_formation,
 )
 from agents.geofence import fence_command
+from agents.identifying import StartIdentification
 from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
@@ -138,6 +139,9 @@ class AgentRuntime(FleetCommands, Landing):
         self.degraded_logged_m = -1e9
         # law tracking: the agreement on the formation's start and the reference it gives
         self.tracking = TrackingStart(self) if self.params.law == "tracking" else None
+        # vehicles.response.identify: the vehicle's response measured at its start
+        self.identify = StartIdentification(self) if self.tracking is not None and \
+            cfg.vehicles.response.identify else None
         self.failsafe = cfg.vehicles.offboard_loss
         if self.failsafe != "keep" and hasattr(link, "configure_failsafe"):
             link.configure_failsafe(self.failsafe)
@@ -283,9 +287,16 @@ class AgentRuntime(FleetCommands, Landing):
                 self._fault(f"vehicle left OFFBOARD (now {tel.mode}); no longer commanding it")
         elif s in (Lifecycle.GOTO_START, Lifecycle.READY):
             u = self._goto(tel.pos_enu_m, self.start)
+            at_start = tel.mode == "OFFBOARD" and \
+                np.linalg.norm(self.start - tel.pos_enu_m) < self.cfg.runtime.start_tolerance_m
+            ident = self.identify if s is Lifecycle.GOTO_START else None
+            if ident is not None and (at_start or ident.began_m is not None):
+                u = ident.step(tel, now_m, u)  # the manoeuvre, then the fit (agents.identify)
             self._stream(u, tel, now_m)
-            if s is Lifecycle.GOTO_START and tel.mode == "OFFBOARD" and \
-                    np.linalg.norm(self.start - tel.pos_enu_m) < self.cfg.runtime.start_tolerance_m:
+            if ident is not None:
+                ident.sent(self.sent_u, now_m)
+            if s is Lifecycle.GOTO_START and at_start and (ident is None or ident.done) and \
+                    self.state is Lifecycle.GOTO_START:
                 self._enter(Lifecycle.READY)
         elif s is Lifecycle.FORMATION:
             if self.tracking is not None and self.t0 is not None:
@@ -352,4 +363,5 @@ class AgentRuntime(FleetCommands, Landing):
             "neighbour_age_ms": self.stats.neighbour_age_s.quantiles_ms(),
             "bus": vars(self.bus.stats),
             **({"agreement": self.tracking.status()} if self.tracking is not None else {}),
+            **({"response": self.identify.status()} if self.identify is not None else {}),
         }

@@ -53,7 +53,10 @@ simulation:
 vehicles:
   backend: mock
   link: pymavlink
-  response: {model: px4}  # PX4's fitted offboard response (docs/px4-response.md)
+  # PX4's fitted offboard response (docs/px4-response.md) as the starting guess; each agent
+  # identifies its own vehicle's at its start (a 0.5 m/s doublet, then a fit: about 7 s). A
+  # heavier frame flown on PX4's numbers instead ends this scenario in contact
+  response: {model: px4, identify: true}
 runtime:
   # 0: the law as designed. The references reach 3.0 m/s (commands 4.4): a stalled agent host's
   # vehicles fly about 4.5 m unsteered (PX4's 1 s of offboard loss, then braking); frozen 1.5 s

@@ -256,7 +256,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                  "--one-port-per-vehicle",
                                  "--boot-time", str(v.mock_boot_time_s),
                                  *([] if v.mock_noise_seed is None
-                                   else ["--noise-seed", str(v.mock_noise_seed)])],
+                                   else ["--noise-seed", str(v.mock_noise_seed)]),
+                                 *(f"--airframe={k}={x!r}" for k, x in v.mock_airframe.items())],
                         out / "logs" / "mock.log")
         if dashboard is not None:
             _start_dashboard(fleet, py, used, endpoint, out, dashboard)
@@ -368,6 +369,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                 "missed_deadlines": _missed_deadlines(ground, ids)})
                 if random_start is not None:
                     metrics["random_start_seed"] = random_start  # as `gcs sim` records it
+                if cfg.vehicles.response.identify:  # what each agent measured and flew
+                    metrics["vehicle_response"] = {str(i): ground.status.get(i, {}).get(
+                        "response") for i in ids}
                 (out / "metrics.json").write_text(json.dumps(metrics, indent=2,
                                                              allow_nan=False) + "\n")
             if flight is not None:  # the flight that metrics.json judges, for `gcs report DIR`

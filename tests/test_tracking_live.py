@@ -18,15 +18,24 @@ from gcs.trajectory import load_trajectory
 pytestmark = pytest.mark.slow
 
 
+# a heavier frame than PX4's default: slower attitude, less drag, a slower climb. Flown with
+# PX4's fitted numbers instead of its own, this scenario ends in contact (docs/tracking.md)
+HEAVY = {"tau_accel_s": 0.4, "drag_1_s": 0.7, "tau_z_s": 0.3, "dead_time_z_s": 0.08}
+
+
 def test_the_seeds_scenario_is_in_formation_at_tf_on_the_mock(tmp_path) -> None:
     """configs/paper_tracking_live.yaml (without its guard against a stalled host,
-    `runtime.freeze_safe_s`, which costs the formation at t_f): the agents agree on the start
-    before t0, then each flies the inverse of PX4's fitted response along its planned reference.
+    `runtime.freeze_safe_s`, which costs the formation at t_f), its mock flying a heavier
+    airframe than PX4's default: each agent identifies its vehicle at its start (within 10 %
+    of the airframe's lags and 15 % of its drag), the agents agree on the start before t0,
+    then each flies the inverse of its own identified response along its planned reference.
     The bar: within 0.10 m at t_f + 0.5 s and 0.05 m from t_f + 2 s on (reported positions), no
     contact in the vehicles' own tlogs, no vehicle out of OFFBOARD, the first formation command
     still."""
     data = yaml.safe_load((CONFIGS / "paper_tracking_live.yaml").read_text())
     data["runtime"]["freeze_safe_s"] = 0.0  # the law as designed: nothing stalls here
+    assert data["vehicles"]["response"]["identify"] is True  # as shipped
+    data["vehicles"]["mock_airframe"] = HEAVY
     config = tmp_path / "tracking.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
     out = tmp_path / "run"
@@ -37,6 +46,12 @@ def test_the_seeds_scenario_is_in_formation_at_tf_on_the_mock(tmp_path) -> None:
     assert m["collisions"] == [] and m["offboard_losses"] == [], m
     log = (out / "logs" / "agents-1.log").read_text()
     assert log.count("formation start agreed") == 7, log[-3000:]
+    for aid, got in m["vehicle_response"].items():
+        assert got["source"] == "identified", (aid, got)
+        for name in ("tau_accel_s", "tau_z_s"):
+            assert got[name] == pytest.approx(HEAVY[name], rel=0.10), (aid, name, got)
+        assert got["drag_1_s"] == pytest.approx(HEAVY["drag_1_s"], rel=0.15), (aid, got)
+        assert got["dead_time_z_s"] == pytest.approx(HEAVY["dead_time_z_s"], abs=0.025), got
     cfg = load(config)
     tf = cfg.control.tf_s
     r = load_trajectory(out / "trajectory.npz")

@@ -221,9 +221,13 @@ class TrackingLaw:
     tf_s: float
     k_p: float  # local position feedback, 1/s
     lead_s: float = 0.0  # the feedforward is read this far ahead: half a control period
+    # per row of a batched call, that agent's own response (identified at take-off:
+    # agents/identify.py), in place of `response`; () for all rows alike
+    row_responses: tuple[Response, ...] = ()
 
-    def profile(self, duration_s: float, shape: str = "septic") -> Profile:
-        return profile_of(self.response, duration_s, shape)
+    def profile(self, duration_s: float, shape: str = "septic",
+                response: Response | None = None) -> Profile:
+        return profile_of(response or self.response, duration_s, shape)
 
     def velocity(self, qv: FloatArray, q0: FloatArray, c: FloatArray, b: FloatArray,
                  t_start: FloatArray, t_s: float, lead_s: float | None = None) -> FloatArray:
@@ -236,30 +240,38 @@ class TrackingLaw:
         lead_s = self.lead_s if lead_s is None else lead_s
         u = np.zeros_like(qv)
         ok = np.isfinite(t_start) & np.isfinite(c).all(axis=1)
+        per_row = len(self.row_responses) == qv.shape[0]
+        kinds = sorted(set(self.row_responses), key=self.row_responses.index) if per_row \
+            else [self.response]
         for ts in np.unique(t_start[ok]):
-            rows = ok & (t_start == ts)
             dur = self.tf_s - ts
-            if dur < MIN_DURATION_S:  # agreed too late to move smoothly: no feedforward
-                r, g = c[rows], np.zeros((np.count_nonzero(rows), 3))
-            else:
-                r, g = self._along(rows, q0, c, b, dur, t_s - ts, lead_s)
-            u[rows] = g + self.k_p * (r - qv[rows])
+            for resp in kinds:
+                rows = ok & (t_start == ts)
+                if per_row:
+                    rows &= np.array([r == resp for r in self.row_responses])
+                if not rows.any():
+                    continue
+                if dur < MIN_DURATION_S:  # agreed too late to move smoothly: no feedforward
+                    r, g = c[rows], np.zeros((np.count_nonzero(rows), 3))
+                else:
+                    r, g = self._along(rows, q0, c, b, dur, t_s - ts, lead_s, resp)
+                u[rows] = g + self.k_p * (r - qv[rows])
         hold = ~ok & np.isfinite(q0).all(axis=1)
         u[hold] = self.k_p * (q0[hold] - qv[hold])
         return u
 
-    def _along(self, rows, q0, c, b, dur, t, lead_s):
-        """(r, u_ff) of `rows` at t into a motion of `dur` s."""
+    def _along(self, rows, q0, c, b, dur, t, lead_s, resp=None):
+        """(r, u_ff) of `rows` at t into a motion of `dur` s (on `resp`, else `response`)."""
         m = np.count_nonzero(rows)
         d = c[rows] - q0[rows]
-        step = self.profile(dur)
+        step = self.profile(dur, response=resp)
         lead_s = min(lead_s, max(t, 0.0))  # from 0 at the start: the command starts at 0
         g, _ = step.at(np.full(m, t + lead_s))
         _, phi = step.at(np.full(m, t))
         r, g = q0[rows] + d * phi, d * g
         br = b[rows]
         if np.any(br != 0.0):
-            det = self.profile(dur, "bump")
+            det = self.profile(dur, "bump", resp)
             gb, _ = det.at(np.full(m, t + lead_s))
             _, psi = det.at(np.full(m, t))
             r, g = r + br * psi, g + br * gb
