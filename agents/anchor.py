@@ -19,6 +19,12 @@ What can go wrong, and what happens:
 - an agent that never answers: the table stays incomplete, and the agents hold where they
   latched (`AgentRuntime` says so after `control.tracking.agree_timeout_s`).
 
+The same table gives the same plan on one build of numpy and scipy; across machines a last
+bit could differ. So once its plan is ready each agent floods a digest of what it will fly
+(`plan_digest`: the table, the point and every detour, to the bit) the same way, and nobody
+moves unless every agent's digest is known before t0 and all are the same: agents that would
+fly different plans hold where they latched, and say which disagree.
+
 The plan takes a fraction of a second of numpy (`agents.control.plan`); it runs on a worker
 thread, once per agent host for one agreed table (`plan_for`), so that no control period waits
 for it.
@@ -35,6 +41,16 @@ from typing import Any
 import numpy as np
 
 MAX_ABS_M = 1e5  # an anchor further than this from the datum is garbage
+DIGEST_HEX = 16  # a plan digest: the first 64 bits of a SHA-256, in hex
+
+
+def plan_digest(table: np.ndarray, c: np.ndarray, b: np.ndarray) -> str:
+    """What an agent will fly, to the bit: the agreed table, the point and the detours
+    (little-endian float64), hashed."""
+    h = hashlib.sha256()
+    for x in (table, c, b):
+        h.update(np.ascontiguousarray(x, dtype="<f8").tobytes())
+    return h.hexdigest()[:DIGEST_HEX]
 
 
 class Agreement:
@@ -55,6 +71,8 @@ class Agreement:
         self.rejected = 0
         self.conflicts = 0
         self._seen: dict[int, int] = {}  # neighbour → size of its last table merged
+        self.digests: dict[int, str] = {}  # agent → the digest of the plan it will fly
+        self.digest_conflicts = 0  # neighbours that told two digests for one agent
 
     @property
     def complete(self) -> bool:
@@ -64,9 +82,50 @@ class Agreement:
     def missing(self) -> list[int]:
         return [a for a in self.ids if a not in self.known]
 
+    @property
+    def digests_complete(self) -> bool:
+        return len(self.digests) == len(self.ids)
+
+    @property
+    def disagreeing(self) -> list[int]:
+        """The agents whose plan digest differs from ours (all, if we have none yet)."""
+        own = self.digests.get(self.self_id)
+        return sorted(a for a, d in self.digests.items() if d != own)
+
+    def set_digest(self, digest: str) -> None:
+        self.digests[self.self_id] = digest
+
     def message(self) -> dict[str, Any]:
         return {"agent": self.self_id, "t0": self.t0,
-                "known": {str(a): list(v) for a, v in sorted(self.known.items())}}
+                "known": {str(a): list(v) for a, v in sorted(self.known.items())},
+                "digests": {str(a): d for a, d in sorted(self.digests.items())}}
+
+    def _merge_digests(self, table: Any) -> None:
+        if table is None:
+            return  # none known yet
+        if not isinstance(table, dict) or len(table) > len(self.ids):
+            self.rejected += 1
+            return
+        parsed: dict[int, str] = {}
+        fleet = set(self.ids)
+        for key, val in table.items():
+            try:
+                aid = int(key) if isinstance(key, str) else -1
+            except ValueError:
+                aid = -1
+            if aid not in fleet or not (isinstance(val, str) and len(val) == DIGEST_HEX and
+                                        all(ch in "0123456789abcdef" for ch in val)):
+                self.rejected += 1
+                return
+            parsed[aid] = val
+        for aid, val in parsed.items():
+            if aid == self.self_id:
+                continue  # ours is what we computed
+            have = self.digests.get(aid)
+            if have is None:
+                self.digests[aid] = val
+            elif have != val:
+                self.digest_conflicts += 1  # the first heard stays
 
     def merge(self, sender: int, msg: Any) -> None:
         """Take a neighbour's table (as it arrived: checked here)."""
@@ -74,6 +133,7 @@ class Agreement:
             return
         if msg.get("agent") != sender or msg.get("t0") != self.t0:
             return  # another agent's, or another start's
+        self._merge_digests(msg.get("digests"))
         table = msg.get("known")
         if not isinstance(table, dict) or len(table) > len(self.ids):
             self.rejected += 1

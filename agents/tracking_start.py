@@ -4,11 +4,13 @@
 enters FORMATION (the ground's start_formation, a couple of seconds before t0) it latches its
 anchor (where it is, as a virtual position) and holds there, floods the anchors
 (`agents.anchor.Agreement`), and once every anchor is known hands the table to the planner
-(`agents.anchor.plan_for`, a worker thread). From t0 on, the controller flies the reference
-from the anchor to the agreed consensus point with the planned detour, from t0 exactly (as
-`gcs sim` flies it). It holds the agent at its anchor until then, and for good (saying why in
-its log and status) if the plan is not ready by t0, if agents disagree about an anchor, or if
-the planner fails: the fleet then does not form, and `gcs launch` lands it.
+(`agents.anchor.plan_for`, a worker thread); once planned it floods the plan's digest
+(`agents.anchor.plan_digest`). From t0 on, the controller flies the reference from the anchor to
+the agreed consensus point with the planned detour, from t0 exactly (as `gcs sim` flies it). It
+holds the agent at its anchor until then, and for good (saying why in its log and status) if
+the plan is not ready by t0, if agents disagree about an anchor, if not every agent's plan
+digest is known by t0 and the same as ours, or if the planner fails: the fleet then does not
+form, and `gcs launch` lands it.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agents.anchor import Agreement, plan_for
+from agents.anchor import Agreement, plan_digest, plan_for
 from agents.control.controller import latch_reference
 
 if TYPE_CHECKING:
@@ -40,6 +42,7 @@ class TrackingStart:
         self.agreement: Agreement | None = None
         self.plan = None  # Future of (c, b)
         self.ready_before_t0 = False
+        self.confirmed_before_t0 = False  # every agent's plan digest known and ours, by t0
         self.referenced_t0: float | None = None
         self.sent_m = -math.inf
         self.complete_m: float | None = None
@@ -56,17 +59,25 @@ class TrackingStart:
                                        tel.pos_enu_m + a.offset, expected,
                                        a.cfg.runtime.start_tolerance_m + ANCHOR_SLACK_M)
             self.plan, self.ready_before_t0, self.referenced_t0 = None, False, None
+            self.confirmed_before_t0 = False
             self.sent_m, self.complete_m, self.warned, self.error = -math.inf, None, False, ""
             self.began_w = now_w
         ag = self.agreement
-        if not ag.complete:
+        if not ag.complete or not ag.digests_complete:
+            was = ag.complete
             for j, msg in a.bus.anchors().items():
                 if j in ag.neighbours:
                     ag.merge(j, msg)
-            if ag.complete:
+            if ag.complete and not was:
                 self.complete_m = now_m
-        if not ag.complete or now_m - self.complete_m < ALL_PUBLISH_S or \
-                now_m - self.sent_m >= AGREED_PUBLISH_S:
+        if self.plan is not None and self.plan.done() and ag.self_id not in ag.digests:
+            try:
+                c, b = self.plan.result()
+                ag.set_digest(plan_digest(ag.table(), c, b))
+            except Exception:  # the plan failed: `latch` says so; nothing to confirm
+                pass
+        if not ag.complete or not ag.digests_complete or \
+                now_m - self.complete_m < ALL_PUBLISH_S or now_m - self.sent_m >= AGREED_PUBLISH_S:
             a.bus.publish_anchor(ag.message())
             self.sent_m = now_m
         if ag.conflicts and not self.error:
@@ -77,6 +88,8 @@ class TrackingStart:
             self.plan = plan_for(a.cfg, ag.table())
         if self.plan is not None and self.plan.done() and now_w < a.t0:
             self.ready_before_t0 = True
+            if ag.digests_complete and not ag.disagreeing and not ag.digest_conflicts:
+                self.confirmed_before_t0 = True
         t = now_w - a.t0
         waited = now_w - max(a.t0, self.began_w)  # from t0, or from when we began, if later
         if not self.warned and self.referenced_t0 is None and \
@@ -119,6 +132,16 @@ class TrackingStart:
             self.error = f"formation start planned {t_s:.2f} s after t0, too late: holding"
             log.error("agent %d: %s", a.agent_id, self.error)
             return
+        if not self.confirmed_before_t0:  # agents that may fly different plans: hold
+            self.referenced_t0 = a.t0
+            self.error = (f"plans differ: agents {ag.disagreeing} would fly another plan than "
+                          "ours: holding" if ag.disagreeing else
+                          f"plans differ: {ag.digest_conflicts} conflicting digest(s) heard: "
+                          "holding" if ag.digest_conflicts else
+                          f"plans not confirmed by t0 (no digest from agents "
+                          f"{[i for i in ag.ids if i not in ag.digests]}): holding")
+            log.error("agent %d: %s", a.agent_id, self.error)
+            return
         start = 0.0
         a.ctrl = latch_reference(a.ctrl, anchor, c, start, b[a.index][None])
         self.referenced_t0 = a.t0
@@ -130,5 +153,7 @@ class TrackingStart:
         if ag is None:
             return {}
         return {"known": len(ag.known), "missing": ag.missing, "conflicts": ag.conflicts,
-                "rejected": ag.rejected, "flying": self.referenced_t0 == self.agent.t0,
+                "rejected": ag.rejected,
+                "flying": self.referenced_t0 == self.agent.t0 and not self.error,
+                "digest": ag.digests.get(ag.self_id), "confirmed": self.confirmed_before_t0,
                 "error": self.error}

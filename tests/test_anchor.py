@@ -67,9 +67,12 @@ def test_before_t0_every_agent_holds_its_anchor_and_after_t0_flies_its_own_row()
         _round(agents)
     for a in agents:
         a.tracking.plan.result(timeout=30)
-    _round(agents)  # a period with the plan ready, before t0
+    for _ in range(4):  # periods with the plan ready, before t0: its digest floods
+        _round(agents)
     for a in agents:
         np.testing.assert_allclose(a.link.sent[-1], 0.0, atol=1e-12)  # at its anchor: still
+        assert a.tracking.confirmed_before_t0, a.tracking.agreement.digests
+    assert len({a.tracking.status()["digest"] for a in agents}) == 1
     while time.time() < agents[0].t0 + 0.05:
         time.sleep(0.01)
     from agents.formation import solve_formation
@@ -221,3 +224,42 @@ def test_anchors_cross_real_zenoh_and_garbage_is_counted() -> None:
     finally:
         b.close()
         a.close()
+
+
+def test_agents_whose_plans_differ_hold_and_say_which() -> None:
+    """A plan digest that is not ours (an agent on another build of numpy whose plan differs in
+    a last bit, or a liar): nobody who heard it moves at t0; each says which agents differ. A
+    digest that is not one (garbage) is dropped and counted, and a digest for ourselves is
+    never taken from anyone."""
+    agents = _fleet(time.time() + 1.5)
+    _stepped(agents, 1)  # agreeing, not yet planned
+    ag6 = agents[5].tracking.agreement
+    assert agents[5].tracking.plan is None
+    # agent 6's plan comes out another way (to the bit, that is all it takes)
+    ag6.set_digest = lambda d: Agreement.set_digest(ag6, "0123456789abcdef")
+    _stepped(agents, 8)
+    for a in agents:
+        a.tracking.plan.result(timeout=30)
+    _stepped(agents, 2)
+    ag1 = agents[0].tracking.agreement
+    assert ag1.digests[6] == "0123456789abcdef" and ag1.disagreeing == [6], ag1.digests
+    assert len(ag1.digests) == 7
+    before = ag1.rejected
+    for bad in ({"6": "zz"}, {"6": 5}, {"9": "0123456789abcdef"}, "x"):
+        ag1.merge(6, {"agent": 6, "t0": ag1.t0, "known": {}, "digests": bad})
+    assert ag1.rejected == before + 4
+    own = ag1.digests[1]
+    ag1.merge(6, {"agent": 6, "t0": ag1.t0, "known": {},
+                  "digests": {"1": "ffffffffffffffff", "6": "fedcba9876543210"}})
+    assert ag1.digests[1] == own  # our own digest is ours
+    assert ag1.digests[6] == "0123456789abcdef" and ag1.digest_conflicts == 1  # first stays
+    while time.time() < agents[0].t0 + 0.05:
+        time.sleep(0.01)
+    _stepped(agents, 2)
+    for a in agents:
+        assert np.isnan(a.ctrl.ref_t0[0]), a.agent_id  # nobody flies: all heard agent 6
+        assert np.abs(a.link.sent[-1]).max() < 1e-9
+        st = a.tracking.status()
+        assert not st["flying"] and "plans differ" in st["error"], (a.agent_id, st)
+    assert "agents [6]" in agents[0].tracking.status()["error"]
+
