@@ -39,8 +39,9 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
     ids = cfg.ids
     offsets = cfg.offsets_enu_m()
     law = cfg.control.law
-    tf = cfg.control.predefined.tf_s if law == "predefined" else None
-    # predefined time: t_f and 4 s past it; finite time: the config's simulated duration
+    tf = cfg.control.tf_s if law in ("predefined", "tracking") else None
+    # predefined time (and tracking): t_f and 4 s past it; finite time: the config's simulated
+    # duration
     window = tf + 4.0 if tf is not None else cfg.simulation.duration_s
     # one agent host for the fleet, as `gcs launch` flies it (MAVSDK: a process per vehicle)
     with live_fleet(config, link=link, one_host=link == "pymavlink") as f:
@@ -79,7 +80,8 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
                     radii=np.array([a.body_radius_m for a in cfg.agents]),
                     shapes=obstacle_shapes(cfg), ids=ids,
                     tolerance_m=cfg.simulation.tolerance_m)
-    return {"metrics": m, "t": grid, "err": formation_error(q + offsets[None]), "start": start,
+    return {"metrics": m, "t": grid, "q": q, "err": formation_error(q + offsets[None]),
+            "start": start,
             "cfg": cfg, "window": window, "health": health,
             "degraded": sum(int(h["degraded"] or 0) for h in health.values()),
             "late_share": late_share(health)}
@@ -101,8 +103,15 @@ def compare(live: dict) -> dict:
     sim_m = metrics_of(cfg, r)
     sim_err = formation_error(r.q_v)
     gap = np.abs(np.interp(live["t"], r.t, sim_err) - live["err"])
+    # where each vehicle is, live and simulated, at every instant (the telemetry's grid)
+    q_sim = np.stack([np.stack([np.interp(live["t"], r.t, r.q[:, i, k]) for k in range(3)],
+                               axis=1) for i in range(r.q.shape[1])], axis=1)
+    apart = np.linalg.norm(live["q"] - q_sim, axis=2)  # (T, N)
+    k, i = np.unravel_index(int(apart.argmax()), apart.shape)
     return {"sim": sim_m, "max_gap_m": float(gap.max()),
-            "gap_at_s": float(live["t"][int(gap.argmax())])}
+            "gap_at_s": float(live["t"][int(gap.argmax())]),
+            "max_apart_m": float(apart.max()), "apart_at_s": float(live["t"][k]),
+            "apart_agent": int(cfg.ids[i]), "apart_p95_m": float(np.percentile(apart, 95))}
 
 
 def main() -> None:
@@ -125,6 +134,9 @@ def main() -> None:
           f"sim {len(cmp_['sim']['collisions'])}")
     print(f"largest gap between the formation-error curves: {cmp_['max_gap_m']:.3f} m "
           f"at t = {cmp_['gap_at_s']:.2f} s")
+    print(f"largest distance between a vehicle live and simulated: {cmp_['max_apart_m']:.3f} m "
+          f"(agent {cmp_['apart_agent']}, t = {cmp_['apart_at_s']:.2f} s); p95 over every "
+          f"vehicle and instant {cmp_['apart_p95_m']:.3f} m")
     print(json.dumps({"live": live["metrics"]["convergence_time_s"],
                       "sim": cmp_["sim"]["convergence_time_s"]}))
 
