@@ -21,9 +21,13 @@ What can go wrong, and what happens:
 
 The same table gives the same plan on one build of numpy and scipy; across machines a last
 bit could differ. So once its plan is ready each agent floods a digest of what it will fly
-(`plan_digest`: the table, the point and every detour, to the bit) the same way, and nobody
-moves unless every agent's digest is known before t0 and all are the same: agents that would
-fly different plans hold where they latched, and say which disagree.
+(`plan_digest`: the config, the table, the point and every detour, to the bit) the same way.
+An agent confirms itself once it holds every agent's digest, all the same as its own, a
+margin before t0 (`agents.tracking_start.CONFIRM_LEAD_S`); the confirmations are flooded too,
+and nobody moves unless it knows every agent confirmed by t0. Agents that would fly different
+plans, or that could not be sure in time, hold where they latched and say why. (Two rounds:
+an agent that confirmed late is known to all, or to none, unless the flooding itself takes
+longer than the margin.)
 
 The plan takes a fraction of a second of numpy (`agents.control.plan`); it runs on a worker
 thread, once per agent host for one agreed table (`plan_for`), so that no control period waits
@@ -44,10 +48,11 @@ MAX_ABS_M = 1e5  # an anchor further than this from the datum is garbage
 DIGEST_HEX = 16  # a plan digest: the first 64 bits of a SHA-256, in hex
 
 
-def plan_digest(table: np.ndarray, c: np.ndarray, b: np.ndarray) -> str:
-    """What an agent will fly, to the bit: the agreed table, the point and the detours
-    (little-endian float64), hashed."""
-    h = hashlib.sha256()
+def plan_digest(config_key: str, table: np.ndarray, c: np.ndarray, b: np.ndarray) -> str:
+    """What an agent will fly, to the bit: the config it planned with (`config_key`, a hash of
+    it: t_f, the law's parameters), the agreed table, the point and the detours (little-endian
+    float64), hashed."""
+    h = hashlib.sha256(config_key.encode())
     for x in (table, c, b):
         h.update(np.ascontiguousarray(x, dtype="<f8").tobytes())
     return h.hexdigest()[:DIGEST_HEX]
@@ -73,6 +78,7 @@ class Agreement:
         self._seen: dict[int, int] = {}  # neighbour → size of its last table merged
         self.digests: dict[int, str] = {}  # agent → the digest of the plan it will fly
         self.digest_conflicts = 0  # neighbours that told two digests for one agent
+        self.confirmed: set[int] = set()  # agents known to have confirmed the plan
 
     @property
     def complete(self) -> bool:
@@ -95,10 +101,25 @@ class Agreement:
     def set_digest(self, digest: str) -> None:
         self.digests[self.self_id] = digest
 
+    @property
+    def all_confirmed(self) -> bool:
+        return len(self.confirmed) == len(self.ids)
+
     def message(self) -> dict[str, Any]:
         return {"agent": self.self_id, "t0": self.t0,
                 "known": {str(a): list(v) for a, v in sorted(self.known.items())},
-                "digests": {str(a): d for a, d in sorted(self.digests.items())}}
+                "digests": {str(a): d for a, d in sorted(self.digests.items())},
+                "confirmed": sorted(self.confirmed)}
+
+    def _merge_confirmed(self, got: Any) -> None:
+        if got is None:
+            return
+        fleet = set(self.ids)
+        if not isinstance(got, list) or len(got) > len(self.ids) or not all(
+                isinstance(a, int) and not isinstance(a, bool) and a in fleet for a in got):
+            self.rejected += 1
+            return
+        self.confirmed.update(a for a in got if a != self.self_id)  # ours is ours to say
 
     def _merge_digests(self, table: Any) -> None:
         if table is None:
@@ -134,6 +155,7 @@ class Agreement:
         if msg.get("agent") != sender or msg.get("t0") != self.t0:
             return  # another agent's, or another start's
         self._merge_digests(msg.get("digests"))
+        self._merge_confirmed(msg.get("confirmed"))
         table = msg.get("known")
         if not isinstance(table, dict) or len(table) > len(self.ids):
             self.rejected += 1

@@ -141,9 +141,13 @@ class Recorder:
         floor. Else the receipt times."""
         t = np.asarray(self.t_vel, float)
         boot = np.asarray(self.boot_ms, float) * 1e-3
-        if t.size < 2 or np.any(boot < 0.0) or np.any(np.diff(boot) <= 0.0):
+        # a sample without a stamp, or one whose stamp does not move on (a vehicle that
+        # rebooted, a repeated or reordered message), is placed by its receipt time
+        good = (boot >= 0.0) & (boot > np.maximum.accumulate(np.r_[-1.0, boot[:-1]]))
+        if np.count_nonzero(good) < max(2, t.size // 2):
             return t
-        return boot + float(np.min(t - boot))
+        offset = float(np.min(t[good] - boot[good]))
+        return np.where(good, boot + offset, t)
 
 
 @dataclass(frozen=True)
@@ -197,8 +201,9 @@ def _px4_xy(resp: Response, tau_accel_s: float, drag_1_s: float, u: FloatArray) 
     m[:3, :3], m[:3, 3:] = a_mat, b_vec
     e = expm(m * GRID_S)
     num, den = ss2tf(e[:3, :3], e[:3, 3:], np.array([[1.0, 0.0, 0.0]]), np.zeros((1, 1)))
-    # the command held over a grid step acts on the state at the step's end: one step late
-    return np.concatenate([[0.0], lfilter(num[0], den, u)[:-1]])
+    # v[k] is the state at grid point k, before u[k] acts: with D = 0 the transfer function's
+    # leading coefficient is 0, so the one-step delay is in it already
+    return lfilter(num[0], den, u)
 
 
 def _first_order(tau_s: float, u: FloatArray) -> FloatArray:
@@ -309,7 +314,7 @@ def _std_errors(jac: FloatArray, resid: FloatArray, axes: int) -> list[float]:
     den = float(np.sum(r * r))
     rho = float(np.sum(r[:, 1:] * r[:, :-1]) / den) if den > 0.0 else 0.0
     rho = min(max(rho, 0.0), 0.95)
-    s2 = float(resid @ resid) / max(n - p - 2 * axes, 1) * (1.0 + rho) / (1.0 - rho)
+    s2 = float(resid @ resid) / max(n - p - axes, 1) * (1.0 + rho) / (1.0 - rho)
     try:
         cov = np.linalg.inv(jac.T @ jac) * s2
     except np.linalg.LinAlgError:

@@ -5,9 +5,10 @@ for it. In GOTO_START, once the vehicle is at its start, in OFFBOARD and still, 
 the manoeuvre of `agents.identify.Excitation` on top of its position hold, recording every
 command it sends and every velocity sample, then fits the response on a worker thread while
 it holds. Only then does it report READY, flying the fitted response (or the config's, saying
-why, where the fit does not hold up). If the response it will fly cannot fly the configured
-t_f within the limits from the config's plan, the agent faults before the formation starts,
-with the shortest t_f it allows: the ground then lands the fleet.
+why, where the fit does not hold up, the vehicle was never still, or the fit failed or took
+too long). If the response it will fly cannot fly the configured t_f within the limits from
+the config's plan, the agent puts the vehicle in PX4's hold and faults before the formation
+starts, with the shortest t_f it allows: the ground then lands the fleet.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 _POOL: ThreadPoolExecutor | None = None
-STILL_WAIT_S = 10.0  # not still at its start after this long: identify anyway (the fit judges)
+STILL_WAIT_S = 10.0  # not still at its start after this long: not identified (the config's)
+FIT_TIMEOUT_S = 20.0  # a fit not done after this long: the config's response
 
 
 def _submit(fn, *args) -> Future:
@@ -57,6 +59,12 @@ def _fit_and_profile(rec: Recorder, base, tf_s: float) -> Identified:
 
 class StartIdentification:
     def __init__(self, agent: AgentRuntime):
+        # the fit's modules, imported here at start rather than on the worker thread beside
+        # the agents' loop
+        import scipy.linalg
+        import scipy.optimize
+        import scipy.signal  # noqa: F401
+
         self.agent = agent
         cfg = agent.cfg
         self.base = agent.params.tracking.response
@@ -64,15 +72,19 @@ class StartIdentification:
         starts = cfg.starts_enu_m()
         ob = agent.obstacles
         clear = float(ob.nearest_each(agent.start[None])[1][0]) if ob.k else math.inf
+        # every vehicle may be anywhere within the start tolerance of its start when its
+        # manoeuvre begins: the room is what is left beyond that
+        tol = cfg.runtime.start_tolerance_m
         self.excitation = excursion_allowed(
-            agent.start, agent.body_radius, starts[others],
-            np.array([cfg.agents[k].body_radius_m for k in others]), clear,
+            agent.start, agent.body_radius + tol, starts[others],
+            np.array([cfg.agents[k].body_radius_m + tol for k in others]), clear,
             Excitation(cfg.vehicles.response.identify_amplitude_m_s))
         self.rec = Recorder()
         self.began_m: float | None = None
         self.at_start_m: float | None = None
         self.still_since_m: float | None = None
         self.future: Future | None = None
+        self.submitted_m = 0.0
         self.result: Identified | None = None
         if self.excitation is None:
             self.result = Identified(self.base, False, "no room for the manoeuvre at this start "
@@ -83,12 +95,18 @@ class StartIdentification:
     def done(self) -> bool:
         return self.result is not None
 
+    def away(self) -> None:
+        """The vehicle is not at its start (before the manoeuvre): wait for it afresh."""
+        if self.began_m is None:
+            self.at_start_m = self.still_since_m = None
+
     def step(self, tel, now_m: float, hold_u: np.ndarray) -> np.ndarray:
         """At its start, in GOTO_START, every period until `done`: the command to send."""
         if self.result is not None:
             return hold_u
         if self.began_m is None:
-            self.at_start_m = self.at_start_m or now_m
+            if self.at_start_m is None:
+                self.at_start_m = now_m
             # still, and the hold settled: the fit starts its models from rest
             if float(np.linalg.norm(tel.vel_enu_m_s)) >= STILL_M_S or \
                     float(np.linalg.norm(hold_u)) >= STILL_M_S:
@@ -96,7 +114,10 @@ class StartIdentification:
             elif self.still_since_m is None:
                 self.still_since_m = now_m
             still = self.still_since_m is not None and now_m - self.still_since_m >= STILL_FOR_S
-            if not still and now_m - self.at_start_m < STILL_WAIT_S:
+            if not still:
+                if now_m - self.at_start_m >= STILL_WAIT_S:  # never still: not from rest
+                    self._keep(f"the vehicle was not still at its start for {STILL_FOR_S:g} s "
+                               f"within {STILL_WAIT_S:g} s: not identified")
                 return hold_u
             self.began_m = now_m
             log.info("agent %d: identifying the vehicle's response (%.2f m/s doublets)",
@@ -108,10 +129,13 @@ class StartIdentification:
         else:
             u = hold_u
             if self.future is None:
+                self.submitted_m = now_m
                 self.future = _submit(_fit_and_profile, self.rec, self.base,
                                       self.agent.cfg.control.tracking.tf_s)
             elif self.future.done():
                 self._finish()
+            elif now_m - self.submitted_m > FIT_TIMEOUT_S:  # (left to finish unheeded)
+                self._keep(f"the fit did not finish in {FIT_TIMEOUT_S:g} s")
         if tel.last_position_s >= self.began_m and self.future is None:
             self.rec.velocity(tel.last_position_s, tel.vel_enu_m_s, tel.position_boot_ms)
         return u
@@ -121,20 +145,28 @@ class StartIdentification:
         if self.future is None and self.rec.t_cmd and self.rec.t_cmd[-1] == now_m:
             self.rec.u[-1] = np.array(u, float)
 
+    def _keep(self, why: str) -> None:
+        """No identification: the config's response is flown, and the status says why."""
+        self._conclude(Identified(self.base, False, why))
+
     def _finish(self) -> None:
-        a = self.agent
         try:
-            self.result = self.future.result()
+            got = self.future.result()
         except Exception as exc:  # a fit that fails: fly the config's response, and say so
-            self.result = Identified(self.base, False, f"fit failed: {exc!r}")
-        r = self.result
+            got = Identified(self.base, False, f"fit failed: {exc!r}")
+        self._conclude(got)
+
+    def _conclude(self, r: Identified) -> None:
+        a = self.agent
+        self.result = r
         if r.fitted:
             a.params = replace(a.params, tracking=replace(a.params.tracking, response=r.response))
             log.info("agent %d: identified response %s", a.agent_id, r.report())
         else:
             log.warning("agent %d: identification: %s", a.agent_id, r.reason)
         refusal = tf_refusal(a, r.response, "identified" if r.fitted else "config's")
-        if refusal:
+        if refusal:  # the vehicle is left holding where it is (PX4's own hold), not to its
+            a.link.hold()  # offboard-loss failsafe; the ground then lands the fleet
             a._fault(refusal)
 
     def status(self) -> dict[str, Any]:

@@ -292,6 +292,8 @@ class AgentRuntime(FleetCommands, Landing):
             ident = self.identify if s is Lifecycle.GOTO_START else None
             if ident is not None and (at_start or ident.began_m is not None):
                 u = ident.step(tel, now_m, u)  # the manoeuvre, then the fit (agents.identify)
+            elif ident is not None:
+                ident.away()
             self._stream(u, tel, now_m)
             if ident is not None:
                 ident.sent(self.sent_u, now_m)

@@ -31,18 +31,27 @@ log = logging.getLogger(__name__)
 AGREED_PUBLISH_S = 0.5  # once our table is complete, it goes out twice a second
 ALL_PUBLISH_S = 1.0  # ... after every period for this long (neighbours still merging)
 ANCHOR_SLACK_M = 0.5  # an anchor further than the start tolerance + this from its start: a lie
+# an agent confirms the plan (every digest known, all ours) at least this long before t0, and
+# flies only if it knows by t0 that every agent confirmed: the margin the confirmations have
+# to flood in (the graph's diameter of periods: 0.12 s for the seed's at 25 Hz)
+CONFIRM_LEAD_S = 0.5
 
 
 class TrackingStart:
     def __init__(self, agent: AgentRuntime):
+        import hashlib
+
         import agents.control.plan  # noqa: F401  (scipy.optimize: ~1 s to import, here at
         # start rather than on the planner's thread in flight)
 
         self.agent = agent
+        self.config_key = hashlib.sha256(agent.cfg.model_dump_json().encode()).hexdigest()
         self.agreement: Agreement | None = None
         self.plan = None  # Future of (c, b)
         self.ready_before_t0 = False
-        self.confirmed_before_t0 = False  # every agent's plan digest known and ours, by t0
+        self.confirmed_before_t0 = False  # we confirmed: every digest known and ours, in time
+        self.all_before_t0 = False  # every agent known to have confirmed, by t0
+        self.all_m: float | None = None
         self.referenced_t0: float | None = None
         self.sent_m = -math.inf
         self.complete_m: float | None = None
@@ -59,11 +68,11 @@ class TrackingStart:
                                        tel.pos_enu_m + a.offset, expected,
                                        a.cfg.runtime.start_tolerance_m + ANCHOR_SLACK_M)
             self.plan, self.ready_before_t0, self.referenced_t0 = None, False, None
-            self.confirmed_before_t0 = False
+            self.confirmed_before_t0, self.all_before_t0, self.all_m = False, False, None
             self.sent_m, self.complete_m, self.warned, self.error = -math.inf, None, False, ""
             self.began_w = now_w
         ag = self.agreement
-        if not ag.complete or not ag.digests_complete:
+        if not ag.all_confirmed:
             was = ag.complete
             for j, msg in a.bus.anchors().items():
                 if j in ag.neighbours:
@@ -73,11 +82,20 @@ class TrackingStart:
         if self.plan is not None and self.plan.done() and ag.self_id not in ag.digests:
             try:
                 c, b = self.plan.result()
-                ag.set_digest(plan_digest(ag.table(), c, b))
+                ag.set_digest(plan_digest(self.config_key, ag.table(), c, b))
             except Exception:  # the plan failed: `latch` says so; nothing to confirm
                 pass
-        if not ag.complete or not ag.digests_complete or \
-                now_m - self.complete_m < ALL_PUBLISH_S or now_m - self.sent_m >= AGREED_PUBLISH_S:
+        if self.plan is not None and self.plan.done() and now_w < a.t0 - CONFIRM_LEAD_S and \
+                ag.digests_complete and not ag.disagreeing and not ag.digest_conflicts:
+            self.confirmed_before_t0 = True
+            ag.confirmed.add(ag.self_id)
+        if ag.all_confirmed and self.all_m is None:
+            self.all_m = now_m
+            self.all_before_t0 = now_w < a.t0
+        # every period until every agent is known to have confirmed and for a while after (our
+        # neighbours may still be merging), then twice a second
+        if self.all_m is None or now_m - self.all_m < ALL_PUBLISH_S or \
+                now_m - self.sent_m >= AGREED_PUBLISH_S:
             a.bus.publish_anchor(ag.message())
             self.sent_m = now_m
         if ag.conflicts and not self.error:
@@ -88,8 +106,6 @@ class TrackingStart:
             self.plan = plan_for(a.cfg, ag.table())
         if self.plan is not None and self.plan.done() and now_w < a.t0:
             self.ready_before_t0 = True
-            if ag.digests_complete and not ag.disagreeing and not ag.digest_conflicts:
-                self.confirmed_before_t0 = True
         t = now_w - a.t0
         waited = now_w - max(a.t0, self.began_w)  # from t0, or from when we began, if later
         if not self.warned and self.referenced_t0 is None and \
@@ -132,14 +148,18 @@ class TrackingStart:
             self.error = f"formation start planned {t_s:.2f} s after t0, too late: holding"
             log.error("agent %d: %s", a.agent_id, self.error)
             return
-        if not self.confirmed_before_t0:  # agents that may fly different plans: hold
+        if not self.confirmed_before_t0 or not self.all_before_t0:  # not sure all fly ours
             self.referenced_t0 = a.t0
-            self.error = (f"plans differ: agents {ag.disagreeing} would fly another plan than "
-                          "ours: holding" if ag.disagreeing else
-                          f"plans differ: {ag.digest_conflicts} conflicting digest(s) heard: "
-                          "holding" if ag.digest_conflicts else
-                          f"plans not confirmed by t0 (no digest from agents "
-                          f"{[i for i in ag.ids if i not in ag.digests]}): holding")
+            unheard = [i for i in ag.ids if i not in ag.digests]
+            self.error = (
+                f"plans differ: agents {ag.disagreeing} would fly another plan than ours: "
+                "holding" if ag.disagreeing and not unheard else
+                f"plans differ: {ag.digest_conflicts} conflicting digest(s) heard: holding"
+                if ag.digest_conflicts else
+                f"plans not confirmed {CONFIRM_LEAD_S:g} s before t0 (no digest from agents "
+                f"{unheard}): holding" if not self.confirmed_before_t0 else
+                f"not every agent confirmed the plan by t0 (none heard from agents "
+                f"{[i for i in ag.ids if i not in ag.confirmed]}): holding")
             log.error("agent %d: %s", a.agent_id, self.error)
             return
         start = 0.0
@@ -156,4 +176,5 @@ class TrackingStart:
                 "rejected": ag.rejected,
                 "flying": self.referenced_t0 == self.agent.t0 and not self.error,
                 "digest": ag.digests.get(ag.self_id), "confirmed": self.confirmed_before_t0,
+                "all_confirmed": self.all_before_t0,
                 "error": self.error}

@@ -263,3 +263,50 @@ def test_agents_whose_plans_differ_hold_and_say_which() -> None:
         assert not st["flying"] and "plans differ" in st["error"], (a.agent_id, st)
     assert "agents [6]" in agents[0].tracking.status()["error"]
 
+
+
+def test_a_plan_not_confirmed_by_the_margin_before_t0_is_not_flown() -> None:
+    """Agreed and planned, but less than CONFIRM_LEAD_S before t0: nobody can be sure in time
+    that everyone will fly, so nobody does; each says so."""
+    from agents.tracking_start import CONFIRM_LEAD_S
+
+    agents = _fleet(time.time() + 0.6 * CONFIRM_LEAD_S)
+    _stepped(agents, 4)
+    for a in agents:
+        a.tracking.plan.result(timeout=30)
+    while time.time() < agents[0].t0 + 0.05:
+        _stepped(agents, 1, 0.02)
+    _stepped(agents, 2)
+    for a in agents:
+        st = a.tracking.status()
+        assert not st["confirmed"] and not st["flying"], st
+        assert np.isnan(a.ctrl.ref_t0[0]) and np.abs(a.link.sent[-1]).max() < 1e-9
+        assert "not confirmed" in st["error"], st
+
+
+def test_an_agent_that_never_confirms_keeps_everyone_holding() -> None:
+    """Agent 4 plans and floods its digest but never confirms (its loop, say, stalled at the
+    margin): the others confirm, but none knows by t0 that all did, so none flies; they name
+    agent 4. A new formation start (another t0) begins the agreement afresh."""
+    agents = _fleet(time.time() + 1.5)
+    _stepped(agents, 1)
+    a4 = agents[3]
+    a4.tracking.agreement.confirmed = type("NoAdd", (set,), {"add": lambda self, x: None})()
+    _stepped(agents, 8)
+    for a in agents:
+        a.tracking.plan.result(timeout=30)
+    while time.time() < agents[0].t0 + 0.05:
+        _stepped(agents, 1, 0.02)
+    _stepped(agents, 2)
+    for a in agents:
+        st = a.tracking.status()
+        assert not st["flying"] and np.isnan(a.ctrl.ref_t0[0]), (a.agent_id, st)
+        if a is not a4:
+            assert st["confirmed"] and not st["all_confirmed"], st
+            assert "agents [4]" in st["error"], st
+    old = agents[0].tracking.agreement
+    for a in agents:
+        a.t0 = time.time() + 30.0
+    _stepped(agents, 1)
+    assert agents[0].tracking.agreement is not old
+    assert agents[0].tracking.status()["error"] == ""

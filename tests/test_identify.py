@@ -53,15 +53,20 @@ def _manoeuvre(airframe: dict, noise_m_s: float = 0.0, seed: int = 0, model: str
                                        "dead_time_z_s": 0.02}])
 def test_the_fit_recovers_a_response_it_was_not_given(airframe) -> None:
     """From the config's PX4 numbers as the starting guess, the fit lands on the airframe's
-    own within 3 % (the lags) and 5 % (the drag), and the dead time within 5 ms, through the
-    cm/s packing of the velocity readings."""
-    got = fit_response(_manoeuvre(airframe, truncate=True), Response())
-    assert got.fitted, got.reason
+    own: to 0.5 % from exact readings (the fit's model is the vehicle's, stepped the same way),
+    and within 4 % (the lags) and 6 % (the drag), the dead time within 5 ms, through the cm/s
+    packing of the velocity readings (steps of 1 cm/s on a manoeuvre of about 0.1 m/s)."""
     want = {**{"tau_accel_s": 0.246, "drag_1_s": 1.054, "tau_z_s": 0.2,
                "dead_time_z_s": 0.055}, **airframe}
+    exact = fit_response(_manoeuvre(airframe), Response())
+    assert exact.fitted, exact.reason
+    for name, x in want.items():
+        assert getattr(exact.response, name) == pytest.approx(x, rel=0.005, abs=1e-3), name
+    got = fit_response(_manoeuvre(airframe, truncate=True), Response())
+    assert got.fitted, got.reason
     r = got.response
-    assert r.tau_accel_s == pytest.approx(want["tau_accel_s"], rel=0.03)
-    assert r.drag_1_s == pytest.approx(want["drag_1_s"], rel=0.05)
+    assert r.tau_accel_s == pytest.approx(want["tau_accel_s"], rel=0.04)
+    assert r.drag_1_s == pytest.approx(want["drag_1_s"], rel=0.06)
     assert r.tau_z_s == pytest.approx(want["tau_z_s"], rel=0.03)
     assert r.dead_time_z_s == pytest.approx(want["dead_time_z_s"], abs=0.005)
     assert (r.kp_xy_1_s, r.ki_xy_1_s2, r.kd_xy) == (1.8, 0.4, 0.2)  # PX4's gains: not fitted
@@ -232,3 +237,143 @@ def test_a_response_too_slow_for_tf_is_refused_before_the_formation() -> None:
     assert why is not None and "identified response needs t_f ≥" in why
     need = float(why.split("≥ ")[1].split(" s")[0])
     assert need > cfg.control.tracking.tf_s
+
+
+class _SimLink:
+    """A vehicle for one agent: the mock's model of `airframe` stepped in real time by what
+    the agent sends (held between sends), its velocity read as PX4 packs it, stamped by its
+    own clock."""
+
+    failsafe_confirmed = True
+
+    def __init__(self, pos, airframe: dict) -> None:
+        import time
+
+        from agents.ports import Telemetry
+
+        self.clock = time.monotonic
+        self.model = make_dynamics("px4", max_substep_s=0.01, horizontal="exact", **airframe)
+        self.state = self.model.init(np.array([pos], float))
+        self.boot = self.last = self.clock()
+        self.u = np.zeros(3)
+        self.telemetry = Telemetry(connected=True, armed=True, mode="OFFBOARD", armable=True,
+                                   home_set=True, pos_enu_m=np.array(pos, float),
+                                   vel_enu_m_s=np.zeros(3))
+        self.results: dict = {}
+        self.sent: list[np.ndarray] = []
+        self.held = False
+        self.path: list[np.ndarray] = []
+
+    def poll(self):
+        now = self.clock()
+        while now - self.last >= 0.01:
+            self.state = self.model.step(self.state, self.u[None], 0.01)
+            self.last += 0.01
+        tel = self.telemetry
+        tel.pos_enu_m = self.state.pos_enu_m[0].copy()
+        tel.vel_enu_m_s = np.array([_cm_s(int(x * 100)) for x in self.state.vel_enu_m_s[0]])
+        tel.last_position_s, tel.position_boot_ms = now, round((self.last - self.boot) * 1e3)
+        self.path.append(tel.pos_enu_m.copy())
+        return tel
+
+    def send_velocity_enu(self, u) -> None:
+        self.u = np.array(u, float)
+        self.sent.append(self.u)
+
+    def hold(self) -> None:
+        self.held = True
+        self.telemetry.mode = "AUTO.LOITER"
+
+    def configure_failsafe(self, action) -> None:
+        pass
+
+
+def _identify_at_start(airframe: dict, timeout_s: float = 25.0):
+    """Agent 3 of configs/paper_tracking_live.yaml (identify on) at its start in GOTO_START, on
+    a real-time simulated vehicle, stepped at 25 Hz until it is READY or FAULT."""
+    import time
+
+    from conftest import CONFIGS
+    from test_host import MemBus
+
+    from agents.config import load
+    from agents.runtime import AgentRuntime
+    from agents.wire import Lifecycle
+
+    cfg = load(CONFIGS / "paper_tracking_live.yaml")
+    start = cfg.agents[cfg.index_of(3)].start_enu_m
+    link = _SimLink(start, airframe)
+    a = AgentRuntime(cfg, 3, MemBus(), link)
+    a.state, a.was_offboard = Lifecycle.GOTO_START, True
+    end = time.monotonic() + timeout_s
+    while a.state is Lifecycle.GOTO_START and time.monotonic() < end:
+        a.step()
+        time.sleep(0.04)
+    return a, link, np.array(start, float)
+
+
+def test_an_agent_identifies_its_vehicle_at_its_start_then_reports_ready() -> None:
+    """The lifecycle around the fit: the agent waits until still, flies the manoeuvre on its
+    position hold (never further from its start than the manoeuvre's bound), fits, flies the
+    identified response from then on, says so in its status, and only then is READY."""
+    from agents.wire import Lifecycle
+
+    a, link, start = _identify_at_start(HEAVY)
+    assert a.state is Lifecycle.READY, (a.state, a.reason, a.identify.status())
+    rep = a.status(a.link.poll(), 0.0)["response"]
+    assert rep["source"] == "identified", rep
+    got = a.params.tracking.response
+    assert got is a.identify.result.response
+    for name, want in HEAVY.items():
+        assert getattr(got, name) == pytest.approx(want, rel=0.1, abs=0.01), (name, rep)
+    far = float(np.linalg.norm(np.array(link.path) - start, axis=1).max())
+    assert far <= a.identify.excitation.excursion_m + 0.02, far
+    assert not link.held
+
+
+def test_a_fit_that_fails_flies_the_configs_response_and_says_why(monkeypatch) -> None:
+    import agents.identifying
+    from agents.wire import Lifecycle
+
+    def broken(rec, base):
+        raise RuntimeError("no")
+
+    monkeypatch.setattr(agents.identifying, "_fit", broken)
+    a, _, _ = _identify_at_start({})
+    assert a.state is Lifecycle.READY
+    assert a.params.tracking.response == Response()
+    assert "fit failed" in a.identify.status()["reason"]
+
+
+def test_a_vehicle_too_slow_for_tf_is_held_and_the_agent_faults_saying_why() -> None:
+    """A vehicle whose identified response cannot fly t_f = 4 s from agent 3's start within
+    the limits: the agent puts it in PX4's own hold (not left to the offboard-loss failsafe)
+    and faults before any formation, naming the shortest t_f."""
+    from agents.wire import Lifecycle
+
+    a, link, _ = _identify_at_start({"tau_accel_s": 1.2, "tau_z_s": 0.9})
+    assert a.state is Lifecycle.FAULT, (a.state, a.identify.status())
+    assert link.held and "needs t_f ≥" in a.reason, a.reason
+
+
+def test_a_hosts_batched_call_carries_each_agents_response_and_is_not_stale() -> None:
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from conftest import CONFIGS
+
+    from agents.assemble import control_params
+    from agents.config import load
+    from agents.formation import _group_params
+
+    p = control_params(load(CONFIGS / "paper_tracking_live.yaml"))
+    a, b = SimpleNamespace(params=p), SimpleNamespace(params=p)
+    assert _group_params([a, b]) is p  # all alike: the lead's own
+    b.params = replace(p, tracking=replace(p.tracking, response=Response(tau_accel_s=0.4)))
+    got = _group_params([a, b])
+    assert got.tracking.row_responses == (Response(), Response(tau_accel_s=0.4))
+    assert _group_params([a, b]) is got  # cached
+    a.params = replace(p, tracking=replace(p.tracking, response=Response(tau_z_s=0.3)))
+    again = _group_params([a, b])  # the lead changed: not the cached one
+    assert again.tracking.row_responses == (Response(tau_z_s=0.3), Response(tau_accel_s=0.4))
+    assert again.tracking.response == Response(tau_z_s=0.3)

@@ -214,6 +214,53 @@ def profile_of(resp: Response, duration_s: float, shape: str = "septic") -> Prof
 
 
 @dataclass(frozen=True)
+class _Stack:
+    """Several responses' profiles of one motion, on their common grid: read at one time for
+    every row at once (the per-row responses of one batched call)."""
+
+    duration_s: float
+    t: FloatArray  # (K,)
+    g: FloatArray  # (R, 2, K)
+    phi: FloatArray  # (R, 2, K)
+    tail_g: FloatArray  # (R, 2)
+    tail_rate: FloatArray  # (R,)
+    end: float
+
+    def at(self, t_s: float) -> tuple[FloatArray, FloatArray]:
+        """(g, φ) (R, 3) at t_s since the motion's start, as `Profile.at` for each row."""
+        if t_s <= 0.0:
+            g, phi = self.g[:, :, 0] * 0.0, self.phi[:, :, 0] * 0.0
+        elif t_s >= self.duration_s:
+            late = max(t_s - self.duration_s, 0.0)
+            g = self.tail_g * np.exp(-self.tail_rate * late)[:, None]
+            phi = np.full(self.phi.shape[:2], self.end)
+        else:
+            k = min(int(np.searchsorted(self.t, t_s, side="right")) - 1, self.t.size - 2)
+            w = (t_s - self.t[k]) / (self.t[k + 1] - self.t[k])
+            g = self.g[:, :, k] * (1.0 - w) + self.g[:, :, k + 1] * w
+            phi = self.phi[:, :, k] * (1.0 - w) + self.phi[:, :, k + 1] * w
+        return g[:, [0, 0, 1]], phi[:, [0, 0, 1]]
+
+
+_STACKS: dict[tuple, _Stack] = {}
+
+
+def _stacked(responses: tuple[Response, ...], duration_s: float, shape: str) -> _Stack:
+    """The `_Stack` of `responses` (cached per process)."""
+    key = (responses, round(float(duration_s), 6), shape)
+    got = _STACKS.get(key)
+    if got is None:
+        profs = [profile_of(r, duration_s, shape) for r in responses]
+        if len(_STACKS) > 64:
+            _STACKS.clear()
+        got = _STACKS[key] = _Stack(
+            profs[0].duration_s, profs[0].t, np.stack([p.g for p in profs]),
+            np.stack([p.phi for p in profs]), np.array([p.tail_g for p in profs]),
+            np.array([p.tail_rate for p in profs]), profs[0].end)
+    return got
+
+
+@dataclass(frozen=True)
 class TrackingLaw:
     """The law's constants; its profiles come from the process's cache (`profile_of`)."""
 
@@ -225,9 +272,8 @@ class TrackingLaw:
     # agents/identify.py), in place of `response`; () for all rows alike
     row_responses: tuple[Response, ...] = ()
 
-    def profile(self, duration_s: float, shape: str = "septic",
-                response: Response | None = None) -> Profile:
-        return profile_of(response or self.response, duration_s, shape)
+    def profile(self, duration_s: float, shape: str = "septic") -> Profile:
+        return profile_of(self.response, duration_s, shape)
 
     def velocity(self, qv: FloatArray, q0: FloatArray, c: FloatArray, b: FloatArray,
                  t_start: FloatArray, t_s: float, lead_s: float | None = None) -> FloatArray:
@@ -240,38 +286,50 @@ class TrackingLaw:
         lead_s = self.lead_s if lead_s is None else lead_s
         u = np.zeros_like(qv)
         ok = np.isfinite(t_start) & np.isfinite(c).all(axis=1)
-        per_row = len(self.row_responses) == qv.shape[0]
-        kinds = sorted(set(self.row_responses), key=self.row_responses.index) if per_row \
-            else [self.response]
+        if self.row_responses and len(self.row_responses) != qv.shape[0]:
+            raise ValueError(f"{len(self.row_responses)} row responses for {qv.shape[0]} rows")
         for ts in np.unique(t_start[ok]):
             dur = self.tf_s - ts
-            for resp in kinds:
-                rows = ok & (t_start == ts)
-                if per_row:
-                    rows &= np.array([r == resp for r in self.row_responses])
-                if not rows.any():
-                    continue
-                if dur < MIN_DURATION_S:  # agreed too late to move smoothly: no feedforward
-                    r, g = c[rows], np.zeros((np.count_nonzero(rows), 3))
-                else:
-                    r, g = self._along(rows, q0, c, b, dur, t_s - ts, lead_s, resp)
-                u[rows] = g + self.k_p * (r - qv[rows])
+            rows = ok & (t_start == ts)
+            if dur < MIN_DURATION_S:  # agreed too late to move smoothly: no feedforward
+                r, g = c[rows], np.zeros((np.count_nonzero(rows), 3))
+            elif self.row_responses:
+                r, g = self._along_rows(rows, q0, c, b, dur, t_s - ts, lead_s)
+            else:
+                r, g = self._along(rows, q0, c, b, dur, t_s - ts, lead_s)
+            u[rows] = g + self.k_p * (r - qv[rows])
         hold = ~ok & np.isfinite(q0).all(axis=1)
         u[hold] = self.k_p * (q0[hold] - qv[hold])
         return u
 
-    def _along(self, rows, q0, c, b, dur, t, lead_s, resp=None):
-        """(r, u_ff) of `rows` at t into a motion of `dur` s (on `resp`, else `response`)."""
+    def _along_rows(self, rows, q0, c, b, dur, t, lead_s):
+        """`_along` where each row flies its own response (`row_responses`): every row's
+        profiles share one grid, so all rows are read at once from their stacked tables."""
+        picked = tuple(r for r, k in zip(self.row_responses, rows.tolist(), strict=True) if k)
+        lead_s = min(lead_s, max(t, 0.0))
+        d = c[rows] - q0[rows]
+        g, _ = _stacked(picked, dur, "septic").at(t + lead_s)
+        _, phi = _stacked(picked, dur, "septic").at(t)
+        r, g = q0[rows] + d * phi, d * g
+        br = b[rows]
+        if np.any(br != 0.0):
+            gb, _ = _stacked(picked, dur, "bump").at(t + lead_s)
+            _, psi = _stacked(picked, dur, "bump").at(t)
+            r, g = r + br * psi, g + br * gb
+        return r, g
+
+    def _along(self, rows, q0, c, b, dur, t, lead_s):
+        """(r, u_ff) of `rows` at t into a motion of `dur` s."""
         m = np.count_nonzero(rows)
         d = c[rows] - q0[rows]
-        step = self.profile(dur, response=resp)
+        step = self.profile(dur)
         lead_s = min(lead_s, max(t, 0.0))  # from 0 at the start: the command starts at 0
         g, _ = step.at(np.full(m, t + lead_s))
         _, phi = step.at(np.full(m, t))
         r, g = q0[rows] + d * phi, d * g
         br = b[rows]
         if np.any(br != 0.0):
-            det = self.profile(dur, "bump", resp)
+            det = self.profile(dur, "bump")
             gb, _ = det.at(np.full(m, t + lead_s))
             _, psi = det.at(np.full(m, t))
             r, g = r + br * psi, g + br * gb
