@@ -32,7 +32,7 @@ class ResponseConfig(_Strict):
 
     model: Literal["px4", "first-order", "ideal"] = "px4"
     identify: bool = False
-    identify_amplitude_m_s: Annotated[float, Strict(), Field(gt=0, le=1.0)] = 0.5
+    identify_amplitude_m_s: Annotated[float, Strict(), Field(gt=0, le=1.0)] = 0.25
     kp_xy_1_s: PositiveFloat = 1.8
     ki_xy_1_s2: PositiveFloat = 0.4
     kd_xy: Annotated[float, Strict(), Field(ge=0)] = 0.2

@@ -62,8 +62,12 @@ class Excitation:
     diagonal, then one vertically (at most `Z_AMPLITUDE_M_S`), each +A for `half_s`, −A for
     `half_s`, then `settle_s` at 0 (m/s, ENU, on top of the position hold)."""
 
-    amplitude_m_s: float = 0.5
-    half_s: float = 0.5
+    # 1 s halves: long enough for the velocity to near the plateau where PX4's proportional
+    # term balances the drag (e = d·v/kp), which is what pins the drag down; at 0.25 m/s the
+    # vehicle still goes no further than 0.25 m. (0.5 s halves at 0.5 m/s, the same reach:
+    # drag 0.93-1.30 for 1.054 over six noisy seeds; these: 0.89-1.16, mean 1.077, over ten)
+    amplitude_m_s: float = 0.25
+    half_s: float = 1.0
     settle_s: float = 1.2
 
     @property

@@ -54,7 +54,7 @@ vehicles:
   backend: mock
   link: pymavlink
   # PX4's fitted offboard response (docs/px4-response.md) as the starting guess; each agent
-  # identifies its own vehicle's at its start (a 0.5 m/s doublet, then a fit: about 7 s). A
+  # identifies its own vehicle's at its start (a 0.25 m/s doublet, then a fit: about 10 s). A
   # heavier frame flown on PX4's numbers instead ends this scenario in contact
   response: {model: px4, identify: true}
 runtime:

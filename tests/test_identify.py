@@ -134,10 +134,12 @@ def test_the_vehicle_stamps_place_the_samples_on_the_agents_clock() -> None:
 
 def test_the_manoeuvre_leaves_room_between_the_starts_and_obstacles() -> None:
     ex = Excitation()
-    assert ex.excursion_m == pytest.approx(0.25)
-    assert ex.command(0.1)[:2] == pytest.approx([0.5 / np.sqrt(2)] * 2)
-    assert ex.command(0.7)[:2] == pytest.approx([-0.5 / np.sqrt(2)] * 2)
-    assert ex.command(ex.leg_s + 0.1)[2] == pytest.approx(0.5)
+    a, h = ex.amplitude_m_s, ex.half_s
+    assert ex.excursion_m == pytest.approx(0.25) == pytest.approx(a * h)
+    assert ex.command(0.1)[:2] == pytest.approx([a / np.sqrt(2)] * 2)
+    assert ex.command(h + 0.2)[:2] == pytest.approx([-a / np.sqrt(2)] * 2)
+    assert not np.any(ex.command(2 * h + 0.1))  # settling
+    assert ex.command(ex.leg_s + 0.1)[2] == pytest.approx(a)
     assert not np.any(ex.command(ex.duration_s + 0.01))
     start, r = np.zeros(3), 0.25
     far = excursion_allowed(start, r, np.array([[3.0, 0.0, 0.0]]), np.array([0.25]), 5.0, ex)
