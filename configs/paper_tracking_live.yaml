@@ -53,10 +53,12 @@ simulation:
 vehicles:
   backend: mock
   link: pymavlink
-  # PX4's fitted offboard response (docs/px4-response.md) as the starting guess; each agent
-  # identifies its own vehicle's at its start (a 0.25 m/s doublet, then a fit: about 10 s). A
-  # heavier frame flown on PX4's numbers instead ends this scenario in contact
-  response: {model: px4, identify: true}
+  # PX4's fitted offboard response (docs/px4-response.md), which the mock flies. On another
+  # airframe set identify: true, and each agent measures its own vehicle's at its start (a
+  # 0.25 m/s doublet, then a fit: about 10 s): a heavier frame flown on PX4's numbers ends this
+  # scenario in contact. On this one the fit only adds its own error (20 of 23 live random
+  # starts meet issue 14's bar with it, 23 of 23 without: docs/tracking.md)
+  response: {model: px4, identify: false}
 runtime:
   # 0: the law as designed. The references reach 3.0 m/s (commands 4.4): a stalled agent host's
   # vehicles fly about 4.5 m unsteered (PX4's 1 s of offboard loss, then braking); frozen 1.5 s

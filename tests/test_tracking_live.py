@@ -34,7 +34,7 @@ def test_the_seeds_scenario_is_in_formation_at_tf_on_the_mock(tmp_path) -> None:
     still."""
     data = yaml.safe_load((CONFIGS / "paper_tracking_live.yaml").read_text())
     data["runtime"]["freeze_safe_s"] = 0.0  # the law as designed: nothing stalls here
-    assert data["vehicles"]["response"]["identify"] is True  # as shipped
+    data["vehicles"]["response"]["identify"] = True
     data["vehicles"]["mock_airframe"] = HEAVY
     config = tmp_path / "tracking.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
