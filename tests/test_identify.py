@@ -291,18 +291,20 @@ class _SimLink:
 
 
 def _identify_at_start(airframe: dict, timeout_s: float = 25.0):
-    """Agent 3 of configs/paper_tracking_live.yaml (identify on) at its start in GOTO_START, on
+    """Agent 3 of configs/paper_tracking_live.yaml, identify on, at its start in GOTO_START, on
     a real-time simulated vehicle, stepped at 25 Hz until it is READY or FAULT."""
     import time
 
+    import yaml
     from conftest import CONFIGS
     from test_host import MemBus
 
-    from agents.config import load
     from agents.runtime import AgentRuntime
     from agents.wire import Lifecycle
 
-    cfg = load(CONFIGS / "paper_tracking_live.yaml")
+    data = yaml.safe_load((CONFIGS / "paper_tracking_live.yaml").read_text())
+    data["vehicles"]["response"]["identify"] = True
+    cfg = parse(data)
     start = cfg.agents[cfg.index_of(3)].start_enu_m
     link = _SimLink(start, airframe)
     a = AgentRuntime(cfg, 3, MemBus(), link)
