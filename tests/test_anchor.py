@@ -265,6 +265,15 @@ def test_agents_whose_plans_differ_hold_and_say_which() -> None:
 
 
 
+def _planned_past_t0(agents) -> None:
+    """Every plan done, then periods until just past t0, then two more."""
+    for a in agents:
+        a.tracking.plan.result(timeout=30)
+    while time.time() < agents[0].t0 + 0.05:
+        _stepped(agents, 1, 0.02)
+    _stepped(agents, 2)
+
+
 def test_a_plan_not_confirmed_by_the_margin_before_t0_is_not_flown() -> None:
     """Agreed and planned, but less than CONFIRM_LEAD_S before t0: nobody can be sure in time
     that everyone will fly, so nobody does; each says so."""
@@ -272,11 +281,7 @@ def test_a_plan_not_confirmed_by_the_margin_before_t0_is_not_flown() -> None:
 
     agents = _fleet(time.time() + 0.6 * CONFIRM_LEAD_S)
     _stepped(agents, 4)
-    for a in agents:
-        a.tracking.plan.result(timeout=30)
-    while time.time() < agents[0].t0 + 0.05:
-        _stepped(agents, 1, 0.02)
-    _stepped(agents, 2)
+    _planned_past_t0(agents)
     for a in agents:
         st = a.tracking.status()
         assert not st["confirmed"] and not st["flying"], st
@@ -293,11 +298,7 @@ def test_an_agent_that_never_confirms_keeps_everyone_holding() -> None:
     a4 = agents[3]
     a4.tracking.agreement.confirmed = type("NoAdd", (set,), {"add": lambda self, x: None})()
     _stepped(agents, 8)
-    for a in agents:
-        a.tracking.plan.result(timeout=30)
-    while time.time() < agents[0].t0 + 0.05:
-        _stepped(agents, 1, 0.02)
-    _stepped(agents, 2)
+    _planned_past_t0(agents)
     for a in agents:
         st = a.tracking.status()
         assert not st["flying"] and np.isnan(a.ctrl.ref_t0[0]), (a.agent_id, st)
