@@ -32,7 +32,7 @@ def tracking_min_tf(cfg: FleetConfig) -> tuple[float, int]:
     (`vehicles.response`, and PX4's own speed and tilt limits for it) allow from the config's
     starts, leaving the feedback its share of each limit; and the agent id that sets it."""
     from agents.assemble import response, velocity_limits
-    from agents.control.tracking import shortest_tf
+    from agents.control.tracking_limits import shortest_tf
 
     qv, c, b = _planned(cfg)  # with the planned detours, as the agents fly it
     tf, k = shortest_tf(response(cfg), c[None, :] - qv, velocity_limits(cfg.control),

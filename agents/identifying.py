@@ -180,7 +180,7 @@ def tf_refusal(agent: AgentRuntime, resp, source: str) -> str | None:
     None: the check `gcs check` makes for the config's response, for the one to be flown."""
     from agents.assemble import velocity_limits
     from agents.checks_tracking import _planned
-    from agents.control.tracking import fits, shortest_tf
+    from agents.control.tracking_limits import fits, shortest_tf
 
     cfg, k = agent.cfg, agent.index
     qv, c, b = _planned(cfg)

@@ -19,7 +19,8 @@ from agents.config import ConfigError, load, parse
 from agents.control.limits import VelocityLimits
 from agents.control.obstacles import column
 from agents.control.plan import clear_point, plan_detours, planned_clearance
-from agents.control.tracking import Response, TrackingLaw, agreed_point, shortest_tf
+from agents.control.tracking import Response, TrackingLaw, agreed_point
+from agents.control.tracking_limits import shortest_tf
 from gcs.metrics import formation_error
 from gcs.sim import simulate
 from sitl_mock.dynamics import make_dynamics
