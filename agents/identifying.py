@@ -47,14 +47,15 @@ def _submit(fn, *args) -> Future:
     return _POOL.submit(fn, *args)
 
 
-def _fit_and_profile(rec: Recorder, base, tf_s: float) -> Identified:
-    """The fit, and the profiles the formation will read (built here, not in a period)."""
+def _fit_and_profile(rec: Recorder, base, agent: AgentRuntime) -> tuple[Identified, str | None]:
+    """The fit, the profiles the formation will read, and whether the response fitted can fly
+    t_f (the plan that check needs takes a fraction of a second: here, not in a period)."""
     from agents.control.tracking import profile_of
 
     got = _fit(rec, base)
     for shape in ("septic", "bump"):
-        profile_of(got.response, tf_s, shape)
-    return got
+        profile_of(got.response, agent.cfg.control.tracking.tf_s, shape)
+    return got, (tf_refusal(agent, got.response, "identified") if got.fitted else None)
 
 
 class StartIdentification:
@@ -130,8 +131,7 @@ class StartIdentification:
             u = hold_u
             if self.future is None:
                 self.submitted_m = now_m
-                self.future = _submit(_fit_and_profile, self.rec, self.base,
-                                      self.agent.cfg.control.tracking.tf_s)
+                self.future = _submit(_fit_and_profile, self.rec, self.base, self.agent)
             elif self.future.done():
                 self._finish()
             elif now_m - self.submitted_m > FIT_TIMEOUT_S:  # (left to finish unheeded)
@@ -146,17 +146,18 @@ class StartIdentification:
             self.rec.u[-1] = np.array(u, float)
 
     def _keep(self, why: str) -> None:
-        """No identification: the config's response is flown, and the status says why."""
-        self._conclude(Identified(self.base, False, why))
+        """No identification: the config's response is flown (which `gcs check` and `gcs
+        launch` checked against t_f before take-off), and the status says why."""
+        self._conclude(Identified(self.base, False, why), None)
 
     def _finish(self) -> None:
         try:
-            got = self.future.result()
+            got, refusal = self.future.result()
         except Exception as exc:  # a fit that fails: fly the config's response, and say so
-            got = Identified(self.base, False, f"fit failed: {exc!r}")
-        self._conclude(got)
+            got, refusal = Identified(self.base, False, f"fit failed: {exc!r}"), None
+        self._conclude(got, refusal)
 
-    def _conclude(self, r: Identified) -> None:
+    def _conclude(self, r: Identified, refusal: str | None) -> None:
         a = self.agent
         self.result = r
         if r.fitted:
@@ -164,7 +165,6 @@ class StartIdentification:
             log.info("agent %d: identified response %s", a.agent_id, r.report())
         else:
             log.warning("agent %d: identification: %s", a.agent_id, r.reason)
-        refusal = tf_refusal(a, r.response, "identified" if r.fitted else "config's")
         if refusal:  # the vehicle is left holding where it is (PX4's own hold), not to its
             a.link.hold()  # offboard-loss failsafe; the ground then lands the fleet
             a._fault(refusal)

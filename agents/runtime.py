@@ -292,6 +292,8 @@ class AgentRuntime(FleetCommands, Landing):
             ident = self.identify if s is Lifecycle.GOTO_START else None
             if ident is not None and (at_start or ident.began_m is not None):
                 u = ident.step(tel, now_m, u)  # the manoeuvre, then the fit (agents.identify)
+                if self.state is Lifecycle.FAULT:  # refused: the vehicle was put in hold
+                    return
             elif ident is not None:
                 ident.away()
             self._stream(u, tel, now_m)

@@ -73,6 +73,10 @@ class Autopilot:
     yaw_enu_rad: float = math.pi / 2  # facing north
     texts: list[tuple[int, str]] = field(default_factory=list)
     setpoint: Setpoint | None = None
+    # the last few setpoints: a physics tick for a moment before the newest one's receipt
+    # (catching up after the mock's own loop stalled) flies the newest received by then, so that
+    # no command acts before it arrived
+    recent: list[Setpoint] = field(default_factory=list)
     hold_enu_m: np.ndarray | None = None
     takeoff_alt_m: float = 0.0
     armed_at_s: float = -1.0
@@ -206,7 +210,12 @@ class Autopilot:
 
     # ---- offboard --------------------------------------------------------------------------
     def on_setpoint(self, sp: Setpoint) -> None:
+        if self.setpoint is None:
+            self.recent.clear()  # a new offboard stream: nothing before it counts
         self.setpoint = sp
+        self.recent.append(sp)
+        if len(self.recent) > 8:
+            del self.recent[0]
 
     # ---- the control the autopilot asks of the vehicle --------------------------------------
     def velocity_command(self, pos: np.ndarray, vel: np.ndarray, now_s: float,
@@ -220,6 +229,8 @@ class Autopilot:
         m = self.mode
         if m is Mode.OFFBOARD and self.setpoint is not None:
             sp = self.setpoint
+            if now_s < sp.t_s:  # a tick from before it came: what was in force then
+                sp = next((r for r in reversed(self.recent) if r.t_s <= now_s), self.recent[0])
             if sp.pos_enu_m is not None:
                 u = np.array([HOLD_P_XY, HOLD_P_XY, HOLD_P_Z]) * (sp.pos_enu_m - pos)
                 if sp.vel_enu_m_s is not None:

@@ -242,9 +242,9 @@ def test_a_response_too_slow_for_tf_is_refused_before_the_formation() -> None:
 
 
 class _SimLink:
-    """A vehicle for one agent: the mock's model of `airframe` stepped in real time by what
-    the agent sends (held between sends), its velocity read as PX4 packs it, stamped by its
-    own clock."""
+    """A vehicle for one agent: the mock's model of `airframe` stepped in real time, in 10 ms
+    ticks each flying the command sent last before it (held between sends), its velocity read
+    as PX4 packs it, stamped by its own clock."""
 
     failsafe_confirmed = True
 
@@ -258,6 +258,7 @@ class _SimLink:
         self.state = self.model.init(np.array([pos], float))
         self.boot = self.last = self.clock()
         self.u = np.zeros(3)
+        self.queued: list[tuple[float, np.ndarray]] = []  # (sent at, command)
         self.telemetry = Telemetry(connected=True, armed=True, mode="OFFBOARD", armable=True,
                                    home_set=True, pos_enu_m=np.array(pos, float),
                                    vel_enu_m_s=np.zeros(3))
@@ -268,7 +269,9 @@ class _SimLink:
 
     def poll(self):
         now = self.clock()
-        while now - self.last >= 0.01:
+        while now - self.last >= 0.01:  # each tick flies the command in force at its time
+            while self.queued and self.queued[0][0] <= self.last:
+                self.u = self.queued.pop(0)[1]
             self.state = self.model.step(self.state, self.u[None], 0.01)
             self.last += 0.01
         tel = self.telemetry
@@ -279,8 +282,8 @@ class _SimLink:
         return tel
 
     def send_velocity_enu(self, u) -> None:
-        self.u = np.array(u, float)
-        self.sent.append(self.u)
+        self.queued.append((self.clock(), np.array(u, float)))
+        self.sent.append(self.queued[-1][1])
 
     def hold(self) -> None:
         self.held = True
