@@ -35,6 +35,10 @@ ANCHOR_SLACK_M = 0.5  # an anchor further than the start tolerance + this from i
 # flies only if it knows by t0 that every agent confirmed: the margin the confirmations have
 # to flood in (the graph's diameter of periods: 0.12 s for the seed's at 25 Hz)
 CONFIRM_LEAD_S = 0.5
+# the lead a ground gives from start_formation to t0 for law tracking (2 s for the seed's laws):
+# the agreement, the plan (0.1-0.3 s on a quiet machine, over 1.2 s with three fleets on two
+# cores), the digests and the confirmations must all be done CONFIRM_LEAD_S before t0
+START_LEAD_S = 4.0
 
 
 class TrackingStart:

@@ -28,6 +28,7 @@ from fleet_harness import fly_to_formation, live_fleet  # noqa: E402
 
 from agents.assemble import obstacle_shapes  # noqa: E402
 from agents.config import load  # noqa: E402
+from agents.tracking_start import START_LEAD_S  # noqa: E402
 from gcs.metrics import formation_error, run_metrics  # noqa: E402
 from gcs.sim import simulate  # noqa: E402
 from gcs.simrun import metrics_of  # noqa: E402
@@ -46,7 +47,7 @@ def fly(config: Path, link: str = "pymavlink") -> dict:
     # one agent host for the fleet, as `gcs launch` flies it (MAVSDK: a process per vehicle)
     with live_fleet(config, link=link, one_host=link == "pymavlink") as f:
         g, w = f["ground"], f["watcher"]
-        t0 = fly_to_formation(g, ids)
+        t0 = fly_to_formation(g, ids, START_LEAD_S if law == "tracking" else 1.0)
         time.sleep(max(0.0, t0 - time.time()))
         with g.lock:  # the loop's counters at t0: the health below is of the formation alone
             before = {i: dict(g.status.get(i, {})) for i in ids}

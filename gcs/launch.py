@@ -30,6 +30,7 @@ import zenoh
 
 from agents.assemble import obstacle_shapes
 from agents.config import ConfigError, FleetConfig, load
+from agents.tracking_start import START_LEAD_S
 from gcs import state
 from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.metrics import run_metrics
@@ -293,7 +294,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         ground.send("goto_start")
         phase[0] = "start positions"
         wait_states(ground, ids, {"READY"}, 90, fleet, "start positions", tick)
-        t0 = time.time() + 2.0
+        # the tracking law agrees and plans before t0 (agents.tracking_start): a longer lead
+        t0 = time.time() + (START_LEAD_S if cfg.control.law == "tracking" else 2.0)
         ground.send("start_formation", t0=t0)
         phase[0] = "formation"
         wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
