@@ -8,9 +8,9 @@ anchor (where it is, as a virtual position) and holds there, floods the anchors
 (`agents.anchor.plan_digest`). From t0 on, the controller flies the reference from the anchor to
 the agreed consensus point with the planned detour, from t0 exactly (as `gcs sim` flies it). It
 holds the agent at its anchor until then, and for good (saying why in its log and status) if
-the plan is not ready by t0, if agents disagree about an anchor, if not every agent's plan
-digest is known by t0 and the same as ours, or if the planner fails: the fleet then does not
-form, and `gcs launch` lands it.
+the plan is not ready by t0, if agents disagree about an anchor, if it has not confirmed every
+agent's digest to be ours CONFIRM_LEAD_S before t0 or does not know by t0 that every agent
+confirmed, or if the planner fails: the fleet then does not form, and `gcs launch` lands it.
 """
 
 from __future__ import annotations
@@ -160,8 +160,10 @@ class TrackingStart:
                 "holding" if ag.disagreeing and not unheard else
                 f"plans differ: {ag.digest_conflicts} conflicting digest(s) heard: holding"
                 if ag.digest_conflicts else
-                f"plans not confirmed {CONFIRM_LEAD_S:g} s before t0 (no digest from agents "
-                f"{unheard}): holding" if not self.confirmed_before_t0 else
+                f"plans not confirmed {CONFIRM_LEAD_S:g} s before t0 (" + (
+                    f"no digest from agents {unheard}" if unheard else
+                    "the plan and the digests came later") + "): holding"
+                if not self.confirmed_before_t0 else
                 f"not every agent confirmed the plan by t0 (none heard from agents "
                 f"{[i for i in ag.ids if i not in ag.confirmed]}): holding")
             log.error("agent %d: %s", a.agent_id, self.error)
