@@ -19,8 +19,9 @@ READY:
    model is stepped exactly on a 2 ms grid from rest; its velocity is compared with the
    measured one at every sample (output error, least squares).
 4. **Judge** the fit: too few samples or too little motion, a parameter at its bound, or one
-   the data do not pin down (its least-squares standard error over `MAX_RELATIVE_SE` of it),
-   and the config's response is kept (saying why).
+   the data do not pin down (its least-squares standard error, inflated for correlated
+   residuals, over `MAX_RELATIVE_SE` of it), and the config's response is kept (saying why).
+   Each axis's residual is taken with its mean removed (an estimator's slow velocity error).
 
 The model is the vehicle's own, never the mock's code: the same fit runs on PX4 SITL or real
 hardware. Pure numpy and scipy; no I/O.
