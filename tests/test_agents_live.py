@@ -31,9 +31,15 @@ def test_three_agents_form_the_triangle_and_land(backend: str, link: str) -> Non
         g.wait_states(ids, "FORMATION", 5)
         tf = f["data"]["control"]["predefined"]["tf_s"]
         time.sleep(max(0.0, t0 + tf + 2.0 - time.time()))
-        # judged from the vehicles' own telemetry (the mock's GCS link), not the agents
+        # judged from the vehicles' own telemetry (the mock's GCS link), not the agents; a
+        # loaded machine slows the formation on purpose (`degrade_scale`), so it is given
+        # until t_f + 8 s to come within the bar (it does by t_f + 2 s on a quiet one)
+        bar = 0.15 if backend == "mock" else 0.3
         err = _formation_error({i: w.pos[i] for i in ids}, offsets)
-        assert err < (0.15 if backend == "mock" else 0.3), err
+        while err >= bar and time.time() < t0 + tf + 8.0:
+            time.sleep(0.1)
+            err = _formation_error({i: w.pos[i] for i in ids}, offsets)
+        assert err < bar, (err, time.time() - t0)
         g.send("hold")
         g.wait_states(ids, "HOLD", 5)
         g.send("land")
