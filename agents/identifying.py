@@ -140,10 +140,13 @@ class StartIdentification:
             self.rec.velocity(tel.last_position_s, tel.vel_enu_m_s, tel.position_boot_ms)
         return u
 
-    def sent(self, u: np.ndarray, now_m: float) -> None:
-        """The command `step` returned, as the geofence let it go out (what is recorded)."""
+    def sent(self, u: np.ndarray, now_m: float, sent_m: float) -> None:
+        """The command `step` returned at `now_m`, as the geofence let it go out at `sent_m`
+        (what is recorded: on a loaded machine the period's start and the send can be far
+        apart, and the vehicle flies the command from when it arrives)."""
         if self.future is None and self.rec.t_cmd and self.rec.t_cmd[-1] == now_m:
             self.rec.u[-1] = np.array(u, float)
+            self.rec.t_cmd[-1] = max(sent_m, now_m)
 
     def _keep(self, why: str) -> None:
         """No identification: the config's response is flown (which `gcs check` and `gcs

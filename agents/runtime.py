@@ -298,7 +298,7 @@ class AgentRuntime(FleetCommands, Landing):
                 ident.away()
             self._stream(u, tel, now_m)
             if ident is not None:
-                ident.sent(self.sent_u, now_m)
+                ident.sent(self.sent_u, now_m, time.monotonic())
             if s is Lifecycle.GOTO_START and at_start and (ident is None or ident.done) and \
                     self.state is Lifecycle.GOTO_START:
                 self._enter(Lifecycle.READY)

@@ -248,12 +248,10 @@ class _SimLink:
 
     failsafe_confirmed = True
 
-    def __init__(self, pos, airframe: dict) -> None:
-        import time
-
+    def __init__(self, pos, airframe: dict, clock) -> None:
         from agents.ports import Telemetry
 
-        self.clock = time.monotonic
+        self.clock = clock
         self.model = make_dynamics("px4", max_substep_s=0.01, horizontal="exact", **airframe)
         self.state = self.model.init(np.array([pos], float))
         self.boot = self.last = self.clock()
@@ -293,39 +291,59 @@ class _SimLink:
         pass
 
 
-def _identify_at_start(airframe: dict, timeout_s: float = 25.0):
+class _Clock:
+    """A clock that moves only when told: the agent's periods, and the vehicle under it, in
+    simulated time, so that a loaded machine cannot change what these tests see."""
+
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def time(self) -> float:
+        return 1.7e9 + self.t
+
+
+def _identify_at_start(monkeypatch, airframe: dict, timeout_s: float = 25.0):
     """Agent 3 of configs/paper_tracking_live.yaml, identify on, at its start in GOTO_START, on
-    a real-time simulated vehicle, stepped at 25 Hz until it is READY or FAULT."""
-    import time
+    a simulated vehicle, stepped at 25 Hz of simulated time until it is READY or FAULT (the fit,
+    on its worker thread, is waited for in real time)."""
+    import concurrent.futures
 
     import yaml
     from conftest import CONFIGS
     from test_host import MemBus
 
+    import agents.runtime
     from agents.runtime import AgentRuntime
     from agents.wire import Lifecycle
 
+    clock = _Clock()
+    monkeypatch.setattr(agents.runtime, "time", clock)
     data = yaml.safe_load((CONFIGS / "paper_tracking_live.yaml").read_text())
     data["vehicles"]["response"]["identify"] = True
     cfg = parse(data)
     start = cfg.agents[cfg.index_of(3)].start_enu_m
-    link = _SimLink(start, airframe)
+    link = _SimLink(start, airframe, clock.monotonic)
     a = AgentRuntime(cfg, 3, MemBus(), link)
     a.state, a.was_offboard = Lifecycle.GOTO_START, True
-    end = time.monotonic() + timeout_s
-    while a.state is Lifecycle.GOTO_START and time.monotonic() < end:
+    end = clock.t + timeout_s
+    while a.state is Lifecycle.GOTO_START and clock.t < end:
         a.step()
-        time.sleep(0.04)
+        if a.identify.future is not None and not a.identify.done:
+            concurrent.futures.wait([a.identify.future], timeout=60.0)
+        clock.t += 0.04
     return a, link, np.array(start, float)
 
 
-def test_an_agent_identifies_its_vehicle_at_its_start_then_reports_ready() -> None:
+def test_an_agent_identifies_its_vehicle_at_its_start_then_reports_ready(monkeypatch) -> None:
     """The lifecycle around the fit: the agent waits until still, flies the manoeuvre on its
     position hold (never further from its start than the manoeuvre's bound), fits, flies the
     identified response from then on, says so in its status, and only then is READY."""
     from agents.wire import Lifecycle
 
-    a, link, start = _identify_at_start(HEAVY)
+    a, link, start = _identify_at_start(monkeypatch, HEAVY)
     assert a.state is Lifecycle.READY, (a.state, a.reason, a.identify.status())
     rep = a.status(a.link.poll(), 0.0)["response"]
     assert rep["source"] == "identified", rep
@@ -346,19 +364,19 @@ def test_a_fit_that_fails_flies_the_configs_response_and_says_why(monkeypatch) -
         raise RuntimeError("no")
 
     monkeypatch.setattr(agents.identifying, "_fit", broken)
-    a, _, _ = _identify_at_start({})
+    a, _, _ = _identify_at_start(monkeypatch, {})
     assert a.state is Lifecycle.READY
     assert a.params.tracking.response == Response()
     assert "fit failed" in a.identify.status()["reason"]
 
 
-def test_a_vehicle_too_slow_for_tf_is_held_and_the_agent_faults_saying_why() -> None:
+def test_a_vehicle_too_slow_for_tf_is_held_and_the_agent_faults_saying_why(monkeypatch) -> None:
     """A vehicle whose identified response cannot fly t_f = 4 s from agent 3's start within
     the limits: the agent puts it in PX4's own hold (not left to the offboard-loss failsafe)
     and faults before any formation, naming the shortest t_f."""
     from agents.wire import Lifecycle
 
-    a, link, _ = _identify_at_start({"tau_accel_s": 1.2, "tau_z_s": 0.9})
+    a, link, _ = _identify_at_start(monkeypatch, {"tau_accel_s": 1.2, "tau_z_s": 0.9})
     assert a.state is Lifecycle.FAULT, (a.state, a.identify.status())
     assert link.held and "needs t_f ≥" in a.reason, a.reason
 
