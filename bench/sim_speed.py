@@ -6,11 +6,13 @@
 Prints, per avoidance scheme (`control.avoidance`: the seed's, and the barriers of
 docs/barrier.md) and fleet size: agent-steps/s at dt = 10 ms with avoidance on (agents packed
 so that many are inside each other's safety ellipsoid, columns among them), and the real-time
-factor (simulated seconds per wall second, one core); then, per scheme, the wall time of the
+factor (simulated seconds per wall second, one core), of the steps alone and with the run's
+set-up (the config's checks, the graph, the tables); then, per scheme, the wall time of the
 paper run (configs/paper_predefined.yaml: 7 agents, 8 s at dt = 1 ms, 1 kHz control), best of
 3, and one live agent's controller period; and the barrier's cost as a ratio to the seed's,
 measured in this one run.
-Targets (issue 2): the paper run under 0.5 s; 1,000 agents at dt = 10 ms faster than real time.
+Targets: the paper run under 0.5 s, 1,000 agents at dt = 10 ms faster than real time (issue 2);
+10,000 agents with the seed's avoidance at least real time (issue 15).
 """
 
 from __future__ import annotations
@@ -95,7 +97,7 @@ def main() -> None:
                     default=["seed", "barrier"])
     args = ap.parse_args()
     print(f"{'avoidance':>9} {'agents':>8} {'steps':>6} {'wall s':>8} {'agent-steps/s':>14}"
-          f" {'x real time':>12} {'activations':>12}")
+          f" {'x real time':>12} {'(with set-up)':>12} {'activations':>12}")
     rates: dict[tuple[str, int], float] = {}
     for scheme in args.avoidance:
         for n in args.sizes:
@@ -106,13 +108,21 @@ def main() -> None:
                     "control": cfg.control.model_copy(update={"rate_hz": 100.0})})
             cfg = with_avoidance(cfg, scheme)
             duration = args.sim_seconds if n >= 1000 else 4 * args.sim_seconds
+            first: list[float] = []  # when the first step ended (after the set-up)
+
+            def mark(_t: float, first: list[float] = first) -> None:
+                if not first:
+                    first.append(time.perf_counter())
+
             t0 = time.perf_counter()
-            r = simulate(cfg, duration_s=duration, record_every=10)
-            wall = time.perf_counter() - t0
+            r = simulate(cfg, duration_s=duration, record_every=10, progress=mark)
+            end = time.perf_counter()
+            wall, stepping = end - t0, end - first[0]
             steps = round(duration / cfg.simulation.dt_s)
             act = int(np.count_nonzero(r.acting.any(axis=0)))
-            rate = rates[scheme, n] = len(cfg.agents) * steps / wall
+            rate = rates[scheme, n] = len(cfg.agents) * (steps - 1) / stepping
             print(f"{scheme:>9} {len(cfg.agents):>8} {steps:>6} {wall:>8.3f} {rate:>14,.0f}"
+                  f" {(steps - 1) * cfg.simulation.dt_s / stepping:>12.2f}"
                   f" {duration / wall:>12.2f} {act:>12}")
     paper, live = {}, {}
     for scheme in args.avoidance:

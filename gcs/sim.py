@@ -39,6 +39,7 @@ from agents.control.freeze import freeze_safe
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import SILENT_DRIFT_S, StaleGuard, degrade_scale, detour_share
+from gcs.nearby import NearbyAttention
 from gcs.starts import random_graph, random_starts
 from gcs.trajectory import SimResult
 from sitl_mock.dynamics import make_dynamics
@@ -48,8 +49,8 @@ FloatArray = NDArray[np.float64]
 __all__ = ["SimResult", "Stress", "candidates_for", "random_graph", "random_starts", "simulate"]
 STRESS_MAX_AGE_S = 2.0  # the oldest neighbour datum drawn (older than bus.neighbour_timeout_s
 # is silent: with the degradation on, the agent pauses its formation, as the live one does)
-ALL_PAIRS_MAX_N = 48  # above this, nearby agents come from a k-d tree
-NEARBY_K = 8  # agents considered per agent for avoidance when using the tree
+ALL_PAIRS_MAX_N = 48  # above this: the neighbour lists (the seed's avoidance) or a k-d tree
+NEARBY_K = 8  # agents considered per agent by the barriers when using the tree
 
 
 @dataclass(frozen=True)
@@ -166,15 +167,19 @@ def nearby_agents(pos: FloatArray, sensing_range_m: float) -> tuple[FloatArray, 
 
 
 def candidates_for(pos: FloatArray, attention: Attention, params, keys: NDArray[np.int64],
-                   vel: FloatArray | None = None) -> Chosen:
+                   vel: FloatArray | None = None, nearby: NearbyAttention | None = None) -> Chosen:
     """What each agent attends to; with `params.lookahead_s` > 0 (and `vel`, the velocities
     the agents report), judged at the positions that far ahead, as the live agent does. Small
-    fleets: every agent senses every other; large ones: the NEARBY_K nearest (k-d tree)."""
+    fleets: every agent senses every other; large ones with the seed's avoidance: `nearby`'s
+    lists, which give the same answer (gcs.nearby); large ones with the barriers: the NEARBY_K
+    nearest (k-d tree)."""
     if params.lookahead_s > 0.0 and vel is not None:
         pos = pos + params.lookahead_s * vel
     lag = params.barrier_lag_s > 0.0 and vel is not None  # the barriers' lag margin
     if pos.shape[0] <= ALL_PAIRS_MAX_N:
         return attention.attend_all(pos, vel) if lag else attention.attend_all(pos)
+    if nearby is not None and not lag:
+        return nearby.attend(pos)
     n_fixed = attention.obstacles.k
     other, valid, idx = nearby_agents(pos, params.sensing_range_m)
     if lag:
@@ -231,6 +236,8 @@ def simulate(
     nbr_idx, nbr_w = neighbour_table(graph_adjacency(cfg))
     keys = np.arange(n, dtype=np.int64)
     attention = sensing_for(shapes, params)  # the live agents' own: the seed's or barriers
+    nearby = NearbyAttention(attention) \
+        if n > ALL_PAIRS_MAX_N and isinstance(attention, Attention) else None
 
     freeze_s = cfg.runtime.freeze_safe_s
     radii = np.array([a.body_radius_m for a in cfg.agents])
@@ -285,8 +292,8 @@ def simulate(
             vel = None
             if params.lookahead_s > 0.0 or params.barrier_lag_s > 0.0:  # as vehicles report
                 vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
-            cand = candidates_for(pos, attention, params, keys, vel)
-            ctrl, out = control_step(params, ctrl, t, qv, qv[nbr_idx], nbr_w, cand)
+            cand = candidates_for(pos, attention, params, keys, vel, nearby)
+            ctrl, out = control_step(params, ctrl, t, qv, np.take(qv, nbr_idx, axis=0), nbr_w, cand)
             u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
             if freeze_s > 0.0:  # safe to be frozen with, as the live agents command it
                 u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos))

@@ -20,10 +20,11 @@ from agents.control.consensus import (
 coords = st.lists(st.floats(-10, 10), min_size=3, max_size=3)
 
 
-def test_consensus_error_is_minus_laplacian_times_qv() -> None:
+@pytest.mark.parametrize("n", [6, 300])  # a few rows, and a large fleet's slot-by-slot sum
+def test_consensus_error_is_minus_laplacian_times_qv(n) -> None:
     rng = np.random.default_rng(0)
-    n, edges = 6, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 0), (0, 3)]
-    w = [1.0, 2.0, 0.5, 1.0, 3.0, 1.0, 0.25]
+    edges = [(i, (i + 1) % n) for i in range(n)] + [(0, 3), (1, n // 2)]
+    w = list(rng.uniform(0.25, 3.0, len(edges)))
     a = g.adjacency(n, edges, w)
     from agents.assemble import neighbour_table
 

@@ -26,7 +26,13 @@ def consensus_error(
     qv_self (N,3), qv_nbrs (N,M,3), weights (N,M) → (N,3). The live agent calls it with N = 1
     and its neighbours' beacons; the simulator with every agent and a padded neighbour table.
     """
-    return np.matmul(weights[:, None, :], qv_nbrs - qv_self[:, None, :])[:, 0, :]
+    if qv_self.shape[0] <= 64:  # a few rows: one call
+        return np.matmul(weights[:, None, :], qv_nbrs - qv_self[:, None, :])[:, 0, :]
+    # many (the simulator's large fleets): slot by slot, half the cost of the batched product
+    e = np.zeros_like(qv_self)
+    for j in range(weights.shape[1]):
+        e += weights[:, j, None] * (qv_nbrs[:, j] - qv_self)
+    return e
 
 
 def time_base_generator(t_s: FloatArray | float, tf_s: float) -> tuple[FloatArray, FloatArray]:

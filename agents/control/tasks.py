@@ -93,15 +93,27 @@ def nearest_agent(
     if m == 0:
         return Chosen.none(n)
     metric = _metric(semi_axes_m)
-    d = pos_enu_m[:, None, :] - other_pos_enu_m  # (N,M,3); other may be (1,M,3), shared
-    both = (d * d) @ metric  # (N,M,2): dᵀEd and ‖d‖²
-    sensed = other_valid & (both[..., 1] <= sensing_range_m**2)
-    s = np.where(sensed, both[..., 0] - 1.0, np.inf)  # inf: not sensed (never NaN)
-    j = s.argmin(axis=1)
-    rows = _rows(n)
-    s_j = s[rows, j]
-    d_j = d[rows, j]
-    key = other_key[rows, j]
+    if n * m <= SMALL_PAIRS:  # a live agent's beacons: the fewest numpy calls
+        d = pos_enu_m[:, None, :] - other_pos_enu_m  # (N,M,3); other may be (1,M,3), shared
+        both = (d * d) @ metric  # (N,M,2): dᵀEd and ‖d‖²
+        sensed = other_valid & (both[..., 1] <= sensing_range_m**2)
+        s = np.where(sensed, both[..., 0] - 1.0, np.inf)  # inf: not sensed (never NaN)
+        j = s.argmin(axis=1)
+        rows = _rows(n)
+        s_j, d_j, key = s[rows, j], d[rows, j], other_key[rows, j]
+    else:  # a large fleet: per axis, (N,M) each (other may be (1,M,3), shared)
+        dx = pos_enu_m[:, 0, None] - other_pos_enu_m[..., 0]
+        dy = pos_enu_m[:, 1, None] - other_pos_enu_m[..., 1]
+        dz = pos_enu_m[:, 2, None] - other_pos_enu_m[..., 2]
+        sx, sy, sz = dx * dx, dy * dy, dz * dz
+        sensed = other_valid & (sx + sy + sz <= sensing_range_m**2)
+        ellip = sx * metric[0, 0] + sy * metric[1, 0] + sz * metric[2, 0]  # dᵀEd (16)
+        s = np.where(sensed, ellip - 1.0, np.inf)
+        j = s.argmin(axis=1)
+        flat = _row_starts(n, m) + j  # (row, j) in the flattened (N, M) tables
+        s_j = s.ravel()[flat]
+        d_j = np.stack([dx.ravel()[flat], dy.ravel()[flat], dz.ravel()[flat]], axis=1)
+        key = np.broadcast_to(other_key, (n, m)).ravel()[flat]
     if s_j.min() <= 1e-12 - 1.0:  # coincident agents: s = −1 at d = 0
         coincident = (d_j * d_j).sum(axis=1) < 1e-18
         sign = np.where(self_key > key, 1.0, -1.0)
@@ -118,6 +130,10 @@ def nearest_agent(
                   jac=np.where(sensed_j[:, None], jac, _X_AXIS), margin=margin)
 
 
+SMALL_PAIRS = 4096  # up to this many (agent, other) pairs `nearest_agent` takes the few-call
+# path, above it the per-axis one. Measured on this 2-core machine: 1 × 6 pairs, 105 against
+# 160 µs per call; 10,000 × 10, the (N,M,3) @ (3,2) product alone took 4.7 ms against 0.4 ms
+# for the per-axis sums
 _COINCIDENT = -np.sqrt(1.0 - 1e-12)  # ρ of dᵀEd = 1e-12: agents at one point
 
 

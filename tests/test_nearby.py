@@ -1,0 +1,102 @@
+"""The simulator's neighbour lists for large fleets (gcs.nearby) give what comparing every
+agent with every other gives, step after step as the fleet moves, fast agents and crowds
+included."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.control.obstacles import box, column
+from agents.control.tasks import Attention, Chosen
+from gcs.nearby import NearbyAttention
+
+
+def _reference(att: Attention, pos: np.ndarray) -> Chosen:
+    """Every agent against every other (what a live agent that hears everyone attends to)."""
+    n = pos.shape[0]
+    valid = ~np.eye(n, dtype=bool)
+    keys = np.broadcast_to(att.obstacles.k + np.arange(n), (n, n))
+    return att._general(pos, pos[None], valid, keys, att.obstacles.k + np.arange(n))
+
+
+def _same(a: Chosen, b: Chosen) -> None:
+    np.testing.assert_array_equal(a.key, b.key)
+    np.testing.assert_allclose(a.margin, b.margin, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(a.e_o, b.e_o, rtol=1e-9, atol=1e-12)
+    sensed = a.key >= 0
+    np.testing.assert_allclose(a.jac[sensed], b.jac[sensed], rtol=1e-7, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31), st.integers(60, 240), st.sampled_from([0.5, 0.8, 2.0]),
+       st.booleans(), st.sampled_from([(0.3, 0.3, 0.6), (0.5, 0.4, 0.3)]))
+def test_the_lists_give_what_everyone_against_everyone_gives(seed, n, spacing, with_box, axes):
+    """A fleet on a jittered grid (spacing apart: packed inside each other's ellipsoids, or
+    spread), among columns (and a box), flown 60 steps of 10 ms at random velocities of which a
+    few are fast (up to 8 m/s), some agents teleporting now and then: at every step the lists'
+    answer is the reference's."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    g = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n]
+    pos = np.column_stack([g * spacing + rng.uniform(-0.2, 0.2, (n, 2)),
+                           2.0 + rng.uniform(-0.4, 0.4, n)])
+    span = side * spacing
+    shapes = [column((float(x), float(y)), 0.2) for x, y in rng.uniform(0, span, (4, 2))]
+    if with_box:
+        shapes.append(box((span / 2, span / 2, 0.0), (span / 2 + 0.5, span / 2 + 0.3, 2.5)))
+    att = Attention(shapes, 0.4, axes, 2.0, 3.0)
+    nb = NearbyAttention(att)
+    vel = rng.normal(0.0, 0.3, (n, 3))
+    fast = rng.choice(n, size=3, replace=False)
+    vel[fast] = rng.uniform(-8.0, 8.0, (3, 3))
+    for step in range(60):
+        _same(nb.attend(pos), _reference(att, pos))
+        pos = pos + 0.01 * vel
+        if step % 20 == 19:  # one agent jumps (a reset vehicle, a glitch)
+            pos[rng.integers(n)] += rng.uniform(-3.0, 3.0, 3)
+
+
+def test_a_calm_fleet_keeps_its_lists() -> None:
+    """The point of the lists: 2,000 agents packed 0.8 m apart, flown 100 steps of 10 ms at
+    up to 1 m/s, are answered as the reference answers and listed afresh only a few times."""
+    rng = np.random.default_rng(7)
+    g = np.stack(np.meshgrid(np.arange(45), np.arange(45)), -1).reshape(-1, 2)[:2000]
+    pos = np.column_stack([g * 0.8 + rng.uniform(-0.2, 0.2, (2000, 2)),
+                           2.0 + rng.uniform(-0.3, 0.3, 2000)])
+    att = Attention([column((10.0, 10.0), 0.2), column((25.0, 30.0), 0.2)], 0.4,
+                    (0.3, 0.3, 0.6), 2.0, 3.0)
+    nb = NearbyAttention(att)
+    vel = rng.uniform(-1.0, 1.0, (2000, 3)) / np.sqrt(3.0)
+    sub = rng.choice(2000, 200, replace=False)  # the reference for a share of the rows
+    for step in range(100):
+        got = nb.attend(pos)
+        if step % 25 == 0:
+            ref = _reference(att, pos)
+            _same(Chosen(*(a[sub] for a in got)), Chosen(*(a[sub] for a in ref)))
+        pos = pos + 0.01 * vel
+    assert nb.builds <= 10, nb.builds
+
+
+def test_a_crowd_is_answered_by_a_ball_query_not_missed() -> None:
+    """Forty agents in a cube of 1 m among spread ones: more within reach of each than a list
+    holds, so some rows cannot be vouched for by their lists; those come from a ball query and
+    the answer is still the reference's."""
+    rng = np.random.default_rng(3)
+    crowd = rng.uniform(0.0, 1.0, (40, 3)) + np.array([10.0, 10.0, 2.0])
+    spread = np.column_stack([rng.uniform(0, 30, (80, 2)), np.full(80, 2.0)])
+    pos = np.vstack([crowd, spread])
+    att = Attention([column((5.0, 5.0), 0.3)], 0.4, (0.3, 0.3, 0.6), 2.0, 3.0)
+    nb = NearbyAttention(att, k=4)
+    _same(nb.attend(pos), _reference(att, pos))
+    shifted = pos + rng.normal(0.0, 0.02, pos.shape)
+    _same(nb.attend(shifted), _reference(att, shifted))
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_tiny_fleets(n) -> None:
+    att = Attention([column((0.0, 0.0), 0.2)], 0.4, (0.3, 0.3, 0.6), 2.0, 3.0)
+    pos = np.array([[1.0, 0.0, 2.0], [1.5, 0.1, 2.0]])[:n]
+    _same(NearbyAttention(att).attend(pos), _reference(att, pos))
