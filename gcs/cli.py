@@ -4,6 +4,8 @@
                              [--random-start SEED] [--noise-seed SEED]
                              [--monte-carlo N --seed S --jobs J [--noise [--keep-start]]]
     gcs check CONFIG
+    gcs new-fleet --count N [--formation ring|grid|sphere|file] [--graph ring|knn:K|delaunay]
+                  --out FILE
     gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land]
     gcs status | hold | land | abort [RUN_DIR | CONFIG] [--connect ENDPOINT] [--agents ID ...]
 
@@ -133,6 +135,10 @@ def _parser() -> argparse.ArgumentParser:
     px.add_argument("--first-instance", type=int, default=None)
     px.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for ready")
 
+    from gcs.newfleet import add_parser as new_fleet_parser
+
+    new_fleet_parser(sub)
+
     for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
                        ("land", "land the fleet"), ("abort", "abort: land now")):
         cp = sub.add_parser(name, help=what)
@@ -204,6 +210,11 @@ def main(argv: list[str] | None = None) -> int:
         from gcs.px4cmd import px4_sitl_command
 
         return px4_sitl_command(args, console)
+    if args.command == "new-fleet":
+        from gcs.newfleet import new_fleet_command
+
+        words = list(sys.argv[1:] if argv is None else argv)
+        return new_fleet_command(args, words[words.index("new-fleet") + 1:], console)
     if args.command == "report":
         from gcs.report import report
 

@@ -172,6 +172,17 @@ def _start_launch(config: Path, out: Path, *extra: str, env=None,
                             env=env)
 
 
+def _long_formation(tmp_path: Path) -> Path:
+    """triangle_live.yaml with t_f = 60 s: still mid-formation whenever an operator's commands
+    arrive, however slowly a loaded machine starts them (each `gcs` command is a Python start
+    of seconds there; at t_f = 8 s CI once found the fleet converged and landing)."""
+    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
+    data["control"]["predefined"]["tf_s"] = 60.0
+    path = tmp_path / "triangle.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
 def _wait_for_formation(out: Path, timeout: float = 90) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -209,7 +220,7 @@ def test_an_agent_crash_fails_the_run_and_lands_the_rest(tmp_path) -> None:
 
 def test_ctrl_c_mid_formation_lands_the_fleet_and_leaves_nothing_running(tmp_path) -> None:
     out = tmp_path / "run"
-    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out)
+    launcher = _start_launch(_long_formation(tmp_path), out)
     _wait_for_formation(out)
     time.sleep(1.0)
     # fleet commands from another terminal, on the launcher's bus: the run directory names
@@ -247,7 +258,7 @@ def test_an_operators_hold_then_land_is_the_outcome_and_every_vehicle_is_down(tm
     argument, `gcs land FLEET.yaml` by the fleet's name; once it has ended, nothing is found."""
     out = tmp_path / "run"
     env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")}  # this test's own registry
-    launcher = _start_launch(CONFIGS / "triangle_live.yaml", out, "--no-dashboard", env=env)
+    launcher = _start_launch(_long_formation(tmp_path), out, "--no-dashboard", env=env)
     _wait_for_formation(out)
     time.sleep(1.0)
     for cmd, where in (("hold", []), ("land", [str(CONFIGS / "triangle_live.yaml")])):

@@ -335,7 +335,11 @@ def test_flooding_one_vehicle_does_not_disturb_another() -> None:
               f"took off in {t_up:.1f} s, flew {moved[0]:.2f} m north in {dt:.1f} s at 1 m/s")
         assert proc.poll() is None
         assert sent > 0.8 * rate * flood_s
-        assert abs(len(hb) - span) <= 1.5 and hb_gap < 1.5, hb
+        # this process's own stalls on a busy host delay receipt: the longest is what
+        # GLOBAL_POSITION_INT's receipt gap exceeds its longest send gap by (CI once received
+        # heartbeats 2.23 s apart while that stall was 1.42 s: 1443 ms at receipt, 25 ms sent)
+        stall = max(0.0, gpi_gap - float(sent_gaps.max()))
+        assert abs(len(hb) - span) <= 1.5 and hb_gap < 1.5 + stall, (hb, stall)
         assert 45.0 < gpi_hz < 55.0
         # starved by the flood, every gap would grow; one stall of the host is not starvation
         assert np.percentile(sent_gaps, 99) < 0.06 and sent_gaps.max() < 1.0, sent_gaps

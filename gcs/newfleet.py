@@ -1,0 +1,512 @@
+"""`gcs new-fleet`: write a fleet file for N drones, so that nobody writes a 100-drone YAML by
+hand.
+
+    gcs new-fleet --count N [--formation ring|grid|sphere|file --shape FILE] [--spacing M]
+                  [--graph ring|knn:K|delaunay] [--starts grid|line] [--start-spacing M]
+                  [--altitude M] [--name NAME] [--law predefined|finite] [--tf S]
+                  --out FILE
+
+What it decides, and why (the file's own comments say the same for the fleet written):
+- **Slots.** The formation's shape, `spacing` apart: a ring, a square grid, a sphere (a
+  Fibonacci lattice) or the points of a file. The predefined-time law puts the formation's
+  centroid at the starts' centroid (the consensus point is the mean of q_i + v_i, and the
+  offsets are centred), so the slots are placed there and each offset is v_i = c − slot_i.
+- **Who flies to which slot.** The assignment of starts to slots that minimises the sum of
+  squared distances (`scipy.optimize.linear_sum_assignment`). Under the predefined-time law
+  without obstacles every virtual agent moves on a straight line with one common time base
+  (e_v(t) = h_p(t) e_v(0)), which is the setting of concurrent assignment and planning
+  (Turpin, Michael and Kumar, 2014): with that assignment, no two agents come closer than the
+  starts' and slots' least separation over √2. So both are spaced at least √2 times the
+  avoidance's reach (the safety ellipsoid's, dᵀEd < 1 + R_a²): the nominal paths never call
+  on the avoidance, which stays the guard for what dynamics and delays add.
+- **The graph.** Over the slots (neighbours in the shape): a ring in slot order, each slot's K
+  nearest, or the Delaunay triangulation (the convex hull's for a sphere); unit weights; any
+  part left unconnected is joined to its nearest other part.
+- **Gains** that PX4 can follow: k_f·λ_max(L) ≤ 0.8 × 6 1/s (`agents.checks`), and t_f so
+  that the time base's peak speed (1.5·d/t_f) stays within 80 % of the velocity limits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import ConvexHull, Delaunay, cKDTree
+
+from agents.checks import PX4_STABLE_RATE_1_S
+from agents.config import ConfigError, parse
+from agents.control import graph as g
+from agents.control.limits import VelocityLimits, tf_feasibility
+from gcs.reach import MAX_AGENTS, reach, shortest_tf
+
+FloatArray = NDArray[np.float64]
+FORMATIONS = ("ring", "grid", "sphere", "file")
+# the generated fleet's vehicles and avoidance (a live config's, docs/px4-response.md)
+ELLIPSOID = {"a_m": 0.5, "b_m": 0.5, "c_m": 1.0, "security": 1.0}
+LIMITS = {"max_horizontal_m_s": 3.0, "max_up_m_s": 2.0, "max_down_m_s": 1.0}
+RATE_HZ = 50.0
+RATE_SHARE = 0.8  # k_f·λ_max at most this share of PX4_STABLE_RATE_1_S (as high as is safe:
+# a higher k_f brings the slow modes in sooner)
+SPEED_SHARE = 0.8  # the time base's peak speed at most this share of the limits
+MIN_TF_S = 5.0
+MAX_TF_S = 120.0
+MIN_ALTITUDE_M = 2.0  # no slot lower than this
+SLOT_SPREAD = 1.5  # default slots this many times the least spacing apart (the pad: the least)
+
+
+class FleetSpecError(ValueError):
+    """A request `new-fleet` cannot turn into a fleet (said as the option to change)."""
+
+
+@dataclass
+class Generated:
+    text: str  # the fleet file
+    n: int
+    edges: int
+    lam_max: float
+    k_f: float
+    tf_s: float
+    min_sep_slots_m: float
+    min_sep_starts_m: float
+    longest_path_m: float
+
+
+# ---- shapes -------------------------------------------------------------------------------
+def shape(formation: str, n: int, spacing_m: float, shape_file: Path | None = None) -> FloatArray:
+    """n slot positions (N,3), centred on the origin, neighbouring slots `spacing_m` apart."""
+    if formation == "ring":
+        if n == 1:
+            return np.zeros((1, 3))
+        r = spacing_m / (2.0 * math.sin(math.pi / n))
+        a = 2.0 * math.pi * np.arange(n) / n
+        pts = np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros(n)])
+    elif formation == "grid":
+        side = math.ceil(math.sqrt(n))
+        k = np.arange(n)
+        row, col = k // side, k % side
+        col = np.where(row % 2 == 1, side - 1 - col, col)  # boustrophedon: neighbours in order
+        pts = np.column_stack([col * spacing_m, row * spacing_m, np.zeros(n)]).astype(float)
+    elif formation == "sphere":
+        if n == 1:
+            return np.zeros((1, 3))
+        # a Fibonacci lattice: about equal area per point, so the radius for a spacing is
+        # √(n/(4π))·spacing (and at least the spacing for the fewest points)
+        r = max(spacing_m, spacing_m * math.sqrt(n / (4.0 * math.pi)) * 1.05)
+        k = np.arange(n) + 0.5
+        z = 1.0 - 2.0 * k / n
+        ang = math.pi * (1.0 + math.sqrt(5.0)) * k
+        rho = np.sqrt(1.0 - z * z)
+        pts = r * np.column_stack([rho * np.cos(ang), rho * np.sin(ang), z])
+    elif formation == "file":
+        pts = read_shape(shape_file)
+        if pts.shape[0] != n:
+            raise FleetSpecError(f"--shape {shape_file}: {pts.shape[0]} points, but --count "
+                                 f"is {n}")
+    else:
+        raise FleetSpecError(f"--formation {formation!r}: one of {', '.join(FORMATIONS)}")
+    return pts - pts.mean(axis=0)
+
+
+def read_shape(path: Path | None) -> FloatArray:
+    """Slot positions from a file: one `x y z` (or `x, y, z`) per line, metres ENU; `#`
+    comments. (A YAML or JSON list of [x, y, z] works too.)"""
+    if path is None:
+        raise FleetSpecError("--formation file needs --shape FILE")
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise FleetSpecError(f"--shape {path}: {exc.strerror or exc}") from None
+    rows = []
+    stripped = text.strip()
+    if stripped.startswith("["):
+        import yaml
+
+        try:
+            rows = [list(map(float, r)) for r in yaml.safe_load(stripped)]
+        except (yaml.YAMLError, TypeError, ValueError) as exc:
+            raise FleetSpecError(f"--shape {path}: not a list of [x, y, z]: {exc}") from None
+    else:
+        for k, line in enumerate(text.splitlines(), 1):
+            line = line.split("#", 1)[0].replace(",", " ").strip()
+            if not line:
+                continue
+            try:
+                rows.append([float(x) for x in line.split()])
+            except ValueError:
+                raise FleetSpecError(f"--shape {path}, line {k}: not three numbers: "
+                                     f"{line!r}") from None
+    if not rows or any(len(r) != 3 for r in rows):
+        raise FleetSpecError(f"--shape {path}: every point needs x, y and z")
+    pts = np.asarray(rows, float)
+    if not np.isfinite(pts).all():
+        raise FleetSpecError(f"--shape {path}: a coordinate is not finite")
+    return pts
+
+
+def start_layout(kind: str, n: int, spacing_m: float) -> FloatArray:
+    """Where the drones begin (their hover points after take-off), centred on the origin at
+    altitude 0 (the caller lifts them): a square pad or a line."""
+    k = np.arange(n)
+    if kind == "grid":
+        side = math.ceil(math.sqrt(n))
+        pts = np.column_stack([(k % side) * spacing_m, (k // side) * spacing_m, np.zeros(n)])
+    elif kind == "line":
+        pts = np.column_stack([k * spacing_m, np.zeros(n), np.zeros(n)])
+    else:
+        raise FleetSpecError(f"--starts {kind!r}: grid or line")
+    pts = pts.astype(float)
+    return pts - pts.mean(axis=0)
+
+
+def scaled_separation(points: FloatArray, axes: tuple[float, float, float]) -> float:
+    """The least pairwise distance in the safety ellipsoid's metric, √(dᵀEd)."""
+    if points.shape[0] < 2:
+        return math.inf
+    d, _ = cKDTree(points / np.asarray(axes)).query(points / np.asarray(axes), k=2)
+    return float(d[:, 1].min())
+
+
+def assign(starts: FloatArray, slots: FloatArray) -> NDArray[np.int64]:
+    """slot of each start: least sum of squared distances."""
+    cost = ((starts[:, None, :] - slots[None, :, :]) ** 2).sum(axis=2)
+    rows, cols = linear_sum_assignment(cost)
+    out = np.empty(starts.shape[0], np.int64)
+    out[rows] = cols
+    return out
+
+
+# ---- graphs -------------------------------------------------------------------------------
+def graph_edges(spec: str, slots: FloatArray, seed: int = 0) -> list[tuple[int, int]]:
+    """Edges between slot indices for `spec` (a kind, or kinds joined by +): connected, no
+    duplicates."""
+    n = slots.shape[0]
+    if n < 2:
+        return []
+    edges: set[tuple[int, int]] = set()
+    rng = np.random.default_rng(seed)
+    for kind in spec.split("+"):
+        edges |= _kind_edges(kind.strip(), slots, rng)
+    return sorted(_joined(slots, edges))
+
+
+def _count(kind: str, low: int) -> int:
+    try:
+        k = int(kind.split(":", 1)[1])
+    except (IndexError, ValueError):
+        raise FleetSpecError(f"--graph {kind!r}: {kind.split(':')[0]}:K with K a whole "
+                             "number") from None
+    if k < low:
+        raise FleetSpecError(f"--graph {kind!r}: K must be at least {low}")
+    return k
+
+
+def _kind_edges(kind: str, slots: FloatArray, rng: np.random.Generator) -> set[tuple[int, int]]:
+    n = slots.shape[0]
+    edges: set[tuple[int, int]] = set()
+
+    def add(a: int, b: int) -> None:
+        if a != b:
+            edges.add((min(a, b), max(a, b)))
+
+    if kind.startswith("random:"):
+        # K/2 random Hamiltonian cycles (K odd: one more): an expander with high probability,
+        # whose λ₂/λ_max does not shrink with N as a neighbourhood graph's does
+        for _ in range(max(1, (_count(kind, 2) + 1) // 2)):
+            order = rng.permutation(n)
+            for i in range(n):
+                add(int(order[i]), int(order[(i + 1) % n]))
+    elif kind == "ring":
+        for i in range(n):
+            add(i, (i + 1) % n)
+    elif kind.startswith("knn:"):
+        k = min(_count(kind, 1), n - 1)
+        _, idx = cKDTree(slots).query(slots, k=k + 1)
+        for i in range(n):
+            for j in idx[i, 1:]:
+                add(i, int(j))
+    elif kind == "delaunay":
+        for a, b in _delaunay_pairs(slots):
+            add(a, b)
+    else:
+        raise FleetSpecError(f"--graph {kind!r}: ring, knn:K, delaunay or random:K (or "
+                             "several joined by +)")
+    return edges
+
+
+def _delaunay_pairs(slots: FloatArray) -> set[tuple[int, int]]:
+    n = slots.shape[0]
+    if n == 2:
+        return {(0, 1)}
+    span = slots.max(axis=0) - slots.min(axis=0)
+    flat = span[2] <= 1e-9 * max(1.0, float(span.max()))
+    pairs: set[tuple[int, int]] = set()
+    try:
+        if flat:
+            simplices = Delaunay(slots[:, :2], qhull_options="QJ").simplices
+        else:
+            hull = ConvexHull(slots)
+            on_hull = np.unique(hull.simplices).size == n  # a shell (a sphere): its surface
+            simplices = hull.simplices if on_hull else \
+                Delaunay(slots, qhull_options="QJ").simplices
+    except Exception:  # qhull: too few or degenerate points (a line): the slots in order
+        return {(i, i + 1) for i in range(n - 1)}
+    for s in simplices:
+        for a in range(len(s)):
+            for b in range(a + 1, len(s)):
+                pairs.add((int(min(s[a], s[b])), int(max(s[a], s[b]))))
+    return pairs
+
+
+def _joined(slots: FloatArray, edges: set[tuple[int, int]]) -> set[tuple[int, int]]:
+    """edges plus, while the graph falls apart, an edge from the smallest part to the nearest
+    slot outside it."""
+    n = slots.shape[0]
+    while True:
+        comp = g.components(g.csr(n, sorted(edges)))
+        labels, counts = np.unique(comp, return_counts=True)
+        if labels.size <= 1:
+            return edges
+        small = labels[counts.argmin()]
+        inside = np.flatnonzero(comp == small)
+        outside = np.flatnonzero(comp != small)
+        d, j = cKDTree(slots[outside]).query(slots[inside], k=1)
+        i = int(d.argmin())
+        a, b = int(inside[i]), int(outside[j[i]])
+        edges.add((min(a, b), max(a, b)))
+
+
+def lambda_max(n: int, edges: list[tuple[int, int]]) -> float:
+    """λ_max of the unit-weight Laplacian."""
+    if n < 2 or not edges:
+        return 0.0
+    if n <= 2000:
+        return float(g.laplacian_spectrum(g.csr(n, edges))[-1])
+    from scipy.sparse.linalg import eigsh
+
+    return float(eigsh(g.laplacian(g.csr(n, edges)).astype(float), k=1, which="LA",
+                       return_eigenvectors=False)[0])
+
+
+# ---- the file -----------------------------------------------------------------------------
+def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generated:
+    n = args.count
+    if n is None:
+        if args.formation != "file":
+            raise FleetSpecError("--count N is needed (or --formation file --shape FILE)")
+        n = read_shape(args.shape).shape[0]
+    if n < 1:
+        raise FleetSpecError("--count must be at least 1")
+    axes = (ELLIPSOID["a_m"], ELLIPSOID["b_m"], ELLIPSOID["c_m"])
+    reach_s = math.sqrt(1.0 + ELLIPSOID["security"] ** 2)  # scaled: where avoidance acts
+    need_s = math.sqrt(2.0) * reach_s  # starts and slots this far apart (scaled)
+    least = math.ceil(need_s * max(axes[:2]) * 10.0 - 1e-9) / 10.0  # metres, side by side
+    spacing = args.spacing if args.spacing is not None else SLOT_SPREAD * least
+    if spacing <= 0 or not math.isfinite(spacing):
+        raise FleetSpecError("--spacing must be a positive number of metres")
+    rel = shape(args.formation, n, spacing, args.shape)
+    if args.spacing is None and args.formation != "file":  # (a sphere's slots are also above
+        # one another, where the ellipsoid reaches further): no closer than √2 × its reach
+        sep = scaled_separation(rel, axes)
+        if sep < need_s:
+            rel = rel * (need_s / sep * 1.001)
+    start_spacing = args.start_spacing if args.start_spacing is not None else least
+    if start_spacing <= 0 or not math.isfinite(start_spacing):
+        raise FleetSpecError("--start-spacing must be a positive number of metres")
+    # the formation's centroid is the starts' centroid: at an altitude that keeps every slot
+    # at least MIN_ALTITUDE_M up
+    centre_z = max(args.altitude, MIN_ALTITUDE_M - float(rel[:, 2].min()))
+    lift = np.array([0.0, 0.0, centre_z])
+    starts = start_layout(args.starts, n, start_spacing) + lift
+    slots = rel + lift
+    of = assign(starts, slots)  # the slot of each start (each agent)
+    slot_of_agent = slots[of]
+    offsets = starts.mean(axis=0) - slot_of_agent  # v_i = c − slot_i, c the starts' centroid
+    sep_slots = scaled_separation(slots, axes)
+    sep_starts = scaled_separation(starts, axes)
+    # the graph over the slots, as edges between agents
+    agent_of_slot = np.empty(n, np.int64)
+    agent_of_slot[of] = np.arange(n)
+    slot_edges = graph_edges(args.graph, slots)
+    edges = sorted((min(int(agent_of_slot[a]), int(agent_of_slot[b])),
+                    max(int(agent_of_slot[a]), int(agent_of_slot[b]))) for a, b in slot_edges)
+    lam = lambda_max(n, edges)
+    k_f = min(1.0, RATE_SHARE * PX4_STABLE_RATE_1_S / lam) if lam > 0 else 1.0
+    k_f = math.floor(k_f * 100.0) / 100.0
+    disp = slot_of_agent - starts
+    limits = VelocityLimits(max_horizontal_m_s=LIMITS["max_horizontal_m_s"] * SPEED_SHARE,
+                            max_up_m_s=LIMITS["max_up_m_s"] * SPEED_SHARE,
+                            max_down_m_s=LIMITS["max_down_m_s"] * SPEED_SHARE)
+    need_tf = tf_feasibility(disp, 1.0, limits).min_tf_s if n > 1 else 0.0
+    tf = args.tf if args.tf is not None else max(MIN_TF_S, math.ceil(need_tf))
+    longest = float(np.linalg.norm(disp, axis=1).max())
+    lag_tf = None
+
+    def render() -> tuple[str, object]:
+        text = _render(args, argv, n, starts, offsets, edges, spacing, start_spacing, lam, k_f,
+                       tf, need_tf, lag_tf, sep_slots, sep_starts, need_s, longest)
+        try:  # what it wrote is a valid fleet file, or this is a bug
+            import yaml
+
+            return text, parse(yaml.safe_load(text), source=str(args.out))
+        except ConfigError as exc:
+            raise FleetSpecError(f"the fleet written would not be valid: {exc}") from None
+
+    text, cfg = render()
+    if args.tf is None and args.law == "predefined" and 2 <= n <= MAX_AGENTS:
+        # PX4's velocity response lags the command: (32) then leaves a residual at t_f that
+        # a longer t_f shrinks (gcs.reach, what `gcs check` judges): the shortest t_f that
+        # brings the shape within the simulator's tolerance on that response
+        tol = cfg.simulation.tolerance_m
+        r = reach(cfg, "px4", tol, settle=False)
+        if r is not None and r.error_at_tf_m > tol:
+            found = shortest_tf(cfg, "px4", tol, MAX_TF_S)
+            if found is None:
+                raise FleetSpecError(
+                    f"no t_f up to {MAX_TF_S:g} s brings this graph's formation within "
+                    f"{tol:g} m on PX4's response (k_f·λ₂ = {k_f:g} × λ₂ is too slow): a "
+                    "denser --graph (knn with a larger K, delaunay) does")
+            lag_tf = math.ceil(found)
+            tf = max(tf, lag_tf)
+            text, cfg = render()
+    return Generated(text, n, len(edges), lam, k_f, tf, _least_gap_m(slots),
+                     _least_gap_m(starts), longest)
+
+
+def _num(x: float) -> str:
+    """x to the millimetre, shortest: 1.5, -0.25, 0.0 (never -0.0)."""
+    s = f"{round(float(x), 3) + 0.0:.3f}".rstrip("0")
+    return s + "0" if s.endswith(".") else s
+
+
+def _v(x: FloatArray) -> str:
+    return "[" + ", ".join(_num(c) for c in x) + "]"
+
+
+def _least_gap_m(points: FloatArray) -> float:
+    if points.shape[0] < 2:
+        return math.inf
+    d, _ = cKDTree(points).query(points, k=2)
+    return float(d[:, 1].min())
+
+
+def _render(args, argv, n, starts, offsets, edges, spacing, start_spacing, lam, k_f, tf,
+            need_tf, lag_tf, sep_slots, sep_starts, need_s, longest) -> str:
+    name = args.name or f"fleet-{n}"
+    lo = np.minimum(starts.min(axis=0), (starts.mean(axis=0) - offsets).min(axis=0)) - 5.0
+    hi = np.maximum(starts.max(axis=0), (starts.mean(axis=0) - offsets).max(axis=0)) + 5.0
+    cmd = "gcs new-fleet " + " ".join(shlex.quote(a) for a in (argv or []))
+    law = args.law
+    warn = ""
+    if min(sep_slots, sep_starts) < need_s - 1e-9:
+        warn = (f"# NOTE: the {'slots' if sep_slots < sep_starts else 'starts'} are closer "
+                f"than √2 × the avoidance's reach\n#   ({min(sep_slots, sep_starts):.2f} "
+                f"against {need_s:.2f} in the ellipsoid's metric): the nominal paths may call on\n"
+                "#   the avoidance; a larger --spacing or --start-spacing keeps them apart.\n")
+    lines = [
+        f"# {n} drones, a {args.formation} formation, written by:",
+        f"#   {cmd}",
+        f"# Slots {spacing:g} m apart, starts {start_spacing:g} m apart ({args.starts}); each "
+        "start flies to the slot",
+        "# of least total squared distance, on straight synchronized paths under the "
+        "predefined-time",
+        f"# law (the paths' least separation ≥ the starts' and slots' / √2; longest path "
+        f"{longest:.1f} m).",
+        f"# Graph: {args.graph} over the slots, {len(edges)} edges, λ_max(L) = {lam:.2f}; "
+        f"k_f = {k_f:g} (k_f·λ_max = {k_f * lam:.2f} 1/s,",
+        f"# PX4's velocity loop follows up to {PX4_STABLE_RATE_1_S:g}); t_f = {tf:g} s (the "
+        f"time base's peak speed within {SPEED_SHARE:.0%} of",
+        f"# the limits needs ≥ {need_tf:.1f} s" + (
+            f"; on PX4's lagging response the shape is within tolerance\n# at t_f from "
+            f"{lag_tf:g} s)." if lag_tf is not None else ")." if n <= MAX_AGENTS else
+            f";\n# above {MAX_AGENTS} agents PX4's lag at t_f is not checked: gcs sim shows it)."),
+        "# Check it: gcs check FILE; fly it offline: gcs sim FILE --out DIR.",
+        warn.rstrip("\n"),
+        "version: 1",
+        "fleet:",
+        f"  name: {name}",
+        "  datum: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}",
+        "agents:  # start q_i(0); offset v_i of (21): q_vi = q_i + v_i, the slot is c − v_i",
+    ]
+    lines += [f"  - {{id: {k + 1}, start_enu_m: {_v(starts[k])}, offset_enu_m: {_v(offsets[k])}}}"
+              for k in range(n)]
+    lines += ["graph:", "  edges: [" + ", ".join(f"[{a + 1}, {b + 1}]" for a, b in edges) + "]"]
+    lines += [
+        "control:",
+        f"  law: {law}",
+        "  avoidance: seed  # the seed's one most urgent obstacle (cheap at any N)",
+        f"  predefined: {{k_f: {k_f:g}, tf_s: {tf:g}}}",
+        "  finite: {k: 0.3}",
+        "  lambda: 2.0",
+        "  security_distance_m: 1.0",
+        "  agent_ellipsoid: {" + ", ".join(f"{k}: {v:g}" for k, v in ELLIPSOID.items()) + "}",
+        "  sensing_range_m: 3.0",
+        f"  rate_hz: {RATE_HZ:g}",
+        "  velocity_limits: {" + ", ".join(f"{k}: {v:g}" for k, v in LIMITS.items()) + "}",
+        "simulation:",
+        f"  dt_s: {0.005 if n <= 200 else 0.01:g}",
+        f"  duration_s: {tf + 10:g}",
+        "  dynamics: px4",
+        f"  tolerance_m: {args.tolerance:g}",
+        "vehicles:",
+        "  backend: mock",
+        "  link: pymavlink",
+        "runtime:",
+        "  on_exit: land",
+        "  start_tolerance_m: 0.3",
+        "  goto_speed_m_s: 1.0",
+        f"  geofence: {{min_enu_m: {_v(np.r_[lo[:2], -0.5])}, max_enu_m: {_v(hi)}}}",
+    ]
+    return "\n".join(x for x in lines if x) + "\n"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("new-fleet", help="write a fleet file for N drones: starts, a "
+                       "formation, a connected graph and gains that pass `gcs check`")
+    p.add_argument("--count", type=int, help="drones (default with --formation file: the "
+                   "file's points)")
+    p.add_argument("--formation", choices=FORMATIONS, default="ring")
+    p.add_argument("--shape", type=Path, help="with --formation file: one `x y z` per line")
+    p.add_argument("--spacing", type=float, help="metres between neighbouring slots (default: "
+                   "1.5 × the least that keeps the paths apart, √2 × the avoidance's reach)")
+    p.add_argument("--graph", default="random:6", help="ring, knn:K, delaunay or random:K, or "
+                   "several joined by + (default random:6: an expander, whose slowest "
+                   "consensus mode does not slow down with N)")
+    p.add_argument("--starts", choices=["grid", "line"], default="grid",
+                   help="where the drones begin (default: a square pad)")
+    p.add_argument("--start-spacing", type=float, help="metres between starts (default: the "
+                   "least that keeps the paths apart)")
+    p.add_argument("--altitude", type=float, default=3.0, help="the formation's centre, "
+                   "metres up (raised so that no slot is below 2 m)")
+    p.add_argument("--law", choices=["predefined", "finite"], default="predefined")
+    p.add_argument("--tf", type=float, help="t_f, seconds (default: the shortest that the "
+                   "limits and PX4's response allow within --tolerance)")
+    p.add_argument("--tolerance", type=float, default=0.1, help="metres: the formation is "
+                   "formed within this of its shape (simulation.tolerance_m; default %(default)s)")
+    p.add_argument("--name", help="fleet name (default fleet-N)")
+    p.add_argument("--out", type=Path, required=True, help="the fleet file to write")
+    p.add_argument("--force", action="store_true", help="overwrite --out")
+
+
+def new_fleet_command(args: argparse.Namespace, argv: list[str] | None, console) -> int:
+    if args.out.exists() and not args.force:
+        console.print(f"[red]{args.out} exists[/]: --force overwrites it", highlight=False)
+        return 2
+    try:
+        got = generate(args, argv)
+    except FleetSpecError as exc:
+        console.print(f"[bold red]cannot write the fleet[/]: {exc}", highlight=False)
+        return 2
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(got.text)
+    console.print(
+        f"[green]wrote[/] {args.out}: {got.n} drones, {got.edges} edges (λ_max {got.lam_max:.2f}),"
+        f" k_f {got.k_f:g}, t_f {got.tf_s:g} s; least separation {got.min_sep_slots_m:.2f} m "
+        f"between slots and {got.min_sep_starts_m:.2f} m between starts; longest path "
+        f"{got.longest_path_m:.1f} m. Next: gcs check {args.out}", highlight=False)
+    return 0
