@@ -225,8 +225,10 @@ class FleetLog:
             colors=colours.reshape(-1, 4).astype(np.uint8)).partition([n] * k))
         if len(self.edges):
             strips = np.stack([p[:, self.edges[:, 0]], p[:, self.edges[:, 1]]], axis=2)
+            # one (K·E, 2, 3) array, not a list of K·E arrays: Rerun converts the list strip by
+            # strip (100 drones' 298 edges: 36 s of a 40 s `gcs sim`), the array at once
             rec.send_columns("world/graph", indexes=idx, columns=rr.LineStrips3D.columns(
-                strips=list(strips.reshape(-1, 2, 3))).partition([len(self.edges)] * k))
+                strips=strips.reshape(-1, 2, 3)).partition([len(self.edges)] * k))
         c = _centre(qv)
         slots = c[:, None, :] - self.offsets[None]
         rec.send_columns("world/formation/slots", indexes=idx, columns=rr.Points3D.columns(
