@@ -4,6 +4,7 @@
                              [--random-start SEED] [--noise-seed SEED]
                              [--monte-carlo N --seed S --jobs J [--noise [--keep-start]]]
     gcs check CONFIG
+    gcs router [--listen ENDPOINT ...] [--connect ENDPOINT ...]
     gcs new-fleet --count N [--formation ring|grid|sphere|file] [--graph ring|knn:K|delaunay]
                   --out FILE
     gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land]
@@ -136,8 +137,10 @@ def _parser() -> argparse.ArgumentParser:
     px.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for ready")
 
     from gcs.newfleet import add_parser as new_fleet_parser
+    from gcs.router import add_parser as router_parser
 
     new_fleet_parser(sub)
+    router_parser(sub)
 
     for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
                        ("land", "land the fleet"), ("abort", "abort: land now")):
@@ -215,6 +218,10 @@ def main(argv: list[str] | None = None) -> int:
 
         words = list(sys.argv[1:] if argv is None else argv)
         return new_fleet_command(args, words[words.index("new-fleet") + 1:], console)
+    if args.command == "router":
+        from gcs.router import router_command
+
+        return router_command(args, console)
     if args.command == "report":
         from gcs.report import report
 

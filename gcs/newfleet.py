@@ -43,7 +43,7 @@ from agents.checks import PX4_STABLE_RATE_1_S
 from agents.config import ConfigError, parse
 from agents.control import graph as g
 from agents.control.limits import VelocityLimits, tf_feasibility
-from gcs.reach import MAX_AGENTS, reach, shortest_tf
+from gcs.reach import mode_ratios
 
 FloatArray = NDArray[np.float64]
 FORMATIONS = ("ring", "grid", "sphere", "file")
@@ -56,6 +56,8 @@ RATE_SHARE = 0.8  # k_f·λ_max at most this share of PX4_STABLE_RATE_1_S (as hi
 SPEED_SHARE = 0.8  # the time base's peak speed at most this share of the limits
 MIN_TF_S = 5.0
 MAX_TF_S = 120.0
+MAX_LAG_CHECK = 3000  # agents: above this, PX4's lag at t_f is not computed (a dense
+# eigendecomposition of the Laplacian: 1,000 agents take seconds)
 MIN_ALTITUDE_M = 2.0  # no slot lower than this
 SLOT_SPREAD = 1.5  # default slots this many times the least spacing apart (the pad: the least)
 
@@ -358,14 +360,14 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
             raise FleetSpecError(f"the fleet written would not be valid: {exc}") from None
 
     text, cfg = render()
-    if args.tf is None and args.law == "predefined" and 2 <= n <= MAX_AGENTS:
+    if args.tf is None and args.law == "predefined" and 2 <= n <= MAX_LAG_CHECK:
         # PX4's velocity response lags the command: (32) then leaves a residual at t_f that
         # a longer t_f shrinks (gcs.reach, what `gcs check` judges): the shortest t_f that
         # brings the shape within the simulator's tolerance on that response
         tol = cfg.simulation.tolerance_m
-        r = reach(cfg, "px4", tol, settle=False)
-        if r is not None and r.error_at_tf_m > tol:
-            found = shortest_tf(cfg, "px4", tol, MAX_TF_S)
+        at_tf = LagResidual(cfg)
+        if at_tf(tf) > tol:
+            found = _shortest(lambda x: at_tf(x) <= tol, tf, MAX_TF_S)
             if found is None:
                 raise FleetSpecError(
                     f"no t_f up to {MAX_TF_S:g} s brings this graph's formation within "
@@ -376,6 +378,46 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
             text, cfg = render()
     return Generated(text, n, len(edges), lam, k_f, tf, _least_gap_m(slots),
                      _least_gap_m(starts), longest)
+
+
+class LagResidual:
+    """The formation error at t_f of `cfg`'s predefined law flown through PX4's linear
+    velocity response, mode by mode (`gcs.reach.reach`'s computation with the Laplacian
+    decomposed once, and only t_f's row evaluated: a thousand agents in seconds)."""
+
+    def __init__(self, cfg) -> None:
+        from agents.assemble import graph_csr
+        from agents.control.consensus import virtual_positions
+
+        lap = g.laplacian_dense(graph_csr(cfg))
+        self.lams, self.vecs = np.linalg.eigh(0.5 * (lap + lap.T))
+        qv = virtual_positions(cfg.starts_enu_m(), cfg.offsets_enu_m())
+        self.coef = self.vecs.T @ (qv - qv.mean(axis=0))  # (N,3): each mode's share
+        self.k_f, self.rate = cfg.control.predefined.k_f, cfg.control.rate_hz
+
+    def __call__(self, tf_s: float) -> float:
+        t, r_h, r_z = mode_ratios(self.lams, self.k_f, tf_s, self.rate, "px4",
+                                  tf_s + 1.0 / self.rate)
+        k = min(int(np.searchsorted(t, tf_s)), len(t) - 1)
+        rows = [max(k - 1, 0), k]
+        err = []
+        for i in rows:
+            d = np.stack([self.vecs @ (r_h[i] * self.coef[:, 0]),
+                          self.vecs @ (r_h[i] * self.coef[:, 1]),
+                          self.vecs @ (r_z[i] * self.coef[:, 2])], axis=1)
+            err.append(float(np.linalg.norm(d, axis=1).max()))
+        e = float(np.interp(tf_s, t[rows], err)) if rows[0] != rows[1] else err[-1]
+        return e if math.isfinite(e) else math.inf
+
+
+def _shortest(ok, lo: float, hi: float) -> float | None:
+    """The smallest x in (lo, hi] with ok(x) to 2 % (ok monotone), or None if not ok(hi)."""
+    if not ok(hi):
+        return None
+    while hi - lo > 0.02 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return hi
 
 
 def _num(x: float) -> str:
@@ -423,8 +465,9 @@ def _render(args, argv, n, starts, offsets, edges, spacing, start_spacing, lam, 
         f"time base's peak speed within {SPEED_SHARE:.0%} of",
         f"# the limits needs ≥ {need_tf:.1f} s" + (
             f"; on PX4's lagging response the shape is within tolerance\n# at t_f from "
-            f"{lag_tf:g} s)." if lag_tf is not None else ")." if n <= MAX_AGENTS else
-            f";\n# above {MAX_AGENTS} agents PX4's lag at t_f is not checked: gcs sim shows it)."),
+            f"{lag_tf:g} s)." if lag_tf is not None else ")." if n <= MAX_LAG_CHECK else
+            f";\n# above {MAX_LAG_CHECK} agents PX4's lag at t_f is not computed: gcs sim shows "
+            "it)."),
         "# Check it: gcs check FILE; fly it offline: gcs sim FILE --out DIR.",
         warn.rstrip("\n"),
         "version: 1",
@@ -442,7 +485,7 @@ def _render(args, argv, n, starts, offsets, edges, spacing, start_spacing, lam, 
         "  avoidance: seed  # the seed's one most urgent obstacle (cheap at any N)",
         f"  predefined: {{k_f: {k_f:g}, tf_s: {tf:g}}}",
         "  finite: {k: 0.3}",
-        "  lambda: 2.0",
+        "  lambda: 5.0  # the avoidance's gain (the seed's): 2.0 let a 1,000-drone grid touch",
         "  security_distance_m: 1.0",
         "  agent_ellipsoid: {" + ", ".join(f"{k}: {v:g}" for k, v in ELLIPSOID.items()) + "}",
         "  sensing_range_m: 3.0",

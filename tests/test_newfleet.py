@@ -136,3 +136,19 @@ def test_the_file_round_trips_through_yaml_with_its_comments(tmp_path) -> None:
     data = yaml.safe_load(out.read_text())
     assert data["fleet"]["name"] == "pad4"
     assert "gcs new-fleet --count 4 --formation grid --name pad4" in out.read_text()
+
+
+def test_the_lag_residual_is_what_gcs_check_computes(tmp_path) -> None:
+    """`new-fleet` picks t_f by PX4's lag with one decomposition of the Laplacian (so that a
+    thousand agents take seconds); it is `gcs.reach.reach`'s number, which `gcs check` judges."""
+    from gcs.newfleet import LagResidual
+    from gcs.reach import reach
+
+    code, out = _write(tmp_path, "--count", "12", "--formation", "sphere")
+    assert code == 0
+    cfg = load(out)
+    at_tf = LagResidual(cfg)
+    for tf in (4.0, 9.5, 17.0):
+        want = reach(cfg, "px4", 0.1, tf_s=tf, settle=False).error_at_tf_m
+        assert at_tf(tf) == pytest.approx(want, rel=1e-9)
+    assert at_tf(cfg.control.predefined.tf_s) <= cfg.simulation.tolerance_m
