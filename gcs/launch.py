@@ -31,9 +31,10 @@ import zenoh
 from agents.assemble import obstacle_shapes
 from agents.config import ConfigError, FleetConfig, load
 from agents.tracking_start import START_LEAD_S
+from agents.wire import Lifecycle
 from gcs import state
 from gcs.ground import DEFAULT_PORT, Ground, session
-from gcs.metrics import run_metrics
+from gcs.metrics import loop_figures, run_metrics
 from gcs.portclaim import PortClaims
 from gcs.procs import Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
 from gcs.starts import random_start_config
@@ -368,7 +369,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 metrics.update({"dynamics": f"live ({v.backend})", "exit_reason": reason or "ok",
                                 "t0_unix_s": t0, "offboard_losses": lost,
                                 "agent_processes": len(groups),
-                                "missed_deadlines": _missed_deadlines(ground, ids)})
+                                "missed_deadlines": _missed_deadlines(ground, ids),
+                                **loop_figures(ground.track_records(), t0, land_at,
+                                               cfg.control.rate_hz, int(Lifecycle.FORMATION))})
                 if random_start is not None:
                     metrics["random_start_seed"] = random_start  # as `gcs sim` records it
                 if cfg.vehicles.response.identify:  # what each agent measured and flew

@@ -162,3 +162,30 @@ def run_metrics(
         "avoidance_switches_per_encounter": (ons / enc) if enc else None,
         "deadlocked": (not finished) and at_rest,
     }
+
+
+def loop_figures(rec: np.ndarray, t0: float, t1: float, rate_hz: float,
+                 formation: int) -> dict[str, Any]:
+    """The live loop's figures over the formation (wall-clock stamps t0..t1), from the beacons
+    the ground kept (records of `agents.wire.STATE_DTYPE`): the age of the oldest neighbour
+    datum each period used (ms: p50, p99, max; what the agent's own beacon says it used), and
+    the share of control periods that missed their deadline (per agent, from the count its
+    beacons carry: the largest share, and the fleet's mean). `formation`: the lifecycle value
+    of FORMATION (only those periods count)."""
+    window = rec[(rec["stamp_s"] >= t0) & (rec["stamp_s"] <= t1) & (rec["lifecycle"] == formation)]
+    ages = window["neighbour_age_s"].astype(np.float64)
+    ages = ages[np.isfinite(ages) & (ages >= 0.0)] * 1e3
+    shares = []
+    for aid in np.unique(window["agent_id"]):
+        mine = window[window["agent_id"] == aid]
+        span = float(mine["stamp_s"].max() - mine["stamp_s"].min())
+        if span <= 0.0:
+            continue
+        missed = int(mine["missed_deadlines"].max()) - int(mine["missed_deadlines"].min())
+        shares.append(missed / max(1.0, span * rate_hz))
+    q = (lambda p: round(float(np.percentile(ages, p)), 1)) if ages.size else (lambda p: None)
+    return {"neighbour_age_ms": {"p50": q(50), "p99": q(99),
+                                 "max": round(float(ages.max()), 1) if ages.size else None},
+            "missed_deadline_share": {
+                "max": round(max(shares), 4) if shares else None,
+                "mean": round(float(np.mean(shares)), 4) if shares else None}}

@@ -74,3 +74,30 @@ def test_grid_waits_for_every_agent_and_refuses_too_little() -> None:
         live_metrics(cfg, _ground([]), T0)
     with pytest.raises(MissionFailed):
         live_metrics(cfg, _ground([b for b in track if b.agent_id != late]), T0)
+
+
+def test_the_loop_figures_count_the_formation_only() -> None:
+    """Neighbour ages and missed deadlines over the formation's beacons: two agents at 50 Hz
+    for 10 s of FORMATION, one missing 20 deadlines in it (and 500 before it, on the way to
+    its start, which do not count), ages 10 ms but for 1 % of periods at 80 ms."""
+    from agents.wire import STATE_DTYPE
+    from gcs.metrics import loop_figures
+
+    t0, rate = 1000.0, 50.0
+    recs = []
+    for aid, missed in ((1, 0), (2, 20)):
+        for k in range(-100, 501):  # 2 s before t0 (GOTO_START), then 10 s of formation
+            r = np.zeros((), STATE_DTYPE)
+            r["agent_id"], r["stamp_s"] = aid, t0 + k / rate
+            r["lifecycle"] = int(Lifecycle.FORMATION if k >= 0 else Lifecycle.GOTO_START)
+            r["missed_deadlines"] = 500 + missed * k // 500 if k >= 0 else 0
+            r["neighbour_age_s"] = 0.08 if k % 100 == 7 else 0.01
+            recs.append(r)
+    got = loop_figures(np.array(recs), t0, t0 + 10.0, rate, int(Lifecycle.FORMATION))
+    assert got["missed_deadline_share"]["max"] == pytest.approx(20 / 500, rel=1e-3)
+    assert got["missed_deadline_share"]["mean"] == pytest.approx(10 / 500, rel=1e-3)
+    assert got["neighbour_age_ms"]["p50"] == pytest.approx(10.0, abs=0.1)
+    assert got["neighbour_age_ms"]["max"] == pytest.approx(80.0, abs=0.1)
+    empty = loop_figures(np.zeros(0, STATE_DTYPE), t0, t0 + 1, rate, int(Lifecycle.FORMATION))
+    assert empty["neighbour_age_ms"]["p99"] is None
+    assert empty["missed_deadline_share"]["max"] is None
