@@ -366,13 +366,15 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
         # brings the shape within the simulator's tolerance on that response
         tol = cfg.simulation.tolerance_m
         at_tf = LagResidual(cfg)
+        lam2 = float(at_tf.lams[1])
         if at_tf(tf) > tol:
             found = _shortest(lambda x: at_tf(x) <= tol, tf, MAX_TF_S)
             if found is None:
                 raise FleetSpecError(
                     f"no t_f up to {MAX_TF_S:g} s brings this graph's formation within "
-                    f"{tol:g} m on PX4's response (k_f·λ₂ = {k_f:g} × λ₂ is too slow): a "
-                    "denser --graph (knn with a larger K, delaunay) does")
+                    f"{tol:g} m on PX4's response (k_f·λ₂ = {k_f:g} × {lam2:.3g} is too slow): "
+                    "a --graph with long-range edges (random:K, or knn:K+random:K) has a "
+                    "larger λ₂")
             lag_tf = math.ceil(found)
             tf = max(tf, lag_tf)
             text, cfg = render()
