@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mav
 from pymavlink.dialects.v20.common import mcrf4xx  # the C CRC-16/MCRF4XX pymavlink uses
 
 STX_V2 = 0xFD
+STX_V1 = 0xFE
 _HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id (24 bit)
 _CRC = struct.Struct("<H")
 FAST_IDS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
@@ -93,3 +94,32 @@ class Decoder:
 
 
 decode = Decoder().decode
+
+
+def frames(data: bytes) -> list[tuple[int, int, int, int, int]] | None:
+    """Each MAVLink 1 or 2 frame a datagram holds, by its header alone: (message id, system,
+    component, start, end). None unless the datagram is whole frames end to end. Nothing is
+    checked beyond the lengths (no CRC, no signature): what a link reads this way it must still
+    hand to pymavlink to trust; it only learns which frames it can leave unread."""
+    out = []
+    i, end = 0, len(data)
+    while i < end:
+        stx = data[i]
+        if stx == STX_V2:
+            if end - i < 12:
+                return None
+            stop = i + 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+            msg_id = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            system, component = data[i + 5], data[i + 6]
+        elif stx == STX_V1:
+            if end - i < 8:
+                return None
+            stop = i + 8 + data[i + 1]
+            msg_id, system, component = data[i + 5], data[i + 3], data[i + 4]
+        else:
+            return None
+        if stop > end:
+            return None
+        out.append((msg_id, system, component, i, stop))
+        i = stop
+    return out

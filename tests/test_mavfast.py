@@ -82,3 +82,32 @@ def test_what_it_does_not_handle_is_left_to_pymavlink() -> None:
     assert mavfast.decode(b"") == []  # an empty datagram holds nothing (and is no error)
     assert mavfast.encode_message(mav.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0),
                                   0, 1, 1) is None
+
+
+def test_frames_are_split_by_their_headers_as_pymavlink_reads_them() -> None:
+    """`frames` finds each frame of a datagram (MAVLink 2 plain and signed, MAVLink 1) with
+    its id and source, the same ones pymavlink parses out of it; anything cut or foreign is
+    None (the datagram then goes to pymavlink whole)."""
+    enc = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+    att = bytes(mav.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(enc))
+    hb = bytes(mav.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(enc))
+    signer = mav.MAVLink(None, srcSystem=9, srcComponent=2)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.sign_outgoing = True
+    signed = bytes(mav.MAVLink_param_value_message(b"NAV_RCL_ACT", 1.0, 6, 1, 0).pack(signer))
+    from pymavlink.dialects.v10 import common as mav1
+
+    v1 = bytes(mav1.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(
+        mav1.MAVLink(None, srcSystem=3, srcComponent=1)))
+    data = att + signed + hb + v1
+    got = mavfast.frames(data)
+    assert [(m, s, c) for m, s, c, _, _ in got] == [(30, 7, 1), (22, 9, 2), (0, 7, 1), (0, 3, 1)]
+    assert b"".join(data[a:b] for *_, a, b in got) == data
+    parser = mav.MAVLink(None)
+    parser.signing.secret_key = bytes(range(32))
+    parser.signing.allow_unsigned_callback = lambda *_: True
+    parsed = [m.get_type() for m in (parser.parse_buffer(data) or [])]
+    assert parsed == ["ATTITUDE", "PARAM_VALUE", "HEARTBEAT", "HEARTBEAT"]
+    for bad in (att[:-1], att + b"\x00", b"\x55" + att, hb[:5]):
+        assert mavfast.frames(bad) is None, bad.hex()
+    assert mavfast.frames(b"") == []

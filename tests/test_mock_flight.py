@@ -174,27 +174,34 @@ def test_texts_go_only_to_a_link_that_sent_a_heartbeat(backend: str) -> None:
 def test_the_agent_link_hears_only_the_streams_it_reads() -> None:
     """PymavlinkLink switches off every stream it does not read, those with ids above 255
     (ODOMETRY, OPEN_DRONE_ID_*) and those its dialect does not know (CURRENT_MODE) included,
-    and gets GLOBAL_POSITION_INT at the control rate."""
+    and gets GLOBAL_POSITION_INT at the control rate. What the vehicle sends is counted both
+    where the link decodes it and where it leaves a frame undecoded (`_wanted_only`)."""
     import collections
 
     import numpy as np
     from mockfleet import running_mock
 
-    from agents.links.pymavlink_link import PymavlinkLink
+    from agents.links.pymavlink_link import WANTED_IDS, PymavlinkLink
 
     with running_mock(1) as (ports, _proc):
         link = PymavlinkLink(ports.client_url(0), (47.397742, 8.545594, 488.0), 1,
                              position_hz=50.0)
         heard: collections.Counter = collections.Counter()
-        read = link._read
+        read, wanted_only = link._read, link._wanted_only
 
-        def counting():
-            got = read()
+        def counting(now):
+            got = read(now)
             for m in got or ():
                 heard[m.get_type()] += 1
             return got
 
-        link._read = counting
+        def skipping(data, parts, now):
+            for msg_id, system, *_ in parts:
+                if msg_id not in WANTED_IDS and system == 1:
+                    heard[f"undecoded #{msg_id}"] += 1
+            return wanted_only(data, parts, now)
+
+        link._read, link._wanted_only = counting, skipping
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < 9.0:

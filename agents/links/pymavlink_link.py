@@ -51,6 +51,9 @@ SET_POSITION_TARGET_LOCAL_NED = mavfast.mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_L
 MSG_ID = {"GLOBAL_POSITION_INT": 33, "SYS_STATUS": 1, "EXTENDED_SYS_STATE": 245}
 KEEP = {"HEARTBEAT", "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE",
         "GLOBAL_POSITION_INT", "SYS_STATUS", "EXTENDED_SYS_STATE", "BAD_DATA"}
+# the ids of KEEP's messages: a frame of any other id is not decoded (`_wanted_only`)
+WANTED_IDS = frozenset(getattr(mavutil.mavlink, f"MAVLINK_MSG_ID_{n}") for n in KEEP
+                       if n != "BAD_DATA")
 STREAM_RETRY_S = 2.0
 MAV_PARAM_TYPE_INT32 = 6
 
@@ -102,7 +105,7 @@ class PymavlinkLink(FailsafeParams):
             self.conn.mav.heartbeat_send(18, 8, 0, 0, 4)  # ONBOARD_CONTROLLER, INVALID, ACTIVE
         for _ in range(500):
             try:
-                msgs = self._read()
+                msgs = self._read(now)
             except (OSError, ValueError) as exc:  # a garbled datagram must not stop us
                 log.debug("link read error: %s", exc)
                 continue
@@ -124,7 +127,7 @@ class PymavlinkLink(FailsafeParams):
             self._ask_streams(now)
         return self.telemetry
 
-    def _read(self) -> list | None:
+    def _read(self, now: float) -> list | None:
         """The messages of the next datagram ([] if none came whole), None once drained. The
         hot ones (GLOBAL_POSITION_INT, HEARTBEAT) by `mavfast`; anything else, or anything
         odd, through pymavlink's parser as before."""
@@ -142,6 +145,11 @@ class PymavlinkLink(FailsafeParams):
             fast = self._fast.decode(data)
             if fast is not None:
                 return fast
+            parts = mavfast.frames(data)
+            if parts is not None:
+                data = self._wanted_only(data, parts, now)
+                if not data:
+                    return []
         out = []
         mv = conn.mav  # each datagram on its own: a cut frame is dropped, never glued on
         mv.buf, mv.buf_index, mv.expected_length = bytearray(), 0, mavutil.mavlink.HEADER_LEN_V1 + 2
@@ -150,6 +158,23 @@ class PymavlinkLink(FailsafeParams):
             out.append(m)
             m = conn.mav.parse_char(b"")
         return out
+
+    def _wanted_only(self, data: bytes, parts: list, now: float) -> bytes:
+        """`data` less the frames nothing here reads: another system's or component's, and the
+        streams this link does not keep, switched off (as when pymavlink has decoded one) and
+        left undecoded. At connect PX4 streams some 400 such messages a second per vehicle,
+        which pymavlink decodes one by one: a host of 60 agents spent 0.85 s a period on them,
+        and 14 of its vehicles never confirmed their failsafe in 30 s (bench/fleet_scale.py)."""
+        keep = []
+        for msg_id, system, component, start, stop in parts:
+            if msg_id in WANTED_IDS:
+                keep.append(data[start:stop])
+            elif (system, component) == (self.system_id, 1):
+                key = f"#{msg_id}"
+                if now - self._asked.get(key, -1e9) > STREAM_RETRY_S:
+                    self._asked[key] = now
+                    self._interval(msg_id, -1.0)
+        return b"".join(keep)
 
     def _switch_off_unknown(self, m, name: str, now: float) -> None:
         """A message our dialect does not know (pymavlink gives it no header: id and source
