@@ -115,6 +115,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.stats = LoopStats()
         self.last_u = np.zeros(3)
         self.sent_u: np.ndarray | None = None  # the setpoint sent in this period, if any
+        self.sent_m = 0.0  # when it was sent (monotonic)
         self.nbr_age_s = -1.0  # the oldest neighbour datum used in this period
         self.was_offboard = False
         self.clearing_until: float | None = None  # landing: stepping aside until then
@@ -298,7 +299,7 @@ class AgentRuntime(FleetCommands, Landing):
                 ident.away()
             self._stream(u, tel, now_m)
             if ident is not None:
-                ident.sent(self.sent_u, now_m, time.monotonic())
+                ident.sent(self.sent_u, now_m, self.sent_m)
             if s is Lifecycle.GOTO_START and at_start and (ident is None or ident.done) and \
                     self.state is Lifecycle.GOTO_START:
                 self._enter(Lifecycle.READY)
@@ -320,6 +321,7 @@ class AgentRuntime(FleetCommands, Landing):
             u = np.where(np.isfinite(u), u, 0.0)
         u = self._fence(u, tel.pos_enu_m)
         self.last_u = self.sent_u = u
+        self.sent_m = time.monotonic()  # when it went out (what identification records)
         self.link.send_velocity_enu(u)
         if tel.mode == "OFFBOARD":
             if self.flags & FLAG_RECLAIMING:

@@ -7,20 +7,27 @@ fleet of thousands the simulator cannot compare every pair every step, so it kee
 list across steps (a Verlet list) that provably holds the answer:
 
 - Each agent's list is its K nearest others by the ellipsoid's own metric: a k-d tree over the
-  positions scaled by 1/a, 1/b, 1/c, where dᵀEd is the squared Euclidean distance. The list is
-  built from positions p₀ and kept while no agent has moved more than skin/2 since: then no
-  pair's scaled distance has changed by more than skin (in scaled units).
-- An agent not in i's list was at least r_K (the K-th listed's scaled distance) from i at the
-  build, so it is at least r_K − skin now. The most urgent listed agent that i senses, at
-  scaled distance s, is the answer whenever s < r_K − skin. A list that found fewer than K
-  within the scaled bound of sensing range is complete. Where neither holds (rare: every
-  listed agent out of sensing range, or a crowd) the list is rebuilt, and a row that still
-  fails is answered from every agent within sensing range (a ball query).
-- The fixed obstacles: only the agents that were within R + skin of a surface at the build can
-  sense one until the next, so only their rows are searched (all shapes, `ObstacleSet`).
+  positions scaled by 1/a, 1/b, 1/c, where dᵀEd is the squared Euclidean distance, built from
+  positions p₀ and kept across steps.
+- Since the build a pair's scaled distance has changed by at most the two agents' motions over
+  the least semi-axis. An agent not in i's list was at least r_K (the K-th listed one's scaled
+  distance) from i at the build, so it is at least cut = r_K − (motion_i + the largest motion)
+  / the least axis now. The most urgent listed agent that i senses, at scaled distance s, is the
+  answer whenever s < cut. With none sensed, nobody can be within sensing range if its scaled
+  bound is below cut. A list that found fewer than K within reach is complete to that reach.
+- Rows whose lists cannot vouch for their answer are answered from every agent that can be in
+  sensing range (a ball query of the build's tree, widened by the same motions). When more
+  than 1 % of the rows are such, the lists are built afresh.
+- The fixed obstacles: an agent that was a distance d beyond sensing range from the nearest
+  surface at the build cannot sense one until it has moved d (every shape's signed distance
+  is 1-Lipschitz), so only the rows that have are searched (all shapes, `ObstacleSet`).
+- An agent with a non-finite position senses nothing and is sensed by nobody, as when every
+  agent is compared with every other.
 
-The answer is the same as comparing every agent with every other (`tests/test_nearby.py`
-holds the two together) and, at 10,000 agents, costs a small fraction of it.
+The answer is the one comparing every agent with every other gives (`tests/test_nearby.py`
+holds the two together), up to ties: where two agents are exactly as urgent, either may be
+chosen, as a live agent's choice among equally urgent beacons depends on their order. At
+10,000 agents it costs a small fraction of the comparison.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ FloatArray = NDArray[np.float64]
 LIST_K = 10  # others listed per agent
 SKIN_M = 0.3  # the lists reach this much beyond sensing range (scaled as the ellipsoid's axes)
 BALL_MAX_SHARE = 0.01  # more rows than this whose lists may miss the answer: rebuilt
+FAR_M = 1e9  # where an agent without a finite position is put for the search
 
 
 class NearbyAttention:
@@ -60,7 +68,7 @@ class NearbyAttention:
         self.p0 = pos.copy()
         self.tree = cKDTree(pos * self.scale, balanced_tree=False, compact_nodes=False)
         dist, idx = self.tree.query(pos * self.scale, k=k + 1, distance_upper_bound=self.reach_s)
-        dist, idx = dist[:, 1:], idx[:, 1:]  # the first is the agent itself
+        dist, idx = without_self(dist, idx)
         self.listed = np.isfinite(dist)
         self.idx = np.where(self.listed, idx, 0).astype(np.int64)
         # an unlisted agent was at least this far (scaled) at the build
@@ -84,6 +92,16 @@ class NearbyAttention:
         n = pos.shape[0]
         if n < 2:
             return self.att.attend_all(pos)
+        lost = ~np.isfinite(pos).all(axis=1)
+        if lost.any():  # out of everyone's reach, each far from the others; then senses nothing
+            pos = pos.copy()
+            pos[lost] = FAR_M * (1.0 + np.arange(n)[lost, None] * np.array([1.0, 0.0, 0.0]))
+            got = self._attend(pos)
+            return _scatter(got, np.flatnonzero(lost), Chosen.none(int(lost.sum())))
+        return self._attend(pos)
+
+    def _attend(self, pos: FloatArray) -> Chosen:
+        n = pos.shape[0]
         moved = self._moved(pos)
         if moved is None:
             self._build(pos)
@@ -147,6 +165,18 @@ class NearbyAttention:
         sub = nearest_fixed(pos[rows], self.att.obstacles, self.att.security_m,
                             self.att.sensing_range_m)
         return _scatter(none, rows, sub)
+
+
+def without_self(dist: FloatArray, idx: NDArray) -> tuple[FloatArray, NDArray]:
+    """A k-d tree's k + 1 nearest of each of its own points (N, k+1), less the point itself:
+    wherever it came (points at one place come in any order), or the last if it did not come
+    (more than k at one place)."""
+    n, k1 = idx.shape
+    own = idx == np.arange(n)[:, None]
+    drop = np.where(own.any(axis=1), own.argmax(axis=1), k1 - 1)
+    keep = np.ones(idx.shape, bool)
+    keep[np.arange(n), drop] = False
+    return dist[keep].reshape(n, k1 - 1), idx[keep].reshape(n, k1 - 1)
 
 
 def _scatter(base: Chosen, rows: NDArray[np.int64], sub: Chosen) -> Chosen:

@@ -29,7 +29,9 @@ What it decides, and why (the file's own comments say the same for the fleet wri
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import re
 import shlex
 from dataclasses import dataclass
 from pathlib import Path
@@ -126,7 +128,7 @@ def read_shape(path: Path | None) -> FloatArray:
         raise FleetSpecError(f"--shape {path}: {exc.strerror or exc}") from None
     rows = []
     stripped = text.strip()
-    if stripped.startswith("["):
+    if stripped.startswith(("[", "-")):  # a YAML (or JSON) list, flow or block style
         import yaml
 
         try:
@@ -217,9 +219,10 @@ def _kind_edges(kind: str, slots: FloatArray, rng: np.random.Generator) -> set[t
             edges.add((min(a, b), max(a, b)))
 
     if kind.startswith("random:"):
-        # K/2 random Hamiltonian cycles (K odd: one more): an expander with high probability,
+        # K/2 random Hamiltonian cycles (K odd: one more; K ≥ 3, since one cycle is a ring):
+        # an expander with high probability,
         # whose λ₂/λ_max does not shrink with N as a neighbourhood graph's does
-        for _ in range(max(1, (_count(kind, 2) + 1) // 2)):
+        for _ in range((_count(kind, 3) + 1) // 2):
             order = rng.permutation(n)
             for i in range(n):
                 add(int(order[i]), int(order[(i + 1) % n]))
@@ -283,6 +286,11 @@ def _joined(slots: FloatArray, edges: set[tuple[int, int]]) -> set[tuple[int, in
         edges.add((min(a, b), max(a, b)))
 
 
+def k_f_cap(lam: float) -> float:
+    """The largest k_f the generator gives a graph of λ_max `lam`."""
+    return RATE_SHARE * PX4_STABLE_RATE_1_S / lam if lam > 0 else 1.0
+
+
 def lambda_max(n: int, edges: list[tuple[int, int]]) -> float:
     """λ_max of the unit-weight Laplacian."""
     if n < 2 or not edges:
@@ -304,6 +312,8 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
         n = read_shape(args.shape).shape[0]
     if n < 1:
         raise FleetSpecError("--count must be at least 1")
+    if args.name is not None and not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", args.name):
+        raise FleetSpecError(f"--name {args.name!r}: 1 to 64 letters, digits, _ or -")
     axes = (ELLIPSOID["a_m"], ELLIPSOID["b_m"], ELLIPSOID["c_m"])
     reach_s = math.sqrt(1.0 + ELLIPSOID["security"] ** 2)  # scaled: where avoidance acts
     need_s = math.sqrt(2.0) * reach_s  # starts and slots this far apart (scaled)
@@ -322,6 +332,8 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
         raise FleetSpecError("--start-spacing must be a positive number of metres")
     # the formation's centroid is the starts' centroid: at an altitude that keeps every slot
     # at least MIN_ALTITUDE_M up
+    if not math.isfinite(args.altitude):
+        raise FleetSpecError("--altitude must be a number of metres")
     centre_z = max(args.altitude, MIN_ALTITUDE_M - float(rel[:, 2].min()))
     lift = np.array([0.0, 0.0, centre_z])
     starts = start_layout(args.starts, n, start_spacing) + lift
@@ -338,8 +350,10 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
     edges = sorted((min(int(agent_of_slot[a]), int(agent_of_slot[b])),
                     max(int(agent_of_slot[a]), int(agent_of_slot[b]))) for a, b in slot_edges)
     lam = lambda_max(n, edges)
-    k_f = min(1.0, RATE_SHARE * PX4_STABLE_RATE_1_S / lam) if lam > 0 else 1.0
-    k_f = math.floor(k_f * 100.0) / 100.0
+    k_f = min(1.0, k_f_cap(lam))
+    k_f = float(f"{k_f:.2g}") if k_f < 0.1 else math.floor(k_f * 100.0) / 100.0
+    if k_f > k_f_cap(lam):  # (rounded up by the two digits): down a step
+        k_f = float(f"{k_f * 0.99:.2g}")
     disp = slot_of_agent - starts
     limits = VelocityLimits(max_horizontal_m_s=LIMITS["max_horizontal_m_s"] * SPEED_SHARE,
                             max_up_m_s=LIMITS["max_up_m_s"] * SPEED_SHARE,
@@ -370,11 +384,15 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
         if at_tf(tf) > tol:
             found = _shortest(lambda x: at_tf(x) <= tol, tf, MAX_TF_S)
             if found is None:
-                raise FleetSpecError(
-                    f"no t_f up to {MAX_TF_S:g} s brings this graph's formation within "
-                    f"{tol:g} m on PX4's response (k_f·λ₂ = {k_f:g} × {lam2:.3g} is too slow): "
-                    "a --graph with long-range edges (random:K, or knn:K+random:K) has a "
-                    "larger λ₂")
+                ratio = lam2 / lam
+                why = (f"its slowest mode, k_f·λ₂ = {k_f:g} × {lam2:.3g}, is too slow, and k_f "
+                       f"is capped by λ_max (k_f·λ_max ≤ {k_f_cap(1.0):g} 1/s), so what helps "
+                       f"is a larger λ₂/λ_max (here {ratio:.3g}; random:6 has about 0.15)"
+                       if ratio < 0.3 else
+                       f"k_f = {k_f:g}, which λ_max = {lam:.3g} caps: a graph with fewer edges "
+                       "per agent (random:6) lets k_f be larger")
+                raise FleetSpecError(f"no t_f up to {MAX_TF_S:g} s brings this graph's "
+                                     f"formation within {tol:g} m on PX4's response: {why}")
             lag_tf = math.ceil(found)
             tf = max(tf, lag_tf)
             text, cfg = render()
@@ -442,6 +460,7 @@ def _least_gap_m(points: FloatArray) -> float:
 def _render(args, argv, n, starts, offsets, edges, spacing, start_spacing, lam, k_f, tf,
             need_tf, lag_tf, sep_slots, sep_starts, need_s, longest) -> str:
     name = args.name or f"fleet-{n}"
+    sep_slots_m = _least_gap_m(starts.mean(axis=0) - offsets)
     lo = np.minimum(starts.min(axis=0), (starts.mean(axis=0) - offsets).min(axis=0)) - 5.0
     hi = np.maximum(starts.max(axis=0), (starts.mean(axis=0) - offsets).max(axis=0)) + 5.0
     cmd = "gcs new-fleet " + " ".join(shlex.quote(a) for a in (argv or []))
@@ -455,12 +474,15 @@ def _render(args, argv, n, starts, offsets, edges, spacing, start_spacing, lam, 
     lines = [
         f"# {n} drones, a {args.formation} formation, written by:",
         f"#   {cmd}",
-        f"# Slots {spacing:g} m apart, starts {start_spacing:g} m apart ({args.starts}); each "
-        "start flies to the slot",
+        (f"# Slots as the file places them (least gap {sep_slots_m:.2f} m), starts "
+         if args.formation == "file" else f"# Slots {spacing:g} m apart, starts ")
+        + f"{start_spacing:g} m apart ({args.starts}); each start flies to the slot",
         "# of least total squared distance, on straight synchronized paths under the "
         "predefined-time",
         f"# law (the paths' least separation ≥ the starts' and slots' / √2; longest path "
-        f"{longest:.1f} m).",
+        f"{longest:.1f} m)" + (".\n# (law finite: its paths are neither straight nor "
+                               "synchronized;\n# that bound is the predefined law's, not its.)"
+                               if args.law == "finite" else "."),
         f"# Graph: {args.graph} over the slots, {len(edges)} edges, λ_max(L) = {lam:.2f}; "
         f"k_f = {k_f:g} (k_f·λ_max = {k_f * lam:.2f} 1/s,",
         f"# PX4's velocity loop follows up to {PX4_STABLE_RATE_1_S:g}); t_f = {tf:g} s (the "
@@ -474,7 +496,7 @@ def _render(args, argv, n, starts, offsets, edges, spacing, start_spacing, lam, 
         warn.rstrip("\n"),
         "version: 1",
         "fleet:",
-        f"  name: {name}",
+        f"  name: {json.dumps(name)}",  # (JSON's quoting is YAML's)
         "  datum: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}",
         "agents:  # start q_i(0); offset v_i of (21): q_vi = q_i + v_i, the slot is c − v_i",
     ]

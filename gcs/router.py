@@ -58,8 +58,15 @@ def router_command(args, console) -> int:
                   + (f", joined to {', '.join(args.connect)}" if args.connect else ""),
                   highlight=False)
     print("ROUTER_READY " + " ".join(listen), flush=True)
+    import time
+
+    end = None if args.duration is None else time.monotonic() + args.duration
     try:
-        stop.wait(args.duration)
+        # waited in slices: a signal may be delivered to one of Zenoh's own threads, and an
+        # untimed wait would then never see it (a router once ignored SIGTERM that way)
+        while not stop.wait(0.25):
+            if end is not None and time.monotonic() >= end:
+                break
     finally:
         session.close()
     return 0

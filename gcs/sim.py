@@ -39,7 +39,7 @@ from agents.control.freeze import freeze_safe
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import SILENT_DRIFT_S, StaleGuard, degrade_scale, detour_share
-from gcs.nearby import NearbyAttention
+from gcs.nearby import NearbyAttention, without_self
 from gcs.starts import random_graph, random_starts
 from gcs.trajectory import SimResult
 from sitl_mock.dynamics import make_dynamics
@@ -160,7 +160,7 @@ def nearby_agents(pos: FloatArray, sensing_range_m: float) -> tuple[FloatArray, 
         return pos[idx], np.ones(idx.shape, bool), idx
     k = min(NEARBY_K, n - 1)
     dist, idx = cKDTree(pos).query(pos, k=k + 1, distance_upper_bound=sensing_range_m)
-    dist, idx = dist[:, 1:], idx[:, 1:]  # drop self
+    dist, idx = without_self(dist, idx)
     valid = np.isfinite(dist)
     idx = np.where(valid, idx, 0)
     return pos[idx], valid, idx.astype(np.int64)

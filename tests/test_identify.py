@@ -262,6 +262,7 @@ class _SimLink:
                                    vel_enu_m_s=np.zeros(3))
         self.results: dict = {}
         self.sent: list[np.ndarray] = []
+        self.sent_at: list[float] = []
         self.held = False
         self.path: list[np.ndarray] = []
 
@@ -282,6 +283,7 @@ class _SimLink:
     def send_velocity_enu(self, u) -> None:
         self.queued.append((self.clock(), np.array(u, float)))
         self.sent.append(self.queued[-1][1])
+        self.sent_at.append(self.queued[-1][0])
 
     def hold(self) -> None:
         self.held = True
@@ -305,7 +307,8 @@ class _Clock:
         return 1.7e9 + self.t
 
 
-def _identify_at_start(monkeypatch, airframe: dict, timeout_s: float = 25.0):
+def _identify_at_start(monkeypatch, airframe: dict, timeout_s: float = 25.0,
+                       slow_poll_s: float = 0.0):
     """Agent 3 of configs/paper_tracking_live.yaml, identify on, at its start in GOTO_START, on
     a simulated vehicle, stepped at 25 Hz of simulated time until it is READY or FAULT (the fit,
     on its worker thread, is waited for in real time)."""
@@ -326,6 +329,15 @@ def _identify_at_start(monkeypatch, airframe: dict, timeout_s: float = 25.0):
     cfg = parse(data)
     start = cfg.agents[cfg.index_of(3)].start_enu_m
     link = _SimLink(start, airframe, clock.monotonic)
+    if slow_poll_s:  # a period whose reading takes this long: its command goes out later
+        poll = link.poll
+
+        def slow():
+            got = poll()
+            clock.t += slow_poll_s
+            return got
+
+        link.poll = slow
     a = AgentRuntime(cfg, 3, MemBus(), link)
     a.state, a.was_offboard = Lifecycle.GOTO_START, True
     end = clock.t + timeout_s
@@ -402,3 +414,13 @@ def test_a_hosts_batched_call_carries_each_agents_response_and_is_not_stale() ->
     again = _group_params([a, b])  # the lead changed: not the cached one
     assert again.tracking.row_responses == (Response(tau_z_s=0.3), Response(tau_accel_s=0.4))
     assert again.tracking.response == Response(tau_z_s=0.3)
+
+
+def test_each_command_is_recorded_when_it_went_out(monkeypatch) -> None:
+    """On a loaded machine a period's start and its send can be far apart (here the vehicle's
+    reading takes 15 ms of each 40 ms period): the manoeuvre's commands are recorded at the
+    times the vehicle got them, not at their periods' starts."""
+    a, link, _ = _identify_at_start(monkeypatch, HEAVY, slow_poll_s=0.015)
+    t_cmd = np.asarray(a.identify.rec.t_cmd)
+    assert t_cmd.size > 50
+    assert np.isin(t_cmd, np.asarray(link.sent_at)).all()

@@ -100,3 +100,45 @@ def test_tiny_fleets(n) -> None:
     att = Attention([column((0.0, 0.0), 0.2)], 0.4, (0.3, 0.3, 0.6), 2.0, 3.0)
     pos = np.array([[1.0, 0.0, 2.0], [1.5, 0.1, 2.0]])[:n]
     _same(NearbyAttention(att).attend(pos), _reference(att, pos))
+
+
+def test_agents_at_one_point_never_attend_to_themselves() -> None:
+    """Fifty pairs of agents at one point each (a k-d tree returns either of a pair first):
+    every row attends to its twin, pushed apart along ±x by the order of their keys, as the
+    reference does."""
+    rng = np.random.default_rng(5)
+    base = np.column_stack([rng.uniform(0, 40, (50, 2)), np.full(50, 2.0)])
+    pos = np.repeat(base, 2, axis=0)
+    att = Attention([column((-5.0, -5.0), 0.2)], 0.4, (0.3, 0.3, 0.6), 2.0, 3.0)
+    got = NearbyAttention(att).attend(pos)
+    keys = att.obstacles.k + np.arange(100)
+    assert (got.key != keys).all()
+    _same(got, _reference(att, pos))
+
+
+def test_an_agent_without_a_position_senses_nothing_and_is_sensed_by_nobody() -> None:
+    rng = np.random.default_rng(6)
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(10)), -1).reshape(-1, 2)
+    pos = np.column_stack([g * 0.8 + rng.uniform(-0.1, 0.1, (100, 2)), np.full(100, 2.0)])
+    pos[[3, 57]] = np.nan
+    pos[80, 2] = np.inf
+    att = Attention([column((3.0, 3.0), 0.2)], 0.4, (0.3, 0.3, 0.6), 2.0, 3.0)
+    nb = NearbyAttention(att)
+    for _ in range(2):  # and again, the lists kept
+        got = nb.attend(pos)
+        _same(got, _reference(att, pos))
+        assert (got.key[[3, 57, 80]] == -1).all()
+        assert not np.isin(att.obstacles.k + np.array([3, 57, 80]), got.key).any()
+        pos = pos + 0.01
+
+
+def test_on_an_exact_grid_ties_are_as_urgent_as_the_references_choice() -> None:
+    """Agents exactly 1 m apart: each has four equally urgent neighbours, and the lists may
+    choose another of them than the reference (the lowest index) does. What it attends to is
+    as urgent: the same margin and task error."""
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(10)), -1).reshape(-1, 2)
+    pos = np.column_stack([g * 1.0, np.full(100, 2.0)])
+    att = Attention([], 0.4, (0.5, 0.5, 1.0), 2.0, 3.0)
+    got, ref = NearbyAttention(att).attend(pos), _reference(att, pos)
+    np.testing.assert_allclose(got.margin, ref.margin, rtol=1e-12)
+    np.testing.assert_allclose(got.e_o, ref.e_o, rtol=1e-12)

@@ -93,6 +93,9 @@ def test_a_shape_from_a_file(tmp_path) -> None:
 @pytest.mark.parametrize("args, says", [
     (["--count", "5", "--graph", "knn:x"], "knn:K with K a whole number"),
     (["--count", "5", "--graph", "star"], "ring, knn:K, delaunay or random:K"),
+    (["--count", "5", "--graph", "random:2"], "K must be at least 3"),  # one cycle: a ring
+    (["--count", "5", "--name", "a: b"], "1 to 64 letters, digits, _ or -"),
+    (["--count", "5", "--altitude", "nan"], "--altitude must be a number"),
     (["--count", "0"], "--count must be at least 1"),
     (["--count", "5", "--spacing", "-1"], "--spacing must be a positive"),
     (["--formation", "file"], "--formation file needs --shape"),
@@ -115,7 +118,7 @@ def test_an_existing_file_is_kept_without_force(tmp_path, capsys) -> None:
 def test_graphs_are_connected_and_random_ones_do_not_slow_with_n() -> None:
     """Every kind joins its parts; random:K's λ₂/λ_max stays near a constant as N grows
     (a neighbourhood graph's falls as 1/N²: its slowest mode, and so t_f on PX4's lag)."""
-    for kind in ("ring", "knn:1", "knn:4", "delaunay", "random:4", "knn:2+random:2"):
+    for kind in ("ring", "knn:1", "knn:4", "delaunay", "random:4", "knn:2+random:3"):
         for form in ("ring", "grid", "sphere"):
             slots = shape(form, 40, 1.5)
             e = graph_edges(kind, slots)
@@ -152,3 +155,19 @@ def test_the_lag_residual_is_what_gcs_check_computes(tmp_path) -> None:
         want = reach(cfg, "px4", 0.1, tf_s=tf, settle=False).error_at_tf_m
         assert at_tf(tf) == pytest.approx(want, rel=1e-9)
     assert at_tf(cfg.control.predefined.tf_s) <= cfg.simulation.tolerance_m
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_the_fewest_drones(tmp_path, n) -> None:
+    code, out = _write(tmp_path, "--count", str(n), "--formation", "ring")
+    assert code == 0
+    assert len(load(out).agents) == n
+
+
+def test_a_block_style_yaml_shape_and_its_own_spacing_in_the_header(tmp_path) -> None:
+    pts = tmp_path / "shape.yaml"
+    pts.write_text("- [0, 0, 0]\n- [2, 0, 0]\n- [0, 2.8, 0]\n")
+    code, out = _write(tmp_path, "--formation", "file", "--shape", str(pts))
+    assert code == 0
+    text = out.read_text()
+    assert "Slots as the file places them (least gap 2.00 m)" in text, text[:600]
