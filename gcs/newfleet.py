@@ -55,7 +55,7 @@ from gcs.fleetshape import (
     shape,
     start_layout,
 )
-from gcs.reach import mode_ratios
+from gcs.reach import mode_ratios, smallest_passing
 
 FloatArray = NDArray[np.float64]
 # the generated fleet's vehicles and avoidance (a live config's, docs/px4-response.md)
@@ -170,7 +170,7 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
         at_tf = LagResidual(cfg)
         lam2 = float(at_tf.lams[1])
         if at_tf(tf) > tol:
-            found = _shortest(lambda x: at_tf(x) <= tol, tf, MAX_TF_S)
+            found = smallest_passing(lambda x: at_tf(x) <= tol, tf, MAX_TF_S)
             if found is None:
                 ratio = lam2 / lam
                 why = (f"its slowest mode, k_f·λ₂ = {k_f:g} × {lam2:.3g}, is too slow, and k_f "
@@ -216,16 +216,6 @@ class LagResidual:
             err.append(float(np.linalg.norm(d, axis=1).max()))
         e = float(np.interp(tf_s, t[rows], err)) if rows[0] != rows[1] else err[-1]
         return e if math.isfinite(e) else math.inf
-
-
-def _shortest(ok, lo: float, hi: float) -> float | None:
-    """The smallest x in (lo, hi] with ok(x) to 2 % (ok monotone), or None if not ok(hi)."""
-    if not ok(hi):
-        return None
-    while hi - lo > 0.02 * hi:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
-    return hi
 
 
 def _num(x: float) -> str:

@@ -170,7 +170,7 @@ def reach(cfg: FleetConfig, model: str, tolerance_m: float, k_f: float | None = 
     return Reach(model, k_f, tf_s, at_tf, settled, tolerance_m, bool(err[-1] > err[0]))
 
 
-def _bisect(ok, lo: float, hi: float) -> float | None:
+def smallest_passing(ok, lo: float, hi: float) -> float | None:
     """An x in (lo, hi] with ok(x), within 2 % of the smallest where ok is monotone (the
     returned x itself always passed); None if not ok(hi)."""
     if not ok(hi):
@@ -185,7 +185,7 @@ def smallest_k_f(cfg: FleetConfig, model: str, tolerance_m: float, k_max: float
                  ) -> float | None:
     """The smallest k_f ≤ k_max whose error at t_f is within `tolerance_m` on `model`, or
     None if k_max does not bring it in."""
-    return _bisect(lambda k: reach(cfg, model, tolerance_m, k_f=k, settle=False)
+    return smallest_passing(lambda k: reach(cfg, model, tolerance_m, k_f=k, settle=False)
                    .error_at_tf_m <= tolerance_m, 0.0, k_max)
 
 
@@ -193,7 +193,7 @@ def shortest_tf(cfg: FleetConfig, model: str, tolerance_m: float, tf_max: float
                 ) -> float | None:
     """The shortest t_f ≤ tf_max (at the configured k_f) whose error at t_f is within
     `tolerance_m` on `model`, or None."""
-    return _bisect(lambda tf: reach(cfg, model, tolerance_m, tf_s=tf, settle=False)
+    return smallest_passing(lambda tf: reach(cfg, model, tolerance_m, tf_s=tf, settle=False)
                    .error_at_tf_m <= tolerance_m, 0.0, tf_max)
 
 

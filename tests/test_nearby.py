@@ -8,10 +8,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_tasks import _same_choice
 
 from agents.control.obstacles import box, column
 from agents.control.tasks import Attention, Chosen
 from gcs.nearby import NearbyAttention
+
+_same = _same_choice
 
 
 def _reference(att: Attention, pos: np.ndarray) -> Chosen:
@@ -20,14 +23,6 @@ def _reference(att: Attention, pos: np.ndarray) -> Chosen:
     valid = ~np.eye(n, dtype=bool)
     keys = np.broadcast_to(att.obstacles.k + np.arange(n), (n, n))
     return att._general(pos, pos[None], valid, keys, att.obstacles.k + np.arange(n))
-
-
-def _same(a: Chosen, b: Chosen) -> None:
-    np.testing.assert_array_equal(a.key, b.key)
-    np.testing.assert_allclose(a.margin, b.margin, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(a.e_o, b.e_o, rtol=1e-9, atol=1e-12)
-    sensed = a.key >= 0
-    np.testing.assert_allclose(a.jac[sensed], b.jac[sensed], rtol=1e-7, atol=1e-12)
 
 
 @settings(max_examples=25, deadline=None)
