@@ -115,6 +115,14 @@ def generate(args: argparse.Namespace, argv: list[str] | None = None) -> Generat
         sep = scaled_separation(rel, axes)
         if sep < need_s:
             rel = rel * (need_s / sep * 1.001)
+    body = 0.25  # the fleet file's default body radius (agents[i].body_radius_m)
+    if n > 1 and _least_gap_m(rel) <= 2.0 * body:
+        raise FleetSpecError(f"two slots are {_least_gap_m(rel):.2f} m apart: drones of "
+                             f"{body:g} m bodies there would touch (more than {2 * body:g} m "
+                             "is needed)")
+    for name, value in (("--tf", args.tf), ("--tolerance", args.tolerance)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise FleetSpecError(f"{name} must be a positive number")
     start_spacing = args.start_spacing if args.start_spacing is not None else least
     if start_spacing <= 0 or not math.isfinite(start_spacing):
         raise FleetSpecError("--start-spacing must be a positive number of metres")

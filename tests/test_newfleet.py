@@ -96,6 +96,8 @@ def test_a_shape_from_a_file(tmp_path) -> None:
     (["--count", "5", "--graph", "random:2"], "K must be at least 3"),  # one cycle: a ring
     (["--count", "5", "--name", "a: b"], "1 to 64 letters, digits, _ or -"),
     (["--count", "5", "--altitude", "nan"], "--altitude must be a number"),
+    (["--count", "5", "--tf", "-3"], "--tf must be a positive number"),
+    (["--count", "5", "--spacing", "0.4"], "would touch"),
     (["--count", "0"], "--count must be at least 1"),
     (["--count", "5", "--spacing", "-1"], "--spacing must be a positive"),
     (["--formation", "file"], "--formation file needs --shape"),
