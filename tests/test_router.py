@@ -10,12 +10,11 @@ import sys
 import time
 import uuid
 
-import numpy as np
 from conftest import ROOT
+from test_host import _beacon, _wait
 
 from agents.bus.zenoh_bus import ZenohHost
 from agents.config import BusConfig
-from agents.wire import Lifecycle, StateBeacon
 from gcs.ground import free_tcp_port
 
 
@@ -26,20 +25,6 @@ def _router(*args: str) -> subprocess.Popen:
     assert line.startswith("ROUTER_READY"), (line, p.stderr.read() if p.poll() is not None
                                              else "")
     return p
-
-
-def _beacon(aid: int, seq: int = 1) -> StateBeacon:
-    return StateBeacon(aid, seq, time.time(), Lifecycle.FORMATION, np.array([aid, 0.0, 2.0]),
-                       np.zeros(3), np.array([aid, 1.0, 2.0]))
-
-
-def _wait(pred, timeout=10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_agent_hosts_on_two_routers_hear_each_other_and_the_routers_stop_cleanly() -> None:
@@ -60,11 +45,11 @@ def test_agent_hosts_on_two_routers_hear_each_other_and_the_routers_stop_cleanly
         def exchange() -> bool:
             for host, ids in ((a, (1, 2)), (b, (3,))):
                 for aid in ids:
-                    host.publish_state(_beacon(aid))
+                    host.publish_state(_beacon(aid, time.time()))
                 host.flush()
             return set(b.latest()) >= {1, 2, 3} and set(a.latest()) >= {1, 2, 3}
 
-        assert _wait(exchange), (set(a.latest()), set(b.latest()))
+        assert _wait(exchange, timeout=10.0), (set(a.latest()), set(b.latest()))
     finally:
         for h in hosts:
             h.close()

@@ -114,14 +114,13 @@ class PymavlinkLink(FailsafeParams):
             for m in msgs:
                 name = m.get_type()
                 if name.startswith("UNKNOWN_"):  # not in our dialect: switch it off, no more
-                    self._switch_off_unknown(m, name, now)
+                    self._switch_off_unknown(m, now)
                     continue
                 if m.get_srcSystem() != self.system_id or m.get_srcComponent() != 1:
                     continue
                 self._handle(m, now)
-                if name not in KEEP and now - self._asked.get(name, -1e9) > STREAM_RETRY_S:
-                    self._asked[name] = now  # a stream we do not read: switch it off
-                    self._interval(m.get_msgId(), -1.0)
+                if name not in KEEP:  # a stream we do not read: switch it off
+                    self._switch_off(m.get_msgId(), now)
         if self.telemetry.connected and now - self._streams_checked_m >= 0.25:
             self._streams_checked_m = now
             self._ask_streams(now)
@@ -160,31 +159,36 @@ class PymavlinkLink(FailsafeParams):
         return out
 
     def _wanted_only(self, data: bytes, parts: list, now: float) -> bytes:
-        """`data` less the frames nothing here reads: another system's or component's, and the
-        streams this link does not keep, switched off (as when pymavlink has decoded one) and
-        left undecoded. At connect PX4 streams some 400 such messages a second per vehicle,
+        """`data` less the frames nothing here reads, left undecoded: another system's or
+        component's, and the streams this link does not keep (switched off, as when pymavlink
+        has decoded one). At connect PX4 streams some 400 such messages a second per vehicle,
         which pymavlink decodes one by one: a host of 60 agents spent 0.85 s a period on them,
         and 14 of its vehicles never confirmed their failsafe in 30 s (bench/fleet_scale.py)."""
         keep = []
         for msg_id, system, component, start, stop in parts:
+            if (system, component) != (self.system_id, 1):
+                continue  # (`poll` would drop it once decoded)
             if msg_id in WANTED_IDS:
                 keep.append(data[start:stop])
-            elif (system, component) == (self.system_id, 1):
-                key = f"#{msg_id}"
-                if now - self._asked.get(key, -1e9) > STREAM_RETRY_S:
-                    self._asked[key] = now
-                    self._interval(msg_id, -1.0)
+            else:
+                self._switch_off(msg_id, now)
         return b"".join(keep)
 
-    def _switch_off_unknown(self, m, name: str, now: float) -> None:
+    def _switch_off(self, msg_id: int, now: float) -> None:
+        """Stop the vehicle's stream of `msg_id` (asked again after STREAM_RETRY_S if it goes
+        on: a datagram can be lost)."""
+        key = f"#{msg_id}"
+        if now - self._asked.get(key, -1e9) > STREAM_RETRY_S:
+            self._asked[key] = now
+            self._interval(msg_id, -1.0)
+
+    def _switch_off_unknown(self, m, now: float) -> None:
         """A message our dialect does not know (pymavlink gives it no header: id and source
         are read from the frame itself)."""
         buf = bytes(m.get_msgbuf() or b"")
         if len(buf) < 10 or buf[0] != mavfast.STX_V2 or (buf[5], buf[6]) != (self.system_id, 1):
             return
-        if now - self._asked.get(name, -1e9) > STREAM_RETRY_S:
-            self._asked[name] = now
-            self._interval(buf[7] | (buf[8] << 8) | (buf[9] << 16), -1.0)
+        self._switch_off(buf[7] | (buf[8] << 8) | (buf[9] << 16), now)
 
     def _interval(self, msg_id: int, interval_us: float) -> None:
         self.conn.mav.command_long_send(self.system_id, 1, CMD_SET_MESSAGE_INTERVAL, 0,
