@@ -10,7 +10,8 @@ from conftest import CONFIGS
 
 from agents.config import load
 from agents.wire import Lifecycle, StateBeacon, decode_states, encode_state
-from gcs.launch import MissionFailed, live_metrics
+from gcs.flight import live_metrics
+from gcs.supervise import MissionFailed
 
 T0 = 1_000_000.0
 
