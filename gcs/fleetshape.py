@@ -1,6 +1,7 @@
 """The shapes, pads, assignments and graphs `gcs new-fleet` (gcs/newfleet.py) builds a fleet
 from: slot positions centred on the origin, start pads, the assignment of starts to slots of
-least total squared distance, and connected graphs over the slots."""
+least total squared distance, and connected graphs over the slots. (scipy is imported where it
+is used: every `gcs` command builds new-fleet's parser from this package.)"""
 
 from __future__ import annotations
 
@@ -9,8 +10,6 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import ConvexHull, Delaunay, cKDTree
 
 from agents.control import graph as g
 
@@ -111,6 +110,8 @@ def start_layout(kind: str, n: int, spacing_m: float) -> FloatArray:
 
 def scaled_separation(points: FloatArray, axes: tuple[float, float, float]) -> float:
     """The least pairwise distance in the safety ellipsoid's metric, √(dᵀEd)."""
+    from scipy.spatial import cKDTree
+
     if points.shape[0] < 2:
         return math.inf
     d, _ = cKDTree(points / np.asarray(axes)).query(points / np.asarray(axes), k=2)
@@ -119,6 +120,8 @@ def scaled_separation(points: FloatArray, axes: tuple[float, float, float]) -> f
 
 def assign(starts: FloatArray, slots: FloatArray) -> NDArray[np.int64]:
     """slot of each start: least sum of squared distances."""
+    from scipy.optimize import linear_sum_assignment
+
     cost = ((starts[:, None, :] - slots[None, :, :]) ** 2).sum(axis=2)
     rows, cols = linear_sum_assignment(cost)
     out = np.empty(starts.shape[0], np.int64)
@@ -152,6 +155,8 @@ def _count(kind: str, low: int) -> int:
 
 
 def _kind_edges(kind: str, slots: FloatArray, rng: np.random.Generator) -> set[tuple[int, int]]:
+    from scipy.spatial import cKDTree
+
     n = slots.shape[0]
     edges: set[tuple[int, int]] = set()
 
@@ -186,6 +191,8 @@ def _kind_edges(kind: str, slots: FloatArray, rng: np.random.Generator) -> set[t
 
 
 def _delaunay_pairs(slots: FloatArray) -> set[tuple[int, int]]:
+    from scipy.spatial import ConvexHull, Delaunay
+
     n = slots.shape[0]
     if n == 2:
         return {(0, 1)}
@@ -212,6 +219,8 @@ def _delaunay_pairs(slots: FloatArray) -> set[tuple[int, int]]:
 def _joined(slots: FloatArray, edges: set[tuple[int, int]]) -> set[tuple[int, int]]:
     """edges plus, while the graph falls apart, an edge from the smallest part to the nearest
     slot outside it."""
+    from scipy.spatial import cKDTree
+
     n = slots.shape[0]
     while True:
         comp = g.components(g.csr(n, sorted(edges)))

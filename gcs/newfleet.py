@@ -38,7 +38,6 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from agents.checks import PX4_STABLE_RATE_1_S
 from agents.config import ConfigError, parse
@@ -239,6 +238,8 @@ def _v(x: FloatArray) -> str:
 def _least_gap_m(points: FloatArray) -> float:
     if points.shape[0] < 2:
         return math.inf
+    from scipy.spatial import cKDTree
+
     d, _ = cKDTree(points).query(points, k=2)
     return float(d[:, 1].min())
 
