@@ -24,8 +24,10 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sitl-mock", description=__doc__.split("\n\n")[0])
     p.add_argument("--count", type=int, help="number of vehicles (default: 1, or one per agent "
                    "of --config)")
-    p.add_argument("--first-instance", type=int, default=0, help="instance of the first vehicle "
-                   "(system id = instance + 1)")
+    p.add_argument("--first-instance", type=int, help="instance of the first vehicle (system "
+                   "id = instance + 1; default: the config's vehicles.first_instance, else 0). "
+                   "With --config, the vehicles are that instance's agent and the ones after "
+                   "it: a host of part of the fleet")
     p.add_argument("--config", help="fleet config: spawn each agent's vehicle below its start "
                    "position, about the config's datum")
     p.add_argument("--home", help="lat,lon,alt of the fleet frame's origin (default: the "
@@ -78,6 +80,15 @@ def main(argv: list[str] | None = None) -> int:
         d = cfg.fleet.datum
         datum = (d.lat_deg, d.lon_deg, d.alt_m)
         spawns = cfg.starts_enu_m()
+        if args.first_instance is None:
+            args.first_instance = cfg.vehicles.first_instance
+        skip = args.first_instance - cfg.vehicles.first_instance  # the agent of the first
+        if not 0 <= skip < len(spawns):
+            print(f"sitl-mock: --first-instance {args.first_instance}: the fleet's vehicles "
+                  f"are instances {cfg.vehicles.first_instance}.."
+                  f"{cfg.vehicles.first_instance + len(spawns) - 1}", file=sys.stderr)
+            return 2
+        spawns = spawns[skip:]
         from gcs.starts import touching_columns
 
         pairs = touching_columns(cfg)
@@ -92,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
             print("sitl-mock: --home must be lat,lon,alt", file=sys.stderr)
             return 2
         datum = (lat, lon, alt)
+    if args.first_instance is None:
+        args.first_instance = 0
     n = args.count or (len(spawns) if spawns is not None else 1)
     if spawns is None or len(spawns) < n:
         side = int(np.ceil(np.sqrt(n)))
