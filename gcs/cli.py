@@ -7,7 +7,7 @@
     gcs router [--listen ENDPOINT ...] [--connect ENDPOINT ...]
     gcs new-fleet --count N [--formation ring|grid|sphere|file] [--graph ring|knn:K|delaunay]
                   --out FILE
-    gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land]
+    gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land] [--remote-agents]
     gcs status | hold | land | abort [RUN_DIR | CONFIG] [--connect ENDPOINT] [--agents ID ...]
 
 Exit codes: 0 done, 1 a run that could not complete, 2 bad usage or an invalid config,
@@ -109,6 +109,8 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--random-start", type=int, metavar="S",
                     help="fly random start S of simulation.start_box (and its random graph, "
                     "if the config draws them): the start `gcs sim CONFIG --random-start S` flies")
+    la.add_argument("--remote-agents", action="store_true", help="the agents and vehicles "
+                    "run elsewhere (docs/deploy.md): start neither; wait for them at bus.listen")
     _viewer_args(la)
     la.add_argument("--no-dashboard", action="store_true",
                     help="no Rerun dashboard and no DIR/run.rrd")
@@ -299,7 +301,7 @@ def _launch(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         return 2
     kw = {"duration_s": args.duration, "no_land": args.no_land, "dashboard": dash,
           "link": args.link, "agent_processes": args.agent_processes,
-          "random_start": args.random_start}
+          "random_start": args.random_start, "remote_agents": args.remote_agents}
     if args.headless:
         code = launch(args.config, out, **kw)
     else:

@@ -12,6 +12,10 @@ The run's metrics (DIR/metrics.json, the same keys as `gcs sim`, times from t0) 
 by `gcs.metrics` from the vehicles' telemetry as the agents relay it in their beacons, and the
 flight they judge is kept as DIR/trajectory.npz (`gcs.trajectory`, for `gcs report DIR`); every
 vehicle's MAVLink stream on the GCS link is kept as DIR/tlogs/vehicle-<sysid>.tlog.
+
+With `remote_agents` the agents and their vehicles already run elsewhere (companion computers,
+other agent hosts: docs/deploy.md): the launch starts neither, listens for them at the
+config's `bus.listen` in the config's `bus.namespace`, and flies the same mission over the bus.
 """
 
 from __future__ import annotations
@@ -93,18 +97,20 @@ def launch(config: Path, out: Path, **kw) -> int:
 def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = True,
             duration_s: float | None = None, no_land: bool = False, view=None,
             dashboard: dict | None = None, link: str | None = None,
-            agent_processes: int = 1, random_start: int | None = None) -> int:
+            agent_processes: int = 1, random_start: int | None = None,
+            remote_agents: bool = False) -> int:
     """Fly the fleet of `config`; returns the exit code. `view(ground, t0)` draws the status.
 
     `dashboard`: start `gcs dashboard` beside the fleet, recording DIR/run.rrd, with these
     options (`web`, `viewer`, `web_port`, `grpc_port`); None: no dashboard. `link` overrides
     the config's `vehicles.link`. `agent_processes`: how many agent hosts run the agents
     (1: one process for the whole fleet, the cheapest; the fleet's size: one per drone).
-    `random_start`: fly that random start of the config's start box (`gcs.starts`)."""
+    `random_start`: fly that random start of the config's start box (`gcs.starts`).
+    `remote_agents`: start no agents and no vehicles; wait for them on the bus."""
     cfg = load(config)
     data = yaml.safe_load(Path(config).read_text())
     if random_start is not None:
-        if cfg.vehicles.backend != "mock":  # the others stand where they were put
+        if cfg.vehicles.backend != "mock" or remote_agents:  # where they were put
             raise MissionFailed("--random-start flies the mock only")
         try:
             cfg, data = random_start_config(cfg, data, random_start, str(config))
@@ -133,16 +139,18 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     if (link or v.link) == "mavsdk" and agent_processes < n:
         log.info("the MAVSDK link needs one process per vehicle: %d agent processes", n)
         agent_processes = n
-    groups = host_groups(ids, agent_processes)
+    groups = [] if remote_agents else host_groups(ids, agent_processes)
     host_eps = [f"tcp/127.0.0.1:{claims.tcp_port()}" for _ in groups] if len(groups) > 1 \
         else []
     # this launch's own key space: two launches of one config never hear each other, even
     # on a shared router
-    namespace = cfg.bus.namespace or f"run-{secrets.token_hex(4)}"
-    data["bus"] = {**data.get("bus", {}), "mode": "peer", "connect": [endpoint],
-                   "listen": [], "namespace": namespace}
+    # (remote agents have the fleet file's namespace: they read the same file)
+    namespace = cfg.bus.namespace or (None if remote_agents else f"run-{secrets.token_hex(4)}")
+    if not remote_agents:
+        data["bus"] = {**data.get("bus", {}), "mode": "peer", "connect": [endpoint],
+                       "listen": [], "namespace": namespace}
     gcs_port = 14550
-    if v.backend == "mock":
+    if v.backend == "mock" and not remote_agents:
         # PX4 SITL's ports where free (the agents' 14540+i, the GCS 14550, the vehicles'
         # 14580+i and 18570+i), else free blocks elsewhere, so two fleets can run side by side
         # (one agent port per vehicle, then the GCS port: 11 for up to 10 vehicles, as PX4)
@@ -165,8 +173,13 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         try:
             recorder = TlogRecorder(gcs_port, out / "tlogs")
         except OSError as exc:
-            ground.close()
-            raise MissionFailed(f"the GCS link's UDP port {gcs_port}: {exc}") from None
+            if not remote_agents:
+                ground.close()
+                raise MissionFailed(f"the GCS link's UDP port {gcs_port}: {exc}") from None
+            # remote vehicles may send their GCS link here (as PX4 does to a ground
+            # station); the mission needs only the bus
+            log.warning("no tlogs: the GCS link's UDP port %d: %s", gcs_port, exc)
+            recorder = None
     except BaseException:  # nothing started yet: close the bus, or its threads keep us alive
         zs.close()
         raise
@@ -183,7 +196,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     phase = ["vehicles healthy"]  # what the terminal view says the mission is doing
     py = sys.executable
     try:
-        if v.backend == "mock":
+        if remote_agents:
+            log.info("waiting for agents %s on the bus (%s, namespace %s)",
+                     ",".join(map(str, ids)), endpoint, namespace)
+        elif v.backend == "mock":
             fleet.start("mock", [py, "-m", "sitl_mock", "--config", str(used), "--count",
                                  str(n), "--first-instance", str(v.first_instance),
                                  "--onboard-port", str(onboard), "--onboard-target", str(base),
@@ -220,8 +236,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             if phase[0] not in ("vehicles healthy", "take-off"):  # on or just off the ground
                 watch.check(ground, phase[0])  # contact, obstacle, geofence: the mission ends
 
-        wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + 10, fleet,
-              "vehicles healthy", tick)
+        wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + (30 if remote_agents
+                                                                    else 10),
+                    fleet, "vehicles healthy", tick)
         ground.send("takeoff")
         phase[0] = "take-off"
         wait_states(ground, ids, {"HOLD"}, 90, fleet, "takeoff", tick)
@@ -229,7 +246,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         phase[0] = "start positions"
         wait_states(ground, ids, {"READY"}, 90, fleet, "start positions", tick)
         # the tracking law agrees and plans before t0 (agents.tracking_start): a longer lead
-        t0 = time.time() + (START_LEAD_S if cfg.control.law == "tracking" else 2.0)
+        # (remote: through routers, and maybe a lossy link)
+        t0 = time.time() + (START_LEAD_S if cfg.control.law == "tracking" else 2.0) + \
+            (1.0 if remote_agents else 0.0)
         ground.send("start_formation", t0=t0)
         phase[0] = "formation"
         wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
@@ -297,11 +316,11 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                     reason = (reason + "; " if reason else "") + f"not landed: {not_down}"
                     code = EXIT_FAILED if code == EXIT_OK else code
             if metrics is not None:
-                lost = [(round(w - t0, 2), sysid) for w, sysid, _ in recorder.left_offboard
-                        if t0 <= w < land_at]
+                lost = [(round(w - t0, 2), sysid) for w, sysid, _ in
+                        (recorder.left_offboard if recorder else []) if t0 <= w < land_at]
                 metrics.update({"dynamics": f"live ({v.backend})", "exit_reason": reason or "ok",
                                 "t0_unix_s": t0, "offboard_losses": lost,
-                                "agent_processes": len(groups),
+                                "agent_processes": "remote" if remote_agents else len(groups),
                                 "missed_deadlines": missed_deadlines(ground, ids),
                                 **loop_figures(ground.track_records(), t0, land_at,
                                                cfg.control.rate_hz, int(Lifecycle.FORMATION))})
@@ -320,7 +339,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         finally:
             state.unregister(registered)
             fleet.stop()
-            recorder.close()
+            if recorder is not None:
+                recorder.close()
             ground.close()
             zs.close()
             signal.signal(signal.SIGINT, old)

@@ -185,7 +185,8 @@ def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorde
     landed by the ground itself, over its GCS link (`recorder`), and judged by that link's
     heartbeats. Returns the vehicles that are not down, each with what is known of it (state,
     mode, height, or the link's armed flag). `on_tick()` is called on every poll (the view)."""
-    alive = [i for i in ids if i in fleet.agent_proc and
+    # (an agent this launch did not start runs elsewhere: it is reached over the bus)
+    alive = [i for i in ids if i not in fleet.agent_proc or
              fleet.procs[fleet.agent_proc[i]].poll() is None]
     flying = [i for i, s in ground.states(alive).items()
               if s not in (None, "CONNECTING", "HEALTHY", "LANDED")]
