@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.0 <= args.drop_state < 1.0:
         print("fleet-agent: --drop-state must be in [0, 1)", file=sys.stderr)
         return 2
+    from agents.bus.cells import scope_of
     from agents.bus.zenoh_bus import ZenohHost
     from agents.host import run_agents
     from agents.links import make_link
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.listen or args.connect:
         bus = bus.model_copy(update={"listen": args.listen or bus.listen,
                                      "connect": [*bus.connect, *args.connect]})
-    host = ZenohHost(cfg.fleet.name, args.ids, bus, fleet_ids=cfg.ids, inbound_drop=drop)
+    host = ZenohHost(cfg.fleet.name, args.ids, bus, fleet_ids=cfg.ids, inbound_drop=drop,
+                     scope=scope_of(cfg, args.ids))
     links, agents = [], []
     c = cfg.control
     log.info("controller: law %s, avoidance %s, %g Hz", c.law, c.scheme, c.rate_hz)

@@ -117,6 +117,11 @@ class BusConfig(_Strict):
     namespace: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
     status_hz: PositiveFloat = 4.0
     neighbour_timeout_s: PositiveFloat = 0.5  # older beacons: the neighbour is silent
+    # an agent host hears its drones' graph neighbours and every drone within reach_m of one
+    # of its drones, by a spatial cell in the key (agents/bus/cells.py); reach_m may only
+    # widen what the sensing range and speed limits need (`cells.default_reach_m`)
+    reach_m: PositiveFloat | None = None
+    hear_all: bool = False  # every host hears every beacon (traffic grows as N²)
 
 
 class Geofence(_Strict):

@@ -8,9 +8,11 @@ Key expressions live under ``fleet/<fleet>/`` so two fleets on one network stay 
 * ``fleet/<fleet>/agent/<id>/ack``    — JSON acknowledgements of those commands;
 * ``fleet/<fleet>/agent/<id>/anchor`` — JSON, the anchors an agent knows while the fleet
   agrees on the formation's start (`law: tracking`, agents/anchor.py);
-* ``fleet/<fleet>/host/<id>-<id>.../states`` — the beacons of one agent host, batched: the
-  records below back to back, one per agent the key names (what agents publish; the single
-  ``state`` key is still accepted from other publishers).
+* ``fleet/<fleet>/host/<id>-<id>.../states/<cell>`` — the beacons of one agent host's drones
+  in one spatial cell, batched: the records below back to back, one per agent the key names
+  (what agents publish; `agents.bus.cells` says what a cell is and who hears which). The
+  single ``state`` key carries the beacons of an agent whose graph neighbours run on another
+  host, for them to hear wherever it flies; it is accepted from other publishers too.
 
 The beacon is a fixed 88-byte little-endian record, version 2:
 
@@ -109,18 +111,19 @@ def cmd_key(fleet: str) -> str:
     return f"fleet/{fleet}/cmd"
 
 
-def batch_key(fleet: str, agent_ids: Iterable[int] | str) -> str:
-    """The beacons of one agent host, one record each, in one payload per control period:
-    ``fleet/<fleet>/host/<id>-<id>-.../states`` (the key names every id the payload may hold)."""
+def batch_key(fleet: str, agent_ids: Iterable[int] | str, cell: str = "*") -> str:
+    """The beacons of one agent host's drones in one cell, one record each, in one payload
+    per control period: ``fleet/<fleet>/host/<id>-<id>-.../states/<cell>`` (the key names
+    every id the payload may hold; "*" for either: a subscription's wildcard)."""
     chunk = agent_ids if isinstance(agent_ids, str) else "-".join(str(a) for a in agent_ids)
-    return f"fleet/{fleet}/host/{chunk}/states"
+    return f"fleet/{fleet}/host/{chunk}/states/{cell}"
 
 
 @functools.lru_cache(maxsize=256)  # the same few keys, 50 times a second each
 def batch_key_ids(key: str) -> frozenset[int] | None:
     """The agent ids a batch key names, or None for a key that is not one."""
     parts = key.split("/")
-    if len(parts) != 5 or parts[2] != "host" or parts[4] != "states":
+    if len(parts) != 6 or parts[2] != "host" or parts[4] != "states":
         return None
     try:
         ids = frozenset(int(x) for x in parts[3].split("-"))

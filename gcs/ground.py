@@ -201,12 +201,17 @@ class Ground:
         with self.lock:
             self.dropped += bad
             latest = self._latest
-            for r in rec:  # records, not beacons: `beacons` converts when it is read
+            new = np.zeros(rec.size, bool)
+            for k, r in enumerate(rec):  # records, not beacons: `beacons` converts when read
                 aid = int(r["agent_id"])
                 old = latest.get(aid)
-                if old is None or r["stamp_s"] >= old["stamp_s"]:
+                # (a beacon comes twice where its agent is shared by id, or has just left a
+                # cell: agents/bus/cells.py; the track keeps it once)
+                if old is None or r["stamp_s"] > old["stamp_s"]:
                     latest[aid] = r
                     self.beacon_rx[aid] = now
+                    new[k] = True
+            rec = rec[new] if not new.all() else rec
             if self.keep_track and rec.size:
                 self._track.append(rec)
                 self._track_n += rec.size

@@ -4,10 +4,15 @@ An agent host (`ZenohHost`) runs the agents of the drones that share a machine: 
 session, one `AgentPort` per agent (the `NeighbourBus` seam each `AgentRuntime` talks to).
 - Local agents see each other's beacons in memory, at once: the neighbour exchange between
   them never leaves the process, so no other process (the ground, a router) can delay it.
-- Every control period the host publishes one batch — the beacons of all its agents — on
-  ``fleet/<fleet>/host/<ids>/states``, and statuses and acknowledgements as JSON. A publisher
-  thread does the puts (congestion control DROP, express): the control loop only hands the
-  latest batch over, so a stalled or dead subscriber never delays a setpoint.
+- Every control period the host publishes its agents' beacons, a batch per spatial cell they
+  are in, on ``fleet/<fleet>/host/<ids>/states/<cell>`` (and the beacons of those with a graph
+  neighbour elsewhere on ``agent/<id>/state`` too), and statuses and acknowledgements as JSON.
+  A publisher thread does the puts (congestion control DROP, express): the control loop only
+  hands the latest batch over, so a stalled or dead subscriber never delays a setpoint.
+- It hears what its `BusScope` says (`agents.bus.cells`; `fleet-agent` gives it the fleet
+  file's): its agents' graph neighbours by id, and the cells near its agents, which the
+  publisher thread keeps subscribed as they fly. Without one, or with `bus.hear_all`, it
+  hears every beacon of the fleet.
 - Remote beacons (other hosts', or single `agent/<id>/state` publishers) are decoded in
   Zenoh's callback and only the newest per agent is kept (a dict overwrite: never a growing
   queue). Garbled, wrong-version, out-of-range, impersonating (an id that the key does not
@@ -35,6 +40,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from agents.bus.cells import BusScope, CellBook, cell_chunk
 from agents.config import BusConfig
 from agents.ports import BusStats, snapshot_of
 from agents.wire import (
@@ -134,8 +140,10 @@ class ZenohHost:
     def __init__(self, fleet: str, agent_ids: Iterable[int], bus: BusConfig, *,
                  fleet_ids: Iterable[int] | None = None,
                  session: zenoh.Session | None = None,
-                 inbound_drop: Callable[[], bool] | None = None):
+                 inbound_drop: Callable[[], bool] | None = None,
+                 scope: BusScope | None = None):
         self.fleet = fleet
+        self.cells = CellBook(fleet, scope or BusScope())
         self.ids = [int(a) for a in agent_ids]
         self.fleet_ids = set(fleet_ids) if fleet_ids is not None else None
         self.stats = BusStats()
@@ -155,12 +163,18 @@ class ZenohHost:
         self._wake = threading.Condition(self.lock)
         self._closing = False
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._batch_key = batch_key(fleet, self.ids)
+        scope, remote = self.cells.scope, zenoh.Locality.REMOTE
+        if scope.hear_all:
+            heard = [self.session.declare_subscriber(batch_key(fleet, "*"), self._on_batch,
+                                                     allowed_origin=remote),
+                     self.session.declare_subscriber(state_key(fleet, "*"), self._on_single,
+                                                     allowed_origin=remote)]
+        else:  # the cells: `_publish_loop`
+            heard = [self.session.declare_subscriber(state_key(fleet, j), self._on_single,
+                                                     allowed_origin=remote)
+                     for j in sorted(scope.neighbours)]
         self._subs = [
-            self.session.declare_subscriber(batch_key(fleet, "*"), self._on_batch,
-                                            allowed_origin=zenoh.Locality.REMOTE),
-            self.session.declare_subscriber(state_key(fleet, "*"), self._on_single,
-                                            allowed_origin=zenoh.Locality.REMOTE),
+            *heard,
             self.session.declare_subscriber(cmd_key(fleet), self._on_cmd),
             self.session.declare_subscriber(anchor_key(fleet, "*"), self._on_anchor,
                                             allowed_origin=zenoh.Locality.REMOTE),
@@ -171,7 +185,7 @@ class ZenohHost:
 
     # ---- inbound ------------------------------------------------------------------------------
     def _accept(self, payload: bytes, allowed: set[int] | None, now_m: float,
-                now_w: float) -> None:
+                now_w: float, by_cell: bool = False) -> None:
         try:
             b = decode_state(payload)
         except WireError:
@@ -199,7 +213,12 @@ class ZenohHost:
         with self.lock:
             old = self._latest.get(b.agent_id)
             if old is not None and b.stamp_s <= old[0].stamp_s:
-                return  # stale or replayed
+                return  # stale, replayed, or heard twice (by its cell and by its id)
+            if by_cell and self.cells.forgets(b.agent_id, b.pos_enu_m):
+                if self._latest.pop(b.agent_id, None) is not None:  # out of reach now: not
+                    self._version += 1  # kept as an obstacle where it was last heard
+                    self.stats.forgotten += 1
+                return
             self._latest[b.agent_id] = (b, sampled_m)
             self._version += 1
         self.stats.received += 1
@@ -215,7 +234,7 @@ class ZenohHost:
             return
         now_m, now_w = time.monotonic(), time.time()
         for rec in records:
-            self._accept(rec, ids, now_m, now_w)
+            self._accept(rec, ids, now_m, now_w, by_cell=True)
 
     def _on_single(self, sample: zenoh.Sample) -> None:
         try:
@@ -264,12 +283,14 @@ class ZenohHost:
     # ---- outbound -----------------------------------------------------------------------------
     def publish_state(self, beacon: StateBeacon) -> None:
         """Seen by the local agents at once; out on Zenoh with the next `flush()`."""
-        sampled_m = time.monotonic() - max(0.0, time.time() - beacon.stamp_s)
+        now_m = time.monotonic()
+        sampled_m = now_m - max(0.0, time.time() - beacon.stamp_s)
         data = encode_state(beacon)
         with self.lock:
             self._latest[beacon.agent_id] = (beacon, sampled_m)
             self._version += 1
             self._batch[beacon.agent_id] = data
+            self.cells.moved(beacon.agent_id, beacon.pos_enu_m, now_m)
 
     def publish_json(self, key: str, obj: dict[str, Any]) -> None:
         data = json.dumps(obj).encode()
@@ -295,16 +316,21 @@ class ZenohHost:
             self._wake.notify()
 
     def _publisher(self, key: str) -> zenoh.Publisher:
-        """Beacons go express (each at once, latency first); statuses and acknowledgements are
-        batched by Zenoh, so that a period's burst of them takes one slot of the transmit
-        queue instead of one each (with express, a burst beyond the queue's few slots is
-        dropped when its thread is late, as on a loaded machine)."""
+        """Statuses and acknowledgements are batched by Zenoh (beacons go express), so that a
+        period's burst of them takes one slot of the transmit queue instead of one each (with
+        express, a burst beyond the queue's few slots is dropped when its thread is late, as on
+        a loaded machine)."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.DROP,
-                express=key == self._batch_key, allowed_destination=zenoh.Locality.REMOTE)
+                allowed_destination=zenoh.Locality.REMOTE)
         return pub
+
+    def _subscribe_cell(self, cell) -> zenoh.Subscriber:
+        return self.session.declare_subscriber(batch_key(self.fleet, "*", cell_chunk(cell)),
+                                               self._on_batch,
+                                               allowed_origin=zenoh.Locality.REMOTE)
 
     def _publish_loop(self) -> None:
         while True:
@@ -313,15 +339,21 @@ class ZenohHost:
                     self._wake.wait()
                 if self._closing and not (self._batch or self._json):
                     return
-                batch = b"".join(self._batch[a] for a in sorted(self._batch))
+                now_m = time.monotonic()
+                puts = self.cells.puts(self._batch, now_m) if self._batch else []
+                positions = list(self.cells.pos.values()) if puts else []
                 self._batch = {}
                 out = list(self._json)
                 self._json.clear()
             try:
-                if batch:
-                    self._publisher(self._batch_key).put(batch)
+                for key, data in puts:  # beacons go express (each at once, latency first)
+                    self.session.put(key, data, congestion_control=zenoh.CongestionControl.DROP,
+                                     express=True, allowed_destination=zenoh.Locality.REMOTE)
                 for key, data in out:
                     self._publisher(key).put(data)
+                if puts and not self.cells.scope.hear_all:
+                    self.cells.update(positions, self._subscribe_cell, now_m)
+                    self.stats.cell_subscriptions = self.cells.subscribed
                 self.stats.published += 1
             except zenoh.ZError as exc:  # a closing session: nothing more to say
                 log.debug("publish failed: %s", exc)
@@ -357,6 +389,7 @@ class ZenohHost:
             self._wake.notify()
         self._thread.join(timeout=2.0)
         undeclare_all(self._subs)
+        undeclare_all([sub for sub, _ in self.cells.subs.values()])
         undeclare_all(self._pubs.values())
         if self._own_session:
             self.session.close()
