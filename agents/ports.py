@@ -23,7 +23,6 @@ class BusStats:
     dropped_injected: int = 0  # dropped by a fault injector at this seam
     dropped_unknown: int = 0  # an agent id that is not in the fleet
     dropped_clock: int = 0  # stamped further in the future than the bus allows
-    forgotten: int = 0  # drones heard flying out of this host's reach (agents/bus/cells.py)
     cell_subscriptions: int = 0  # cells subscribed to, ever
     commands: int = 0
     commands_rejected: int = 0

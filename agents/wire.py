@@ -10,9 +10,11 @@ Key expressions live under ``fleet/<fleet>/`` so two fleets on one network stay 
   agrees on the formation's start (`law: tracking`, agents/anchor.py);
 * ``fleet/<fleet>/host/<id>-<id>.../states/<cell>`` — the beacons of one agent host's drones
   in one spatial cell, batched: the records below back to back, one per agent the key names
-  (what agents publish; `agents.bus.cells` says what a cell is and who hears which). The
-  single ``state`` key carries the beacons of an agent whose graph neighbours run on another
-  host, for them to hear wherever it flies; it is accepted from other publishers too.
+  (what agents publish; `agents.bus.cells` says what a cell is and who hears which);
+* ``fleet/<fleet>/agent/<id>/to-neighbours`` — the beacon of an agent whose graph neighbours
+  run on another host, for them to hear wherever it flies (the ground and the dashboard
+  hear it in its cell's batch). The ground, the dashboard and a host with `bus.hear_all`
+  also accept single beacons from other publishers on the ``state`` key.
 
 The beacon is a fixed 88-byte little-endian record, version 2:
 
@@ -95,6 +97,11 @@ def state_key(fleet: str, agent_id: int | str) -> str:
     return f"fleet/{fleet}/agent/{agent_id}/state"
 
 
+def neighbour_key(fleet: str, agent_id: int | str) -> str:
+    """One agent's beacon for its graph neighbours on other hosts (`agents.bus.cells`)."""
+    return f"fleet/{fleet}/agent/{agent_id}/to-neighbours"
+
+
 def status_key(fleet: str, agent_id: int | str) -> str:
     return f"fleet/{fleet}/agent/{agent_id}/status"
 
@@ -111,10 +118,11 @@ def cmd_key(fleet: str) -> str:
     return f"fleet/{fleet}/cmd"
 
 
-def batch_key(fleet: str, agent_ids: Iterable[int] | str, cell: str = "*") -> str:
+def batch_key(fleet: str, agent_ids: Iterable[int] | str, cell: str) -> str:
     """The beacons of one agent host's drones in one cell, one record each, in one payload
     per control period: ``fleet/<fleet>/host/<id>-<id>-.../states/<cell>`` (the key names
-    every id the payload may hold; "*" for either: a subscription's wildcard)."""
+    every id the payload may hold; the cell is `agents.bus.cells.cell_chunk`, or "roster";
+    "*" for either: a subscription's wildcard)."""
     chunk = agent_ids if isinstance(agent_ids, str) else "-".join(str(a) for a in agent_ids)
     return f"fleet/{fleet}/host/{chunk}/states/{cell}"
 

@@ -3,6 +3,7 @@
 # (docs/deploy.md has the whole picture). Every machine reads this same file:
 #   ground:  gcs launch configs/two_hosts.yaml --remote-agents
 #            gcs router --listen tcp/0.0.0.0:7448 --connect tcp/127.0.0.1:7447
+#            (7447: the launch's port, or the one in its run directory's zenoh_endpoint.txt)
 #   host a:  gcs router --listen tcp/127.0.0.1:7448 --connect tcp/GROUND:7448
 #            fleet-agent --config configs/two_hosts.yaml --id 1 --id 2 --id 3 \
 #                --connect tcp/127.0.0.1:7448

@@ -113,7 +113,7 @@ class Dashboard:
         fleet = cfg.fleet.name
         self._subs = [
             zs.declare_subscriber(state_key(fleet, "*"), self._on_state),
-            zs.declare_subscriber(batch_key(fleet, "*"), self._on_batch),
+            zs.declare_subscriber(batch_key(fleet, "*", "*"), self._on_batch),
             zs.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zs.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zs.declare_subscriber(cmd_key(fleet), self._on_cmd),

@@ -104,7 +104,7 @@ class Ground:
             zsession.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zsession.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zsession.declare_subscriber(state_key(fleet, "*"), self._on_state),
-            zsession.declare_subscriber(batch_key(fleet, "*"), self._on_batch),
+            zsession.declare_subscriber(batch_key(fleet, "*", "*"), self._on_batch),
             zsession.declare_subscriber(cmd_key(fleet), self._on_cmd),
         ]
         self._cmd = zsession.declare_publisher(cmd_key(fleet))

@@ -49,6 +49,7 @@ from gcs.supervise import (
     Watch,
     check_alive,
     check_faults,
+    check_heard,
     check_operator,
     current_error,
     formation_wait_s,
@@ -61,6 +62,7 @@ from gcs.trajectory import FIGURES, save_trajectory
 
 log = logging.getLogger(__name__)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OPERATOR, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+REMOTE_SILENT_S = 10.0  # a remote agent unheard this long in formation ends the mission
 
 
 def _free_udp_block(claims: PortClaims, count: int, start: int) -> int:
@@ -167,7 +169,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     used = out / "config.yaml"
     used.write_text(yaml.safe_dump(data, sort_keys=False))
     (out / "zenoh_endpoint.txt").write_text(endpoint + "\n")
-    zs = session(mode="router", listen=[endpoint], namespace=namespace)
+    # (remote: also joined to the fleet file's routers, where the agents are)
+    zs = session(mode="router", listen=[endpoint], namespace=namespace,
+                 connect=cfg.bus.connect if remote_agents else ())
     try:
         ground = Ground(cfg.fleet.name, zs, ids=cfg.ids)
         try:
@@ -258,6 +262,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         while True:
             tick()
             check_alive(fleet)
+            if remote_agents:  # no process to watch: their beacons
+                check_heard(ground, ids, REMOTE_SILENT_S, "formation")
             check_faults(ground, ids, "formation")
             check_operator(ground)
             now = time.time() - t0

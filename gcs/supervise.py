@@ -66,6 +66,18 @@ def wait_states(ground: Ground, ids: list[int], states: set[str], timeout_s: flo
         f"agent {i} ({s or 'no status'})" for i, s in lagging.items()))
 
 
+def check_heard(ground: Ground, ids: list[int], silent_s: float, what: str) -> None:
+    """An agent whose beacons have not reached the ground for `silent_s` ends the mission:
+    for agents on other machines, what a dead process is for the launch's own."""
+    now = time.monotonic()
+    with ground.lock:
+        quiet = {i: now - ground.beacon_rx[i] if i in ground.beacon_rx else None for i in ids}
+    quiet = {i: q for i, q in quiet.items() if q is None or q > silent_s}
+    if quiet:
+        raise MissionFailed(f"{what}: not heard on the bus for over {silent_s:g} s: " + ", ".join(
+            f"agent {i}" for i in quiet))
+
+
 def check_faults(ground: Ground, ids: list[int], what: str) -> None:
     """An agent in FAULT ends the mission (the fleet is then landed): say which and why."""
     faults = {i: ground.status.get(i, {}).get("reason") for i, s in ground.states(ids).items()

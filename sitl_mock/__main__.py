@@ -89,6 +89,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{cfg.vehicles.first_instance + len(spawns) - 1}", file=sys.stderr)
             return 2
         spawns = spawns[skip:]
+        if args.count is not None and args.count > len(spawns):
+            print(f"sitl-mock: --count {args.count} from instance {args.first_instance}: the "
+                  f"fleet has {len(spawns)} vehicle(s) from there", file=sys.stderr)
+            return 2
         from gcs.starts import touching_columns
 
         pairs = touching_columns(cfg)

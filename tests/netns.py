@@ -16,6 +16,7 @@ Used by tests/test_netns.py and bench/netns_fleet.py. Needs root (`ip netns`, ip
 
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import signal
@@ -74,6 +75,9 @@ class Testbed:
         self.ns = {k: f"fleet{k}{tag}" for k in ("g", "a", "b")}
         self.dev = {}  # host -> (its device in the ground namespace, its own)
         self.procs: dict[str, subprocess.Popen] = {}
+        self.veths: list[str] = []  # their ends made in this namespace (gone once moved)
+        self.closed = False
+        atexit.register(self.close)  # a test that is interrupted still cleans up
         try:
             for where, name in self.ns.items():
                 _sh("ip", "netns", "add", name)
@@ -81,6 +85,7 @@ class Testbed:
             for host, (g_ip, h_ip) in HOSTS.items():
                 gd, hd = f"vg{host}{tag}", f"vh{host}{tag}"
                 _sh("ip", "link", "add", gd, "type", "veth", "peer", "name", hd)
+                self.veths.append(gd)
                 _sh("ip", "link", "set", gd, "netns", self.ns["g"])
                 _sh("ip", "link", "set", hd, "netns", self.ns[host])
                 self.exec("g", "ip", "addr", "add", f"{g_ip}/24", "dev", gd)
@@ -144,6 +149,9 @@ class Testbed:
         return sum(int(r[0]) for r in rows if len(r) > 2 and r[2] == "DROP" and r[0].isdigit())
 
     def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
         for p in self.procs.values():
             if p.poll() is None:
                 try:
@@ -159,6 +167,8 @@ class Testbed:
                 p.wait()
         for name in self.ns.values():
             subprocess.run(["ip", "netns", "del", name], capture_output=True)
+        for dev in self.veths:  # a pair made and not moved yet (deleting one end: both)
+            subprocess.run(["ip", "link", "del", dev], capture_output=True)
 
 
 class CpuSampler(threading.Thread):

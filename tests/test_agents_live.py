@@ -58,16 +58,17 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
     import os
     import signal
 
-    from agents.wire import StateBeacon, encode_state, state_key
+    from agents.wire import StateBeacon, batch_key, encode_state
 
     with live_fleet(CONFIGS / "triangle_live.yaml", extra_agent_args=("--drop-state", "0.2")) as f:
         g, w, ids, agents = f["ground"], f["watcher"], f["ids"], f["agents"]
         offsets = {k + 1: np.array(a["offset_enu_m"], float)
                    for k, a in enumerate(f["data"]["agents"])}
         t0 = fly_to_formation(g, ids)
-        # garbage and an impersonator on agent 3's key, a wrong version on agent 2's
+        # garbage and an impersonator on agent 3's roster key (every agent host hears every
+        # roster: agents/bus/cells.py)
         fleet = g.fleet
-        bad = g.session.declare_publisher(state_key(fleet, 3))
+        bad = g.session.declare_publisher(batch_key(fleet, [3], "roster"))
         fake = encode_state(StateBeacon(1, 10**6, time.time(), 6, np.zeros(3), np.zeros(3),
                                         np.zeros(3)))
         for _ in range(20):

@@ -43,3 +43,8 @@ def test_a_host_of_part_of_the_fleet_spawns_its_own_agents_vehicles(monkeypatch)
 def test_an_instance_outside_the_fleet_is_refused(capsys) -> None:
     assert mock_cli.main(["--config", str(CONFIG), "--first-instance", "6"]) == 2
     assert "instances 0..5" in capsys.readouterr().err
+
+
+def test_a_count_beyond_the_fleet_is_refused(capsys) -> None:
+    assert mock_cli.main(["--config", str(CONFIG), "--first-instance", "4", "--count", "3"]) == 2
+    assert "the fleet has 2 vehicle(s) from there" in capsys.readouterr().err

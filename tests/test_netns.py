@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import os
 import re
 
 import pytest
 from conftest import CONFIGS
 from netns import fly, unavailable
 
-WHY = unavailable()
 PAUSE = re.compile(r"^(\S+ \S+) agent \S+ WARNING agent (\d+): neighbour\(s\) \[[\d, ]+\] "
                    r"silent or not in formation: formation paused", re.M)
 RESUME = re.compile(r"^(\S+ \S+) agent \S+ INFO agent (\d+): neighbours back", re.M)
@@ -30,10 +30,19 @@ def _events(pattern: re.Pattern, text: str) -> list[tuple[float, int]]:
             for stamp, aid in pattern.findall(text)]
 
 
+@pytest.fixture
+def namespaces() -> None:
+    why = unavailable()  # (probed here, not at collection: it makes a namespace)
+    if why is not None:
+        if os.environ.get("CI"):
+            pytest.fail(f"namespace test in CI: {why} (.ci/run installs iproute2, iptables)")
+        pytest.skip(f"namespace test: {why}")
+
+
 @pytest.mark.slow
 @pytest.mark.xdist_group("heavy")
-@pytest.mark.skipif(WHY is not None, reason=f"namespace test: {WHY}")
-def test_a_fleet_across_two_hosts_forms_through_loss_delay_and_a_partition(tmp_path) -> None:
+def test_a_fleet_across_two_hosts_forms_through_loss_delay_and_a_partition(
+        tmp_path, namespaces) -> None:
     seen = fly(tmp_path, CONFIGS / "two_hosts.yaml", loss=0.10, delay_s=0.05,
                partition=(3.0, 3.0))
     run = tmp_path / "run"

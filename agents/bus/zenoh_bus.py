@@ -4,21 +4,19 @@ An agent host (`ZenohHost`) runs the agents of the drones that share a machine: 
 session, one `AgentPort` per agent (the `NeighbourBus` seam each `AgentRuntime` talks to).
 - Local agents see each other's beacons in memory, at once: the neighbour exchange between
   them never leaves the process, so no other process (the ground, a router) can delay it.
-- Every control period the host publishes its agents' beacons, a batch per spatial cell they
-  are in, on ``fleet/<fleet>/host/<ids>/states/<cell>`` (and the beacons of those with a graph
-  neighbour elsewhere on ``agent/<id>/state`` too), and statuses and acknowledgements as JSON.
-  A publisher thread does the puts (congestion control DROP, express): the control loop only
-  hands the latest batch over, so a stalled or dead subscriber never delays a setpoint.
-- It hears what its `BusScope` says (`agents.bus.cells`; `fleet-agent` gives it the fleet
-  file's): its agents' graph neighbours by id, and the cells near its agents, which the
-  publisher thread keeps subscribed as they fly. Without one, or with `bus.hear_all`, it
-  hears every beacon of the fleet.
-- Remote beacons (other hosts', or single `agent/<id>/state` publishers) are decoded in
-  Zenoh's callback and only the newest per agent is kept (a dict overwrite: never a growing
-  queue). Garbled, wrong-version, out-of-range, impersonating (an id that the key does not
-  name), unknown (not in the fleet) and future-stamped payloads are counted and dropped; a
-  beacon stamped more than `MAX_FUTURE_S` ahead of this host's clock is refused, so no message
-  can claim freshness for longer than that.
+- Every control period the host publishes its agents' beacons, a batch per spatial cell, on
+  ``fleet/<fleet>/host/<ids>/states/<cell>`` (those with a graph neighbour elsewhere on
+  ``agent/<id>/to-neighbours`` too), and statuses and acknowledgements as JSON, from a
+  publisher thread (DROP, express): a stalled or dead subscriber never delays a setpoint.
+- It hears what its `BusScope` says (`agents.bus.cells`): its agents' graph neighbours by id
+  and the cells near its agents, kept subscribed by the publisher thread as they fly; with
+  none, or `bus.hear_all`, every beacon of the fleet.
+- Remote beacons (other hosts', or single `agent/<id>/state` publishers to a host that hears
+  all) are decoded in Zenoh's callback and only the newest per agent is kept (a dict overwrite:
+  never a growing queue). Garbled, wrong-version, out-of-range, impersonating (an id that the
+  key does not name), unknown (not in the fleet) and future-stamped payloads are counted and
+  dropped; a beacon stamped more than `MAX_FUTURE_S` ahead of this host's clock is refused, so
+  no message can claim freshness for longer than that.
 - Ages are by the sender's stamp (wall clock at sampling, hosts NTP-synced), not by arrival:
   `latest()` returns (beacon, the monotonic time it was sampled), so a beacon that waited in a
   queue is seen as old as it is.
@@ -40,7 +38,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agents.bus.cells import BusScope, CellBook, cell_chunk
+from agents.bus.cells import ROSTER, BusScope, CellBook, cell_chunk
 from agents.config import BusConfig
 from agents.ports import BusStats, snapshot_of
 from agents.wire import (
@@ -53,6 +51,7 @@ from agents.wire import (
     cmd_key,
     decode_state,
     encode_state,
+    neighbour_key,
     split_batch,
     state_key,
     status_key,
@@ -163,21 +162,20 @@ class ZenohHost:
         self._wake = threading.Condition(self.lock)
         self._closing = False
         self._pubs: dict[str, zenoh.Publisher] = {}
-        scope, remote = self.cells.scope, zenoh.Locality.REMOTE
+        scope = self.cells.scope
         if scope.hear_all:
-            heard = [self.session.declare_subscriber(batch_key(fleet, "*"), self._on_batch,
-                                                     allowed_origin=remote),
-                     self.session.declare_subscriber(state_key(fleet, "*"), self._on_single,
-                                                     allowed_origin=remote)]
-        else:  # the cells: `_publish_loop`
-            heard = [self.session.declare_subscriber(state_key(fleet, j), self._on_single,
-                                                     allowed_origin=remote)
-                     for j in sorted(scope.neighbours)]
+            heard = [self._remote(batch_key(fleet, "*", "*"), self._on_batch),
+                     self._remote(state_key(fleet, "*"), self._on_single)]
+        elif scope.alone:  # nobody else flies
+            heard = []
+        else:  # the roster; the cells, the neighbours' ids as they come and go: below
+            heard = [self._remote(batch_key(fleet, "*", ROSTER),
+                                  lambda s: self._on_batch(s, by_cell=False))]
+            self.cells.by_id = {j: self._subscribe_id(j) for j in sorted(scope.neighbours)}
         self._subs = [
             *heard,
             self.session.declare_subscriber(cmd_key(fleet), self._on_cmd),
-            self.session.declare_subscriber(anchor_key(fleet, "*"), self._on_anchor,
-                                            allowed_origin=zenoh.Locality.REMOTE),
+            self._remote(anchor_key(fleet, "*"), self._on_anchor),
         ]
         self._thread = threading.Thread(target=self._publish_loop, name="bus-publisher",
                                         daemon=True)
@@ -214,16 +212,13 @@ class ZenohHost:
             old = self._latest.get(b.agent_id)
             if old is not None and b.stamp_s <= old[0].stamp_s:
                 return  # stale, replayed, or heard twice (by its cell and by its id)
-            if by_cell and self.cells.forgets(b.agent_id, b.pos_enu_m):
-                if self._latest.pop(b.agent_id, None) is not None:  # out of reach now: not
-                    self._version += 1  # kept as an obstacle where it was last heard
-                    self.stats.forgotten += 1
-                return
+            if by_cell:
+                self.cells.by_cell_m[b.agent_id] = now_m
             self._latest[b.agent_id] = (b, sampled_m)
             self._version += 1
         self.stats.received += 1
 
-    def _on_batch(self, sample: zenoh.Sample) -> None:
+    def _on_batch(self, sample: zenoh.Sample, by_cell: bool = True) -> None:
         ids = batch_key_ids(str(sample.key_expr))
         if ids is None:
             self.stats.dropped_garbled += 1
@@ -234,7 +229,7 @@ class ZenohHost:
             return
         now_m, now_w = time.monotonic(), time.time()
         for rec in records:
-            self._accept(rec, ids, now_m, now_w, by_cell=True)
+            self._accept(rec, ids, now_m, now_w, by_cell)
 
     def _on_single(self, sample: zenoh.Sample) -> None:
         try:
@@ -290,7 +285,7 @@ class ZenohHost:
             self._latest[beacon.agent_id] = (beacon, sampled_m)
             self._version += 1
             self._batch[beacon.agent_id] = data
-            self.cells.moved(beacon.agent_id, beacon.pos_enu_m, now_m)
+            self.cells.moved(beacon.agent_id, beacon.pos_enu_m)
 
     def publish_json(self, key: str, obj: dict[str, Any]) -> None:
         data = json.dumps(obj).encode()
@@ -327,9 +322,15 @@ class ZenohHost:
                 allowed_destination=zenoh.Locality.REMOTE)
         return pub
 
+    def _subscribe_id(self, agent_id: int) -> zenoh.Subscriber:
+        return self._remote(neighbour_key(self.fleet, agent_id), self._on_single)
+
     def _subscribe_cell(self, cell) -> zenoh.Subscriber:
-        return self.session.declare_subscriber(batch_key(self.fleet, "*", cell_chunk(cell)),
-                                               self._on_batch,
+        return self._remote(batch_key(self.fleet, "*", cell_chunk(cell, self.cells.scope.cell_m)),
+                            self._on_batch)
+
+    def _remote(self, key: str, callback) -> zenoh.Subscriber:
+        return self.session.declare_subscriber(key, callback,
                                                allowed_origin=zenoh.Locality.REMOTE)
 
     def _publish_loop(self) -> None:
@@ -338,10 +339,12 @@ class ZenohHost:
                 while not (self._batch or self._json or self._closing):
                     self._wake.wait()
                 if self._closing and not (self._batch or self._json):
-                    return
+                    break
                 now_m = time.monotonic()
                 puts = self.cells.puts(self._batch, now_m) if self._batch else []
                 positions = list(self.cells.pos.values()) if puts else []
+                heard = {j: self._latest[j][0].pos_enu_m for j in self.cells.scope.neighbours
+                         if j in self._latest}
                 self._batch = {}
                 out = list(self._json)
                 self._json.clear()
@@ -351,13 +354,15 @@ class ZenohHost:
                                      express=True, allowed_destination=zenoh.Locality.REMOTE)
                 for key, data in out:
                     self._publisher(key).put(data)
-                if puts and not self.cells.scope.hear_all:
+                if puts and not (self.cells.scope.hear_all or self.cells.scope.alone):
                     self.cells.update(positions, self._subscribe_cell, now_m)
+                    self.cells.update_ids(positions, heard, self._subscribe_id, now_m)
                     self.stats.cell_subscriptions = self.cells.subscribed
                 self.stats.published += 1
             except zenoh.ZError as exc:  # a closing session: nothing more to say
                 log.debug("publish failed: %s", exc)
                 self.stats.outbox_dropped += 1
+        self.cells.close()  # here: `update` runs on this thread
 
     # ---- shared -------------------------------------------------------------------------------
     def latest(self) -> dict[int, tuple[StateBeacon, float]]:
@@ -389,7 +394,6 @@ class ZenohHost:
             self._wake.notify()
         self._thread.join(timeout=2.0)
         undeclare_all(self._subs)
-        undeclare_all([sub for sub, _ in self.cells.subs.values()])
         undeclare_all(self._pubs.values())
         if self._own_session:
             self.session.close()
