@@ -28,7 +28,8 @@ spatial cell in the beacon's key, and everyone else once a second.
   host's drones, its id subscription is dropped; it is taken again as soon as it is less than
   ID_ON_M deep or not heard by its cell for ID_FRESH_S. ID_ON_M is what two drones close at
   their speed bound while a subscription takes RESUBSCRIBE_S to reach the routers, on data
-  ID_FRESH_S old. A neighbour late this way only pauses the formation (it waits for it).
+  ID_FRESH_S old, checked every UPDATE_S. A neighbour late this way only pauses the
+  formation (it waits for it).
 - **reach_m** (`default_reach_m`) is the largest of what the controller looks at about
   another drone: the sensing range plus what two drones close at their speed bound over the
   1 s a silent drone's velocity is carried on and the look-ahead (what the stale-data guard
@@ -72,7 +73,7 @@ class BusScope:
     @property
     def id_on_m(self) -> float:
         """A neighbour less deep than this in the host's cubes is heard by id too."""
-        return 2.0 * self.speed_m_s * (RESUBSCRIBE_S + ID_FRESH_S)
+        return 2.0 * self.speed_m_s * (RESUBSCRIBE_S + ID_FRESH_S + UPDATE_S)
 
     @property
     def id_off_m(self) -> float:
@@ -84,11 +85,13 @@ def _floor_cells(x: np.ndarray, cell_m: float) -> np.ndarray:
 
 
 def cell_of(pos: np.ndarray, cell_m: float) -> Cell | None:
-    """The cell holding `pos`, None for a position that is not finite."""
-    if not np.all(np.isfinite(pos)):
+    """The cell holding `pos`, None for a position that is not finite (plain Python: once per
+    beacon, where numpy's call overhead is most of the cost)."""
+    x, y, z = (float(v) for v in pos)
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         return None
-    c = _floor_cells(pos, cell_m)
-    return int(c[0]), int(c[1]), int(c[2])
+    return (math.floor(x / cell_m + 0.5), math.floor(y / cell_m + 0.5),
+            math.floor(z / cell_m + 0.5))
 
 
 def cell_chunk(cell: Cell, cell_m: float) -> str:
@@ -166,6 +169,9 @@ def depth_m(p: np.ndarray, positions: list[np.ndarray], reach_m: float) -> float
     return float(reach_m - cheb.min()) if cheb.size else -math.inf
 
 
+UPDATE_S = 0.1  # how often a host works out its cells and neighbour ids again
+
+
 class CellBook:
     """An agent host's cells: where each of its agents is (`moved`, `puts`: under the host's
     lock), the cells and neighbour ids it subscribes to (`update`, `update_ids`: the publisher
@@ -182,7 +188,15 @@ class CellBook:
         self.by_id: dict[int, object] = {}  # neighbour -> its id subscription
         self.by_cell_m: dict[int, float] = {}  # neighbour -> when last heard by its cell
         self.roster_due = -math.inf
+        self.update_due = -math.inf
         self._boxes: np.ndarray | None = None
+
+    def due(self, now_m: float) -> bool:
+        """Time to work out the cells and neighbour ids again (every UPDATE_S)."""
+        if self.scope.hear_all or self.scope.alone or now_m < self.update_due:
+            return False
+        self.update_due = now_m + UPDATE_S
+        return True
 
     def moved(self, aid: int, pos: np.ndarray) -> None:
         self.cell[aid] = cell_of(pos, self.scope.cell_m)

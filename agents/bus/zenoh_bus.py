@@ -330,8 +330,7 @@ class ZenohHost:
                             self._on_batch)
 
     def _remote(self, key: str, callback) -> zenoh.Subscriber:
-        return self.session.declare_subscriber(key, callback,
-                                               allowed_origin=zenoh.Locality.REMOTE)
+        return self.session.declare_subscriber(key, callback, allowed_origin=zenoh.Locality.REMOTE)
 
     def _publish_loop(self) -> None:
         while True:
@@ -342,9 +341,10 @@ class ZenohHost:
                     break
                 now_m = time.monotonic()
                 puts = self.cells.puts(self._batch, now_m) if self._batch else []
-                positions = list(self.cells.pos.values()) if puts else []
-                heard = {j: self._latest[j][0].pos_enu_m for j in self.cells.scope.neighbours
-                         if j in self._latest}
+                if due := bool(puts) and self.cells.due(now_m):
+                    positions, heard = list(self.cells.pos.values()), {
+                        j: self._latest[j][0].pos_enu_m for j in self.cells.scope.neighbours
+                        if j in self._latest}
                 self._batch = {}
                 out = list(self._json)
                 self._json.clear()
@@ -354,7 +354,7 @@ class ZenohHost:
                                      express=True, allowed_destination=zenoh.Locality.REMOTE)
                 for key, data in out:
                     self._publisher(key).put(data)
-                if puts and not (self.cells.scope.hear_all or self.cells.scope.alone):
+                if due:
                     self.cells.update(positions, self._subscribe_cell, now_m)
                     self.cells.update_ids(positions, heard, self._subscribe_id, now_m)
                     self.stats.cell_subscriptions = self.cells.subscribed
