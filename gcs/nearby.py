@@ -36,13 +36,21 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from agents.control.tasks import Attention, Chosen, choose, nearest_agent, nearest_fixed
+from agents.control.tasks import (
+    Attention,
+    Chosen,
+    choose,
+    fixed_chosen,
+    nearest_agent,
+    nearest_fixed,
+)
 
 FloatArray = NDArray[np.float64]
 LIST_K = 10  # others listed per agent
 SKIN_M = 0.3  # the lists reach this much beyond sensing range (scaled as the ellipsoid's axes)
 BALL_MAX_SHARE = 0.01  # more rows than this whose lists may miss the answer: rebuilt
 FAR_M = 1e9  # where an agent without a finite position is put for the search
+COLUMNS_LISTED = 4  # columns listed per agent, among columns only
 
 
 class NearbyAttention:
@@ -77,6 +85,8 @@ class NearbyAttention:
         # how far each agent may move before it can sense a fixed obstacle (NaN: at once)
         self.slack_m = obs.nearest_each(pos)[1] - self.att.sensing_range_m if obs.k else \
             np.full(n, np.inf)
+        # among columns only: each agent's COLUMNS_LISTED nearest, and how near any other was
+        self.columns = obs.columns_nearest(pos, COLUMNS_LISTED) if obs.k else None
         self.builds += 1
 
     def _moved(self, pos: FloatArray) -> FloatArray | None:
@@ -120,7 +130,8 @@ class NearbyAttention:
         """What the lists give, and the rows whose answer they cannot vouch for."""
         att, n_fixed = self.att, self.att.obstacles.k
         keys = n_fixed + np.arange(pos.shape[0], dtype=np.int64)
-        other = np.take(pos, self.idx, axis=0)  # (several times cheaper than pos[idx])
+        cols = pos.T.copy()  # the listed others' coordinates, gathered axis by axis
+        other = (cols[0].take(self.idx), cols[1].take(self.idx), cols[2].take(self.idx))
         got = nearest_agent(pos, other, self.listed, n_fixed + self.idx, keys, att.semi_axes_m,
                             att.agent_security, att.sensing_range_m)
         # a pair's scaled distance has changed by at most (its two motions) / the least axis,
@@ -156,15 +167,28 @@ class NearbyAttention:
         """The fixed obstacles, searched only for the agents that may sense one."""
         n = pos.shape[0]
         rows = np.flatnonzero(~(self.slack_m > moved))  # NaN slack: searched
-        if rows.size == n:
-            return nearest_fixed(pos, self.att.obstacles, self.att.security_m,
-                                 self.att.sensing_range_m)
-        none = Chosen.none(n)
         if not rows.size:
-            return none
-        sub = nearest_fixed(pos[rows], self.att.obstacles, self.att.security_m,
-                            self.att.sensing_range_m)
-        return _scatter(none, rows, sub)
+            return Chosen.none(n)
+        every = rows.size == n
+        sub = self._fixed_listed(pos, rows, moved) if self.columns is not None else None
+        if sub is None:
+            sub = nearest_fixed(pos if every else pos[rows], self.att.obstacles,
+                                self.att.security_m, self.att.sensing_range_m)
+        return sub if every else _scatter(Chosen.none(n), rows, sub)
+
+    def _fixed_listed(self, pos: FloatArray, rows: NDArray[np.int64], moved: FloatArray
+                      ) -> Chosen | None:
+        """The nearest column of `rows` from each one's listed columns, where the lists vouch
+        for it: a radial distance changes no faster than the agent moves, so an unlisted column
+        is now at least (its build distance − the motion) away. None: work them all out."""
+        listed, far = self.columns
+        got = self.att.obstacles.columns_among(pos[rows], listed[rows])
+        if got is None:
+            return None
+        k, signed, normal = got
+        if not (signed < far[rows] - moved[rows]).all():
+            return None
+        return fixed_chosen(k, signed, normal, self.att.security_m, self.att.sensing_range_m)
 
 
 def without_self(dist: FloatArray, idx: NDArray) -> tuple[FloatArray, NDArray]:

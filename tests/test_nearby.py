@@ -27,19 +27,22 @@ def _reference(att: Attention, pos: np.ndarray) -> Chosen:
 
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**31), st.integers(60, 240), st.sampled_from([0.5, 0.8, 2.0]),
-       st.booleans(), st.sampled_from([(0.3, 0.3, 0.6), (0.5, 0.4, 0.3)]))
-def test_the_lists_give_what_everyone_against_everyone_gives(seed, n, spacing, with_box, axes):
+       st.booleans(), st.sampled_from([(0.3, 0.3, 0.6), (0.5, 0.4, 0.3)]),
+       st.sampled_from([4, 9]))
+def test_the_lists_give_what_everyone_against_everyone_gives(seed, n, spacing, with_box, axes,
+                                                             n_columns):
     """A fleet on a jittered grid (spacing apart: packed inside each other's ellipsoids, or
-    spread), among columns (and a box), flown 60 steps of 10 ms at random velocities of which a
-    few are fast (up to 8 m/s), some agents teleporting now and then: at every step the lists'
-    answer is the reference's."""
+    spread), among columns (and a box; without it, more columns than each agent lists), flown
+    60 steps of 10 ms at random velocities of which a few are fast (up to 8 m/s), some agents
+    teleporting now and then: at every step the lists' answer is the reference's."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     g = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n]
     pos = np.column_stack([g * spacing + rng.uniform(-0.2, 0.2, (n, 2)),
                            2.0 + rng.uniform(-0.4, 0.4, n)])
     span = side * spacing
-    shapes = [column((float(x), float(y)), 0.2) for x, y in rng.uniform(0, span, (4, 2))]
+    shapes = [column((float(x), float(y)), 0.2 + 0.1 * (k % 3))
+              for k, (x, y) in enumerate(rng.uniform(0, span, (n_columns, 2)))]
     if with_box:
         shapes.append(box((span / 2, span / 2, 0.0), (span / 2 + 0.5, span / 2 + 0.3, 2.5)))
     att = Attention(shapes, 0.4, axes, 2.0, 3.0)
@@ -137,3 +140,27 @@ def test_on_an_exact_grid_ties_are_as_urgent_as_the_references_choice() -> None:
     got, ref = NearbyAttention(att).attend(pos), _reference(att, pos)
     np.testing.assert_allclose(got.margin, ref.margin, rtol=1e-12)
     np.testing.assert_allclose(got.e_o, ref.e_o, rtol=1e-12)
+
+
+def test_agents_flying_through_a_forest_of_columns_are_told_the_nearest_at_every_step() -> None:
+    """More columns than each agent lists (`COLUMNS_LISTED`): 6 agents, out of each other's
+    sensing range, fly at 3 m/s through a grid of 25 columns for 4 s, so the nearest column
+    of each changes many times while its list is kept; every step's answer is the
+    reference's."""
+    from gcs.nearby import COLUMNS_LISTED
+
+    cols = [column((float(x), float(y)), 0.15 + 0.05 * (i % 3))
+            for i, (x, y) in enumerate((x, y) for x in range(1, 11, 2) for y in range(0, 10, 2))]
+    assert len(cols) > COLUMNS_LISTED
+    att = Attention(cols, 0.4, (0.3, 0.3, 0.6), 2.0, 3.0)
+    nb = NearbyAttention(att)
+    pos = np.column_stack([np.full(6, -2.0), 0.37 + 3.1 * np.arange(6) - 4.0, np.full(6, 2.0)])
+    vel = np.column_stack([np.full(6, 3.0), np.linspace(-0.8, 0.8, 6), np.zeros(6)])
+    changes, last = 0, None
+    for _ in range(400):
+        got = nb.attend(pos)
+        _same(got, _reference(att, pos))
+        changes += 0 if last is None else int((got.key != last).sum())
+        last = got.key.copy()
+        pos = pos + 0.01 * vel
+    assert changes > 10, changes  # the nearest column changed, and was told every time

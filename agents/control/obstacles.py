@@ -303,6 +303,41 @@ class ObstacleSet:
         normal[:, 1] = unit.imag
         return self._circ_idx[k], rad_k, normal
 
+    def columns_nearest(self, q: FloatArray, count: int
+                        ) -> tuple[NDArray[np.int64], FloatArray] | None:
+        """Where every obstacle is a column: per point, its `count` columns of least radial
+        distance (N, count; positions in the columns' tables) and the least radial distance
+        of any other (N,). None for other obstacles, or no more columns than `count`."""
+        if not self._all_columns or self.k <= count:
+            return None
+        radial = np.abs((q[:, 0] + 1j * q[:, 1])[:, None] - self._circ_w) - self._circ_r
+        rows = _rows(q.shape[0])
+        listed = np.empty((q.shape[0], count), np.int64)
+        for i in range(count):  # a few argmins: several times cheaper than an argpartition
+            listed[:, i] = radial.argmin(axis=1)
+            radial[rows, listed[:, i]] = np.inf
+        return listed, radial.min(axis=1)
+
+    def columns_among(self, q: FloatArray, listed: NDArray[np.int64]):
+        """`nearest_each` among each point's `listed` columns (`columns_nearest`), for points
+        level with every column and outside them all (`_columns_fast`'s arithmetic); None
+        where that does not apply."""
+        if not self._level(q):
+            return None
+        d = (q[:, 0] + 1j * q[:, 1])[:, None] - self._circ_w[listed]  # (N,L)
+        radial = np.abs(d) - self._circ_r[listed]
+        k = radial.argmin(axis=1)
+        rows = _rows(q.shape[0])
+        rad_k = radial[rows, k]
+        if rad_k.min() <= 0.0:
+            return None
+        d_k = d[rows, k]
+        unit = d_k / np.abs(d_k)
+        normal = np.zeros((q.shape[0], 3))
+        normal[:, 0] = unit.real
+        normal[:, 1] = unit.imag
+        return self._circ_idx[listed[rows, k]], rad_k, normal
+
     def _level(self, q: FloatArray) -> bool:
         """Some points, every one strictly between every column's ends (the columns' fast
         paths; no points go the general way)."""

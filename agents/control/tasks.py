@@ -60,7 +60,13 @@ def nearest_fixed(
         obstacles = ObstacleSet(list(obstacles))
     if obstacles.k == 0:
         return Chosen.none(n)
-    k, signed, normal = obstacles.nearest_each(pos_enu_m)
+    return fixed_chosen(*obstacles.nearest_each(pos_enu_m), security_m, sensing_range_m)
+
+
+def fixed_chosen(k: NDArray[np.int64], signed: FloatArray, normal: FloatArray,
+                 security_m: float, sensing_range_m: float) -> Chosen:
+    """`nearest_fixed`'s answer from each point's nearest obstacle (index, signed distance,
+    normal), however that was found."""
     e_o = signed - security_m
     if signed.max() <= sensing_range_m:  # every one sensed (False with a NaN)
         return Chosen(key=k, e_o=e_o, jac=normal, margin=e_o / security_m)
@@ -87,12 +93,17 @@ def nearest_agent(
 
     pos_enu_m (N,3); other_pos_enu_m (N,M,3) with other_valid (N,M) marking real slots (a live
     agent's fresh beacons, or the simulator's nearby agents; (1,M,3) when every agent sees the
-    same set); other_key (N,M) and self_key (N,) the agents' keys.
+    same set), or as a tuple of its three coordinates (N,M) each (a large fleet's gathered
+    lists); other_key (N,M) and self_key (N,) the agents' keys.
     """
-    n, m = pos_enu_m.shape[0], other_pos_enu_m.shape[1]
+    n = pos_enu_m.shape[0]
+    axes = other_pos_enu_m if isinstance(other_pos_enu_m, tuple) else None
+    m = (axes[0] if axes is not None else other_pos_enu_m).shape[1]
     if m == 0:
         return Chosen.none(n)
     metric = _metric(semi_axes_m)
+    if axes is not None and n * m <= SMALL_PAIRS:
+        other_pos_enu_m = np.stack(axes, axis=-1)
     if n * m <= SMALL_PAIRS:  # a live agent's beacons: the fewest numpy calls
         d = pos_enu_m[:, None, :] - other_pos_enu_m  # (N,M,3); other may be (1,M,3), shared
         both = (d * d) @ metric  # (N,M,2): dᵀEd and ‖d‖²
@@ -102,18 +113,10 @@ def nearest_agent(
         rows = _rows(n)
         s_j, d_j, key = s[rows, j], d[rows, j], other_key[rows, j]
     else:  # a large fleet: per axis, (N,M) each (other may be (1,M,3), shared)
-        dx = pos_enu_m[:, 0, None] - other_pos_enu_m[..., 0]
-        dy = pos_enu_m[:, 1, None] - other_pos_enu_m[..., 1]
-        dz = pos_enu_m[:, 2, None] - other_pos_enu_m[..., 2]
-        sx, sy, sz = dx * dx, dy * dy, dz * dz
-        sensed = other_valid & (sx + sy + sz <= sensing_range_m**2)
-        ellip = sx * metric[0, 0] + sy * metric[1, 0] + sz * metric[2, 0]  # dᵀEd (16)
-        s = np.where(sensed, ellip - 1.0, np.inf)
-        j = s.argmin(axis=1)
-        flat = _row_starts(n, m) + j  # (row, j) in the flattened (N, M) tables
-        s_j = s.ravel()[flat]
-        d_j = np.stack([dx.ravel()[flat], dy.ravel()[flat], dz.ravel()[flat]], axis=1)
-        key = np.broadcast_to(other_key, (n, m)).ravel()[flat]
+        if axes is None:
+            axes = (other_pos_enu_m[..., 0], other_pos_enu_m[..., 1], other_pos_enu_m[..., 2])
+        s_j, d_j, key = _nearest_per_axis(pos_enu_m, *axes, other_valid, other_key, metric,
+                                          sensing_range_m)
     if s_j.min() <= 1e-12 - 1.0:  # coincident agents: s = −1 at d = 0
         coincident = (d_j * d_j).sum(axis=1) < 1e-18
         sign = np.where(self_key > key, 1.0, -1.0)
@@ -128,6 +131,41 @@ def nearest_agent(
     sensed_j = s_j < np.inf
     return Chosen(key=np.where(sensed_j, key, -1), e_o=e_o,
                   jac=np.where(sensed_j[:, None], jac, _X_AXIS), margin=margin)
+
+
+def _nearest_per_axis(pos: FloatArray, ox: FloatArray, oy: FloatArray, oz: FloatArray,
+                      valid: NDArray[np.bool_], other_key: NDArray[np.int64], metric: FloatArray,
+                      sensing_range_m: float) -> tuple[FloatArray, FloatArray, NDArray]:
+    """`nearest_agent`'s large-fleet arithmetic, given the others' coordinates per axis
+    (N,M) each (or (1,M), shared): (s_j = dᵀEd − 1 of the chosen, inf for none; d_j (N,3);
+    its key). In place where it can be: at 10,000 × 10 each (N,M) temporary costs about as
+    much to allocate as to compute."""
+    n, m = pos.shape[0], ox.shape[1]
+    dx = np.subtract(pos[:, 0, None], ox)
+    dy = np.subtract(pos[:, 1, None], oy)
+    dz = np.subtract(pos[:, 2, None], oz)
+    if dx.shape != (n, m):  # shared others: one table per row
+        dx, dy, dz = (np.broadcast_to(a, (n, m)).copy() for a in (dx, dy, dz))
+    dist2 = dx * dx
+    s = dist2 * metric[0, 0]  # dᵀEd (16), summed axis by axis
+    t = dy * dy
+    dist2 += t
+    t *= metric[1, 0]
+    s += t
+    np.multiply(dz, dz, out=t)
+    dist2 += t
+    t *= metric[2, 0]
+    s += t
+    s -= 1.0
+    far = dist2 <= sensing_range_m**2
+    np.logical_not(far, out=far)  # not sensed (NaN included): inf, never NaN
+    if not valid.all():
+        far |= ~valid
+    np.copyto(s, np.inf, where=far)
+    j = s.argmin(axis=1)
+    flat = _row_starts(n, m) + j  # (row, j) in the flattened (N, M) tables
+    d_j = np.stack([dx.ravel()[flat], dy.ravel()[flat], dz.ravel()[flat]], axis=1)
+    return s.ravel()[flat], d_j, np.broadcast_to(other_key, (n, m)).ravel()[flat]
 
 
 SMALL_PAIRS = 4096  # up to this many (agent, other) pairs `nearest_agent` takes the few-call
