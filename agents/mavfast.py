@@ -1,7 +1,9 @@
-"""MAVLink 2 frames of the few messages a fleet sends by the hundred a second, packed and
-unpacked with `struct` instead of pymavlink's generic path (about a tenth of its cost).
+"""MAVLink 2 frames packed and unpacked with `struct` instead of pymavlink's generic path
+(about a tenth of its cost): the mock's telemetry streams and the agents' setpoints, by the
+hundred a second per vehicle.
 
-Only unsigned MAVLink 2 frames of the messages in `FAST` take this path, and only whole,
+Any message packs this way, unsigned (`encode_message`; `encode` from a tuple of fields for
+`FAST_IDS`). Only the messages of `FAST_IDS` unpack this way, and only whole,
 CRC-checked ones: `decode` returns None for anything else in a datagram (MAVLink 1, signed, a
 bad CRC, a cut frame, another message) and the caller hands the datagram to pymavlink, which
 then counts and reports it as it always did. What comes out is pymavlink's own message objects,
@@ -11,6 +13,7 @@ with the header pymavlink would give them, so nothing downstream can tell the pa
 
 from __future__ import annotations
 
+import operator
 import struct
 
 from pymavlink.dialects.v20 import common as mav
@@ -26,27 +29,63 @@ _LAYOUT = {i: (mav.mavlink_map[i].unpacker, mav.mavlink_map[i].crc_extra) for i 
 
 
 def encode(msg_id: int, seq: int, system: int, component: int, fields: tuple) -> bytes:
-    """One MAVLink 2 frame (unsigned) of message `msg_id`, `fields` in wire order (pymavlink's
-    `ordered_fieldnames`), trailing zero bytes of the payload cut as MAVLink 2 does."""
+    """One MAVLink 2 frame (unsigned) of message `msg_id` of `FAST_IDS`, `fields` in wire order
+    (pymavlink's `ordered_fieldnames`)."""
     packer, extra = _LAYOUT[msg_id]
-    payload = packer.pack(*fields)
+    return _frame(msg_id, seq, system, component, packer.pack(*fields), extra)
+
+
+def _frame(msg_id: int, seq: int, system: int, component: int, payload: bytes,
+           extra: int) -> bytes:
+    """The frame around a packed payload: trailing zero bytes cut as MAVLink 2 does, header,
+    CRC with the message's extra byte."""
+    payload = payload.rstrip(b"\x00") or payload[:1]
     n = len(payload)
-    while n > 1 and payload[n - 1] == 0:
-        n -= 1
-    payload = payload[:n]
     header = _HEADER.pack(STX_V2, n, 0, 0, seq & 0xFF, system, component, msg_id & 0xFFFF,
                           msg_id >> 16)
     crc = mcrf4xx(payload + bytes((extra,)), mcrf4xx(header[1:], 0xFFFF))
     return header + payload + _CRC.pack(crc)
 
 
-def encode_message(msg, seq: int, system: int, component: int) -> bytes | None:
-    """`encode` of a pymavlink message object of a `FAST` type; None for any other type."""
-    msg_id = type(msg).id  # not msg.id: HIGHRES_IMU, BATTERY_STATUS... have a field "id"
-    if msg_id not in _LAYOUT:
-        return None
-    return encode(msg_id, seq, system, component,
-                  tuple(getattr(msg, f) for f in msg.ordered_fieldnames))
+def encode_message(msg, seq: int, system: int, component: int) -> bytes:
+    """`encode` of any pymavlink message object: its payload packed from its fields in wire
+    order as pymavlink's own `pack` does (arrays spread, char arrays as their raw bytes), the
+    frame and CRC as `encode` makes them. Raises what `struct` raises on a field out of range."""
+    cls = type(msg)
+    plan = _PLANS.get(cls)
+    if plan is None:
+        plan = _PLANS[cls] = _plan(cls)
+    packer, extra, msg_id, values, arrays = plan
+    if arrays is None:  # no arrays: the fields are the packer's arguments
+        payload = packer.pack(*values(msg))
+    else:
+        args = []
+        for value, length in zip(values(msg), arrays, strict=True):
+            if length:
+                args.extend(value[:length])  # pymavlink reads the first `length`
+            else:
+                args.append(value)
+        payload = packer.pack(*args)
+    return _frame(msg_id, seq, system, component, payload, extra)
+
+
+_PLANS: dict[type, tuple] = {}
+
+
+def _plan(cls) -> tuple:
+    """What `encode_message` reads of a message class: its packer, CRC extra and id, a getter
+    of its wire fields (pymavlink keeps a char array's bytes in `_<name>_raw`, packed whole),
+    and the length of each array to spread (None if it has none)."""
+    types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+    names, arrays = [], []
+    for name, length in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
+        char = types[name] == "char"
+        names.append(f"_{name}_raw" if char else name)
+        arrays.append(0 if char else length)
+    getter = operator.attrgetter(*names)
+    values = getter if len(names) > 1 else (lambda m: (getter(m),))
+    # not msg.id: HIGHRES_IMU, BATTERY_STATUS... have a field "id"
+    return cls.unpacker, cls.crc_extra, cls.id, values, tuple(arrays) if any(arrays) else None
 
 
 class Decoder:

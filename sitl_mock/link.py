@@ -82,9 +82,8 @@ class Link:
             if m.signing.sign_outgoing:  # the timestamp follows the clock, not the count
                 m.signing.timestamp = max(m.signing.timestamp, signing_clock())
                 buf = msg.pack(m)
-            else:  # the hot messages by struct, the rest by pymavlink
-                buf = mavfast.encode_message(msg, m.seq, m.srcSystem, m.srcComponent) or \
-                    msg.pack(m)
+            else:  # by struct: pymavlink's bytes at a fraction of its cost
+                buf = mavfast.encode_message(msg, m.seq, m.srcSystem, m.srcComponent)
         except Exception:  # a builder produced a field out of its type's range
             log.exception("cannot pack %s", msg.get_type())
             self.stats.tx_errors += 1

@@ -27,7 +27,6 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import development as mav
 
-from agents import mavfast
 from sitl_mock import streams
 from sitl_mock.autopilot import (
     Autopilot,
@@ -37,12 +36,14 @@ from sitl_mock.handlers import MessageHandling
 from sitl_mock.link import Codec, Link, signing_clock
 from sitl_mock.noise import EstimateNoise
 from sitl_mock.px4 import PARAMS, Mode
+from sitl_mock.receiving import Receiving
 
 log = logging.getLogger(__name__)
 
-RX_BATCH = 16  # datagrams read from one socket before the next readable socket's turn
 RX_SLICE_S = 0.002  # input holds the physics tick and due telemetry back this long at most
-RECV_BYTES = 1600 * 5  # PX4 SITL reads UDP into buf[1600 * 5]; the rest of a datagram is lost
+# due telemetry holds input back this long at most: an overloaded mock (a big fleet's PX4 default
+# streams at boot) then sends late, and still answers a command within milliseconds
+TX_SLICE_S = 0.005
 PARAMS_PER_STEP = 5  # PARAM_REQUEST_LIST is answered over a few wake-ups, as PX4 queues it
 MAX_CATCH_UP_TICKS = 5
 _HOVER = np.zeros(3)
@@ -76,7 +77,7 @@ class MockVehicle:
     battery_frac: float = 1.0
 
 
-class MockServer(MessageHandling):
+class MockServer(MessageHandling, Receiving):
     """Hosts `len(spawns)` vehicles; call `run()` (blocking) or `step()` from your own loop."""
 
     def __init__(self, spawns_enu_m: np.ndarray, datum: tuple[float, float, float], *,
@@ -137,6 +138,7 @@ class MockServer(MessageHandling):
                     if hz > 0:
                         self._schedule(0.0, row, li, name)
         self._next_tick = 0.0
+        self._tx_behind = False  # telemetry was due when the last wake-up's slice ran out
         self._last_vel = np.zeros_like(spawns)
         self._acc = np.zeros_like(spawns)
         self._ground = np.array([v.ap.home_ground_z for v in self.vehicles])
@@ -178,8 +180,10 @@ class MockServer(MessageHandling):
         """One wake-up: what came is read and answered at once (a COMMAND_ACK leaves as PX4's
         does, within milliseconds), the physics ticks when due, and the telemetry due is sent
         on the tick: the streams of every link fall due at their own times, and waking for
-        each would cost several hundred wake-ups a second; on the tick they are one."""
-        wait = max(0.0, min(self._next_tick - self.now(), max_wait_s))
+        each would cost several hundred wake-ups a second; on the tick they are one. At most
+        TX_SLICE_S of telemetry goes per wake-up; the rest after the next read."""
+        wait = 0.0 if self._tx_behind else max(0.0, min(self._next_tick - self.now(),
+                                                         max_wait_s))
         ready = sorted(key.data for key, _ in self.selector.select(wait))
         if ready:
             self._receive_ready(ready, self.now() + RX_SLICE_S)
@@ -193,7 +197,13 @@ class MockServer(MessageHandling):
         if now - self._next_tick > MAX_CATCH_UP_TICKS * self.physics_dt:
             self.physics_lag_events += 1  # hopelessly behind (an overloaded host): resync
             self._next_tick = now + self.physics_dt
+        self._tx_behind = False
+        sent = 0
         while self._heap and self._heap[0][0] <= now:
+            sent += 1
+            if sent % 16 == 0 and self.now() - now > TX_SLICE_S:
+                self._tx_behind = True  # the rest on the next wake-up, after the input
+                break
             when, _, row, li, name = heapq.heappop(self._heap)
             link = self.vehicles[row].links[li]
             hz = link.rates_hz.get(name, 0.0)
@@ -338,83 +348,3 @@ class MockServer(MessageHandling):
                 self._param_lists[row, li] = end
             else:
                 del self._param_lists[row, li]
-
-    # ---- input ------------------------------------------------------------------------------
-    def _receive_ready(self, ready: list[tuple[int, int]], deadline: float) -> None:
-        """Read the readable sockets in turns of RX_BATCH datagrams, the first one rotating,
-        until all are drained or `deadline` (the next tick or due telemetry, or RX_SLICE_S from
-        now if that is past) has come."""
-        k = self._rr % len(ready)
-        self._rr += 1
-        ready = ready[k:] + ready[:k]
-        while ready:
-            more = []
-            for row, li in ready:
-                if self._receive(row, li, RX_BATCH, deadline):
-                    more.append((row, li))
-                if self.now() >= deadline:
-                    return
-            ready = more
-
-    def _receive(self, row: int, li: int, limit: int = RX_BATCH,
-                 deadline: float = math.inf) -> bool:
-        """Read up to `limit` datagrams from one socket; False once it is drained."""
-        v = self.vehicles[row]
-        link = v.links[li]
-        for _ in range(limit):
-            try:
-                data, addr = link.sock.recvfrom(RECV_BYTES)
-            except (BlockingIOError, InterruptedError):
-                return False
-            except OSError:  # e.g. ICMP port unreachable reported on a UDP socket
-                continue
-            link.stats.rx_datagrams += 1
-            for msg in self._parse(link, data):
-                link.peer = addr
-                link.stats.rx_messages += 1
-                if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
-                    link.heard_heartbeat = True
-                try:
-                    self._handle(v, link, msg)
-                except Exception:
-                    link.stats.rx_bad += 1
-                    log.debug("message %s from %s rejected", msg.get_type(), addr,
-                              exc_info=True)
-            if self.now() >= deadline:
-                break
-        return True
-
-    _fast = mavfast.Decoder(mav)
-
-    @classmethod
-    def _parse(cls, link: Link, data: bytes) -> list:
-        """The valid messages of one datagram, parsed on its own: a frame cut at the end of a
-        datagram is dropped, not glued to the next datagram (another client's, maybe). Frames
-        of unknown message ids are dropped too: pymavlink returns them before it checks their
-        CRC or signature, so they must not count as a client having spoken."""
-        m = link.mav
-        if m.signing.secret_key is None:
-            fast = cls._fast.decode(data)  # whole, valid frames of the hot messages only
-            if fast is not None:
-                return fast
-        m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
-        try:
-            msgs = m.parse_buffer(data) or []
-            if m.buf_len() > 0:
-                link.stats.rx_bad += 1  # a truncated frame
-        except Exception:  # the parser must never take the loop down
-            link.stats.rx_bad += 1
-            msgs = []
-        m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
-        good = []
-        for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
-                if "signature" in str(getattr(msg, "reason", "")):
-                    link.stats.rx_rejected += 1
-                else:
-                    link.stats.rx_bad += 1
-            elif isinstance(msg, mav.MAVLink_unknown):
-                link.stats.rx_bad += 1
-            else:
-                good.append(msg)
-        return good

@@ -6,11 +6,15 @@ from __future__ import annotations
 
 import random
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 from pymavlink.dialects.v20 import development as dev
 
 from agents import mavfast
+from sitl_mock import streams
+from sitl_mock.px4 import Mode
+from sitl_mock.streams import VehicleView
 
 
 def _samples(rng: random.Random):
@@ -80,8 +84,6 @@ def test_what_it_does_not_handle_is_left_to_pymavlink() -> None:
                  bytes(other), good + bytes(other), v1_magic, b"\xfd" * 3):
         assert mavfast.decode(data) is None, data.hex()
     assert mavfast.decode(b"") == []  # an empty datagram holds nothing (and is no error)
-    assert mavfast.encode_message(mav.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0),
-                                  0, 1, 1) is None
 
 
 def test_frames_are_split_by_their_headers_as_pymavlink_reads_them() -> None:
@@ -111,3 +113,44 @@ def test_frames_are_split_by_their_headers_as_pymavlink_reads_them() -> None:
     for bad in (att[:-1], att + b"\x00", b"\x55" + att, hb[:5]):
         assert mavfast.frames(bad) is None, bad.hex()
     assert mavfast.frames(b"") == []
+
+
+def _views(rng: random.Random):
+    """Vehicle views in every mode and state, with odd values (negative, huge, zero)."""
+    for mode in Mode:
+        for armed in (False, True):
+            yield VehicleView(
+                system_id=rng.randrange(1, 256), mode=mode, armed=armed,
+                system_status=rng.randrange(9), landed_state=rng.randrange(5),
+                armable=rng.random() < 0.5, boot_s=rng.choice([0.0, rng.uniform(0, 4e6)]),
+                pos_enu_m=np.array([rng.uniform(-3e3, 3e3) for _ in range(3)]),
+                vel_enu_m_s=np.array([rng.uniform(-20, 20) for _ in range(3)]),
+                acc_enu_m_s2=np.array([rng.uniform(-9, 9) for _ in range(3)]),
+                yaw_enu_rad=rng.uniform(-7, 7), home_enu_m=np.zeros(3),
+                datum=(47.3, 8.5, rng.uniform(-100, 3000)), battery_frac=rng.random(),
+                target_enu_m=rng.choice([None, np.array([1.0, -2.0, 3.0])]),
+                intended_mode=rng.choice([None, mode, Mode.OFFBOARD]))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_every_message_the_mock_sends_packs_to_pymavlinks_bytes(seed: int) -> None:
+    """The mock's telemetry goes out through `encode_message`: every builder's message, in
+    every mode, and texts (char arrays), byte for byte what pymavlink's `pack` gives."""
+    rng = random.Random(seed)
+    seen = set()
+    for view in _views(rng):
+        msgs = [b(view) for b in streams.BUILDERS.values()]
+        msgs.append(dev.MAVLink_statustext_message(rng.randrange(8), b"Takeoff detected",
+                                                   0, 0))
+        msgs.append(dev.MAVLink_statustext_message(6, b"x" * 50, 0, 0))  # full, no NUL
+        msgs.append(dev.MAVLink_param_value_message(b"MIS_TAKEOFF_ALT", 2.5, 9, 900, 17))
+        for msg in msgs:
+            if msg is None:
+                continue
+            seq, system = rng.randrange(256), view.system_id
+            theirs = dev.MAVLink(None, srcSystem=system, srcComponent=1)
+            theirs.seq = seq
+            assert mavfast.encode_message(msg, seq, system, 1) == bytes(msg.pack(theirs)), \
+                msg.get_type()
+            seen.add(msg.get_type())
+    assert seen >= set(streams.BUILDERS) - {"POSITION_TARGET_GLOBAL_INT"} | {"STATUSTEXT"}

@@ -1,0 +1,100 @@
+"""How a mock vehicle's sockets are read (a mixin of MockServer): in turns across vehicles,
+each datagram parsed on its own, nothing unauthenticated or cut taken for a client's word."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+from pymavlink.dialects.v20 import development as mav
+
+from agents import mavfast
+from sitl_mock.link import Link
+
+log = logging.getLogger("sitl_mock.server")
+
+RX_BATCH = 16  # datagrams read from one socket before the next readable socket's turn
+RECV_BYTES = 1600 * 5  # PX4 SITL reads UDP into buf[1600 * 5]; the rest of a datagram is lost
+
+
+class Receiving:
+    """Mixed into MockServer: uses its vehicles, clock and `_handle`."""
+
+    def _receive_ready(self, ready: list[tuple[int, int]], deadline: float) -> None:
+        """Read the readable sockets in turns of RX_BATCH datagrams, the first one rotating,
+        until all are drained or `deadline` (the next tick or due telemetry, or RX_SLICE_S from
+        now if that is past) has come."""
+        k = self._rr % len(ready)
+        self._rr += 1
+        ready = ready[k:] + ready[:k]
+        while ready:
+            more = []
+            for row, li in ready:
+                if self._receive(row, li, RX_BATCH, deadline):
+                    more.append((row, li))
+                if self.now() >= deadline:
+                    return
+            ready = more
+
+    def _receive(self, row: int, li: int, limit: int = RX_BATCH,
+                 deadline: float = math.inf) -> bool:
+        """Read up to `limit` datagrams from one socket; False once it is drained."""
+        v = self.vehicles[row]
+        link = v.links[li]
+        for _ in range(limit):
+            try:
+                data, addr = link.sock.recvfrom(RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return False
+            except OSError:  # e.g. ICMP port unreachable reported on a UDP socket
+                continue
+            link.stats.rx_datagrams += 1
+            for msg in self._parse(link, data):
+                link.peer = addr
+                link.stats.rx_messages += 1
+                if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                    link.heard_heartbeat = True
+                try:
+                    self._handle(v, link, msg)
+                except Exception:
+                    link.stats.rx_bad += 1
+                    log.debug("message %s from %s rejected", msg.get_type(), addr,
+                              exc_info=True)
+            if self.now() >= deadline:
+                break
+        return True
+
+    _fast = mavfast.Decoder(mav)
+
+    @classmethod
+    def _parse(cls, link: Link, data: bytes) -> list:
+        """The valid messages of one datagram, parsed on its own: a frame cut at the end of a
+        datagram is dropped, not glued to the next datagram (another client's, maybe). Frames
+        of unknown message ids are dropped too: pymavlink returns them before it checks their
+        CRC or signature, so they must not count as a client having spoken."""
+        m = link.mav
+        if m.signing.secret_key is None:
+            fast = cls._fast.decode(data)  # whole, valid frames of the hot messages only
+            if fast is not None:
+                return fast
+        m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
+        try:
+            msgs = m.parse_buffer(data) or []
+            if m.buf_len() > 0:
+                link.stats.rx_bad += 1  # a truncated frame
+        except Exception:  # the parser must never take the loop down
+            link.stats.rx_bad += 1
+            msgs = []
+        m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
+        good = []
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                if "signature" in str(getattr(msg, "reason", "")):
+                    link.stats.rx_rejected += 1
+                else:
+                    link.stats.rx_bad += 1
+            elif isinstance(msg, mav.MAVLink_unknown):
+                link.stats.rx_bad += 1
+            else:
+                good.append(msg)
+        return good
