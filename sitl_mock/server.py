@@ -103,7 +103,10 @@ class MockServer(MessageHandling, Receiving):
         self.selector = selectors.DefaultSelector()
         self.vehicles: list[MockVehicle] = []
         self.t0 = time.monotonic()
-        self._heap: list[tuple[float, int, int, int, str]] = []
+        # (due, tie-break, (row, link, stream), generation): a stream's entry counts only while
+        # its generation is the stream's own (`_unschedule`)
+        self._heap: list[tuple[float, int, tuple[int, int, str], int]] = []
+        self._stream_gen: dict[tuple[int, int, str], int] = {}
         self._seq = 0
         for row, spawn in enumerate(spawns):
             inst = first_instance + row
@@ -157,11 +160,14 @@ class MockServer(MessageHandling, Receiving):
 
     def _schedule(self, when: float, row: int, li: int, name: str) -> None:
         self._seq += 1
-        heapq.heappush(self._heap, (when, self._seq, row, li, name))
+        key = (row, li, name)
+        heapq.heappush(self._heap, (when, self._seq, key, self._stream_gen.get(key, 0)))
 
     def _unschedule(self, row: int, li: int, name: str) -> None:
-        self._heap = [e for e in self._heap if e[2:] != (row, li, name)]
-        heapq.heapify(self._heap)
+        """The stream's entry in the heap is void (dropped when it comes up): a search of the
+        heap per SET_MESSAGE_INTERVAL cost a 40-vehicle fleet's connect a second."""
+        key = (row, li, name)
+        self._stream_gen[key] = self._stream_gen.get(key, 0) + 1
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -204,11 +210,12 @@ class MockServer(MessageHandling, Receiving):
             if sent % 16 == 0 and self.now() - now > TX_SLICE_S:
                 self._tx_behind = True  # the rest on the next wake-up, after the input
                 break
-            when, _, row, li, name = heapq.heappop(self._heap)
+            when, _, key, gen = heapq.heappop(self._heap)
+            row, li, name = key
             link = self.vehicles[row].links[li]
             hz = link.rates_hz.get(name, 0.0)
-            if hz <= 0:
-                continue  # stopped by SET_MESSAGE_INTERVAL
+            if hz <= 0 or gen != self._stream_gen.get(key, 0):
+                continue  # stopped or restarted by SET_MESSAGE_INTERVAL
             self._send_stream(row, link, name, now)
             # keep the rate exact on average; after a stall, restart from now (no burst)
             nxt = when + 1.0 / hz
