@@ -1,7 +1,7 @@
 """How many drones this machine flies live: generated fleets of growing size on the mock.
 
     python bench/fleet_scale.py [--sizes 10 20 40 60 80 100] [--busy N] [--no-dashboard]
-                                [--formation grid] [--out DIR]
+                                [--formation grid] [--agent-processes K] [--out DIR]
 
 For each size N it writes a fleet with `gcs new-fleet --count N` (a pad of starts spreading
 into a grid, 50 Hz control), flies it with `gcs launch` (dashboard on, as users run it;
@@ -70,6 +70,8 @@ def main() -> None:
     ap.add_argument("--no-dashboard", action="store_true")
     ap.add_argument("--formation", default="grid", choices=["grid", "ring", "sphere"])
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--agent-processes", type=int, default=None,
+                    help="agent hosts the fleet is split into (gcs launch's default if unset)")
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="fleet_scale_"))
     out.mkdir(parents=True, exist_ok=True)
@@ -81,7 +83,9 @@ def main() -> None:
     for n in args.sizes:
         cfg = fleet_file(n, args.formation, out)
         run = out / f"run-{n}"
-        r = fly(str(cfg), run, fly_args, [])
+        extra = [] if args.agent_processes is None else ["--agent-processes",
+                                                         str(args.agent_processes)]
+        r = fly(str(cfg), run, fly_args, extra)
         mfile = run / "metrics.json"
         m = json.loads(mfile.read_text()) if mfile.exists() else {}
         ok, why = judge(m) if r["code"] == 0 else (False, f"launch exit {r['code']}")
