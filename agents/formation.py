@@ -346,7 +346,18 @@ def _others(a: AgentRuntime, now_m: float):
     ids, pos, vel, sampled = a.bus.snapshot()
     mine = ids != a.agent_id
     age = now_m - sampled[mine]
-    keys = np.array([a.key_of.get(j, -2) for j in ids[mine].tolist()], np.int64)
+    keys = _keys_of(ids, a.key_of)[mine]
     v = vel[mine]
     return (pos[mine] + (a.params.lookahead_s + np.minimum(age, SILENT_DRIFT_S))[:, None]
             * v, keys, age, np.where((age > SILENT_DRIFT_S)[:, None], 0.0, v))
+
+
+_KEYS: list = [None, None, None]  # the last snapshot's ids, the key map, their keys
+
+
+def _keys_of(ids: np.ndarray, key_of: dict[int, int]) -> np.ndarray:
+    """The attention key of each id of a snapshot (-2 for an id outside the fleet), worked
+    out once per snapshot for all of a host's agents (their maps are equal: one fleet)."""
+    if _KEYS[0] is not ids or _KEYS[1] != key_of:
+        _KEYS[:] = ids, key_of, np.array([key_of.get(j, -2) for j in ids.tolist()], np.int64)
+    return _KEYS[2]

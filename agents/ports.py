@@ -7,6 +7,7 @@ in-memory stand-ins); `agents.links.pymavlink_link.PymavlinkLink` and
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -37,9 +38,10 @@ class NeighbourBus(Protocol):
     def publish_state(self, beacon: StateBeacon) -> None: ...
     def publish_status(self, status: dict[str, Any]) -> None: ...
     def publish_ack(self, ack: dict[str, Any]) -> None: ...
-    def latest(self) -> dict[int, tuple[StateBeacon, float]]:
+    def latest(self) -> Mapping[int, tuple[StateBeacon, float]]:
         """agent id → (its newest beacon, the time.monotonic() at which it was sampled, from
-        its stamp: its age is `time.monotonic()` minus that)."""
+        its stamp: its age is `time.monotonic()` minus that). Read-only: it may be shared by
+        every agent of a host."""
         ...
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`latest()` as arrays (`snapshot_of`)."""

@@ -32,7 +32,8 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -110,7 +111,7 @@ class AgentPort:
     def publish_ack(self, ack: dict[str, Any]) -> None:
         self.host.publish_json(ack_key(self.host.fleet, self.agent_id), ack)
 
-    def latest(self) -> dict[int, tuple[StateBeacon, float]]:
+    def latest(self) -> Mapping[int, tuple[StateBeacon, float]]:
         return self.host.latest()
 
     def snapshot(self):
@@ -150,6 +151,7 @@ class ZenohHost:
         self._latest: dict[int, tuple[StateBeacon, float]] = {}
         self._anchors: dict[int, Any] = {}  # agent id → its newest anchor table
         self._version = 0  # bumped at every change of _latest
+        self._latest_copy: tuple[int, Mapping] = (-1, MappingProxyType({}))
         self._snap: tuple[int, tuple] | None = None
         self._drop = inbound_drop
         self.ports = {a: AgentPort(self, a) for a in self.ids}
@@ -365,9 +367,13 @@ class ZenohHost:
         self.cells.close()  # here: `update` runs on this thread
 
     # ---- shared -------------------------------------------------------------------------------
-    def latest(self) -> dict[int, tuple[StateBeacon, float]]:
+    def latest(self) -> Mapping[int, tuple[StateBeacon, float]]:
+        """The newest beacon of each agent and when it was sampled: a read-only copy, made
+        once per change (a host's agents all read it in one period)."""
         with self.lock:
-            return dict(self._latest)
+            if self._latest_copy[0] != self._version:
+                self._latest_copy = (self._version, MappingProxyType(dict(self._latest)))
+            return self._latest_copy[1]
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`agents.ports.snapshot_of` the newest beacons, built once per change of what is
