@@ -39,7 +39,7 @@ from gcs.flight import flight_metrics, live_trajectory, missed_deadlines
 from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.metrics import loop_figures
 from gcs.portclaim import PortClaims
-from gcs.procs import Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
+from gcs.procs import DISPLAY_NICE, Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
 from gcs.starts import random_start_config
 from gcs.supervise import (
     LAND_WAIT_S,
@@ -369,7 +369,7 @@ def _start_dashboard(fleet: Fleet, py: str, config: Path, endpoint: str, out: Pa
         if opts.get(k):
             cmd += [f"--{k.replace('_', '-')}", str(opts[k])]
     logf = out / "logs" / "dashboard.log"
-    fleet.start("dashboard", cmd, logf)
+    fleet.start("dashboard", cmd, logf, nice=DISPLAY_NICE)
     if not opts.get("web"):
         return
     deadline = time.monotonic() + 15.0

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 STOP_TIMEOUT_S = 25.0  # agents land (side-step first) or hold before they exit
+DISPLAY_NICE = 10  # the dashboard's priority below the agents', the mock's and the launcher's
 
 
 @dataclass
@@ -20,11 +21,14 @@ class Fleet:
     agent_proc: dict[int, str] = field(default_factory=dict)  # agent id -> its process's name
     dashboard_lost: bool = False
 
-    def start(self, name: str, cmd: list[str], log_path: Path) -> subprocess.Popen:
+    def start(self, name: str, cmd: list[str], log_path: Path,
+              nice: int = 0) -> subprocess.Popen:
+        """`nice`: how much lower than ours the process's CPU priority is (the dashboard's is
+        DISPLAY_NICE: on a busy machine what it draws may lag, the control loops may not)."""
         fh = open(log_path, "w")  # closed in stop()
         self.logs.append(fh)
         p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
-                             preexec_fn=die_with_parent)
+                             preexec_fn=lambda: _child_setup(nice))
         self.procs[name] = p
         return p
 
@@ -52,6 +56,15 @@ class Fleet:
         if names is None:
             for fh in self.logs:
                 fh.close()
+
+
+def _child_setup(nice: int) -> None:
+    die_with_parent()
+    if nice:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass  # then it runs at our priority, as before
 
 
 def die_with_parent() -> None:
