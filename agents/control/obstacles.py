@@ -289,19 +289,8 @@ class ObstacleSet:
         apply."""
         if not self._level(q):
             return None
-        d = (q[:, 0] + 1j * q[:, 1])[:, None] - self._circ_w  # (N,K)
-        radial = np.abs(d) - self._circ_r
-        k = radial.argmin(axis=1)
-        rows = _rows(q.shape[0])
-        rad_k = radial[rows, k]
-        if rad_k.min() <= 0.0:  # the least radial distance of each row: none is ≤ 0
-            return None
-        d_k = d[rows, k]
-        unit = d_k / np.abs(d_k)
-        normal = np.zeros((q.shape[0], 3))
-        normal[:, 0] = unit.real
-        normal[:, 1] = unit.imag
-        return self._circ_idx[k], rad_k, normal
+        got = _nearest_beside(q, self._circ_w, self._circ_r)
+        return None if got is None else (self._circ_idx[got[0]], *got[1:])
 
     def columns_nearest(self, q: FloatArray, count: int
                         ) -> tuple[NDArray[np.int64], FloatArray] | None:
@@ -324,19 +313,10 @@ class ObstacleSet:
         where that does not apply."""
         if not self._level(q):
             return None
-        d = (q[:, 0] + 1j * q[:, 1])[:, None] - self._circ_w[listed]  # (N,L)
-        radial = np.abs(d) - self._circ_r[listed]
-        k = radial.argmin(axis=1)
-        rows = _rows(q.shape[0])
-        rad_k = radial[rows, k]
-        if rad_k.min() <= 0.0:
+        got = _nearest_beside(q, self._circ_w[listed], self._circ_r[listed])
+        if got is None:
             return None
-        d_k = d[rows, k]
-        unit = d_k / np.abs(d_k)
-        normal = np.zeros((q.shape[0], 3))
-        normal[:, 0] = unit.real
-        normal[:, 1] = unit.imag
-        return self._circ_idx[listed[rows, k]], rad_k, normal
+        return self._circ_idx[listed[_rows(q.shape[0]), got[0]]], *got[1:]
 
     def _level(self, q: FloatArray) -> bool:
         """Some points, every one strictly between every column's ends (the columns' fast
@@ -409,3 +389,22 @@ def _rows(n: int) -> NDArray[np.int64]:
     r = np.arange(n)
     r.setflags(write=False)
     return r
+
+
+def _nearest_beside(q: FloatArray, centres: np.ndarray, radii: np.ndarray):
+    """Per point, the column of least radial distance among `centres` (x + iy, (K,) or (N,K))
+    and `radii`: (its position there, that distance, the unit normal); None if a point is in
+    one (a radial distance ≤ 0). x–y as complex numbers: as few numpy calls as it takes."""
+    d = (q[:, 0] + 1j * q[:, 1])[:, None] - centres
+    radial = np.abs(d) - radii
+    k = radial.argmin(axis=1)
+    rows = _rows(q.shape[0])
+    rad_k = radial[rows, k]
+    if rad_k.min() <= 0.0:
+        return None
+    d_k = d[rows, k]
+    unit = d_k / np.abs(d_k)
+    normal = np.zeros((q.shape[0], 3))
+    normal[:, 0] = unit.real
+    normal[:, 1] = unit.imag
+    return k, rad_k, normal
