@@ -352,12 +352,17 @@ def _others(a: AgentRuntime, now_m: float):
             * v, keys, age, np.where((age > SILENT_DRIFT_S)[:, None], 0.0, v))
 
 
-_KEYS: list = [None, None, None]  # the last snapshot's ids, the key map, their keys
+_KEYS: tuple = (None, None, None)  # the last snapshot's ids, the key map, their keys
 
 
 def _keys_of(ids: np.ndarray, key_of: dict[int, int]) -> np.ndarray:
     """The attention key of each id of a snapshot (-2 for an id outside the fleet), worked
-    out once per snapshot for all of a host's agents (their maps are equal: one fleet)."""
-    if _KEYS[0] is not ids or _KEYS[1] != key_of:
-        _KEYS[:] = ids, key_of, np.array([key_of.get(j, -2) for j in ids.tolist()], np.int64)
-    return _KEYS[2]
+    out once per snapshot for all of a host's agents (their maps are equal: one fleet). The
+    cache is one tuple, replaced whole: a reader never sees one snapshot's ids with
+    another's keys."""
+    global _KEYS
+    got_ids, got_map, keys = _KEYS
+    if got_ids is not ids or (got_map is not key_of and got_map != key_of):
+        keys = np.array([key_of.get(j, -2) for j in ids.tolist()], np.int64)
+        _KEYS = (ids, key_of, keys)
+    return keys

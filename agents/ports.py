@@ -1,6 +1,6 @@
 """The seams of the live agent: a neighbour bus and a vehicle link, as small Protocols.
 
-Implementations: `agents.bus.zenoh_bus.AgentPort` (one agent of a `ZenohHost`; the tests use
+Implementations: `agents.bus.port.AgentPort` (one agent of a `ZenohHost`; the tests use
 in-memory stand-ins); `agents.links.pymavlink_link.PymavlinkLink` and
 `agents.links.mavsdk_link.MavsdkLink`. A plain dict maps a config word to each.
 """

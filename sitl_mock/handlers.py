@@ -113,7 +113,7 @@ class MessageHandling:
                        else streams.GCS_RATES_HZ).get(name, 0.0)
             hz = 0.0 if interval < 0 else default if interval == 0 else 1e6 / max(interval, 1e3)
             link.rates_hz[name] = hz
-            # one heap entry per stream, whatever the order of stops and starts
+            # one live heap entry per stream, whatever the order of stops and starts
             li = v.links.index(link)
             self._unschedule(v.index, li, name)
             if hz > 0:

@@ -107,6 +107,7 @@ class MockServer(MessageHandling, Receiving):
         # its generation is the stream's own (`_unschedule`)
         self._heap: list[tuple[float, int, tuple[int, int, str], int]] = []
         self._stream_gen: dict[tuple[int, int, str], int] = {}
+        self._void = 0  # entries voided since the heap was last cleared of them
         self._seq = 0
         for row, spawn in enumerate(spawns):
             inst = first_instance + row
@@ -164,10 +165,18 @@ class MockServer(MessageHandling, Receiving):
         heapq.heappush(self._heap, (when, self._seq, key, self._stream_gen.get(key, 0)))
 
     def _unschedule(self, row: int, li: int, name: str) -> None:
-        """The stream's entry in the heap is void (dropped when it comes up): a search of the
-        heap per SET_MESSAGE_INTERVAL cost a 40-vehicle fleet's connect a second."""
+        """The stream's entry in the heap is void (dropped when it comes up: a search of the
+        heap per SET_MESSAGE_INTERVAL cost a 40-vehicle fleet's connect a second). Once half
+        the heap is void the live entries are kept and the rest dropped at once: an entry
+        due in 1e24 s (a huge interval asked for) never comes up by itself."""
         key = (row, li, name)
         self._stream_gen[key] = self._stream_gen.get(key, 0) + 1
+        self._void += 1
+        if self._void > max(64, len(self._heap) // 2):
+            gen = self._stream_gen
+            self._heap = [e for e in self._heap if e[3] == gen.get(e[2], 0)]
+            heapq.heapify(self._heap)
+            self._void = 0
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -204,10 +213,10 @@ class MockServer(MessageHandling, Receiving):
             self.physics_lag_events += 1  # hopelessly behind (an overloaded host): resync
             self._next_tick = now + self.physics_dt
         self._tx_behind = False
-        sent = 0
+        sent, tx_start = 0, self.now()
         while self._heap and self._heap[0][0] <= now:
             sent += 1
-            if sent % 16 == 0 and self.now() - now > TX_SLICE_S:
+            if sent % 16 == 0 and self.now() - tx_start > TX_SLICE_S:
                 self._tx_behind = True  # the rest on the next wake-up, after the input
                 break
             when, _, key, gen = heapq.heappop(self._heap)

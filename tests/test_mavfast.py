@@ -154,3 +154,42 @@ def test_every_message_the_mock_sends_packs_to_pymavlinks_bytes(seed: int) -> No
                 msg.get_type()
             seen.add(msg.get_type())
     assert seen >= set(streams.BUILDERS) - {"POSITION_TARGET_GLOBAL_INT"} | {"STATUSTEXT"}
+
+
+_INT_RANGE = {"int8_t": (-128, 127), "uint8_t": (0, 255), "int16_t": (-2**15, 2**15 - 1),
+              "uint16_t": (0, 2**16 - 1), "int32_t": (-2**31, 2**31 - 1),
+              "uint32_t": (0, 2**32 - 1), "int64_t": (-2**63, 2**63 - 1),
+              "uint64_t": (0, 2**64 - 1)}
+
+
+def _value(rng: random.Random, kind: str, zero: bool):
+    if kind in ("float", "double"):
+        return 0.0 if zero else rng.uniform(-1e6, 1e6)
+    if kind == "char":
+        return b""
+    lo, hi = _INT_RANGE[kind]
+    return 0 if zero else rng.randint(lo, hi)
+
+
+def test_every_message_of_the_dialect_packs_to_pymavlinks_bytes() -> None:
+    """Not only what the mock sends today: every message of its dialect, all zero (one byte
+    of payload kept) and random (arrays full, char arrays full or short)."""
+    rng = random.Random(3)
+    for cls in set(dev.mavlink_map.values()):
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        kinds = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+        for zero in (True, False):
+            args = []
+            for name in cls.fieldnames:
+                n, kind = lengths[name], kinds[name]
+                if kind == "char":
+                    args.append(b"" if zero else bytes(rng.choice(b"ABCxyz_")
+                                                       for _ in range(rng.randint(1, n or 1))))
+                elif n:
+                    args.append([_value(rng, kind, zero) for _ in range(n)])
+                else:
+                    args.append(_value(rng, kind, zero))
+            msg = cls(*args)
+            theirs = dev.MAVLink(None, srcSystem=7, srcComponent=3)
+            theirs.seq = 200
+            assert mavfast.encode_message(msg, 200, 7, 3) == bytes(msg.pack(theirs)), cls.msgname

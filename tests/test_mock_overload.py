@@ -65,9 +65,44 @@ def test_a_command_is_answered_before_a_telemetry_backlog_is_sent() -> None:
         assert got.index("COMMAND_ACK") <= first
         assert server._tx_behind and server._heap[0][0] <= server.now()
         server._send_stream = send  # the machine is fast again: the backlog goes out
-        for _ in range(3):
+        for _ in range(50):
             server.step()
+            if not server._tx_behind:
+                break
         assert not server._tx_behind
+        # and no stream was lost or doubled on the way: one live entry per running stream
+        assert sorted(_live(server)) == sorted(
+            (0, li, name) for li, link in enumerate(server.vehicles[0].links)
+            for name, hz in link.rates_hz.items() if hz > 0)
     finally:
         server.close()
         client.close()
+
+
+def _live(server: MockServer) -> list:
+    return [e[2] for e in server._heap if e[3] == server._stream_gen.get(e[2], 0)]
+
+
+def test_interval_churn_keeps_the_stream_heap_small() -> None:
+    """SET_MESSAGE_INTERVAL voids a stream's heap entry rather than searching the heap for it;
+    thousands of them, with intervals so long the old entries would never come up by
+    themselves, leave the heap as small as the streams, each stream once."""
+    base = free_port_block(2)
+    server = MockServer(np.zeros((1, 3)), (47.397742, 8.545594, 488.0),
+                        ports=Ports(onboard_port=base, onboard_target=9, gcs_port=base + 1,
+                                    gcs_target=9, target_cap=None), boot_time_s=0.1)
+    v = server.vehicles[0]
+    streams_running = len(server._heap)
+    try:
+        for k in range(5000):
+            interval = 1e30 if k % 2 else 250_000.0  # 1e24 s, then 4 Hz, and again
+            msg = mav.MAVLink_command_long_message(1, 1, 511, 0, mav.MAVLINK_MSG_ID_VFR_HUD,
+                                                   interval, 0, 0, 0, 0, 0)
+            server._handle(v, v.links[0], msg)
+            if k % 100 == 0:
+                server.step(max_wait_s=0.0)
+        assert len(server._heap) <= streams_running + max(64, streams_running)
+        live = _live(server)
+        assert len(live) == len(set(live)) == streams_running
+    finally:
+        server.close()

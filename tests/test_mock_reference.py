@@ -706,7 +706,7 @@ def test_commands_answered_as_px4_does(ref: Reference) -> None:
             assert cl.command(511, vfr, 500_000)[0] == mav.MAV_RESULT_ACCEPTED
             cl.pump(0.6)
             t = time.monotonic()
-            cl.pump(2.1)
+            cl.pump(4.1)  # 8 intervals: one message late on a loaded machine moves it < 10 %
             r2 = _rate([t for t, _ in cl.msgs(t, math.inf, "VFR_HUD")])
             assert r2 is not None and abs(r2 / 2.0 - 1) < RATE_TOL, r2
             assert cl.command(511, vfr, -1)[0] == mav.MAV_RESULT_ACCEPTED

@@ -228,7 +228,6 @@ class CellBook:
             else np.zeros((0, 6), np.int64)
         if self._boxes is None or b.shape != self._boxes.shape or \
                 not np.array_equal(b, self._boxes):
-            self._boxes = b
             self.wanted = frozenset(cells_near(positions, self.scope.reach_m,
                                                self.scope.cell_m))
             for cell in self.wanted:
@@ -238,6 +237,7 @@ class CellBook:
                     self.subscribed += 1
                 else:
                     got[1] = None
+            self._boxes = b  # only once every wanted cell is subscribed (else: next time)
         for cell, got in list(self.subs.items()):
             if cell in self.wanted:
                 continue

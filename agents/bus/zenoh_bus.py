@@ -40,12 +40,12 @@ import numpy as np
 import zenoh
 
 from agents.bus.cells import ROSTER, BusScope, CellBook, cell_chunk
+from agents.bus.port import AgentPort
 from agents.config import BusConfig
 from agents.ports import BusStats, snapshot_of
 from agents.wire import (
     StateBeacon,
     WireError,
-    ack_key,
     anchor_key,
     batch_key,
     batch_key_ids,
@@ -55,7 +55,6 @@ from agents.wire import (
     neighbour_key,
     split_batch,
     state_key,
-    status_key,
 )
 
 log = logging.getLogger(__name__)
@@ -92,48 +91,6 @@ def plausible(b: StateBeacon) -> bool:
     return bool(np.all(np.abs(b.pos_enu_m) < MAX_POS_M) and
                 np.all(np.abs(b.qv_enu_m) < MAX_POS_M) and
                 np.all(np.abs(b.vel_enu_m_s) < MAX_SPEED_M_S))
-
-
-class AgentPort:
-    """One local agent's view of the host's bus (the `NeighbourBus` seam)."""
-
-    def __init__(self, host: ZenohHost, agent_id: int):
-        self.host, self.agent_id = host, agent_id
-        self.stats = host.stats
-        self.commands: collections.deque[dict[str, Any]] = collections.deque()
-
-    def publish_state(self, beacon: StateBeacon) -> None:
-        self.host.publish_state(beacon)
-
-    def publish_status(self, status: dict[str, Any]) -> None:
-        self.host.publish_json(status_key(self.host.fleet, self.agent_id), status)
-
-    def publish_ack(self, ack: dict[str, Any]) -> None:
-        self.host.publish_json(ack_key(self.host.fleet, self.agent_id), ack)
-
-    def latest(self) -> Mapping[int, tuple[StateBeacon, float]]:
-        return self.host.latest()
-
-    def snapshot(self):
-        return self.host.snapshot()
-
-    def flush(self) -> None:
-        self.host.flush()
-
-    def publish_anchor(self, msg: dict[str, Any]) -> None:
-        self.host.publish_anchor(self.agent_id, msg)
-
-    def anchors(self) -> dict[int, Any]:
-        return self.host.anchors()
-
-    def take_commands(self) -> list[dict[str, Any]]:
-        with self.host.lock:
-            out = list(self.commands)
-            self.commands.clear()
-        return out
-
-    def close(self) -> None:
-        self.host.release(self.agent_id)
 
 
 class ZenohHost:
@@ -213,6 +170,8 @@ class ZenohHost:
         with self.lock:
             old = self._latest.get(b.agent_id)
             if old is not None and b.stamp_s <= old[0].stamp_s:
+                if by_cell and b.stamp_s == old[0].stamp_s:  # heard by its id first
+                    self.cells.by_cell_m[b.agent_id] = now_m
                 return  # stale, replayed, or heard twice (by its cell and by its id)
             if by_cell:
                 self.cells.by_cell_m[b.agent_id] = now_m
@@ -331,6 +290,18 @@ class ZenohHost:
         return self._remote(batch_key(self.fleet, "*", cell_chunk(cell, self.cells.scope.cell_m)),
                             self._on_batch)
 
+    def _update_cells(self, positions, heard, now_m: float) -> None:
+        """The subscriptions for where our drones are; a failure is logged and tried again
+        at the next update, never the end of this thread (the host would fall silent)."""
+        try:
+            self.cells.update(positions, self._subscribe_cell, now_m)
+            self.cells.update_ids(positions, heard, self._subscribe_id, now_m)
+        except zenoh.ZError:
+            raise
+        except Exception:
+            log.exception("cell subscriptions not updated")
+        self.stats.cell_subscriptions = self.cells.subscribed
+
     def _remote(self, key: str, callback) -> zenoh.Subscriber:
         return self.session.declare_subscriber(key, callback, allowed_origin=zenoh.Locality.REMOTE)
 
@@ -357,9 +328,7 @@ class ZenohHost:
                 for key, data in out:
                     self._publisher(key).put(data)
                 if due:
-                    self.cells.update(positions, self._subscribe_cell, now_m)
-                    self.cells.update_ids(positions, heard, self._subscribe_id, now_m)
-                    self.stats.cell_subscriptions = self.cells.subscribed
+                    self._update_cells(positions, heard, now_m)
                 self.stats.published += 1
             except zenoh.ZError as exc:  # a closing session: nothing more to say
                 log.debug("publish failed: %s", exc)
