@@ -39,21 +39,10 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def id_ranges(ids: list[int]) -> str:
-    """Agent ids as runs, for the log's prefix: [1, 2, 3, 5, 7, 8] -> "1-3,5,7-8" (a host of
-    100 agents put all 100 in front of every line)."""
-    out, start = [], None
-    for k, i in enumerate(ids):
-        if start is None:
-            start = i
-        if k + 1 == len(ids) or ids[k + 1] != i + 1:
-            out.append(str(i) if i == start else f"{start}-{i}")
-            start = None
-    return ",".join(out)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    from agents.wire import id_ranges
+
     who = id_ranges(args.ids)
     logging.basicConfig(level=args.log_level,
                         format=f"%(asctime)s agent {who} %(levelname)s %(message)s")

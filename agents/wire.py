@@ -229,3 +229,17 @@ def decode_states(payloads: list[bytes], key_ids: list[int]) -> tuple[np.ndarray
     good = (rec["magic"] == MAGIC) & (rec["version"] == VERSION) & \
         (rec["lifecycle"] < _N_LIFECYCLE) & (rec["agent_id"] == keys) & finite
     return rec[good].copy(), len(payloads) - int(good.sum())
+
+
+def id_ranges(ids: list[int]) -> str:
+    """Agent ids as runs, for people: [1, 2, 3, 5, 7, 8] -> "1-3,5,7-8" (a host of 100
+    agents put all 100 ids in front of every log line)."""
+    ids = sorted(set(ids))
+    out, start = [], None
+    for k, i in enumerate(ids):
+        if start is None:
+            start = i
+        if k + 1 == len(ids) or ids[k + 1] != i + 1:
+            out.append(str(i) if i == start else f"{start}-{i}")
+            start = None
+    return ",".join(out)

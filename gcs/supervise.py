@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from agents.wire import id_ranges
 from gcs.ground import Ground
 
 if TYPE_CHECKING:
@@ -82,9 +83,13 @@ def check_faults(ground: Ground, ids: list[int], what: str) -> None:
     """An agent in FAULT ends the mission (the fleet is then landed): say which and why."""
     faults = {i: ground.status.get(i, {}).get("reason") for i, s in ground.states(ids).items()
               if s == "FAULT"}
-    if faults:
+    if faults:  # agents of one reason named together: 26 of 100 unhealthy is one line
+        by_reason: dict[str, list[int]] = {}
+        for i, r in faults.items():
+            by_reason.setdefault(str(r), []).append(i)
         raise MissionFailed(f"{what}: agent fault " + "; ".join(
-            f"agent {i}: {r}" for i, r in faults.items()))
+            f"agent{'s' if len(g) > 1 else ''} {id_ranges(g)}: {r}"
+            for r, g in by_reason.items()))
 
 
 FENCE_BREACH_M = 0.5  # a reported position this far outside the geofence is a breach

@@ -213,3 +213,26 @@ def test_the_launchers_watch_stops_on_contact_and_geofence_breach(tmp_path) -> N
         g.close()
         client.close()
         router.close()
+
+
+def test_agents_faulted_for_one_reason_are_named_together() -> None:
+    """A hundred-drone launch where 26 vehicles are unhealthy says so in one line per reason,
+    the agents as runs of ids (before, 26 copies of the same sentence)."""
+    import pytest
+
+    from gcs.supervise import MissionFailed, check_faults
+
+    slow = "vehicle not healthy after 30 s (failsafe confirmed=False)"
+
+    class Reported:
+        def __init__(self) -> None:
+            self.status = {i: {"reason": slow} for i in [*range(3, 22), 27, 28, *range(35, 40)]}
+            self.status[50] = {"reason": "vehicle silent"}
+
+        def states(self, ids):
+            return {i: "FAULT" if i in self.status else "ARMED" for i in ids}
+
+    with pytest.raises(MissionFailed) as got:
+        check_faults(Reported(), list(range(1, 101)), "vehicles healthy")
+    assert str(got.value) == (f"vehicles healthy: agent fault agents 3-21,27-28,35-39: {slow}; "
+                              "agent 50: vehicle silent")

@@ -157,7 +157,7 @@ def test_a_vehicle_that_never_becomes_healthy_is_named(tmp_path) -> None:
     assert p.returncode == 1
     text = p.stderr + (out / "result.txt").read_text()
     # every vehicle is unhealthy: the first agent to time out is named (which one is a race)
-    assert re.search(r"agent [123]: vehicle not healthy after 3 s", text), text
+    assert re.search(r"agents? [-,123]+: vehicle not healthy after 3 s", text), text
     assert _children_gone(_descendants_of_run(out))
 
 
