@@ -31,9 +31,19 @@ class Recent:
             return None
         now = time.monotonic()
         if now - self._cached[0] >= self.every_s:
-            p50, p99 = np.percentile(self.values[:len(self)], [50, 99]) * 1e3
-            self._cached = (now, {"p50": round(float(p50), 3), "p99": round(float(p99), 3)})
+            v = np.sort(self.values[:len(self)])
+            p50, p99 = (_linear(v, q) * 1e3 for q in (0.50, 0.99))
+            self._cached = (now, {"p50": round(p50, 3), "p99": round(p99, 3)})
         return self._cached[1]
+
+
+def _linear(ordered: np.ndarray, q: float) -> float:
+    """`numpy.percentile`'s default (linear) quantile of sorted values, without its overhead
+    (a 100-agent host asks for 200 of them every two seconds)."""
+    pos = q * (ordered.size - 1)
+    lo = int(pos)
+    hi = min(lo + 1, ordered.size - 1)
+    return float(ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo))
 
 
 @dataclass

@@ -95,6 +95,9 @@ class Decoder:
     def __init__(self, dialect=mav):
         self.mav = dialect
         self.layout = {i: (dialect.mavlink_map[i], *_LAYOUT[i]) for i in FAST_IDS}
+        # messages whose wire order is their constructor's (GLOBAL_POSITION_INT): no reorder
+        self.in_order = frozenset(i for i, (cls, *_) in self.layout.items()
+                                  if list(cls.orders) == list(range(len(cls.orders))))
 
     def decode(self, data: bytes) -> list | None:
         """The messages of a datagram made only of whole, valid, unsigned MAVLink 2 frames of
@@ -121,7 +124,8 @@ class Decoder:
             if n < unpacker.size:
                 payload = payload + bytes(unpacker.size - n)
             values = unpacker.unpack(payload)
-            msg = cls(*(values[o] for o in cls.orders))
+            msg = cls(*values) if msg_id in self.in_order else \
+                cls(*(values[o] for o in cls.orders))
             msg._signed = False
             msg._msgbuf = bytearray(data[i:stop + 2])
             msg._payload = payload

@@ -39,6 +39,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import sys
 import time
 from typing import Any
 
@@ -354,8 +355,8 @@ class AgentRuntime(FleetCommands, Landing):
                 for j in self.neighbours}
         return {
             "agent": self.agent_id, "state": self.state.name, "mode": tel.mode,
-            "armed": tel.armed, "pos_enu_m": [float(x) for x in np.nan_to_num(tel.pos_enu_m)],
-            "vel_enu_m_s": [float(x) for x in np.nan_to_num(tel.vel_enu_m_s)],
+            "armed": tel.armed, "pos_enu_m": _json_floats(tel.pos_enu_m),
+            "vel_enu_m_s": _json_floats(tel.vel_enu_m_s),
             "cmd_enu_m_s": [float(x) for x in self.last_u], "h": self.h,
             "neighbour_age_s": ages, "paused": bool(self.flags & FLAG_FORMATION_PAUSED),
             "vehicle_lost": bool(self.flags & FLAG_VEHICLE_LOST), "reason": self.reason,
@@ -371,3 +372,16 @@ class AgentRuntime(FleetCommands, Landing):
             **({"agreement": self.tracking.status()} if self.tracking is not None else {}),
             **({"response": self.identify.status()} if self.identify is not None else {}),
         }
+
+
+def _json_floats(v) -> list[float]:
+    """A vector as JSON can carry it: NaN as 0, ±inf as ±the largest float (`numpy.nan_to_num`'s
+    rule, at a tenth of its cost: a 100-agent host sends 400 statuses a second)."""
+    out = []
+    for x in v.tolist():
+        if x != x:
+            x = 0.0
+        elif x in (math.inf, -math.inf):
+            x = math.copysign(sys.float_info.max, x)
+        out.append(float(x))
+    return out
