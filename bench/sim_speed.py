@@ -1,7 +1,7 @@
 """Offline simulator speed: agent-steps per second, and the seed's paper run.
 
     python bench/sim_speed.py [--sizes 7 100 1000 10000] [--sim-seconds 1.0]
-                              [--avoidance seed barrier]
+                              [--avoidance seed barrier] [--barrier-max 1000]
 
 Prints, per avoidance scheme (`control.avoidance`: the seed's, and the barriers of
 docs/barrier.md) and fleet size: agent-steps/s at dt = 10 ms with avoidance on (agents packed
@@ -12,7 +12,8 @@ paper run (configs/paper_predefined.yaml: 7 agents, 8 s at dt = 1 ms, 1 kHz cont
 3, and one live agent's controller period; and the barrier's cost as a ratio to the seed's,
 measured in this one run.
 Targets: the paper run under 0.5 s, 1,000 agents at dt = 10 ms faster than real time (issue 2);
-10,000 agents with the seed's avoidance at least real time (issue 15).
+10,000 agents with the seed's avoidance at least real time (issue 15). The barrier scheme has no
+large-fleet path: it runs up to `--barrier-max` agents (1,000 by default).
 """
 
 from __future__ import annotations
@@ -89,18 +90,27 @@ def big_fleet(n: int, seed: int = 0) -> dict:
     }
 
 
+BARRIER_MAX = 1000
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[7, 100, 1000, 10000])
     ap.add_argument("--sim-seconds", type=float, default=1.0)
     ap.add_argument("--avoidance", nargs="+", choices=["seed", "barrier"],
                     default=["seed", "barrier"])
+    ap.add_argument("--barrier-max", type=int, default=BARRIER_MAX, metavar="N",
+                    help="largest fleet the barrier scheme runs (default %(default)s: it has no "
+                    "large-fleet path, and 10,000 agents took it 464 s a simulated second)")
     args = ap.parse_args()
     print(f"{'avoidance':>9} {'agents':>8} {'steps':>6} {'wall s':>8} {'agent-steps/s':>14}"
           f" {'x real time':>12} {'(with set-up)':>12} {'activations':>12}")
     rates: dict[tuple[str, int], float] = {}
     for scheme in args.avoidance:
         for n in args.sizes:
+            if scheme == "barrier" and n > args.barrier_max:
+                print(f"{scheme:>9} {n:>8}  skipped (above --barrier-max {args.barrier_max})")
+                continue
             cfg = parse(big_fleet(n)) if n != 7 else load(ROOT / "configs/paper_predefined.yaml")
             if n == 7:  # the seed's world at dt = 10 ms, for a like-for-like row
                 cfg = cfg.model_copy(update={
@@ -137,7 +147,7 @@ def main() -> None:
               f"(median of 5 x 2,000)")
     if {"seed", "barrier"} <= set(args.avoidance):
         per_size = ", ".join(f"{n} agents x{rates['seed', n] / rates['barrier', n]:.2f}"
-                             for n in args.sizes)
+                             for n in args.sizes if ("barrier", n) in rates)
         print(f"barrier / seed cost, this run: paper run x{paper['barrier'] / paper['seed']:.2f}"
               f", live period x{live['barrier'] / live['seed']:.2f}, per agent-step: {per_size}")
 
