@@ -55,6 +55,10 @@ KEEP = {"HEARTBEAT", "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE"
 WANTED_IDS = frozenset(getattr(mavutil.mavlink, f"MAVLINK_MSG_ID_{n}") for n in KEEP
                        if n != "BAD_DATA")
 STREAM_RETRY_S = 2.0
+_GPI_MSG = mavfast.mav.MAVLink_global_position_int_message
+_GPI = _GPI_MSG.unpacker  # wire order: time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg
+_GPI_EXTRA = bytes((_GPI_MSG.crc_extra,))
+_GPI_FRAME_MAX = 12 + _GPI.size
 MAV_PARAM_TYPE_INT32 = 6
 
 
@@ -141,6 +145,8 @@ class PymavlinkLink(FailsafeParams):
         conn.clients.add(addr)  # what mavudp.recv does: replies go where the vehicle is
         conn.clients_last_alive[addr] = time.time()
         if not conn.mav.signing.secret_key:
+            if len(data) <= _GPI_FRAME_MAX and self._position_frame(data, now):
+                return []  # our vehicle's position, taken in without a message object
             fast = self._fast.decode(data)
             if fast is not None:
                 return fast
@@ -215,6 +221,34 @@ class PymavlinkLink(FailsafeParams):
                     self.conn.mav.param_set_send(self.system_id, 1, name.encode(),
                                                  _bytewise(value), MAV_PARAM_TYPE_INT32)
 
+    def _position_frame(self, data: bytes, now: float) -> bool:
+        """A datagram that is exactly one whole, unsigned GLOBAL_POSITION_INT frame from our
+        vehicle (system, component 1), CRC checked: taken in as `_handle` takes the message
+        (the same fields, the same telemetry), at a third of the cost. False for anything
+        else, which then goes the general way."""
+        n = data[1]
+        if data[0] != mavfast.STX_V2 or len(data) != n + 12 or data[2] or data[7] != 33 or \
+                data[8] or data[9] or data[5] != self.system_id or data[6] != 1:
+            return False
+        if mavfast.mcrf4xx(_GPI_EXTRA, mavfast.mcrf4xx(data[1:n + 10], 0xFFFF)) != \
+                data[n + 10] | (data[n + 11] << 8):
+            return False
+        boot_ms, lat, lon, alt, _rel, vx, vy, vz, _hdg = _GPI.unpack(
+            data[10:n + 10].ljust(_GPI.size, b"\0"))
+        tel = self.telemetry
+        tel.last_rx_s, tel.connected, tel.system_id = now, True, data[5]
+        self._count["GLOBAL_POSITION_INT"] = self._count.get("GLOBAL_POSITION_INT", 0) + 1
+        self._position(boot_ms, lat, lon, alt, vx, vy, vz, now)
+        return True
+
+    def _position(self, boot_ms: int, lat: int, lon: int, alt: int, vx: int, vy: int, vz: int,
+                  now: float) -> None:
+        tel = self.telemetry
+        # integers on the wire: always finite
+        tel.pos_enu_m = np.array(self._plane.to_enu(lat * 1e-7, lon * 1e-7, alt * 1e-3))
+        tel.vel_enu_m_s = np.array((_cm_s(vy), _cm_s(vx), -_cm_s(vz)))
+        tel.last_position_s, tel.position_boot_ms = now, boot_ms
+
     def _handle(self, m, now: float) -> None:
         t, tel = m.get_type(), self.telemetry
         tel.last_rx_s, tel.connected, tel.system_id = now, True, m.get_srcSystem()
@@ -225,11 +259,7 @@ class PymavlinkLink(FailsafeParams):
             tel.custom_mode = m.custom_mode
             tel.mode = px4_mode_name(m.custom_mode)
         elif t == "GLOBAL_POSITION_INT":
-            # integers on the wire: always finite
-            tel.pos_enu_m = np.array(self._plane.to_enu(m.lat * 1e-7, m.lon * 1e-7,
-                                                        m.alt * 1e-3))
-            tel.vel_enu_m_s = np.array((_cm_s(m.vy), _cm_s(m.vx), -_cm_s(m.vz)))
-            tel.last_position_s, tel.position_boot_ms = now, m.time_boot_ms
+            self._position(m.time_boot_ms, m.lat, m.lon, m.alt, m.vx, m.vy, m.vz, now)
         elif t == "SYS_STATUS":
             h = m.onboard_control_sensors_health
             tel.armable = bool(h & PREARM_CHECK) and bool(h & SENSOR_GPS)
