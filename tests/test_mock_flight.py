@@ -187,7 +187,7 @@ def test_the_agent_link_hears_only_the_streams_it_reads() -> None:
         link = PymavlinkLink(ports.client_url(0), (47.397742, 8.545594, 488.0), 1,
                              position_hz=50.0)
         heard: collections.Counter = collections.Counter()
-        read, wanted_only = link._read, link._wanted_only
+        read, wanted_only, position = link._read, link._wanted_only, link._position_frame
 
         def counting(now):
             got = read(now)
@@ -195,13 +195,19 @@ def test_the_agent_link_hears_only_the_streams_it_reads() -> None:
                 heard[m.get_type()] += 1
             return got
 
+        def positions(data, now):  # the short path: a position frame, no message object
+            taken = position(data, now)
+            if taken:
+                heard["GLOBAL_POSITION_INT"] += 1
+            return taken
+
         def skipping(data, parts, now):
             for msg_id, system, *_ in parts:
                 if msg_id not in WANTED_IDS and system == 1:
                     heard[f"undecoded #{msg_id}"] += 1
             return wanted_only(data, parts, now)
 
-        link._read, link._wanted_only = counting, skipping
+        link._read, link._wanted_only, link._position_frame = counting, skipping, positions
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < 9.0:
