@@ -357,12 +357,12 @@ _KEYS: tuple = (None, None, None)  # the last snapshot's ids, the key map, their
 
 def _keys_of(ids: np.ndarray, key_of: dict[int, int]) -> np.ndarray:
     """The attention key of each id of a snapshot (-2 for an id outside the fleet), worked
-    out once per snapshot for all of a host's agents (their maps are equal: one fleet). The
-    cache is one tuple, replaced whole: a reader never sees one snapshot's ids with
+    out once per snapshot for all of a host's agents (they share one map: `runtime._key_map`).
+    The cache is one tuple, replaced whole: a reader never sees one snapshot's ids with
     another's keys."""
     global _KEYS
     got_ids, got_map, keys = _KEYS
-    if got_ids is not ids or (got_map is not key_of and got_map != key_of):
+    if got_ids is not ids or got_map is not key_of:
         keys = np.array([key_of.get(j, -2) for j in ids.tolist()], np.int64)
         _KEYS = (ids, key_of, keys)
     return keys

@@ -37,6 +37,7 @@ Safety, none of it resting on timing:
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import math
 import sys
@@ -97,7 +98,7 @@ class AgentRuntime(FleetCommands, Landing):
         row = slice(adj.indptr[self.index], adj.indptr[self.index + 1])
         self.neighbours = [cfg.ids[j] for j in adj.indices[row]]
         self.weights = np.array(adj.data[row], float)
-        self.key_of = {aid: self.obstacles.k + k for k, aid in enumerate(cfg.ids)}
+        self.key_of = _key_map(tuple(cfg.ids), self.obstacles.k)  # one per fleet: shared
         self.period = 1.0 / cfg.control.rate_hz
         self.state = Lifecycle.CONNECTING
         self._ctrl_row: tuple[ControllerState, int] | None = None
@@ -385,3 +386,10 @@ def _json_floats(v) -> list[float]:
             x = math.copysign(sys.float_info.max, x)
         out.append(float(x))
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _key_map(ids: tuple[int, ...], first: int) -> dict[int, int]:
+    """Each agent's attention key (after the `first` fixed obstacles): one dict for all of a
+    host's agents, so that what is worked out from it per snapshot is shared (read-only)."""
+    return {aid: first + k for k, aid in enumerate(ids)}

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from agents.bus.cells import ROSTER
 from agents.bus.zenoh_bus import undeclare_all
 from agents.config import FleetConfig
 from agents.wire import (
@@ -130,7 +131,10 @@ class Dashboard:
             self._pending.append((key_id, s.payload.to_bytes()))
 
     def _on_batch(self, s) -> None:
-        ids = batch_key_ids(str(s.key_expr))
+        key = str(s.key_expr)
+        if key.endswith("/" + ROSTER):
+            return  # the once-a-second roster repeats beacons the cell batches carried
+        ids = batch_key_ids(key)
         records = split_batch(s.payload.to_bytes())
         if ids is None or records is None:
             self.stats.garbled += 1

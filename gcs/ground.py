@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from agents.bus.cells import ROSTER
 from agents.bus.zenoh_bus import undeclare_all
 from agents.wire import (
     STATE_DTYPE,
@@ -179,7 +180,10 @@ class Ground:
         self._keep([s.payload.to_bytes()], [key_id])
 
     def _on_batch(self, s) -> None:
-        ids = batch_key_ids(str(s.key_expr))
+        key = str(s.key_expr)
+        if key.endswith("/" + ROSTER):
+            return  # the once-a-second roster repeats beacons the cell batches carried
+        ids = batch_key_ids(key)
         records = split_batch(s.payload.to_bytes()) if ids else None
         if not records:
             self._drop()

@@ -62,8 +62,11 @@ def test_the_short_path_gives_what_the_general_path_gives() -> None:
     bad = bytearray(_gpi(rng))
     bad[-1] ^= 0xA5  # a corrupted CRC: ignored by both
     datagrams.insert(20, bytes(bad))
-    fast, general = _feed(True, datagrams, {10, 20}), _feed(False, datagrams, {10, 20})
+    datagrams[30:30] = [b"", b"\xfd", b"\xfd\x1c"]  # stray bytes: no frame, nothing raised
+    ignored = {10, 20, 30, 31, 32}
+    fast, general = _feed(True, datagrams, ignored), _feed(False, datagrams, ignored)
     assert fast == general
     assert len({s[0] for s in fast}) > 30  # the positions did move
     assert fast[10] == fast[9] and fast[20] == fast[19]  # nothing taken from those two
+    assert fast[30] == fast[31] == fast[32] == fast[29]
     assert np.isfinite(np.array([s[0] for s in fast])).all()

@@ -226,9 +226,12 @@ class PymavlinkLink(FailsafeParams):
         vehicle (system, component 1), CRC checked: taken in as `_handle` takes the message
         (the same fields, the same telemetry), at a third of the cost. False for anything
         else, which then goes the general way."""
+        if len(data) < 12:
+            return False  # not a whole frame (an empty or stray datagram): the general way
         n = data[1]
-        if data[0] != mavfast.STX_V2 or len(data) != n + 12 or data[2] or data[7] != 33 or \
-                data[8] or data[9] or data[5] != self.system_id or data[6] != 1:
+        if data[0] != mavfast.STX_V2 or len(data) != n + 12 or data[2] or \
+                data[7] != _GPI_MSG.id or data[8] or data[9] or data[5] != self.system_id or \
+                data[6] != 1:
             return False
         if mavfast.mcrf4xx(_GPI_EXTRA, mavfast.mcrf4xx(data[1:n + 10], 0xFFFF)) != \
                 data[n + 10] | (data[n + 11] << 8):
