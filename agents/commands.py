@@ -4,18 +4,18 @@ The ground sends a command again (same id) until the agents it is for answer
 (`gcs.ground.Ground`), so an agent remembers the ids it answered (the newest ANSWERED_KEEP) and
 answers a copy from there without acting again. A motion command (takeoff, goto_start,
 start_formation) first sent (`sent_s`) before a stop the agent acted on (hold, land, abort) is
-refused: a late copy never moves a vehicle the fleet was told to stop. A malformed `agents`
-field is refused with a reason, never an exception in the step.
+refused: a late copy never moves a vehicle the fleet was told to stop. A malformed command
+is refused with a reason (`agents.intake`), never an exception in the step.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
 from typing import Any
 
 from agents.control.controller import ControllerState
+from agents.intake import FleetCommand, Refusal, parse_command
 from agents.landing import LAND_CLEAR_TIMEOUT_S
 from agents.wire import Lifecycle
 
@@ -28,27 +28,25 @@ STOPS = ("hold", "land", "abort")
 class FleetCommands:
     """Mixed into `AgentRuntime` (it reads and drives the runtime's state, link and bus)."""
 
-    def _on_command(self, cmd: dict[str, Any], now_w: float) -> None:
+    def _on_command(self, cmd: FleetCommand | Refusal | dict[str, Any], now_w: float) -> None:
         """Act on a fleet command once (by its id: the ground sends it again until answered)
-        and answer every copy."""
-        targets = cmd.get("agents")
-        if targets is not None and (not isinstance(targets, list) or not all(
-                isinstance(t, int) and not isinstance(t, bool) for t in targets)):
-            self._answer(cmd, False, "agents must be a list of agent ids")
+        and answer every copy; answer a refusal (`agents.intake`) with its reason."""
+        if isinstance(cmd, dict):  # given in memory, not off the bus: checked the same way
+            cmd = parse_command(cmd)
+        if not cmd.for_agent(self.agent_id):
             return
-        if targets is not None and self.agent_id not in targets:
+        if isinstance(cmd, Refusal):
+            self._answer(cmd.cmd, cmd.id, False, cmd.reason)
             return
-        cid = cmd.get("id")
-        if isinstance(cid, str) and cid in self.answered:
-            self.bus.publish_ack(self.answered[cid])
+        if cmd.id in self.answered:
+            self.bus.publish_ack(self.answered[cmd.id])
             return
         self._act(cmd)
 
-    def _answer(self, cmd: dict[str, Any], ok: bool, why: str) -> None:
-        name, cid = cmd.get("cmd"), cmd.get("id")
+    def _answer(self, name: str | None, cid: str | None, ok: bool, why: str) -> None:
         ack = {"agent": self.agent_id, "cmd": name, "id": cid, "ok": ok, "reason": why,
                "state": self.state.name}
-        if isinstance(cid, str):
+        if cid is not None:
             self.answered[cid] = ack
             if len(self.answered) > ANSWERED_KEEP:
                 self.answered.popitem(last=False)
@@ -56,12 +54,10 @@ class FleetCommands:
         (log.info if ok else log.warning)("command %s: %s %s", name, "ok" if ok else "refused",
                                           why)
 
-    def _act(self, cmd: dict[str, Any]) -> None:
-        name = cmd.get("cmd")
+    def _act(self, cmd: FleetCommand) -> None:
+        name, sent = cmd.cmd, cmd.sent_s
         ok, why = True, ""
         s = self.state
-        sent = cmd.get("sent_s")
-        sent = float(sent) if isinstance(sent, int | float) and math.isfinite(sent) else None
         if name in STOPS and sent is not None:
             self.last_stop_sent_s = max(self.last_stop_sent_s, sent)
         if self.exiting and name in MOTION:
@@ -83,13 +79,13 @@ class FleetCommands:
             else:
                 ok, why = False, f"cannot go to start from {s.name}"
         elif name == "start_formation":
-            t0 = cmd.get("t0")
+            t0 = cmd.t0
             if s is not Lifecycle.READY:
                 ok, why = False, f"not ready (state {s.name})"
-            elif not isinstance(t0, int | float) or not math.isfinite(t0):
+            elif t0 is None:
                 ok, why = False, "start_formation needs a finite t0 (wall-clock seconds)"
             else:
-                self.t0, self.latched = float(t0), False
+                self.t0, self.latched = t0, False
                 self.ctrl = ControllerState.initial(1)
                 self._enter(Lifecycle.FORMATION)
         elif name == "hold":
@@ -112,4 +108,4 @@ class FleetCommands:
                 self._land_now()
         else:
             ok, why = False, f"unknown command {name!r}"
-        self._answer(cmd, ok, why)
+        self._answer(name, cmd.id, ok, why)

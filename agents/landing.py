@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from agents.intake import FleetCommand
 from agents.wire import Lifecycle
 
 log = logging.getLogger(__name__)
@@ -147,7 +148,8 @@ class Landing:
         log.info("agent %d: stopping; leaving the vehicle in %s", self.agent_id, action)
         if action == "land":
             if self.state is not Lifecycle.LANDING:
-                self._on_command({"cmd": "land"}, time.time())
+                self._on_command(FleetCommand(cmd="land", id=f"exit-{self.agent_id}"),
+                                 time.time())
         elif self.state is not Lifecycle.HOLD:
             self.link.hold()
             self.was_offboard = False

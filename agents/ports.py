@@ -13,6 +13,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agents.intake import FleetCommand, Refusal
 from agents.wire import StateBeacon
 
 
@@ -46,7 +47,9 @@ class NeighbourBus(Protocol):
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`latest()` as arrays (`snapshot_of`)."""
         ...
-    def take_commands(self) -> list[dict[str, Any]]: ...
+    def take_commands(self, limit: int) -> list[FleetCommand | Refusal]:
+        """The oldest `limit` fleet commands waiting, checked (`agents.intake`)."""
+        ...
     def publish_anchor(self, msg: dict[str, Any]) -> None:
         """Our table of anchors (`agents.anchor`), to the neighbours."""
         ...

@@ -61,6 +61,7 @@ from agents.formation import (
 )
 from agents.geofence import fence_command
 from agents.identifying import StartIdentification
+from agents.intake import MAX_PER_STEP
 from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
@@ -185,7 +186,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.last_step_m = now_m
         tel = self.link.poll()
         self._tel, self._now_m, self._now_w = tel, now_m, now_w
-        for cmd in self.bus.take_commands():
+        for cmd in self.bus.take_commands(MAX_PER_STEP):
             self._on_command(cmd, now_w)
         vehicle_fresh = tel.connected and now_m - tel.last_position_s < \
             self.cfg.vehicles.vehicle_timeout_s

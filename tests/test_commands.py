@@ -66,7 +66,7 @@ def test_a_command_reaches_an_agent_that_missed_it_and_is_acted_on_once() -> Non
         a1.bus.flush()
         assert _wait(lambda: len(g.acks_for("bad1")) == 1)
         bad = g.acks_for("bad1")[0]
-        assert not bad["ok"] and "list of agent ids" in bad["reason"]
+        assert not bad["ok"] and bad["reason"].startswith("agents:"), bad
         assert a1.state is Lifecycle.HOLD
         a1.bus.flush()  # the late copy's answer reaches the ground, which keeps one per agent
         time.sleep(0.3)

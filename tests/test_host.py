@@ -44,7 +44,7 @@ class MemBus:
     def snapshot(self):
         return snapshot_of(self.latest_)
 
-    def take_commands(self):
+    def take_commands(self, limit):
         return []
 
     def publish_anchor(self, msg) -> None:
@@ -271,7 +271,7 @@ def test_two_launches_of_one_fleet_on_one_router_never_hear_each_other() -> None
         assert _wait(lambda: hosts["run-aaaa"][1].stats.commands == 1)
         time.sleep(0.3)
         assert hosts["run-bbbb"][1].stats.commands == 0
-        assert hosts["run-bbbb"][0].ports[1].take_commands() == []
+        assert hosts["run-bbbb"][0].ports[1].take_commands(9) == []
     finally:
         for g in grounds.values():
             g.close()

@@ -7,6 +7,7 @@ import collections
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
+from agents.intake import MAX_PER_STEP, FleetCommand, Refusal
 from agents.wire import StateBeacon, ack_key, status_key
 
 if TYPE_CHECKING:
@@ -19,7 +20,7 @@ class AgentPort:
     def __init__(self, host: ZenohHost, agent_id: int):
         self.host, self.agent_id = host, agent_id
         self.stats = host.stats
-        self.commands: collections.deque[dict[str, Any]] = collections.deque()
+        self.commands: collections.deque[FleetCommand | Refusal] = collections.deque()
 
     def publish_state(self, beacon: StateBeacon) -> None:
         self.host.publish_state(beacon)
@@ -45,11 +46,10 @@ class AgentPort:
     def anchors(self) -> dict[int, Any]:
         return self.host.anchors()
 
-    def take_commands(self) -> list[dict[str, Any]]:
+    def take_commands(self, limit: int = MAX_PER_STEP) -> list[FleetCommand | Refusal]:
+        """The oldest `limit` commands waiting (the rest wait for the next periods)."""
         with self.host.lock:
-            out = list(self.commands)
-            self.commands.clear()
-        return out
+            return [self.commands.popleft() for _ in range(min(limit, len(self.commands)))]
 
     def close(self) -> None:
         self.host.release(self.agent_id)

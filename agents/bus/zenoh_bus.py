@@ -42,6 +42,7 @@ import zenoh
 from agents.bus.cells import ROSTER, BusScope, CellBook, cell_chunk
 from agents.bus.port import AgentPort
 from agents.config import BusConfig
+from agents.intake import CommandIntake, FleetCommand
 from agents.ports import BusStats, snapshot_of
 from agents.wire import (
     StateBeacon,
@@ -111,6 +112,7 @@ class ZenohHost:
         self._latest_copy: tuple[int, Mapping] = (-1, MappingProxyType({}))
         self._snap: tuple[int, tuple] | None = None
         self._drop = inbound_drop
+        self.intake, self._queue_full = CommandIntake(), 0
         self.ports = {a: AgentPort(self, a) for a in self.ids}
         self._open = set(self.ids)
         self._own_session = session is None
@@ -221,20 +223,24 @@ class ZenohHost:
             self._anchors[key_id] = msg
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        try:
-            cmd = json.loads(sample.payload.to_bytes())
-            if not isinstance(cmd, dict) or not isinstance(cmd.get("cmd"), str):
-                raise ValueError("not a command")
-        except (ValueError, UnicodeDecodeError):
-            self.stats.commands_rejected += 1
-            return
+        """A fleet command, checked and rate-limited by `agents.intake` (here, on Zenoh's
+        thread): queued for the agents it is for, copies of one waiting command coalesced."""
         with self.lock:
-            for port in self.ports.values():
+            item = self.intake.take(sample.payload.to_bytes(), time.monotonic())
+            self.stats.commands_rejected = self.intake.refused
+            self.stats.commands_dropped = self.intake.dropped + self._queue_full
+            if item is None:
+                return
+            if isinstance(item, FleetCommand):
+                self.stats.commands += 1
+            for a, port in self.ports.items():
+                if not item.for_agent(a) or any(c.id == item.id for c in port.commands):
+                    continue
                 if len(port.commands) >= MAX_PENDING_COMMANDS:
+                    self._queue_full += 1
                     self.stats.commands_dropped += 1
                     continue
-                port.commands.append(cmd)
-        self.stats.commands += 1
+                port.commands.append(item)
 
     # ---- outbound -----------------------------------------------------------------------------
     def publish_state(self, beacon: StateBeacon) -> None:
