@@ -7,6 +7,13 @@ rate, SYS_STATUS and EXTENDED_SYS_STATE at 2 Hz; any other stream that arrives i
 messages a second instead of PX4's default onboard mix of about 550. HEARTBEAT, HOME_POSITION,
 COMMAND_ACK, STATUSTEXT and PARAM_VALUE are kept as PX4 sends them.
 
+The link is bound to its vehicle: the first address a message from the vehicle's system
+(component 1) comes from. Datagrams from any other address are dropped unread and counted
+(`foreign_datagrams`), and nothing is written to them: pymavlink's `udpin` would answer every
+address it has heard from, so that one stray datagram took a copy of every setpoint. Another
+address takes the vehicle's place only after the bound one has been silent REBIND_AFTER_S (a
+restarted SITL may send from a new port).
+
 `configure_failsafe(action)` (`mavlink_common.FailsafeParams`) sets what PX4 does when
 setpoints stop (offboard loss): NAV_RCL_ACT and COM_OBL_RC_ACT, by PARAM_SET until the vehicle
 has echoed both values (PARAM_VALUE); `failsafe_confirmed` then turns true.
@@ -55,6 +62,8 @@ KEEP = {"HEARTBEAT", "HOME_POSITION", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE"
 WANTED_IDS = frozenset(getattr(mavutil.mavlink, f"MAVLINK_MSG_ID_{n}") for n in KEEP
                        if n != "BAD_DATA")
 STREAM_RETRY_S = 2.0
+REBIND_AFTER_S = 2.0  # the vehicle's address silent this long: another may take its place
+FOREIGN_LOG_EVERY_S = 10.0
 _GPI_MSG = mavfast.mav.MAVLink_global_position_int_message
 _GPI = _GPI_MSG.unpacker  # wire order: time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg
 _GPI_EXTRA = bytes((_GPI_MSG.crc_extra,))
@@ -100,6 +109,11 @@ class PymavlinkLink(FailsafeParams):
         self._streams_checked_m = -math.inf
         self._plane = TangentPlane(*datum)
         self._fast = mavfast.Decoder(sys.modules[type(self.conn.mav).__module__])
+        self.vehicle_addr: tuple | None = None  # where the vehicle sends from (UDP)
+        self._vehicle_heard_m = -math.inf
+        self._rx_addr: tuple | None = None  # the address of the datagram being read
+        self.foreign_datagrams = 0
+        self._foreign_logged_m = -math.inf
 
     # ---- input -------------------------------------------------------------------------------
     def poll(self) -> Telemetry:
@@ -122,6 +136,7 @@ class PymavlinkLink(FailsafeParams):
                     continue
                 if m.get_srcSystem() != self.system_id or m.get_srcComponent() != 1:
                     continue
+                self._bind(now)
                 self._handle(m, now)
                 if name not in KEEP:  # a stream we do not read: switch it off
                     self._switch_off(m.get_msgId(), now)
@@ -142,8 +157,11 @@ class PymavlinkLink(FailsafeParams):
             data, addr = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
         except (BlockingIOError, InterruptedError):
             return None
-        conn.clients.add(addr)  # what mavudp.recv does: replies go where the vehicle is
-        conn.clients_last_alive[addr] = time.time()
+        if addr != self.vehicle_addr and self.vehicle_addr is not None and \
+                now - self._vehicle_heard_m < REBIND_AFTER_S:
+            self._foreign(addr, now)
+            return []
+        self._rx_addr = addr
         if not conn.mav.signing.secret_key:
             if len(data) <= _GPI_FRAME_MAX and self._position_frame(data, now):
                 return []  # our vehicle's position, taken in without a message object
@@ -163,6 +181,28 @@ class PymavlinkLink(FailsafeParams):
             out.append(m)
             m = conn.mav.parse_char(b"")
         return out
+
+    def _bind(self, now: float) -> None:
+        """A message from our vehicle came in the datagram being read: its address is the
+        vehicle's, the only one written to (`mavudp.write` sends to `clients`)."""
+        silent_s, self._vehicle_heard_m = now - self._vehicle_heard_m, now
+        addr = self._rx_addr
+        if addr is None or addr == self.vehicle_addr:
+            return
+        if self.vehicle_addr is not None:
+            log.warning("vehicle %d: now at %s:%d (silent at %s:%d for %.1f s)", self.system_id,
+                        *addr[:2], *self.vehicle_addr[:2], silent_s)
+        self.vehicle_addr = addr
+        self.conn.clients = {addr}
+        self.conn.clients_last_alive = {addr: time.time()}
+
+    def _foreign(self, addr: tuple, now: float) -> None:
+        self.foreign_datagrams += 1
+        if now - self._foreign_logged_m >= FOREIGN_LOG_EVERY_S:
+            self._foreign_logged_m = now
+            log.warning("vehicle %d: datagrams from %s:%d dropped (the vehicle is at %s:%d); "
+                        "%d so far", self.system_id, *addr[:2], *self.vehicle_addr[:2],
+                        self.foreign_datagrams)
 
     def _wanted_only(self, data: bytes, parts: list, now: float) -> bytes:
         """`data` less the frames nothing here reads, left undecoded: another system's or
@@ -238,6 +278,7 @@ class PymavlinkLink(FailsafeParams):
             return False
         boot_ms, lat, lon, alt, _rel, vx, vy, vz, _hdg = _GPI.unpack(
             data[10:n + 10].ljust(_GPI.size, b"\0"))
+        self._bind(now)
         tel = self.telemetry
         tel.last_rx_s, tel.connected, tel.system_id = now, True, data[5]
         self._count["GLOBAL_POSITION_INT"] = self._count.get("GLOBAL_POSITION_INT", 0) + 1
