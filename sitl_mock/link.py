@@ -70,6 +70,10 @@ class Link:
     default_peer: tuple[str, int]
     rates_hz: dict[str, float]
     mav: mav.MAVLink
+    # where the link sends once it has heard a valid message: the first sender, kept for good,
+    # as PX4 does (mavlink_receiver: with a localhost default partner, the first datagram's
+    # address is taken and `_src_addr_initialized` is never reset); messages from anyone else
+    # are still obeyed, as unsigned PX4 obeys them
     peer: tuple[str, int] | None = None
     stats: LinkStats = field(default_factory=LinkStats)
     # PX4 sends STATUSTEXT on a link only once it has heard a HEARTBEAT there (checked on PX4

@@ -50,7 +50,8 @@ class Receiving:
                 continue
             link.stats.rx_datagrams += 1
             for msg in self._parse(link, data):
-                link.peer = addr
+                if link.peer is None:  # PX4 keeps its first partner (see Link.peer)
+                    link.peer = addr
                 link.stats.rx_messages += 1
                 if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
                     link.heard_heartbeat = True

@@ -169,9 +169,9 @@ def test_fuzz_leaves_every_vehicle_alive_sane_and_flyable() -> None:
         assert not faults, faults
         assert min(hb) >= int(elapsed) - 1, "telemetry stalled during the fuzz"
 
-        # every vehicle answers on both links
-        eps = [Endpoint(ports.onboard_port + i, i + 1, bind_port=ports.onboard_target + i)
-               for i in range(n)]
+        # every vehicle answers on both links, to its first partner (the fuzzer: PX4 keeps the
+        # first sender's address for good, sitl_mock.link.Link.peer)
+        eps = fuzzers[:n]
         for i in range(n):
             for e in (eps[i], fuzzers[n + i]):
                 assert e.ping(7000 + i), f"vehicle {i} does not answer PING on {e.dest}"
@@ -286,6 +286,10 @@ def test_flooding_one_vehicle_does_not_disturb_another() -> None:
         e1 = Endpoint(ports.onboard_port + 1, 2, bind_port=ports.onboard_target + 1)
         e1.record |= {"HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"}
         assert run_until([e1], lambda: armable(e1), 10)
+        # vehicle 0's first partner (PX4 answers it alone, whoever floods it afterwards)
+        e0 = Endpoint(ports.onboard_port, 1, bind_port=ports.onboard_target)
+        assert e0.ping(1)
+        e0.close()  # (its address is the partner: a new socket on its port is the same)
         v0 = [ports.onboard_port, ports.gcs_port]
         drops0 = udp_drops(v0)
         flood = subprocess.Popen([sys.executable, "-c", FLOOD, ",".join(map(str, v0)),
@@ -347,7 +351,7 @@ def test_flooding_one_vehicle_does_not_disturb_another() -> None:
         assert 1.5 < moved[0] < 3.3 and abs(moved[1]) < 0.3, moved
         # vehicle 0 itself survived it
         e0 = Endpoint(ports.onboard_port, 1, bind_port=ports.onboard_target)
-        assert e0.ping(1) and e0.command(CMD_REQUEST_MESSAGE, ID_AUTOPILOT_VERSION) == 0
+        assert e0.ping(2) and e0.command(CMD_REQUEST_MESSAGE, ID_AUTOPILOT_VERSION) == 0
         e0.close()
         e1.close()
 
