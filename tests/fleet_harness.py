@@ -67,6 +67,7 @@ class VehicleWatcher:
         self.pos: dict[int, np.ndarray] = {}
         self.track: list[tuple[float, int, np.ndarray]] = []
         self.modes: dict[int, int] = {}
+        self.mode_changes: list[tuple[float, int, int]] = []  # (wall s, system id, new mode)
         self._stop = False
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
@@ -81,6 +82,8 @@ class VehicleWatcher:
                 self.pos[m.get_srcSystem()] = p
                 self.track.append((time.time(), m.get_srcSystem(), p))
             elif m.get_type() == "HEARTBEAT":
+                if self.modes.get(m.get_srcSystem()) != m.custom_mode:
+                    self.mode_changes.append((time.time(), m.get_srcSystem(), m.custom_mode))
                 self.modes[m.get_srcSystem()] = m.custom_mode
 
     def close(self) -> None:
