@@ -3,7 +3,7 @@
 hundred a second per vehicle.
 
 Any message packs this way, unsigned (`encode_message`; `encode` from a tuple of fields for
-`FAST_IDS`). Only the messages of `FAST_IDS` unpack this way, and only whole,
+`FAST_IDS`, signed too). Only the messages of `FAST_IDS` unpack this way, and only whole,
 CRC-checked ones: `decode` returns None for anything else in a datagram (MAVLink 1, signed, a
 bad CRC, a cut frame, another message) and the caller hands the datagram to pymavlink, which
 then counts and reports it as it always did. What comes out is pymavlink's own message objects,
@@ -13,8 +13,11 @@ with the header pymavlink would give them, so nothing downstream can tell the pa
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import operator
 import struct
+import time
 
 from pymavlink.dialects.v20 import common as mav
 from pymavlink.dialects.v20.common import mcrf4xx  # the C CRC-16/MCRF4XX pymavlink uses
@@ -28,26 +31,76 @@ FAST_IDS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 _LAYOUT = {i: (mav.mavlink_map[i].unpacker, mav.mavlink_map[i].crc_extra) for i in FAST_IDS}
 
 
-def encode(msg_id: int, seq: int, system: int, component: int, fields: tuple) -> bytes:
-    """One MAVLink 2 frame (unsigned) of message `msg_id` of `FAST_IDS`, `fields` in wire order
-    (pymavlink's `ordered_fieldnames`)."""
+def encode(msg_id: int, seq: int, system: int, component: int, fields: tuple,
+           signing=None) -> bytes:
+    """One MAVLink 2 frame of message `msg_id` of `FAST_IDS`, `fields` in wire order
+    (pymavlink's `ordered_fieldnames`); signed with `signing` (pymavlink's `MAVLinkSigning` of
+    the sender: its key, link id and timestamp, which is advanced as pymavlink advances it)."""
     packer, extra = _LAYOUT[msg_id]
-    return _frame(msg_id, seq, system, component, packer.pack(*fields), extra)
+    return _frame(msg_id, seq, system, component, packer.pack(*fields), extra, signing)
 
 
 def _frame(msg_id: int, seq: int, system: int, component: int, payload: bytes,
-           extra: int) -> bytes:
+           extra: int, signing=None) -> bytes:
     """The frame around a packed payload: trailing zero bytes cut as MAVLink 2 does, header,
-    CRC with the message's extra byte."""
+    CRC with the message's extra byte, and with `signing` the signature block (MAVLink 2
+    signing: link id, 48-bit timestamp, the first 6 bytes of SHA-256 over key + frame + both)."""
     payload = payload.rstrip(b"\x00") or payload[:1]
     n = len(payload)
-    header = _HEADER.pack(STX_V2, n, 0, 0, seq & 0xFF, system, component, msg_id & 0xFFFF,
-                          msg_id >> 16)
+    header = _HEADER.pack(STX_V2, n, 1 if signing is not None else 0, 0, seq & 0xFF, system,
+                          component, msg_id & 0xFFFF, msg_id >> 16)
     crc = mcrf4xx(payload + bytes((extra,)), mcrf4xx(header[1:], 0xFFFF))
-    return header + payload + _CRC.pack(crc)
+    frame = header + payload + _CRC.pack(crc)
+    if signing is None:
+        return frame
+    frame += _SIGN_HEAD.pack(signing.link_id, signing.timestamp)[:7]
+    signing.timestamp += 1
+    return frame + hashlib.sha256(signing.secret_key + frame).digest()[:6]
 
 
-def encode_message(msg, seq: int, system: int, component: int) -> bytes:
+_SIGN_HEAD = struct.Struct("<BQ")  # link id, timestamp (48 of its bits go on the wire)
+SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
+NEW_STREAM_MAX_AGE = 6_000_000  # a new signed stream may be a minute behind our clock, no more
+
+
+def signing_clock() -> int:
+    """Now, as a MAVLink 2 signing timestamp."""
+    return int((time.time() - SIGNING_EPOCH_S) * 1e5)
+
+
+def check_signature(signing, msgbuf, system: int, component: int) -> bool:
+    """pymavlink's `MAVLink.check_signature`, mended: pymavlink (2.4.x) records a stream's
+    timestamp before it checks the signature, so one forged frame with a far-future timestamp
+    locks the real sender out for good, and forged frames from made-up (link, system,
+    component) streams grow its table without bound. Here only an authentic frame touches that
+    state; replays and stale new streams are refused as the MAVLink 2 signing spec says.
+    `signing`: the receiver's `MAVLinkSigning`."""
+    stamp = signed_stamp(bytes(msgbuf), signing.secret_key)
+    if stamp is None:
+        return False
+    stream = (msgbuf[-13], system, component)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None:
+        if stamp <= last:
+            return False  # a replay, or older than what this stream sent already
+    elif stamp + NEW_STREAM_MAX_AGE < max(signing.timestamp, signing_clock()):
+        return False  # a new stream, over a minute old: a replay of an old capture
+    signing.stream_timestamps[stream] = stamp
+    signing.timestamp = max(signing.timestamp, stamp)
+    return True
+
+
+def signed_stamp(frame: bytes, key: bytes) -> int | None:
+    """A whole signed MAVLink 2 frame's signing timestamp if its signature is `key`'s, else
+    None. (The caller checks the timestamp against the stream's last: replays.)"""
+    if len(frame) < 25 or frame[0] != STX_V2 or not frame[2] & 0x01:
+        return None
+    if not hmac.compare_digest(hashlib.sha256(key + frame[:-6]).digest()[:6], frame[-6:]):
+        return None
+    return int.from_bytes(frame[-12:-6], "little")
+
+
+def encode_message(msg, seq: int, system: int, component: int, signing=None) -> bytes:
     """`encode` of any pymavlink message object: its payload packed from its fields in wire
     order as pymavlink's own `pack` does (arrays spread, char arrays as their raw bytes), the
     frame and CRC as `encode` makes them. Raises what `struct` raises on a field out of range."""
@@ -66,7 +119,7 @@ def encode_message(msg, seq: int, system: int, component: int) -> bytes:
             else:
                 args.append(value)
         payload = packer.pack(*args)
-    return _frame(msg_id, seq, system, component, payload, extra)
+    return _frame(msg_id, seq, system, component, payload, extra, signing)
 
 
 _PLANS: dict[type, tuple] = {}
@@ -99,20 +152,23 @@ class Decoder:
         self.in_order = frozenset(i for i, (cls, *_) in self.layout.items()
                                   if list(cls.orders) == list(range(len(cls.orders))))
 
-    def decode(self, data: bytes) -> list | None:
+    def decode(self, data: bytes, signed=None) -> list | None:
         """The messages of a datagram made only of whole, valid, unsigned MAVLink 2 frames of
-        `FAST_IDS` types, as pymavlink message objects; None if anything else is in it."""
+        `FAST_IDS` types, as pymavlink message objects; None if anything else is in it. With
+        `signed` (a signature check: frame, system, component → bool, as pymavlink's
+        `check_signature`), only whole signed frames that pass it."""
         out = []
         i, end = 0, len(data)
         header = self.mav.MAVLink_header
+        flags, tail = (0, 0) if signed is None else (1, 13)
         while i < end:
-            if end - i < 12 or data[i] != STX_V2 or data[i + 2] != 0:
-                return None  # not MAVLink 2, cut, or flagged (signed)
+            if end - i < 12 or data[i] != STX_V2 or data[i + 2] != flags:
+                return None  # not MAVLink 2, cut, or (not) flagged signed
             n = data[i + 1]
             msg_id = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
             layout = self.layout.get(msg_id)
             stop = i + 10 + n
-            if layout is None or stop + 2 > end:
+            if layout is None or stop + 2 + tail > end:
                 return None
             cls, unpacker, extra = layout
             crc = mcrf4xx(bytes((extra,)), mcrf4xx(data[i + 1:stop], 0xFFFF))
@@ -123,16 +179,19 @@ class Decoder:
             payload = data[i + 10:stop]
             if n < unpacker.size:
                 payload = payload + bytes(unpacker.size - n)
+            frame = bytearray(data[i:stop + 2 + tail])
+            if signed is not None and not signed(frame, data[i + 5], data[i + 6]):
+                return None  # pymavlink will refuse it and count it
             values = unpacker.unpack(payload)
             msg = cls(*values) if msg_id in self.in_order else \
                 cls(*(values[o] for o in cls.orders))
-            msg._signed = False
-            msg._msgbuf = bytearray(data[i:stop + 2])
+            msg._signed = signed is not None
+            msg._msgbuf = frame
             msg._payload = payload
             msg._crc = crc
-            msg._header = header(msg_id, 0, 0, n, data[i + 4], data[i + 5], data[i + 6])
+            msg._header = header(msg_id, flags, 0, n, data[i + 4], data[i + 5], data[i + 6])
             out.append(msg)
-            i = stop + 2
+            i = stop + 2 + tail
         return out
 
 

@@ -52,12 +52,16 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux
 class TlogRecorder:
     """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame),
     as bytes, without parsing messages: only the frame headers are read (system id, and the
-    mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates. Wakes every
+    mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates (signed with
+    the vehicle's key, `keys`, where it signs MAVLink). Wakes every
     DRAIN_S and reads all that waits (not once a datagram: a fleet sends a few hundred a
     second); each frame is stamped with its datagram's arrival time as the kernel took it."""
 
-    def __init__(self, port: int, out_dir: Path):
+    def __init__(self, port: int, out_dir: Path, keys: dict[int, bytes] | None = None):
         from pymavlink.dialects.v20 import common as mav
+
+        self._mav, self._keys = mav, dict(keys or {})  # system id → its MAVLink signing key
+        self._signed: dict[int, object] = {}
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
@@ -86,11 +90,26 @@ class TlogRecorder:
         self._asked[sysid] = now
         for msg_id, hz in GCS_STREAM_HZ.items():
             interval = 1e6 / hz if hz > 0 else -1.0
-            m = self._enc.command_long_encode(sysid, 1, 511, 0, msg_id, interval, 0, 0, 0, 0, 0)
+            enc = self._encoder(sysid)
+            m = enc.command_long_encode(sysid, 1, 511, 0, msg_id, interval, 0, 0, 0, 0, 0)
             try:
-                self.sock.sendto(m.pack(self._enc), addr)
+                self.sock.sendto(m.pack(enc), addr)
             except OSError:
                 pass
+
+    def _encoder(self, sysid: int):
+        """What speaks to vehicle `sysid`: signed with its key where it has one (a signing
+        vehicle refuses the rest), the shared unsigned encoder otherwise."""
+        key = self._keys.get(sysid)
+        if key is None:
+            return self._enc
+        enc = self._signed.get(sysid)
+        if enc is None:
+            enc = self._signed[sysid] = self._mav.MAVLink(None, srcSystem=255, srcComponent=190)
+            enc.signing.secret_key, enc.signing.link_id = key, 1
+            enc.signing.sign_outgoing = True
+            enc.signing.timestamp = int((time.time() - 1420070400) * 1e5)  # 10 µs since 2015
+        return enc
 
     def _recv(self) -> tuple[bytes, object, float] | None:
         """The next waiting datagram, its sender and its arrival (wall s); None if none."""
@@ -143,9 +162,10 @@ class TlogRecorder:
         if addr is None:
             return False
         nan = float("nan")
-        m = self._enc.command_long_encode(sysid, 1, 21, 0, nan, nan, nan, nan, nan, nan, nan)
+        enc = self._encoder(sysid)
+        m = enc.command_long_encode(sysid, 1, 21, 0, nan, nan, nan, nan, nan, nan, nan)
         try:
-            self.sock.sendto(m.pack(self._enc), addr)
+            self.sock.sendto(m.pack(enc), addr)
         except OSError:
             return False
         return True

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import logging
 import socket
 import struct
-import time
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import development as mav
@@ -15,42 +12,15 @@ from pymavlink.dialects.v20 import development as mav
 from agents import mavfast
 
 log = logging.getLogger(__name__)
-SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
-NEW_STREAM_MAX_AGE = 6_000_000  # a new signed stream may be a minute behind our clock, no more
-
-
-def signing_clock() -> int:
-    """Now, as a MAVLink 2 signing timestamp."""
-    return int((time.time() - SIGNING_EPOCH_S) * 1e5)
+signing_clock = mavfast.signing_clock
 
 
 class Codec(mav.MAVLink):
-    """pymavlink's MAVLink, with a signature check that verifies before it remembers.
-
-    pymavlink (2.4.x) records a stream's timestamp before it checks the signature, so one
-    forged frame with a far-future timestamp locks the real sender out for good, and forged
-    frames from made-up (link, system, component) streams grow its table without bound. Here
-    only an authenticated frame touches that state; replays and stale new streams are refused
-    as the MAVLink 2 signing spec says.
-    """
+    """pymavlink's MAVLink, with a signature check that verifies before it remembers
+    (`mavfast.check_signature`)."""
 
     def check_signature(self, msgbuf, srcSystem: int, srcComponent: int) -> bool:
-        sg = self.signing
-        digest = hashlib.sha256(sg.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
-            return False
-        low, high = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
-        stamp = low + (high << 32)
-        stream = (msgbuf[-13], srcSystem, srcComponent)
-        last = sg.stream_timestamps.get(stream)
-        if last is not None:
-            if stamp <= last:
-                return False  # a replay, or older than what this stream sent already
-        elif stamp + NEW_STREAM_MAX_AGE < max(sg.timestamp, signing_clock()):
-            return False  # a new stream, over a minute old: a replay of an old capture
-        sg.stream_timestamps[stream] = stamp
-        sg.timestamp = max(sg.timestamp, stamp)
-        return True
+        return mavfast.check_signature(self.signing, msgbuf, srcSystem, srcComponent)
 
 
 @dataclass
@@ -83,11 +53,12 @@ class Link:
     def send(self, msg: mav.MAVLink_message) -> None:
         m = self.mav
         try:
-            if m.signing.sign_outgoing:  # the timestamp follows the clock, not the count
-                m.signing.timestamp = max(m.signing.timestamp, signing_clock())
-                buf = msg.pack(m)
-            else:  # by struct: pymavlink's bytes at a fraction of its cost
-                buf = mavfast.encode_message(msg, m.seq, m.srcSystem, m.srcComponent)
+            # by struct: pymavlink's bytes at a fraction of its cost; where the link signs,
+            # the timestamp follows the clock, not the count
+            sg = m.signing if m.signing.sign_outgoing else None
+            if sg is not None:
+                sg.timestamp = max(sg.timestamp, signing_clock())
+            buf = mavfast.encode_message(msg, m.seq, m.srcSystem, m.srcComponent, sg)
         except Exception:  # a builder produced a field out of its type's range
             log.exception("cannot pack %s", msg.get_type())
             self.stats.tx_errors += 1
@@ -95,11 +66,13 @@ class Link:
         self._sendto(buf)
 
     def send_fields(self, msg_id: int, fields: tuple) -> None:
-        """`send` of a `mavfast` message given its fields in wire order (unsigned links only:
-        the caller checks `mav.signing.sign_outgoing`)."""
+        """`send` of a `mavfast` message given its fields in wire order."""
         m = self.mav
+        sg = m.signing if m.signing.sign_outgoing else None
+        if sg is not None:
+            sg.timestamp = max(sg.timestamp, signing_clock())
         try:
-            buf = mavfast.encode(msg_id, m.seq, m.srcSystem, m.srcComponent, fields)
+            buf = mavfast.encode(msg_id, m.seq, m.srcSystem, m.srcComponent, fields, sg)
         except Exception:  # a builder produced a field out of its type's range
             log.exception("cannot pack message %d", msg_id)
             self.stats.tx_errors += 1

@@ -3,6 +3,7 @@ each datagram parsed on its own, nothing unauthenticated or cut taken for a clie
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 
@@ -21,17 +22,20 @@ class Receiving:
     """Mixed into MockServer: uses its vehicles, clock and `_handle`."""
 
     def _receive_ready(self, ready: list[tuple[int, int]], deadline: float) -> None:
-        """Read the readable sockets in turns of RX_BATCH datagrams, the first one rotating,
-        until all are drained or `deadline` (the next tick or due telemetry, or RX_SLICE_S from
-        now if that is past) has come."""
-        k = self._rr % len(ready)
-        self._rr += 1
+        """Read the readable sockets (sorted) in turns of RX_BATCH datagrams until all are
+        drained or `deadline` (RX_SLICE_S from now) has come; each wake-up starts at the socket
+        after the last one it read (`_rr`), so that on an overloaded host every socket is read
+        within a few wake-ups. (Rotating the start by one a wake-up left a socket at the back
+        unread for as many wake-ups as the slice fell short of sockets: a second or more for
+        some of 100 vehicles, whose setpoints then aged past COM_OF_LOSS_T unread.)"""
+        k = bisect.bisect_right(ready, self._rr)
         ready = ready[k:] + ready[:k]
         while ready:
             more = []
-            for row, li in ready:
-                if self._receive(row, li, RX_BATCH, deadline):
-                    more.append((row, li))
+            for key in ready:
+                if self._receive(*key, RX_BATCH, deadline):
+                    more.append(key)
+                self._rr = key
                 if self.now() >= deadline:
                     return
             ready = more
@@ -74,10 +78,12 @@ class Receiving:
         of unknown message ids are dropped too: pymavlink returns them before it checks their
         CRC or signature, so they must not count as a client having spoken."""
         m = link.mav
-        if m.signing.secret_key is None:
-            fast = cls._fast.decode(data)  # whole, valid frames of the hot messages only
-            if fast is not None:
-                return fast
+        # whole, valid frames of the hot messages only (signed ones checked as pymavlink's
+        # parser checks them, `Codec.check_signature`), the rest by pymavlink
+        fast = cls._fast.decode(data, None if m.signing.secret_key is None else
+                                m.check_signature)
+        if fast is not None:
+            return fast
         m.buf, m.buf_index, m.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
         try:
             msgs = m.parse_buffer(data) or []

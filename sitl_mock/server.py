@@ -150,7 +150,7 @@ class MockServer(MessageHandling, Receiving):
         if noise_seed is not None:
             self.noise = EstimateNoise(len(self.vehicles), seed=noise_seed)
         self._param_lists: dict[tuple[int, int], int] = {}  # (row, link) -> next index to send
-        self._rr = 0  # which readable socket is read first, in turns
+        self._rr = (-1, -1)  # the last socket read (row, link): the next wake-up goes on after it
         self.faults = 0  # exceptions caught in the loop (logged), per vehicle never fatal
         self._faulted: set[tuple[int, str]] = set()
         self.physics_lag_events = 0
@@ -330,7 +330,7 @@ class MockServer(MessageHandling, Receiving):
 
     def _send_stream(self, row: int, link: Link, name: str, now: float) -> None:
         fast = streams.FAST_BUILDERS.get(name)
-        if fast is not None and not link.mav.signing.sign_outgoing:
+        if fast is not None:
             try:
                 fields = fast[1](self.view(row))
             except Exception:

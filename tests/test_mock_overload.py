@@ -106,3 +106,46 @@ def test_interval_churn_keeps_the_stream_heap_small() -> None:
         assert len(live) == len(set(live)) == streams_running
     finally:
         server.close()
+
+
+def test_every_vehicles_socket_is_read_within_a_few_wake_ups_when_the_slice_falls_short() -> None:
+    """40 vehicles, each with datagrams waiting, and a receive slice that reads about 8
+    sockets a wake-up (each `_receive` made slow): every socket is read within 6 wake-ups, as
+    a true round-robin does (starting each wake-up one socket on from the last, the socket at
+    the back waited 32 wake-ups: at 100 vehicles, seconds, and their setpoints aged past
+    COM_OF_LOSS_T unread)."""
+    n = 40
+    base = free_port_block(2 * n)
+    ports = Ports(onboard_port=base, onboard_target=9, gcs_port=base + n, gcs_target=9,
+                  target_cap=None)
+    server = MockServer(np.zeros((n, 3)), (47.397742, 8.545594, 488.0), ports=ports,
+                        boot_time_s=0.1)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    enc = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    ping = mav.MAVLink_ping_message(0, 0, 0, 0).pack(enc)
+    receive, read = server._receive, []
+
+    def slow_receive(row, li, limit, deadline):
+        read.append(row)
+        time.sleep(0.001)
+        return receive(row, li, 1, deadline)  # one datagram a turn: the socket stays readable
+
+    server._receive = slow_receive
+    try:
+        for i in range(n):
+            for _ in range(20):
+                tx.sendto(ping, ("127.0.0.1", base + i))
+        time.sleep(0.2)
+        ready = sorted((i, 0) for i in range(n))
+        seen_by: dict[int, int] = {}
+        for wake in range(12):
+            read.clear()
+            server._receive_ready(ready, server.now() + 0.008)
+            assert 2 <= len(read) < n / 2, len(read)  # the slice falls short of the sockets
+            for row in read:
+                seen_by.setdefault(row, wake)
+        assert sorted(seen_by) == list(range(n))
+        assert max(seen_by.values()) <= 6, seen_by
+    finally:
+        tx.close()
+        server.close()

@@ -7,6 +7,9 @@ rate, SYS_STATUS and EXTENDED_SYS_STATE at 2 Hz; any other stream that arrives i
 messages a second instead of PX4's default onboard mix of about 550. HEARTBEAT, HOME_POSITION,
 COMMAND_ACK, STATUSTEXT and PARAM_VALUE are kept as PX4 sends them.
 
+With `signing_key` (`vehicles.mavlink_signing`), MAVLink 2 signing: every message out is
+signed, and what comes in unsigned or with a wrong signature is dropped by pymavlink's parser.
+
 The link is bound to its vehicle: the first address a message from the vehicle's system
 (component 1) comes from. Datagrams from any other address are dropped unread and counted
 (`foreign_datagrams`), and nothing is written to them: pymavlink's `udpin` would answer every
@@ -21,6 +24,7 @@ has echoed both values (PARAM_VALUE); `failsafe_confirmed` then turns true.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -90,7 +94,7 @@ def pymavlink_url(url: str) -> str:
 
 class PymavlinkLink(FailsafeParams):
     def __init__(self, url: str, datum: tuple[float, float, float], system_id: int, *,
-                 position_hz: float = 50.0):
+                 position_hz: float = 50.0, signing_key: bytes | None = None):
         self.url, self.datum, self.system_id = url, datum, system_id
         self.position_hz = position_hz
         self._asked: dict[str, float] = {}  # stream -> when its interval was last asked for
@@ -107,6 +111,12 @@ class PymavlinkLink(FailsafeParams):
         self._window_m = time.monotonic()
         self._streams_asked = False
         self._streams_checked_m = -math.inf
+        if signing_key is not None:  # everything out signed; unsigned or wrongly signed in:
+            # refused by pymavlink's parser (BAD_DATA), replays by the signing timestamps, with
+            # a check that lets no forged frame move them (`mavfast.check_signature`)
+            self.conn.setup_signing(signing_key, sign_outgoing=True, link_id=0)
+            self.conn.mav.check_signature = functools.partial(mavfast.check_signature,
+                                                              self.conn.mav.signing)
         self._plane = TangentPlane(*datum)
         self._fast = mavfast.Decoder(sys.modules[type(self.conn.mav).__module__])
         self.vehicle_addr: tuple | None = None  # where the vehicle sends from (UDP)
@@ -162,17 +172,18 @@ class PymavlinkLink(FailsafeParams):
             self._foreign(addr, now)
             return []
         self._rx_addr = addr
-        if not conn.mav.signing.secret_key:
-            if len(data) <= _GPI_FRAME_MAX and self._position_frame(data, now):
-                return []  # our vehicle's position, taken in without a message object
-            fast = self._fast.decode(data)
-            if fast is not None:
-                return fast
-            parts = mavfast.frames(data)
-            if parts is not None:
-                data = self._wanted_only(data, parts, now)
-                if not data:
-                    return []
+        if len(data) <= _GPI_FRAME_MAX + 13 and self._position_frame(data, now):
+            return []  # our vehicle's position, taken in without a message object
+        # signed where the link signs: checked as pymavlink's parser checks (its own check)
+        fast = self._fast.decode(data, conn.mav.check_signature if conn.mav.signing.secret_key
+                                 else None)
+        if fast is not None:
+            return fast
+        parts = mavfast.frames(data)
+        if parts is not None:  # (what is left unread needs no trust: it is dropped)
+            data = self._wanted_only(data, parts, now)
+            if not data:
+                return []
         out = []
         mv = conn.mav  # each datagram on its own: a cut frame is dropped, never glued on
         mv.buf, mv.buf_index, mv.expected_length = bytearray(), 0, mavutil.mavlink.HEADER_LEN_V1 + 2
@@ -262,20 +273,24 @@ class PymavlinkLink(FailsafeParams):
                                                  _bytewise(value), MAV_PARAM_TYPE_INT32)
 
     def _position_frame(self, data: bytes, now: float) -> bool:
-        """A datagram that is exactly one whole, unsigned GLOBAL_POSITION_INT frame from our
-        vehicle (system, component 1), CRC checked: taken in as `_handle` takes the message
+        """A datagram that is exactly one whole GLOBAL_POSITION_INT frame from our vehicle
+        (system, component 1), CRC checked, signed and checked where the link signs (unsigned
+        where it does not): taken in as `_handle` takes the message
         (the same fields, the same telemetry), at a third of the cost. False for anything
         else, which then goes the general way."""
         if len(data) < 12:
             return False  # not a whole frame (an empty or stray datagram): the general way
-        n = data[1]
-        if data[0] != mavfast.STX_V2 or len(data) != n + 12 or data[2] or \
-                data[7] != _GPI_MSG.id or data[8] or data[9] or data[5] != self.system_id or \
-                data[6] != 1:
+        n, sg = data[1], self.conn.mav.signing
+        signed = 1 if sg.secret_key else 0  # where we sign, our vehicle's frames are signed
+        if data[0] != mavfast.STX_V2 or len(data) != n + 12 + 13 * signed or \
+                data[2] != signed or data[7] != _GPI_MSG.id or data[8] or data[9] or \
+                data[5] != self.system_id or data[6] != 1:
             return False
         if mavfast.mcrf4xx(_GPI_EXTRA, mavfast.mcrf4xx(data[1:n + 10], 0xFFFF)) != \
                 data[n + 10] | (data[n + 11] << 8):
             return False
+        if signed and not self._signature_ok(data):
+            return False  # the general way: pymavlink refuses it (BAD_DATA)
         boot_ms, lat, lon, alt, _rel, vx, vy, vz, _hdg = _GPI.unpack(
             data[10:n + 10].ljust(_GPI.size, b"\0"))
         self._bind(now)
@@ -284,6 +299,10 @@ class PymavlinkLink(FailsafeParams):
         self._count["GLOBAL_POSITION_INT"] = self._count.get("GLOBAL_POSITION_INT", 0) + 1
         self._position(boot_ms, lat, lon, alt, vx, vy, vz, now)
         return True
+
+    def _signature_ok(self, frame: bytes) -> bool:
+        """A signed frame from our vehicle checked as the parser checks it (above)."""
+        return mavfast.check_signature(self.conn.mav.signing, frame, frame[5], frame[6])
 
     def _position(self, boot_ms: int, lat: int, lon: int, alt: int, vx: int, vy: int, vz: int,
                   now: float) -> None:
@@ -346,17 +365,13 @@ class PymavlinkLink(FailsafeParams):
         if not (math.isfinite(e) and math.isfinite(n) and math.isfinite(u)):
             e = n = u = 0.0  # never forward a non-finite command
         mav = self.conn.mav
-        if mav.signing.sign_outgoing:
-            mav.set_position_target_local_ned_send(
-                0, self.system_id, 1, MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK, 0, 0, 0, n, e, -u,
-                0, 0, 0, 0, 0)
-            return
         # wire order: time_boot_ms, x y z, vx vy vz, afx afy afz, yaw, yaw_rate, type_mask,
-        # target system, component, frame
+        # target system, component, frame; signed as pymavlink signs (its timestamp counter)
         self.conn.write(mavfast.encode(
             SET_POSITION_TARGET_LOCAL_NED, mav.seq, mav.srcSystem, mav.srcComponent,
             (0, 0.0, 0.0, 0.0, n, e, -u, 0.0, 0.0, 0.0, 0.0, 0.0, VELOCITY_ONLY_MASK,
-             self.system_id, 1, MAV_FRAME_LOCAL_NED)))
+             self.system_id, 1, MAV_FRAME_LOCAL_NED),
+            mav.signing if mav.signing.sign_outgoing else None))
         mav.seq = (mav.seq + 1) % 256
 
     def start_offboard(self) -> None:
