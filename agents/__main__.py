@@ -89,8 +89,30 @@ def main(argv: list[str] | None = None) -> int:
     if args.listen or args.connect:
         bus = bus.model_copy(update={"listen": args.listen or bus.listen,
                                      "connect": [*bus.connect, *args.connect]})
+    if cfg.bus.insecure:
+        operator = None
+        log.warning("SECURITY OFF (bus.insecure: true): this agent takes unsigned fleet "
+                    "commands; anyone who reaches the bus can steer the fleet")
+    else:
+        from agents.keys import KeyFileError, load_public
+
+        try:
+            operator = load_public(cfg.keys_dir() / "operator.pub")
+        except KeyFileError as exc:
+            print(f"fleet-agent: the operator's key: {exc}", file=sys.stderr)
+            return 2
+    keys = {}
+    if cfg.signs_mavlink(args.link):
+        from agents.keys import KeyFileError, load_mavlink_key
+
+        try:
+            keys = {aid: load_mavlink_key(cfg.keys_dir(), aid) for aid in args.ids}
+        except KeyFileError as exc:
+            print(f"fleet-agent: MAVLink signing (vehicles.mavlink_signing): {exc}",
+                  file=sys.stderr)
+            return 2
     host = ZenohHost(cfg.fleet.name, args.ids, bus, fleet_ids=cfg.ids, inbound_drop=drop,
-                     scope=scope_of(cfg, args.ids))
+                     scope=scope_of(cfg, args.ids), operator=operator)
     links, agents = [], []
     c = cfg.control
     log.info("controller: law %s, avoidance %s, %g Hz", c.law, c.scheme, c.rate_hz)
@@ -101,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             system_id = cfg.vehicles.instance_of(index) + 1
             link = make_link(args.link or cfg.vehicles.link, url,
                              (d.lat_deg, d.lon_deg, d.alt_m), system_id,
-                             position_hz=cfg.control.rate_hz)
+                             position_hz=cfg.control.rate_hz, signing_key=keys.get(aid))
             links.append(link)
             log.info("agent %d: vehicle %s (system %d), fleet %r", aid, url, system_id,
                      cfg.fleet.name)

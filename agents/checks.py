@@ -69,6 +69,9 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             desc = " | ".join(",".join(map(str, v)) for v in groups.values())
             out.append(("graph.edges", f"the graph is not connected: components {desc}"))
 
+    if cfg.vehicles.mavlink_signing == "on" and cfg.vehicles.link == "mavsdk":
+        out.append(("vehicles.mavlink_signing", "MAVSDK cannot sign MAVLink: use link "
+                    "pymavlink, or mavlink_signing off"))
     if cfg.control.clear_slots and cfg.control.law != "predefined":
         out.append(("control.clear_slots", "moves the formation along the predefined law's "
                     "time base: it needs law predefined (law tracking clears its own point: "

@@ -28,11 +28,12 @@ from agents.config_live import (
     Geofence,
     ResponseConfig,
     RuntimeConfig,
+    SecurityConfig,
     VehiclesConfig,
 )
 
 __all__ = ["BusConfig", "ConfigError", "FleetConfig", "Geofence", "Real", "ResponseConfig",
-           "RuntimeConfig", "VehiclesConfig", "load", "parse"]
+           "RuntimeConfig", "SecurityConfig", "VehiclesConfig", "load", "parse"]
 
 class ConfigError(ValueError):
     """A fleet file that cannot be used; `problems` holds (yaml_path, message) pairs."""
@@ -238,6 +239,7 @@ class FleetConfig(_Strict):
     vehicles: VehiclesConfig = VehiclesConfig()
     bus: BusConfig = BusConfig()
     runtime: RuntimeConfig = RuntimeConfig()
+    security: SecurityConfig = SecurityConfig()
 
     # ---- derived views --------------------------------------------------------------------
     @property
@@ -252,6 +254,22 @@ class FleetConfig(_Strict):
         pairs = [(pos[e[0]], pos[e[1]]) for e in self.graph.edges]
         weights = [float(e[2]) for e in self.graph.edges]
         return pairs, weights
+
+    def keys_dir(self) -> Path:
+        """The fleet's key directory (`SecurityConfig`; `load` has made a relative one
+        absolute, from the file's directory)."""
+        from agents.keys import default_keys_dir
+
+        d = self.security.keys_dir
+        return Path(d).expanduser() if d else default_keys_dir(self.fleet.name)
+
+    def signs_mavlink(self, link: str | None = None) -> bool:
+        """Whether each agent's link and its vehicle sign MAVLink (`vehicles.mavlink_signing`;
+        `link`: the link word in use, if not the config's)."""
+        v, link = self.vehicles, link or self.vehicles.link
+        if v.mavlink_signing == "auto":
+            return not self.bus.insecure and link == "pymavlink" and v.backend == "mock"
+        return v.mavlink_signing == "on" and link == "pymavlink"
 
     def starts_enu_m(self) -> np.ndarray:
         return np.array([a.start_enu_m for a in self.agents], dtype=np.float64)
@@ -317,7 +335,12 @@ def load(path: str | Path) -> FleetConfig:
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
         raise ConfigError([("", f"not valid YAML: {where}{getattr(exc, 'problem', exc)}")],
                           str(path)) from None
-    return parse(data, str(path))
+    cfg = parse(data, str(path))
+    d = cfg.security.keys_dir
+    if d and not Path(d).expanduser().is_absolute():  # relative to the file, not to the caller
+        cfg = cfg.model_copy(update={"security": SecurityConfig(
+            keys_dir=str((path.parent / d).resolve()))})
+    return cfg
 
 
 def _dedupe(problems: list[tuple[str, str]]) -> list[tuple[str, str]]:

@@ -70,6 +70,11 @@ class VehiclesConfig(_Strict):
     # keep (leave the vehicle's own setting, PX4's default being RTL: a climb and a flight
     # home straight through the fleet)
     offboard_loss: Literal["hold", "land", "keep"] = "hold"
+    # MAVLink 2 message signing between each agent's link and its vehicle, with a key per
+    # vehicle in security.keys_dir: auto is on where it can be (bus security on, the pymavlink
+    # link, the mock, which gcs launch provisions); on also for PX4, provisioned beforehand
+    # (docs/security.md); MAVSDK cannot sign
+    mavlink_signing: Literal["auto", "on", "off"] = "auto"
     response: ResponseConfig = ResponseConfig()  # what `law: tracking` assumes of the vehicles
 
     @field_validator("mock_airframe")
@@ -122,6 +127,19 @@ class BusConfig(_Strict):
     # widen what the sensing range and speed limits need (`cells.default_reach_m`)
     reach_m: PositiveFloat | None = None
     hear_all: bool = False  # every host hears every beacon (traffic grows as N²)
+    # security off: fleet commands unsigned, anyone on the bus can steer the fleet (a warning
+    # at every start); on (the default), commands must be signed by the operator's key
+    # (`security.keys_dir`, agents/signed.py)
+    insecure: bool = False
+
+
+class SecurityConfig(_Strict):
+    """Where the fleet's keys are (agents/keys.py; never in this file): a directory, relative
+    to this file's, or absolute. Default: $FLEETGCS_KEYS/<fleet name>, else
+    ~/.local/share/fleetgcs/keys/<fleet name>. `gcs keys init CONFIG` makes them, as does
+    `gcs launch` on first use."""
+
+    keys_dir: str | None = None
 
 
 class Geofence(_Strict):

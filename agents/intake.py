@@ -4,8 +4,9 @@ The bus hands every payload on the fleet's command key to `CommandIntake.take`, 
 callback thread, never the control loop's. Past READ_PER_S (a bucket of its own) a payload is
 dropped unread: a flood of 4,000 a second cost each agent process 0.08 of a core read and
 checked (tests/test_rogue_bus.py). A payload read is
-- refused (counted: `BusStats.commands_rejected`) when it is longer than MAX_COMMAND_BYTES, not
-  JSON, or not a `FleetCommand`; the reason names the field, as pydantic finds it;
+- refused (counted: `BusStats.commands_rejected`, and by cause) when it is longer than
+  MAX_COMMAND_BYTES, not JSON, not signed by the operator, stale (`agents.signed`: security
+  on), or not a `FleetCommand`; the reason names the field, as pydantic finds it;
 - dropped (counted: `commands_dropped`) past the host's rate, a token bucket of RATE_PER_S with
   BURST: a flood takes neither the control loop's time nor the log nor memory. The ground sends
   a few commands a minute, and a copy of one every 0.5 s until it is answered
@@ -20,12 +21,17 @@ reaches a host of a hundred agents costs each period a few commands per agent, n
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
+import time
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from agents.signed import Unsealed, check_fresh, unseal
 
 log = logging.getLogger(__name__)
 MAX_COMMAND_BYTES = 4096  # a command with the ids of a thousand agents is ~7 kB: `agents` is
@@ -50,6 +56,7 @@ class FleetCommand(BaseModel):
     sent_s: Finite | None = None  # wall clock when the ground first sent it (every copy)
     agents: Annotated[list[AgentId], Field(max_length=MAX_TARGETS)] | None = None  # None: all
     t0: Finite | None = None  # start_formation: the formation's start, wall clock
+    origin: Annotated[str, Field(max_length=64)] | None = None  # who: user@host (tool)
 
     def for_agent(self, agent_id: int) -> bool:
         return self.agents is None or agent_id in self.agents
@@ -113,48 +120,67 @@ class TokenBucket:
 
 class CommandIntake:
     """Payloads → commands for a host's agents, refusals to answer, or nothing (see the
-    module). Not thread-safe: one per host, called from its bus's command callback."""
+    module). With `operator` (the operator's public key) only commands it signed, fresh, are
+    taken (`agents.signed`); with None (security off), plain ones. Not thread-safe: one per
+    host, called from its bus's command callback."""
 
-    def __init__(self, rate_per_s: float = RATE_PER_S, burst: float = BURST,
-                 refusals_per_s: float = REFUSALS_ANSWERED_PER_S):
+    def __init__(self, operator: Ed25519PublicKey | None = None, rate_per_s: float = RATE_PER_S,
+                 burst: float = BURST, refusals_per_s: float = REFUSALS_ANSWERED_PER_S):
+        self.operator = operator
         self.commands = TokenBucket(rate_per_s, burst)
         self.reads = TokenBucket(READ_PER_S, READ_PER_S)
         self.refusals = TokenBucket(refusals_per_s, refusals_per_s)
         self.refused, self.dropped = 0, 0
+        self.causes: collections.Counter[str] = collections.Counter()  # refusals by cause
         self._since = {"refused": 0, "dropped": 0}
         self.last_reason = ""
         self._logged_m: float | None = None
 
-    def take(self, payload: bytes, now_m: float) -> FleetCommand | Refusal | None:
+    def take(self, payload: bytes, now_m: float, now_w: float | None = None
+             ) -> FleetCommand | Refusal | None:
         """A command to queue, a refusal to answer, or None (dropped or refused unanswered:
-        counted either way)."""
-        out: FleetCommand | Refusal | None
+        counted either way). `now_w`: this host's wall clock (a signed command's age)."""
+        out: FleetCommand | Refusal | None = None
         if not self.reads.take(now_m):
-            self.dropped += 1
-            self._since["dropped"] += 1
-            out = None
+            self._drop()
         elif len(payload) > MAX_COMMAND_BYTES:
             out = self._refuse(Refusal(f"longer than {MAX_COMMAND_BYTES} bytes", None, None,
-                                       None), now_m)
+                                       None), "too long", now_m)
         else:
-            try:
-                out = FleetCommand.model_validate_json(payload)
-            except ValidationError as exc:
-                try:
-                    obj = json.loads(payload)
-                except (ValueError, RecursionError):
-                    obj = None
-                out = self._refuse(_refusal(obj, refusal_reason(exc)), now_m)
-            else:
-                if not self.commands.take(now_m):
-                    self.dropped += 1
-                    self._since["dropped"] += 1
-                    out = None
+            out = self._read(payload, now_m, time.time() if now_w is None else now_w)
         self._log(now_m)
         return out
 
-    def _refuse(self, r: Refusal, now_m: float) -> Refusal | None:
+    def _read(self, payload: bytes, now_m: float, now_w: float) -> FleetCommand | Refusal | None:
+        try:
+            obj = json.loads(payload)
+        except (ValueError, RecursionError):
+            return self._refuse(Refusal("not JSON", None, None, None), "malformed", now_m)
+        try:
+            body = unseal(obj, self.operator)
+        except Unsealed as exc:
+            return self._refuse(_refusal(exc.body, exc.reason), exc.cause, now_m)
+        try:
+            cmd = FleetCommand.model_validate(body)
+        except ValidationError as exc:
+            return self._refuse(_refusal(body, refusal_reason(exc)), "malformed", now_m)
+        if self.operator is not None:
+            try:
+                check_fresh(cmd.sent_s, now_w)
+            except Unsealed as exc:
+                return self._refuse(_refusal(body, exc.reason), exc.cause, now_m)
+        if not self.commands.take(now_m):
+            self._drop()
+            return None
+        return cmd
+
+    def _drop(self) -> None:
+        self.dropped += 1
+        self._since["dropped"] += 1
+
+    def _refuse(self, r: Refusal, cause: str, now_m: float) -> Refusal | None:
         self.refused += 1
+        self.causes[cause] += 1
         self._since["refused"] += 1
         self.last_reason = r.reason
         return r if r.id is not None and self.refusals.take(now_m) else None

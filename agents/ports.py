@@ -27,7 +27,8 @@ class BusStats:
     dropped_clock: int = 0  # stamped further in the future than the bus allows
     cell_subscriptions: int = 0  # cells subscribed to, ever
     commands: int = 0
-    commands_rejected: int = 0
+    commands_rejected: int = 0  # refused: malformed, unsigned, forged, stale (agents.intake)
+    commands_refused_by: dict[str, int] = field(default_factory=dict)  # the same, by cause
     commands_dropped: int = 0  # more pending than an agent takes: dropped
     published: int = 0  # publisher wake-ups that put something on the bus
     outbox_dropped: int = 0  # outgoing JSON dropped (outbox full, or the session closing)

@@ -138,11 +138,13 @@ def _parser() -> argparse.ArgumentParser:
     px.add_argument("--first-instance", type=int, default=None)
     px.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for ready")
 
+    from gcs.keyscmd import add_parser as keys_parser
     from gcs.newfleet import add_parser as new_fleet_parser
     from gcs.router import add_parser as router_parser
 
     new_fleet_parser(sub)
     router_parser(sub)
+    keys_parser(sub)
 
     for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
                        ("land", "land the fleet"), ("abort", "abort: land now")):
@@ -220,10 +222,11 @@ def main(argv: list[str] | None = None) -> int:
 
         words = list(sys.argv[1:] if argv is None else argv)
         return new_fleet_command(args, words[words.index("new-fleet") + 1:], console)
-    if args.command == "router":
+    if args.command in ("router", "keys"):
+        from gcs.keyscmd import keys_command
         from gcs.router import router_command
 
-        return router_command(args, console)
+        return (router_command if args.command == "router" else keys_command)(args, console)
     if args.command == "report":
         from gcs.report import report
 

@@ -7,7 +7,9 @@ import time
 from rich.console import Console
 
 from agents.config import FleetConfig
+from agents.keys import KeyFileError
 from gcs.ground import DEFAULT_PORT, Ground, session
+from gcs.keyscmd import operator_signer
 from gcs.view import fleet_table
 
 
@@ -16,10 +18,16 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     """Send `cmd` (or read the status) and print what the agents answer, on stdout. A command
     goes again to the agents that have not answered (`Ground`), for at most `wait_s`."""
     out = Console(width=max(Console().width, 160))
+    try:
+        signer = None if cmd == "status" else operator_signer(cfg, make=False)
+    except KeyFileError as exc:
+        console.print(f"[red]cannot sign {cmd}: {exc}[/]")
+        return 1
     endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
                                            [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
     zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace)
-    ground = Ground(cfg.fleet.name, zs, keep_track=False, ids=agents or cfg.ids)
+    ground = Ground(cfg.fleet.name, zs, keep_track=False, ids=agents or cfg.ids, signer=signer,
+                    origin=f"gcs {cmd}")
     try:
         ids = agents or cfg.ids
         if cmd != "status":

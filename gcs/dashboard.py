@@ -37,6 +37,8 @@ import zenoh
 from agents.bus.cells import ROSTER
 from agents.bus.zenoh_bus import undeclare_all
 from agents.config import FleetConfig
+from agents.keys import KeyFileError, load_public
+from agents.signed import Unsealed, check_fresh, unseal
 from agents.wire import (
     Lifecycle,
     ack_key,
@@ -88,6 +90,8 @@ class Dashboard:
                  rate_hz: float = 2.5, row_hz: float = 10.0):
         self.cfg, self.fl = cfg, fl
         self.ids = cfg.ids
+        self.operator_key = _operator_key(cfg)  # commands it did not sign: said, not shown
+        self.refused, self._refused_said = 0, -np.inf
         self.index = {aid: k for k, aid in enumerate(self.ids)}
         self.n = len(self.ids)
         self.period, self.row_dt = 1.0 / rate_hz, 1.0 / row_hz
@@ -172,8 +176,20 @@ class Dashboard:
                                  f"(state {d.get('state')})", "INFO" if d.get("ok") else "WARN")
 
     def _on_cmd(self, s) -> None:
-        d = self._json(s)
-        if d is None:
+        try:
+            d = unseal(self._json(s), self.operator_key)
+            if not isinstance(d, dict):
+                return
+            if self.operator_key is not None:
+                sent = d.get("sent_s")
+                check_fresh(float(sent) if isinstance(sent, int | float) else None, time.time())
+        except Unsealed as exc:  # at most one line a second: a flood must not flood the log
+            self.refused += 1
+            now = time.time()
+            if now - self._refused_said >= 1.0:
+                self._refused_said = now
+                self._event(now, f"a command not believed ({exc.cause}: {exc.reason}); "
+                                 f"{self.refused} so far", "WARN")
             return
         who = d.get("agents") or "all"
         if self._repeat(("cmd", d.get("id"))):
@@ -185,7 +201,8 @@ class Dashboard:
         if d.get("cmd") == "start_formation" and isinstance(d.get("t0"), int | float):
             self.t0 = float(d["t0"])
             extra = f" at t0 = {time.strftime('%H:%M:%S', time.localtime(self.t0))}"
-        self._event(time.time(), f"command {d.get('cmd')} to {who}{extra}", "INFO")
+        self._event(time.time(), f"command {d.get('cmd')} to {who}{extra}, by "
+                                 f"{d.get('origin', 'unknown')}", "INFO")
 
     def _repeat(self, key: tuple) -> bool:
         """Whether `key` was seen before (a command's id, an agent's answer to it)."""
@@ -343,3 +360,15 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
         d.close()
         zs.close()
     return d.stats
+
+
+def _operator_key(cfg: FleetConfig):
+    """The operator's public key, to tell its commands from others'; None with security off
+    or where this machine has no key (then every command is shown as it came)."""
+    if cfg.bus.insecure:
+        return None
+    try:
+        return load_public(cfg.keys_dir() / "operator.pub")
+    except KeyFileError as exc:
+        log.warning("dashboard: commands shown unchecked: %s", exc)
+        return None

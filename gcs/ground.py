@@ -4,6 +4,7 @@ statuses and state beacons (the vehicles' telemetry, relayed by their agents) in
 from __future__ import annotations
 
 import collections
+import getpass
 import json
 import logging
 import socket
@@ -15,9 +16,11 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from agents.bus.cells import ROSTER
 from agents.bus.zenoh_bus import undeclare_all
+from agents.signed import Unsealed, check_fresh, seal, unseal
 from agents.wire import (
     STATE_DTYPE,
     StateBeacon,
@@ -32,6 +35,7 @@ from agents.wire import (
     state_key,
     status_key,
 )
+from gcs.journal import CommandJournal
 
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 7447
@@ -87,8 +91,16 @@ class Ground:
     every resend: no takeoff reaches an agent after the fleet was told to stop."""
 
     def __init__(self, fleet: str, zsession: zenoh.Session, keep_track: bool = True,
-                 ids: Iterable[int] | None = None):
+                 ids: Iterable[int] | None = None, signer: Ed25519PrivateKey | None = None,
+                 journal: CommandJournal | None = None, origin: str = "gcs"):
         self.fleet, self.session = fleet, zsession
+        # commands go out signed with `signer` (the operator's key: agents/signed.py), and
+        # others' are believed only if it signed them; None: security off
+        self.signer = signer
+        self.operator_key = signer.public_key() if signer is not None else None
+        self.origin = f"{getpass.getuser()}@{socket.gethostname()} ({origin})"[:64]
+        self.journal = journal
+        self.refused = 0  # others' commands not signed by the operator, or stale
         self.ids = sorted(int(i) for i in ids) if ids is not None else None
         self.lock = threading.Lock()
         self.status: dict[int, dict[str, Any]] = {}
@@ -140,6 +152,8 @@ class Ground:
         with self.lock:
             if key in self._answers:
                 return  # an agent's answer to a resent copy: its first answer stands
+            if self.journal is not None:
+                self.journal.answer(d)
             self._answers[key] = None
             if len(self._answers) > MAX_ACKS:
                 self._answers.popitem(last=False)
@@ -150,11 +164,20 @@ class Ground:
                 pending[1].discard(d.get("agent"))
 
     def _on_cmd(self, s) -> None:
+        """A command on the bus: ours, or someone else's (`gcs hold` from a terminal) — which
+        counts only if the operator signed it, fresh, as the agents check it."""
         try:
-            d = json.loads(s.payload.to_bytes())
-        except ValueError:
-            return
-        if not isinstance(d, dict) or not isinstance(d.get("cmd"), str):
+            d = unseal(json.loads(s.payload.to_bytes()), self.operator_key)
+            if not isinstance(d, dict) or not isinstance(d.get("cmd"), str):
+                raise Unsealed("malformed", "not a command")
+            if self.operator_key is not None:
+                sent = d.get("sent_s")
+                check_fresh(float(sent) if isinstance(sent, int | float) else None, time.time())
+        except (ValueError, RecursionError, Unsealed) as exc:
+            with self.lock:
+                self.refused += 1
+                if self.journal is not None:
+                    self.journal.refused(getattr(exc, "cause", "malformed"), str(exc))
             return
         cid = d.get("id")
         with self.lock:
@@ -170,6 +193,8 @@ class Ground:
                     self._seen_ops.popitem(last=False)
             if len(self.operator) < MAX_ACKS:
                 self.operator.append(d)
+            if self.journal is not None:
+                self.journal.command(d, ours=False)
 
     def _on_state(self, s) -> None:
         try:
@@ -260,7 +285,7 @@ class Ground:
         cid = uuid.uuid4().hex[:8]
         # sent_s: when it first went out, the same on every copy (an agent refuses a motion
         # command older than a stop it has acted on)
-        msg = {"cmd": cmd, "id": cid, "sent_s": time.time(), **kw}
+        msg = {"cmd": cmd, "id": cid, "sent_s": time.time(), "origin": self.origin, **kw}
         targets = kw["agents"] if "agents" in kw else self.ids
         now = time.monotonic()
         with self.lock:
@@ -273,9 +298,15 @@ class Ground:
                     self._resender = threading.Thread(target=self._resend_loop,
                                                       name="ground-resend", daemon=True)
                     self._resender.start()
-        self._cmd.put(json.dumps(msg))
+        self._cmd.put(self._wire(msg))
         log.info("command %s %s", cmd, kw or "")
+        if self.journal is not None:
+            with self.lock:
+                self.journal.command(msg, ours=True)
         return cid
+
+    def _wire(self, msg: dict[str, Any]) -> bytes:
+        return seal(msg, self.signer) if self.signer is not None else json.dumps(msg).encode()
 
     def _resend_loop(self) -> None:
         while not self._stop.wait(0.1):
@@ -291,7 +322,7 @@ class Ground:
                 log.debug("command %s %s: no answer yet from agents %s, sent again",
                           msg["cmd"], msg["id"], msg["agents"])
                 try:
-                    self._cmd.put(json.dumps(msg))
+                    self._cmd.put(self._wire(msg))
                 except zenoh.ZError:  # the session is closing
                     return
 
@@ -309,7 +340,11 @@ class Ground:
             return [a for a in self.acks if a.get("id") == cid]
 
     def close(self) -> None:
+        """Stops the resends and the subscriptions, and closes the journal."""
         self._stop.set()
         if self._resender is not None:
             self._resender.join(timeout=1.0)
         undeclare_all(self._subs)
+        if self.journal is not None:
+            with self.lock:
+                self.journal.close()

@@ -32,11 +32,14 @@ import yaml
 import zenoh
 
 from agents.config import ConfigError, load
+from agents.keys import KeyFileError
 from agents.tracking_start import START_LEAD_S
 from agents.wire import Lifecycle
 from gcs import state
 from gcs.flight import flight_metrics, live_trajectory, missed_deadlines
 from gcs.ground import DEFAULT_PORT, Ground, session
+from gcs.journal import CommandJournal
+from gcs.keyscmd import operator_signer, vehicle_keys
 from gcs.metrics import loop_figures
 from gcs.portclaim import PortClaims
 from gcs.procs import DISPLAY_NICE, Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
@@ -166,6 +169,11 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                       else onboard + m + 10)
         gcs_port = base + m
         data.setdefault("vehicles", {})["base_port"] = base
+    try:
+        signer = operator_signer(cfg, data, link=link)
+        mav_keys = vehicle_keys(cfg, link)
+    except KeyFileError as exc:
+        raise MissionFailed(f"the fleet's keys: {exc}") from None
     used = out / "config.yaml"
     used.write_text(yaml.safe_dump(data, sort_keys=False))
     (out / "zenoh_endpoint.txt").write_text(endpoint + "\n")
@@ -173,9 +181,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     zs = session(mode="router", listen=[endpoint], namespace=namespace,
                  connect=cfg.bus.connect if remote_agents else ())
     try:
-        ground = Ground(cfg.fleet.name, zs, ids=cfg.ids)
+        ground = Ground(cfg.fleet.name, zs, ids=cfg.ids, signer=signer, origin="gcs launch",
+                        journal=CommandJournal(out / "operator.log", signer is not None))
         try:
-            recorder = TlogRecorder(gcs_port, out / "tlogs")
+            recorder = TlogRecorder(gcs_port, out / "tlogs", keys=mav_keys)
         except OSError as exc:
             if not remote_agents:
                 ground.close()
@@ -209,6 +218,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                  "--onboard-port", str(onboard), "--onboard-target", str(base),
                                  "--gcs-port", str(gcs_vehicle), "--gcs-target", str(gcs_port),
                                  "--one-port-per-vehicle",
+                                 *(["--keys-dir", str(cfg.keys_dir())] if mav_keys else []),
                                  "--boot-time", str(v.mock_boot_time_s),
                                  *([] if v.mock_noise_seed is None
                                    else ["--noise-seed", str(v.mock_noise_seed)]),

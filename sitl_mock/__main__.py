@@ -11,6 +11,7 @@ import argparse
 import logging
 import signal
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -53,6 +54,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--target-host", default="127.0.0.1", help="where vehicles send first")
     p.add_argument("--signing-key", action="append", default=[], metavar="INSTANCE:HEX",
                    help="MAVLink 2 signing key (32 bytes, hex) for one instance; repeatable")
+    p.add_argument("--keys-dir", type=Path, metavar="DIR",
+                   help="with --config: each vehicle signs with, and demands, the MAVLink 2 "
+                   "key of its agent in DIR (vehicle-<agent id>.mavlink, `gcs keys init`): "
+                   "the keys stay off the command line")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a PX4 parameter on every vehicle; repeatable")
     p.add_argument("--noise-seed", type=int, metavar="SEED",
@@ -128,6 +133,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sitl-mock: --signing-key {item!r}: want INSTANCE:64-hex-digits",
                   file=sys.stderr)
             return 2
+    if args.keys_dir is not None:
+        if not args.config:
+            print("sitl-mock: --keys-dir needs --config (which agent flies which instance)",
+                  file=sys.stderr)
+            return 2
+        from agents.keys import KeyFileError, load_mavlink_key
+
+        try:
+            for k, aid in enumerate(cfg.ids):
+                keys[cfg.vehicles.instance_of(k)] = load_mavlink_key(args.keys_dir, aid)
+        except KeyFileError as exc:
+            print(f"sitl-mock: --keys-dir: {exc}", file=sys.stderr)
+            return 2
     params = {}
     for item in args.param:
         name, _, value = item.partition("=")
@@ -170,8 +188,24 @@ def main(argv: list[str] | None = None) -> int:
     try:
         server.run(args.duration, stop=lambda: bool(stopping))
     finally:
+        _log_link_totals(server)
         server.close()
     return 0
+
+
+def _log_link_totals(server) -> None:
+    """What each kind of link took in, and the vehicles that refused or could not parse
+    any of it (unsigned or wrongly signed where they sign: `rx_rejected`)."""
+    for kind in ("onboard", "gcs"):
+        links = [(v.ap.system_id, lk) for v in server.vehicles for lk in v.links
+                 if lk.name == kind]
+        total = {k: sum(getattr(lk.stats, k) for _, lk in links)
+                 for k in ("rx_datagrams", "rx_messages", "rx_bad", "rx_rejected")}
+        worst = sorted(((lk.stats.rx_rejected, sysid) for sysid, lk in links
+                        if lk.stats.rx_rejected), reverse=True)[:5]
+        log.info("%s links: %s%s", kind, ", ".join(f"{k} {x}" for k, x in total.items()),
+                 f"; most refused: {', '.join(f'system {s} {r}' for r, s in worst)}"
+                 if worst else "")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import agents  # noqa: F401  (before anything that loads numpy: it sets numpy's BLAS threads)
@@ -11,6 +12,12 @@ from hypothesis import HealthCheck, settings
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
+# the fleets' keys (agents/keys.py) for this run, in a directory of its own: never the user's
+# (every process the tests start inherits it; xdist's workers share their parent's)
+os.environ.setdefault("FLEETGCS_KEYS", tempfile.mkdtemp(prefix="fleetgcs-keys-"))
+# pymavlink connections the tests open speak MAVLink 2, as PX4 and the agents' link do (its
+# default is MAVLink 1, which cannot sign)
+os.environ.setdefault("MAVLINK20", "1")
 
 settings.register_profile("ci", max_examples=60, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])

@@ -15,18 +15,20 @@ import numpy as np
 import yaml
 from mockfleet import ROOT, running_vehicles
 
+from agents.config import parse
 from agents.frames import geodetic_to_enu
 from gcs.ground import Ground as _Ground
 from gcs.ground import free_tcp_port, session
+from gcs.keyscmd import operator_signer
 from gcs.launch import die_with_parent
 
 
 class Ground(_Ground):
     """The ground side of the bus (gcs.ground.Ground) on its own router-mode session."""
 
-    def __init__(self, fleet: str, port: int):
+    def __init__(self, fleet: str, port: int, signer=None):
         self._zs = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
-        super().__init__(fleet, self._zs, keep_track=False)
+        super().__init__(fleet, self._zs, keep_track=False, signer=signer, origin="test")
 
     def wait_states(self, ids, states, timeout: float) -> dict[int, str | None]:
         states = {states} if isinstance(states, str) else set(states)
@@ -56,6 +58,26 @@ def fly_to_formation(g: Ground, ids, t0_delay_s: float = 1.0) -> float:
     return t0
 
 
+def formation_error(pos: dict[int, np.ndarray], offsets: dict[int, np.ndarray]) -> float:
+    """The largest distance of a virtual agent (position + offset) from their mean, m."""
+    qv = np.array([pos[i] + offsets[i] for i in sorted(offsets)])
+    return float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
+
+
+def settled_error(w: VehicleWatcher, offsets: dict[int, np.ndarray], t0: float, tf: float,
+                  bar: float) -> float:
+    """The formation error from the vehicles' own telemetry (the mock's GCS link, not the
+    agents) at t0 + tf + 2 s, or, where it is not yet under `bar` then, the first time it is
+    until t0 + tf + 8 s: a loaded machine slows the formation on purpose (`degrade_scale`);
+    it is in by t_f + 2 s on a quiet one."""
+    time.sleep(max(0.0, t0 + tf + 2.0 - time.time()))
+    err = formation_error({i: w.pos[i] for i in offsets}, offsets)
+    while err >= bar and time.time() < t0 + tf + 8.0:
+        time.sleep(0.1)
+        err = formation_error({i: w.pos[i] for i in offsets}, offsets)
+    return err
+
+
 class VehicleWatcher:
     """True positions of every vehicle, from the mock's GCS link (18570+i → gcs_target)."""
 
@@ -73,7 +95,14 @@ class VehicleWatcher:
         self._t.start()
 
     def _run(self) -> None:
+        said = 0.0
         while not self._stop:
+            if time.monotonic() - said >= 1.0 and self.conn.clients:
+                # a ground station's HEARTBEAT: each vehicle's GCS link keeps its first
+                # partner (as PX4), so a watcher that never spoke would lose the stream to the
+                # first other process that sends there
+                said = time.monotonic()
+                self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)  # GCS, no autopilot, active
             m = self.conn.recv_match(blocking=True, timeout=0.2)
             if m is None:
                 continue
@@ -94,24 +123,36 @@ class VehicleWatcher:
 
 @contextmanager
 def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(),
-               mock_args=(), backend: str = "mock", one_host: bool = False):
+               mock_args=(), backend: str = "mock", one_host: bool = False,
+               insecure: bool = False):
     """Vehicles (the mock, or PX4 SITL with backend="px4") + one fleet-agent per agent (or,
     with `one_host`, one agent host for all, as `gcs launch` runs them) + a ground harness,
-    all on fresh ports (PX4's own are fixed)."""
+    all on fresh ports (PX4's own are fixed). Commands are signed by the fleet's operator key
+    (made in $FLEETGCS_KEYS, tests/conftest.py), or, with `insecure`, not; the vehicles sign
+    MAVLink where the config says so (`FleetConfig.signs_mavlink`)."""
     data = yaml.safe_load(Path(config_path).read_text())
     n = len(data["agents"])
     fleet = f"{data['fleet']['name']}-{uuid.uuid4().hex[:6]}"
     zport = free_tcp_port()
+    data["fleet"]["name"] = fleet
+    data.setdefault("vehicles", {})["link"] = link
+    if backend == "px4":  # PX4 SITL signs only once provisioned (docs/security.md)
+        data["vehicles"]["mavlink_signing"] = "off"
+    data["bus"] = {**data.get("bus", {}), "mode": "client",
+                   "connect": [f"tcp/127.0.0.1:{zport}"], "listen": []}
+    if insecure:
+        data["bus"]["insecure"] = True
+    cfg = parse(data)
+    signer = operator_signer(cfg, data, link=link)  # the keys made first, named in `data`
+    if cfg.signs_mavlink(link):  # the mock signs with them, as `gcs launch` has it do
+        mock_args = (*mock_args, "--keys-dir", str(cfg.keys_dir()))
     with running_vehicles(n, backend, *mock_args, config=config_path) as (ports, mock):
-        data["fleet"]["name"] = fleet
-        data.setdefault("vehicles", {}).update(
-            {"base_port": ports.onboard_target, "link": link, "url": "udpin://127.0.0.1:{port}"})
-        data["bus"] = {**data.get("bus", {}), "mode": "client",
-                       "connect": [f"tcp/127.0.0.1:{zport}"], "listen": []}
+        data["vehicles"].update({"base_port": ports.onboard_target,
+                                 "url": "udpin://127.0.0.1:{port}"})
         cfg_file = Path(config_path).with_name(f".{fleet}.yaml")
         tmp = Path("/tmp") / cfg_file.name
         tmp.write_text(yaml.safe_dump(data))
-        ground = Ground(fleet, zport)
+        ground = Ground(fleet, zport, signer=signer)
         d = data["fleet"].get("datum", {"lat_deg": 47.397742, "lon_deg": 8.545594,
                                         "alt_m": 488.0})
         watcher = VehicleWatcher(ports.gcs_target, (d["lat_deg"], d["lon_deg"], d["alt_m"]))

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import psutil
 
+from agents.config import load
+
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 ROUTER_PORT = 7448
@@ -228,7 +230,9 @@ def fly(out: Path, config: Path, *, loss: float = 0.0, delay_s: float = 0.0,
                       ready="ROUTER_READY")
             first = 0 if host == "a" else 3
             bed.start(f"mock-{host}", host, PY, "-m", "sitl_mock", "--config", str(config),
-                      "--first-instance", str(first), "--count", "3")
+                      "--first-instance", str(first), "--count", "3",
+                      # the vehicles sign MAVLink with the keys the launch made
+                      "--keys-dir", str(load(config).keys_dir()))
             ids = [str(i) for i in range(first + 1, first + 4)]
             bed.start(f"agents-{host}", host, PY, "-m", "agents", "--config", str(config),
                       *(x for i in ids for x in ("--id", i)),

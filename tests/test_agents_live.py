@@ -7,14 +7,9 @@ import time
 import numpy as np
 import pytest
 from conftest import CONFIGS
-from fleet_harness import fly_to_formation, live_fleet
+from fleet_harness import fly_to_formation, formation_error, live_fleet, settled_error
 
 pytestmark = pytest.mark.slow
-
-
-def _formation_error(pos: dict[int, np.ndarray], offsets: dict[int, np.ndarray]) -> float:
-    qv = np.array([pos[i] + offsets[i] for i in sorted(offsets)])
-    return float(np.linalg.norm(qv - qv.mean(axis=0), axis=1).max())
 
 
 @pytest.mark.parametrize(("backend", "link"), [
@@ -30,15 +25,8 @@ def test_three_agents_form_the_triangle_and_land(backend: str, link: str) -> Non
         t0 = fly_to_formation(g, ids)
         g.wait_states(ids, "FORMATION", 5)
         tf = f["data"]["control"]["predefined"]["tf_s"]
-        time.sleep(max(0.0, t0 + tf + 2.0 - time.time()))
-        # judged from the vehicles' own telemetry (the mock's GCS link), not the agents; a
-        # loaded machine slows the formation on purpose (`degrade_scale`), so it is given
-        # until t_f + 8 s to come within the bar (it does by t_f + 2 s on a quiet one)
         bar = 0.15 if backend == "mock" else 0.3
-        err = _formation_error({i: w.pos[i] for i in ids}, offsets)
-        while err >= bar and time.time() < t0 + tf + 8.0:
-            time.sleep(0.1)
-            err = _formation_error({i: w.pos[i] for i in ids}, offsets)
+        err = settled_error(w, offsets, t0, tf, bar)
         assert err < bar, (err, time.time() - t0)
         g.send("hold")
         g.wait_states(ids, "HOLD", 5)
@@ -82,7 +70,7 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         os.kill(agents[2].pid, signal.SIGCONT)
         tf = f["data"]["control"]["predefined"]["tf_s"]
         time.sleep(max(0.0, t0 + tf + 2.5 - time.time()))
-        err = _formation_error({i: w.pos[i] for i in ids}, offsets)
+        err = formation_error({i: w.pos[i] for i in ids}, offsets)
         with g.lock:
             st = {i: dict(g.status[i]) for i in ids}
         assert any(paused_during.values()), paused_during

@@ -19,6 +19,7 @@ import yaml
 from conftest import CONFIGS, ROOT
 
 from agents.config import load
+from agents.keys import load_mavlink_key
 
 pytestmark = pytest.mark.slow
 
@@ -399,11 +400,12 @@ def test_two_launches_of_one_config_fly_side_by_side(tmp_path) -> None:
 
 
 def test_an_agent_fault_stops_the_mission_within_2_s_and_lands_every_vehicle(tmp_path) -> None:
-    """A pilot switches vehicle 2 to AUTO.LOITER from a second GCS mid-formation (DO_SET_MODE
-    on its GCS link): agent 2 no longer commands it (FAULT, "vehicle left OFFBOARD"), and the
-    launcher stops the mission within 2 s — the fleet's land command follows the fault by at
-    most that, in the agents' own log — names the agent and the cause, lands every vehicle
-    (the faulted one too, by its agent) and waits until all are landed and disarmed."""
+    """A pilot switches vehicle 2 to AUTO.LOITER from a second GCS mid-formation (DO_SET_MODE,
+    signed with the vehicle's key, on its GCS link): agent 2 no longer commands it (FAULT,
+    "vehicle left OFFBOARD"), and the launcher stops the mission within 2 s — the fleet's land
+    command follows the fault by at most that, in the agents' own log — names the agent and the
+    cause, lands every vehicle (the faulted one too, by its agent) and waits until all are
+    landed and disarmed."""
     import re
     from datetime import datetime
 
@@ -420,6 +422,9 @@ def test_an_agent_fault_stops_the_mission_within_2_s_and_lands_every_vehicle(tmp
     gcs_port = int(mock[0][mock[0].index("--gcs-port") + 1])
     pilot = mavutil.mavlink_connection(f"udpout:127.0.0.1:{gcs_port + 1}", source_system=200,
                                        dialect="common")
+    # the vehicles sign (issue 16): the pilot's GCS holds vehicle 2's key, as a field GCS would
+    keys = Path(yaml.safe_load((out / "config.yaml").read_text())["security"]["keys_dir"])
+    pilot.setup_signing(load_mavlink_key(keys, 2), sign_outgoing=True, link_id=1)
     for _ in range(3):  # a datagram can be lost: as a GCS does, ask again
         pilot.mav.command_long_send(2, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)  # AUTO.LOITER
         time.sleep(0.1)

@@ -1,8 +1,9 @@
-"""A rogue Zenoh client beside a flying fleet, security off (issue 16's robustness line): wrong
-types in commands, a beacon stamped an hour ahead with seq near 2³², absurd finite values, ids
-outside the fleet, garbage, and a 4,000-a-second command flood for 5 s. No agent crashes or
-leaves OFFBOARD, the real agent stays heard, the formation completes, every refusal is counted.
-Agent processes + the mock + a ground harness, on real Zenoh and real UDP."""
+"""A rogue Zenoh client beside a flying fleet (issue 16), with security on and off: wrong types
+in commands, a beacon stamped an hour ahead with seq near 2³², absurd finite values, ids outside
+the fleet, garbage, and a 4,000-a-second command flood for 5 s; with security on, also commands
+signed by another key and the operator's own commands played back. No agent crashes or leaves
+OFFBOARD, the real agent stays heard, the formation completes, every refusal is counted (by
+cause). Agent processes + the mock + a ground harness, on real Zenoh and real UDP."""
 
 from __future__ import annotations
 
@@ -13,9 +14,11 @@ import numpy as np
 import psutil
 import pytest
 from conftest import CONFIGS
-from fleet_harness import fly_to_formation, live_fleet
-from test_agents_live import _formation_error
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from fleet_harness import fly_to_formation, live_fleet, settled_error
 
+from agents.intake import BURST, RATE_PER_S
+from agents.signed import seal
 from agents.wire import StateBeacon, batch_key, cmd_key, encode_state, neighbour_key
 
 pytestmark = pytest.mark.slow
@@ -27,12 +30,16 @@ def _beacon(agent_id: int, seq: int, stamp: float, pos) -> bytes:
     return encode_state(StateBeacon(agent_id, seq, stamp, 6, p, np.zeros(3), p))
 
 
-def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet() -> None:
-    with live_fleet(CONFIGS / "triangle_live.yaml") as f:
+@pytest.mark.parametrize("secure", [True, False], ids=["signed", "insecure"])
+def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bool) -> None:
+    with live_fleet(CONFIGS / "triangle_live.yaml", insecure=not secure) as f:
         g, w, ids, agents = f["ground"], f["watcher"], f["ids"], f["agents"]
         fleet, data = g.fleet, f["data"]
         offsets = {k + 1: np.array(a["offset_enu_m"], float)
                    for k, a in enumerate(data["agents"])}
+        heard: list[bytes] = []  # the operator's commands, recorded to be played back
+        tap = g.session.declare_subscriber(cmd_key(fleet),
+                                           lambda s: heard.append(s.payload.to_bytes()))
         t0 = fly_to_formation(g, ids)
         g.wait_states(ids, "FORMATION", 5)
         time.sleep(max(0.0, t0 - time.time()))
@@ -51,6 +58,14 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet() -> None:
                     [1, 2, 3], "hold"):
             cmd.put(json.dumps(bad))
         cmd.put(b"\xff\x00garbage")
+        forger = Ed25519PrivateKey.generate()  # not the operator's (security off: anyone's)
+        forged = [seal({"cmd": "land", "id": "x1", "sent_s": time.time()}, forger),
+                  seal({"cmd": "hold", "id": "x2", "sent_s": time.time()}, forger)
+                  ] if secure else []
+        replayed = list(heard)  # takeoff, goto_start, start_formation: as the operator sent them
+        tap.undeclare()
+        for payload in forged + replayed:
+            cmd.put(payload)
         # agent 2 frozen out for good, before: seq near 2^32, stamp an hour ahead
         now = time.time()
         lockout = _beacon(2, 2**32 - 2, now + 3600.0, [0.0, 0.0, 10.0])
@@ -73,12 +88,7 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet() -> None:
             time.sleep(max(0.0, start + sent / 4000 - time.monotonic()))
         flood_rate = sent / el
         cores = [(sum(p.cpu_times()[:2]) - c) / el for p, c in zip(procs, cpu0, strict=True)]
-        tf = data["control"]["predefined"]["tf_s"]
-        time.sleep(max(0.0, t0 + tf + 2.0 - time.time()))
-        err = _formation_error({i: w.pos[i] for i in ids}, offsets)
-        while err >= 0.15 and time.time() < t0 + tf + 8.0:
-            time.sleep(0.1)
-            err = _formation_error({i: w.pos[i] for i in ids}, offsets)
+        err = settled_error(w, offsets, t0, data["control"]["predefined"]["tf_s"], 0.15)
         with g.lock:
             st = {i: dict(g.status[i]) for i in ids}
         assert all(p.poll() is None for p in agents), [p.poll() for p in agents]
@@ -86,11 +96,22 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet() -> None:
         assert err < 0.15, err
         assert all(w.modes.get(i) == OFFBOARD for i in ids), w.modes
         assert [c for c in w.mode_changes if c[0] >= t0] == []  # never out of OFFBOARD
+        bad = 7 + len(forged)
         for i in ids:
             bus, old = st[i]["bus"], before[i]["bus"]
-            # every bad command refused and counted; the flood cut to the host's rate
-            assert bus["commands_rejected"] - old["commands_rejected"] >= 5, (i, bus)
-            assert bus["commands_dropped"] - old["commands_dropped"] >= sent - 60 - 20 * el
+            d = {k: bus[k] - old[k] for k in ("commands", "commands_rejected",
+                                               "commands_dropped")}
+            # every payload counted: taken (the replays, and with security off some of the
+            # flood, as the host's rate lets), refused (by cause) or dropped
+            assert sum(d.values()) >= sent + bad + len(replayed), (i, d)
+            assert d["commands_rejected"] >= bad, (i, d)
+            assert d["commands"] <= len(replayed) + (0 if secure else BURST + RATE_PER_S * el)
+            causes = bus["commands_refused_by"]
+            if secure:  # unsigned first: its content is not read
+                assert causes.get("bad signature", 0) == len(forged), causes
+                assert causes.get("unsigned", 0) >= 6 and causes.get("malformed", 0) >= 1
+            else:
+                assert causes.get("malformed", 0) >= 7, causes
             # agent 2 stays heard (by its stamps: fresh), the liar's beacons are refused
             if i != 2:
                 assert st[i]["neighbour_age_s"].get("2") is not None

@@ -11,6 +11,8 @@ session, one `AgentPort` per agent (the `NeighbourBus` seam each `AgentRuntime` 
 - It hears what its `BusScope` says (`agents.bus.cells`): its agents' graph neighbours by id
   and the cells near its agents, kept subscribed by the publisher thread as they fly; with
   none, or `bus.hear_all`, every beacon of the fleet.
+- Fleet commands are checked, signed by the operator unless security is off, and
+  rate-limited before any agent sees them (`agents.intake`, `agents.signed`).
 - Remote beacons (other hosts', or single `agent/<id>/state` publishers to a host that hears
   all) are decoded in Zenoh's callback and only the newest per agent is kept (a dict overwrite:
   never a growing queue). Garbled, wrong-version, out-of-range, impersonating (an id that the
@@ -38,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from agents.bus.cells import ROSTER, BusScope, CellBook, cell_chunk
 from agents.bus.port import AgentPort
@@ -99,7 +102,7 @@ class ZenohHost:
                  fleet_ids: Iterable[int] | None = None,
                  session: zenoh.Session | None = None,
                  inbound_drop: Callable[[], bool] | None = None,
-                 scope: BusScope | None = None):
+                 scope: BusScope | None = None, operator: Ed25519PublicKey | None = None):
         self.fleet = fleet
         self.cells = CellBook(fleet, scope or BusScope())
         self.ids = [int(a) for a in agent_ids]
@@ -112,7 +115,7 @@ class ZenohHost:
         self._latest_copy: tuple[int, Mapping] = (-1, MappingProxyType({}))
         self._snap: tuple[int, tuple] | None = None
         self._drop = inbound_drop
-        self.intake, self._queue_full = CommandIntake(), 0
+        self.intake, self._queue_full = CommandIntake(operator), 0
         self.ports = {a: AgentPort(self, a) for a in self.ids}
         self._open = set(self.ids)
         self._own_session = session is None
@@ -228,6 +231,7 @@ class ZenohHost:
         with self.lock:
             item = self.intake.take(sample.payload.to_bytes(), time.monotonic())
             self.stats.commands_rejected = self.intake.refused
+            self.stats.commands_refused_by = dict(self.intake.causes)
             self.stats.commands_dropped = self.intake.dropped + self._queue_full
             if item is None:
                 return

@@ -1,0 +1,109 @@
+"""A fleet's keys: one directory per fleet, made by `gcs keys init CONFIG` (or by `gcs launch`
+on first use), named by the fleet file's `security.keys_dir`; never inside the YAML.
+
+    operator.key, operator.pub   Ed25519 (PEM): fleet commands are signed by the operator
+                                 (`agents.signed`); an agent holds the public half alone
+    vehicle-<id>.mavlink         32 random bytes (hex): the MAVLink 2 signing secret shared by
+                                 agent <id>'s link and its vehicle
+
+Private files are 0600 and the directory 0700; a key file readable by others is refused when
+loaded, as ssh refuses one.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import stat
+from pathlib import Path
+
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+ENV_KEYS = "FLEETGCS_KEYS"  # where default key directories go (one per fleet name)
+DEFAULT_ROOT = "~/.local/share/fleetgcs/keys"
+
+
+class KeyFileError(Exception):
+    """A key that is missing, unreadable, too open, or not a key (the message says which)."""
+
+
+def default_keys_dir(fleet_name: str) -> Path:
+    return Path(os.environ.get(ENV_KEYS, DEFAULT_ROOT)).expanduser() / fleet_name
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
+def init_keys(directory: Path, vehicle_ids: list[int]) -> list[Path]:
+    """Create what is missing in `directory` (an existing key is never replaced); returns the
+    files made."""
+    directory.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.chmod(directory, 0o700)
+    made = []
+    op_key, op_pub = directory / "operator.key", directory / "operator.pub"
+    if not op_key.exists():
+        key = Ed25519PrivateKey.generate()
+        _write_private(op_key, key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption()))
+        op_pub.unlink(missing_ok=True)
+        made.append(op_key)
+    if not op_pub.exists():
+        op_pub.write_bytes(load_private(op_key).public_key().public_bytes(
+            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+        made.append(op_pub)
+    for i in vehicle_ids:
+        p = directory / f"vehicle-{i}.mavlink"
+        if not p.exists():
+            _write_private(p, secrets.token_hex(32).encode() + b"\n")
+            made.append(p)
+    return made
+
+
+def _read_private(path: Path) -> bytes:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise KeyFileError(f"{path}: missing (make it with `gcs keys init CONFIG`)") from None
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise KeyFileError(f"{path}: readable by others (mode {stat.S_IMODE(st.st_mode):o}); "
+                        f"chmod 600 {path}")
+    return path.read_bytes()
+
+
+def load_private(path: Path) -> Ed25519PrivateKey:
+    try:
+        key = serialization.load_pem_private_key(_read_private(path), password=None)
+    except ValueError as exc:
+        raise KeyFileError(f"{path}: not a PEM private key ({exc})") from None
+    if not isinstance(key, Ed25519PrivateKey):
+        raise KeyFileError(f"{path}: not an Ed25519 key")
+    return key
+
+
+def load_public(path: Path) -> Ed25519PublicKey:
+    try:
+        key = serialization.load_pem_public_key(path.read_bytes())
+    except FileNotFoundError:
+        raise KeyFileError(f"{path}: missing (make it with `gcs keys init CONFIG`)") from None
+    except ValueError as exc:
+        raise KeyFileError(f"{path}: not a PEM public key ({exc})") from None
+    if not isinstance(key, Ed25519PublicKey):
+        raise KeyFileError(f"{path}: not an Ed25519 key")
+    return key
+
+
+def load_mavlink_key(directory: Path, vehicle_id: int) -> bytes:
+    path = directory / f"vehicle-{vehicle_id}.mavlink"
+    text = _read_private(path).strip()
+    try:
+        key = bytes.fromhex(text.decode())
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != 32:
+        raise KeyFileError(f"{path}: want 64 hex digits (a 32-byte MAVLink 2 signing key)")
+    return key

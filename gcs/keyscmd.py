@@ -1,0 +1,83 @@
+"""The fleet's keys from the ground's side: `gcs keys init CONFIG`, and the operator's signing
+key for `gcs launch` and the commands from a terminal (`agents.keys` has the layout)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from rich.console import Console
+
+from agents.config import ConfigError, FleetConfig, load
+from agents.keys import KeyFileError, init_keys, load_mavlink_key, load_private
+
+log = logging.getLogger(__name__)
+INSECURE_WARNING = ("SECURITY OFF (bus.insecure: true): fleet commands go unsigned, and anyone "
+                    "who reaches the bus can steer the fleet")
+
+
+def add_parser(sub) -> None:
+    k = sub.add_parser("keys", help="the fleet's keys (operator, MAVLink signing)")
+    ks = k.add_subparsers(dest="keys_command", required=True)
+    i = ks.add_parser("init", help="make the fleet's keys where missing (none is replaced)")
+    i.add_argument("config", type=Path, help="the fleet file")
+    i.add_argument("--dir", type=Path, help="the key directory (default: the fleet file's "
+                   "security.keys_dir, else $FLEETGCS_KEYS/<fleet>, else "
+                   "~/.local/share/fleetgcs/keys/<fleet>)")
+
+
+def keys_command(args, console: Console) -> int:
+    try:
+        cfg = load(args.config)
+    except ConfigError as exc:
+        console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
+        return 2
+    return keys_init(cfg, args.dir, console)
+
+
+def keys_init(cfg: FleetConfig, directory: Path | None, console: Console) -> int:
+    d = (directory.expanduser().resolve() if directory else None) or cfg.keys_dir()
+    try:
+        made = init_keys(d, cfg.ids)
+    except (KeyFileError, OSError) as exc:
+        console.print(f"[red]keys: {exc}[/]")
+        return 1
+    if made:
+        console.print(f"made in {d}: " + ", ".join(p.name for p in made))
+    else:
+        console.print(f"{d} holds every key of fleet {cfg.fleet.name!r} already (none replaced)")
+    if d != cfg.keys_dir():
+        console.print(f"name it in the fleet file: security: {{keys_dir: {d}}}")
+    return 0
+
+
+def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = True,
+                    link: str | None = None) -> Ed25519PrivateKey | None:
+    """The operator's key; None with security off. With `make`, the fleet's keys are made
+    first where missing (also with security off where the vehicles sign MAVLink: `link`, the
+    link in use), and, in `data` (a run's config), their directory is named absolutely for
+    its agents. Raises KeyFileError."""
+    keys = cfg.keys_dir()
+    if make and (not cfg.bus.insecure or cfg.signs_mavlink(link)):
+        try:
+            made = init_keys(keys, cfg.ids)
+        except OSError as exc:
+            raise KeyFileError(f"{keys}: {exc.strerror}") from None
+        if made:
+            log.info("keys of fleet %r made in %s: %s", cfg.fleet.name, keys,
+                     ", ".join(p.name for p in made[:4]) + (" ..." if len(made) > 4 else ""))
+        if data is not None:
+            data["security"] = {**data.get("security", {}), "keys_dir": str(keys)}
+    if cfg.bus.insecure:
+        log.warning(INSECURE_WARNING)
+        return None
+    return load_private(keys / "operator.key")
+
+
+def vehicle_keys(cfg: FleetConfig, link: str | None = None) -> dict[int, bytes]:
+    """System id → MAVLink signing key, where the vehicles sign (else empty)."""
+    if not cfg.signs_mavlink(link):
+        return {}
+    return {cfg.vehicles.instance_of(k) + 1: load_mavlink_key(cfg.keys_dir(), aid)
+            for k, aid in enumerate(cfg.ids)}

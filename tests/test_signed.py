@@ -1,0 +1,110 @@
+"""Fleet keys and signed commands (`agents.keys`, `agents.signed`, the intake with security on):
+only the operator's fresh commands are taken; every other one is refused by its cause."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+from conftest import CONFIGS, ROOT
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from agents.intake import CommandIntake, FleetCommand, Refusal
+from agents.keys import KeyFileError, init_keys, load_mavlink_key, load_private, load_public
+from agents.signed import MAX_AGE_S, seal
+
+
+def test_keys_are_made_once_private_and_refused_when_open(tmp_path) -> None:
+    d = tmp_path / "keys"
+    made = init_keys(d, [1, 2])
+    assert sorted(p.name for p in made) == ["operator.key", "operator.pub",
+                                            "vehicle-1.mavlink", "vehicle-2.mavlink"]
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    for p in made:
+        if p.suffix != ".pub":
+            assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
+    before = {p.name: p.read_bytes() for p in made}
+    assert init_keys(d, [1, 2, 3]) == [d / "vehicle-3.mavlink"]  # none replaced
+    assert {p: (d / p).read_bytes() for p in before} == before
+    key = load_private(d / "operator.key")
+    assert load_public(d / "operator.pub").public_bytes_raw() == \
+        key.public_key().public_bytes_raw()
+    assert len(load_mavlink_key(d, 1)) == 32 and load_mavlink_key(d, 1) != load_mavlink_key(d, 2)
+    os.chmod(d / "operator.key", 0o644)
+    with pytest.raises(KeyFileError, match="readable by others"):
+        load_private(d / "operator.key")
+    with pytest.raises(KeyFileError, match="missing"):
+        load_mavlink_key(d, 9)
+    (d / "vehicle-2.mavlink").write_text("abcd\n")
+    with pytest.raises(KeyFileError, match="64 hex digits"):
+        load_mavlink_key(d, 2)
+
+
+def test_only_the_operators_fresh_commands_are_taken() -> None:
+    op, other = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
+    intake = CommandIntake(op.public_key())
+    now = 1_000_000.0
+
+    clock = iter(range(1000))  # a second between payloads: every bucket full again
+
+    def take(payload: bytes, at: float = now):
+        return intake.take(payload, float(next(clock)), at)
+
+    good = {"cmd": "hold", "id": "h1", "sent_s": now - 1.0}
+    assert take(seal(good, op)) == FleetCommand(cmd="hold", id="h1", sent_s=now - 1.0)
+    env = json.loads(seal(good, op))
+    tampered = dict(env, signed=env["signed"].replace("hold", "land"))
+    flipped = dict(env, sig=base64.b64encode(bytes(64)).decode())
+    cases = {
+        "unsigned": json.dumps(good).encode(),
+        "bad signature": [seal(good, other), json.dumps(tampered).encode(),
+                          json.dumps(flipped).encode(),
+                          json.dumps(dict(env, sig="not base64!")).encode()],
+        "unknown signer": json.dumps(dict(env, by="agent-3")).encode(),
+        "stale": [seal({**good, "sent_s": now - MAX_AGE_S - 1}, op),
+                  seal({"cmd": "hold", "id": "h2"}, op)],  # no sent_s: cannot be aged
+        "from the future": seal({**good, "sent_s": now + 5.0}, op),
+        "malformed": [seal({"cmd": "hold", "id": "h3", "sent_s": now, "agents": 5}, op),
+                      b"{not json"],
+    }
+    for cause, payloads in cases.items():
+        for p in payloads if isinstance(payloads, list) else [payloads]:
+            before = intake.causes[cause]
+            r = take(p)
+            assert not isinstance(r, FleetCommand), (cause, p)
+            assert intake.causes[cause] == before + 1, (cause, dict(intake.causes), p)
+    # an unsigned command with an id is answered (why it was refused); a forged one is not read
+    r = take(json.dumps({**good, "id": "u1"}).encode(), now + 0.2)
+    assert isinstance(r, Refusal) and r.id == "u1" and r.reason.startswith("unsigned")
+    assert take(seal({**good, "id": "f1"}, other), now + 0.4) is None
+
+
+def test_security_off_takes_plain_commands() -> None:
+    intake = CommandIntake(None)
+    assert take_ok(intake, json.dumps({"cmd": "land", "id": "a"}).encode())
+    assert take_ok(intake, seal({"cmd": "land", "id": "b"}, Ed25519PrivateKey.generate()))
+
+
+def take_ok(intake: CommandIntake, payload: bytes) -> bool:
+    return isinstance(intake.take(payload, 0.0, time.time()), FleetCommand)
+
+
+def test_gcs_keys_init_makes_the_keys_the_fleet_file_names(tmp_path) -> None:
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text((CONFIGS / "triangle_live.yaml").read_text() +
+                   "\nsecurity: {keys_dir: my-keys}\n")
+    run = [sys.executable, "-m", "gcs", "keys", "init", str(cfg)]
+    first = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert first.returncode == 0, first.stderr
+    d = tmp_path / "my-keys"  # relative to the fleet file, not to where gcs ran
+    assert sorted(p.name for p in d.iterdir()) == [
+        "operator.key", "operator.pub", "vehicle-1.mavlink", "vehicle-2.mavlink",
+        "vehicle-3.mavlink"]
+    again = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 0 and "none replaced" in again.stderr
