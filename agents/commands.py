@@ -1,11 +1,15 @@
 """Fleet commands, for `AgentRuntime`: each acted on once, every copy answered.
 
 The ground sends a command again (same id) until the agents it is for answer
-(`gcs.ground.Ground`), so an agent remembers the ids it answered (the newest ANSWERED_KEEP) and
-answers a copy from there without acting again. A motion command (takeoff, goto_start,
-start_formation) first sent (`sent_s`) before a stop the agent acted on (hold, land, abort) is
-refused: a late copy never moves a vehicle the fleet was told to stop. A malformed command
-is refused with a reason (`agents.intake`), never an exception in the step.
+(`gcs.ground.Ground`), so an agent remembers the ids of the commands it acted on (or refused
+once taken) for ANSWERED_KEEP_S, longer than a signed command stays fresh
+(`agents.signed.MAX_AGE_S`), and answers a copy from there without acting again. A refusal by
+the intake (malformed, unsigned, stale: `agents.intake`) is answered and not remembered, so a
+copy that fails a check never stands for the command's later, genuine copies. A motion
+command (takeoff, goto_start, start_formation) first sent (`sent_s`) before a stop the agent
+acted on (hold, land, abort) is refused: a late copy never moves a vehicle the fleet was told
+to stop. A malformed command is refused with a reason (`agents.intake`), never an exception
+in the step.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from agents.landing import LAND_CLEAR_TIMEOUT_S
 from agents.wire import Lifecycle
 
 log = logging.getLogger(__name__)
-ANSWERED_KEEP = 64  # command ids remembered: a resent copy is answered, never acted on again
+ANSWERED_KEEP_S = 60.0  # how long an id acted on is remembered: a copy is answered, not acted on
+ANSWERED_MAX = 4096  # and at most this many (the intake takes at most 20 a second per host)
 MOTION = ("takeoff", "goto_start", "start_formation")
 STOPS = ("hold", "land", "abort")
 
@@ -36,19 +41,24 @@ class FleetCommands:
         if not cmd.for_agent(self.agent_id):
             return
         if isinstance(cmd, Refusal):
-            self._answer(cmd.cmd, cmd.id, False, cmd.reason)
+            self._answer(cmd.cmd, cmd.id, False, cmd.reason, remember=False, of=cmd.of)
             return
         if cmd.id in self.answered:
-            self.bus.publish_ack(self.answered[cmd.id])
+            self.bus.publish_ack(self.answered[cmd.id][0])
             return
         self._act(cmd)
 
-    def _answer(self, name: str | None, cid: str | None, ok: bool, why: str) -> None:
+    def _answer(self, name: str | None, cid: str | None, ok: bool, why: str, *,
+                remember: bool = True, of: str | None = None) -> None:
         ack = {"agent": self.agent_id, "cmd": name, "id": cid, "ok": ok, "reason": why,
                "state": self.state.name}
-        if cid is not None:
-            self.answered[cid] = ack
-            if len(self.answered) > ANSWERED_KEEP:
+        if of is not None:
+            ack["of"] = of
+        if remember and cid is not None:
+            now_m = time.monotonic()
+            self.answered[cid] = (ack, now_m)
+            while self.answered and (len(self.answered) > ANSWERED_MAX or now_m - next(
+                    iter(self.answered.values()))[1] > ANSWERED_KEEP_S):
                 self.answered.popitem(last=False)
         self.bus.publish_ack(ack)
         (log.info if ok else log.warning)("command %s: %s %s", name, "ok" if ok else "refused",

@@ -12,7 +12,10 @@ checked (tests/test_rogue_bus.py). A payload read is
   a few commands a minute, and a copy of one every 0.5 s until it is answered
   (`gcs.ground.RESEND_S`): a dropped copy comes again.
 A refusal that names an id is answered (ok false, the reason) by the agents it was for, at most
-REFUSALS_ANSWERED_PER_S a second per host; beyond that it is only counted. The host logs its
+REFUSALS_ANSWERED_PER_S a second per host; beyond that it is only counted. A payload that fails
+authentication (unsigned, unknown signer, bad signature) is answered with `id` null and the id
+it claims in `of`: what anyone can write never answers, coalesces with or shadows an id the
+operator sent. The host logs its
 refusals and drops at most once every LOG_EVERY_S, with the counts since.
 
 An agent takes at most `MAX_PER_STEP` commands a period (`agents.runtime`): a burst that
@@ -70,6 +73,7 @@ class Refusal:
     id: str | None
     cmd: str | None
     agents: tuple[int, ...] | None  # None: every agent of the host
+    of: str | None = None  # the id an unauthenticated payload claims (answered with id null)
 
     def for_agent(self, agent_id: int) -> bool:
         return self.agents is None or agent_id in self.agents
@@ -159,7 +163,9 @@ class CommandIntake:
         try:
             body = unseal(obj, self.operator)
         except Unsealed as exc:
-            return self._refuse(_refusal(exc.body, exc.reason), exc.cause, now_m)
+            r = _refusal(exc.body, exc.reason)
+            return self._refuse(Refusal(r.reason, None, r.cmd, r.agents, of=r.id), exc.cause,
+                                now_m)
         try:
             cmd = FleetCommand.model_validate(body)
         except ValidationError as exc:
@@ -183,7 +189,7 @@ class CommandIntake:
         self.causes[cause] += 1
         self._since["refused"] += 1
         self.last_reason = r.reason
-        return r if r.id is not None and self.refusals.take(now_m) else None
+        return r if (r.id or r.of) is not None and self.refusals.take(now_m) else None
 
     def _log(self, now_m: float) -> None:
         """The first refusal or drop at once, then at most one line every LOG_EVERY_S."""

@@ -6,8 +6,9 @@ on first use), named by the fleet file's `security.keys_dir`; never inside the Y
     vehicle-<id>.mavlink         32 random bytes (hex): the MAVLink 2 signing secret shared by
                                  agent <id>'s link and its vehicle
 
-Private files are 0600 and the directory 0700; a key file readable by others is refused when
-loaded, as ssh refuses one.
+Private files are 0600, operator.pub 0644 and a directory made here 0700; a private file
+readable by others, or a public one writable by others (the trust anchor: whoever may write it
+may command the fleet), is refused when loaded, as ssh refuses them.
 """
 
 from __future__ import annotations
@@ -32,17 +33,19 @@ def default_keys_dir(fleet_name: str) -> Path:
     return Path(os.environ.get(ENV_KEYS, DEFAULT_ROOT)).expanduser() / fleet_name
 
 
-def _write_private(path: Path, data: bytes) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+def _write_private(path: Path, data: bytes, mode: int = 0o600) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
     with os.fdopen(fd, "wb") as f:
+        os.fchmod(f.fileno(), mode)  # whatever the umask
         f.write(data)
 
 
 def init_keys(directory: Path, vehicle_ids: list[int]) -> list[Path]:
     """Create what is missing in `directory` (an existing key is never replaced); returns the
     files made."""
-    directory.mkdir(parents=True, exist_ok=True, mode=0o700)
-    os.chmod(directory, 0o700)
+    if not directory.is_dir():  # one that exists is the user's: left as it is
+        directory.mkdir(parents=True, mode=0o700)
+        os.chmod(directory, 0o700)
     made = []
     op_key, op_pub = directory / "operator.key", directory / "operator.pub"
     if not op_key.exists():
@@ -53,8 +56,8 @@ def init_keys(directory: Path, vehicle_ids: list[int]) -> list[Path]:
         op_pub.unlink(missing_ok=True)
         made.append(op_key)
     if not op_pub.exists():
-        op_pub.write_bytes(load_private(op_key).public_key().public_bytes(
-            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+        _write_private(op_pub, load_private(op_key).public_key().public_bytes(
+            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo), 0o644)
         made.append(op_pub)
     for i in vehicle_ids:
         p = directory / f"vehicle-{i}.mavlink"
@@ -72,12 +75,22 @@ def _read_private(path: Path) -> bytes:
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise KeyFileError(f"{path}: readable by others (mode {stat.S_IMODE(st.st_mode):o}); "
                         f"chmod 600 {path}")
-    return path.read_bytes()
+    return _read(path)
+
+
+def _read(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise KeyFileError(f"{path}: {exc.strerror}") from None
 
 
 def load_private(path: Path) -> Ed25519PrivateKey:
     try:
         key = serialization.load_pem_private_key(_read_private(path), password=None)
+    except TypeError:
+        raise KeyFileError(f"{path}: encrypted; fleetgcs reads an unencrypted key "
+                           "(keep it in a directory only you can read)") from None
     except ValueError as exc:
         raise KeyFileError(f"{path}: not a PEM private key ({exc})") from None
     if not isinstance(key, Ed25519PrivateKey):
@@ -87,9 +100,14 @@ def load_private(path: Path) -> Ed25519PrivateKey:
 
 def load_public(path: Path) -> Ed25519PublicKey:
     try:
-        key = serialization.load_pem_public_key(path.read_bytes())
+        st = path.stat()
     except FileNotFoundError:
         raise KeyFileError(f"{path}: missing (make it with `gcs keys init CONFIG`)") from None
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise KeyFileError(f"{path}: writable by others (mode {stat.S_IMODE(st.st_mode):o}): "
+                           f"whoever may write it may command the fleet; chmod 644 {path}")
+    try:
+        key = serialization.load_pem_public_key(_read(path))
     except ValueError as exc:
         raise KeyFileError(f"{path}: not a PEM public key ({exc})") from None
     if not isinstance(key, Ed25519PublicKey):

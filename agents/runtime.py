@@ -136,7 +136,9 @@ class AgentRuntime(FleetCommands, Landing):
         self.exiting: str | None = None  # "land" | "hold" once stopping
         self.exit_since_m = 0.0
         self.paused_by: list[int] = []
-        self.answered: collections.OrderedDict[str, dict[str, Any]] = collections.OrderedDict()
+        # id → (answer, when: monotonic s) of the commands acted on (agents.commands)
+        self.answered: collections.OrderedDict[str, tuple[dict[str, Any], float]] = \
+            collections.OrderedDict()
         self.last_stop_sent_s = -math.inf  # when the newest stop we acted on was first sent
         self.pending: FormationInputs | None = None
         self.degraded_count = 0
@@ -263,7 +265,9 @@ class AgentRuntime(FleetCommands, Landing):
                 self._fault(f"vehicle not healthy after {v.health_timeout_s:g} s "
                             f"(connected={tel.connected}, armable={tel.armable}, "
                             f"home={tel.home_set}, offboard-loss failsafe "
-                            f"{self.failsafe} confirmed={failsafe_ok})")
+                            f"{self.failsafe} confirmed={failsafe_ok})"
+                            + (f": {why}" if (why := getattr(self.link, "signing_mismatch",
+                                                             None)) else ""))
         elif s is Lifecycle.ARMED:
             if tel.armed:
                 self.link.takeoff(max(1.0, float(self.start[2])))  # fleet-ENU altitude

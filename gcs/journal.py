@@ -37,7 +37,8 @@ class CommandJournal:
 
     def answer(self, ack: dict[str, Any]) -> None:
         self._write("answer", agent=ack.get("agent"), cmd=ack.get("cmd"), id=ack.get("id"),
-                    ok=ack.get("ok"), reason=ack.get("reason"), state=ack.get("state"))
+                    ok=ack.get("ok"), reason=ack.get("reason"), state=ack.get("state"),
+                    **({"of": ack["of"]} if "of" in ack else {}))
 
     def refused(self, cause: str, reason: str) -> None:
         self._refused[cause] += 1

@@ -14,10 +14,13 @@ import time
 import pytest
 from conftest import CONFIGS, ROOT
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from test_host import CFG, FakeLink, MemBus
 
 from agents.intake import CommandIntake, FleetCommand, Refusal
 from agents.keys import KeyFileError, init_keys, load_mavlink_key, load_private, load_public
+from agents.runtime import AgentRuntime
 from agents.signed import MAX_AGE_S, seal
+from agents.wire import Lifecycle
 
 
 def test_keys_are_made_once_private_and_refused_when_open(tmp_path) -> None:
@@ -27,8 +30,7 @@ def test_keys_are_made_once_private_and_refused_when_open(tmp_path) -> None:
                                             "vehicle-1.mavlink", "vehicle-2.mavlink"]
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     for p in made:
-        if p.suffix != ".pub":
-            assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
+        assert stat.S_IMODE(p.stat().st_mode) == (0o644 if p.suffix == ".pub" else 0o600), p
     before = {p.name: p.read_bytes() for p in made}
     assert init_keys(d, [1, 2, 3]) == [d / "vehicle-3.mavlink"]  # none replaced
     assert {p: (d / p).read_bytes() for p in before} == before
@@ -39,6 +41,14 @@ def test_keys_are_made_once_private_and_refused_when_open(tmp_path) -> None:
     os.chmod(d / "operator.key", 0o644)
     with pytest.raises(KeyFileError, match="readable by others"):
         load_private(d / "operator.key")
+    os.chmod(d / "operator.pub", 0o664)  # the trust anchor: whoever writes it commands
+    with pytest.raises(KeyFileError, match="writable by others"):
+        load_public(d / "operator.pub")
+    mine = tmp_path / "mine"  # a directory of the user's own is left as it is
+    mine.mkdir(mode=0o755)
+    os.chmod(mine, 0o755)
+    init_keys(mine, [1])
+    assert stat.S_IMODE(mine.stat().st_mode) == 0o755
     with pytest.raises(KeyFileError, match="missing"):
         load_mavlink_key(d, 9)
     (d / "vehicle-2.mavlink").write_text("abcd\n")
@@ -81,8 +91,52 @@ def test_only_the_operators_fresh_commands_are_taken() -> None:
             assert intake.causes[cause] == before + 1, (cause, dict(intake.causes), p)
     # an unsigned command with an id is answered (why it was refused); a forged one is not read
     r = take(json.dumps({**good, "id": "u1"}).encode(), now + 0.2)
-    assert isinstance(r, Refusal) and r.id == "u1" and r.reason.startswith("unsigned")
+    assert isinstance(r, Refusal) and r.reason.startswith("unsigned")
+    assert (r.id, r.of) == (None, "u1")  # what anyone can write answers no id of the operator
     assert take(seal({**good, "id": "f1"}, other), now + 0.4) is None
+
+
+def test_a_copy_that_fails_a_check_never_stands_for_the_genuine_command() -> None:
+    """Review of issue 16: an unsigned copy of the id the operator sends, written first by
+    anyone on the bus, was answered and remembered under that id, so the operator's signed
+    command was answered with the forgery's refusal and never acted on; and the refusals
+    filled the memory of ids acted on, so a captured signed command could be played back and
+    acted on again while still fresh. A command refused as from the future is taken once
+    inside the window."""
+    op = Ed25519PrivateKey.generate()
+    intake = CommandIntake(op.public_key())
+    a = AgentRuntime(CFG, 1, MemBus(), FakeLink(CFG.agents[0].start_enu_m))
+    a.state = Lifecycle.FORMATION
+    asked: list[str] = []  # what the vehicle was told
+    a.link.hold, a.link.land = (lambda: asked.append("hold")), (lambda: asked.append("land"))
+    acks: list[dict] = []
+    a.bus.publish_ack = acks.append
+    now, clock = time.time(), iter(range(10_000))
+
+    def deliver(payload: bytes, at: float = now) -> None:
+        item = intake.take(payload, float(next(clock)), at)  # a second apart: buckets full
+        if item is not None:
+            a._on_command(item, at)
+
+    hold = {"cmd": "hold", "id": "h1", "sent_s": now}
+    deliver(json.dumps(hold).encode())  # the forger's, first
+    assert a.state is Lifecycle.FORMATION
+    assert acks[-1]["id"] is None and acks[-1]["of"] == "h1" and not acks[-1]["ok"]
+    deliver(seal(hold, op))
+    assert a.state is Lifecycle.HOLD
+    genuine = acks[-1]
+    assert genuine["id"] == "h1" and genuine["ok"], genuine
+    for k in range(300):  # refusals with ids of their own: none is remembered
+        deliver(json.dumps({"cmd": "takeoff", "id": f"u{k}", "sent_s": now}).encode())
+    assert list(a.answered) == ["h1"]
+    deliver(seal(hold, op), now + 10.0)  # the operator's own copy, played back: answered again
+    assert acks[-1] == genuine and a.state is Lifecycle.HOLD
+    land = {"cmd": "land", "id": "l1", "sent_s": now + 3.0}
+    deliver(seal(land, op))
+    assert a.state is Lifecycle.HOLD and "ahead" in acks[-1]["reason"], acks[-1]
+    deliver(seal(land, op), now + 3.0)
+    assert acks[-1]["id"] == "l1" and acks[-1]["ok"], acks[-1]
+    assert asked == ["hold", "land"], asked
 
 
 def test_security_off_takes_plain_commands() -> None:
