@@ -102,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"fleet-agent: the operator's key: {exc}", file=sys.stderr)
             return 2
     keys = {}
+    if cfg.vehicles.mavlink_signing == "on" and (args.link or cfg.vehicles.link) == "mavsdk":
+        print("fleet-agent: vehicles.mavlink_signing: on, but MAVSDK cannot sign MAVLink "
+              "(--link pymavlink, or mavlink_signing: off)", file=sys.stderr)
+        return 2
     if cfg.signs_mavlink(args.link):
         from agents.keys import KeyFileError, load_mavlink_key
 

@@ -149,6 +149,7 @@ class Decoder:
         self.mav = dialect
         self.layout = {i: (dialect.mavlink_map[i], *_LAYOUT[i]) for i in FAST_IDS}
         # messages whose wire order is their constructor's (GLOBAL_POSITION_INT): no reorder
+        self.refused = 0  # signed frames that failed the check, of datagrams that held others
         self.in_order = frozenset(i for i, (cls, *_) in self.layout.items()
                                   if list(cls.orders) == list(range(len(cls.orders))))
 
@@ -156,10 +157,13 @@ class Decoder:
         """The messages of a datagram made only of whole, valid, unsigned MAVLink 2 frames of
         `FAST_IDS` types, as pymavlink message objects; None if anything else is in it. With
         `signed` (a signature check: frame, system, component → bool, as pymavlink's
-        `check_signature`), only whole signed frames that pass it."""
-        out = []
+        `check_signature`), only whole signed frames that pass it: the whole datagram is read
+        before any signature is checked (a check records the frame's timestamp, so a frame
+        checked here and read again by pymavlink would be refused as a replay); of a datagram
+        whose every frame fails, None (pymavlink refuses and counts them), else the frames that
+        pass (the others counted in `refused`)."""
+        frames = []
         i, end = 0, len(data)
-        header = self.mav.MAVLink_header
         flags, tail = (0, 0) if signed is None else (1, 13)
         while i < end:
             if end - i < 12 or data[i] != STX_V2 or data[i + 2] != flags:
@@ -170,18 +174,23 @@ class Decoder:
             stop = i + 10 + n
             if layout is None or stop + 2 + tail > end:
                 return None
-            cls, unpacker, extra = layout
-            crc = mcrf4xx(bytes((extra,)), mcrf4xx(data[i + 1:stop], 0xFFFF))
+            crc = mcrf4xx(bytes((layout[2],)), mcrf4xx(data[i + 1:stop], 0xFFFF))
             if crc != data[stop] | (data[stop + 1] << 8):
                 return None  # pymavlink will count it as bad
-            if n > unpacker.size:
+            if n > layout[1].size:
                 return None
+            frames.append((i, n, msg_id, stop, crc, layout))
+            i = stop + 2 + tail
+        out = []
+        header = self.mav.MAVLink_header
+        for i, n, msg_id, stop, crc, (cls, unpacker, _) in frames:
+            frame = bytearray(data[i:stop + 2 + tail])
+            if signed is not None and not signed(frame, data[i + 5], data[i + 6]):
+                self.refused += 1
+                continue
             payload = data[i + 10:stop]
             if n < unpacker.size:
                 payload = payload + bytes(unpacker.size - n)
-            frame = bytearray(data[i:stop + 2 + tail])
-            if signed is not None and not signed(frame, data[i + 5], data[i + 6]):
-                return None  # pymavlink will refuse it and count it
             values = unpacker.unpack(payload)
             msg = cls(*values) if msg_id in self.in_order else \
                 cls(*(values[o] for o in cls.orders))
@@ -191,7 +200,9 @@ class Decoder:
             msg._crc = crc
             msg._header = header(msg_id, flags, 0, n, data[i + 4], data[i + 5], data[i + 6])
             out.append(msg)
-            i = stop + 2 + tail
+        if frames and not out:
+            self.refused -= len(frames)  # pymavlink counts them
+            return None
         return out
 
 

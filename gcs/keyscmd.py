@@ -60,8 +60,9 @@ def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = 
     its agents. Raises KeyFileError."""
     keys = cfg.keys_dir()
     if make and (not cfg.bus.insecure or cfg.signs_mavlink(link)):
-        try:
-            made = init_keys(keys, cfg.ids)
+        try:  # vehicle keys only for the mock's vehicles: a PX4 has to be given its key
+            # (docs/security.md), so a key made here would only lock the agent out of it
+            made = init_keys(keys, cfg.ids if cfg.vehicles.backend == "mock" else [])
         except OSError as exc:
             raise KeyFileError(f"{keys}: {exc.strerror}") from None
         if made:

@@ -169,6 +169,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                       else onboard + m + 10)
         gcs_port = base + m
         data.setdefault("vehicles", {})["base_port"] = base
+    if v.mavlink_signing == "on" and (link or v.link) == "mavsdk":
+        raise MissionFailed("vehicles.mavlink_signing: on, but MAVSDK cannot sign MAVLink: "
+                            "--link pymavlink, or mavlink_signing: off")
     try:
         signer = operator_signer(cfg, data, link=link)
         mav_keys = vehicle_keys(cfg, link)
@@ -357,6 +360,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             fleet.stop()
             if recorder is not None:
                 recorder.close()
+                if recorder.rejected:
+                    log.warning("GCS link: %d frames for signing vehicles not signed by their "
+                                "keys (dropped, not in the tlogs)", recorder.rejected)
             ground.close()
             zs.close()
             signal.signal(signal.SIGINT, old)

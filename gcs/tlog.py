@@ -15,6 +15,8 @@ import threading
 import time
 from pathlib import Path
 
+from agents import mavfast
+
 
 def mavlink_frames(data: bytes):
     """(system id, message id, payload, frame bytes) of each MAVLink 1 or 2 frame in a
@@ -53,7 +55,10 @@ class TlogRecorder:
     """Keeps every vehicle's GCS-link stream as a tlog (8-byte big-endian µs stamp + frame),
     as bytes, without parsing messages: only the frame headers are read (system id, and the
     mode from HEARTBEAT). Asks each vehicle it hears for the GCS_STREAM_HZ rates (signed with
-    the vehicle's key, `keys`, where it signs MAVLink). Wakes every
+    the vehicle's key, `keys`, where it signs MAVLink: from such a vehicle only frames its key
+    signed, never replayed, are kept and believed, the rest counted in `rejected`; an unsigned
+    HEARTBEAT from anyone else would say the vehicle is disarmed, or take the signed LAND of
+    `land`). Wakes every
     DRAIN_S and reads all that waits (not once a datagram: a fleet sends a few hundred a
     second); each frame is stamped with its datagram's arrival time as the kernel took it."""
 
@@ -80,6 +85,7 @@ class TlogRecorder:
         self._addr: dict[int, object] = {}  # where each vehicle's GCS link speaks from
         self.left_offboard: list[tuple[float, int, int]] = []  # (wall s, system id, mode)
         self._asked: dict[int, float] = {}
+        self.rejected = 0  # frames for a signing vehicle that its key did not sign (dropped)
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
 
@@ -139,6 +145,10 @@ class TlogRecorder:
     def _record(self, data: bytes, addr, arrived_s: float) -> None:
         stamp = struct.pack(">Q", int(arrived_s * 1e6))
         for sysid, msgid, payload, frame in mavlink_frames(data):
+            if sysid in self._keys and not (frame[0] == 0xFD and mavfast.check_signature(
+                    self._encoder(sysid).signing, frame, sysid, frame[6])):
+                self.rejected += 1
+                continue
             f = self.files.get(sysid)
             if f is None:
                 path = self.out_dir / f"vehicle-{sysid}.tlog"

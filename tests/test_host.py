@@ -337,6 +337,48 @@ def test_tlog_recorder_stamps_arrivals_and_sees_offboard_left(tmp_path) -> None:
     assert sysid == 3 and (mode >> 16) == 4 and abs(when - sent[3]) < 0.01
 
 
+def test_the_recorder_believes_only_what_a_signing_vehicles_key_signed(tmp_path) -> None:
+    """Review of issue 16: one unsigned HEARTBEAT from any local process to the GCS port said
+    a signing vehicle was disarmed (the ground's fallback landing then skipped it) and moved
+    its address (the signed LAND went to the forger). Now the forgery, a wrongly signed copy
+    and a replay are dropped and counted; the tlog holds the vehicle's own frames."""
+    import socket
+
+    from pymavlink.dialects.v20 import common as mav
+
+    from gcs.tlog import TlogRecorder
+
+    key = bytes(range(32))
+    port = free_tcp_port()
+    rec = TlogRecorder(port, tmp_path, keys={3: key})
+    vehicle, rogue = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    vehicle.bind(("127.0.0.1", 0))
+
+    def heartbeat(armed: bool, signing_key: bytes | None) -> bytes:
+        enc = mav.MAVLink(None, srcSystem=3, srcComponent=1)
+        if signing_key is not None:
+            enc.signing.secret_key, enc.signing.sign_outgoing = signing_key, True
+            enc.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+        return bytes(mav.MAVLink_heartbeat_message(2, 12, 129 if armed else 1, 6 << 16, 4,
+                                                   3).pack(enc))
+
+    try:
+        genuine = heartbeat(True, key)
+        vehicle.sendto(genuine, ("127.0.0.1", port))
+        time.sleep(0.2)
+        assert rec.armed.get(3) is True and rec._addr[3] == vehicle.getsockname()
+        for f in (heartbeat(False, None), heartbeat(False, bytes(32)), genuine):
+            rogue.sendto(f, ("127.0.0.1", port))
+        time.sleep(0.2)
+        assert rec.armed[3] is True and rec._addr[3] == vehicle.getsockname()
+        assert rec.rejected == 3, rec.rejected
+    finally:
+        vehicle.close()
+        rogue.close()
+        rec.close()
+    assert (tmp_path / "vehicle-3.tlog").read_bytes()[8:] == genuine
+
+
 def test_port_claims_keep_two_launches_off_each_others_ports(tmp_path) -> None:
     """A port one process has claimed is not handed to another until that process is gone;
     a dead process's claim is taken over."""

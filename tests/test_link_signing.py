@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mav
 from test_link_position import DATUM
 
 from agents import mavfast
-from agents.links.pymavlink_link import PymavlinkLink
+from agents.links.pymavlink_link import MISMATCH_AFTER, PymavlinkLink
 from sitl_mock.link import Codec, signing_clock
 
 KEY = hashlib.sha256(b"vehicle 1").digest()
@@ -63,9 +63,10 @@ def test_signed_frames_are_pymavlinks_bytes_and_check_as_its_parser_checks() -> 
         assert dec.decode(mavfast.encode_message(msg, k, 1, 1), rx.check_signature) is None
 
 
-def _link_fed(datagrams: list[bytes], short_path: bool) -> tuple[list, PymavlinkLink]:
+def _link_fed(datagrams: list[bytes], short_path: bool, key: bytes | None = KEY
+              ) -> tuple[list, PymavlinkLink]:
     port = free_port_block(1)
-    link = PymavlinkLink(f"udpin:127.0.0.1:{port}", DATUM, 1, signing_key=KEY)
+    link = PymavlinkLink(f"udpin:127.0.0.1:{port}", DATUM, 1, signing_key=key)
     if not short_path:
         link._position_frame = lambda data, now: False
     link._streams_checked_m = link._last_hb_sent = float("inf")
@@ -117,3 +118,23 @@ def test_a_signed_link_takes_its_vehicles_signed_positions_alone() -> None:
     finally:
         link.close()
         link2.close()
+
+
+def test_a_vehicle_that_signs_otherwise_than_its_link_is_named() -> None:
+    """Review of issue 16: a link that signs beside a vehicle that does not (or the other way
+    round) failed 30 s later as "vehicle not healthy", with nothing to say why. Ten frames of
+    our vehicle signed otherwise than the link say so (fewer could be anyone's); frames signed
+    as the link signs never do."""
+    rng = random.Random(4)
+    cases = [([_gpi(rng) for _ in range(12)], KEY, "sends unsigned"),
+             ([_gpi(rng, _Signing(KEY, signing_clock())) for _ in range(12)], None,
+              "the vehicle signs MAVLink"),
+             ([_gpi(rng, _Signing(KEY, signing_clock() + 99)) for _ in range(12)], KEY, None),
+             ([_gpi(rng) for _ in range(MISMATCH_AFTER - 1)], KEY, None)]
+    for feed, key, said in cases:
+        _, link = _link_fed(feed, True, key)
+        try:
+            got = link.signing_mismatch
+            assert (got is None) if said is None else (said in got), (key, said, got)
+        finally:
+            link.close()

@@ -68,6 +68,7 @@ WANTED_IDS = frozenset(getattr(mavutil.mavlink, f"MAVLINK_MSG_ID_{n}") for n in 
 STREAM_RETRY_S = 2.0
 REBIND_AFTER_S = 2.0  # the vehicle's address silent this long: another may take its place
 FOREIGN_LOG_EVERY_S = 10.0
+MISMATCH_AFTER = 10  # frames signed otherwise than this link before it says so
 _GPI_MSG = mavfast.mav.MAVLink_global_position_int_message
 _GPI = _GPI_MSG.unpacker  # wire order: time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg
 _GPI_EXTRA = bytes((_GPI_MSG.crc_extra,))
@@ -124,6 +125,11 @@ class PymavlinkLink(FailsafeParams):
         self._rx_addr: tuple | None = None  # the address of the datagram being read
         self.foreign_datagrams = 0
         self._foreign_logged_m = -math.inf
+        # where one end signs and the other does not: what is wrong, in words (else None);
+        # the agent's fault names it (the vehicle refuses every command, or the link every
+        # frame, with nothing else to say why)
+        self.signing_mismatch: str | None = None
+        self._mismatched = 0  # frames that said so (MISMATCH_AFTER: one could be anyone's)
 
     # ---- input -------------------------------------------------------------------------------
     def poll(self) -> Telemetry:
@@ -172,6 +178,8 @@ class PymavlinkLink(FailsafeParams):
             self._foreign(addr, now)
             return []
         self._rx_addr = addr
+        if self.signing_mismatch is None and len(data) >= 10:
+            self._check_signing(data)
         if len(data) <= _GPI_FRAME_MAX + 13 and self._position_frame(data, now):
             return []  # our vehicle's position, taken in without a message object
         # signed where the link signs: checked as pymavlink's parser checks (its own check)
@@ -180,7 +188,7 @@ class PymavlinkLink(FailsafeParams):
         if fast is not None:
             return fast
         parts = mavfast.frames(data)
-        if parts is not None:  # (what is left unread needs no trust: it is dropped)
+        if parts is not None:  # frames left unread are dropped, not trusted
             data = self._wanted_only(data, parts, now)
             if not data:
                 return []
@@ -207,6 +215,26 @@ class PymavlinkLink(FailsafeParams):
         self.conn.clients = {addr}
         self.conn.clients_last_alive = {addr: time.time()}
 
+    def _check_signing(self, data: bytes) -> None:
+        """Whether our vehicle's frames (the datagram's first) are signed as this link is."""
+        v2 = data[0] == mavfast.STX_V2
+        system = data[5] if v2 else data[3] if data[0] == 0xFE else None
+        if system != self.system_id:
+            return
+        signed, signs = v2 and bool(data[2] & 0x01), self.conn.mav.signing.secret_key is not None
+        if signs and not signed and not self.telemetry.connected:  # never an authentic frame
+            why = ("the vehicle sends unsigned MAVLink, this link signs: its frames are refused "
+                   "(provision its key, docs/security.md, or vehicles.mavlink_signing: off)")
+        elif signed and not signs:
+            why = ("the vehicle signs MAVLink, this link does not: it refuses every command "
+                   "(vehicles.mavlink_signing: on, with its key)")
+        else:
+            return
+        self._mismatched += 1
+        if self._mismatched >= MISMATCH_AFTER:
+            self.signing_mismatch = why
+            log.error("vehicle %d: %s", self.system_id, why)
+
     def _foreign(self, addr: tuple, now: float) -> None:
         self.foreign_datagrams += 1
         if now - self._foreign_logged_m >= FOREIGN_LOG_EVERY_S:
@@ -221,14 +249,15 @@ class PymavlinkLink(FailsafeParams):
         has decoded one). At connect PX4 streams some 400 such messages a second per vehicle,
         which pymavlink decodes one by one: a host of 60 agents spent 0.85 s a period on them,
         and 14 of its vehicles never confirmed their failsafe in 30 s (bench/fleet_scale.py)."""
-        keep = []
+        keep, key = [], self.conn.mav.signing.secret_key
         for msg_id, system, component, start, stop in parts:
             if (system, component) != (self.system_id, 1):
                 continue  # (`poll` would drop it once decoded)
             if msg_id in WANTED_IDS:
                 keep.append(data[start:stop])
-            else:
-                self._switch_off(msg_id, now)
+            elif key is None or mavfast.signed_stamp(data[start:stop], key) is not None:
+                self._switch_off(msg_id, now)  # where the link signs: asked of the vehicle
+                # only on a frame it signed (a replay at most asks again what it streams)
         return b"".join(keep)
 
     def _switch_off(self, msg_id: int, now: float) -> None:
@@ -244,6 +273,9 @@ class PymavlinkLink(FailsafeParams):
         are read from the frame itself)."""
         buf = bytes(m.get_msgbuf() or b"")
         if len(buf) < 10 or buf[0] != mavfast.STX_V2 or (buf[5], buf[6]) != (self.system_id, 1):
+            return
+        key = self.conn.mav.signing.secret_key  # pymavlink returns these before it checks
+        if key is not None and mavfast.signed_stamp(buf, key) is None:  # their signature
             return
         self._switch_off(buf[7] | (buf[8] << 8) | (buf[9] << 16), now)
 
