@@ -19,7 +19,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from agents.bus.cells import ROSTER
-from agents.bus.zenoh_bus import undeclare_all
+from agents.bus.zenoh_bus import listen_endpoints, undeclare_all
 from agents.signed import Unsealed, check_fresh, seal, unseal
 from agents.wire import (
     STATE_DTYPE,
@@ -69,8 +69,7 @@ def session(*, mode: str = "peer", listen: Iterable[str] = (),
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("listen/endpoints", json.dumps(listen_endpoints(mode, listen)))
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if namespace:
@@ -154,9 +153,10 @@ class Ground:
                 return  # an agent's answer to a resent copy: its first answer stands
             if self.journal is not None:
                 self.journal.answer(d)
-            self._answers[key] = None
-            if len(self._answers) > MAX_ACKS:
-                self._answers.popitem(last=False)
+            if key[0] is not None:  # null: a refusal of a payload that failed authentication
+                self._answers[key] = None
+                if len(self._answers) > MAX_ACKS:
+                    self._answers.popitem(last=False)
             self.acks.append(d)
             self.ack_count += 1
             pending = self._pending.get(d.get("id"))  # type: ignore[arg-type]

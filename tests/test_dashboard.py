@@ -148,6 +148,37 @@ def launched(tmp_path_factory):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("heavy")
+def test_a_launch_opens_no_port_beyond_loopback(launched) -> None:
+    """Issue 16: what `ss -tlnp` (and `ss -ulnp`) show of a flying launch with the web
+    dashboard on: every socket of the launcher and of every process it started (the Zenoh
+    router, the agent host, the mock, the dashboard and Rerun's servers) is bound to
+    loopback, none to a wildcard or an outside address (docs/security.md, "Ports")."""
+    import psutil
+
+    out, proc = launched
+    deadline = time.monotonic() + 90
+    while not any("FORMATION" in line for line in _agent_log(out)):
+        assert proc.poll() is None and time.monotonic() < deadline, "fleet never in FORMATION"
+        time.sleep(0.5)
+    root = psutil.Process(proc.pid)
+    bound = []
+    for p in [root, *root.children(recursive=True)]:
+        try:
+            name, conns = " ".join(p.cmdline()[1:4]), p.net_connections(kind="inet")
+        except psutil.NoSuchProcess:
+            continue
+        bound += [(name, c.type.name, c.laddr.ip, c.laddr.port) for c in conns
+                  if c.status == psutil.CONN_LISTEN or not c.raddr]
+    tcp = [b for b in bound if b[1] == "SOCK_STREAM"]
+    udp = [b for b in bound if b[1] == "SOCK_DGRAM"]
+    print(f"{len(tcp)} TCP listeners, {len(udp)} UDP sockets: {sorted(set(bound))}")
+    # the router, the web viewer and Rerun's gRPC server; every vehicle's two links, the agents'
+    assert len(tcp) >= 3 and len(udp) >= 9, bound
+    assert all(ip in ("127.0.0.1", "::1") for *_, ip, _ in bound), bound
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("heavy")
 def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> None:
     from cdp import Browser, chromium
 

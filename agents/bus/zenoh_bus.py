@@ -69,12 +69,19 @@ MAX_ANCHOR_BYTES = 65536  # an anchor table is ~60 bytes per agent
 MAX_PENDING_COMMANDS = 64  # per agent; more are dropped (counted) until it catches up
 
 
+def listen_endpoints(mode: str, listen) -> list[str]:
+    """Where a session listens: `listen`, else for a peer a free port on loopback (where the
+    peers of one machine meet, as the router tells them of each other) and for a client
+    nowhere. Never Zenoh's own default where none is named: a listener on every interface
+    (tcp/[::]:0 for a peer) that nobody asked for (docs/security.md, "Ports")."""
+    return list(listen) or (["tcp/127.0.0.1:0"] if mode == "peer" else [])
+
+
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(bus.mode))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
-    if bus.listen:
-        c.insert_json5("listen/endpoints", json.dumps(bus.listen))
+    c.insert_json5("listen/endpoints", json.dumps(listen_endpoints(bus.mode, bus.listen)))
     if bus.connect:
         c.insert_json5("connect/endpoints", json.dumps(bus.connect))
     if bus.namespace:
@@ -238,7 +245,8 @@ class ZenohHost:
             if isinstance(item, FleetCommand):
                 self.stats.commands += 1
             for a, port in self.ports.items():
-                if not item.for_agent(a) or any(c.id == item.id for c in port.commands):
+                if not item.for_agent(a) or any(type(c) is type(item) and c.id == item.id
+                                                for c in port.commands):
                     continue
                 if len(port.commands) >= MAX_PENDING_COMMANDS:
                     self._queue_full += 1
