@@ -78,6 +78,19 @@ def settled_error(w: VehicleWatcher, offsets: dict[int, np.ndarray], t0: float, 
     return err
 
 
+def convergence_s(w: VehicleWatcher, offsets: dict[int, np.ndarray], t0: float,
+                  tol: float) -> float | None:
+    """Seconds from t0 until the formation error, from the vehicles' telemetry, first came
+    under `tol` (None: not yet)."""
+    latest: dict[int, np.ndarray] = {}
+    for t, sysid, p in list(w.track):
+        latest[sysid] = p
+        if t >= t0 and latest.keys() >= offsets.keys() and \
+                formation_error(latest, offsets) < tol:
+            return t - t0
+    return None
+
+
 class VehicleWatcher:
     """True positions of every vehicle, from the mock's GCS link (18570+i → gcs_target)."""
 

@@ -7,7 +7,13 @@ import time
 import numpy as np
 import pytest
 from conftest import CONFIGS
-from fleet_harness import fly_to_formation, formation_error, live_fleet, settled_error
+from fleet_harness import (
+    convergence_s,
+    fly_to_formation,
+    formation_error,
+    live_fleet,
+    settled_error,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -27,6 +33,8 @@ def test_three_agents_form_the_triangle_and_land(backend: str, link: str) -> Non
         tf = f["data"]["control"]["predefined"]["tf_s"]
         bar = 0.15 if backend == "mock" else 0.3
         err = settled_error(w, offsets, t0, tf, bar)
+        print(f"{link} on {backend}: formation error {err:.3f} m; within 0.05 m "
+              f"{convergence_s(w, offsets, t0, 0.05)} s after t0 (t_f {tf} s)")
         assert err < bar, (err, time.time() - t0)
         g.send("hold")
         g.wait_states(ids, "HOLD", 5)

@@ -1,9 +1,10 @@
 """A rogue Zenoh client beside a flying fleet (issue 16), with security on and off: wrong types
 in commands, a beacon stamped an hour ahead with seq near 2³², absurd finite values, ids outside
-the fleet, garbage, and a 4,000-a-second command flood for 5 s; with security on, also commands
-signed by another key and the operator's own commands played back. No agent crashes or leaves
-OFFBOARD, the real agent stays heard, the formation completes, every refusal is counted (by
-cause). Agent processes + the mock + a ground harness, on real Zenoh and real UDP."""
+the fleet, garbage, and a command flood for 5 s (4,000 a second; 10,000 with security on, as
+issue 16 asks of each); with security on, also commands signed by another key and the
+operator's own commands played back. No agent crashes or leaves OFFBOARD, the real agent stays
+heard, the formation completes, every refusal is counted (by cause). Agent processes + the
+mock + a ground harness, on real Zenoh and real UDP."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import psutil
 import pytest
 from conftest import CONFIGS
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from fleet_harness import fly_to_formation, live_fleet, settled_error
+from fleet_harness import convergence_s, fly_to_formation, live_fleet, settled_error
 
 from agents.intake import BURST, RATE_PER_S
 from agents.signed import seal
@@ -76,7 +77,9 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
         for key in (neighbour_key(fleet, 3), batch_key(fleet, [3], "roster")):
             rogue.put(key, absurd)
         rogue.put(batch_key(fleet, [99], "roster"), stranger)
-        # the flood: well-formed commands the agents refuse (not READY), 4,000 a second, 5 s
+        # the flood: well-formed commands the agents refuse (unsigned, or with security off
+        # not READY), 10,000 or 4,000 a second, 5 s
+        rate = 10_000 if secure else 4_000
         cpu0 = [sum(p.cpu_times()[:2]) for p in procs]
         start = time.monotonic()
         sent = 0
@@ -85,10 +88,11 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
                 cmd.put(json.dumps({"cmd": "start_formation", "id": f"f{sent}", "t0": now,
                                     "sent_s": now}))
                 sent += 1
-            time.sleep(max(0.0, start + sent / 4000 - time.monotonic()))
+            time.sleep(max(0.0, start + sent / rate - time.monotonic()))
         flood_rate = sent / el
         cores = [(sum(p.cpu_times()[:2]) - c) / el for p, c in zip(procs, cpu0, strict=True)]
-        err = settled_error(w, offsets, t0, data["control"]["predefined"]["tf_s"], 0.15)
+        tf, tol = data["control"]["predefined"]["tf_s"], 0.05  # simulation.tolerance_m
+        err = settled_error(w, offsets, t0, tf, 0.15)
         with g.lock:
             st = {i: dict(g.status[i]) for i in ids}
         assert all(p.poll() is None for p in agents), [p.poll() for p in agents]
@@ -125,4 +129,5 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
         periods = {i: st[i]["periods"] - before[i]["periods"] for i in ids}
         print(f"flood {flood_rate:.0f} commands/s for {el:.1f} s ({sent}); agents' cores "
               f"{[round(c, 3) for c in quiet]} before, {[round(c, 3) for c in cores]} during "
-              f"it; late periods {late} of {periods}; formation error {err:.3f} m")
+              f"it; late periods {late} of {periods}; formation error {err:.3f} m, within "
+              f"{tol} m {convergence_s(w, offsets, t0, tol)} s after t0 (t_f {tf} s)")
