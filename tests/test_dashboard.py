@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun.chunk as rrc
+import yaml
 from conftest import CONFIGS, ROOT
 
 from agents.config import load
@@ -131,8 +132,14 @@ def test_dashboard_on_a_real_bus_drops_garbage_and_keeps_order(tmp_path: Path) -
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
     out = tmp_path_factory.mktemp("launch-dashboard")
+    # the triangle, held 25 s once formed (3 s in the file): on a loaded machine Chromium took
+    # 28 s to open the viewer, and a fleet that had landed by then had closed its data source
+    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
+    data["runtime"]["hold_s"] = 25.0  # formed by t_f = 8 s: within --duration 35
+    config = out.parent / f"{out.name}-triangle.yaml"
+    config.write_text(yaml.safe_dump(data, sort_keys=False))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "gcs", "launch", str(CONFIGS / "triangle_live.yaml"),
+        [sys.executable, "-m", "gcs", "launch", str(config),
          "--headless", "--web", "--duration", "35", "--no-figures", "--out", str(out)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
