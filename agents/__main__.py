@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.listen or args.connect:
         bus = bus.model_copy(update={"listen": args.listen or bus.listen,
                                      "connect": [*bus.connect, *args.connect]})
+    signer = verifier = None
     if cfg.bus.insecure:
         operator = None
         log.warning("SECURITY OFF (bus.insecure: true): this agent takes unsigned fleet "
@@ -100,6 +101,15 @@ def main(argv: list[str] | None = None) -> int:
             operator = load_public(cfg.keys_dir() / "operator.pub")
         except KeyFileError as exc:
             print(f"fleet-agent: the operator's key: {exc}", file=sys.stderr)
+            return 2
+        from agents.beaconseal import BeaconVerifier, HostSigner
+        from agents.keys import load_agent_keys, load_agent_pubs
+
+        try:  # its agents' private keys, every agent's public one
+            signer = HostSigner(cfg.fleet.name, load_agent_keys(cfg.keys_dir(), args.ids))
+            verifier = BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids))
+        except KeyFileError as exc:
+            print(f"fleet-agent: the agents' beacon keys: {exc}", file=sys.stderr)
             return 2
     keys = {}
     if cfg.vehicles.mavlink_signing == "on" and (args.link or cfg.vehicles.link) == "mavsdk":
@@ -116,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
     host = ZenohHost(cfg.fleet.name, args.ids, bus, fleet_ids=cfg.ids, inbound_drop=drop,
-                     scope=scope_of(cfg, args.ids), operator=operator)
+                     scope=scope_of(cfg, args.ids), operator=operator,
+                     signer=signer, verifier=verifier)
     links, agents = [], []
     c = cfg.control
     log.info("controller: law %s, avoidance %s, %g Hz", c.law, c.scheme, c.rate_hz)

@@ -127,9 +127,10 @@ class BusConfig(_Strict):
     # widen what the sensing range and speed limits need (`cells.default_reach_m`)
     reach_m: PositiveFloat | None = None
     hear_all: bool = False  # every host hears every beacon (traffic grows as N²)
-    # security off: fleet commands unsigned, anyone on the bus can steer the fleet (a warning
-    # at every start); on (the default), commands must be signed by the operator's key
-    # (`security.keys_dir`, agents/signed.py)
+    # security off: fleet commands unsigned, beacons unsealed, anyone on the bus can steer the
+    # fleet (a warning at every start); on (the default), commands must be signed by the
+    # operator's key and beacons sealed by a session their agents' keys endorse
+    # (`security.keys_dir`, agents/signed.py, agents/beaconseal.py)
     insecure: bool = False
 
 

@@ -3,6 +3,11 @@ on first use), named by the fleet file's `security.keys_dir`; never inside the Y
 
     operator.key, operator.pub   Ed25519 (PEM): fleet commands are signed by the operator
                                  (`agents.signed`); an agent holds the public half alone
+    agent-<id>.key, agent-<id>.pub
+                                 Ed25519 (PEM): agent <id>'s beacons are signed by a session key
+                                 this key endorses (`agents.beaconseal`); its host holds the
+                                 private half, every other host, the ground and the dashboard
+                                 the public half
     vehicle-<id>.mavlink         32 random bytes (hex): the MAVLink 2 signing secret shared by
                                  agent <id>'s link and its vehicle
 
@@ -16,6 +21,7 @@ from __future__ import annotations
 import os
 import secrets
 import stat
+from collections.abc import Iterable
 from pathlib import Path
 
 from cryptography.hazmat.primitives import serialization
@@ -40,31 +46,53 @@ def _write_private(path: Path, data: bytes, mode: int = 0o600) -> None:
         f.write(data)
 
 
-def init_keys(directory: Path, vehicle_ids: list[int]) -> list[Path]:
-    """Create what is missing in `directory` (an existing key is never replaced); returns the
-    files made."""
+def init_keys(directory: Path, vehicle_ids: Iterable[int],
+              agent_ids: Iterable[int] = ()) -> list[Path]:
+    """Create what is missing in `directory` (an existing key is never replaced): the
+    operator's key pair, a key pair per agent of `agent_ids` and a MAVLink key per vehicle of
+    `vehicle_ids`; returns the files made."""
     if not directory.is_dir():  # one that exists is the user's: left as it is
         directory.mkdir(parents=True, mode=0o700)
         os.chmod(directory, 0o700)
     made = []
-    op_key, op_pub = directory / "operator.key", directory / "operator.pub"
-    if not op_key.exists():
-        key = Ed25519PrivateKey.generate()
-        _write_private(op_key, key.private_bytes(
-            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-            serialization.NoEncryption()))
-        op_pub.unlink(missing_ok=True)
-        made.append(op_key)
-    if not op_pub.exists():
-        _write_private(op_pub, load_private(op_key).public_key().public_bytes(
-            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo), 0o644)
-        made.append(op_pub)
+    made += _init_pair(directory, "operator")
+    for i in agent_ids:
+        made += _init_pair(directory, f"agent-{i}")
     for i in vehicle_ids:
         p = directory / f"vehicle-{i}.mavlink"
         if not p.exists():
             _write_private(p, secrets.token_hex(32).encode() + b"\n")
             made.append(p)
     return made
+
+
+def _init_pair(directory: Path, name: str) -> list[Path]:
+    """`name`.key (0600) and `name`.pub (0644), where missing (a lost public half is made
+    again from the private one)."""
+    made = []
+    key_path, pub_path = directory / f"{name}.key", directory / f"{name}.pub"
+    if not key_path.exists():
+        key = Ed25519PrivateKey.generate()
+        _write_private(key_path, key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption()))
+        pub_path.unlink(missing_ok=True)
+        made.append(key_path)
+    if not pub_path.exists():
+        _write_private(pub_path, load_private(key_path).public_key().public_bytes(
+            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo), 0o644)
+        made.append(pub_path)
+    return made
+
+
+def load_agent_keys(directory: Path, agent_ids: Iterable[int]) -> dict[int, Ed25519PrivateKey]:
+    """The private keys of the agents a host runs (raises KeyFileError)."""
+    return {int(a): load_private(directory / f"agent-{a}.key") for a in agent_ids}
+
+
+def load_agent_pubs(directory: Path, agent_ids: Iterable[int]) -> dict[int, Ed25519PublicKey]:
+    """The public keys of a fleet's agents (raises KeyFileError)."""
+    return {int(a): load_public(directory / f"agent-{a}.pub") for a in agent_ids}
 
 
 def _read_private(path: Path) -> bytes:

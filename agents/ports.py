@@ -25,6 +25,10 @@ class BusStats:
     dropped_injected: int = 0  # dropped by a fault injector at this seam
     dropped_unknown: int = 0  # an agent id that is not in the fleet
     dropped_clock: int = 0  # stamped further in the future than the bus allows
+    # beacon payloads not taken for their seal (agents.beaconseal), by cause: unsigned,
+    # unknown session, not endorsed, bad signature, replayed; and endorsements not taken
+    beacons_refused_by: dict[str, int] = field(default_factory=dict)
+    endorsements_refused_by: dict[str, int] = field(default_factory=dict)
     cell_subscriptions: int = 0  # cells subscribed to, ever
     commands: int = 0
     commands_rejected: int = 0  # refused: malformed, unsigned, forged, stale (agents.intake)

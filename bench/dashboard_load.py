@@ -54,7 +54,10 @@ def fleet_yaml(n: int, name: str) -> dict:
                         "agent_ellipsoid": {"a_m": 0.3, "b_m": 0.3, "c_m": 0.6, "security": 1.0},
                         "velocity_limits": {"max_horizontal_m_s": 3.0, "max_up_m_s": 2.0,
                                             "max_down_m_s": 1.0}},
-            "simulation": {"dt_s": 0.01, "duration_s": 30.0, "dynamics": "ideal"}}
+            "simulation": {"dt_s": 0.01, "duration_s": 30.0, "dynamics": "ideal"},
+            # the stand-ins publish single unsealed beacons (agents/beaconseal.py): the
+            # dashboard's own cost, without the check of seals (one per payload, ~0.1 ms)
+            "bus": {"insecure": True}}
 
 
 def publish(n: int, endpoint: str, fleet: str, seconds: float, rate: float) -> None:

@@ -358,9 +358,11 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
                           duration_s=args.duration, stop=lambda: bool(stopping), on_url=url)
     lag = stats.lag_quantiles_ms()
     console.print(f"dashboard stopped: {stats.beacons} beacons, {stats.rows} rows, "
-                  f"{stats.garbled} garbled dropped; beacon stamp to logged p50 "
+                  f"{stats.garbled} garbled and {stats.unsealed} unsealed dropped; beacon "
+                  f"stamp to logged p50 "
                   f"{lag[0]:.0f} ms, p99 {lag[1]:.0f} ms; wrote {rrd}")
     figures = {"beacons": stats.beacons, "rows": stats.rows, "garbled": stats.garbled,
+               "unsealed": stats.unsealed,
                "lag_p50_ms": float(lag[0]), "lag_p99_ms": float(lag[1])}
     print("DASHBOARD_STATS", json.dumps(figures), flush=True)
     return EXIT_OK

@@ -34,10 +34,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from agents.beaconseal import BeaconVerifier, endorse_key
+from agents.beaconseal import Unsealed as BeaconUnsealed
 from agents.bus.cells import ROSTER
 from agents.bus.zenoh_bus import undeclare_all
 from agents.config import FleetConfig
-from agents.keys import KeyFileError, load_public
+from agents.keys import KeyFileError, load_agent_pubs, load_public
 from agents.signed import Unsealed, check_fresh, unseal
 from agents.wire import (
     Lifecycle,
@@ -65,6 +67,7 @@ TRAIL_LOG_S = 1.0  # ... and the trails logged once a second
 class DashboardStats:
     beacons: int = 0
     garbled: int = 0
+    unsealed: int = 0  # beacon payloads whose seal did not hold (agents/beaconseal.py)
     ticks: int = 0
     rows: int = 0
     lags: collections.deque | None = None  # per tick: logging time minus each beacon's stamp
@@ -91,6 +94,8 @@ class Dashboard:
         self.cfg, self.fl = cfg, fl
         self.ids = cfg.ids
         self.operator_key = _operator_key(cfg)  # commands it did not sign: said, not shown
+        self.verifier = _beacon_verifier(cfg)  # beacons their agents did not seal: dropped
+        self._unsealed_said = -np.inf
         self.refused, self._refused_said = 0, -np.inf
         self.index = {aid: k for k, aid in enumerate(self.ids)}
         self.n = len(self.ids)
@@ -122,24 +127,53 @@ class Dashboard:
             zs.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zs.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zs.declare_subscriber(cmd_key(fleet), self._on_cmd),
+            *([zs.declare_subscriber(endorse_key(fleet, "*"),
+                                     lambda s: self.verifier.heard(s.payload.to_bytes()))]
+              if self.verifier is not None else []),
         ]
 
     # ---- Zenoh callbacks: decode and queue, nothing more ---------------------------------------
-    def _on_state(self, s) -> None:
+    def _unseal(self, key: str, payload: bytes, ids) -> bytes | None:
+        """The payload as its host sealed it, or None (counted, and said once a second in
+        the log: not every beacon of a flood)."""
+        if self.verifier is None:
+            return payload
         try:
-            key_id = int(str(s.key_expr).split("/")[3])
+            return self.verifier.open(key, payload, ids)
+        except BeaconUnsealed as exc:
+            with self._lock:
+                self.stats.unsealed += 1
+                now = time.monotonic()
+                say = exc.cause != "unknown session" and now - self._unsealed_said >= 1.0
+                if say:
+                    self._unsealed_said = now
+            if say:
+                self._event(time.time(), f"beacon on {key} refused ({exc.cause}); "
+                                         f"{self.stats.unsealed} so far", "WARN")
+            return None
+
+    def _on_state(self, s) -> None:
+        key = str(s.key_expr)
+        try:
+            key_id = int(key.split("/")[3])
         except (ValueError, IndexError):
             self.stats.garbled += 1
             return
+        payload = self._unseal(key, s.payload.to_bytes(), (key_id,))
+        if payload is None:
+            return
         with self._lock:  # decoded in bulk by the tick
-            self._pending.append((key_id, s.payload.to_bytes()))
+            self._pending.append((key_id, payload))
 
     def _on_batch(self, s) -> None:
         key = str(s.key_expr)
         if key.endswith("/" + ROSTER):
             return  # the once-a-second roster repeats beacons the cell batches carried
         ids = batch_key_ids(key)
-        records = split_batch(s.payload.to_bytes())
+        payload = self._unseal(key, s.payload.to_bytes(), ids) if ids is not None else None
+        if payload is None and ids is not None:
+            return  # counted by _unseal
+        records = split_batch(payload) if payload is not None else None
         if ids is None or records is None:
             self.stats.garbled += 1
             return
@@ -360,6 +394,18 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
         d.close()
         zs.close()
     return d.stats
+
+
+def _beacon_verifier(cfg: FleetConfig) -> BeaconVerifier | None:
+    """The agents' public keys, to believe only beacons they sealed; None with security off
+    or where this machine lacks one (then beacons are shown unchecked, and it says so)."""
+    if cfg.bus.insecure:
+        return None
+    try:
+        return BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids))
+    except KeyFileError as exc:
+        log.warning("dashboard: beacons shown unchecked: %s", exc)
+        return None
 
 
 def _operator_key(cfg: FleetConfig):

@@ -18,6 +18,8 @@ import numpy as np
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from agents.beaconseal import BeaconVerifier, endorse_key
+from agents.beaconseal import Unsealed as BeaconUnsealed
 from agents.bus.cells import ROSTER
 from agents.bus.zenoh_bus import listen_endpoints, undeclare_all
 from agents.signed import Unsealed, check_fresh, seal, unseal
@@ -91,8 +93,12 @@ class Ground:
 
     def __init__(self, fleet: str, zsession: zenoh.Session, keep_track: bool = True,
                  ids: Iterable[int] | None = None, signer: Ed25519PrivateKey | None = None,
-                 journal: CommandJournal | None = None, origin: str = "gcs"):
+                 journal: CommandJournal | None = None, origin: str = "gcs",
+                 verifier: BeaconVerifier | None = None):
         self.fleet, self.session = fleet, zsession
+        # beacons are believed only if sealed by a session their agents endorse
+        # (agents/beaconseal.py); None: security off
+        self.verifier = verifier
         # commands go out signed with `signer` (the operator's key: agents/signed.py), and
         # others' are believed only if it signed them; None: security off
         self.signer = signer
@@ -118,6 +124,9 @@ class Ground:
             zsession.declare_subscriber(state_key(fleet, "*"), self._on_state),
             zsession.declare_subscriber(batch_key(fleet, "*", "*"), self._on_batch),
             zsession.declare_subscriber(cmd_key(fleet), self._on_cmd),
+            *([zsession.declare_subscriber(endorse_key(fleet, "*"),
+                                     lambda s: self.verifier.heard(s.payload.to_bytes()))]
+              if verifier is not None else []),
         ]
         self._cmd = zsession.declare_publisher(cmd_key(fleet))
         self._sent: set[str] = set()  # ids of our own commands
@@ -196,20 +205,33 @@ class Ground:
             if self.journal is not None:
                 self.journal.command(d, ours=False)
 
-    def _on_state(self, s) -> None:
+    def _unseal(self, key: str, payload: bytes, ids) -> bytes | None:
+        if self.verifier is None:
+            return payload
         try:
-            key_id = int(str(s.key_expr).split("/")[3])
+            return self.verifier.open(key, payload, ids)
+        except BeaconUnsealed:
+            self._drop()
+            return None
+
+    def _on_state(self, s) -> None:
+        key = str(s.key_expr)
+        try:
+            key_id = int(key.split("/")[3])
         except (ValueError, IndexError):
             self._drop()
             return
-        self._keep([s.payload.to_bytes()], [key_id])
+        payload = self._unseal(key, s.payload.to_bytes(), (key_id,))
+        if payload is not None:
+            self._keep([payload], [key_id])
 
     def _on_batch(self, s) -> None:
         key = str(s.key_expr)
         if key.endswith("/" + ROSTER):
             return  # the once-a-second roster repeats beacons the cell batches carried
         ids = batch_key_ids(key)
-        records = split_batch(s.payload.to_bytes()) if ids else None
+        payload = self._unseal(key, s.payload.to_bytes(), ids) if ids else None
+        records = split_batch(payload) if payload is not None else None
         if not records:
             self._drop()
             return

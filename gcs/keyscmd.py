@@ -9,8 +9,15 @@ from pathlib import Path
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from rich.console import Console
 
+from agents.beaconseal import BeaconVerifier
 from agents.config import ConfigError, FleetConfig, load
-from agents.keys import KeyFileError, init_keys, load_mavlink_key, load_private
+from agents.keys import (
+    KeyFileError,
+    init_keys,
+    load_agent_pubs,
+    load_mavlink_key,
+    load_private,
+)
 
 log = logging.getLogger(__name__)
 INSECURE_WARNING = ("SECURITY OFF (bus.insecure: true): fleet commands go unsigned, and anyone "
@@ -39,7 +46,7 @@ def keys_command(args, console: Console) -> int:
 def keys_init(cfg: FleetConfig, directory: Path | None, console: Console) -> int:
     d = (directory.expanduser().resolve() if directory else None) or cfg.keys_dir()
     try:
-        made = init_keys(d, cfg.ids)
+        made = init_keys(d, cfg.ids, cfg.ids)
     except (KeyFileError, OSError) as exc:
         console.print(f"[red]keys: {exc}[/]")
         return 1
@@ -62,7 +69,7 @@ def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = 
     if make and (not cfg.bus.insecure or cfg.signs_mavlink(link)):
         try:  # vehicle keys only for the mock's vehicles: a PX4 has to be given its key
             # (docs/security.md), so a key made here would only lock the agent out of it
-            made = init_keys(keys, cfg.ids if cfg.vehicles.backend == "mock" else [])
+            made = init_keys(keys, cfg.ids if cfg.vehicles.backend == "mock" else [], cfg.ids)
         except OSError as exc:
             raise KeyFileError(f"{keys}: {exc.strerror}") from None
         if made:
@@ -82,3 +89,11 @@ def vehicle_keys(cfg: FleetConfig, link: str | None = None) -> dict[int, bytes]:
         return {}
     return {cfg.vehicles.instance_of(k) + 1: load_mavlink_key(cfg.keys_dir(), aid)
             for k, aid in enumerate(cfg.ids)}
+
+
+def beacon_verifier(cfg: FleetConfig) -> BeaconVerifier | None:
+    """What checks the agents' beacon seals at the ground (`agents.beaconseal`): every agent's
+    public key; None with security off. Raises KeyFileError."""
+    if cfg.bus.insecure:
+        return None
+    return BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids))

@@ -39,7 +39,7 @@ from gcs import state
 from gcs.flight import flight_metrics, live_trajectory, missed_deadlines
 from gcs.ground import DEFAULT_PORT, Ground, session
 from gcs.journal import CommandJournal
-from gcs.keyscmd import operator_signer, vehicle_keys
+from gcs.keyscmd import beacon_verifier, operator_signer, vehicle_keys
 from gcs.metrics import loop_figures
 from gcs.portclaim import PortClaims
 from gcs.procs import DISPLAY_NICE, Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
@@ -175,6 +175,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     try:
         signer = operator_signer(cfg, data, link=link)
         mav_keys = vehicle_keys(cfg, link)
+        verifier = beacon_verifier(cfg)
     except KeyFileError as exc:
         raise MissionFailed(f"the fleet's keys: {exc}") from None
     used = out / "config.yaml"
@@ -185,7 +186,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                  connect=cfg.bus.connect if remote_agents else ())
     try:
         ground = Ground(cfg.fleet.name, zs, ids=cfg.ids, signer=signer, origin="gcs launch",
-                        journal=CommandJournal(out / "operator.log", signer is not None))
+                        journal=CommandJournal(out / "operator.log", signer is not None),
+                        verifier=verifier)
         try:
             recorder = TlogRecorder(gcs_port, out / "tlogs", keys=mav_keys)
         except OSError as exc:

@@ -26,6 +26,18 @@ from gcs.supervise import current_error
 PHASES = ("vehicles healthy", "take-off", "start positions", "formation", "landing")
 
 
+def refusals(bus: dict) -> str:
+    """What an agent's host refused, by cause (docs/security.md): `commands unsigned 6,
+    malformed 1; beacons bad signature 2`, or ""."""
+    parts = []
+    for what, key in (("commands", "commands_refused_by"), ("beacons", "beacons_refused_by"),
+                      ("endorsements", "endorsements_refused_by")):
+        by = bus.get(key)
+        if isinstance(by, dict) and by:
+            parts.append(what + " " + ", ".join(f"{c} {n}" for c, n in sorted(by.items())))
+    return "; ".join(parts)
+
+
 def fleet_table(cfg: FleetConfig, ground: Ground, t0: float | None) -> Table:
     with ground.lock:
         status = {i: dict(ground.status.get(i, {})) for i in cfg.ids}
@@ -46,6 +58,8 @@ def fleet_table(cfg: FleetConfig, ground: Ground, t0: float | None) -> Table:
                          if s.get("paused_by") else "formation paused")
         if s.get("speed_cap_m_s") is not None:
             notes.append(f"stale data: speed ≤ {s['speed_cap_m_s']:.2f} m/s")
+        if refused := refusals(s.get("bus") or {}):
+            notes.append(f"[yellow]refused {refused}[/]")
         if state == "FAULT" and s.get("reason"):  # a fault's reason; a landing is a state
             notes.append(f"[red]{s['reason']}[/]")
         t.add_row(str(i), f"[red]{state}[/]" if state == "FAULT" else state, s.get("mode", ""),

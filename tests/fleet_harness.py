@@ -19,16 +19,17 @@ from agents.config import parse
 from agents.frames import geodetic_to_enu
 from gcs.ground import Ground as _Ground
 from gcs.ground import free_tcp_port, session
-from gcs.keyscmd import operator_signer
+from gcs.keyscmd import beacon_verifier, operator_signer
 from gcs.launch import die_with_parent
 
 
 class Ground(_Ground):
     """The ground side of the bus (gcs.ground.Ground) on its own router-mode session."""
 
-    def __init__(self, fleet: str, port: int, signer=None):
+    def __init__(self, fleet: str, port: int, signer=None, verifier=None):
         self._zs = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
-        super().__init__(fleet, self._zs, keep_track=False, signer=signer, origin="test")
+        super().__init__(fleet, self._zs, keep_track=False, signer=signer, origin="test",
+                         verifier=verifier)
 
     def wait_states(self, ids, states, timeout: float) -> dict[int, str | None]:
         states = {states} if isinstance(states, str) else set(states)
@@ -165,7 +166,7 @@ def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(
         cfg_file = Path(config_path).with_name(f".{fleet}.yaml")
         tmp = Path("/tmp") / cfg_file.name
         tmp.write_text(yaml.safe_dump(data))
-        ground = Ground(fleet, zport, signer=signer)
+        ground = Ground(fleet, zport, signer=signer, verifier=beacon_verifier(cfg))
         d = data["fleet"].get("datum", {"lat_deg": 47.397742, "lon_deg": 8.545594,
                                         "alt_m": 488.0})
         watcher = VehicleWatcher(ports.gcs_target, (d["lat_deg"], d["lon_deg"], d["alt_m"]))

@@ -62,7 +62,7 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
                    for k, a in enumerate(f["data"]["agents"])}
         t0 = fly_to_formation(g, ids)
         # garbage and an impersonator on agent 3's roster key (every agent host hears every
-        # roster: agents/bus/cells.py)
+        # roster: agents/bus/cells.py; tests/test_host.py has them refused for what they say)
         fleet = g.fleet
         bad = g.session.declare_publisher(batch_key(fleet, [3], "roster"))
         fake = encode_state(StateBeacon(1, 10**6, time.time(), 6, np.zeros(3), np.zeros(3),
@@ -84,8 +84,8 @@ def test_faults_lossy_bus_garbage_pause_kill_and_sigterm() -> None:
         assert any(paused_during.values()), paused_during
         assert not any(s["paused"] for s in st.values())
         assert st[1]["bus"]["dropped_injected"] > 0
-        assert st[1]["bus"]["dropped_garbled"] + st[2]["bus"]["dropped_garbled"] > 0
-        assert st[1]["bus"]["dropped_impersonating"] + st[2]["bus"]["dropped_impersonating"] > 0
+        # (security on: neither sealed by agent 3's host, so refused before they are read)
+        assert sum(st[i]["bus"]["beacons_refused_by"].get("unsigned", 0) for i in (1, 2)) >= 20
         assert err < 0.2, err
         assert all(s["state"] == "FORMATION" for s in st.values()), st
 

@@ -78,8 +78,10 @@ def test_gcs_sim_writes_the_dashboard_layout(tmp_path: Path) -> None:
 
 
 def test_dashboard_on_a_real_bus_drops_garbage_and_keeps_order(tmp_path: Path) -> None:
-    """Beacons through a real Zenoh router: out of order, replayed, garbled, impersonating."""
+    """Beacons through a real Zenoh router: out of order, replayed, garbled, impersonating
+    (security off: the beacons are not sealed; tests/test_beaconseal.py has them sealed)."""
     cfg = load(CONFIGS / "lab_triangle.yaml")
+    cfg = cfg.model_copy(update={"bus": cfg.bus.model_copy(update={"insecure": True})})
     port = free_tcp_port()
     router = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
     client = session(mode="client", connect=[f"tcp/127.0.0.1:{port}"])

@@ -18,6 +18,7 @@ from conftest import CONFIGS
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from fleet_harness import convergence_s, fly_to_formation, live_fleet, settled_error
 
+from agents.beaconseal import HostSigner
 from agents.intake import BURST, RATE_PER_S
 from agents.signed import seal
 from agents.wire import StateBeacon, batch_key, cmd_key, encode_state, neighbour_key
@@ -41,6 +42,10 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
         heard: list[bytes] = []  # the operator's commands, recorded to be played back
         tap = g.session.declare_subscriber(cmd_key(fleet),
                                            lambda s: heard.append(s.payload.to_bytes()))
+        genuine: list[tuple[str, bytes]] = []  # agent 2's rosters as sealed, to play back
+        tap2 = g.session.declare_subscriber(
+            batch_key(fleet, [2], "roster"),
+            lambda s: genuine.append((str(s.key_expr), s.payload.to_bytes())))
         t0 = fly_to_formation(g, ids)
         g.wait_states(ids, "FORMATION", 5)
         time.sleep(max(0.0, t0 - time.time()))
@@ -65,6 +70,8 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
                   ] if secure else []
         replayed = list(heard)  # takeoff, goto_start, start_formation: as the operator sent them
         tap.undeclare()
+        tap2.undeclare()
+        assert genuine  # every second
         for payload in forged + replayed:
             cmd.put(payload)
         # agent 2 frozen out for good, before: seq near 2^32, stamp an hour ahead
@@ -77,6 +84,13 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
         for key in (neighbour_key(fleet, 3), batch_key(fleet, [3], "roster")):
             rogue.put(key, absurd)
         rogue.put(batch_key(fleet, [99], "roster"), stranger)
+        if secure:  # agent 2's beacons sealed by a session of the rogue's, endorsed by a key
+            # that is not agent 2's, and agent 2's own roster of a second ago played back
+            liar = HostSigner(fleet, {2: Ed25519PrivateKey.generate()})
+            rogue.put(liar.key, liar.endorsement)
+            for key in (neighbour_key(fleet, 2), batch_key(fleet, [2], "roster")):
+                rogue.put(key, liar.seal(key, _beacon(2, 2**31, time.time(), [0, 0, 30])))
+            rogue.put(*genuine[-1])
         # the flood: well-formed commands the agents refuse (unsigned, or with security off
         # not READY), 10,000 or 4,000 a second, 5 s
         rate = 10_000 if secure else 4_000
@@ -120,11 +134,21 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
             if i != 2:
                 assert st[i]["neighbour_age_s"].get("2") is not None
                 assert st[i]["neighbour_age_s"]["2"] < 0.5, st[i]["neighbour_age_s"]
-                assert bus["dropped_clock"] > old["dropped_clock"], bus
-        assert sum(st[i]["bus"]["dropped_garbled"] - before[i]["bus"]["dropped_garbled"]
-                   for i in (1, 2)) >= 2  # the absurd one, at both of its neighbours
-        assert sum(st[i]["bus"]["dropped_unknown"] - before[i]["bus"]["dropped_unknown"]
-                   for i in ids) >= 3
+                if secure:  # 2's beacons: unsigned (the lockout), sealed by a session no key
+                    # of 2's endorsed, played back; each heard at least by its roster (by its
+                    # id too where the host has not left that to 2's cell: agents/bus/cells.py)
+                    by, was = bus["beacons_refused_by"], old["beacons_refused_by"]
+                    grew = {c: by.get(c, 0) - was.get(c, 0) for c in by}
+                    assert grew.get("unsigned", 0) >= 1 and grew.get("replayed", 0) >= 1 and \
+                        grew.get("unknown session", 0) >= 1, grew
+                    assert bus["endorsements_refused_by"].get("bad signature", 0) >= 1, bus
+                else:
+                    assert bus["dropped_clock"] > old["dropped_clock"], bus
+        if not secure:  # (with security on: unsigned, above, before their content is read)
+            assert sum(st[i]["bus"]["dropped_garbled"] - before[i]["bus"]["dropped_garbled"]
+                       for i in (1, 2)) >= 2  # the absurd one, at both of its neighbours
+            assert sum(st[i]["bus"]["dropped_unknown"] - before[i]["bus"]["dropped_unknown"]
+                       for i in ids) >= 3
         late = {i: st[i]["missed_deadlines"] - before[i]["missed_deadlines"] for i in ids}
         periods = {i: st[i]["periods"] - before[i]["periods"] for i in ids}
         print(f"flood {flood_rate:.0f} commands/s for {el:.1f} s ({sent}); agents' cores "

@@ -158,6 +158,7 @@ def test_gcs_keys_init_makes_the_keys_the_fleet_file_names(tmp_path) -> None:
     assert first.returncode == 0, first.stderr
     d = tmp_path / "my-keys"  # relative to the fleet file, not to where gcs ran
     assert sorted(p.name for p in d.iterdir()) == [
+        *(f"agent-{i}.{e}" for i in (1, 2, 3) for e in ("key", "pub")),
         "operator.key", "operator.pub", "vehicle-1.mavlink", "vehicle-2.mavlink",
         "vehicle-3.mavlink"]
     again = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=60)

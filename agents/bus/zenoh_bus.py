@@ -11,6 +11,10 @@ session, one `AgentPort` per agent (the `NeighbourBus` seam each `AgentRuntime` 
 - It hears what its `BusScope` says (`agents.bus.cells`): its agents' graph neighbours by id
   and the cells near its agents, kept subscribed by the publisher thread as they fly; with
   none, or `bus.hear_all`, every beacon of the fleet.
+- With security on, every beacon payload it puts is sealed by the host's session key
+  (`agents.beaconseal`: endorsed by each of its agents' keys, the endorsement republished
+  every second), and a remote one is taken only if the session that sealed it speaks for every
+  agent its key names; the rest are counted by cause (`beacons_refused_by`) and dropped.
 - Fleet commands are checked, signed by the operator unless security is off, and
   rate-limited before any agent sees them (`agents.intake`, `agents.signed`).
 - Remote beacons (other hosts', or single `agent/<id>/state` publishers to a host that hears
@@ -42,6 +46,7 @@ import numpy as np
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
+from agents.beaconseal import ENDORSE_S, BeaconVerifier, HostSigner, Unsealed, endorse_key
 from agents.bus.cells import ROSTER, BusScope, CellBook, cell_chunk
 from agents.bus.port import AgentPort
 from agents.config import BusConfig
@@ -109,8 +114,11 @@ class ZenohHost:
                  fleet_ids: Iterable[int] | None = None,
                  session: zenoh.Session | None = None,
                  inbound_drop: Callable[[], bool] | None = None,
-                 scope: BusScope | None = None, operator: Ed25519PublicKey | None = None):
+                 scope: BusScope | None = None, operator: Ed25519PublicKey | None = None,
+                 signer: HostSigner | None = None, verifier: BeaconVerifier | None = None):
         self.fleet = fleet
+        self.signer, self.verifier = signer, verifier
+        self._endorse_due = -1.0
         self.cells = CellBook(fleet, scope or BusScope())
         self.ids = [int(a) for a in agent_ids]
         self.fleet_ids = set(fleet_ids) if fleet_ids is not None else None
@@ -143,6 +151,8 @@ class ZenohHost:
             heard = [self._remote(batch_key(fleet, "*", ROSTER),
                                   lambda s: self._on_batch(s, by_cell=False))]
             self.cells.by_id = {j: self._subscribe_id(j) for j in sorted(scope.neighbours)}
+        if heard and verifier is not None:
+            heard.append(self._remote(endorse_key(fleet, "*"), self._on_endorse))
         self._subs = [
             *heard,
             self.session.declare_subscriber(cmd_key(fleet), self._on_cmd),
@@ -191,12 +201,32 @@ class ZenohHost:
             self._version += 1
         self.stats.received += 1
 
+    def _unseal(self, key: str, payload: bytes, ids) -> bytes | None:
+        """The payload as its sender put it, if security is off or its seal holds."""
+        if self.verifier is None:
+            return payload
+        try:
+            return self.verifier.open(key, payload, ids)
+        except Unsealed:
+            self.stats.beacons_refused_by = dict(self.verifier.refused)
+            return None
+
+    def _on_endorse(self, sample: zenoh.Sample) -> None:
+        try:
+            self.verifier.endorse(sample.payload.to_bytes())
+        except Unsealed:
+            self.stats.endorsements_refused_by = dict(self.verifier.endorsements_refused)
+
     def _on_batch(self, sample: zenoh.Sample, by_cell: bool = True) -> None:
-        ids = batch_key_ids(str(sample.key_expr))
+        key = str(sample.key_expr)
+        ids = batch_key_ids(key)
         if ids is None:
             self.stats.dropped_garbled += 1
             return
-        records = split_batch(sample.payload.to_bytes())
+        payload = self._unseal(key, sample.payload.to_bytes(), ids)
+        if payload is None:
+            return
+        records = split_batch(payload)
         if records is None:
             self.stats.dropped_garbled += 1
             return
@@ -205,12 +235,15 @@ class ZenohHost:
             self._accept(rec, ids, now_m, now_w, by_cell)
 
     def _on_single(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
         try:
-            key_id = int(str(sample.key_expr).split("/")[3])
+            key_id = int(key.split("/")[3])
         except (IndexError, ValueError):
             self.stats.dropped_garbled += 1
             return
-        self._accept(sample.payload.to_bytes(), {key_id}, time.monotonic(), time.time())
+        payload = self._unseal(key, sample.payload.to_bytes(), (key_id,))
+        if payload is not None:
+            self._accept(payload, {key_id}, time.monotonic(), time.time())
 
     def _on_anchor(self, sample: zenoh.Sample) -> None:
         """A remote agent's anchor table: kept newest per agent, by the id in its key (the
@@ -339,8 +372,13 @@ class ZenohHost:
                 self._batch = {}
                 out = list(self._json)
                 self._json.clear()
+                if puts and self.signer is not None and now_m >= self._endorse_due:
+                    self._endorse_due = now_m + ENDORSE_S
+                    out.append((self.signer.key, self.signer.endorsement))
             try:
                 for key, data in puts:  # beacons go express (each at once, latency first)
+                    if self.signer is not None:
+                        data = self.signer.seal(key, data)
                     self.session.put(key, data, congestion_control=zenoh.CongestionControl.DROP,
                                      express=True, allowed_destination=zenoh.Locality.REMOTE)
                 for key, data in out:

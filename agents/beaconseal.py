@@ -1,0 +1,250 @@
+"""Signed beacons: who may speak for an agent on the neighbour bus (issue 16).
+
+Every agent has an Ed25519 key (``agent-<id>.key``; its neighbours, the ground and the
+dashboard hold ``agent-<id>.pub``: `agents.keys`). Signing each beacon with it would cost a
+signature per agent per period at the sender and a verification per beacon at every receiver
+(about 50 µs and 100 µs here: the ground of a 100-drone fleet would spend half a core on them).
+So an agent host signs what it puts on the bus with a *session key* it makes at start and
+keeps in memory only, and each of its agents' keys endorses that session key once:
+
+    fleet/<fleet>/host/<ids>/key    {"v": 1, "session": hex(32 bytes), "issued_s": wall s,
+                                     "sig": {"<id>": hex(Ed25519 of endorsement(id))}}
+
+republished every `ENDORSE_S` (a receiver that starts later, or lost one, learns it within
+that). A receiver checks an endorsement's signatures once, at most `ENDORSE_RATE` a second
+(a flood of forged ones costs it that much CPU and no more), and then one signature per
+payload — a batch of a host's beacons, or one agent's — sealed with a trailer:
+
+    payload | 'FS' | version u8 | session id (first 8 bytes of SHA-256 of the session key)
+            | counter u64 | Ed25519 signature (64) of the key expression, the payload and the
+              trailer before the signature
+
+A payload is taken only if its session is endorsed by every agent its key expression names,
+its signature holds and its counter is above the last one taken from that session (a replay,
+or a payload overtaken by a newer one, is refused). Refusals are `Unsealed` with a cause:
+``unsigned``, ``unknown session`` (no endorsement heard yet: for up to `ENDORSE_S` after a
+host starts), ``not endorsed`` (the key names an agent the session does not speak for),
+``bad signature``, ``replayed``, and ``rate``: more than `VERIFY_RATE` payloads a second claim
+one session (forgeries that copy its id; the genuine ones among them are lost with them, and
+their agents look silent to the receiver, which pauses its formation, as for any silence).
+For each agent the newest endorsement (by `issued_s`) stands: a host that restarts takes its
+agents with it, and an old endorsement played back changes nothing.
+
+What this does not cover: statuses, acknowledgements and anchor tables are not signed yet
+(docs/security.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+import threading
+import time
+from collections.abc import Iterable, Mapping
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from agents.intake import TokenBucket
+
+MAGIC = b"FS"
+VERSION = 1
+_HEAD = struct.Struct("<2sB8sQ")
+SIG_SIZE = 64
+TRAILER_SIZE = _HEAD.size + SIG_SIZE  # 83
+ENDORSE_S = 1.0  # a host republishes its endorsement this often
+ENDORSE_RATE = 200.0  # endorsement signatures checked a second at most (burst: 2 s of them)
+# payload signatures checked a second per session at most (a host puts a few payloads a
+# period: one per cell its agents are in, one per agent shared by id, the roster each second),
+# so that forgeries that copy a genuine session id cost a receiver a bounded share of a core
+VERIFY_RATE = 1000.0
+MAX_ENDORSEMENT_BYTES = 65536
+MAX_FUTURE_S = 60.0  # an endorsement issued further ahead of the receiver's clock is refused
+
+
+class Unsealed(Exception):
+    """A payload (or an endorsement) that is not taken; `cause` says why (counted by it)."""
+
+    def __init__(self, cause: str):
+        super().__init__(cause)
+        self.cause = cause
+
+
+def session_id(public: bytes) -> bytes:
+    return hashlib.sha256(public).digest()[:8]
+
+
+def endorsement_bytes(fleet: str, agent_id: int, session: bytes, issued_s: float) -> bytes:
+    """What an agent's key signs to let `session` speak for it."""
+    return b"fleetgcs-endorse\0" + fleet.encode() + b"\0" + struct.pack(
+        "<I32sd", agent_id, session, issued_s)
+
+
+def endorse_key(fleet: str, agent_ids: Iterable[int] | str) -> str:
+    chunk = agent_ids if isinstance(agent_ids, str) else "-".join(str(a) for a in agent_ids)
+    return f"fleet/{fleet}/host/{chunk}/key"
+
+
+class HostSigner:
+    """An agent host's side: the session key, its endorsement, and `seal`."""
+
+    def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PrivateKey]):
+        self.fleet = fleet
+        self.ids = sorted(agent_keys)
+        self._key = Ed25519PrivateKey.generate()
+        public = self._key.public_key().public_bytes_raw()
+        self._sid = session_id(public)
+        issued = time.time()
+        self.key = endorse_key(fleet, self.ids)
+        self.endorsement = json.dumps({
+            "v": VERSION, "session": public.hex(), "issued_s": issued,
+            "sig": {str(a): agent_keys[a].sign(endorsement_bytes(fleet, a, public, issued)).hex()
+                    for a in self.ids}}).encode()
+        self._counter = 0
+        self._lock = threading.Lock()
+
+    def seal(self, key: str, payload: bytes) -> bytes:
+        with self._lock:
+            self._counter += 1
+            head = _HEAD.pack(MAGIC, VERSION, self._sid, self._counter)
+        return payload + head + self._key.sign(key.encode() + b"\0" + payload + head)
+
+
+class _Session:
+    __slots__ = ("budget", "counter", "ids", "issued_s", "key")
+
+    def __init__(self, key: Ed25519PublicKey, issued_s: float):
+        self.key, self.ids, self.issued_s, self.counter = key, set(), issued_s, 0
+        self.budget = TokenBucket(VERIFY_RATE, VERIFY_RATE)
+
+
+class BeaconVerifier:
+    """A receiver's side: the agents' public keys, the sessions they endorse, `open`.
+    Thread-safe (Zenoh calls back on several threads)."""
+
+    def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PublicKey]):
+        self.fleet = fleet
+        self.agent_keys = dict(agent_keys)
+        self._sessions: dict[bytes, _Session] = {}
+        self._speaker: dict[int, bytes] = {}  # agent id -> the session that speaks for it
+        self._budget = TokenBucket(ENDORSE_RATE, 2 * ENDORSE_RATE)
+        self._lock = threading.Lock()
+        self.refused: dict[str, int] = {}
+        self.endorsements_refused: dict[str, int] = {}
+
+    def _count(self, table: dict[str, int], cause: str) -> Unsealed:
+        table[cause] = table.get(cause, 0) + 1
+        return Unsealed(cause)
+
+    def endorse(self, payload: bytes, now_m: float | None = None) -> None:
+        """Take a host's endorsement (raises `Unsealed`, counted in `endorsements_refused`)."""
+        try:
+            if len(payload) > MAX_ENDORSEMENT_BYTES:
+                raise ValueError("too long")
+            msg = json.loads(payload)
+            public = bytes.fromhex(msg["session"])
+            issued = float(msg["issued_s"])
+            sigs = {int(a): bytes.fromhex(s) for a, s in dict(msg["sig"]).items()}
+            if len(public) != 32 or issued != issued or msg.get("v") != VERSION:
+                raise ValueError("bad fields")
+            key = Ed25519PublicKey.from_public_bytes(public)
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError):
+            with self._lock:
+                raise self._count(self.endorsements_refused, "malformed") from None
+        if issued > time.time() + MAX_FUTURE_S:
+            with self._lock:
+                raise self._count(self.endorsements_refused, "from the future")
+        sid = session_id(public)
+        now_m = time.monotonic() if now_m is None else now_m
+        with self._lock:
+            s = self._sessions.get(sid)
+            todo = [a for a in sorted(sigs) if a in self.agent_keys and
+                    (s is None or a not in s.ids) and self._newer(a, issued)]
+            if not todo:
+                return  # heard before (every 1 s from each host), or nothing we could use
+            for _ in todo:  # the CPU a flood of forged endorsements may take, bounded
+                if not self._budget.take(now_m):
+                    raise self._count(self.endorsements_refused, "rate")
+        good = []
+        for a in todo:
+            try:
+                self.agent_keys[a].verify(sigs[a], endorsement_bytes(self.fleet, a, public,
+                                                                     issued))
+                good.append(a)
+            except InvalidSignature:
+                pass
+        with self._lock:
+            if len(good) < len(todo):
+                self._count(self.endorsements_refused, "bad signature")
+            if not good:
+                raise Unsealed("bad signature")
+            s = self._sessions.setdefault(sid, _Session(key, issued))
+            for a in good:
+                if not self._newer(a, issued):
+                    continue
+                old = self._speaker.get(a)
+                if old is not None and old != sid and old in self._sessions:
+                    o = self._sessions[old]
+                    o.ids.discard(a)
+                    if not o.ids:
+                        del self._sessions[old]
+                self._speaker[a] = sid
+                s.ids.add(a)
+
+    def heard(self, payload: bytes) -> None:
+        """`endorse`, for a subscriber's callback: a refusal is counted, not raised."""
+        try:
+            self.endorse(payload)
+        except Unsealed:
+            pass
+
+    def _newer(self, agent_id: int, issued: float) -> bool:
+        """Whether an endorsement issued at `issued` would replace the one that stands."""
+        cur = self._sessions.get(self._speaker.get(agent_id, b""))
+        return cur is None or issued > cur.issued_s
+
+    def open(self, key: str, payload: bytes, ids: Iterable[int],
+             now_m: float | None = None) -> bytes:
+        """The payload without its trailer, if the session that sealed it speaks for every
+        agent of `ids` (those its key names) and its signature and counter hold; else
+        raises `Unsealed` (counted in `refused`)."""
+        if len(payload) < TRAILER_SIZE:
+            with self._lock:
+                raise self._count(self.refused, "unsigned")
+        cut = len(payload) - TRAILER_SIZE
+        try:
+            magic, version, sid, counter = _HEAD.unpack_from(payload, cut)
+        except struct.error:
+            magic = None
+        if magic != MAGIC or version != VERSION:
+            with self._lock:
+                raise self._count(self.refused, "unsigned")
+        with self._lock:
+            s = self._sessions.get(sid)
+            if s is None:
+                raise self._count(self.refused, "unknown session")
+            if not s.ids.issuperset(ids):
+                raise self._count(self.refused, "not endorsed")
+            if counter <= s.counter:  # before the signature: a replay costs no verification
+                raise self._count(self.refused, "replayed")
+            if not s.budget.take(time.monotonic() if now_m is None else now_m):
+                raise self._count(self.refused, "rate")
+            key_obj = s.key
+        body = payload[:cut + _HEAD.size]
+        try:
+            key_obj.verify(payload[cut + _HEAD.size:],
+                           key.encode() + b"\0" + body)
+        except InvalidSignature:
+            with self._lock:
+                raise self._count(self.refused, "bad signature") from None
+        with self._lock:
+            if counter <= s.counter:  # taken meanwhile on another thread
+                raise self._count(self.refused, "replayed")
+            s.counter = counter
+        return payload[:cut]
+
+    def speakers(self) -> dict[int, str]:
+        """Agent id -> the session id (hex) that speaks for it: for status and tests."""
+        with self._lock:
+            return {a: sid.hex() for a, sid in self._speaker.items() if sid in self._sessions}
