@@ -106,10 +106,22 @@ def main(argv: list[str] | None = None) -> int:
         from agents.keys import load_agent_keys, load_agent_pubs
 
         try:  # its agents' private keys, every agent's public one
-            signer = HostSigner(cfg.fleet.name, load_agent_keys(cfg.keys_dir(), args.ids))
-            verifier = BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids))
+            signer = HostSigner(cfg.fleet.name, load_agent_keys(cfg.keys_dir(), args.ids),
+                                cfg.bus.namespace)
+            verifier = BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids),
+                                      cfg.bus.namespace, cfg.control.rate_hz)
         except KeyFileError as exc:
             print(f"fleet-agent: the agents' beacon keys: {exc}", file=sys.stderr)
+            return 2
+    tls = None
+    if cfg.bus.tls:
+        from agents.bus.tls import member_name, tls_block
+        from agents.keys import KeyFileError
+
+        try:
+            tls = tls_block(cfg.keys_dir(), member_name(args.ids))
+        except KeyFileError as exc:
+            print(f"fleet-agent: bus.tls: its certificate: {exc}", file=sys.stderr)
             return 2
     keys = {}
     if cfg.vehicles.mavlink_signing == "on" and (args.link or cfg.vehicles.link) == "mavsdk":
@@ -127,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     host = ZenohHost(cfg.fleet.name, args.ids, bus, fleet_ids=cfg.ids, inbound_drop=drop,
                      scope=scope_of(cfg, args.ids), operator=operator,
-                     signer=signer, verifier=verifier)
+                     signer=signer, verifier=verifier, tls=tls)
     links, agents = [], []
     c = cfg.control
     log.info("controller: law %s, avoidance %s, %g Hz", c.law, c.scheme, c.rate_hz)

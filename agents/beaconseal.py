@@ -16,17 +16,26 @@ that). A receiver checks an endorsement's signatures once, at most `ENDORSE_RATE
 payload — a batch of a host's beacons, or one agent's — sealed with a trailer:
 
     payload | 'FS' | version u8 | session id (first 8 bytes of SHA-256 of the session key)
-            | counter u64 | Ed25519 signature (64) of the key expression, the payload and the
-              trailer before the signature
+            | counter u64 | Ed25519 signature (64) of the run, the key expression, the payload
+              and the trailer before the signature
+
+Both signatures cover the *run*: the fleet's name and its bus namespace (`gcs launch` gives
+each launch its own), so a payload or an endorsement of another launch of the same fleet, with
+the same keys, relayed into this one does not hold here.
 
 A payload is taken only if its session is endorsed by every agent its key expression names,
-its signature holds and its counter is above the last one taken from that session (a replay,
-or a payload overtaken by a newer one, is refused). Refusals are `Unsealed` with a cause:
+its signature holds and its counter has not been taken from that session before, within a
+window of the newest `WINDOW` counters (as IPsec and DTLS do: a host's payloads on its several
+keys reach a receiver's several subscribers on threads of their own, in any order). Refusals
+are `Unsealed` with a cause:
 ``unsigned``, ``unknown session`` (no endorsement heard yet: for up to `ENDORSE_S` after a
 host starts), ``not endorsed`` (the key names an agent the session does not speak for),
-``bad signature``, ``replayed``, and ``rate``: more than `VERIFY_RATE` payloads a second claim
-one session (forgeries that copy its id; the genuine ones among them are lost with them, and
-their agents look silent to the receiver, which pauses its formation, as for any silence).
+``bad signature``, ``replayed`` (taken before, or older than the window), and ``rate``: more
+payloads a second claim one session than its host could put (`PAYLOADS_PER_PERIOD` a control
+period), or all sessions together more than `TOTAL_PERIODS` times that: forgeries that copy a
+genuine session id cost a receiver a bounded share of a core (the genuine ones among them are
+lost with them, and their agents look silent to the receiver, which pauses its formation, as
+for any silence).
 For each agent the newest endorsement (by `issued_s`) stands: a host that restarts takes its
 agents with it, and an old endorsement played back changes nothing.
 
@@ -49,16 +58,18 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from agents.intake import TokenBucket
 
 MAGIC = b"FS"
-VERSION = 1
+VERSION = 2  # 2: the run (fleet and namespace) signed
 _HEAD = struct.Struct("<2sB8sQ")
 SIG_SIZE = 64
 TRAILER_SIZE = _HEAD.size + SIG_SIZE  # 83
 ENDORSE_S = 1.0  # a host republishes its endorsement this often
 ENDORSE_RATE = 200.0  # endorsement signatures checked a second at most (burst: 2 s of them)
-# payload signatures checked a second per session at most (a host puts a few payloads a
-# period: one per cell its agents are in, one per agent shared by id, the roster each second),
-# so that forgeries that copy a genuine session id cost a receiver a bounded share of a core
-VERIFY_RATE = 1000.0
+# payload signatures checked a second per session at most, in control periods' worth: a host
+# puts one payload per cell its agents are in, one per agent shared by id, the roster each
+# second; all sessions together at most TOTAL_PERIODS times a session's
+PAYLOADS_PER_PERIOD = 20
+TOTAL_PERIODS = 3
+WINDOW = 1024  # counters of a session remembered as taken, back from the newest
 MAX_ENDORSEMENT_BYTES = 65536
 MAX_FUTURE_S = 60.0  # an endorsement issued further ahead of the receiver's clock is refused
 
@@ -75,10 +86,14 @@ def session_id(public: bytes) -> bytes:
     return hashlib.sha256(public).digest()[:8]
 
 
-def endorsement_bytes(fleet: str, agent_id: int, session: bytes, issued_s: float) -> bytes:
-    """What an agent's key signs to let `session` speak for it."""
-    return b"fleetgcs-endorse\0" + fleet.encode() + b"\0" + struct.pack(
-        "<I32sd", agent_id, session, issued_s)
+def run_of(fleet: str, namespace: str | None) -> bytes:
+    """What binds signatures to one run of one fleet: its name and its bus namespace."""
+    return fleet.encode() + b"\0" + (namespace or "").encode() + b"\0"
+
+
+def endorsement_bytes(run: bytes, agent_id: int, session: bytes, issued_s: float) -> bytes:
+    """What an agent's key signs to let `session` speak for it in `run`."""
+    return b"fleetgcs-endorse\0" + run + struct.pack("<I32sd", agent_id, session, issued_s)
 
 
 def endorse_key(fleet: str, agent_ids: Iterable[int] | str) -> str:
@@ -89,8 +104,10 @@ def endorse_key(fleet: str, agent_ids: Iterable[int] | str) -> str:
 class HostSigner:
     """An agent host's side: the session key, its endorsement, and `seal`."""
 
-    def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PrivateKey]):
+    def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PrivateKey],
+                 namespace: str | None = None):
         self.fleet = fleet
+        self.run = run_of(fleet, namespace)
         self.ids = sorted(agent_keys)
         self._key = Ed25519PrivateKey.generate()
         public = self._key.public_key().public_bytes_raw()
@@ -99,7 +116,8 @@ class HostSigner:
         self.key = endorse_key(fleet, self.ids)
         self.endorsement = json.dumps({
             "v": VERSION, "session": public.hex(), "issued_s": issued,
-            "sig": {str(a): agent_keys[a].sign(endorsement_bytes(fleet, a, public, issued)).hex()
+            "sig": {str(a): agent_keys[a].sign(endorsement_bytes(self.run, a, public,
+                                                                 issued)).hex()
                     for a in self.ids}}).encode()
         self._counter = 0
         self._lock = threading.Lock()
@@ -108,27 +126,50 @@ class HostSigner:
         with self._lock:
             self._counter += 1
             head = _HEAD.pack(MAGIC, VERSION, self._sid, self._counter)
-        return payload + head + self._key.sign(key.encode() + b"\0" + payload + head)
+        return payload + head + self._key.sign(self.run + key.encode() + b"\0" + payload + head)
 
 
 class _Session:
-    __slots__ = ("budget", "counter", "ids", "issued_s", "key")
+    __slots__ = ("budget", "high", "ids", "issued_s", "key", "seen")
 
-    def __init__(self, key: Ed25519PublicKey, issued_s: float):
-        self.key, self.ids, self.issued_s, self.counter = key, set(), issued_s, 0
-        self.budget = TokenBucket(VERIFY_RATE, VERIFY_RATE)
+    def __init__(self, key: Ed25519PublicKey, issued_s: float, rate: float):
+        self.key, self.ids, self.issued_s = key, set(), issued_s
+        self.high, self.seen = 0, 0  # the newest counter taken; bit k: high - k taken
+        self.budget = TokenBucket(rate, rate)
+
+    def fresh(self, counter: int) -> bool:
+        """Not taken before, and within the window."""
+        if counter > self.high:
+            return True
+        back = self.high - counter
+        return back < WINDOW and not (self.seen >> back) & 1
+
+    def take(self, counter: int) -> None:
+        if counter > self.high:
+            shift = counter - self.high
+            self.seen = ((self.seen << shift) | 1) & ((1 << WINDOW) - 1) if shift < WINDOW \
+                else 1
+            self.high = counter
+        else:
+            self.seen |= 1 << (self.high - counter)
 
 
 class BeaconVerifier:
     """A receiver's side: the agents' public keys, the sessions they endorse, `open`.
-    Thread-safe (Zenoh calls back on several threads)."""
+    Thread-safe (Zenoh calls back on several threads). `rate_hz`: the fleet's control rate,
+    which sizes what a session may claim a second (`PAYLOADS_PER_PERIOD`)."""
 
-    def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PublicKey]):
+    def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PublicKey],
+                 namespace: str | None = None, rate_hz: float = 50.0):
         self.fleet = fleet
+        self.run = run_of(fleet, namespace)
         self.agent_keys = dict(agent_keys)
         self._sessions: dict[bytes, _Session] = {}
         self._speaker: dict[int, bytes] = {}  # agent id -> the session that speaks for it
-        self._budget = TokenBucket(ENDORSE_RATE, 2 * ENDORSE_RATE)
+        self.session_rate = PAYLOADS_PER_PERIOD * rate_hz
+        self._total = TokenBucket(TOTAL_PERIODS * self.session_rate,
+                                  TOTAL_PERIODS * self.session_rate)
+        self._budget = TokenBucket(ENDORSE_RATE, max(2 * ENDORSE_RATE, len(self.agent_keys)))
         self._lock = threading.Lock()
         self.refused: dict[str, int] = {}
         self.endorsements_refused: dict[str, int] = {}
@@ -149,7 +190,7 @@ class BeaconVerifier:
             if len(public) != 32 or issued != issued or msg.get("v") != VERSION:
                 raise ValueError("bad fields")
             key = Ed25519PublicKey.from_public_bytes(public)
-        except (ValueError, KeyError, TypeError, AttributeError, RecursionError):
+        except (ValueError, KeyError, TypeError, AttributeError, OverflowError, RecursionError):
             with self._lock:
                 raise self._count(self.endorsements_refused, "malformed") from None
         if issued > time.time() + MAX_FUTURE_S:
@@ -163,13 +204,13 @@ class BeaconVerifier:
                     (s is None or a not in s.ids) and self._newer(a, issued)]
             if not todo:
                 return  # heard before (every 1 s from each host), or nothing we could use
-            for _ in todo:  # the CPU a flood of forged endorsements may take, bounded
-                if not self._budget.take(now_m):
-                    raise self._count(self.endorsements_refused, "rate")
+            # the CPU a flood of forged endorsements may take, bounded: all its checks or none
+            if not self._budget.take(now_m, len(todo)):
+                raise self._count(self.endorsements_refused, "rate")
         good = []
         for a in todo:
             try:
-                self.agent_keys[a].verify(sigs[a], endorsement_bytes(self.fleet, a, public,
+                self.agent_keys[a].verify(sigs[a], endorsement_bytes(self.run, a, public,
                                                                      issued))
                 good.append(a)
             except InvalidSignature:
@@ -179,7 +220,7 @@ class BeaconVerifier:
                 self._count(self.endorsements_refused, "bad signature")
             if not good:
                 raise Unsealed("bad signature")
-            s = self._sessions.setdefault(sid, _Session(key, issued))
+            s = self._sessions.get(sid) or _Session(key, issued, self.session_rate)
             for a in good:
                 if not self._newer(a, issued):
                     continue
@@ -191,6 +232,8 @@ class BeaconVerifier:
                         del self._sessions[old]
                 self._speaker[a] = sid
                 s.ids.add(a)
+            if s.ids:
+                self._sessions[sid] = s
 
     def heard(self, payload: bytes) -> None:
         """`endorse`, for a subscriber's callback: a refusal is counted, not raised."""
@@ -207,41 +250,38 @@ class BeaconVerifier:
     def open(self, key: str, payload: bytes, ids: Iterable[int],
              now_m: float | None = None) -> bytes:
         """The payload without its trailer, if the session that sealed it speaks for every
-        agent of `ids` (those its key names) and its signature and counter hold; else
-        raises `Unsealed` (counted in `refused`)."""
+        agent of `ids` (those its key names), its signature holds and its counter is new;
+        else raises `Unsealed` (counted in `refused`)."""
         if len(payload) < TRAILER_SIZE:
             with self._lock:
                 raise self._count(self.refused, "unsigned")
         cut = len(payload) - TRAILER_SIZE
-        try:
-            magic, version, sid, counter = _HEAD.unpack_from(payload, cut)
-        except struct.error:
-            magic = None
+        magic, version, sid, counter = _HEAD.unpack_from(payload, cut)
         if magic != MAGIC or version != VERSION:
             with self._lock:
                 raise self._count(self.refused, "unsigned")
+        now_m = time.monotonic() if now_m is None else now_m
         with self._lock:
             s = self._sessions.get(sid)
             if s is None:
                 raise self._count(self.refused, "unknown session")
             if not s.ids.issuperset(ids):
                 raise self._count(self.refused, "not endorsed")
-            if counter <= s.counter:  # before the signature: a replay costs no verification
+            if not s.fresh(counter):  # before the signature: a replay costs no check
                 raise self._count(self.refused, "replayed")
-            if not s.budget.take(time.monotonic() if now_m is None else now_m):
+            if not (s.budget.take(now_m) and self._total.take(now_m)):
                 raise self._count(self.refused, "rate")
             key_obj = s.key
         body = payload[:cut + _HEAD.size]
         try:
-            key_obj.verify(payload[cut + _HEAD.size:],
-                           key.encode() + b"\0" + body)
+            key_obj.verify(payload[cut + _HEAD.size:], self.run + key.encode() + b"\0" + body)
         except InvalidSignature:
             with self._lock:
                 raise self._count(self.refused, "bad signature") from None
         with self._lock:
-            if counter <= s.counter:  # taken meanwhile on another thread
+            if not s.fresh(counter):  # taken meanwhile on another thread
                 raise self._count(self.refused, "replayed")
-            s.counter = counter
+            s.take(counter)
         return payload[:cut]
 
     def speakers(self) -> dict[int, str]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field, Strict, field_validator
+from pydantic import Field, Strict, field_validator, model_validator
 
 from agents.config_base import PositiveFloat, Vec3, _Strict
 
@@ -132,6 +132,19 @@ class BusConfig(_Strict):
     # operator's key and beacons sealed by a session their agents' keys endorse
     # (`security.keys_dir`, agents/signed.py, agents/beaconseal.py)
     insecure: bool = False
+    # Zenoh over TLS with client certificates from the fleet's CA, and access control at the
+    # ground's router (agents/bus/tls.py): a process without a certificate cannot connect, an
+    # agent's may put only its own agents' keys. Endpoints are then tls/..., not tcp/...
+    tls: bool = False
+
+    @model_validator(mode="after")
+    def _tls_needs_security(self):
+        if self.tls and self.insecure:
+            raise ValueError("bus.tls with bus.insecure: TLS needs the fleet's keys, which "
+                             "insecure turns off; drop one of them")
+        if self.tls and any(e.startswith("tcp/") for e in [*self.listen, *self.connect]):
+            raise ValueError("bus.tls: the endpoints are tls/HOST:PORT, not tcp/")
+        return self
 
 
 class SecurityConfig(_Strict):

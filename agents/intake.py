@@ -112,12 +112,13 @@ class TokenBucket:
         self.rate, self.burst = rate_per_s, burst
         self.tokens, self.t = burst, None
 
-    def take(self, now_m: float) -> bool:
+    def take(self, now_m: float, n: float = 1.0) -> bool:
+        """Take `n` tokens, all or none."""
         if self.t is not None:
             self.tokens = min(self.burst, self.tokens + max(0.0, now_m - self.t) * self.rate)
         self.t = now_m
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
+        if self.tokens >= n:
+            self.tokens -= n
             return True
         return False
 

@@ -353,9 +353,16 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
         print(f"WEB_VIEWER_URL {u}", flush=True)
 
     console.print(f"dashboard of fleet {cfg.fleet.name!r} on {endpoints}, recording {rrd}")
-    stats = run_dashboard(cfg, endpoints, rrd, web=args.web, web_port=args.web_port,
-                          grpc_port=args.grpc_port, viewer=args.viewer,
-                          duration_s=args.duration, stop=lambda: bool(stopping), on_url=url)
+    from agents.keys import KeyFileError
+
+    try:
+        stats = run_dashboard(cfg, endpoints, rrd, web=args.web, web_port=args.web_port,
+                              grpc_port=args.grpc_port, viewer=args.viewer,
+                              duration_s=args.duration, stop=lambda: bool(stopping),
+                              on_url=url)
+    except KeyFileError as exc:
+        console.print(f"[bold red]bus.tls[/]: the ground's certificate: {exc}")
+        return EXIT_USAGE
     lag = stats.lag_quantiles_ms()
     console.print(f"dashboard stopped: {stats.beacons} beacons, {stats.rows} rows, "
                   f"{stats.garbled} garbled and {stats.unsealed} unsealed dropped; beacon "

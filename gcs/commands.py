@@ -8,7 +8,7 @@ from rich.console import Console
 
 from agents.config import FleetConfig
 from agents.keys import KeyFileError
-from gcs.ground import DEFAULT_PORT, Ground, session
+from gcs.ground import DEFAULT_PORT, Ground, ground_tls, session
 from gcs.keyscmd import operator_signer
 from gcs.view import fleet_table
 
@@ -23,9 +23,15 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     except KeyFileError as exc:
         console.print(f"[red]cannot sign {cmd}: {exc}[/]")
         return 1
+    try:
+        tls = ground_tls(cfg)
+    except KeyFileError as exc:
+        console.print(f"[red]bus.tls: the ground's certificate: {exc}[/]")
+        return 1
+    proto = "tls" if tls else "tcp"
     endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
-                                           [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
-    zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace)
+                                           [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
+    zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace, tls=tls)
     ground = Ground(cfg.fleet.name, zs, keep_track=False, ids=agents or cfg.ids, signer=signer,
                     origin=f"gcs {cmd}")
     try:

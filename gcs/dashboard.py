@@ -377,8 +377,9 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
                   web_port: int | None = None, grpc_port: int | None = None,
                   viewer: bool = False, duration_s: float | None = None, stop=None,
                   on_url=None) -> DashboardStats:
-    from gcs.ground import free_tcp_port, session
+    from gcs.ground import free_tcp_port, ground_tls, session
 
+    tls = ground_tls(cfg)  # before anything starts: a missing certificate is said at once
     if web:
         web_port = web_port or free_tcp_port(9090)
         grpc_port = grpc_port or free_tcp_port(9876)
@@ -386,7 +387,7 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
                              grpc_port=grpc_port, viewer=viewer)
     if url and on_url:
         on_url(url)
-    zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace)
+    zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace, tls=tls)
     d = Dashboard(cfg, zs, fl)
     try:
         d.run(stop or (lambda: False), duration_s)
@@ -397,15 +398,21 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
 
 
 def _beacon_verifier(cfg: FleetConfig) -> BeaconVerifier | None:
-    """The agents' public keys, to believe only beacons they sealed; None with security off
-    or where this machine lacks one (then beacons are shown unchecked, and it says so)."""
+    """The agents' public keys, to believe only beacons they sealed; None with security off.
+    Fails closed: the beacons of an agent whose key this machine lacks are not shown (its
+    host's payloads are refused as not endorsed), and the log says whose."""
     if cfg.bus.insecure:
         return None
-    try:
-        return BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids))
-    except KeyFileError as exc:
-        log.warning("dashboard: beacons shown unchecked: %s", exc)
-        return None
+    pubs, missing = {}, []
+    for aid in cfg.ids:
+        try:
+            pubs.update(load_agent_pubs(cfg.keys_dir(), [aid]))
+        except KeyFileError as exc:
+            missing.append((aid, exc))
+    if missing:
+        log.warning("dashboard: beacons of agents %s not shown (their keys: %s)",
+                    [a for a, _ in missing], missing[0][1])
+    return BeaconVerifier(cfg.fleet.name, pubs, cfg.bus.namespace, cfg.control.rate_hz)
 
 
 def _operator_key(cfg: FleetConfig):

@@ -21,7 +21,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from agents.beaconseal import BeaconVerifier, endorse_key
 from agents.beaconseal import Unsealed as BeaconUnsealed
 from agents.bus.cells import ROSTER
-from agents.bus.zenoh_bus import listen_endpoints, undeclare_all
+from agents.bus.zenoh_bus import configure, undeclare_all
 from agents.signed import Unsealed, check_fresh, seal, unseal
 from agents.wire import (
     STATE_DTYPE,
@@ -65,18 +65,22 @@ def free_tcp_port(preferred: int | None = None) -> int:
 
 
 def session(*, mode: str = "peer", listen: Iterable[str] = (),
-            connect: Iterable[str] = (), namespace: str | None = None) -> zenoh.Session:
+            connect: Iterable[str] = (), namespace: str | None = None,
+            tls: dict | None = None, acl: dict | None = None) -> zenoh.Session:
     """A Zenoh session; with `namespace`, every key it uses is under that prefix (a fleet's
-    `bus.namespace`)."""
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(listen_endpoints(mode, listen)))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if namespace:
-        c.insert_json5("namespace", json.dumps(namespace))
-    return zenoh.open(c)
+    `bus.namespace`); with `tls` and `acl`, mTLS and access control (`agents.bus.tls`)."""
+    return zenoh.open(configure(zenoh.Config(), mode=mode, listen=listen, connect=connect,
+                                namespace=namespace, tls=tls, acl=acl))
+
+
+def ground_tls(cfg) -> dict | None:
+    """The ground's TLS block where the fleet's bus is TLS (`bus.tls`), else None; raises
+    KeyFileError."""
+    if not cfg.bus.tls:
+        return None
+    from agents.bus.tls import GROUND, tls_block
+
+    return tls_block(cfg.keys_dir(), GROUND)
 
 
 class Ground:
@@ -211,8 +215,7 @@ class Ground:
         try:
             return self.verifier.open(key, payload, ids)
         except BeaconUnsealed:
-            self._drop()
-            return None
+            return None  # counted by cause in verifier.refused
 
     def _on_state(self, s) -> None:
         key = str(s.key_expr)
@@ -230,8 +233,13 @@ class Ground:
         if key.endswith("/" + ROSTER):
             return  # the once-a-second roster repeats beacons the cell batches carried
         ids = batch_key_ids(key)
-        payload = self._unseal(key, s.payload.to_bytes(), ids) if ids else None
-        records = split_batch(payload) if payload is not None else None
+        if not ids:
+            self._drop()
+            return
+        payload = self._unseal(key, s.payload.to_bytes(), ids)
+        if payload is None:
+            return
+        records = split_batch(payload)
         if not records:
             self._drop()
             return

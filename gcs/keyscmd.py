@@ -10,6 +10,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from rich.console import Console
 
 from agents.beaconseal import BeaconVerifier
+from agents.bus.tls import GROUND, init_tls, member_name
 from agents.config import ConfigError, FleetConfig, load
 from agents.keys import (
     KeyFileError,
@@ -47,6 +48,8 @@ def keys_init(cfg: FleetConfig, directory: Path | None, console: Console) -> int
     d = (directory.expanduser().resolve() if directory else None) or cfg.keys_dir()
     try:
         made = init_keys(d, cfg.ids, cfg.ids)
+        if cfg.bus.tls:
+            made += init_tls(d, tls_names(cfg))
     except (KeyFileError, OSError) as exc:
         console.print(f"[red]keys: {exc}[/]")
         return 1
@@ -57,6 +60,12 @@ def keys_init(cfg: FleetConfig, directory: Path | None, console: Console) -> int
     if d != cfg.keys_dir():
         console.print(f"name it in the fleet file: security: {{keys_dir: {d}}}")
     return 0
+
+
+def tls_names(cfg: FleetConfig) -> list[str]:
+    """The bus members a fleet file implies: the ground and an agent host per agent (hosts of
+    several agents are made by `gcs launch` as it splits them)."""
+    return [GROUND, *(member_name([a]) for a in cfg.ids)]
 
 
 def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = True,
@@ -70,6 +79,8 @@ def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = 
         try:  # vehicle keys only for the mock's vehicles: a PX4 has to be given its key
             # (docs/security.md), so a key made here would only lock the agent out of it
             made = init_keys(keys, cfg.ids if cfg.vehicles.backend == "mock" else [], cfg.ids)
+            if cfg.bus.tls:
+                made += init_tls(keys, tls_names(cfg))
         except OSError as exc:
             raise KeyFileError(f"{keys}: {exc.strerror}") from None
         if made:
@@ -91,9 +102,11 @@ def vehicle_keys(cfg: FleetConfig, link: str | None = None) -> dict[int, bytes]:
             for k, aid in enumerate(cfg.ids)}
 
 
-def beacon_verifier(cfg: FleetConfig) -> BeaconVerifier | None:
-    """What checks the agents' beacon seals at the ground (`agents.beaconseal`): every agent's
-    public key; None with security off. Raises KeyFileError."""
+def beacon_verifier(cfg: FleetConfig, namespace: str | None = None) -> BeaconVerifier | None:
+    """What checks the agents' beacon seals at the ground (`agents.beaconseal`) in the run
+    whose bus namespace is `namespace` (else the fleet file's): every agent's public key; None
+    with security off. Raises KeyFileError."""
     if cfg.bus.insecure:
         return None
-    return BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids))
+    return BeaconVerifier(cfg.fleet.name, load_agent_pubs(cfg.keys_dir(), cfg.ids),
+                          namespace or cfg.bus.namespace, cfg.control.rate_hz)

@@ -31,13 +31,14 @@ from pathlib import Path
 import yaml
 import zenoh
 
+from agents.bus.tls import access_control, init_tls, member_name
 from agents.config import ConfigError, load
 from agents.keys import KeyFileError
 from agents.tracking_start import START_LEAD_S
 from agents.wire import Lifecycle
 from gcs import state
 from gcs.flight import flight_metrics, live_trajectory, missed_deadlines
-from gcs.ground import DEFAULT_PORT, Ground, session
+from gcs.ground import DEFAULT_PORT, Ground, ground_tls, session
 from gcs.journal import CommandJournal
 from gcs.keyscmd import beacon_verifier, operator_signer, vehicle_keys
 from gcs.metrics import loop_figures
@@ -137,23 +138,26 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     # for the metrics and for `gcs status|dashboard` sessions that connect to it); agent hosts
     # are peers that reach each other directly (each listens on its own port and connects to
     # the hosts before it), so the neighbour exchange never passes through this process
+    # (with bus.tls, over TLS with client certificates, and the agent hosts are clients of
+    # this router, which holds them to their own keys: agents/bus/tls.py)
+    tls = cfg.bus.tls
     if cfg.bus.listen:
         endpoint = cfg.bus.listen[0]
     else:
-        endpoint = f"tcp/127.0.0.1:{claims.tcp_port(DEFAULT_PORT)}"
+        endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{claims.tcp_port(DEFAULT_PORT)}"
     if (link or v.link) == "mavsdk" and agent_processes < n:
         log.info("the MAVSDK link needs one process per vehicle: %d agent processes", n)
         agent_processes = n
     groups = [] if remote_agents else host_groups(ids, agent_processes)
-    host_eps = [f"tcp/127.0.0.1:{claims.tcp_port()}" for _ in groups] if len(groups) > 1 \
-        else []
+    host_eps = [f"tcp/127.0.0.1:{claims.tcp_port()}" for _ in groups] \
+        if len(groups) > 1 and not tls else []
     # this launch's own key space: two launches of one config never hear each other, even
     # on a shared router
     # (remote agents have the fleet file's namespace: they read the same file)
     namespace = cfg.bus.namespace or (None if remote_agents else f"run-{secrets.token_hex(4)}")
     if not remote_agents:
-        data["bus"] = {**data.get("bus", {}), "mode": "peer", "connect": [endpoint],
-                       "listen": [], "namespace": namespace}
+        data["bus"] = {**data.get("bus", {}), "mode": "client" if tls else "peer",
+                       "connect": [endpoint], "listen": [], "namespace": namespace}
     gcs_port = 14550
     if v.backend == "mock" and not remote_agents:
         # PX4 SITL's ports where free (the agents' 14540+i, the GCS 14550, the vehicles'
@@ -175,7 +179,15 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     try:
         signer = operator_signer(cfg, data, link=link)
         mav_keys = vehicle_keys(cfg, link)
-        verifier = beacon_verifier(cfg)
+        verifier = beacon_verifier(cfg, namespace)
+        if tls:  # the certificates of this launch's hosts, and the router's rules
+            members = {member_name(g): g for g in groups} if groups else \
+                {member_name([a]): [a] for a in ids}
+            init_tls(cfg.keys_dir(), list(members))
+            router_tls = {"tls": ground_tls(cfg),
+                          "acl": access_control(cfg.fleet.name, namespace, members)}
+        else:
+            router_tls = {}
     except KeyFileError as exc:
         raise MissionFailed(f"the fleet's keys: {exc}") from None
     used = out / "config.yaml"
@@ -183,7 +195,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     (out / "zenoh_endpoint.txt").write_text(endpoint + "\n")
     # (remote: also joined to the fleet file's routers, where the agents are)
     zs = session(mode="router", listen=[endpoint], namespace=namespace,
-                 connect=cfg.bus.connect if remote_agents else ())
+                 connect=cfg.bus.connect if remote_agents else (), **router_tls)
     try:
         ground = Ground(cfg.fleet.name, zs, ids=cfg.ids, signer=signer, origin="gcs launch",
                         journal=CommandJournal(out / "operator.log", signer is not None),
@@ -347,6 +359,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                                cfg.control.rate_hz, int(Lifecycle.FORMATION))})
                 if random_start is not None:
                     metrics["random_start_seed"] = random_start  # as `gcs sim` records it
+                if verifier is not None:  # beacons the ground did not believe, by cause
+                    metrics["beacons_refused_by"] = dict(verifier.refused)
+                    metrics["endorsements_refused_by"] = dict(verifier.endorsements_refused)
                 if cfg.vehicles.response.identify:  # what each agent measured and flew
                     metrics["vehicle_response"] = {str(i): ground.status.get(i, {}).get(
                         "response") for i in ids}

@@ -26,6 +26,18 @@ settings.register_profile("dev", max_examples=30, deadline=None,
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 
+def wait_for(pred, timeout: float = 5.0) -> bool:
+    """Whether `pred()` came true within `timeout` s (polled every 20 ms)."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
 @pytest.fixture
 def configs_dir() -> Path:
     return CONFIGS

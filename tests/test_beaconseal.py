@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from agents.beaconseal import (
@@ -18,7 +19,7 @@ from agents.beaconseal import (
     Unsealed,
 )
 from agents.keys import init_keys, load_agent_keys, load_agent_pubs
-from agents.wire import StateBeacon, batch_key, encode_state
+from agents.wire import StateBeacon, batch_key, decode_state, encode_state
 
 FLEET = "f"
 
@@ -184,13 +185,7 @@ def test_hosts_take_only_sealed_beacons_on_real_zenoh() -> None:
         p = np.asarray(pos, float)
         return StateBeacon(aid, seq, time.time(), 6, p, np.zeros(3), p)
 
-    def wait(pred, timeout=5.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if pred():
-                return True
-            time.sleep(0.02)
-        return False
+    wait = wait_for
 
     a, b = host([1, 2]), host([3])
     gz = session(mode="client", connect=[ep])
@@ -213,11 +208,14 @@ def test_hosts_take_only_sealed_beacons_on_real_zenoh() -> None:
 
         assert wait(lambda: (fly(), 1 in b.latest() and 2 in b.latest())[1])
         assert wait(lambda: (fly(), set(g.beacons) >= {1, 2})[1])
-        tap.undeclare()
-        key, genuine = next((k, p) for k, p in captured if not k.endswith("roster"))
         fly()
         assert wait(lambda: b.latest()[1][0].seq == seq)
         good = seq
+        time.sleep(0.2)
+        tap.undeclare()
+        # a payload b has taken (it holds its seq), to be played back
+        key, genuine = next((k, p) for k, p in reversed(captured)
+                            if not k.endswith("roster") and decode_state(p[:88]).seq == good)
         # the rogue: agent 1 pulled to a column at 30 m, every way it can try
         lie = encode_state(beacon(1, 2**31, [0.0, 0.0, 30.0]))
         liar = HostSigner(fleet, {1: Ed25519PrivateKey.generate()})  # not agent 1's key
@@ -247,14 +245,14 @@ def test_hosts_take_only_sealed_beacons_on_real_zenoh() -> None:
 
 
 def test_forgeries_that_copy_a_genuine_session_cost_a_bounded_number_of_checks(fleet) -> None:
-    from agents.beaconseal import VERIFY_RATE
-
     keys, v = fleet
     host = HostSigner(FLEET, {1: keys[1]})
     v.endorse(host.endorsement)
     key = batch_key(FLEET, [1], "x")
     genuine = host.seal(key, _records(1))
-    n = int(VERIFY_RATE) + 50
+    rate = int(v.session_rate)  # 20 payloads a period at 50 Hz
+    assert rate == 1000
+    n = rate + 50
     causes = []
     for c in range(n):  # its session id, counters ahead, signatures of zeros: at one instant
         forged = genuine[:-72] + (10 + c).to_bytes(8, "little") + bytes(64)
@@ -262,5 +260,65 @@ def test_forgeries_that_copy_a_genuine_session_cost_a_bounded_number_of_checks(f
             v.open(key, forged, {1}, now_m=7.0)
         except Unsealed as e:
             causes.append(e.cause)
-    assert causes.count("bad signature") == VERIFY_RATE and causes.count("rate") == 50
+    assert causes.count("bad signature") == rate and causes.count("rate") == 50
     assert len(causes) == n
+
+
+def test_payloads_out_of_order_are_taken_once_each_within_the_window(fleet) -> None:
+    """A host's payloads on its several keys reach a receiver's several subscribers on
+    threads of their own, in any order: each is taken once, a copy never."""
+    from agents.beaconseal import WINDOW
+
+    keys, v = fleet
+    host = HostSigner(FLEET, {1: keys[1]})
+    v.endorse(host.endorsement)
+    key = batch_key(FLEET, [1], "x")
+    sealed = [host.seal(key, _records(1)) for _ in range(WINDOW + 10)]
+    order = [3, 1, 2, 0, 7, 5, 6, 4]
+    for k in order:
+        assert v.open(key, sealed[k], {1}) == _records(1)
+    for k in order:
+        _refused(v, key, sealed[k], {1}, "replayed")
+    assert v.open(key, sealed[WINDOW + 9], {1}) == _records(1)  # the newest
+    _refused(v, key, sealed[8], {1}, "replayed")  # older than the window: never taken late
+    assert v.open(key, sealed[WINDOW + 9 - (WINDOW - 1)], {1}) == _records(1)  # just inside
+
+
+def test_a_payload_or_an_endorsement_of_another_run_does_not_hold(fleet) -> None:
+    """Two launches of one fleet with the same keys, told apart by their bus namespace: what
+    a rogue relays from one into the other is refused, and locks no agent out."""
+    keys, _ = fleet
+    pubs = {a: k.public_key() for a, k in keys.items()}
+    a_host = HostSigner(FLEET, {1: keys[1]}, "run-a")
+    b_host = HostSigner(FLEET, {1: keys[1]}, "run-b")  # newer
+    v = BeaconVerifier(FLEET, pubs, "run-a")
+    v.endorse(a_host.endorsement)
+    with pytest.raises(Unsealed, match="bad signature"):
+        v.endorse(b_host.endorsement)
+    key = batch_key(FLEET, [1], "x")
+    _refused(v, key, b_host.seal(key, _records(1)), {1}, "unknown session")
+    assert v.open(key, a_host.seal(key, _records(1)), {1}) == _records(1)
+    # b's session endorsed in b's run, its payload relayed into a's: the seal covers the run
+    vb = BeaconVerifier(FLEET, pubs, "run-b")
+    vb.endorse(b_host.endorsement)
+    assert vb.open(key, b_host.seal(key, _records(1)), {1}) == _records(1)
+    sealed_in_a = bytearray(a_host.seal(key, _records(1)))
+    va = BeaconVerifier(FLEET, pubs, "run-b")
+    va._sessions, va._speaker = v._sessions, v._speaker  # as if b had heard a's session
+    _refused(va, key, bytes(sealed_in_a), {1}, "bad signature")
+
+
+def test_endorsements_with_absurd_numbers_or_too_many_agents_for_the_budget(fleet) -> None:
+    from agents.beaconseal import ENDORSE_RATE
+
+    keys, v = fleet
+    host = HostSigner(FLEET, {1: keys[1]})
+    msg = json.loads(host.endorsement)
+    msg["issued_s"] = int("1" + "0" * 400)
+    with pytest.raises(Unsealed, match="malformed"):
+        v.endorse(json.dumps(msg).encode())
+    # a host of more agents than the budget's burst is endorsed whole, or not at all
+    many = {a: Ed25519PrivateKey.generate() for a in range(1, int(2 * ENDORSE_RATE) + 51)}
+    big = BeaconVerifier(FLEET, {a: k.public_key() for a, k in many.items()})
+    big.endorse(HostSigner(FLEET, many).endorsement, now_m=1.0)
+    assert len(big.speakers()) == len(many)

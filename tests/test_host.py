@@ -8,7 +8,7 @@ import uuid
 
 import numpy as np
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, wait_for
 
 from agents.config import BusConfig, load
 from agents.control.controller import ControllerState, split_state, stack_states
@@ -198,13 +198,7 @@ def _beacon(aid: int, stamp: float, seq: int = 1) -> StateBeacon:
                        np.zeros(3), np.array([aid, 1.0, 2.0]))
 
 
-def _wait(pred, timeout=5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+_wait = wait_for
 
 
 def test_hosts_exchange_batches_aged_by_their_stamps_on_real_zenoh() -> None:

@@ -74,24 +74,37 @@ MAX_ANCHOR_BYTES = 65536  # an anchor table is ~60 bytes per agent
 MAX_PENDING_COMMANDS = 64  # per agent; more are dropped (counted) until it catches up
 
 
-def listen_endpoints(mode: str, listen) -> list[str]:
+def listen_endpoints(mode: str, listen, proto: str = "tcp") -> list[str]:
     """Where a session listens: `listen`, else for a peer a free port on loopback (where the
     peers of one machine meet, as the router tells them of each other) and for a client
     nowhere. Never Zenoh's own default where none is named: a listener on every interface
     (tcp/[::]:0 for a peer) that nobody asked for (docs/security.md, "Ports")."""
-    return list(listen) or (["tcp/127.0.0.1:0"] if mode == "peer" else [])
+    return list(listen) or ([f"{proto}/127.0.0.1:0"] if mode == "peer" else [])
 
 
-def zenoh_config(bus: BusConfig) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(bus.mode))
-    c.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
-    c.insert_json5("listen/endpoints", json.dumps(listen_endpoints(bus.mode, bus.listen)))
-    if bus.connect:
-        c.insert_json5("connect/endpoints", json.dumps(bus.connect))
-    if bus.namespace:
-        c.insert_json5("namespace", json.dumps(bus.namespace))
+def configure(c: zenoh.Config, *, mode: str, listen=(), connect=(), namespace=None,
+              multicast: bool = False, tls: dict | None = None,
+              acl: dict | None = None) -> zenoh.Config:
+    """A session's Zenoh configuration; with `tls` (`agents.bus.tls.tls_block`), TLS with
+    client certificates, its default listener a TLS one; with `acl`, access control."""
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    c.insert_json5("listen/endpoints", json.dumps(
+        listen_endpoints(mode, listen, "tls" if tls else "tcp")))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if namespace:
+        c.insert_json5("namespace", json.dumps(namespace))
+    if tls:
+        c.insert_json5("transport/link/tls", json.dumps(tls))
+    if acl:
+        c.insert_json5("access_control", json.dumps(acl))
     return c
+
+
+def zenoh_config(bus: BusConfig, tls: dict | None = None) -> zenoh.Config:
+    return configure(zenoh.Config(), mode=bus.mode, listen=bus.listen, connect=bus.connect,
+                     namespace=bus.namespace, multicast=bus.multicast_scouting, tls=tls)
 
 
 def undeclare_all(entities) -> None:
@@ -115,7 +128,8 @@ class ZenohHost:
                  session: zenoh.Session | None = None,
                  inbound_drop: Callable[[], bool] | None = None,
                  scope: BusScope | None = None, operator: Ed25519PublicKey | None = None,
-                 signer: HostSigner | None = None, verifier: BeaconVerifier | None = None):
+                 signer: HostSigner | None = None, verifier: BeaconVerifier | None = None,
+                 tls: dict | None = None):
         self.fleet = fleet
         self.signer, self.verifier = signer, verifier
         self._endorse_due = -1.0
@@ -134,7 +148,7 @@ class ZenohHost:
         self.ports = {a: AgentPort(self, a) for a in self.ids}
         self._open = set(self.ids)
         self._own_session = session is None
-        self.session = session or zenoh.open(zenoh_config(bus))
+        self.session = session or zenoh.open(zenoh_config(bus, tls))
         # the outbox: the latest batch of beacons (latest-value) and a bounded JSON queue
         self._batch: dict[int, bytes] = {}
         self._json: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=512)
@@ -212,9 +226,8 @@ class ZenohHost:
             return None
 
     def _on_endorse(self, sample: zenoh.Sample) -> None:
-        try:
-            self.verifier.endorse(sample.payload.to_bytes())
-        except Unsealed:
+        self.verifier.heard(sample.payload.to_bytes())
+        if self.verifier.endorsements_refused != self.stats.endorsements_refused_by:
             self.stats.endorsements_refused_by = dict(self.verifier.endorsements_refused)
 
     def _on_batch(self, sample: zenoh.Sample, by_cell: bool = True) -> None:
@@ -372,10 +385,14 @@ class ZenohHost:
                 self._batch = {}
                 out = list(self._json)
                 self._json.clear()
-                if puts and self.signer is not None and now_m >= self._endorse_due:
+                endorse = puts and self.signer is not None and now_m >= self._endorse_due
+                if endorse:
                     self._endorse_due = now_m + ENDORSE_S
-                    out.append((self.signer.key, self.signer.endorsement))
             try:
+                if endorse:  # before the beacons it vouches for, and as fast
+                    self.session.put(self.signer.key, self.signer.endorsement,
+                                     congestion_control=zenoh.CongestionControl.DROP,
+                                     express=True, allowed_destination=zenoh.Locality.REMOTE)
                 for key, data in puts:  # beacons go express (each at once, latency first)
                     if self.signer is not None:
                         data = self.signer.seal(key, data)

@@ -1,0 +1,155 @@
+"""Zenoh over TLS with client certificates (mTLS) and access control (`bus.tls: true`).
+
+The fleet's key directory (`agents.keys`) then also holds a certificate authority and a
+certificate per bus member, ECDSA P-256, made by `gcs keys init` and `gcs launch`:
+
+    tls-ca.pem (0644), tls-ca.key (0600)   the fleet's CA; its key stays on the ground
+    tls-ground.pem, tls-ground.key         the ground's tools: launch's router, dashboard,
+                                           gcs status | hold | land | abort
+    tls-agent-<id>.pem, .key               an agent host that runs agent <id> alone (one per
+                                           companion computer)
+    tls-host-<id>-<id>...pem, .key         an agent host of several agents (`gcs launch` makes
+                                           the ones its hosts need)
+
+Each session presents its certificate and takes only peers whose certificate the fleet's CA
+signed: a process without one cannot even connect. The ground's router also enforces access
+control by the certificate's common name: the ground may put anything; an agent host may put
+on its own agents' keys (``agent/<id>/…``: status, acknowledgements, anchors, to-neighbours)
+and on ``host/…`` (beacon batches and endorsements, whose agent ids `agents.beaconseal`
+binds), and nowhere else — not ``cmd``. Name checks on connect are off: a member is known by
+its certificate, not by the address it is reached at.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import NameOID
+
+from agents.keys import KeyFileError, _read, _read_private, _write_private
+
+VALID_DAYS = 5 * 365
+GROUND = "ground"
+CA = "tls-ca"
+
+
+def member_name(agent_ids: Iterable[int]) -> str:
+    """The certificate name of the agent host that runs `agent_ids`."""
+    ids = sorted(int(a) for a in agent_ids)
+    return f"agent-{ids[0]}" if len(ids) == 1 else "host-" + "-".join(map(str, ids))
+
+
+def _name(cn: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+
+def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _ca(directory: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    try:
+        cert = x509.load_pem_x509_certificate(_read(directory / f"{CA}.pem"))
+        key = serialization.load_pem_private_key(_read_private(directory / f"{CA}.key"), None)
+    except ValueError as exc:
+        raise KeyFileError(f"{directory / CA}.pem/.key: not a certificate and key ({exc})") \
+            from None
+    if not isinstance(key, ec.EllipticCurvePrivateKey):
+        raise KeyFileError(f"{directory / CA}.key: not an EC key")
+    return cert, key
+
+
+def init_tls(directory: Path, names: Iterable[str]) -> list[Path]:
+    """The CA where missing, and a certificate for each member of `names` where missing
+    (none is replaced); returns the files made. Needs the CA's key for a new certificate."""
+    made = []
+    now = datetime.datetime.now(datetime.timezone.utc)
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=VALID_DAYS)
+    if not (directory / f"{CA}.key").exists():
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(_name("fleetgcs CA"))
+                .issuer_name(_name("fleetgcs CA")).public_key(key.public_key())
+                .serial_number(x509.random_serial_number())
+                .not_valid_before(start).not_valid_after(end)
+                .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+                .add_extension(x509.KeyUsage(
+                    digital_signature=True, key_cert_sign=True, crl_sign=True,
+                    content_commitment=False, key_encipherment=False, data_encipherment=False,
+                    key_agreement=False, encipher_only=False, decipher_only=False),
+                    critical=True)
+                .sign(key, hashes.SHA256()))
+        (directory / f"{CA}.pem").unlink(missing_ok=True)
+        _write_private(directory / f"{CA}.key", _pem_key(key))
+        _write_private(directory / f"{CA}.pem", cert.public_bytes(serialization.Encoding.PEM),
+                       0o644)
+        made += [directory / f"{CA}.key", directory / f"{CA}.pem"]
+    ca_cert = ca_key = None
+    for name in names:
+        pem, keyp = directory / f"tls-{name}.pem", directory / f"tls-{name}.key"
+        if pem.exists() and keyp.exists():
+            continue
+        if ca_key is None:
+            ca_cert, ca_key = _ca(directory)
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(_name(name))
+                .issuer_name(ca_cert.subject).public_key(key.public_key())
+                .serial_number(x509.random_serial_number())
+                .not_valid_before(start).not_valid_after(end)
+                .add_extension(x509.SubjectAlternativeName([
+                    x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                    critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .sign(ca_key, hashes.SHA256()))
+        pem.unlink(missing_ok=True)
+        keyp.unlink(missing_ok=True)
+        _write_private(keyp, _pem_key(key))
+        _write_private(pem, cert.public_bytes(serialization.Encoding.PEM), 0o644)
+        made += [keyp, pem]
+    return made
+
+
+def tls_block(directory: Path, name: str) -> dict[str, Any]:
+    """Zenoh's ``transport/link/tls`` for member `name` (raises KeyFileError where one of its
+    files is missing or open to others)."""
+    ca, pem, key = (directory / f"{CA}.pem", directory / f"tls-{name}.pem",
+                    directory / f"tls-{name}.key")
+    _read(ca), _read(pem), _read_private(key)  # missing, unreadable, too open: said here
+    return {"root_ca_certificate": str(ca), "enable_mtls": True,
+            "listen_private_key": str(key), "listen_certificate": str(pem),
+            "connect_private_key": str(key), "connect_certificate": str(pem),
+            "verify_name_on_connect": False}
+
+
+def access_control(fleet: str, namespace: str | None,
+                   hosts: Mapping[str, Iterable[int]]) -> dict[str, Any]:
+    """The router's rules: `hosts`, certificate name → the agents that host runs."""
+    pre = f"{namespace}/fleet/{fleet}" if namespace else f"fleet/{fleet}"
+    rules: list[dict[str, Any]] = [
+        {"id": "ground", "messages": ["put", "delete", "declare_subscriber", "query", "reply",
+                                      "declare_queryable", "liveliness_token",
+                                      "declare_liveliness_subscriber", "liveliness_query"],
+         "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": ["**"]},
+        {"id": "hear", "messages": ["declare_subscriber", "put"], "flows": ["egress"],
+         "permission": "allow", "key_exprs": ["**"]},
+        {"id": "listen", "messages": ["declare_subscriber"], "flows": ["ingress"],
+         "permission": "allow", "key_exprs": [f"{pre}/**"]},
+    ]
+    subjects = [{"id": "ground", "cert_common_names": [GROUND]}]
+    policies = [{"rules": ["ground"], "subjects": ["ground"]}]
+    for name, ids in hosts.items():
+        rid = f"speak-{name}"
+        rules.append({"id": rid, "messages": ["put"], "flows": ["ingress"],
+                      "permission": "allow",
+                      "key_exprs": [f"{pre}/host/**", *(f"{pre}/agent/{a}/**" for a in ids)]})
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"rules": [rid, "hear", "listen"], "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}

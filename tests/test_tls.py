@@ -1,0 +1,112 @@
+"""The bus over TLS with client certificates and access control (`bus.tls`, agents/bus/tls.py),
+on real Zenoh sessions: a member with the fleet CA's certificate is heard; a process without
+one, or with one another CA signed, cannot connect; an agent host's certificate may put only
+its own agents' keys and the beacon batches, never a command or another agent's status."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import uuid
+
+import numpy as np
+import pytest
+import yaml
+import zenoh
+from conftest import CONFIGS, ROOT, wait_for
+
+from agents.bus.tls import access_control, init_tls, member_name, tls_block
+from agents.bus.zenoh_bus import ZenohHost
+from agents.config import BusConfig, parse
+from agents.keys import init_keys
+from agents.wire import StateBeacon, ack_key, cmd_key, status_key
+from gcs.ground import Ground, free_tcp_port, session
+
+_wait = wait_for
+
+
+def test_only_members_connect_and_each_puts_only_its_own_keys(tmp_path) -> None:
+    d, other = tmp_path / "keys", tmp_path / "other"
+    init_keys(d, [], [1, 2])
+    made = init_tls(d, ["ground", member_name([1]), member_name([2])])
+    assert {p.name for p in made} >= {"tls-ca.pem", "tls-ca.key", "tls-agent-1.pem"}
+    assert (d / "tls-ca.key").stat().st_mode & 0o777 == 0o600
+    assert init_tls(d, ["ground"]) == []  # none replaced
+    init_keys(other, [], [1])
+    init_tls(other, [member_name([1])])  # the same name, another CA
+    fleet = f"tls-{uuid.uuid4().hex[:6]}"
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    router = session(mode="router", listen=[ep], tls=tls_block(d, "ground"),
+                     acl=access_control(fleet, None, {member_name([1]): [1],
+                                                      member_name([2]): [2]}))
+    g = Ground(fleet, router, keep_track=False)
+    bus = BusConfig(mode="client", connect=[ep], tls=True)
+    h1 = ZenohHost(fleet, [1], bus, fleet_ids=[1, 2], tls=tls_block(d, member_name([1])))
+    two = session(mode="client", connect=[ep], tls=tls_block(d, member_name([2])))
+    heard_cmd: list[bytes] = []
+    two.declare_subscriber(cmd_key(fleet), lambda s: heard_cmd.append(s.payload.to_bytes()),
+                           allowed_origin=zenoh.Locality.REMOTE)  # not its own puts
+    try:
+        # a member is heard: agent 1's beacon and status reach the ground
+        p = np.array([1.0, 0.0, 2.0])
+        assert _wait(lambda: (h1.publish_state(StateBeacon(1, 1, time.time(), 6, p,
+                                                           np.zeros(3), p)),
+                              h1.flush(), 1 in g.beacons)[-1])
+        h1.publish_json(status_key(fleet, 1), {"agent": 1, "state": "FORMATION"})
+        assert _wait(lambda: g.status.get(1, {}).get("state") == "FORMATION")
+        # and hears the ground: a command reaches agent 2's session
+        g.send("hold")
+        assert _wait(lambda: len(heard_cmd) >= 1)
+        # agent 2's certificate cannot speak for agent 1, nor command the fleet
+        two.put(status_key(fleet, 1), json.dumps({"agent": 1, "state": "LANDED"}))
+        two.put(ack_key(fleet, 1), json.dumps({"agent": 1, "id": "x", "ok": True}))
+        seen = len(h1.ports[1].commands)
+        two.put(cmd_key(fleet), json.dumps({"cmd": "land", "id": "rogue"}))
+        two.put(status_key(fleet, 2), json.dumps({"agent": 2, "state": "HOLD"}))  # its own
+        assert _wait(lambda: g.status.get(2, {}).get("state") == "HOLD")
+        time.sleep(0.3)
+        assert g.status[1]["state"] == "FORMATION"
+        assert len(h1.ports[1].commands) == seen  # the rogue land never reached agent 1
+        assert not any(b"rogue" in c for c in heard_cmd)
+        # no certificate, or one the fleet's CA did not sign: no session at all
+        with pytest.raises(zenoh.ZError):
+            session(mode="client", connect=[ep])
+        with pytest.raises(zenoh.ZError):
+            session(mode="client", connect=[ep], tls=tls_block(other, member_name([1])))
+    finally:
+        h1.close()
+        g.close()
+        two.close()
+        router.close()
+
+
+def test_tls_with_insecure_or_tcp_endpoints_is_refused() -> None:
+    from agents.config import ConfigError
+
+    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
+    for bad in ({"tls": True, "insecure": True},
+                {"tls": True, "connect": ["tcp/127.0.0.1:7447"]}):
+        with pytest.raises(ConfigError, match=r"bus\.tls"):
+            parse({**data, "bus": {**data.get("bus", {}), **bad}})
+
+
+@pytest.mark.slow
+def test_a_launch_flies_over_tls(tmp_path) -> None:
+    """The README's main command with `bus.tls: true`: the fleet forms and lands over mTLS."""
+    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
+    data["bus"] = {**data.get("bus", {}), "tls": True}
+    data.setdefault("runtime", {})["hold_s"] = 1.0
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "gcs", "launch", str(cfg), "--headless",
+                        "--no-figures", "--out", str(out)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=240)
+    assert r.returncode == 0, (out / "result.txt").read_text() if (out / "result.txt").exists() \
+        else r.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == [] and m["convergence_time_s"] is not None, m
+    used = yaml.safe_load((out / "config.yaml").read_text())
+    assert used["bus"]["connect"][0].startswith("tls/127.0.0.1:"), used["bus"]
