@@ -31,8 +31,10 @@ are `Unsealed` with a cause:
 ``unsigned``, ``unknown session`` (no endorsement heard yet: for up to `ENDORSE_S` after a
 host starts), ``not endorsed`` (the key names an agent the session does not speak for),
 ``bad signature``, ``replayed`` (taken before, or older than the window), and ``rate``: more
-payloads a second claim one session than its host could put (`PAYLOADS_PER_PERIOD` a control
-period), or all sessions together more than `TOTAL_PERIODS` times that: forgeries that copy a
+payloads a second claim one session than its host could put (a control period's worth: one
+per cell and one per shared agent of its k agents, its roster and its observers' batch, at
+least `PAYLOADS_PER_PERIOD`), or all sessions together more than the whole fleet's hosts
+could (at least `TOTAL_PERIODS` sessions' worth): forgeries that copy a
 genuine session id cost a receiver a bounded share of a core (the genuine ones among them are
 lost with them, and their agents look silent to the receiver, which pauses its formation, as
 for any silence).
@@ -64,9 +66,9 @@ SIG_SIZE = 64
 TRAILER_SIZE = _HEAD.size + SIG_SIZE  # 83
 ENDORSE_S = 1.0  # a host republishes its endorsement this often
 ENDORSE_RATE = 200.0  # endorsement signatures checked a second at most (burst: 2 s of them)
-# payload signatures checked a second per session at most, in control periods' worth: a host
-# puts one payload per cell its agents are in, one per agent shared by id, the roster each
-# second; all sessions together at most TOTAL_PERIODS times a session's
+# payload signatures checked a second per session at most, in control periods' worth (at
+# least; more for a host of many agents: `BeaconVerifier.endorse`); all sessions together at
+# least TOTAL_PERIODS times that
 PAYLOADS_PER_PERIOD = 20
 TOTAL_PERIODS = 3
 WINDOW = 1024  # counters of a session remembered as taken, back from the newest
@@ -166,9 +168,10 @@ class BeaconVerifier:
         self.agent_keys = dict(agent_keys)
         self._sessions: dict[bytes, _Session] = {}
         self._speaker: dict[int, bytes] = {}  # agent id -> the session that speaks for it
+        self.rate_hz = rate_hz
         self.session_rate = PAYLOADS_PER_PERIOD * rate_hz
-        self._total = TokenBucket(TOTAL_PERIODS * self.session_rate,
-                                  TOTAL_PERIODS * self.session_rate)
+        total = max(TOTAL_PERIODS * PAYLOADS_PER_PERIOD, 2 * len(self.agent_keys) + 3) * rate_hz
+        self._total = TokenBucket(total, total)
         self._budget = TokenBucket(ENDORSE_RATE, max(2 * ENDORSE_RATE, len(self.agent_keys)))
         self._lock = threading.Lock()
         self.refused: dict[str, int] = {}
@@ -234,6 +237,10 @@ class BeaconVerifier:
                 s.ids.add(a)
             if s.ids:
                 self._sessions[sid] = s
+                # a host of k agents puts at most a payload per cell (k), one per agent shared
+                # by id (k), its roster, and its observers' batch a period
+                s.budget.rate = s.budget.burst = max(self.session_rate,
+                                                     (2 * len(s.ids) + 3) * self.rate_hz)
 
     def heard(self, payload: bytes) -> None:
         """`endorse`, for a subscriber's callback: a refusal is counted, not raised."""

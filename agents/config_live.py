@@ -134,7 +134,8 @@ class BusConfig(_Strict):
     insecure: bool = False
     # Zenoh over TLS with client certificates from the fleet's CA, and access control at the
     # ground's router (agents/bus/tls.py): a process without a certificate cannot connect, an
-    # agent's may put only its own agents' keys. Endpoints are then tls/..., not tcp/...
+    # agent's may put only its own agents' keys. Endpoints are then tls/...; an agent host is
+    # then always a client of its router (whatever `mode` says), so nothing goes around it
     tls: bool = False
 
     @model_validator(mode="after")
@@ -142,8 +143,11 @@ class BusConfig(_Strict):
         if self.tls and self.insecure:
             raise ValueError("bus.tls with bus.insecure: TLS needs the fleet's keys, which "
                              "insecure turns off; drop one of them")
-        if self.tls and any(e.startswith("tcp/") for e in [*self.listen, *self.connect]):
-            raise ValueError("bus.tls: the endpoints are tls/HOST:PORT, not tcp/")
+        if self.tls and not all(e.startswith("tls/") for e in [*self.listen, *self.connect]):
+            raise ValueError("bus.tls: every endpoint is tls/HOST:PORT")
+        if self.tls and self.multicast_scouting:
+            raise ValueError("bus.tls with bus.multicast_scouting: members are given their "
+                             "router, never discovered")
         return self
 
 

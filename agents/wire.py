@@ -10,11 +10,14 @@ Key expressions live under ``fleet/<fleet>/`` so two fleets on one network stay 
   agrees on the formation's start (`law: tracking`, agents/anchor.py);
 * ``fleet/<fleet>/host/<id>-<id>.../states/<cell>`` — the beacons of one agent host's drones
   in one spatial cell, batched: the records below back to back, one per agent the key names
-  (what agents publish; `agents.bus.cells` says what a cell is and who hears which);
+  (what agents publish; `agents.bus.cells` says what a cell is and who hears which; the cell
+  ``roster`` is all of them once a second for every host, ``all`` all of them every period
+  for the observers); with security on, each payload ends in its host's seal
+  (`agents.beaconseal`);
 * ``fleet/<fleet>/agent/<id>/to-neighbours`` — the beacon of an agent whose graph neighbours
   run on another host, for them to hear wherever it flies (the ground and the dashboard
-  hear it in its cell's batch). The ground, the dashboard and a host with `bus.hear_all`
-  also accept single beacons from other publishers on the ``state`` key.
+  hear it in its host's ``all`` batch). The ground, the dashboard and a host with
+  `bus.hear_all` also accept single beacons from other publishers on the ``state`` key.
 
 The beacon is a fixed 88-byte little-endian record, version 2:
 

@@ -340,8 +340,9 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
     from gcs.dashboard import run_dashboard
     from gcs.ground import DEFAULT_PORT
 
+    proto = "tls" if cfg.bus.tls else "tcp"
     endpoints = [args.connect] if args.connect else (cfg.bus.connect or cfg.bus.listen or
-                                                     [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
+                                                     [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
     rrd = args.rrd or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}" / \
         "run.rrd"
     stopping: list[int] = []

@@ -36,7 +36,7 @@ import zenoh
 
 from agents.beaconseal import BeaconVerifier, endorse_key
 from agents.beaconseal import Unsealed as BeaconUnsealed
-from agents.bus.cells import ROSTER
+from agents.bus.cells import ALL
 from agents.bus.zenoh_bus import undeclare_all
 from agents.config import FleetConfig
 from agents.keys import KeyFileError, load_agent_pubs, load_public
@@ -54,6 +54,7 @@ from agents.wire import (
     status_key,
 )
 from gcs.fleetlog import TRAIL_S, FleetLog, open_fleet_log
+from gcs.ground import keyed_json
 
 log = logging.getLogger(__name__)
 HOLD_BACK_S = 0.05  # fleet rows stay this far behind the newest beacon: late datagrams count
@@ -123,7 +124,7 @@ class Dashboard:
         fleet = cfg.fleet.name
         self._subs = [
             zs.declare_subscriber(state_key(fleet, "*"), self._on_state),
-            zs.declare_subscriber(batch_key(fleet, "*", "*"), self._on_batch),
+            zs.declare_subscriber(batch_key(fleet, "*", ALL), self._on_batch),
             zs.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zs.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zs.declare_subscriber(cmd_key(fleet), self._on_cmd),
@@ -167,8 +168,6 @@ class Dashboard:
 
     def _on_batch(self, s) -> None:
         key = str(s.key_expr)
-        if key.endswith("/" + ROSTER):
-            return  # the once-a-second roster repeats beacons the cell batches carried
         ids = batch_key_ids(key)
         payload = self._unseal(key, s.payload.to_bytes(), ids) if ids is not None else None
         if payload is None and ids is not None:
@@ -191,7 +190,7 @@ class Dashboard:
         return d if isinstance(d, dict) else None
 
     def _on_status(self, s) -> None:
-        d = self._json(s)
+        d = keyed_json(s)  # the agent its key names, only
         if d is None:
             return
         aid, why = d.get("agent"), d.get("reason")
@@ -200,7 +199,7 @@ class Dashboard:
             self._event(time.time(), f"agent {aid}: {why}", "ERROR")
 
     def _on_ack(self, s) -> None:
-        d = self._json(s)
+        d = keyed_json(s)
         if d is None:
             return
         if self._repeat(("ack", d.get("id"), d.get("agent"))):

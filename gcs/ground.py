@@ -20,7 +20,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from agents.beaconseal import BeaconVerifier, endorse_key
 from agents.beaconseal import Unsealed as BeaconUnsealed
-from agents.bus.cells import ROSTER
+from agents.bus.cells import ALL
 from agents.bus.zenoh_bus import configure, undeclare_all
 from agents.signed import Unsealed, check_fresh, seal, unseal
 from agents.wire import (
@@ -83,6 +83,20 @@ def ground_tls(cfg) -> dict | None:
     return tls_block(cfg.keys_dir(), GROUND)
 
 
+def keyed_json(s) -> dict | None:
+    """An agent's JSON status or acknowledgement, if it speaks for the agent its key names
+    (``.../agent/<id>/status``): with `bus.tls` a host may put only its own agents' keys, so
+    the id in the body is believed only where it is the key's."""
+    try:
+        d = json.loads(s.payload.to_bytes())
+        key_id = int(str(s.key_expr).split("/")[3])
+    except (ValueError, IndexError, UnicodeDecodeError, RecursionError):
+        return None
+    if not isinstance(d, dict) or d.get("agent") != key_id or isinstance(d.get("agent"), bool):
+        return None
+    return d
+
+
 class Ground:
     """Commands and the fleet's picture: each agent's newest beacon (`beacons`), its status,
     the acknowledgements, and the beacons of the run as records (`track_records`, the newest
@@ -126,7 +140,7 @@ class Ground:
             zsession.declare_subscriber(status_key(fleet, "*"), self._on_status),
             zsession.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
             zsession.declare_subscriber(state_key(fleet, "*"), self._on_state),
-            zsession.declare_subscriber(batch_key(fleet, "*", "*"), self._on_batch),
+            zsession.declare_subscriber(batch_key(fleet, "*", ALL), self._on_batch),
             zsession.declare_subscriber(cmd_key(fleet), self._on_cmd),
             *([zsession.declare_subscriber(endorse_key(fleet, "*"),
                                      lambda s: self.verifier.heard(s.payload.to_bytes()))]
@@ -145,20 +159,15 @@ class Ground:
         self._resender: threading.Thread | None = None
 
     def _on_status(self, s) -> None:
-        try:
-            d = json.loads(s.payload.to_bytes())
-            aid = int(d["agent"])
-        except (ValueError, KeyError, TypeError):
+        d = keyed_json(s)
+        if d is None:
             return
         with self.lock:
-            self.status[aid] = d
+            self.status[d["agent"]] = d
 
     def _on_ack(self, s) -> None:
-        try:
-            d = json.loads(s.payload.to_bytes())
-        except ValueError:
-            return
-        if not isinstance(d, dict):
+        d = keyed_json(s)
+        if d is None:
             return
         key = (d.get("id"), d.get("agent"))
         with self.lock:
@@ -230,8 +239,6 @@ class Ground:
 
     def _on_batch(self, s) -> None:
         key = str(s.key_expr)
-        if key.endswith("/" + ROSTER):
-            return  # the once-a-second roster repeats beacons the cell batches carried
         ids = batch_key_ids(key)
         if not ids:
             self._drop()

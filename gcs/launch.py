@@ -141,6 +141,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     # (with bus.tls, over TLS with client certificates, and the agent hosts are clients of
     # this router, which holds them to their own keys: agents/bus/tls.py)
     tls = cfg.bus.tls
+    if tls and remote_agents:  # their routers (gcs router) do not do TLS yet
+        raise MissionFailed("bus.tls with agents on other machines is not supported yet "
+                            "(gcs router has no TLS): fly them from this launch, or without "
+                            "bus.tls (docs/security.md)")
     if cfg.bus.listen:
         endpoint = cfg.bus.listen[0]
     else:
@@ -183,7 +187,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         if tls:  # the certificates of this launch's hosts, and the router's rules
             members = {member_name(g): g for g in groups} if groups else \
                 {member_name([a]): [a] for a in ids}
-            init_tls(cfg.keys_dir(), list(members))
+            try:
+                init_tls(cfg.keys_dir(), list(members))
+            except OSError as exc:
+                raise KeyFileError(f"{cfg.keys_dir()}: {exc.strerror}") from None
             router_tls = {"tls": ground_tls(cfg),
                           "acl": access_control(cfg.fleet.name, namespace, members)}
         else:

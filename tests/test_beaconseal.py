@@ -215,12 +215,12 @@ def test_hosts_take_only_sealed_beacons_on_real_zenoh() -> None:
         tap.undeclare()
         # a payload b has taken (it holds its seq), to be played back
         key, genuine = next((k, p) for k, p in reversed(captured)
-                            if not k.endswith("roster") and decode_state(p[:88]).seq == good)
+                            if k.endswith("/all") and decode_state(p[:88]).seq == good)
         # the rogue: agent 1 pulled to a column at 30 m, every way it can try
         lie = encode_state(beacon(1, 2**31, [0.0, 0.0, 30.0]))
         liar = HostSigner(fleet, {1: Ed25519PrivateKey.generate()})  # not agent 1's key
         rogue.put(liar.key, liar.endorsement)
-        for k in (batch_key(fleet, [1], "0_0_1"), f"fleet/{fleet}/agent/1/to-neighbours",
+        for k in (batch_key(fleet, [1], "all"), f"fleet/{fleet}/agent/1/to-neighbours",
                   f"fleet/{fleet}/agent/1/state"):
             rogue.put(k, lie)  # unsigned
             rogue.put(k, liar.seal(k, lie))  # sealed by a session nobody endorsed
@@ -231,7 +231,8 @@ def test_hosts_take_only_sealed_beacons_on_real_zenoh() -> None:
         assert wait(lambda: b.stats.endorsements_refused_by.get("bad signature") == 1)
         assert wait(lambda: g.verifier.refused.get("unsigned", 0) >= 3), g.verifier.refused
         refused = b.stats.beacons_refused_by
-        # the batch and the to-neighbours key (b hears all: each of the three came once)
+        # the batch, the single and the garbage (b hears all: the batches for observers and
+        # the single beacons; each came once)
         assert refused["unsigned"] >= 3 and refused["unknown session"] >= 2, refused
         assert b.latest()[1][0].seq == good  # nothing of the rogue's was believed
         assert g.beacons[1].seq <= good and g.beacons[1].pos_enu_m[2] < 3.0

@@ -38,7 +38,7 @@ def test_ground_keeps_checked_beacons_in_a_bounded_track(monkeypatch) -> None:
     g = Ground("f", router)
     try:
         time.sleep(0.5)  # the sessions meet
-        pub = client.declare_publisher(batch_key("f", [1, 2], "0_0_0"))
+        pub = client.declare_publisher(batch_key("f", [1, 2], "all"))
         now = time.time()
         for k in range(30):
             pub.put(encode_state(_beacon(1, k, now + 0.02 * k)) +
@@ -184,7 +184,7 @@ def test_the_launchers_watch_stops_on_contact_and_geofence_breach(tmp_path) -> N
     watch = Watch(cfg)
     try:
         time.sleep(0.5)
-        pub = client.declare_publisher(batch_key(cfg.fleet.name, [1, 2, 3], "0_0_0"))
+        pub = client.declare_publisher(batch_key(cfg.fleet.name, [1, 2, 3], "all"))
         seq = iter(range(1, 100))
 
         def fly(*pos) -> None:

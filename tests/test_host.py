@@ -226,10 +226,10 @@ def test_hosts_exchange_batches_aged_by_their_stamps_on_real_zenoh() -> None:
         assert _wait(lambda: b.stats.dropped_clock > before)
         assert b.latest()[1][0].seq == 1
         # a record the key does not name, and an id outside the fleet, are refused
-        pub = a.session.declare_publisher(batch_key(fleet, [2], "0_0_0"))
+        pub = a.session.declare_publisher(batch_key(fleet, [2], "all"))
         pub.put(encode_state(_beacon(1, time.time(), seq=9)))
         assert _wait(lambda: b.stats.dropped_impersonating > 0)
-        pub9 = a.session.declare_publisher(batch_key(fleet, [9], "0_0_0"))
+        pub9 = a.session.declare_publisher(batch_key(fleet, [9], "all"))
         pub9.put(encode_state(_beacon(9, time.time())))
         assert _wait(lambda: b.stats.dropped_unknown > 0)
         pub.put(b"\x00" * 50)  # not a whole number of records

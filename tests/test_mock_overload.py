@@ -124,13 +124,15 @@ def test_every_vehicles_socket_is_read_within_a_few_wake_ups_when_the_slice_fall
     enc = mav.MAVLink(None, srcSystem=245, srcComponent=190)
     ping = mav.MAVLink_ping_message(0, 0, 0, 0).pack(enc)
     receive, read = server._receive, []
+    clock = [0.0]  # each read takes 1 ms of the mock's clock (not of this busy machine's)
 
     def slow_receive(row, li, limit, deadline):
         read.append(row)
-        time.sleep(0.001)
+        clock[0] += 0.001
         return receive(row, li, 1, deadline)  # one datagram a turn: the socket stays readable
 
     server._receive = slow_receive
+    server.now = lambda: clock[0]
     try:
         for i in range(n):
             for _ in range(20):
@@ -141,7 +143,7 @@ def test_every_vehicles_socket_is_read_within_a_few_wake_ups_when_the_slice_fall
         for wake in range(12):
             read.clear()
             server._receive_ready(ready, server.now() + 0.008)
-            assert 2 <= len(read) < n / 2, len(read)  # the slice falls short of the sockets
+            assert len(read) == 8, len(read)  # the slice falls short of the sockets
             for row in read:
                 seen_by.setdefault(row, wake)
         assert sorted(seen_by) == list(range(n))

@@ -14,6 +14,7 @@ import time
 import numpy as np
 import psutil
 import pytest
+import zenoh
 from conftest import CONFIGS
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from fleet_harness import convergence_s, fly_to_formation, live_fleet, settled_error
@@ -56,7 +57,10 @@ def test_a_rogue_client_neither_crashes_stalls_nor_silences_the_fleet(secure: bo
         with g.lock:
             before = {i: dict(g.status[i]) for i in ids}
         rogue = g.session  # another session on the ground's router would do the same
-        cmd = rogue.declare_publisher(cmd_key(fleet))
+        # (BLOCK: every payload is delivered, so that each can be counted where it lands;
+        # with DROP a loaded machine's queues shed a few of a 10,000-a-second flood)
+        cmd = rogue.declare_publisher(cmd_key(fleet),
+                                      congestion_control=zenoh.CongestionControl.BLOCK)
         # wrong types: each killed every agent before (TypeError in _on_command)
         for bad in ({"cmd": "hold", "agents": 5, "id": "r1"},
                     {"cmd": "hold", "agents": "2", "id": "r2"},

@@ -64,10 +64,14 @@ def test_only_members_connect_and_each_puts_only_its_own_keys(tmp_path) -> None:
         two.put(ack_key(fleet, 1), json.dumps({"agent": 1, "id": "x", "ok": True}))
         seen = len(h1.ports[1].commands)
         two.put(cmd_key(fleet), json.dumps({"cmd": "land", "id": "rogue"}))
+        # nor on its own key in agent 1's name
+        two.put(status_key(fleet, 2), json.dumps({"agent": 1, "state": "LANDED"}))
+        two.put(ack_key(fleet, 2), json.dumps({"agent": 1, "id": "y", "ok": True}))
         two.put(status_key(fleet, 2), json.dumps({"agent": 2, "state": "HOLD"}))  # its own
         assert _wait(lambda: g.status.get(2, {}).get("state") == "HOLD")
         time.sleep(0.3)
         assert g.status[1]["state"] == "FORMATION"
+        assert not any(a.get("id") in ("x", "y") for a in g.acks)
         assert len(h1.ports[1].commands) == seen  # the rogue land never reached agent 1
         assert not any(b"rogue" in c for c in heard_cmd)
         # no certificate, or one the fleet's CA did not sign: no session at all
@@ -75,6 +79,14 @@ def test_only_members_connect_and_each_puts_only_its_own_keys(tmp_path) -> None:
             session(mode="client", connect=[ep])
         with pytest.raises(zenoh.ZError):
             session(mode="client", connect=[ep], tls=tls_block(other, member_name([1])))
+        # a member's certificate cannot serve: agent 2's standing in for the router
+        fake = f"tls/127.0.0.1:{free_tcp_port()}"
+        impostor = session(mode="router", listen=[fake], tls=tls_block(d, member_name([2])))
+        try:
+            with pytest.raises(zenoh.ZError):
+                session(mode="client", connect=[fake], tls=tls_block(d, member_name([1])))
+        finally:
+            impostor.close()
     finally:
         h1.close()
         g.close()
@@ -110,3 +122,19 @@ def test_a_launch_flies_over_tls(tmp_path) -> None:
     assert m["collisions"] == [] and m["convergence_time_s"] is not None, m
     used = yaml.safe_load((out / "config.yaml").read_text())
     assert used["bus"]["connect"][0].startswith("tls/127.0.0.1:"), used["bus"]
+
+
+def test_a_ca_whose_key_was_moved_away_is_kept(tmp_path) -> None:
+    """The CA's key taken offline (docs/security.md): no new CA is made beside the one the
+    members trust; a certificate that needs the key says so."""
+    from agents.keys import KeyFileError
+
+    d = tmp_path / "keys"
+    init_keys(d, [], [1])
+    init_tls(d, ["ground", member_name([1])])
+    ca = (d / "tls-ca.pem").read_bytes()
+    (d / "tls-ca.key").rename(tmp_path / "offline.key")
+    assert init_tls(d, ["ground", member_name([1])]) == []
+    assert (d / "tls-ca.pem").read_bytes() == ca
+    with pytest.raises(KeyFileError, match=r"tls-ca\.key"):
+        init_tls(d, [member_name([2])])

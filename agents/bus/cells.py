@@ -54,6 +54,9 @@ RESUBSCRIBE_S = 0.5  # what a new subscription may take to reach the routers
 ROSTER_S = 1.0  # every host's whole roster of beacons, to every host
 DEFAULT_CELL_M = 10.0  # a host given no scope (tools, tests)
 ROSTER = "roster"  # the cell chunk of the roster's key
+# the cell chunk of a host's every beacon, every period, for the observers (the ground, the
+# dashboard, hosts that hear all): one payload, so one seal to check, per host per period
+ALL = "all"
 
 Cell = tuple[int, int, int]
 
@@ -204,9 +207,14 @@ class CellBook:
 
     def puts(self, batch: dict[int, bytes], now_m: float) -> list[tuple[str, bytes]]:
         """(key, payload) of this period's beacons: a batch per cell, each shared agent's own,
-        and, every ROSTER_S, the roster of all of them."""
+        every ROSTER_S the roster of all of them, and all of them for the observers (`ALL`;
+        for a host that runs the whole fleet, that alone)."""
         from agents.wire import batch_key, neighbour_key
 
+        every = sorted(batch)
+        whole = (batch_key(self.fleet, every, ALL), b"".join(batch[a] for a in every))
+        if self.scope.alone:
+            return [whole]  # nobody but the observers hears this host
         by_cell: dict[Cell | None, list[int]] = {}
         for aid in sorted(batch):
             by_cell.setdefault(self.cell.get(aid), []).append(aid)
@@ -214,10 +222,10 @@ class CellBook:
                           cell_chunk(cell, self.scope.cell_m)),
                 b"".join(batch[a] for a in ids)) for cell, ids in by_cell.items()]
         out += [(neighbour_key(self.fleet, a), batch[a]) for a in batch if a in self.scope.shared]
-        if now_m >= self.roster_due and not self.scope.alone:
+        if now_m >= self.roster_due:
             self.roster_due = now_m + ROSTER_S
-            ids = sorted(batch)
-            out.append((batch_key(self.fleet, ids, ROSTER), b"".join(batch[a] for a in ids)))
+            out.append((batch_key(self.fleet, every, ROSTER), whole[1]))
+        out.append(whole)
         return out
 
     def update(self, positions: list[np.ndarray], subscribe, now_m: float) -> None:

@@ -31,7 +31,7 @@ from typing import Any
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import NameOID
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from agents.keys import KeyFileError, _read, _read_private, _write_private
 
@@ -73,7 +73,7 @@ def init_tls(directory: Path, names: Iterable[str]) -> list[Path]:
     made = []
     now = datetime.datetime.now(datetime.timezone.utc)
     start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=VALID_DAYS)
-    if not (directory / f"{CA}.key").exists():
+    if not (directory / f"{CA}.pem").exists():  # never a new CA beside the one members trust
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (x509.CertificateBuilder().subject_name(_name("fleetgcs CA"))
                 .issuer_name(_name("fleetgcs CA")).public_key(key.public_key())
@@ -86,7 +86,7 @@ def init_tls(directory: Path, names: Iterable[str]) -> list[Path]:
                     key_agreement=False, encipher_only=False, decipher_only=False),
                     critical=True)
                 .sign(key, hashes.SHA256()))
-        (directory / f"{CA}.pem").unlink(missing_ok=True)
+        (directory / f"{CA}.key").unlink(missing_ok=True)
         _write_private(directory / f"{CA}.key", _pem_key(key))
         _write_private(directory / f"{CA}.pem", cert.public_bytes(serialization.Encoding.PEM),
                        0o644)
@@ -96,8 +96,9 @@ def init_tls(directory: Path, names: Iterable[str]) -> list[Path]:
         pem, keyp = directory / f"tls-{name}.pem", directory / f"tls-{name}.key"
         if pem.exists() and keyp.exists():
             continue
-        if ca_key is None:
+        if ca_key is None:  # asked for only where a certificate is to be made
             ca_cert, ca_key = _ca(directory)
+        end = min(end, ca_cert.not_valid_after_utc)  # never outliving its CA
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (x509.CertificateBuilder().subject_name(_name(name))
                 .issuer_name(ca_cert.subject).public_key(key.public_key())
@@ -107,6 +108,11 @@ def init_tls(directory: Path, names: Iterable[str]) -> list[Path]:
                     x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
                     critical=False)
                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                # only the ground may serve (its router): a member's certificate cannot stand
+                # in for the router, nor open a listener members would take
+                .add_extension(x509.ExtendedKeyUsage(
+                    [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+                    if name == GROUND else [ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
                 .sign(ca_key, hashes.SHA256()))
         pem.unlink(missing_ok=True)
         keyp.unlink(missing_ok=True)

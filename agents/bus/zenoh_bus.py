@@ -47,7 +47,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from agents.beaconseal import ENDORSE_S, BeaconVerifier, HostSigner, Unsealed, endorse_key
-from agents.bus.cells import ROSTER, BusScope, CellBook, cell_chunk
+from agents.bus.cells import ALL, ROSTER, BusScope, CellBook, cell_chunk
 from agents.bus.port import AgentPort
 from agents.config import BusConfig
 from agents.intake import CommandIntake, FleetCommand
@@ -103,6 +103,12 @@ def configure(c: zenoh.Config, *, mode: str, listen=(), connect=(), namespace=No
 
 
 def zenoh_config(bus: BusConfig, tls: dict | None = None) -> zenoh.Config:
+    """An agent host's session. With `tls` always a client of its router, listening nowhere:
+    the router's access control holds it to its own keys, and a peer link between two hosts
+    would go around it."""
+    if tls:
+        return configure(zenoh.Config(), mode="client", connect=bus.connect,
+                         namespace=bus.namespace, tls=tls)
     return configure(zenoh.Config(), mode=bus.mode, listen=bus.listen, connect=bus.connect,
                      namespace=bus.namespace, multicast=bus.multicast_scouting, tls=tls)
 
@@ -157,7 +163,7 @@ class ZenohHost:
         self._pubs: dict[str, zenoh.Publisher] = {}
         scope = self.cells.scope
         if scope.hear_all:
-            heard = [self._remote(batch_key(fleet, "*", "*"), self._on_batch),
+            heard = [self._remote(batch_key(fleet, "*", ALL), self._on_batch),
                      self._remote(state_key(fleet, "*"), self._on_single)]
         elif scope.alone:  # nobody else flies
             heard = []
