@@ -32,17 +32,17 @@ are `Unsealed` with a cause:
 host starts), ``not endorsed`` (the key names an agent the session does not speak for),
 ``bad signature``, ``replayed`` (taken before, or older than the window), and ``rate``: more
 payloads a second claim one session than its host could put (a control period's worth: one
-per cell and one per shared agent of its k agents, its roster and its observers' batch, at
-least `PAYLOADS_PER_PERIOD`), or all sessions together more than the whole fleet's hosts
-could (at least `TOTAL_PERIODS` sessions' worth): forgeries that copy a
+per cell, one per shared agent and one anchor table per agent of its k agents, its roster and
+its observers' batch, at least `PAYLOADS_PER_PERIOD`), or all sessions together more than the
+whole fleet's hosts could (at least `TOTAL_PERIODS` sessions' worth): forgeries that copy a
 genuine session id cost a receiver a bounded share of a core (the genuine ones among them are
 lost with them, and their agents look silent to the receiver, which pauses its formation, as
 for any silence).
 For each agent the newest endorsement (by `issued_s`) stands: a host that restarts takes its
 agents with it, and an old endorsement played back changes nothing.
 
-What this does not cover: statuses, acknowledgements and anchor tables are not signed yet
-(docs/security.md).
+Anchor tables (`law: tracking`: agents act on them) are sealed the same way. What this does
+not cover: statuses and acknowledgements are not sealed yet (docs/security.md).
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ class BeaconVerifier:
         self._speaker: dict[int, bytes] = {}  # agent id -> the session that speaks for it
         self.rate_hz = rate_hz
         self.session_rate = PAYLOADS_PER_PERIOD * rate_hz
-        total = max(TOTAL_PERIODS * PAYLOADS_PER_PERIOD, 2 * len(self.agent_keys) + 3) * rate_hz
+        total = max(TOTAL_PERIODS * PAYLOADS_PER_PERIOD, 3 * len(self.agent_keys) + 3) * rate_hz
         self._total = TokenBucket(total, total)
         self._budget = TokenBucket(ENDORSE_RATE, max(2 * ENDORSE_RATE, len(self.agent_keys)))
         self._lock = threading.Lock()
@@ -238,9 +238,10 @@ class BeaconVerifier:
             if s.ids:
                 self._sessions[sid] = s
                 # a host of k agents puts at most a payload per cell (k), one per agent shared
-                # by id (k), its roster, and its observers' batch a period
+                # by id (k), an anchor table per agent (k, `law: tracking`), its roster and
+                # its observers' batch a period
                 s.budget.rate = s.budget.burst = max(self.session_rate,
-                                                     (2 * len(s.ids) + 3) * self.rate_hz)
+                                                     (3 * len(s.ids) + 3) * self.rate_hz)
 
     def heard(self, payload: bytes) -> None:
         """`endorse`, for a subscriber's callback: a refusal is counted, not raised."""

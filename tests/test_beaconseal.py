@@ -238,6 +238,15 @@ def test_hosts_take_only_sealed_beacons_on_real_zenoh() -> None:
         assert g.beacons[1].seq <= good and g.beacons[1].pos_enu_m[2] < 3.0
         fly()  # and the real agent is heard as before
         assert wait(lambda: b.latest()[1][0].seq == seq)
+        # anchor tables (law: tracking) are sealed too: agent 2's reaches b, a rogue's not
+        table = {"agent": 2, "t0": 12.5, "known": {"2": [2.0, 0.0, 2.0]}}
+        a.ports[2].publish_anchor(table)
+        assert wait(lambda: b.anchors().get(2) == table)
+        unsigned = b.stats.beacons_refused_by.get("unsigned", 0)
+        rogue.put(f"fleet/{fleet}/agent/1/anchor",
+                  json.dumps({"agent": 1, "t0": 12.5, "known": {"1": [0.0, 0.0, 30.0]}}))
+        assert wait(lambda: b.stats.beacons_refused_by.get("unsigned", 0) > unsigned)
+        assert 1 not in b.anchors()
     finally:
         for closable in (g, b, a):
             closable.close()

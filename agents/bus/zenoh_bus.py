@@ -266,12 +266,17 @@ class ZenohHost:
 
     def _on_anchor(self, sample: zenoh.Sample) -> None:
         """A remote agent's anchor table: kept newest per agent, by the id in its key (the
-        content is checked by `agents.anchor.Agreement.merge`)."""
+        content is checked by `agents.anchor.Agreement.merge`); with security on, only one
+        its agent's host sealed (as its beacons: `agents.beaconseal`)."""
+        key = str(sample.key_expr)
         try:
-            key_id = int(str(sample.key_expr).split("/")[3])
+            key_id = int(key.split("/")[3])
             payload = sample.payload.to_bytes()
             if len(payload) > MAX_ANCHOR_BYTES:
                 raise ValueError("too long")
+            payload = self._unseal(key, payload, (key_id,))
+            if payload is None:
+                return
             msg = json.loads(payload)
         except (IndexError, ValueError, UnicodeDecodeError, RecursionError):
             self.stats.dropped_garbled += 1
@@ -404,7 +409,9 @@ class ZenohHost:
                         data = self.signer.seal(key, data)
                     self.session.put(key, data, congestion_control=zenoh.CongestionControl.DROP,
                                      express=True, allowed_destination=zenoh.Locality.REMOTE)
-                for key, data in out:
+                for key, data in out:  # anchor tables sealed as beacons are: agents act on them
+                    if self.signer is not None and key.endswith("/anchor"):
+                        data = self.signer.seal(key, data)
                     self._publisher(key).put(data)
                 if due:
                     self._update_cells(positions, heard, now_m)
