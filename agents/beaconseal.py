@@ -296,3 +296,15 @@ class BeaconVerifier:
         """Agent id -> the session id (hex) that speaks for it: for status and tests."""
         with self._lock:
             return {a: sid.hex() for a, sid in self._speaker.items() if sid in self._sessions}
+
+
+def unsealed(verifier: BeaconVerifier | None, key: str, payload: bytes,
+             ids: Iterable[int]) -> bytes | None:
+    """The payload as its host put it: as it came with security off (`verifier` None), else
+    opened, or None when refused (counted by cause in `verifier.refused`)."""
+    if verifier is None:
+        return payload
+    try:
+        return verifier.open(key, payload, ids)
+    except Unsealed:
+        return None

@@ -95,14 +95,20 @@ def load_agent_pubs(directory: Path, agent_ids: Iterable[int]) -> dict[int, Ed25
     return {int(a): load_public(directory / f"agent-{a}.pub") for a in agent_ids}
 
 
-def _read_private(path: Path) -> bytes:
+def _mode_checked(path: Path, forbidden: int, why: str) -> None:
+    """Refuse a key file that is missing or whose mode has any `forbidden` bit (`why` says
+    what to do), as ssh refuses them."""
     try:
         st = path.stat()
     except FileNotFoundError:
         raise KeyFileError(f"{path}: missing (make it with `gcs keys init CONFIG`)") from None
-    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise KeyFileError(f"{path}: readable by others (mode {stat.S_IMODE(st.st_mode):o}); "
-                        f"chmod 600 {path}")
+    if st.st_mode & forbidden:
+        raise KeyFileError(f"{path}: " + why.replace("{mode}", f"{stat.S_IMODE(st.st_mode):o}"))
+
+
+def _read_private(path: Path) -> bytes:
+    _mode_checked(path, stat.S_IRWXG | stat.S_IRWXO,
+                  f"readable by others (mode {{mode}}); chmod 600 {path}")
     return _read(path)
 
 
@@ -127,13 +133,9 @@ def load_private(path: Path) -> Ed25519PrivateKey:
 
 
 def load_public(path: Path) -> Ed25519PublicKey:
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise KeyFileError(f"{path}: missing (make it with `gcs keys init CONFIG`)") from None
-    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
-        raise KeyFileError(f"{path}: writable by others (mode {stat.S_IMODE(st.st_mode):o}): "
-                           f"whoever may write it may command the fleet; chmod 644 {path}")
+    _mode_checked(path, stat.S_IWGRP | stat.S_IWOTH,
+                  f"writable by others (mode {{mode}}): whoever may write it may command the "
+                  f"fleet; chmod 644 {path}")
     try:
         key = serialization.load_pem_public_key(_read(path))
     except ValueError as exc:

@@ -37,7 +37,7 @@ import zenoh
 from agents.beaconseal import BeaconVerifier, endorse_key
 from agents.beaconseal import Unsealed as BeaconUnsealed
 from agents.bus.cells import ALL
-from agents.bus.zenoh_bus import undeclare_all
+from agents.bus.session import undeclare_all
 from agents.config import FleetConfig
 from agents.keys import KeyFileError, load_agent_pubs, load_public
 from agents.signed import Unsealed, check_fresh, unseal

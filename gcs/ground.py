@@ -18,10 +18,9 @@ import numpy as np
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from agents.beaconseal import BeaconVerifier, endorse_key
-from agents.beaconseal import Unsealed as BeaconUnsealed
+from agents.beaconseal import BeaconVerifier, endorse_key, unsealed
 from agents.bus.cells import ALL
-from agents.bus.zenoh_bus import configure, undeclare_all
+from agents.bus.session import configure, undeclare_all
 from agents.signed import Unsealed, check_fresh, seal, unseal
 from agents.wire import (
     STATE_DTYPE,
@@ -218,14 +217,6 @@ class Ground:
             if self.journal is not None:
                 self.journal.command(d, ours=False)
 
-    def _unseal(self, key: str, payload: bytes, ids) -> bytes | None:
-        if self.verifier is None:
-            return payload
-        try:
-            return self.verifier.open(key, payload, ids)
-        except BeaconUnsealed:
-            return None  # counted by cause in verifier.refused
-
     def _on_state(self, s) -> None:
         key = str(s.key_expr)
         try:
@@ -233,7 +224,7 @@ class Ground:
         except (ValueError, IndexError):
             self._drop()
             return
-        payload = self._unseal(key, s.payload.to_bytes(), (key_id,))
+        payload = unsealed(self.verifier, key, s.payload.to_bytes(), (key_id,))
         if payload is not None:
             self._keep([payload], [key_id])
 
@@ -243,7 +234,7 @@ class Ground:
         if not ids:
             self._drop()
             return
-        payload = self._unseal(key, s.payload.to_bytes(), ids)
+        payload = unsealed(self.verifier, key, s.payload.to_bytes(), ids)
         if payload is None:
             return
         records = split_batch(payload)

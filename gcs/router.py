@@ -12,7 +12,6 @@ SIGINT. It prints `ROUTER_READY <endpoints>` once it listens.
 
 from __future__ import annotations
 
-import json
 import signal
 import threading
 
@@ -22,13 +21,9 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
 def router_config(listen: list[str], connect: list[str]):
     import zenoh
 
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps("router"))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps(connect))
-    return c
+    from agents.bus.session import configure
+
+    return configure(zenoh.Config(), mode="router", listen=listen, connect=connect)
 
 
 def add_parser(sub) -> None:

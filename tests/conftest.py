@@ -35,7 +35,7 @@ def wait_for(pred, timeout: float = 5.0) -> bool:
         if pred():
             return True
         time.sleep(0.02)
-    return False
+    return bool(pred())  # once more: what came true while the last sleep ran out
 
 
 @pytest.fixture

@@ -6,6 +6,7 @@ import json
 import time
 
 import numpy as np
+from conftest import wait_for
 
 from agents.wire import Lifecycle, StateBeacon, ack_key, batch_key, encode_state
 from gcs import ground as groundmod
@@ -17,13 +18,7 @@ def _beacon(aid: int, seq: int, stamp: float) -> StateBeacon:
     return StateBeacon(aid, seq, stamp, Lifecycle.FORMATION, p, np.zeros(3), p)
 
 
-def _wait(cond, timeout_s: float = 5.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
+_wait = wait_for
 
 
 def test_ground_keeps_checked_beacons_in_a_bounded_track(monkeypatch) -> None:

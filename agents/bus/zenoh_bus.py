@@ -46,9 +46,10 @@ import numpy as np
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from agents.beaconseal import ENDORSE_S, BeaconVerifier, HostSigner, Unsealed, endorse_key
+from agents.beaconseal import ENDORSE_S, BeaconVerifier, HostSigner, endorse_key, unsealed
 from agents.bus.cells import ALL, ROSTER, BusScope, CellBook, cell_chunk
 from agents.bus.port import AgentPort
+from agents.bus.session import undeclare_all, zenoh_config
 from agents.config import BusConfig
 from agents.intake import CommandIntake, FleetCommand
 from agents.ports import BusStats, snapshot_of
@@ -72,54 +73,6 @@ MAX_POS_M = 1e5  # beyond this from the datum a reported position is garbage
 MAX_SPEED_M_S = 200.0
 MAX_ANCHOR_BYTES = 65536  # an anchor table is ~60 bytes per agent
 MAX_PENDING_COMMANDS = 64  # per agent; more are dropped (counted) until it catches up
-
-
-def listen_endpoints(mode: str, listen, proto: str = "tcp") -> list[str]:
-    """Where a session listens: `listen`, else for a peer a free port on loopback (where the
-    peers of one machine meet, as the router tells them of each other) and for a client
-    nowhere. Never Zenoh's own default where none is named: a listener on every interface
-    (tcp/[::]:0 for a peer) that nobody asked for (docs/security.md, "Ports")."""
-    return list(listen) or ([f"{proto}/127.0.0.1:0"] if mode == "peer" else [])
-
-
-def configure(c: zenoh.Config, *, mode: str, listen=(), connect=(), namespace=None,
-              multicast: bool = False, tls: dict | None = None,
-              acl: dict | None = None) -> zenoh.Config:
-    """A session's Zenoh configuration; with `tls` (`agents.bus.tls.tls_block`), TLS with
-    client certificates, its default listener a TLS one; with `acl`, access control."""
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
-    c.insert_json5("listen/endpoints", json.dumps(
-        listen_endpoints(mode, listen, "tls" if tls else "tcp")))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if namespace:
-        c.insert_json5("namespace", json.dumps(namespace))
-    if tls:
-        c.insert_json5("transport/link/tls", json.dumps(tls))
-    if acl:
-        c.insert_json5("access_control", json.dumps(acl))
-    return c
-
-
-def zenoh_config(bus: BusConfig, tls: dict | None = None) -> zenoh.Config:
-    """An agent host's session. With `tls` always a client of its router, listening nowhere:
-    the router's access control holds it to its own keys, and a peer link between two hosts
-    would go around it."""
-    if tls:
-        return configure(zenoh.Config(), mode="client", connect=bus.connect,
-                         namespace=bus.namespace, tls=tls)
-    return configure(zenoh.Config(), mode=bus.mode, listen=bus.listen, connect=bus.connect,
-                     namespace=bus.namespace, multicast=bus.multicast_scouting, tls=tls)
-
-
-def undeclare_all(entities) -> None:
-    """Undeclare Zenoh subscribers or publishers; one already gone with its session is fine."""
-    for e in entities:
-        try:
-            e.undeclare()
-        except zenoh.ZError:
-            pass
 
 
 def plausible(b: StateBeacon) -> bool:
@@ -223,13 +176,10 @@ class ZenohHost:
 
     def _unseal(self, key: str, payload: bytes, ids) -> bytes | None:
         """The payload as its sender put it, if security is off or its seal holds."""
-        if self.verifier is None:
-            return payload
-        try:
-            return self.verifier.open(key, payload, ids)
-        except Unsealed:
+        out = unsealed(self.verifier, key, payload, ids)
+        if out is None:
             self.stats.beacons_refused_by = dict(self.verifier.refused)
-            return None
+        return out
 
     def _on_endorse(self, sample: zenoh.Sample) -> None:
         self.verifier.heard(sample.payload.to_bytes())
