@@ -108,7 +108,6 @@ class HostSigner:
 
     def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PrivateKey],
                  namespace: str | None = None):
-        self.fleet = fleet
         self.run = run_of(fleet, namespace)
         self.ids = sorted(agent_keys)
         self._key = Ed25519PrivateKey.generate()
@@ -134,10 +133,10 @@ class HostSigner:
 class _Session:
     __slots__ = ("budget", "high", "ids", "issued_s", "key", "seen")
 
-    def __init__(self, key: Ed25519PublicKey, issued_s: float, rate: float):
+    def __init__(self, key: Ed25519PublicKey, issued_s: float):
         self.key, self.ids, self.issued_s = key, set(), issued_s
         self.high, self.seen = 0, 0  # the newest counter taken; bit k: high - k taken
-        self.budget = TokenBucket(rate, rate)
+        self.budget = TokenBucket(0.0, 0.0)  # sized by the agents it speaks for: `endorse`
 
     def fresh(self, counter: int) -> bool:
         """Not taken before, and within the window."""
@@ -163,7 +162,6 @@ class BeaconVerifier:
 
     def __init__(self, fleet: str, agent_keys: Mapping[int, Ed25519PublicKey],
                  namespace: str | None = None, rate_hz: float = 50.0):
-        self.fleet = fleet
         self.run = run_of(fleet, namespace)
         self.agent_keys = dict(agent_keys)
         self._sessions: dict[bytes, _Session] = {}
@@ -223,7 +221,7 @@ class BeaconVerifier:
                 self._count(self.endorsements_refused, "bad signature")
             if not good:
                 raise Unsealed("bad signature")
-            s = self._sessions.get(sid) or _Session(key, issued, self.session_rate)
+            s = self._sessions.get(sid) or _Session(key, issued)
             for a in good:
                 if not self._newer(a, issued):
                     continue
@@ -240,8 +238,9 @@ class BeaconVerifier:
                 # a host of k agents puts at most a payload per cell (k), one per agent shared
                 # by id (k), an anchor table per agent (k, `law: tracking`), its roster and
                 # its observers' batch a period
-                s.budget.rate = s.budget.burst = max(self.session_rate,
-                                                     (3 * len(s.ids) + 3) * self.rate_hz)
+                rate = max(self.session_rate, (3 * len(s.ids) + 3) * self.rate_hz)
+                if s.budget.rate != rate:
+                    s.budget = TokenBucket(rate, rate)
 
     def heard(self, payload: bytes) -> None:
         """`endorse`, for a subscriber's callback: a refusal is counted, not raised."""

@@ -21,7 +21,6 @@ import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import agents.beaconseal as beaconseal
 from agents.beaconseal import BeaconVerifier, HostSigner
 from agents.wire import StateBeacon, batch_key, decode_state, encode_state, split_batch
 
@@ -43,14 +42,14 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2000)
     args = ap.parse_args()
     fleet = "bench"
-    beaconseal.VERIFY_RATE = 1e9  # the cost of checking, not the flood bound
     print(f"{'records':>7} | {'seal µs':>8} | {'check µs':>8} | {'decode µs':>9} | check/decode")
     costs = {}
     for r in (1, 7, 25):
         ids = list(range(1, r + 1))
         keys = {a: Ed25519PrivateKey.generate() for a in ids}
         host = HostSigner(fleet, keys)
-        v = BeaconVerifier(fleet, {a: k.public_key() for a, k in keys.items()})
+        # (a control rate no flood bound is met at: the cost of checking, not the bound)
+        v = BeaconVerifier(fleet, {a: k.public_key() for a, k in keys.items()}, rate_hz=1e9)
         v.endorse(host.endorsement)
         key = batch_key(fleet, ids, "0_0_1")
         body = b"".join(encode_state(StateBeacon(a, 1, time.time(), 6, np.ones(3), np.zeros(3),

@@ -73,7 +73,7 @@ def test_only_members_connect_and_each_puts_only_its_own_keys(tmp_path) -> None:
         assert g.status[1]["state"] == "FORMATION"
         assert not any(a.get("id") in ("x", "y") for a in g.acks)
         assert len(h1.ports[1].commands) == seen  # the rogue land never reached agent 1
-        assert not any(b"rogue" in c for c in heard_cmd)
+        assert not any(d.get("id") == "rogue" for d in g.operator)  # not even at the router
         # no certificate, or one the fleet's CA did not sign: no session at all
         with pytest.raises(zenoh.ZError):
             session(mode="client", connect=[ep])
