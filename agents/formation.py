@@ -39,6 +39,24 @@ DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
 VEHICLE_LAG_S = 0.3
 
 
+# The consensus reads every position carried on to the period's time by its velocity over its
+# age (`carried`): the vehicle's own (streamed at the control rate, so up to a period old, in a
+# phase against the loop that each run draws anew) and each neighbour's beacon. Uncarried, those
+# ages add to the vehicle's lag: on the live config (k_f·λ_max = 5.2 1/s) a run whose own
+# positions came 40 ms old rang on after t_f at 0.04-0.06 m against its 0.05 m tolerance for
+# 12 s (formed at 32 s, not 21 s); carried, the simulator with own data 40-60 ms and
+# neighbours' 60-120 ms old forms as it does on fresh data (20.8 s). Never beyond this age
+# (older data pauses the formation or faults the vehicle anyway).
+CARRY_MAX_S = 0.5
+
+
+def carried(pos, vel, age_s):
+    """Where a vehicle whose data is `age_s` old is now, to first order: `pos` + `vel` · age,
+    the age clipped to [0, CARRY_MAX_S]. Arrays broadcast: (3,), (K,3) with (K,) ages."""
+    age = np.clip(np.asarray(age_s, dtype=np.float64), 0.0, CARRY_MAX_S)
+    return pos + age[..., None] * vel
+
+
 def degrade_scale(data_age_s: float, loop_dt_s: float, period_s: float) -> float:
     """The factor on the formation gain that keeps the loop's delay margin.
 
@@ -284,7 +302,8 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
         a.stats.neighbour_age_s.append(age)
         a.nbr_age_s = max(a.nbr_age_s, age)
         oldest = max(oldest, age)
-        qv_n.append(got[0].qv_enu_m - detour_at(a.detours, j, t, a.params.tf_s))
+        qv_n.append(carried(got[0].qv_enu_m, got[0].vel_enu_m_s, age)
+                    - detour_at(a.detours, j, t, a.params.tf_s))
         w.append(wj)
     paused = bool(held)
     if paused and held != a.paused_by:
@@ -313,7 +332,8 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
                         a.degraded_count)
     elif a.scale > DEGRADED_OFF and not capped:
         a.flags &= ~FLAG_DEGRADED
-    qv = pos + a.offset - detour_at(a.detours, a.agent_id, t, a.params.tf_s)
+    qv = carried(pos, tel.vel_enu_m_s, now_m - tel.last_position_s) + a.offset - \
+        detour_at(a.detours, a.agent_id, t, a.params.tf_s)
     nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
     wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
     if a.tracking is not None:

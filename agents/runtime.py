@@ -56,6 +56,7 @@ from agents.formation import (
     SILENT_DRIFT_S,
     FormationInputs,
     StaleGuard,
+    carried,
     formation_inputs,
     solve_formation,
 )
@@ -212,9 +213,12 @@ class AgentRuntime(FleetCommands, Landing):
         tel, now_m, now_w = self._tel, self._now_m, self._now_w
         if tel.last_position_s > 0 and math.isfinite(float(tel.pos_enu_m.sum())):
             self.seq += 1
+            # where the vehicle is at the beacon's stamp (its position streamed up to a
+            # period before): what the neighbours' consensus carries on from (`carried`)
+            here = carried(tel.pos_enu_m, tel.vel_enu_m_s, now_m - tel.last_position_s)
             self.bus.publish_state(StateBeacon(
-                self.agent_id, self.seq, now_w, self.state, tel.pos_enu_m, tel.vel_enu_m_s,
-                tel.pos_enu_m + self.offset, self.flags,
+                self.agent_id, self.seq, now_w, self.state, here, tel.vel_enu_m_s,
+                here + self.offset, self.flags,
                 self.sent_u if self.sent_u is not None else np.zeros(3),
                 self.h if self.state is Lifecycle.FORMATION else 0.0, self.nbr_age_s,
                 self.stats.missed_deadlines))

@@ -38,7 +38,13 @@ from agents.control.controller import (
 from agents.control.freeze import freeze_safe
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
-from agents.formation import SILENT_DRIFT_S, StaleGuard, degrade_scale, detour_share
+from agents.formation import (
+    SILENT_DRIFT_S,
+    StaleGuard,
+    carried,
+    degrade_scale,
+    detour_share,
+)
 from gcs.nearby import NearbyAttention, without_self
 from gcs.starts import random_graph, random_starts
 from gcs.trajectory import SimResult
@@ -346,11 +352,13 @@ def _stressed_period(params, ctrl, t, loop_dt, period, pos, vel, offsets, hist, 
     p_seen, v_seen, age = hist.at(t, ages)
     qv_self = pos + offsets
     rows = np.arange(n)[:, None]
-    qv_nbrs = p_seen[rows, nbr_idx] + offsets[nbr_idx]  # (N, K, 3)
+    nbr_age = age[rows, nbr_idx]
+    # carried on over their age, as the live agents' consensus reads them
+    qv_nbrs = carried(p_seen[rows, nbr_idx], v_seen[rows, nbr_idx], nbr_age) + \
+        offsets[nbr_idx]  # (N, K, 3)
     if detours is not None:  # less the planned detours, as the agents take them
         b = detour_share(t, params.tf_s) @ detours  # (N, 3)
         qv_self, qv_nbrs = qv_self - b, qv_nbrs - b[nbr_idx]
-    nbr_age = age[rows, nbr_idx]
     ahead = params.lookahead_s
     seen_self = pos + ahead * vel
     others = p_seen + (ahead + np.minimum(age, SILENT_DRIFT_S))[..., None] * v_seen

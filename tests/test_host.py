@@ -12,7 +12,7 @@ from conftest import CONFIGS, wait_for
 
 from agents.config import BusConfig, load
 from agents.control.controller import ControllerState, split_state, stack_states
-from agents.formation import degrade_scale, solve_formation
+from agents.formation import degrade_scale, detour_at, solve_formation
 from agents.ports import BusStats, Telemetry, snapshot_of
 from agents.runtime import AgentRuntime
 from agents.wire import Lifecycle, StateBeacon, batch_key, encode_state
@@ -182,6 +182,45 @@ def test_a_silent_agent_stays_an_obstacle_and_a_held_neighbour_pauses_the_format
     drift = ins.others[k2] - b2.pos_enu_m
     # (the look-ahead of the seed's scheme; the barriers take it as their lag margin instead)
     np.testing.assert_allclose(drift, (1.0 + a1.params.lookahead_s) * b2.vel_enu_m_s)
+
+
+def test_the_consensus_reads_positions_carried_on_over_their_age() -> None:
+    """Own position streamed 30 ms before the period and a neighbour's beacon 80 ms old:
+    the consensus reads both where their velocities have taken them since (uncarried, the
+    ages add to the vehicle's lag, and the live config's loop rang on after t_f); the
+    beacon published says where the vehicle is at its stamp."""
+    agents = _fleet([a.start_enu_m for a in CFG.agents], time.time() - 1.0)
+    a1, bus = agents[0], agents[0].bus
+    b2, _ = bus.latest_[2]
+    bus.latest_[2] = (b2, time.monotonic() - 0.08)
+    tel = a1.link.telemetry
+    a1.link.poll = lambda: tel  # no fresh position this period: the last one, 30 ms old
+    tel.last_position_s = time.monotonic() - 0.03
+    a1.begin_step()
+    ins = a1.pending
+    j = a1.neighbours.index(2)
+    tf = a1.params.tf_s  # (less the planned detours clear_slots gives this config)
+    own = ins.qv + detour_at(a1.detours, 1, ins.t_s, tf) - (tel.pos_enu_m + a1.offset)
+    assert np.allclose(own, 0.03 * tel.vel_enu_m_s, atol=0.01 * np.abs(tel.vel_enu_m_s).max())
+    assert np.linalg.norm(own) > 0.02 * np.linalg.norm(tel.vel_enu_m_s)  # carried, not raw
+    moved = ins.nbrs[j] + detour_at(a1.detours, 2, ins.t_s, tf) - b2.qv_enu_m
+    assert np.allclose(moved, 0.08 * b2.vel_enu_m_s, atol=0.01 * np.abs(b2.vel_enu_m_s).max())
+    a1.pending = None
+    a1.end_step()
+    sent, _ = bus.latest_[1]
+    assert np.allclose(sent.pos_enu_m - tel.pos_enu_m, own, atol=1e-3)
+    assert np.allclose(sent.qv_enu_m, sent.pos_enu_m + a1.offset, atol=1e-5)
+
+
+def test_carried_data_is_never_carried_beyond_its_bound() -> None:
+    from agents.formation import CARRY_MAX_S, carried
+
+    p, v = np.array([1.0, 2.0, 3.0]), np.array([2.0, 0.0, -1.0])
+    np.testing.assert_allclose(carried(p, v, 0.1), p + 0.1 * v)
+    np.testing.assert_allclose(carried(p, v, 30.0), p + CARRY_MAX_S * v)  # stale: bounded
+    np.testing.assert_allclose(carried(p, v, -1.0), p)  # a clock step back: not carried back
+    many = carried(np.zeros((2, 3)), np.ones((2, 3)), np.array([0.1, 0.2]))
+    np.testing.assert_allclose(many[:, 0], [0.1, 0.2])
 
 
 def _host(fleet, ids, port, listen: bool, namespace: str | None = None):

@@ -99,7 +99,9 @@ def _check_flight(tmp_path: Path, name: str, code: int, t_start: float) -> str:
     """One finished launch: its exit, metrics and tlogs; a line of what it measured."""
     out = tmp_path / name
     said = (tmp_path / f"{name}.out").read_text()
-    assert code == 0, (name, said[-3000:])
+    if code != 0:  # the launcher's verdict first (a tuple's repr would be cut short)
+        result = (out / "result.txt").read_text() if (out / "result.txt").exists() else "?"
+        pytest.fail(f"{name}: {result.strip()}\n{said[-3000:]}")
     m = json.loads((out / "metrics.json").read_text())
     assert m["collisions"] == [] and m["offboard_losses"] == [], (name, m)
     assert m["convergence_time_s"] is not None, (name, m)
