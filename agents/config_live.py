@@ -135,12 +135,24 @@ class BusConfig(_Strict):
     # Zenoh over TLS with client certificates from the fleet's CA, and access control at the
     # ground's router (agents/bus/tls.py): a process without a certificate cannot connect, an
     # agent's may put only its own agents' keys. Endpoints are then tls/...; an agent host is
-    # then always a client of its router (whatever `mode` says), so nothing goes around it
-    tls: bool = False
+    # then always a client of its router (whatever `mode` says), so nothing goes around it.
+    # Unset (the default): `gcs launch` flies its own router over TLS (`launch_tls`) unless
+    # the bus is insecure, scouts by multicast, listens where the file says, or the agents
+    # are on other machines (`--remote-agents`: `gcs router` has no TLS yet); processes
+    # started from this file by hand take it as off, as their tcp/ endpoints say
+    tls: bool | None = None
+
+    def launch_tls(self, remote_agents: bool = False) -> bool:
+        """Whether `gcs launch` flies this bus over TLS: `tls` where set, else on unless
+        insecure, multicast, the launch's router endpoint given in `listen`, or remote
+        agents."""
+        if self.tls is not None:
+            return self.tls
+        return not (self.insecure or self.multicast_scouting or self.listen or remote_agents)
 
     @model_validator(mode="after")
     def _tls_needs_security(self):
-        if self.tls and self.insecure:
+        if self.tls and self.insecure:  # (an unset tls is never on with these)
             raise ValueError("bus.tls with bus.insecure: TLS needs the fleet's keys, which "
                              "insecure turns off; drop one of them")
         if self.tls and not all(e.startswith("tls/") for e in [*self.listen, *self.connect]):

@@ -23,14 +23,14 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     except KeyFileError as exc:
         console.print(f"[red]cannot sign {cmd}: {exc}[/]")
         return 1
+    proto = "tls" if cfg.bus.tls else "tcp"
+    endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
+                                           [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
     try:
-        tls = ground_tls(cfg)
+        tls = ground_tls(cfg, endpoints)
     except KeyFileError as exc:
         console.print(f"[red]bus.tls: the ground's certificate: {exc}[/]")
         return 1
-    proto = "tls" if tls else "tcp"
-    endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
-                                           [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
     zs = session(mode="client", connect=endpoints, namespace=cfg.bus.namespace, tls=tls)
     ground = Ground(cfg.fleet.name, zs, keep_track=False, ids=agents or cfg.ids, signer=signer,
                     origin=f"gcs {cmd}")

@@ -378,7 +378,7 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
                   on_url=None) -> DashboardStats:
     from gcs.ground import free_tcp_port, ground_tls, session
 
-    tls = ground_tls(cfg)  # before anything starts: a missing certificate is said at once
+    tls = ground_tls(cfg, endpoints)  # before anything starts: a missing certificate is said
     if web:
         web_port = web_port or free_tcp_port(9090)
         grpc_port = grpc_port or free_tcp_port(9876)

@@ -72,10 +72,11 @@ def session(*, mode: str = "peer", listen: Iterable[str] = (),
                                 namespace=namespace, tls=tls, acl=acl))
 
 
-def ground_tls(cfg) -> dict | None:
-    """The ground's TLS block where the fleet's bus is TLS (`bus.tls`), else None; raises
+def ground_tls(cfg, endpoints: Iterable[str] = ()) -> dict | None:
+    """The ground's TLS block where the fleet's bus is TLS (`bus.tls`, or an endpoint it is
+    given is tls/..., as a launch's run directory names it), else None; raises
     KeyFileError."""
-    if not cfg.bus.tls:
+    if not (cfg.bus.tls or any(e.startswith("tls/") for e in endpoints)):
         return None
     from agents.bus.tls import GROUND, tls_block
 

@@ -48,7 +48,7 @@ def keys_init(cfg: FleetConfig, directory: Path | None, console: Console) -> int
     d = (directory.expanduser().resolve() if directory else None) or cfg.keys_dir()
     try:
         made = init_keys(d, cfg.ids, cfg.ids)
-        if cfg.bus.tls:
+        if cfg.bus.launch_tls():
             made += init_tls(d, tls_names(cfg))
     except (KeyFileError, OSError) as exc:
         console.print(f"[red]keys: {exc}[/]")
@@ -79,7 +79,7 @@ def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = 
         try:  # vehicle keys only for the mock's vehicles: a PX4 has to be given its key
             # (docs/security.md), so a key made here would only lock the agent out of it
             made = init_keys(keys, cfg.ids if cfg.vehicles.backend == "mock" else [], cfg.ids)
-            if cfg.bus.tls:
+            if cfg.bus.launch_tls():
                 made += init_tls(keys, tls_names(cfg))
         except OSError as exc:
             raise KeyFileError(f"{keys}: {exc.strerror}") from None

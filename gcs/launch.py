@@ -140,7 +140,13 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     # the hosts before it), so the neighbour exchange never passes through this process
     # (with bus.tls, over TLS with client certificates, and the agent hosts are clients of
     # this router, which holds them to their own keys: agents/bus/tls.py)
-    tls = cfg.bus.tls
+    tls = cfg.bus.launch_tls(remote_agents)
+    if cfg.bus.tls is None and not tls and not cfg.bus.insecure:
+        log.warning("the bus is plain TCP, not TLS (%s): commands and beacons are still "
+                    "signed, but any process that reaches the router may connect",
+                    "gcs router has no TLS yet" if remote_agents else
+                    "bus.multicast_scouting" if cfg.bus.multicast_scouting else
+                    "bus.listen names the router's endpoint")
     if tls and remote_agents:  # their routers (gcs router) do not do TLS yet
         raise MissionFailed("bus.tls with agents on other machines is not supported yet "
                             "(gcs router has no TLS): fly them from this launch, or without "
@@ -161,7 +167,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     namespace = cfg.bus.namespace or (None if remote_agents else f"run-{secrets.token_hex(4)}")
     if not remote_agents:
         data["bus"] = {**data.get("bus", {}), "mode": "client" if tls else "peer",
-                       "connect": [endpoint], "listen": [], "namespace": namespace}
+                       "connect": [endpoint], "listen": [], "namespace": namespace,
+                       "tls": tls}
     gcs_port = 14550
     if v.backend == "mock" and not remote_agents:
         # PX4 SITL's ports where free (the agents' 14540+i, the GCS 14550, the vehicles'
@@ -191,7 +198,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 init_tls(cfg.keys_dir(), list(members))
             except OSError as exc:
                 raise KeyFileError(f"{cfg.keys_dir()}: {exc.strerror}") from None
-            router_tls = {"tls": ground_tls(cfg),
+            router_tls = {"tls": ground_tls(cfg, [endpoint]),
                           "acl": access_control(cfg.fleet.name, namespace, members)}
         else:
             router_tls = {}

@@ -184,6 +184,9 @@ def test_a_launch_opens_no_port_beyond_loopback(launched) -> None:
     # the router, the web viewer and Rerun's gRPC server; every vehicle's two links, the agents'
     assert len(tcp) >= 3 and len(udp) >= 9, bound
     assert all(ip in ("127.0.0.1", "::1") for *_, ip, _ in bound), bound
+    # and the README's config, with nothing said of it, flies its bus over mTLS
+    assert (out / "zenoh_endpoint.txt").read_text().startswith("tls/127.0.0.1:")
+    assert load(out / "config.yaml").bus.tls is True
 
 
 @pytest.mark.slow

@@ -104,11 +104,39 @@ def test_tls_with_insecure_or_tcp_endpoints_is_refused() -> None:
             parse({**data, "bus": {**data.get("bus", {}), **bad}})
 
 
+def test_member_names_stay_short_and_distinct() -> None:
+    """A host's certificate name (and file name) for any set of agents: a 100-agent host's
+    was 300 characters ('File name too long'); a common name may have 64."""
+    sets = [[1], [1, 2], [1, 3], [1, 2, 3], [1, 2, 3, 5], list(range(1, 101)),
+            list(range(1, 200, 2)), list(range(2, 201, 2))]
+    names = [member_name(s) for s in sets]
+    assert names[:5] == ["agent-1", "host-1-2", "host-1_3", "host-1-3", "host-1-3_5"]
+    assert names[5] == "host-1-100"
+    assert len(set(names)) == len(names) and max(map(len, names)) <= 48, names
+    assert member_name([3, 1, 2, 2]) == member_name([1, 2, 3])  # the set, not the order
+
+
+def test_a_launch_is_tls_unless_told_or_unable() -> None:
+    """`bus.tls` unset: `gcs launch` flies its own router over mTLS; not with security off,
+    multicast scouting, a router endpoint of the file's own (`listen`), or agents on other
+    machines (`gcs router` has no TLS yet); set, as set."""
+    assert BusConfig().launch_tls() is True
+    assert BusConfig(tls=False).launch_tls() is False
+    assert BusConfig(tls=True, connect=["tls/127.0.0.1:1"]).launch_tls(remote_agents=True)
+    for plain in (BusConfig(insecure=True), BusConfig(multicast_scouting=True),
+                  BusConfig(listen=["tcp/127.0.0.1:7447"])):
+        assert plain.launch_tls() is False, plain
+    assert BusConfig().launch_tls(remote_agents=True) is False
+    # processes started from a file by hand take an unset tls as off, as their endpoints say
+    assert not BusConfig(connect=["tcp/127.0.0.1:7447"]).tls
+
+
 @pytest.mark.slow
-def test_a_launch_flies_over_tls(tmp_path) -> None:
-    """The README's main command with `bus.tls: true`: the fleet forms and lands over mTLS."""
+def test_a_launch_told_bus_tls_false_flies_plain_tcp(tmp_path) -> None:
+    """The README's main command with `bus.tls: false`: plain TCP (still signed), forms and
+    lands; the run's config says so to the processes it starts."""
     data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
-    data["bus"] = {**data.get("bus", {}), "tls": True}
+    data["bus"] = {**data.get("bus", {}), "tls": False}
     data.setdefault("runtime", {})["hold_s"] = 1.0
     cfg = tmp_path / "fleet.yaml"
     cfg.write_text(yaml.safe_dump(data))
@@ -121,7 +149,9 @@ def test_a_launch_flies_over_tls(tmp_path) -> None:
     m = json.loads((out / "metrics.json").read_text())
     assert m["collisions"] == [] and m["convergence_time_s"] is not None, m
     used = yaml.safe_load((out / "config.yaml").read_text())
-    assert used["bus"]["connect"][0].startswith("tls/127.0.0.1:"), used["bus"]
+    assert used["bus"]["connect"][0].startswith("tcp/127.0.0.1:"), used["bus"]
+    assert used["bus"]["tls"] is False
+    assert "beacons_refused_by" in m  # the beacons were sealed and checked all the same
 
 
 def test_a_ca_whose_key_was_moved_away_is_kept(tmp_path) -> None:

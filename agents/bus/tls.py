@@ -23,6 +23,7 @@ its certificate, not by the address it is reached at.
 from __future__ import annotations
 
 import datetime
+import hashlib
 import ipaddress
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -40,10 +41,27 @@ GROUND = "ground"
 CA = "tls-ca"
 
 
+MAX_NAME = 48  # a certificate's common name is at most 64 characters (X.509), a file name 255
+
+
 def member_name(agent_ids: Iterable[int]) -> str:
-    """The certificate name of the agent host that runs `agent_ids`."""
-    ids = sorted(int(a) for a in agent_ids)
-    return f"agent-{ids[0]}" if len(ids) == 1 else "host-" + "-".join(map(str, ids))
+    """The certificate name of the agent host that runs `agent_ids`: agent-<id> for one,
+    host-<runs of ids> for several (1-7 for 1..7, 1-3_5 for 1, 2, 3, 5), a digest of the
+    ids where that is longer than MAX_NAME. Names only: what each may put, the router's
+    rules say (`access_control`, from the ids)."""
+    ids = sorted({int(a) for a in agent_ids})
+    if len(ids) == 1:
+        return f"agent-{ids[0]}"
+    runs = []  # [first, last] of each run of consecutive ids
+    for a in ids:
+        if runs and a == runs[-1][1] + 1:
+            runs[-1][1] = a
+        else:
+            runs.append([a, a])
+    name = "host-" + "_".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+    if len(name) > MAX_NAME:
+        name = "host-" + hashlib.sha256(",".join(map(str, ids)).encode()).hexdigest()[:24]
+    return name
 
 
 def _name(cn: str) -> x509.Name:
