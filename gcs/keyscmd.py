@@ -10,7 +10,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from rich.console import Console
 
 from agents.beaconseal import BeaconVerifier
-from agents.bus.tls import GROUND, init_tls, member_name
+from agents.bus.tls import GROUND, ROUTER, init_tls, member_name, parse_hosts
 from agents.config import ConfigError, FleetConfig, load
 from agents.keys import (
     KeyFileError,
@@ -33,6 +33,9 @@ def add_parser(sub) -> None:
     i.add_argument("--dir", type=Path, help="the key directory (default: the fleet file's "
                    "security.keys_dir, else $FLEETGCS_KEYS/<fleet>, else "
                    "~/.local/share/fleetgcs/keys/<fleet>)")
+    i.add_argument("--host", action="append", default=[], metavar="IDS",
+                   help="also the TLS certificate of an agent host of several agents on "
+                   "another machine, e.g. 1,2,3 (repeatable; `gcs router --host` the same)")
 
 
 def keys_command(args, console: Console) -> int:
@@ -41,15 +44,21 @@ def keys_command(args, console: Console) -> int:
     except ConfigError as exc:
         console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
         return 2
-    return keys_init(cfg, args.dir, console)
+    return keys_init(cfg, args.dir, console, args.host)
 
 
-def keys_init(cfg: FleetConfig, directory: Path | None, console: Console) -> int:
+def keys_init(cfg: FleetConfig, directory: Path | None, console: Console,
+              hosts: list[str] = ()) -> int:
     d = (directory.expanduser().resolve() if directory else None) or cfg.keys_dir()
     try:
+        groups = [g for g in parse_hosts(hosts, cfg.ids) if len(g) > 1]
+    except ValueError as exc:
+        console.print(f"[red]keys: {exc}[/]")
+        return 2
+    try:
         made = init_keys(d, cfg.ids, cfg.ids)
-        if cfg.bus.launch_tls():
-            made += init_tls(d, tls_names(cfg))
+        if cfg.bus.launch_tls() or groups:
+            made += init_tls(d, [*tls_names(cfg), *(member_name(g) for g in groups)])
     except (KeyFileError, OSError) as exc:
         console.print(f"[red]keys: {exc}[/]")
         return 1
@@ -63,9 +72,10 @@ def keys_init(cfg: FleetConfig, directory: Path | None, console: Console) -> int
 
 
 def tls_names(cfg: FleetConfig) -> list[str]:
-    """The bus members a fleet file implies: the ground and an agent host per agent (hosts of
-    several agents are made by `gcs launch` as it splits them)."""
-    return [GROUND, *(member_name([a]) for a in cfg.ids)]
+    """The bus members a fleet file implies: the ground, `gcs router` and an agent host per
+    agent (hosts of several agents are made by `gcs launch` as it splits them, or by
+    `gcs keys init --host`)."""
+    return [GROUND, ROUTER, *(member_name([a]) for a in cfg.ids)]
 
 
 def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = True,

@@ -31,7 +31,7 @@ from pathlib import Path
 import yaml
 import zenoh
 
-from agents.bus.tls import access_control, init_tls, member_name
+from agents.bus.tls import GROUND, SERVES, access_control, init_tls, member_name
 from agents.config import ConfigError, load
 from agents.keys import KeyFileError
 from agents.tracking_start import START_LEAD_S
@@ -144,13 +144,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     if cfg.bus.tls is None and not tls and not cfg.bus.insecure:
         log.warning("the bus is plain TCP, not TLS (%s): commands and beacons are still "
                     "signed, but any process that reaches the router may connect",
-                    "gcs router has no TLS yet" if remote_agents else
+                    "the agents on other machines read the fleet file: bus.tls: true there, "
+                    "and gcs router --config, for TLS" if remote_agents else
                     "bus.multicast_scouting" if cfg.bus.multicast_scouting else
                     "bus.listen names the router's endpoint")
-    if tls and remote_agents:  # their routers (gcs router) do not do TLS yet
-        raise MissionFailed("bus.tls with agents on other machines is not supported yet "
-                            "(gcs router has no TLS): fly them from this launch, or without "
-                            "bus.tls (docs/security.md)")
     if cfg.bus.listen:
         endpoint = cfg.bus.listen[0]
     else:
@@ -198,8 +195,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 init_tls(cfg.keys_dir(), list(members))
             except OSError as exc:
                 raise KeyFileError(f"{cfg.keys_dir()}: {exc.strerror}") from None
+            # (agents on other machines are behind `gcs router`s, trusted as the ground is)
             router_tls = {"tls": ground_tls(cfg, [endpoint]),
-                          "acl": access_control(cfg.fleet.name, namespace, members)}
+                          "acl": access_control(cfg.fleet.name, namespace, members,
+                                                SERVES if remote_agents else (GROUND,))}
         else:
             router_tls = {}
     except KeyFileError as exc:

@@ -1,6 +1,7 @@
 """`gcs router`: a Zenoh router for a fleet that spans machines (docs/deploy.md).
 
-    gcs router [--listen ENDPOINT ...] [--connect ENDPOINT ...] [--duration S]
+    gcs router [--listen ENDPOINT ...] [--connect ENDPOINT ...] [--config FLEET.yaml
+               [--host IDS ...]] [--duration S]
 
 A Zenoh session in router mode, in its own process: agents (`bus.mode: client`) and the
 ground connect to the router of their machine or their link, and routers connect to each
@@ -8,22 +9,32 @@ other, so a beacon crosses the network once per subscribing router rather than o
 subscribing agent. Zenoh does the routing; this only opens the session with the fleet's
 settings (no multicast scouting: the endpoints are given) and keeps it open until SIGTERM or
 SIGINT. It prints `ROUTER_READY <endpoints>` once it listens.
+
+With `--config` of a fleet whose `bus.tls` is true: TLS with client certificates from the
+fleet's CA (its own, `tls-router`, from the fleet's key directory) and the fleet's access
+control (`agents.bus.tls.access_control`): the ground and other routers may put anything; an
+agent host only its own agents' keys. `--host 1,2,3` names the agents of one agent host that
+runs several (its certificate `tls-host-1-3`, `gcs keys init --host 1,2,3`); every other
+agent is taken to run alone (`tls-agent-<id>`, one per companion computer).
 """
 
 from __future__ import annotations
 
 import signal
 import threading
+from pathlib import Path
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
 
 
-def router_config(listen: list[str], connect: list[str]):
+def router_config(listen: list[str], connect: list[str], tls: dict | None = None,
+                  acl: dict | None = None):
     import zenoh
 
     from agents.bus.session import configure
 
-    return configure(zenoh.Config(), mode="router", listen=listen, connect=connect)
+    return configure(zenoh.Config(), mode="router", listen=listen, connect=connect, tls=tls,
+                     acl=acl)
 
 
 def add_parser(sub) -> None:
@@ -34,15 +45,52 @@ def add_parser(sub) -> None:
                    "repeatable; tcp/0.0.0.0:PORT for every interface)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="another router to join (repeatable)")
+    p.add_argument("--config", type=Path, metavar="FLEET",
+                   help="the fleet file: with its bus.tls, TLS and the fleet's access control")
+    p.add_argument("--host", action="append", default=[], metavar="IDS",
+                   help="with --config: the agents of one agent host of several, e.g. 1,2,3 "
+                   "(repeatable; the others each run alone)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+
+
+def _secured(args) -> tuple[dict | None, dict | None, str | None]:
+    """(tls block, access control, problem) of `--config`'s fleet: (None, None, None) for a
+    plain router."""
+    if args.config is None:
+        return None, None, ("--host needs --config" if args.host else None)
+    from agents.bus.tls import ROUTER, SERVES, access_control, hosts_of, parse_hosts, tls_block
+    from agents.config import ConfigError, load
+    from agents.keys import KeyFileError
+
+    try:
+        cfg = load(args.config)
+    except ConfigError as exc:
+        return None, None, f"invalid config {exc}"
+    if not cfg.bus.tls:
+        return None, None, ("--host: the fleet's bus is not TLS (bus.tls: true)" if args.host
+                            else None)
+    endpoints = [*(args.listen or []), *args.connect]
+    if not args.listen or not all(e.startswith("tls/") for e in endpoints):
+        return None, None, "bus.tls: every --listen and --connect is tls/HOST:PORT"
+    try:
+        groups = parse_hosts(args.host, cfg.ids)
+        return (tls_block(cfg.keys_dir(), ROUTER),
+                access_control(cfg.fleet.name, cfg.bus.namespace, hosts_of(groups), SERVES),
+                None)
+    except (ValueError, KeyFileError) as exc:
+        return None, None, str(exc)
 
 
 def router_command(args, console) -> int:
     import zenoh
 
+    tls, acl, problem = _secured(args)
+    if problem:
+        console.print(f"[bold red]router not started[/]: {problem}", highlight=False)
+        return 2
     listen = args.listen or [DEFAULT_LISTEN]
     try:
-        session = zenoh.open(router_config(listen, args.connect))
+        session = zenoh.open(router_config(listen, args.connect, tls, acl))
     except zenoh.ZError as exc:
         console.print(f"[bold red]router not started[/]: {exc}", highlight=False)
         return 2
@@ -50,8 +98,8 @@ def router_command(args, console) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     console.print(f"Zenoh router listening on {', '.join(listen)}"
-                  + (f", joined to {', '.join(args.connect)}" if args.connect else ""),
-                  highlight=False)
+                  + (f", joined to {', '.join(args.connect)}" if args.connect else "")
+                  + (" (mTLS, the fleet's access control)" if tls else ""), highlight=False)
     print("ROUTER_READY " + " ".join(listen), flush=True)
     import time
 

@@ -60,16 +60,20 @@ def _scope(neighbours=(), shared=()) -> BusScope:
 
 
 def test_a_host_publishes_by_cell_by_id_and_its_roster_once_a_second() -> None:
-    book = CellBook("f", _scope(shared=[1]))
+    book = CellBook("f", _scope(shared=[1]), host_ids=[2, 1])
     book.moved(1, np.array([4.0, 0, 0]))  # cells are centred on multiples of 10 m
     book.moved(2, np.array([5.5, 0, 0]))
-    keys = [k for k, _ in book.puts({1: b"a", 2: b"b"}, 0.0)]
-    assert keys == ["fleet/f/host/1/states/10m_0_0_0", "fleet/f/host/2/states/10m_1_0_0",
+    got = book.puts({1: b"a", 2: b"b"}, 0.0)
+    keys = [k for k, _ in got]
+    # every batch key names all of the host's agents (one key space per host, which a TLS
+    # router holds it to), whichever the payload holds
+    assert keys == ["fleet/f/host/1-2/states/10m_0_0_0", "fleet/f/host/1-2/states/10m_1_0_0",
                     "fleet/f/agent/1/to-neighbours", "fleet/f/host/1-2/states/roster",
                     "fleet/f/host/1-2/states/all"]
-    assert [batch_key_ids(k) for k in keys] == [{1}, {2}, None, {1, 2}, {1, 2}]
+    assert [p for _, p in got] == [b"a", b"b", b"a", b"ab", b"ab"]
+    assert [batch_key_ids(k) for k in keys] == [{1, 2}, {1, 2}, None, {1, 2}, {1, 2}]
     later = [k for k, _ in book.puts({1: b"a"}, ROSTER_S - 0.01)]
-    assert "roster" not in " ".join(later) and later[-1] == "fleet/f/host/1/states/all"
+    assert "roster" not in " ".join(later) and later[-1] == "fleet/f/host/1-2/states/all"
     assert keys[-2] in [k for k, _ in book.puts({1: b"a", 2: b"b"}, ROSTER_S)]
     # a host that runs the whole fleet puts its observers' batch alone
     alone = CellBook("f", BusScope(cell_m=10.0, reach_m=10.0, alone=True))

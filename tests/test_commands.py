@@ -45,8 +45,11 @@ def test_a_command_reaches_an_agent_that_missed_it_and_is_acted_on_once() -> Non
         time.sleep(0.7)
         cid = g.send("hold")
         assert _wait(lambda: len(h1.ports[1].commands) == 1)
-        step(a1)
-        assert _wait(lambda: {a["agent"] for a in g.acks_for(cid)} == {1})
+        # stepped while waited for, as its loop would: an answer a loaded machine's queue
+        # drops (statuses and answers go CongestionControl.DROP) is asked for again by the
+        # ground's resend, and the copy answered (CI once saw none within 5 s)
+        assert _wait(lambda: (step(a1), {a["agent"] for a in g.acks_for(cid)} == {1})[-1],
+                     10.0)
         assert g.unanswered(cid)  # agent 2 is not there
         h2 = _host(fleet, [2], port, False)
         a2 = AgentRuntime(CFG, 2, h2.ports[2], HoldLink(CFG.agents[1].start_enu_m))

@@ -17,11 +17,12 @@ import yaml
 import zenoh
 from conftest import CONFIGS, ROOT, wait_for
 
+from agents.beaconseal import endorse_key
 from agents.bus.tls import access_control, init_tls, member_name, tls_block
 from agents.bus.zenoh_bus import ZenohHost
 from agents.config import BusConfig, parse
 from agents.keys import init_keys
-from agents.wire import StateBeacon, ack_key, cmd_key, status_key
+from agents.wire import StateBeacon, ack_key, batch_key, cmd_key, encode_state, status_key
 from gcs.ground import Ground, free_tcp_port, session
 
 _wait = wait_for
@@ -68,9 +69,18 @@ def test_only_members_connect_and_each_puts_only_its_own_keys(tmp_path) -> None:
         two.put(status_key(fleet, 2), json.dumps({"agent": 1, "state": "LANDED"}))
         two.put(ack_key(fleet, 2), json.dumps({"agent": 1, "id": "y", "ok": True}))
         two.put(status_key(fleet, 2), json.dumps({"agent": 2, "state": "HOLD"}))  # its own
-        assert _wait(lambda: g.status.get(2, {}).get("state") == "HOLD")
+        # nor put a batch (or an endorsement) on agent 1's host keys, only on its own; this
+        # ground checks no seals, so only the router's rules keep the lie from it
+        far = np.array([50.0, 50.0, 9.0])
+        two.put(batch_key(fleet, [1], "all"), encode_state(StateBeacon(
+            1, 99, time.time(), 6, far, np.zeros(3), far)))
+        two.put(endorse_key(fleet, [1]), b"{}")
+        two.put(batch_key(fleet, [2], "all"), encode_state(StateBeacon(
+            2, 1, time.time(), 6, far, np.zeros(3), far)))
+        assert _wait(lambda: g.status.get(2, {}).get("state") == "HOLD" and 2 in g.beacons)
         time.sleep(0.3)
         assert g.status[1]["state"] == "FORMATION"
+        assert np.allclose(g.beacons[1].pos_enu_m, p), g.beacons[1]
         assert not any(a.get("id") in ("x", "y") for a in g.acks)
         assert len(h1.ports[1].commands) == seen  # the rogue land never reached agent 1
         assert not any(d.get("id") == "rogue" for d in g.operator)  # not even at the router
@@ -114,6 +124,16 @@ def test_member_names_stay_short_and_distinct() -> None:
     assert names[5] == "host-1-100"
     assert len(set(names)) == len(names) and max(map(len, names)) <= 48, names
     assert member_name([3, 1, 2, 2]) == member_name([1, 2, 3])  # the set, not the order
+
+
+def test_router_hosts_are_the_fleets_agents_each_in_one_host() -> None:
+    from agents.bus.tls import parse_hosts
+
+    assert parse_hosts(["3,1,2"], [1, 2, 3, 4, 5]) == [[1, 2, 3], [4], [5]]
+    assert parse_hosts([], [2, 1]) == [[1], [2]]  # each alone: one per companion computer
+    for bad in (["1,x"], ["9"], ["1,2", "2,3"], [","]):
+        with pytest.raises(ValueError, match="--host"):
+            parse_hosts(bad, [1, 2, 3])
 
 
 def test_a_launch_is_tls_unless_told_or_unable() -> None:
@@ -168,3 +188,107 @@ def test_a_ca_whose_key_was_moved_away_is_kept(tmp_path) -> None:
     assert (d / "tls-ca.pem").read_bytes() == ca
     with pytest.raises(KeyFileError, match=r"tls-ca\.key"):
         init_tls(d, [member_name([2])])
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("heavy")  # six processes of a fleet across machines
+def test_a_fleet_across_routers_flies_over_tls_and_each_router_holds_members_to_their_keys(
+        tmp_path) -> None:
+    """A fleet across machines, on loopback: `gcs launch --remote-agents` on the ground, a
+    ground `gcs router` joined to it, a host `gcs router` joined to that, and behind it two
+    agent hosts (agents 1-3 and 4-6) and their vehicles — every link mTLS with the fleet's
+    certificates (`gcs keys init --host`), every router with the fleet's access control. The
+    formation forms and lands; the certificate of agents 1-3's host is heard at the ground's
+    router on agent 1's status key and not on agent 4's; a process without a certificate
+    cannot join."""
+    from gcs.portclaim import PortClaims
+
+    claims = PortClaims()
+    data = yaml.safe_load((CONFIGS / "two_hosts.yaml").read_text())
+    data["bus"] = {**data["bus"], "tls": True, "namespace": f"tls-{uuid.uuid4().hex[:6]}"}
+    agents = claims.udp_block(6, range(21000, 60000, 97))
+    data["vehicles"] = {**data["vehicles"], "base_port": agents}
+    data.setdefault("runtime", {})["hold_s"] = 1.0
+    keys = tmp_path / "keys"
+    data["security"] = {"keys_dir": str(keys)}
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    py = [sys.executable, "-m"]
+    made = subprocess.run([*py, "gcs", "keys", "init", str(cfg), "--host", "1,2,3", "--host",
+                           "4,5,6"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
+    assert (keys / "tls-router.pem").exists() and (keys / "tls-host-1-3.pem").exists()
+    procs: dict[str, subprocess.Popen] = {}
+
+    def start(name, *cmd):
+        procs[name] = subprocess.Popen([*py, *cmd], cwd=ROOT, stdout=open(
+            tmp_path / f"{name}.log", "w"), stderr=subprocess.STDOUT, text=True)
+
+    def ready(name, text, timeout=60):
+        assert wait_for(lambda: text in (tmp_path / f"{name}.log").read_text() or
+                        procs[name].poll() is not None, timeout), name
+        assert procs[name].poll() is None, (tmp_path / f"{name}.log").read_text()[-2000:]
+
+    out = tmp_path / "run"
+    g_port, h_port = claims.tcp_port(), claims.tcp_port()
+    ground_router, host_router = f"tls/127.0.0.1:{g_port}", f"tls/127.0.0.1:{h_port}"
+    fleet = data["fleet"]["name"]
+    try:
+        start("launch", "gcs", "launch", str(cfg), "--remote-agents", "--headless",
+              "--no-dashboard", "--no-figures", "--out", str(out))
+        ready("launch", "waiting for agents")
+        launch_ep = (out / "zenoh_endpoint.txt").read_text().strip()
+        assert launch_ep.startswith("tls/127.0.0.1:")
+        start("router-g", "gcs", "router", "--config", str(cfg), "--listen", ground_router,
+              "--connect", launch_ep)
+        ready("router-g", "ROUTER_READY")
+        start("router-h", "gcs", "router", "--config", str(cfg), "--host", "1,2,3", "--host",
+              "4,5,6", "--listen", host_router, "--connect", ground_router)
+        ready("router-h", "ROUTER_READY")
+        start("mock", "sitl_mock", "--config", str(cfg), "--count", "6", "--first-instance",
+              "0", "--onboard-port", str(claims.udp_block(10, range(30000, 60000, 89))),
+              "--onboard-target", str(agents), "--one-port-per-vehicle", "--gcs-port",
+              str(claims.udp_block(10, range(40000, 60000, 83))), "--gcs-target",
+              str(claims.udp_block(1, range(50000, 60000, 79))), "--keys-dir", str(keys))
+        for ids in ("1 2 3", "4 5 6"):
+            start(f"agents-{ids[0]}", "agents", "--config", str(cfg),
+                  *(x for i in ids.split() for x in ("--id", i)), "--connect", host_router)
+        # a member's certificate at the host router (agents 1-3's host): its own keys only
+        heard: list[dict] = []
+        watch = session(mode="client", connect=[ground_router],
+                        namespace=data["bus"]["namespace"], tls=tls_block(keys, "ground"))
+        watch.declare_subscriber(f"fleet/{fleet}/agent/*/status",
+                                 lambda s: heard.append(json.loads(s.payload.to_bytes())))
+        one = session(mode="client", connect=[host_router], namespace=data["bus"]["namespace"],
+                      tls=tls_block(keys, member_name([1, 2, 3])))
+        try:
+            assert wait_for(lambda: any(d.get("agent") == 4 for d in heard), 60)
+            for _ in range(5):
+                one.put(status_key(fleet, 1), json.dumps({"agent": 1, "probe": "own"}))
+                one.put(status_key(fleet, 4), json.dumps({"agent": 4, "probe": "other"}))
+                time.sleep(0.1)
+            assert wait_for(lambda: any(d.get("probe") == "own" for d in heard), 10)
+            time.sleep(0.5)
+            assert not any(d.get("probe") == "other" for d in heard)
+            with pytest.raises(zenoh.ZError):
+                session(mode="client", connect=[host_router])
+        finally:
+            one.close()
+            watch.close()
+        assert procs["launch"].wait(timeout=200) == 0, \
+            (out / "result.txt").read_text() if (out / "result.txt").exists() else \
+            (tmp_path / "launch.log").read_text()[-3000:]
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        claims.release()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == [] and m["convergence_time_s"] is not None, m
+    assert m["agent_processes"] == "remote", m
+    assert "mTLS" in (tmp_path / "router-h.log").read_text()

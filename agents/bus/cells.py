@@ -181,8 +181,11 @@ class CellBook:
     thread), and when each neighbour was last heard by its cell (Zenoh's callbacks, under
     the host's lock)."""
 
-    def __init__(self, fleet: str, scope: BusScope) -> None:
+    def __init__(self, fleet: str, scope: BusScope, host_ids: Iterable[int] = ()) -> None:
         self.fleet, self.scope = fleet, scope
+        # every batch key names all of the host's agents, whichever the payload holds: one
+        # key space per host (`host/<ids>/**`), which the router's rules can hold it to
+        self.chunk = "-".join(map(str, sorted(host_ids))) or None
         self.cell: dict[int, Cell | None] = {}
         self.pos: dict[int, np.ndarray] = {}
         self.wanted: frozenset[Cell] = frozenset()
@@ -212,19 +215,20 @@ class CellBook:
         from agents.wire import batch_key, neighbour_key
 
         every = sorted(batch)
-        whole = (batch_key(self.fleet, every, ALL), b"".join(batch[a] for a in every))
+        chunk = self.chunk or every
+        whole = (batch_key(self.fleet, chunk, ALL), b"".join(batch[a] for a in every))
         if self.scope.alone:
             return [whole]  # nobody but the observers hears this host
         by_cell: dict[Cell | None, list[int]] = {}
         for aid in sorted(batch):
             by_cell.setdefault(self.cell.get(aid), []).append(aid)
-        out = [(batch_key(self.fleet, ids, "nan" if cell is None else
+        out = [(batch_key(self.fleet, chunk, "nan" if cell is None else
                           cell_chunk(cell, self.scope.cell_m)),
                 b"".join(batch[a] for a in ids)) for cell, ids in by_cell.items()]
         out += [(neighbour_key(self.fleet, a), batch[a]) for a in batch if a in self.scope.shared]
         if now_m >= self.roster_due:
             self.roster_due = now_m + ROSTER_S
-            out.append((batch_key(self.fleet, every, ROSTER), whole[1]))
+            out.append((batch_key(self.fleet, chunk, ROSTER), whole[1]))
         out.append(whole)
         return out
 

@@ -8,15 +8,19 @@ certificate per bus member, ECDSA P-256, made by `gcs keys init` and `gcs launch
                                            gcs status | hold | land | abort
     tls-agent-<id>.pem, .key               an agent host that runs agent <id> alone (one per
                                            companion computer)
-    tls-host-<id>-<id>...pem, .key         an agent host of several agents (`gcs launch` makes
-                                           the ones its hosts need)
+    tls-host-<runs of ids>.pem, .key       an agent host of several agents (`gcs launch` makes
+                                           the ones its hosts need, `gcs keys init --host`
+                                           those of hosts on other machines)
+    tls-router.pem, .key                   `gcs router` on every machine of a fleet across
+                                           machines (may serve; trusted as the ground is)
 
 Each session presents its certificate and takes only peers whose certificate the fleet's CA
 signed: a process without one cannot even connect. The ground's router also enforces access
-control by the certificate's common name: the ground may put anything; an agent host may put
-on its own agents' keys (``agent/<id>/…``: status, acknowledgements, anchors, to-neighbours)
-and on ``host/…`` (beacon batches and endorsements, whose agent ids `agents.beaconseal`
-binds), and nowhere else — not ``cmd``. Name checks on connect are off: a member is known by
+control by the certificate's common name (every router: the launch's and each `gcs router`):
+the ground and the routers may put anything; an agent host may put on its own agents' keys
+(``agent/<id>/…``: status, acknowledgements, anchors, to-neighbours) and on its own host key
+space (``host/<its ids>/…``: beacon batches and its endorsement), and nowhere else — not
+``cmd``, not another host's batches. Name checks on connect are off: a member is known by
 its certificate, not by the address it is reached at.
 """
 
@@ -38,6 +42,11 @@ from agents.keys import KeyFileError, _read, _read_private, _write_private
 
 VALID_DAYS = 5 * 365
 GROUND = "ground"
+# `gcs router` (a fleet across machines): a certificate that may serve, as the ground's may,
+# and is trusted as the ground is (routers forward everything, commands included: those are
+# signed by the operator's key, beacons sealed by their agents'; a router cannot forge either)
+ROUTER = "router"
+SERVES = (GROUND, ROUTER)
 CA = "tls-ca"
 
 
@@ -126,11 +135,11 @@ def init_tls(directory: Path, names: Iterable[str]) -> list[Path]:
                     x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
                     critical=False)
                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                # only the ground may serve (its router): a member's certificate cannot stand
-                # in for the router, nor open a listener members would take
+                # only the ground and the routers may serve: a member's certificate cannot
+                # stand in for a router, nor open a listener members would take
                 .add_extension(x509.ExtendedKeyUsage(
                     [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-                    if name == GROUND else [ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                    if name in SERVES else [ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
                 .sign(ca_key, hashes.SHA256()))
         pem.unlink(missing_ok=True)
         keyp.unlink(missing_ok=True)
@@ -152,9 +161,40 @@ def tls_block(directory: Path, name: str) -> dict[str, Any]:
             "verify_name_on_connect": False}
 
 
+def hosts_of(groups: Iterable[Iterable[int]]) -> dict[str, list[int]]:
+    """Certificate name → agent ids, for agent hosts that run `groups` of agents."""
+    return {member_name(g): sorted(int(a) for a in g) for g in groups}
+
+
+def parse_hosts(specs: Iterable[str], fleet_ids: Iterable[int]) -> list[list[int]]:
+    """`--host 1,2,3` arguments: the agents of each agent host (every agent of the fleet
+    not named: a host of its own, as on a companion computer). Raises ValueError."""
+    fleet, groups, seen = set(fleet_ids), [], set()
+    for spec in specs:
+        try:
+            ids = sorted({int(x) for x in spec.split(",") if x.strip()})
+        except ValueError:
+            raise ValueError(f"--host {spec!r}: agent ids separated by commas, e.g. 1,2,3") \
+                from None
+        if not ids or not set(ids) <= fleet or seen & set(ids):
+            raise ValueError(f"--host {spec!r}: ids of the fleet ({sorted(fleet)}), each in "
+                             "one host only")
+        seen |= set(ids)
+        groups.append(ids)
+    return groups + [[a] for a in sorted(fleet - seen)]
+
+
+def host_chunk(ids: Iterable[int]) -> str:
+    """The key chunk of a host's batches and endorsement (`agents.bus.cells.CellBook`,
+    `agents.beaconseal.endorse_key`): its agents' ids, sorted, joined by '-'."""
+    return "-".join(map(str, sorted(int(a) for a in ids)))
+
+
 def access_control(fleet: str, namespace: str | None,
-                   hosts: Mapping[str, Iterable[int]]) -> dict[str, Any]:
-    """The router's rules: `hosts`, certificate name → the agents that host runs."""
+                   hosts: Mapping[str, Iterable[int]],
+                   trusted: Iterable[str] = (GROUND,)) -> dict[str, Any]:
+    """A router's rules: `hosts`, certificate name → the agents that host runs; `trusted`,
+    the names that may put anything (the ground; with routers between, `ROUTER` too)."""
     pre = f"{namespace}/fleet/{fleet}" if namespace else f"fleet/{fleet}"
     rules: list[dict[str, Any]] = [
         {"id": "ground", "messages": ["put", "delete", "declare_subscriber", "query", "reply",
@@ -166,13 +206,14 @@ def access_control(fleet: str, namespace: str | None,
         {"id": "listen", "messages": ["declare_subscriber"], "flows": ["ingress"],
          "permission": "allow", "key_exprs": [f"{pre}/**"]},
     ]
-    subjects = [{"id": "ground", "cert_common_names": [GROUND]}]
+    subjects = [{"id": "ground", "cert_common_names": list(trusted)}]
     policies = [{"rules": ["ground"], "subjects": ["ground"]}]
     for name, ids in hosts.items():
         rid = f"speak-{name}"
         rules.append({"id": rid, "messages": ["put"], "flows": ["ingress"],
                       "permission": "allow",
-                      "key_exprs": [f"{pre}/host/**", *(f"{pre}/agent/{a}/**" for a in ids)]})
+                      "key_exprs": [f"{pre}/host/{host_chunk(ids)}/**",
+                                    *(f"{pre}/agent/{a}/**" for a in ids)]})
         subjects.append({"id": name, "cert_common_names": [name]})
         policies.append({"rules": [rid, "hear", "listen"], "subjects": [name]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,

@@ -92,8 +92,8 @@ class ZenohHost:
         self.fleet = fleet
         self.signer, self.verifier = signer, verifier
         self._endorse_due = -1.0
-        self.cells = CellBook(fleet, scope or BusScope())
         self.ids = [int(a) for a in agent_ids]
+        self.cells = CellBook(fleet, scope or BusScope(), self.ids)
         self.fleet_ids = set(fleet_ids) if fleet_ids is not None else None
         self.stats = BusStats()
         self.lock = threading.Lock()
