@@ -138,7 +138,8 @@ class BusConfig(_Strict):
     # then always a client of its router (whatever `mode` says), so nothing goes around it.
     # Unset (the default): `gcs launch` flies its own router over TLS (`launch_tls`) unless
     # the bus is insecure, scouts by multicast, listens where the file says, or the agents
-    # are on other machines (`--remote-agents`: `gcs router` has no TLS yet); processes
+    # are on other machines (`--remote-agents`: they read this file, which must then say
+    # `tls: true` itself, with `gcs router --config` on each machine); processes
     # started from this file by hand take it as off, as their tcp/ endpoints say
     tls: bool | None = None
 

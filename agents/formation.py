@@ -48,13 +48,18 @@ VEHICLE_LAG_S = 0.3
 # neighbours' 60-120 ms old forms as it does on fresh data (20.8 s). Never beyond this age
 # (older data pauses the formation or faults the vehicle anyway).
 CARRY_MAX_S = 0.5
+# a beacon carries its vehicle's position on to its stamp if the position is at most this many
+# control periods old (the stream's own rate and jitter); older, it goes stamped as sampled
+OWN_CARRY_PERIODS = 1.5
 
 
 def carried(pos, vel, age_s):
     """Where a vehicle whose data is `age_s` old is now, to first order: `pos` + `vel` · age,
-    the age clipped to [0, CARRY_MAX_S]. Arrays broadcast: (3,), (K,3) with (K,) ages."""
+    the age clipped to [0, CARRY_MAX_S]; a velocity that is not finite carries nothing.
+    Arrays broadcast: (3,), (K,3) with (K,) ages."""
     age = np.clip(np.asarray(age_s, dtype=np.float64), 0.0, CARRY_MAX_S)
-    return pos + age[..., None] * vel
+    vel = np.asarray(vel, dtype=np.float64)
+    return pos + age[..., None] * np.where(np.isfinite(vel), vel, 0.0)
 
 
 def degrade_scale(data_age_s: float, loop_dt_s: float, period_s: float) -> float:

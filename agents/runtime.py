@@ -53,6 +53,7 @@ from agents.control.barrier import sensing_for
 from agents.control.controller import ControllerState, state_row
 from agents.control.obstacles import ObstacleSet
 from agents.formation import (
+    OWN_CARRY_PERIODS,
     SILENT_DRIFT_S,
     FormationInputs,
     StaleGuard,
@@ -213,11 +214,17 @@ class AgentRuntime(FleetCommands, Landing):
         tel, now_m, now_w = self._tel, self._now_m, self._now_w
         if tel.last_position_s > 0 and math.isfinite(float(tel.pos_enu_m.sum())):
             self.seq += 1
-            # where the vehicle is at the beacon's stamp (its position streamed up to a
-            # period before): what the neighbours' consensus carries on from (`carried`)
-            here = carried(tel.pos_enu_m, tel.vel_enu_m_s, now_m - tel.last_position_s)
+            # where the vehicle is at the beacon's stamp: its position, streamed up to a
+            # period before, carried on to now (`carried`); one older than the stream's
+            # jitter (a stalled vehicle link) is sent as it is, stamped when it was sampled,
+            # so that every receiver sees its age (their stale-data guards act on it)
+            own_age = max(0.0, now_m - tel.last_position_s)
+            if own_age <= OWN_CARRY_PERIODS * self.period:
+                here, stamp = carried(tel.pos_enu_m, tel.vel_enu_m_s, own_age), now_w
+            else:
+                here, stamp = tel.pos_enu_m, now_w - own_age
             self.bus.publish_state(StateBeacon(
-                self.agent_id, self.seq, now_w, self.state, here, tel.vel_enu_m_s,
+                self.agent_id, self.seq, stamp, self.state, here, tel.vel_enu_m_s,
                 here + self.offset, self.flags,
                 self.sent_u if self.sent_u is not None else np.zeros(3),
                 self.h if self.state is Lifecycle.FORMATION else 0.0, self.nbr_age_s,

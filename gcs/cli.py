@@ -340,7 +340,7 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
     from gcs.dashboard import run_dashboard
     from gcs.ground import DEFAULT_PORT
 
-    proto = "tls" if cfg.bus.tls else "tcp"
+    proto = "tls" if cfg.bus.launch_tls() else "tcp"  # (a launch's own router, by default)
     endpoints = [args.connect] if args.connect else (cfg.bus.connect or cfg.bus.listen or
                                                      [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
     rrd = args.rrd or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}" / \

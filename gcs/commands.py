@@ -23,7 +23,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     except KeyFileError as exc:
         console.print(f"[red]cannot sign {cmd}: {exc}[/]")
         return 1
-    proto = "tls" if cfg.bus.tls else "tcp"
+    proto = "tls" if cfg.bus.launch_tls() else "tcp"  # (a launch's own router, by default)
     endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
                                            [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
     try:

@@ -10,7 +10,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from rich.console import Console
 
 from agents.beaconseal import BeaconVerifier
-from agents.bus.tls import GROUND, ROUTER, init_tls, member_name, parse_hosts
+from agents.bus.tls import GROUND, init_tls, member_name, parse_hosts, router_name
 from agents.config import ConfigError, FleetConfig, load
 from agents.keys import (
     KeyFileError,
@@ -36,6 +36,9 @@ def add_parser(sub) -> None:
     i.add_argument("--host", action="append", default=[], metavar="IDS",
                    help="also the TLS certificate of an agent host of several agents on "
                    "another machine, e.g. 1,2,3 (repeatable; `gcs router --host` the same)")
+    i.add_argument("--router", action="append", default=[], metavar="NAME",
+                   help="also the TLS certificate of an agent machine's `gcs router --name "
+                   "NAME` (repeatable)")
 
 
 def keys_command(args, console: Console) -> int:
@@ -44,21 +47,22 @@ def keys_command(args, console: Console) -> int:
     except ConfigError as exc:
         console.print(f"[bold red]invalid config[/] {exc}", highlight=False)
         return 2
-    return keys_init(cfg, args.dir, console, args.host)
+    return keys_init(cfg, args.dir, console, args.host, args.router)
 
 
 def keys_init(cfg: FleetConfig, directory: Path | None, console: Console,
-              hosts: list[str] = ()) -> int:
+              hosts: list[str] = (), routers: list[str] = ()) -> int:
     d = (directory.expanduser().resolve() if directory else None) or cfg.keys_dir()
     try:
-        groups = [g for g in parse_hosts(hosts, cfg.ids) if len(g) > 1]
+        groups = [member_name(g) for g in parse_hosts(hosts, cfg.ids) if len(g) > 1] + \
+            [router_name(r) for r in routers]
     except ValueError as exc:
         console.print(f"[red]keys: {exc}[/]")
         return 2
     try:
         made = init_keys(d, cfg.ids, cfg.ids)
         if cfg.bus.launch_tls() or groups:
-            made += init_tls(d, [*tls_names(cfg), *(member_name(g) for g in groups)])
+            made += init_tls(d, [*tls_names(cfg), *groups])
     except (KeyFileError, OSError) as exc:
         console.print(f"[red]keys: {exc}[/]")
         return 1
@@ -72,10 +76,10 @@ def keys_init(cfg: FleetConfig, directory: Path | None, console: Console,
 
 
 def tls_names(cfg: FleetConfig) -> list[str]:
-    """The bus members a fleet file implies: the ground, `gcs router` and an agent host per
-    agent (hosts of several agents are made by `gcs launch` as it splits them, or by
-    `gcs keys init --host`)."""
-    return [GROUND, ROUTER, *(member_name([a]) for a in cfg.ids)]
+    """The bus members a fleet file implies: the ground and an agent host per agent (hosts of
+    several agents are made by `gcs launch` as it splits them, or by `gcs keys init --host`;
+    agent machines' routers by `gcs keys init --router`)."""
+    return [GROUND, *(member_name([a]) for a in cfg.ids)]
 
 
 def operator_signer(cfg: FleetConfig, data: dict | None = None, *, make: bool = True,

@@ -31,7 +31,7 @@ from pathlib import Path
 import yaml
 import zenoh
 
-from agents.bus.tls import GROUND, SERVES, access_control, init_tls, member_name
+from agents.bus.tls import access_control, init_tls, member_name
 from agents.config import ConfigError, load
 from agents.keys import KeyFileError
 from agents.tracking_start import START_LEAD_S
@@ -135,11 +135,11 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     v = cfg.vehicles
 
     # the bus: the ground's router-mode session here (commands out; statuses and beacons in,
-    # for the metrics and for `gcs status|dashboard` sessions that connect to it); agent hosts
-    # are peers that reach each other directly (each listens on its own port and connects to
-    # the hosts before it), so the neighbour exchange never passes through this process
-    # (with bus.tls, over TLS with client certificates, and the agent hosts are clients of
-    # this router, which holds them to their own keys: agents/bus/tls.py)
+    # for the metrics and for `gcs status|dashboard` sessions that connect to it). Over TLS
+    # (the default) the agent hosts are clients of this router, which holds them to their own
+    # keys (agents/bus/tls.py), so several hosts' beacons pass through it; on a plain bus
+    # they are peers that reach each other directly (each listens on its own port and
+    # connects to the hosts before it), so the neighbour exchange never passes through here
     tls = cfg.bus.launch_tls(remote_agents)
     if cfg.bus.tls is None and not tls and not cfg.bus.insecure:
         log.warning("the bus is plain TCP, not TLS (%s): commands and beacons are still "
@@ -195,10 +195,10 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 init_tls(cfg.keys_dir(), list(members))
             except OSError as exc:
                 raise KeyFileError(f"{cfg.keys_dir()}: {exc.strerror}") from None
-            # (agents on other machines are behind `gcs router`s, trusted as the ground is)
+            # (agents on other machines: behind the ground station's `gcs router`, which
+            # presents the ground's certificate and holds their routers to their agents' keys)
             router_tls = {"tls": ground_tls(cfg, [endpoint]),
-                          "acl": access_control(cfg.fleet.name, namespace, members,
-                                                SERVES if remote_agents else (GROUND,))}
+                          "acl": access_control(cfg.fleet.name, namespace, members)}
         else:
             router_tls = {}
     except KeyFileError as exc:

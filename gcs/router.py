@@ -1,7 +1,7 @@
 """`gcs router`: a Zenoh router for a fleet that spans machines (docs/deploy.md).
 
     gcs router [--listen ENDPOINT ...] [--connect ENDPOINT ...] [--config FLEET.yaml
-               [--host IDS ...]] [--duration S]
+               [--name NAME] [--host IDS ...] [--router NAME=IDS ...]] [--duration S]
 
 A Zenoh session in router mode, in its own process: agents (`bus.mode: client`) and the
 ground connect to the router of their machine or their link, and routers connect to each
@@ -11,11 +11,14 @@ settings (no multicast scouting: the endpoints are given) and keeps it open unti
 SIGINT. It prints `ROUTER_READY <endpoints>` once it listens.
 
 With `--config` of a fleet whose `bus.tls` is true: TLS with client certificates from the
-fleet's CA (its own, `tls-router`, from the fleet's key directory) and the fleet's access
-control (`agents.bus.tls.access_control`): the ground and other routers may put anything; an
-agent host only its own agents' keys. `--host 1,2,3` names the agents of one agent host that
-runs several (its certificate `tls-host-1-3`, `gcs keys init --host 1,2,3`); every other
-agent is taken to run alone (`tls-agent-<id>`, one per companion computer).
+fleet's CA and the fleet's access control (`agents.bus.tls.access_control`). On the ground
+station (no `--name`) it presents the ground's certificate; on an agent machine, `--name
+NAME` its own (`tls-router-NAME`, `gcs keys init --router NAME`). Only the ground may put
+anything; an agent host only its own agents' keys; an agent machine's router, joined to this
+one and named by `--router NAME=1,2,3`, only what the agents behind it may. `--host 1,2,3`
+names the agents of one agent host that runs several (its certificate `tls-host-1-3`,
+`gcs keys init --host 1,2,3`); every other agent is taken to run alone (`tls-agent-<id>`,
+one per companion computer).
 """
 
 from __future__ import annotations
@@ -47,9 +50,14 @@ def add_parser(sub) -> None:
                    help="another router to join (repeatable)")
     p.add_argument("--config", type=Path, metavar="FLEET",
                    help="the fleet file: with its bus.tls, TLS and the fleet's access control")
+    p.add_argument("--name", help="with --config: this agent machine's router name (its "
+                   "certificate tls-router-NAME); none on the ground station (tls-ground)")
     p.add_argument("--host", action="append", default=[], metavar="IDS",
                    help="with --config: the agents of one agent host of several, e.g. 1,2,3 "
                    "(repeatable; the others each run alone)")
+    p.add_argument("--router", action="append", default=[], metavar="NAME=IDS",
+                   help="with --config: an agent machine's router that joins this one and "
+                   "the agents behind it, e.g. a=1,2,3 (repeatable)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
 
 
@@ -57,8 +65,17 @@ def _secured(args) -> tuple[dict | None, dict | None, str | None]:
     """(tls block, access control, problem) of `--config`'s fleet: (None, None, None) for a
     plain router."""
     if args.config is None:
-        return None, None, ("--host needs --config" if args.host else None)
-    from agents.bus.tls import ROUTER, SERVES, access_control, hosts_of, parse_hosts, tls_block
+        return None, None, ("--name, --host and --router need --config"
+                            if args.host or args.router or args.name else None)
+    from agents.bus.tls import (
+        GROUND,
+        access_control,
+        hosts_of,
+        parse_hosts,
+        parse_routers,
+        router_name,
+        tls_block,
+    )
     from agents.config import ConfigError, load
     from agents.keys import KeyFileError
 
@@ -67,15 +84,17 @@ def _secured(args) -> tuple[dict | None, dict | None, str | None]:
     except ConfigError as exc:
         return None, None, f"invalid config {exc}"
     if not cfg.bus.tls:
-        return None, None, ("--host: the fleet's bus is not TLS (bus.tls: true)" if args.host
-                            else None)
+        return None, None, ("--name, --host, --router: the fleet's bus is not TLS "
+                            "(bus.tls: true)" if args.host or args.router or args.name else None)
     endpoints = [*(args.listen or []), *args.connect]
     if not args.listen or not all(e.startswith("tls/") for e in endpoints):
         return None, None, "bus.tls: every --listen and --connect is tls/HOST:PORT"
     try:
         groups = parse_hosts(args.host, cfg.ids)
-        return (tls_block(cfg.keys_dir(), ROUTER),
-                access_control(cfg.fleet.name, cfg.bus.namespace, hosts_of(groups), SERVES),
+        routers = parse_routers(args.router, cfg.ids)
+        me = router_name(args.name) if args.name else GROUND
+        return (tls_block(cfg.keys_dir(), me),
+                access_control(cfg.fleet.name, cfg.bus.namespace, hosts_of(groups), routers),
                 None)
     except (ValueError, KeyFileError) as exc:
         return None, None, str(exc)

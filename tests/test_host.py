@@ -210,6 +210,16 @@ def test_the_consensus_reads_positions_carried_on_over_their_age() -> None:
     sent, _ = bus.latest_[1]
     assert np.allclose(sent.pos_enu_m - tel.pos_enu_m, own, atol=1e-3)
     assert np.allclose(sent.qv_enu_m, sent.pos_enu_m + a1.offset, atol=1e-5)
+    assert abs(sent.stamp_s - time.time()) < 0.02
+    # a stalled vehicle link (its position 0.3 s old): sent as it is, stamped when sampled,
+    # so that the neighbours see its age, not a carried guess passed off as fresh
+    tel.last_position_s = time.monotonic() - 0.3
+    a1.begin_step()
+    a1.pending = None
+    a1.end_step()
+    sent, _ = bus.latest_[1]
+    assert np.allclose(sent.pos_enu_m, tel.pos_enu_m)
+    assert sent.stamp_s == pytest.approx(time.time() - 0.3, abs=0.02)
 
 
 def test_carried_data_is_never_carried_beyond_its_bound() -> None:
@@ -221,6 +231,8 @@ def test_carried_data_is_never_carried_beyond_its_bound() -> None:
     np.testing.assert_allclose(carried(p, v, -1.0), p)  # a clock step back: not carried back
     many = carried(np.zeros((2, 3)), np.ones((2, 3)), np.array([0.1, 0.2]))
     np.testing.assert_allclose(many[:, 0], [0.1, 0.2])
+    bad = carried(p, np.array([np.nan, 1.0, np.inf]), 0.2)  # never a NaN position from it
+    np.testing.assert_allclose(bad, p + np.array([0.0, 0.2, 0.0]))
 
 
 def _host(fleet, ids, port, listen: bool, namespace: str | None = None):

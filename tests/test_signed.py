@@ -160,8 +160,8 @@ def test_gcs_keys_init_makes_the_keys_the_fleet_file_names(tmp_path) -> None:
     assert sorted(p.name for p in d.iterdir()) == [
         *(f"agent-{i}.{e}" for i in (1, 2, 3) for e in ("key", "pub")),
         "operator.key", "operator.pub",
-        # the bus's TLS (a launch's default): the CA, the ground's, gcs router's, each agent's
-        *(f"tls-{m}.{e}" for m in ("agent-1", "agent-2", "agent-3", "ca", "ground", "router")
+        # the bus's TLS (a launch's default): the CA, the ground's and each agent's certificate
+        *(f"tls-{m}.{e}" for m in ("agent-1", "agent-2", "agent-3", "ca", "ground")
           for e in ("key", "pem")),
         "vehicle-1.mavlink", "vehicle-2.mavlink", "vehicle-3.mavlink"]
     again = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=60)

@@ -139,7 +139,7 @@ def test_router_hosts_are_the_fleets_agents_each_in_one_host() -> None:
 def test_a_launch_is_tls_unless_told_or_unable() -> None:
     """`bus.tls` unset: `gcs launch` flies its own router over mTLS; not with security off,
     multicast scouting, a router endpoint of the file's own (`listen`), or agents on other
-    machines (`gcs router` has no TLS yet); set, as set."""
+    machines (they read the fleet file: it must say `bus.tls: true` itself); set, as set."""
     assert BusConfig().launch_tls() is True
     assert BusConfig(tls=False).launch_tls() is False
     assert BusConfig(tls=True, connect=["tls/127.0.0.1:1"]).launch_tls(remote_agents=True)
@@ -147,8 +147,6 @@ def test_a_launch_is_tls_unless_told_or_unable() -> None:
                   BusConfig(listen=["tcp/127.0.0.1:7447"])):
         assert plain.launch_tls() is False, plain
     assert BusConfig().launch_tls(remote_agents=True) is False
-    # processes started from a file by hand take an unset tls as off, as their endpoints say
-    assert not BusConfig(connect=["tcp/127.0.0.1:7447"]).tls
 
 
 @pytest.mark.slow
@@ -199,8 +197,9 @@ def test_a_fleet_across_routers_flies_over_tls_and_each_router_holds_members_to_
     agent hosts (agents 1-3 and 4-6) and their vehicles — every link mTLS with the fleet's
     certificates (`gcs keys init --host`), every router with the fleet's access control. The
     formation forms and lands; the certificate of agents 1-3's host is heard at the ground's
-    router on agent 1's status key and not on agent 4's; a process without a certificate
-    cannot join."""
+    router on agent 1's status key and not on agent 4's; router h's own certificate, used
+    from elsewhere, only on its agents' keys (not on a host chunk of none of its hosts, not
+    on any other key); a process without a certificate cannot join."""
     from gcs.portclaim import PortClaims
 
     claims = PortClaims()
@@ -214,10 +213,11 @@ def test_a_fleet_across_routers_flies_over_tls_and_each_router_holds_members_to_
     cfg = tmp_path / "fleet.yaml"
     cfg.write_text(yaml.safe_dump(data))
     py = [sys.executable, "-m"]
-    made = subprocess.run([*py, "gcs", "keys", "init", str(cfg), "--host", "1,2,3", "--host",
-                           "4,5,6"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    hosts = ["--host", "1,2,3", "--host", "4,5,6"]
+    made = subprocess.run([*py, "gcs", "keys", "init", str(cfg), *hosts, "--router", "h"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert made.returncode == 0, made.stderr
-    assert (keys / "tls-router.pem").exists() and (keys / "tls-host-1-3.pem").exists()
+    assert (keys / "tls-router-h.pem").exists() and (keys / "tls-host-1-3.pem").exists()
     procs: dict[str, subprocess.Popen] = {}
 
     def start(name, *cmd):
@@ -239,11 +239,13 @@ def test_a_fleet_across_routers_flies_over_tls_and_each_router_holds_members_to_
         ready("launch", "waiting for agents")
         launch_ep = (out / "zenoh_endpoint.txt").read_text().strip()
         assert launch_ep.startswith("tls/127.0.0.1:")
-        start("router-g", "gcs", "router", "--config", str(cfg), "--listen", ground_router,
-              "--connect", launch_ep)
+        # the ground station's router presents the ground's certificate and holds the agent
+        # machine's router h to the keys of the agents behind it
+        start("router-g", "gcs", "router", "--config", str(cfg), *hosts, "--router",
+              "h=1,2,3,4,5,6", "--listen", ground_router, "--connect", launch_ep)
         ready("router-g", "ROUTER_READY")
-        start("router-h", "gcs", "router", "--config", str(cfg), "--host", "1,2,3", "--host",
-              "4,5,6", "--listen", host_router, "--connect", ground_router)
+        start("router-h", "gcs", "router", "--config", str(cfg), "--name", "h", *hosts,
+              "--listen", host_router, "--connect", ground_router)
         ready("router-h", "ROUTER_READY")
         start("mock", "sitl_mock", "--config", str(cfg), "--count", "6", "--first-instance",
               "0", "--onboard-port", str(claims.udp_block(10, range(30000, 60000, 89))),
@@ -261,6 +263,13 @@ def test_a_fleet_across_routers_flies_over_tls_and_each_router_holds_members_to_
                                  lambda s: heard.append(json.loads(s.payload.to_bytes())))
         one = session(mode="client", connect=[host_router], namespace=data["bus"]["namespace"],
                       tls=tls_block(keys, member_name([1, 2, 3])))
+        # router h's own certificate, stolen from its machine, at the ground's router: it
+        # may put what agents 1-6's hosts may, no more (not another chunk, not a command)
+        raw: list[str] = []
+        watch.declare_subscriber(f"fleet/{fleet}/probe/**", lambda s: raw.append("probe"))
+        watch.declare_subscriber(f"fleet/{fleet}/host/1-2/**", lambda s: raw.append("chunk"))
+        stolen = session(mode="client", connect=[ground_router],
+                         namespace=data["bus"]["namespace"], tls=tls_block(keys, "router-h"))
         try:
             assert wait_for(lambda: any(d.get("agent") == 4 for d in heard), 60)
             for _ in range(5):
@@ -268,11 +277,19 @@ def test_a_fleet_across_routers_flies_over_tls_and_each_router_holds_members_to_
                 one.put(status_key(fleet, 4), json.dumps({"agent": 4, "probe": "other"}))
                 time.sleep(0.1)
             assert wait_for(lambda: any(d.get("probe") == "own" for d in heard), 10)
+            for _ in range(5):
+                stolen.put(status_key(fleet, 2), json.dumps({"agent": 2, "probe": "router"}))
+                stolen.put(f"fleet/{fleet}/probe/x", b"1")
+                stolen.put(f"fleet/{fleet}/host/1-2/states/all", b"flood")
+                time.sleep(0.1)
+            assert wait_for(lambda: any(d.get("probe") == "router" for d in heard), 10)
             time.sleep(0.5)
             assert not any(d.get("probe") == "other" for d in heard)
+            assert raw == [], raw
             with pytest.raises(zenoh.ZError):
                 session(mode="client", connect=[host_router])
         finally:
+            stolen.close()
             one.close()
             watch.close()
         assert procs["launch"].wait(timeout=200) == 0, \
@@ -292,3 +309,8 @@ def test_a_fleet_across_routers_flies_over_tls_and_each_router_holds_members_to_
     assert m["collisions"] == [] and m["convergence_time_s"] is not None, m
     assert m["agent_processes"] == "remote", m
     assert "mTLS" in (tmp_path / "router-h.log").read_text()
+    # a router said to stand for agents outside the fleet is refused
+    bad = subprocess.run([*py, "gcs", "router", "--config", str(cfg), "--router", "h=9",
+                          "--listen", f"tls/127.0.0.1:{claims.tcp_port()}", "--duration",
+                          "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--router" in bad.stderr, bad.stderr

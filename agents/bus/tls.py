@@ -11,13 +11,16 @@ certificate per bus member, ECDSA P-256, made by `gcs keys init` and `gcs launch
     tls-host-<runs of ids>.pem, .key       an agent host of several agents (`gcs launch` makes
                                            the ones its hosts need, `gcs keys init --host`
                                            those of hosts on other machines)
-    tls-router.pem, .key                   `gcs router` on every machine of a fleet across
-                                           machines (may serve; trusted as the ground is)
+    tls-router-<name>.pem, .key            `gcs router --name NAME` on an agent machine
+                                           (may serve; the ground's router holds it to the
+                                           keys of the agents behind it). The ground's own
+                                           `gcs router` presents tls-ground
 
 Each session presents its certificate and takes only peers whose certificate the fleet's CA
 signed: a process without one cannot even connect. The ground's router also enforces access
 control by the certificate's common name (every router: the launch's and each `gcs router`):
-the ground and the routers may put anything; an agent host may put on its own agents' keys
+the ground may put anything; an agent machine's router only what the agents behind it may; an
+agent host may put on its own agents' keys
 (``agent/<id>/…``: status, acknowledgements, anchors, to-neighbours) and on its own host key
 space (``host/<its ids>/…``: beacon batches and its endorsement), and nowhere else — not
 ``cmd``, not another host's batches. Name checks on connect are off: a member is known by
@@ -42,11 +45,19 @@ from agents.keys import KeyFileError, _read, _read_private, _write_private
 
 VALID_DAYS = 5 * 365
 GROUND = "ground"
-# `gcs router` (a fleet across machines): a certificate that may serve, as the ground's may,
-# and is trusted as the ground is (routers forward everything, commands included: those are
-# signed by the operator's key, beacons sealed by their agents'; a router cannot forge either)
-ROUTER = "router"
-SERVES = (GROUND, ROUTER)
+
+
+def router_name(name: str) -> str:
+    """The certificate name of `gcs router --name NAME` (an agent machine's router): it may
+    serve, and the ground's router lets it put only what the agents behind it may."""
+    if not name or not all(c.isalnum() or c in "-_." for c in name):
+        raise ValueError(f"router name {name!r}: letters, digits, '-', '_' or '.'")
+    return f"router-{name}"
+
+
+def serves(name: str) -> bool:
+    """Whether certificate `name` may serve (a router): the ground's and routers'."""
+    return name == GROUND or name.startswith("router-")
 CA = "tls-ca"
 
 
@@ -139,7 +150,7 @@ def init_tls(directory: Path, names: Iterable[str]) -> list[Path]:
                 # stand in for a router, nor open a listener members would take
                 .add_extension(x509.ExtendedKeyUsage(
                     [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-                    if name in SERVES else [ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                    if serves(name) else [ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
                 .sign(ca_key, hashes.SHA256()))
         pem.unlink(missing_ok=True)
         keyp.unlink(missing_ok=True)
@@ -184,6 +195,23 @@ def parse_hosts(specs: Iterable[str], fleet_ids: Iterable[int]) -> list[list[int
     return groups + [[a] for a in sorted(fleet - seen)]
 
 
+def parse_routers(specs: Iterable[str], fleet_ids: Iterable[int]) -> dict[str, list[int]]:
+    """`--router NAME=IDS` arguments (the routers that join this one, and the agents behind
+    each): certificate name → agent ids. Raises ValueError."""
+    fleet, out = set(fleet_ids), {}
+    for spec in specs:
+        name, _, ids_s = spec.partition("=")
+        try:
+            ids = sorted({int(x) for x in ids_s.split(",") if x.strip()})
+        except ValueError:
+            ids = []
+        if not ids or not set(ids) <= fleet:
+            raise ValueError(f"--router {spec!r}: NAME=IDS, the fleet's agents behind it, "
+                             "e.g. a=1,2,3")
+        out[router_name(name)] = ids
+    return out
+
+
 def host_chunk(ids: Iterable[int]) -> str:
     """The key chunk of a host's batches and endorsement (`agents.bus.cells.CellBook`,
     `agents.beaconseal.endorse_key`): its agents' ids, sorted, joined by '-'."""
@@ -192,9 +220,11 @@ def host_chunk(ids: Iterable[int]) -> str:
 
 def access_control(fleet: str, namespace: str | None,
                    hosts: Mapping[str, Iterable[int]],
-                   trusted: Iterable[str] = (GROUND,)) -> dict[str, Any]:
-    """A router's rules: `hosts`, certificate name → the agents that host runs; `trusted`,
-    the names that may put anything (the ground; with routers between, `ROUTER` too)."""
+                   routers: Mapping[str, Iterable[int]] | None = None) -> dict[str, Any]:
+    """A router's rules: `hosts`, certificate name → the agents that host runs; `routers`,
+    certificate name of an agent machine's router → the agents behind it (it may put what
+    the hosts among them may: their host key spaces, their agents' keys). Only the ground's
+    certificate may put anything."""
     pre = f"{namespace}/fleet/{fleet}" if namespace else f"fleet/{fleet}"
     rules: list[dict[str, Any]] = [
         {"id": "ground", "messages": ["put", "delete", "declare_subscriber", "query", "reply",
@@ -206,7 +236,7 @@ def access_control(fleet: str, namespace: str | None,
         {"id": "listen", "messages": ["declare_subscriber"], "flows": ["ingress"],
          "permission": "allow", "key_exprs": [f"{pre}/**"]},
     ]
-    subjects = [{"id": "ground", "cert_common_names": list(trusted)}]
+    subjects = [{"id": "ground", "cert_common_names": [GROUND]}]
     policies = [{"rules": ["ground"], "subjects": ["ground"]}]
     for name, ids in hosts.items():
         rid = f"speak-{name}"
@@ -214,6 +244,16 @@ def access_control(fleet: str, namespace: str | None,
                       "permission": "allow",
                       "key_exprs": [f"{pre}/host/{host_chunk(ids)}/**",
                                     *(f"{pre}/agent/{a}/**" for a in ids)]})
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"rules": [rid, "hear", "listen"], "subjects": [name]})
+    for name, behind in (routers or {}).items():
+        behind = {int(a) for a in behind}
+        chunks = [host_chunk(ids) for ids in hosts.values() if set(ids) <= behind]
+        rid = f"forward-{name}"
+        rules.append({"id": rid, "messages": ["put"], "flows": ["ingress"],
+                      "permission": "allow",
+                      "key_exprs": [*(f"{pre}/host/{c}/**" for c in chunks),
+                                    *(f"{pre}/agent/{a}/**" for a in sorted(behind))]})
         subjects.append({"id": name, "cert_common_names": [name]})
         policies.append({"rules": [rid, "hear", "listen"], "subjects": [name]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
