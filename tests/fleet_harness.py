@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -22,9 +23,13 @@ from gcs.ground import free_tcp_port, session
 from gcs.keyscmd import beacon_verifier, operator_signer
 from gcs.launch import die_with_parent
 
+LOGS = Path(tempfile.gettempdir()) / "fleetgcs-harness"  # agents' logs, by fleet
+
 
 class Ground(_Ground):
     """The ground side of the bus (gcs.ground.Ground) on its own router-mode session."""
+
+    logs: Path | None = None  # where the agents' logs are (said when a wait runs out)
 
     def __init__(self, fleet: str, port: int, signer=None, verifier=None):
         self._zs = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
@@ -40,7 +45,8 @@ class Ground(_Ground):
             if all(s in states for s in now.values()):
                 return now
             time.sleep(0.1)
-        raise AssertionError(f"agents not in {states} after {timeout} s: {now}")
+        raise AssertionError(f"agents not in {states} after {timeout} s: {now}"
+                             + (f" (agents' logs: {self.logs})" if self.logs else ""))
 
     def close(self) -> None:
         super().close()
@@ -167,6 +173,9 @@ def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(
         tmp = Path("/tmp") / cfg_file.name
         tmp.write_text(yaml.safe_dump(data))
         ground = Ground(fleet, zport, signer=signer, verifier=beacon_verifier(cfg))
+        # the agents' logs, kept after the test (small): what a failure is diagnosed from
+        ground.logs = LOGS / fleet
+        ground.logs.mkdir(parents=True, exist_ok=True)
         d = data["fleet"].get("datum", {"lat_deg": 47.397742, "lon_deg": 8.545594,
                                         "alt_m": 488.0})
         watcher = VehicleWatcher(ports.gcs_target, (d["lat_deg"], d["lon_deg"], d["alt_m"]))
@@ -176,11 +185,12 @@ def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(
                 [[a["id"]] for a in data["agents"]]
             for group in groups:
                 ids = [x for aid in group for x in ("--id", str(aid))]
-                agents.append(subprocess.Popen(
-                    [sys.executable, "-m", "agents", "--config", str(tmp), *ids,
-                     *extra_agent_args], cwd=ROOT, stdout=subprocess.DEVNULL,
-                    stderr=subprocess.STDOUT, text=True, start_new_session=True,
-                    preexec_fn=die_with_parent))
+                with open(ground.logs / f"agents-{'-'.join(map(str, group))}.log", "w") as log:
+                    agents.append(subprocess.Popen(
+                        [sys.executable, "-m", "agents", "--config", str(tmp), *ids,
+                         *extra_agent_args], cwd=ROOT, stdout=log,
+                        stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                        preexec_fn=die_with_parent))
             yield {"ground": ground, "watcher": watcher, "agents": agents, "mock": mock,
                    "config": tmp, "ids": [a["id"] for a in data["agents"]], "ports": ports,
                    "data": data}
