@@ -4,7 +4,8 @@
                              [--random-start SEED] [--noise-seed SEED]
                              [--monte-carlo N --seed S --jobs J [--noise [--keep-start]]]
     gcs check CONFIG
-    gcs router [--listen ENDPOINT ...] [--connect ENDPOINT ...]
+    gcs router [--listen ENDPOINT ...] [--connect ENDPOINT ...] [--config FLEET [--name NAME]
+               [--host IDS ...] [--router NAME=IDS ...]]
     gcs new-fleet --count N [--formation ring|grid|sphere|file] [--graph ring|knn:K|delaunay]
                   --out FILE
     gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land] [--remote-agents]
@@ -338,11 +339,9 @@ def _dashboard(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> 
     import signal
 
     from gcs.dashboard import run_dashboard
-    from gcs.ground import DEFAULT_PORT
+    from gcs.ground import ground_endpoints
 
-    proto = "tls" if cfg.bus.launch_tls() else "tcp"  # (a launch's own router, by default)
-    endpoints = [args.connect] if args.connect else (cfg.bus.connect or cfg.bus.listen or
-                                                     [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
+    endpoints = ground_endpoints(cfg, args.connect)
     rrd = args.rrd or Path("runs") / f"{cfg.fleet.name}-{time.strftime('%Y%m%d-%H%M%S')}" / \
         "run.rrd"
     stopping: list[int] = []

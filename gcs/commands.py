@@ -8,7 +8,7 @@ from rich.console import Console
 
 from agents.config import FleetConfig
 from agents.keys import KeyFileError
-from gcs.ground import DEFAULT_PORT, Ground, ground_tls, session
+from gcs.ground import Ground, ground_endpoints, ground_tls, session
 from gcs.keyscmd import operator_signer
 from gcs.view import fleet_table
 
@@ -23,9 +23,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     except KeyFileError as exc:
         console.print(f"[red]cannot sign {cmd}: {exc}[/]")
         return 1
-    proto = "tls" if cfg.bus.launch_tls() else "tcp"  # (a launch's own router, by default)
-    endpoints = [connect] if connect else (cfg.bus.connect or cfg.bus.listen or
-                                           [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
+    endpoints = ground_endpoints(cfg, connect)
     try:
         tls = ground_tls(cfg, endpoints)
     except KeyFileError as exc:

@@ -72,6 +72,16 @@ def session(*, mode: str = "peer", listen: Iterable[str] = (),
                                 namespace=namespace, tls=tls, acl=acl))
 
 
+def ground_endpoints(cfg, connect: str | None = None) -> list[str]:
+    """Where a ground tool (`gcs status | hold | land | abort`, `gcs dashboard`) connects:
+    `connect` (a launch's run directory gives it), else the fleet file's endpoints, else a
+    launch's default router on this machine (TLS unless the file says otherwise)."""
+    if connect:
+        return [connect]
+    proto = "tls" if cfg.bus.launch_tls() else "tcp"
+    return list(cfg.bus.connect or cfg.bus.listen or [f"{proto}/127.0.0.1:{DEFAULT_PORT}"])
+
+
 def ground_tls(cfg, endpoints: Iterable[str] = ()) -> dict | None:
     """The ground's TLS block where the fleet's bus is TLS (`bus.tls`, or an endpoint it is
     given is tls/..., as a launch's run directory names it), else None; raises

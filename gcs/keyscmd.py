@@ -10,7 +10,14 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from rich.console import Console
 
 from agents.beaconseal import BeaconVerifier
-from agents.bus.tls import GROUND, init_tls, member_name, parse_hosts, router_name
+from agents.bus.tls import (
+    GROUND,
+    add_host_option,
+    init_tls,
+    member_name,
+    parse_hosts,
+    router_name,
+)
 from agents.config import ConfigError, FleetConfig, load
 from agents.keys import (
     KeyFileError,
@@ -33,9 +40,7 @@ def add_parser(sub) -> None:
     i.add_argument("--dir", type=Path, help="the key directory (default: the fleet file's "
                    "security.keys_dir, else $FLEETGCS_KEYS/<fleet>, else "
                    "~/.local/share/fleetgcs/keys/<fleet>)")
-    i.add_argument("--host", action="append", default=[], metavar="IDS",
-                   help="also the TLS certificate of an agent host of several agents on "
-                   "another machine, e.g. 1,2,3 (repeatable; `gcs router --host` the same)")
+    add_host_option(i, "also the TLS certificate of an agent host")
     i.add_argument("--router", action="append", default=[], metavar="NAME",
                    help="also the TLS certificate of an agent machine's `gcs router --name "
                    "NAME` (repeatable)")

@@ -52,9 +52,9 @@ def add_parser(sub) -> None:
                    help="the fleet file: with its bus.tls, TLS and the fleet's access control")
     p.add_argument("--name", help="with --config: this agent machine's router name (its "
                    "certificate tls-router-NAME); none on the ground station (tls-ground)")
-    p.add_argument("--host", action="append", default=[], metavar="IDS",
-                   help="with --config: the agents of one agent host of several, e.g. 1,2,3 "
-                   "(repeatable; the others each run alone)")
+    from agents.bus.tls import add_host_option
+
+    add_host_option(p, "with --config, the rules for it")
     p.add_argument("--router", action="append", default=[], metavar="NAME=IDS",
                    help="with --config: an agent machine's router that joins this one and "
                    "the agents behind it, e.g. a=1,2,3 (repeatable)")

@@ -195,6 +195,13 @@ def parse_hosts(specs: Iterable[str], fleet_ids: Iterable[int]) -> list[list[int
     return groups + [[a] for a in sorted(fleet - seen)]
 
 
+def add_host_option(parser, what: str) -> None:
+    """The `--host IDS` option of `gcs keys init` and `gcs router` (read by `parse_hosts`)."""
+    parser.add_argument("--host", action="append", default=[], metavar="IDS",
+                        help=f"{what}: the agents of one agent host of several on another "
+                        "machine, e.g. 1,2,3 (repeatable; the others each run alone)")
+
+
 def parse_routers(specs: Iterable[str], fleet_ids: Iterable[int]) -> dict[str, list[int]]:
     """`--router NAME=IDS` arguments (the routers that join this one, and the agents behind
     each): certificate name → agent ids. Raises ValueError."""
