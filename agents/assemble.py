@@ -18,6 +18,7 @@ from agents.control import obstacles as geo
 from agents.control.controller import ControlParams
 from agents.control.graph import Csr, adjacency, csr
 from agents.control.limits import VelocityLimits
+from agents.control.mission import MissionPlan
 from agents.control.tracking import Response, TrackingLaw
 
 if TYPE_CHECKING:
@@ -60,6 +61,7 @@ def control_params(cfg: FleetConfig) -> ControlParams:
         lag_s=c.lookahead_s if c.scheme == "barrier" else 0.0,
         tracking=tracking_law(cfg) if c.law == "tracking" else None,
         pin_m=shift_and_target(cfg)[1],
+        mission=mission_plan(cfg),
     )
 
 
@@ -298,3 +300,53 @@ def neighbour_table(a: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
         idx[i, : e - s] = a.indices[s:e]
         w[i, : e - s] = a.data[s:e]
     return idx, w
+
+
+def mission_plan(cfg: FleetConfig) -> MissionPlan | None:
+    """The fleet file's `mission:` as a plan on the mission's clock (`agents.control.mission`);
+    None without one (the law alone: one formation). Every agent builds the same plan from the
+    same file. A generated shape's slots go to the agents in the order of least total squared
+    travel from the slots of the step before (scipy's assignment: deterministic)."""
+    if cfg.mission is None:
+        return None
+    from scipy.optimize import linear_sum_assignment
+
+    from agents.control.mission import build_plan
+    from agents.control.shapes import slots
+
+    ids, n = cfg.ids, len(cfg.agents)
+    off = cfg.offsets_enu_m()
+    tf = cfg.control.tf_s if cfg.control.tf_s is not None else cfg.control.predefined.tf_s
+    steps, first_offsets, first_at = [], None, None
+    for item in cfg.mission:
+        kind = next(iter(type(item).model_fields))
+        spec = getattr(item, kind)
+        if kind in ("form", "reshape"):
+            new = None
+            if spec.offsets is not None:
+                new = np.array([spec.offsets[i] for i in ids], np.float64)
+            elif spec.shape is not None:
+                sl = slots(spec.shape.kind, n, spec.shape.spacing_m, spec.shape.axis_enu)
+                prev = -off  # each agent's slot relative to the point, in the step before
+                cost = ((prev[:, None, :] - sl[None, :, :]) ** 2).sum(axis=2)
+                rows, cols = linear_sum_assignment(cost)
+                new = np.empty((n, 3))
+                new[rows] = -sl[cols]
+            if new is not None:
+                off = new
+            if first_offsets is None:
+                first_offsets, first_at = off, getattr(spec, "at_enu_m", None)
+            steps.append((kind, {"tf_s": spec.tf_s, "offsets": new,
+                                 "at": getattr(spec, "at_enu_m", None)}))
+        elif kind == "move":
+            steps.append((kind, {"through": spec.through_enu_m, "speed": spec.speed_m_s,
+                                 "leg_s": spec.leg_s}))
+        elif kind == "hold":
+            steps.append((kind, {"s": spec.s}))
+        else:
+            steps.append((kind, {}))
+    if first_offsets is None:
+        first_offsets = off
+    point0 = np.asarray(first_at, np.float64) if first_at is not None else \
+        (cfg.starts_enu_m() + first_offsets).mean(axis=0)  # what (32) converges to
+    return build_plan(cfg.offsets_enu_m(), point0, steps, tf)

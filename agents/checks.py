@@ -117,6 +117,9 @@ def semantic_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
                         f"agents {ids[i]} and {ids[j]} start in contact"))
 
     out += _plan_problems(cfg, starts, radii)
+    from agents.checks_mission import mission_problems
+
+    out += mission_problems(cfg)
 
     from agents.control.obstacles import simple_polygon_problem
 
@@ -259,8 +262,10 @@ def feasibility_report(cfg: FleetConfig) -> list[str]:
         if lam_max is not None:
             # 1/s, the fastest consensus mode; clear_slots' pin adds k_f to every mode
             from agents.control.controller import PIN_WEIGHT
+            from agents.control.mission import PIN_WEIGHT as MISSION_PIN
 
-            pin = PIN_WEIGHT if _config_shift(cfg) is not None else 0.0
+            pin = MISSION_PIN if cfg.mission is not None else \
+                PIN_WEIGHT if _config_shift(cfg) is not None else 0.0
             modes = lam_max + pin
             name = f"k_f·(λ_max(L) + {pin:g}), the pin with it," if pin else "k_f·λ_max(L)"
             rate = c.predefined.k_f * modes

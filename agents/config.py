@@ -31,6 +31,7 @@ from agents.config_live import (
     SecurityConfig,
     VehiclesConfig,
 )
+from agents.config_mission import AgentLoss, MissionStep
 
 __all__ = ["BusConfig", "ConfigError", "FleetConfig", "Geofence", "Real", "ResponseConfig",
            "RuntimeConfig", "SecurityConfig", "VehiclesConfig", "load", "parse"]
@@ -240,6 +241,11 @@ class FleetConfig(_Strict):
     bus: BusConfig = BusConfig()
     runtime: RuntimeConfig = RuntimeConfig()
     security: SecurityConfig = SecurityConfig()
+    # what the formation does once formed (agents/config_mission.py); none: one `form`
+    mission: list[MissionStep] | None = Field(None, min_length=1)
+    # an agent lost in flight (its process gone, FAULT, silent): `land` ends the mission and
+    # lands the fleet; `continue` flies the mission on without it (its vehicle landed)
+    on_agent_loss: AgentLoss = "land"
 
     # ---- derived views --------------------------------------------------------------------
     @property
@@ -286,7 +292,7 @@ def _loc_to_path(loc: tuple[Any, ...]) -> str:
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in _UNION_TAGS or str(part).startswith(("tuple[", "function-")):
+        elif part in _UNION_TAGS or str(part).startswith(("tuple[", "function-", "step:")):
             continue  # pydantic's union-branch tags, not YAML keys
         else:
             out += ("." if out else "") + str(part)

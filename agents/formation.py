@@ -18,8 +18,9 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from agents.control.consensus import consensus_error
-from agents.control.controller import control_step, latch_start, stack_states
+from agents.control.controller import control_step, latch_start, latch_step, stack_states
 from agents.control.freeze import freeze_safe
+from agents.control.mission import offset_change, repaired_weights, step_latch
 from agents.control.tracking import detour_weights
 from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, Lifecycle
 
@@ -295,22 +296,31 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
     t = now_w - (a.t0 or now_w)
     latest = a.bus.latest()
     timeout = a.cfg.bus.neighbour_timeout_s
-    qv_n, w, held = [], [], []
     oldest = max(0.0, now_m - tel.last_position_s)  # our own position's age counts too
-    for j, wj in zip(a.neighbours, a.weights, strict=True):
-        got = latest.get(j)
-        if got is None or now_m - got[1] > timeout or \
-                got[0].lifecycle is not Lifecycle.FORMATION:
-            held.append(j)  # silent, or not flying the formation (fault, hold, landing)
-            continue
-        age = now_m - got[1]
-        a.stats.neighbour_age_s.append(age)
-        a.nbr_age_s = max(a.nbr_age_s, age)
-        oldest = max(oldest, age)
-        qv_n.append(carried(got[0].qv_enu_m, got[0].vel_enu_m_s, age)
-                    - detour_at(a.detours, j, t, a.params.tf_s))
-        w.append(wj)
-    paused = bool(held)
+    plan = a.params.mission
+    if plan is not None:  # the mission's offsets; lost neighbours repaired around
+        step = plan.index_at(t)
+        offsets = plan.steps[step].offsets
+        a.offset = offsets[a.index]
+        qv_n, w, held, oldest_n = _mission_neighbours(a, latest, now_m, timeout, offsets)
+        oldest = max(oldest, oldest_n)
+        paused = not w and bool(a.neighbours)  # none left to hear: isolated (partitioned?)
+    else:
+        qv_n, w, held = [], [], []
+        for j, wj in zip(a.neighbours, a.weights, strict=True):
+            got = latest.get(j)
+            if got is None or now_m - got[1] > timeout or \
+                    got[0].lifecycle is not Lifecycle.FORMATION:
+                held.append(j)  # silent, or not flying the formation (fault, hold, landing)
+                continue
+            age = now_m - got[1]
+            a.stats.neighbour_age_s.append(age)
+            a.nbr_age_s = max(a.nbr_age_s, age)
+            oldest = max(oldest, age)
+            qv_n.append(carried(got[0].qv_enu_m, got[0].vel_enu_m_s, age)
+                        - detour_at(a.detours, j, t, a.params.tf_s))
+            w.append(wj)
+        paused = bool(held)
     if paused and held != a.paused_by:
         log.warning("agent %d: neighbour(s) %s silent or not in formation: formation "
                     "paused", a.agent_id, held)
@@ -341,7 +351,10 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
         detour_at(a.detours, a.agent_id, t, a.params.tf_s)
     nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
     wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
-    if a.tracking is not None:
+    if plan is not None:
+        if a.ctrl.step_k[0] != step and (step > 0 or not paused):
+            _latch_mission_step(a, plan, step, qv, nb, wt)
+    elif a.tracking is not None:
         a.tracking.latch(t)  # its reference, once agreed (it holds until then)
     elif not a.latched and not paused:
         a.ctrl = latch_start(a.ctrl, consensus_error(qv, nb, wt), qv, None if
@@ -352,6 +365,69 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
                            a.key_of[a.agent_id],
                            0.0 if (paused or a.static) else a.scale,
                            tel.pos_enu_m, op_age, a.loop_dt, tel.vel_enu_m_s, op_vel)
+
+
+def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
+                        offsets: np.ndarray) -> tuple[list, list, list, float]:
+    """Under a mission: the neighbours this agent's consensus reads (q_vj from their beacons'
+    positions and the step's offsets, which every agent knows, so a neighbour a period behind
+    across a step's start is read right), their weights, the neighbours lost (silent past
+    `bus.neighbour_timeout_s` or not flying the formation) and the oldest datum's age. A lost
+    neighbour's edge goes to its own neighbours (`agents.control.mission.repaired_weights`),
+    those that are heard; the agent's weighted degree is kept."""
+    def usable(j: int):
+        got = latest.get(j)
+        if got is None or now_m - got[1] > timeout or \
+                got[0].lifecycle is not Lifecycle.FORMATION:
+            return None
+        return got
+
+    lost = {j for j in a.neighbours if usable(j) is None}
+    edges = [(j, float(wj)) for j, wj in zip(a.neighbours, a.weights, strict=True)]
+    for _ in range(len(a.cfg.ids)):  # a substitute that is lost too is routed around
+        if lost:
+            edges = repaired_weights(a.mission_graph, a.agent_id, lost)
+        more = {j for j, _ in edges if usable(j) is None} - lost
+        if not more:
+            break
+        lost |= more
+    if lost != a.lost:
+        if lost - a.lost:
+            log.warning("agent %d: neighbour(s) %s lost: the graph repaired around them, "
+                        "the mission goes on with %s", a.agent_id, sorted(lost - a.lost),
+                        [j for j, _ in edges if j not in lost])
+        if a.lost - lost:
+            log.info("agent %d: neighbour(s) %s heard again", a.agent_id,
+                     sorted(a.lost - lost))
+        a.lost = lost
+    qv_n, w, oldest = [], [], 0.0
+    a.mission_used = [j for j, _ in edges if j not in lost]
+    for j, wj in edges:
+        if j in lost:
+            continue
+        got = latest[j]
+        age = now_m - got[1]
+        a.stats.neighbour_age_s.append(age)
+        a.nbr_age_s = max(a.nbr_age_s, age)
+        oldest = max(oldest, age)
+        qv_n.append(carried(got[0].pos_enu_m, got[0].vel_enu_m_s, age) +
+                    offsets[a.index_of[j]])
+        w.append(wj)
+    return qv_n, w, sorted(lost), oldest
+
+
+def _latch_mission_step(a: AgentRuntime, plan, step: int, qv: np.ndarray, nb: np.ndarray,
+                        wt: np.ndarray) -> None:
+    """Begin mission step `step` (`agents.control.mission.step_latch`)."""
+    dv = offset_change(plan, step)
+    e_dv = np.zeros(3)
+    for j, wj in zip(a.mission_used, wt[0].tolist(), strict=False):  # (no neighbour: 0)
+        e_dv += wj * (dv[a.index_of[j]] - dv[a.index])
+    e0, q0 = step_latch(plan, step, np.array([a.index]), qv, consensus_error(qv, nb, wt),
+                        e_dv[None])
+    a.ctrl = latch_step(a.ctrl, np.array([True]), step, e0, q0)
+    log.info("agent %d: mission step %d (%s) begins", a.agent_id, plan.steps[step].index,
+             plan.steps[step].kind)
 
 
 def _seen_self(a: AgentRuntime, tel, now_m: float) -> np.ndarray:

@@ -101,6 +101,16 @@ class AgentRuntime(FleetCommands, Landing):
         row = slice(adj.indptr[self.index], adj.indptr[self.index + 1])
         self.neighbours = [cfg.ids[j] for j in adj.indices[row]]
         self.weights = np.array(adj.data[row], float)
+        self.index_of = {j: k for k, j in enumerate(cfg.ids)}
+        # a mission (`control.mission`): the fleet file's graph by id, to repair it around
+        # lost neighbours (agents.formation._mission_neighbours); those lost, those used
+        self.mission_graph: dict[int, list[tuple[int, float]]] = {}
+        for k, j in enumerate(cfg.ids):
+            r = slice(adj.indptr[k], adj.indptr[k + 1])
+            self.mission_graph[j] = [(cfg.ids[m], float(x)) for m, x in
+                                     zip(adj.indices[r], adj.data[r], strict=True)]
+        self.lost: set[int] = set()
+        self.mission_used: list[int] = list(self.neighbours)
         self.key_of = _key_map(tuple(cfg.ids), self.obstacles.k)  # one per fleet: shared
         self.period = 1.0 / cfg.control.rate_hz
         self.state = Lifecycle.CONNECTING

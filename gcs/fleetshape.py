@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.control import graph as g
+from agents.control.shapes import slots
 
 FloatArray = NDArray[np.float64]
 FORMATIONS = ("ring", "grid", "sphere", "file")
@@ -24,30 +25,9 @@ class FleetSpecError(ValueError):
 # ---- shapes -------------------------------------------------------------------------------
 def shape(formation: str, n: int, spacing_m: float, shape_file: Path | None = None) -> FloatArray:
     """n slot positions (N,3), centred on the origin, neighbouring slots `spacing_m` apart."""
-    if formation == "ring":
-        if n == 1:
-            return np.zeros((1, 3))
-        r = spacing_m / (2.0 * math.sin(math.pi / n))
-        a = 2.0 * math.pi * np.arange(n) / n
-        pts = np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros(n)])
-    elif formation == "grid":
-        side = math.ceil(math.sqrt(n))
-        k = np.arange(n)
-        row, col = k // side, k % side
-        col = np.where(row % 2 == 1, side - 1 - col, col)  # boustrophedon: neighbours in order
-        pts = np.column_stack([col * spacing_m, row * spacing_m, np.zeros(n)]).astype(float)
-    elif formation == "sphere":
-        if n == 1:
-            return np.zeros((1, 3))
-        # a Fibonacci lattice: about equal area per point, so the radius for a spacing is
-        # √(n/(4π))·spacing (and at least the spacing for the fewest points)
-        r = max(spacing_m, spacing_m * math.sqrt(n / (4.0 * math.pi)) * 1.05)
-        k = np.arange(n) + 0.5
-        z = 1.0 - 2.0 * k / n
-        ang = math.pi * (1.0 + math.sqrt(5.0)) * k
-        rho = np.sqrt(1.0 - z * z)
-        pts = r * np.column_stack([rho * np.cos(ang), rho * np.sin(ang), z])
-    elif formation == "file":
+    if formation in ("ring", "grid", "sphere"):
+        return slots(formation, n, spacing_m)
+    if formation == "file":
         pts = read_shape(shape_file)
         if pts.shape[0] != n:
             raise FleetSpecError(f"--shape {shape_file}: {pts.shape[0]} points, but --count "

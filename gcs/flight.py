@@ -5,6 +5,7 @@ metrics of it, the same as `gcs sim`'s (`gcs.metrics`)."""
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -58,6 +59,15 @@ def live_trajectory(cfg: FleetConfig, ground: Ground, t0: float, backend: str) -
 def live_metrics(cfg: FleetConfig, ground: Ground, t0: float) -> dict:
     """`flight_metrics` of the flight from t0 to now (`live_trajectory`)."""
     return flight_metrics(cfg, live_trajectory(cfg, ground, t0, cfg.vehicles.backend))
+
+
+def with_mission_offsets(r: SimResult, plan) -> SimResult:
+    """A flight of a mission with each sample's virtual positions by the offsets of the step
+    it was in, and the last step's offsets as the run's (what its final formation is judged
+    by), as `gcs sim` records a mission."""
+    k = np.array([plan.index_at(float(t)) for t in r.t])
+    offs = np.stack([st.offsets for st in plan.steps])[k]
+    return replace(r, q_v=r.q + offs, offsets=plan.steps[plan.index_at(plan.end_s)].offsets)
 
 
 def flight_metrics(cfg: FleetConfig, r: SimResult) -> dict:

@@ -28,25 +28,29 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 import zenoh
 
+from agents.assemble import mission_plan, obstacle_shapes
 from agents.bus.tls import access_control, init_tls, member_name
 from agents.config import ConfigError, load
 from agents.keys import KeyFileError
 from agents.tracking_start import START_LEAD_S
 from agents.wire import Lifecycle
 from gcs import state
-from gcs.flight import flight_metrics, live_trajectory, missed_deadlines
+from gcs.flight import flight_metrics, live_trajectory, missed_deadlines, with_mission_offsets
 from gcs.ground import DEFAULT_PORT, Ground, ground_tls, session
 from gcs.journal import CommandJournal
 from gcs.keyscmd import beacon_verifier, operator_signer, vehicle_keys
-from gcs.metrics import loop_figures
+from gcs.metrics import loop_figures, mission_steps
 from gcs.portclaim import PortClaims
 from gcs.procs import DISPLAY_NICE, Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
 from gcs.starts import random_start_config
 from gcs.supervise import (
     LAND_WAIT_S,
+    MISSION_SETTLE_MAX_S,
+    Losses,
     MissionFailed,
     OperatorHold,
     OperatorStop,
@@ -59,6 +63,7 @@ from gcs.supervise import (
     formation_wait_s,
     hold_until_told,
     land_all,
+    mission_phase,
     wait_states,
 )
 from gcs.tlog import TlogRecorder
@@ -271,6 +276,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             fleet.agent_proc.update(dict.fromkeys(group, name))
 
         watch = Watch(cfg)
+        plan, losses = mission_plan(cfg), None
 
         def tick() -> None:
             if interrupted:
@@ -278,7 +284,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             if view:
                 view(ground, t0, phase[0])
             if phase[0] not in ("vehicles healthy", "take-off"):  # on or just off the ground
-                watch.check(ground, phase[0])  # contact, obstacle, geofence: the mission ends
+                # contact, obstacle, geofence: the mission ends
+                watch.check(ground, phase[0], losses.lost if losses is not None else ())
 
         wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + (30 if remote_agents
                                                                     else 10),
@@ -296,32 +303,59 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         ground.send("start_formation", t0=t0)
         phase[0] = "formation"
         wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
-        limit = formation_wait_s(cfg, duration_s)
+        limit = formation_wait_s(cfg, duration_s) if plan is None else \
+            (duration_s or plan.end_s + MISSION_SETTLE_MAX_S)
         tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
+        losses = Losses(ground, fleet, ids, recorder, {
+            a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids}) \
+            if plan is not None and cfg.on_agent_loss == "continue" else None
         settled_since = None
         while True:
             tick()
-            check_alive(fleet)
-            if remote_agents:  # no process to watch: their beacons
-                check_heard(ground, ids, REMOTE_SILENT_S, "formation")
-            check_faults(ground, ids, "formation")
-            check_operator(ground)
             now = time.time() - t0
-            err = current_error(cfg, ground)
-            if err is not None and err <= tol and now > 0:
+            if losses is not None:
+                losses.check(now, "mission")
+            else:
+                check_alive(fleet)
+            if remote_agents:  # no process to watch: their beacons
+                check_heard(ground, [i for i in ids if losses is None or i not in losses.lost],
+                            REMOTE_SILENT_S, "formation")
+            if losses is None:
+                check_faults(ground, ids, "formation")
+            check_operator(ground)
+            if plan is not None:
+                phase[0] = mission_phase(plan, now)
+                err = current_error(cfg, ground, plan.steps[plan.index_at(now)].offsets,
+                                    losses.lost if losses is not None else ())
+                done = now >= plan.end_s  # the mission flown: then settled at its last step
+            else:
+                err = current_error(cfg, ground)
+                done = now > 0
+            if err is not None and err <= tol and done:
                 settled_since = settled_since or time.monotonic()
                 if time.monotonic() - settled_since >= cfg.runtime.hold_s:
                     break
             else:
                 settled_since = None
             if now > limit:
-                if duration_s:
+                if duration_s or plan is not None:  # a mission is judged step by step
                     break
                 raise MissionFailed(f"no formation within {limit:g} s of t0 "
                                     f"(formation error {err if err is not None else '?'} m)")
             time.sleep(0.05)
         flight = live_trajectory(cfg, ground, t0, v.backend)
+        if plan is not None:
+            flight = with_mission_offsets(flight, plan)
         metrics = flight_metrics(cfg, flight)
+        if plan is not None:
+            metrics["mission"] = mission_steps(
+                plan, flight.t, flight.q, flight.u,
+                np.array([a.body_radius_m for a in cfg.agents]), obstacle_shapes(cfg), ids,
+                losses.lost if losses is not None else None)
+            metrics["agents_lost"] = {str(i): round(t, 2) for i, t in
+                                      (losses.lost.items() if losses is not None else ())}
+            metrics["collisions"] = [c for st in metrics["mission"]
+                                     for c in st.get("contacts", [])]
         land_at = time.time()
         if metrics["collisions"]:
             reason = f"collision: {metrics['collisions'][0]}"

@@ -189,3 +189,57 @@ def loop_figures(rec: np.ndarray, t0: float, t1: float, rate_hz: float,
             "missed_deadline_share": {
                 "max": round(max(shares), 4) if shares else None,
                 "mean": round(float(np.mean(shares)), 4) if shares else None}}
+
+
+JUMP_WINDOW_S = 0.1  # a step's start: the largest command change between samples this near it
+
+
+def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: FloatArray,
+                  shapes: list, ids: list[int], lost_at_s: dict[int, float] | None = None
+                  ) -> list[dict[str, Any]]:
+    """The figures of each step of a mission (`agents.control.mission.MissionPlan`): at the
+    step's end (its t_f for a form or reshape) the formation error of the step's offsets
+    (`formation_error`) and the slot error (the largest ‖q_vi − c‖, how far the formation is
+    from its reference), over the step the contacts, the closest agents and obstacle, the
+    largest commanded acceleration, and the command's jump across the step's start (how
+    continuous the velocity is from one step to the next: its largest change from one sample
+    to the next within JUMP_WINDOW_S of the start, m/s). An agent lost (`lost_at_s`, agent
+    id -> time since t0) counts in no step after that."""
+    lost_at_s = lost_at_s or {}
+    out: list[dict[str, Any]] = []
+    for k, st in enumerate(plan.steps):
+        if st.kind == "land":
+            continue
+        win = (t >= st.t0_s) & (t <= st.t1_s)
+        row: dict[str, Any] = {"step": st.index, "kind": st.kind, "t0_s": round(st.t0_s, 3),
+                               "t1_s": round(st.t1_s, 3)}
+        if st.tf_s > 0.0:
+            row["tf_s"] = round(st.tf_s, 3)
+        here = np.array([lost_at_s.get(i, np.inf) > st.t1_s for i in ids])
+        if not win.any() or not here.any():
+            row["flown"] = False
+            out.append(row)
+            continue
+        end = int(np.nonzero(t <= st.t1_s)[0][-1])
+        c, _ = plan.reference(st.t1_s, k)
+        qv = q[end, here] + st.offsets[here]
+        row["formation_error_at_end_m"] = round(float(formation_error(qv[None])[0]), 4)
+        row["slot_error_at_end_m"] = round(float(np.linalg.norm(qv - c, axis=1).max()), 4)
+        alive = [i for i, h in zip(ids, here, strict=True) if h]
+        cols, min_agent, min_clear = collisions(t[win], q[win][:, here], radii[here], shapes,
+                                                alive)
+        row["contacts"] = cols
+        row["min_agent_distance_m"] = None if min_agent is None else round(min_agent, 3)
+        row["min_obstacle_clearance_m"] = None if min_clear is None else round(min_clear, 3)
+        uw, tw = u[win][:, here], t[win]
+        acc = 0.0
+        if tw.size > 1:
+            acc = float((np.linalg.norm(np.diff(uw, axis=0), axis=2) /
+                         np.diff(tw)[:, None]).max())
+        row["max_accel_m_s2"] = round(acc, 3)
+        near = np.nonzero(np.abs(t - st.t0_s) <= JUMP_WINDOW_S)[0]
+        if st.t0_s > t[0] and near.size > 1:
+            du = np.linalg.norm(np.diff(u[near][:, here], axis=0), axis=2)
+            row["command_jump_at_start_m_s"] = round(float(du.max()), 4)
+        out.append(row)
+    return out

@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 from agents.assemble import (
     control_params,
     graph_adjacency,
+    mission_plan,
     neighbour_table,
     obstacle_shapes,
     shift_and_target,
@@ -34,8 +35,10 @@ from agents.control.controller import (
     control_step,
     latch_reference,
     latch_start,
+    latch_step,
 )
 from agents.control.freeze import freeze_safe
+from agents.control.mission import offset_change, step_latch
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import (
@@ -57,6 +60,7 @@ STRESS_MAX_AGE_S = 2.0  # the oldest neighbour datum drawn (older than bus.neigh
 # is silent: with the degradation on, the agent pauses its formation, as the live one does)
 ALL_PAIRS_MAX_N = 48  # above this: the neighbour lists (the seed's avoidance) or a k-d tree
 NEARBY_K = 8  # agents considered per agent by the barriers when using the tree
+MISSION_SETTLE_S = 3.0  # a mission is simulated this long beyond its last step
 
 
 @dataclass(frozen=True)
@@ -193,6 +197,15 @@ def candidates_for(pos: FloatArray, attention: Attention, params, keys: NDArray[
     return attention.attend(pos, other, valid, n_fixed + idx, n_fixed + keys)
 
 
+def sim_duration(cfg: FleetConfig, plan=None) -> float:
+    """How long a run of `cfg` is simulated by default: `simulation.duration_s`, and for a
+    mission at least the whole mission and MISSION_SETTLE_S beyond it."""
+    plan = plan if plan is not None else mission_plan(cfg)
+    if plan is None:
+        return cfg.simulation.duration_s
+    return max(cfg.simulation.duration_s, plan.end_s + MISSION_SETTLE_S)
+
+
 def simulate(
     cfg: FleetConfig,
     *,
@@ -224,7 +237,10 @@ def simulate(
 
     n = len(cfg.agents)
     dt = cfg.simulation.dt_s
-    duration = duration_s if duration_s is not None else cfg.simulation.duration_s
+    plan = params.mission
+    if plan is not None and stress is not None:
+        raise ValueError("a mission is not simulated under --late/--delay/--jitter yet")
+    duration = duration_s if duration_s is not None else sim_duration(cfg, plan)
     n_steps = round(duration / dt)
     ctrl_every = max(1, round(1.0 / (cfg.control.rate_hz * dt)))
     rec_every = record_every or ctrl_every
@@ -263,6 +279,7 @@ def simulate(
     rec_h = np.empty((n_rec, n))
     rec_a = np.zeros((n_rec, n), bool)
     rec_e = np.empty((n_rec, n, 3)) if noise is not None else None
+    rec_qv = np.empty((n_rec, n, 3))
     u = np.zeros((n, 3))
     h = np.zeros(n)
     acting = np.zeros(n, bool)
@@ -293,8 +310,18 @@ def simulate(
                 next_ctrl = stress.next_start(rng, t, period)
         elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
-            qv = pos + offsets if detours is None else \
-                pos + offsets - detour_share(t, params.tf_s) @ detours
+            if plan is not None:  # the step's offsets; a new step latches its start
+                k = plan.index_at(t)
+                offsets = plan.steps[k].offsets
+                qv = pos + offsets
+                if ctrl.step_k[0] != k:
+                    dv = offset_change(plan, k)
+                    ctrl = latch_step(ctrl, np.ones(n, bool), k, *step_latch(
+                        plan, k, np.arange(n), qv, consensus_error(qv, qv[nbr_idx], nbr_w),
+                        consensus_error(dv, dv[nbr_idx], nbr_w)))
+            else:
+                qv = pos + offsets if detours is None else \
+                    pos + offsets - detour_share(t, params.tf_s) @ detours
             vel = None
             if params.lookahead_s > 0.0 or params.barrier_lag_s > 0.0:  # as vehicles report
                 vel = veh.vel_enu_m_s if noise is None else veh.vel_enu_m_s + noise.vel_err
@@ -307,6 +334,8 @@ def simulate(
         if step % rec_every == 0 and r < n_rec:
             rec_t[r], rec_q[r], rec_v[r] = t, veh.pos_enu_m, veh.vel_enu_m_s
             rec_u[r], rec_h[r], rec_a[r] = u, h, acting
+            rec_qv[r] = veh.pos_enu_m + (offsets if plan is None else
+                                         plan.steps[plan.index_at(t)].offsets)
             if rec_e is not None:
                 rec_e[r] = veh.pos_enu_m + noise.pos_err
             r += 1
@@ -320,7 +349,7 @@ def simulate(
         if progress is not None and step % report_every == 0:
             progress(t)
     rec_q, rec_t = rec_q[:r], rec_t[:r]
-    return SimResult(t=rec_t, q=rec_q, v=rec_v[:r], u=rec_u[:r], q_v=rec_q + offsets[None],
+    return SimResult(t=rec_t, q=rec_q, v=rec_v[:r], u=rec_u[:r], q_v=rec_qv[:r],
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
                      dynamics=model.name if noise is None else f"{model.name}+noise",
                      q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r])

@@ -78,7 +78,7 @@ def _stress_flags(stress: dict | None, seed: int | None) -> str:
 def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int:
     from gcs import simrun
     from gcs.reach import reach_notes
-    from gcs.sim import random_graph, random_starts, simulate
+    from gcs.sim import random_graph, random_starts, sim_duration, simulate
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -126,7 +126,7 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     except (ValueError, RuntimeError) as exc:
         console.print(f"[bold red]cannot draw a random start[/]: {exc}")
         return EXIT_USAGE
-    duration = args.duration or cfg.simulation.duration_s
+    duration = args.duration or sim_duration(cfg)
     t0 = time.perf_counter()
     with _progress(console) as prog:
         task = prog.add_task("simulating", total=duration)

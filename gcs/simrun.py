@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from agents.assemble import consensus_shift, obstacle_shapes
+from agents.assemble import consensus_shift, mission_plan, obstacle_shapes
 from agents.checks import blocked_slots as slots_inside_r
 from agents.config import FleetConfig
-from gcs.metrics import formation_error, run_metrics
+from gcs.metrics import formation_error, mission_steps, run_metrics
 from gcs.sim import SimResult, Stress, random_graph, random_starts, simulate
 
 log = logging.getLogger(__name__)
@@ -51,6 +51,10 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     m["blocked_slots"] = blocked_slots(cfg, r, common["shapes"])
     shift = consensus_shift(cfg, r.q[0], common["shapes"])  # as the run's agents computed it
     m["consensus_shift_m"] = None if shift is None else [round(x, 4) for x in shift]
+    plan = mission_plan(cfg)
+    if plan is not None:
+        m["mission"] = mission_steps(plan, r.t, r.q, r.u, common["radii"], common["shapes"],
+                                     cfg.ids)
     return m
 
 

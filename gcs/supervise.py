@@ -102,15 +102,33 @@ def formation_wait_s(cfg, duration_s: float | None = None) -> float:
     return duration_s or ((tf or 20.0) * 2.0 + 10.0)
 
 
-def current_error(cfg, ground: Ground) -> float | None:
-    """The formation error of the newest reported positions (`gcs.metrics.formation_error`),
-    None while an agent has none."""
+def current_error(cfg, ground: Ground, offsets: np.ndarray | None = None,
+                  without=()) -> float | None:
+    """The formation error of the newest reported positions (`gcs.metrics.formation_error`)
+    with `offsets` (N,3; the fleet file's by default), of the agents not in `without` (lost
+    ones), None while an agent has none."""
     from gcs.metrics import formation_error
 
-    pos = ground.latest_positions(cfg.ids)
-    if pos is None:
+    ids = [i for i in cfg.ids if i not in without]
+    pos = ground.latest_positions(ids)
+    if pos is None or not ids:
         return None
-    return float(formation_error(pos[None] + cfg.offsets_enu_m()[None])[0])
+    off = cfg.offsets_enu_m() if offsets is None else offsets
+    rows = [cfg.index_of(i) for i in ids]
+    return float(formation_error(pos[None] + off[rows][None])[0])
+
+
+MISSION_SETTLE_MAX_S = 15.0  # a mission's launch waits this long past its end to settle
+
+
+def mission_phase(plan, t_s: float) -> str:
+    """What the terminal view says a mission is doing at t (since t0)."""
+    k = plan.index_at(t_s)
+    st = plan.steps[k]
+    if t_s >= plan.end_s:
+        return f"mission flown ({len(plan.steps)} steps): settling"
+    return f"mission step {st.index + 1}/{len(plan.steps)}: {st.kind} " \
+           f"({max(0.0, t_s - st.t0_s):.0f}/{st.t1_s - st.t0_s:.0f} s)"
 
 
 class Watch:
@@ -133,24 +151,30 @@ class Watch:
         # beyond the vehicles' own position noise (PX4 SIH: vertical errors of decimetres)
         self.breach_m = FENCE_BREACH_M + 2.0 * cfg.vehicles.tolerance_floor_m
 
-    def check(self, ground: Ground, what: str) -> None:
-        pos = ground.latest_positions(self.ids)
+    def check(self, ground: Ground, what: str, without=()) -> None:
+        """`without`: agents lost (a mission's `on_agent_loss: continue`): their last beacons
+        are not where their vehicles are (landing), and are not judged."""
+        ids, radii = self.ids, self.radii
+        if without:
+            keep = [k for k, i in enumerate(self.ids) if i not in without]
+            ids, radii = [self.ids[k] for k in keep], self.radii[keep]
+        pos = ground.latest_positions(ids)
         if pos is None or not np.isfinite(pos).all():
             return
-        d = np.linalg.norm(pos[:, None] - pos[None], axis=2) + np.eye(len(self.ids)) * 1e9
-        touch = np.argwhere(np.triu(d < self.radii[:, None] + self.radii[None, :]))
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=2) + np.eye(len(ids)) * 1e9
+        touch = np.argwhere(np.triu(d < radii[:, None] + radii[None, :]))
         if touch.size:
             i, j = touch[0]
-            raise MissionFailed(f"{what}: contact: agents {self.ids[i]} and {self.ids[j]} "
-                                f"{d[i, j]:.2f} m apart (bodies {self.radii[i]:g} + "
-                                f"{self.radii[j]:g} m)")
+            raise MissionFailed(f"{what}: contact: agents {ids[i]} and {ids[j]} "
+                                f"{d[i, j]:.2f} m apart (bodies {radii[i]:g} + "
+                                f"{radii[j]:g} m)")
         if self.obstacles.k:
             sd = self.obstacles.query(pos)[0]  # (N, K) signed distances
-            inside = np.argwhere(sd < self.radii[:, None])
+            inside = np.argwhere(sd < radii[:, None])
             if inside.size:
                 i, k = inside[0]
-                raise MissionFailed(f"{what}: contact: agent {self.ids[i]} with obstacle {k} "
-                                    f"(clearance {sd[i, k]:.2f} m, body {self.radii[i]:g} m)")
+                raise MissionFailed(f"{what}: contact: agent {ids[i]} with obstacle {k} "
+                                    f"(clearance {sd[i, k]:.2f} m, body {radii[i]:g} m)")
         if self.fence is not None:
             lo, hi = self.fence
             out = np.maximum(lo - pos, 0.0) + np.maximum(pos - hi, 0.0)
@@ -158,7 +182,7 @@ class Watch:
             if far.size:
                 i = far[0]
                 raise MissionFailed(
-                    f"{what}: geofence breach: agent {self.ids[i]} at "
+                    f"{what}: geofence breach: agent {ids[i]} at "
                     f"[{', '.join(f'{x:.2f}' for x in pos[i])}] m, "
                     f"{np.linalg.norm(out[i]):.2f} m outside runtime.geofence")
 
@@ -252,3 +276,50 @@ def airborne(ground: Ground, ids: list[int]) -> dict[int, str]:
         out[i] = f"{state}, {st.get('mode')}, armed {armed}" + \
             (f", {z:.1f} m up" if isinstance(z, int | float) else "")
     return out
+
+
+class Losses:
+    """`on_agent_loss: continue`: the agents lost in flight, and what the ground does about
+    each — an agent whose process died or that is in FAULT is lost (said once, with why); its
+    vehicle is landed over its GCS link (`recorder`: the vehicle of a dead agent holds on
+    offboard loss, in the fleet's way; a FAULT agent no longer commands its vehicle), asked
+    again every 2 s while it is armed. The mission ends only when every agent is lost, or
+    another process dies. `lost` maps agent id -> seconds since t0 when it was found lost."""
+
+    def __init__(self, ground: Ground, fleet: Fleet, ids: list[int], recorder,
+                 system_ids: dict[int, int]):
+        self.ground, self.fleet, self.ids = ground, fleet, ids
+        self.recorder, self.system_ids = recorder, system_ids
+        self.lost: dict[int, float] = {}
+        self._asked: dict[int, float] = {}
+
+    def check(self, t_s: float, what: str) -> None:
+        dead = self.fleet.dead()
+        if any(n == "dashboard" for n, _ in dead):
+            check_alive(self.fleet)  # says so once; the flight goes on
+        gone = {}
+        for name, rc in dead:
+            if name == "dashboard":
+                continue
+            agents = [i for i, p in self.fleet.agent_proc.items() if p == name]
+            if not agents:  # the mock, ...: the mission cannot go on
+                raise MissionFailed(f"process died: {name} (exit {rc})")
+            gone.update(dict.fromkeys(agents, f"its process died (exit {rc})"))
+        for i, s in self.ground.states(self.ids).items():
+            if s == "FAULT" and i not in gone:
+                gone[i] = f"FAULT: {self.ground.status.get(i, {}).get('reason')}"
+        for i, why in sorted(gone.items()):
+            if i not in self.lost:
+                self.lost[i] = t_s
+                log.warning("%s: agent %d lost at %.1f s (%s): its vehicle is landed, the "
+                            "mission goes on without it", what, i, t_s, why)
+        now = time.monotonic()
+        for i in self.lost:
+            sysid = self.system_ids.get(i)
+            if self.recorder is None or sysid is None:
+                continue
+            if self.recorder.armed.get(sysid, True) and now - self._asked.get(i, -1e9) >= 2.0:
+                self._asked[i] = now
+                self.recorder.land(sysid)
+        if len(self.lost) == len(self.ids):
+            raise MissionFailed(f"{what}: every agent lost")

@@ -31,6 +31,7 @@ from agents.control.consensus import (
 )
 from agents.control.hierarchy import hierarchical_velocity
 from agents.control.limits import VelocityLimits, sanitize
+from agents.control.mission import MissionPlan, mission_velocity
 from agents.control.tasks import Chosen
 from agents.control.tracking import PIN_WINDOWS, TrackingLaw, detour_weights
 from agents.control.transition import TransitionState, transition_update
@@ -73,6 +74,9 @@ class ControlParams:
     # callers give every virtual position less its agent's detour, and the command gets the
     # detour's velocity Σ_k ψ̇_k b_ik
     pin_m: tuple[float, float, float] | None = None
+    # the fleet file's `mission:` (agents.control.mission): the formation velocity is the
+    # mission's, on the step each row has latched (`latch_step`); None: the law alone
+    mission: MissionPlan | None = None
 
     @property
     def barrier_lag_s(self) -> float:
@@ -98,6 +102,8 @@ class ControllerState(NamedTuple):
     pin_b: FloatArray
     fade_until_s: float = -np.inf  # every fade has ended by then
     all_stepped: bool = False  # every row has run at least one period
+    # `ControlParams.mission`: the step each row latched (−1: none yet); None without one
+    step_k: NDArray[np.int64] | None = None
 
     @staticmethod
     def initial(n: int) -> ControllerState:
@@ -114,6 +120,7 @@ class ControllerState(NamedTuple):
             ref_b=np.zeros((n, 3)),
             ref_t0=np.full(n, np.nan),
             pin_b=np.zeros((n, len(PIN_WINDOWS), 3)),
+            step_k=np.full(n, -1, np.int64),
         )
 
 
@@ -127,6 +134,17 @@ def latch_start(state: ControllerState, e_v0: FloatArray, qv0: FloatArray,
         np.array(detours, np.float64).reshape(state.pin_b.shape)
     return state._replace(e_v0=e_v0, ref_q0=np.array(qv0, np.float64).reshape(e_v0.shape),
                           pin_b=b)
+
+
+def latch_step(state: ControllerState, rows: NDArray[np.bool_], k: int, e_v0: FloatArray,
+               qv0: FloatArray) -> ControllerState:
+    """`ControlParams.mission`: the rows `rows` (N,) begin mission step k: their e_v(T) and
+    q_v(T) (N,3, only those rows read) latched, with the step's offsets in both."""
+    rows = np.asarray(rows, bool)
+    step_k = np.where(rows, k, state.step_k)
+    e0 = np.where(rows[:, None], np.asarray(e_v0, np.float64), state.e_v0)
+    q0 = np.where(rows[:, None], np.asarray(qv0, np.float64), state.ref_q0)
+    return state._replace(step_k=step_k, e_v0=e0, ref_q0=q0)
 
 
 def latch_reference(state: ControllerState, qv0: FloatArray, c: FloatArray | None = None,
@@ -166,6 +184,9 @@ def formation_velocity(params: ControlParams, e_v: FloatArray, state: Controller
                        t_s: float, qv_self: FloatArray) -> FloatArray:
     if params.law == "finite":
         return finite_time_velocity(e_v, params.k)
+    if params.mission is not None:
+        return mission_velocity(params.mission, params.k_f, t_s, state.step_k, e_v,
+                                state.e_v0, state.ref_q0, qv_self)
     if params.law == "tracking":
         return params.tracking.velocity(qv_self, state.ref_q0, state.ref_c, state.ref_b,
                                         state.ref_t0, t_s)
@@ -233,11 +254,11 @@ def control_step(
             fade_until = -np.inf
 
     u_raw, u, bad = _finish(params, u_raw, speed_cap)
-    new_state = ControllerState(
-        state.e_v0, tr, chosen.key, u_raw, offset, offset_t,
-        state.stepped if state.all_stepped else np.ones_like(state.stepped),
-        state.ref_q0, state.ref_c, state.ref_b, state.ref_t0, state.pin_b, fade_until, True,
-    )
+    new_state = state._replace(
+        transition=tr, active_key=chosen.key, last_u_raw=u_raw, offset=offset,
+        offset_t_s=offset_t,
+        stepped=state.stepped if state.all_stepped else np.ones_like(state.stepped),
+        fade_until_s=fade_until, all_stepped=True)
     e_o_out = chosen.e_o if n_has == has.shape[0] else np.where(has, chosen.e_o, np.inf)
     out = StepOutput(u, u_c, e_v, h, chosen.key, e_o_out, bad, h > 0.0)
     return new_state, out

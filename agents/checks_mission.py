@@ -1,0 +1,89 @@
+"""The checks of a fleet file's `mission:` that need the whole fleet (agents.checks calls
+them): what the mission law flies (the predefined law), the order of steps, the agents the
+offsets name, and every step's slots — apart (the agents' safety distance) and clear of the
+obstacles where the formation holds them (a move's slots pass obstacles by avoidance; where
+it stops, they must be clear)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from agents.config import FleetConfig
+
+
+def mission_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
+    if cfg.mission is None:
+        if cfg.on_agent_loss == "continue":
+            return [("on_agent_loss", "continue needs a mission: (without one the fleet "
+                     "forms once and lands; a loss lands it)")]
+        return []
+    out: list[tuple[str, str]] = []
+    if cfg.control.law != "predefined":
+        out.append(("control.law", f"a mission flies the predefined law's time base: law "
+                    f"{cfg.control.law} has no mission (use law: predefined)"))
+    if cfg.control.clear_slots:
+        out.append(("control.clear_slots", "a mission pins the formation to its own points: "
+                    "turn clear_slots off and give the form step's at_enu_m"))
+    if any(a.static for a in cfg.agents):
+        out.append(("agents", "a mission moves every agent: no `static: true` agents"))
+    kinds = [next(iter(type(s).model_fields)) for s in cfg.mission]
+    if kinds[0] != "form":
+        out.append(("mission[0]", f"the first step must be form: (this is {kinds[0]}:)"))
+    for k, kind in enumerate(kinds):
+        if kind == "land" and k != len(kinds) - 1:
+            out.append((f"mission[{k}]", "land: must be the last step"))
+    ids = set(cfg.ids)
+    for k, (kind, step) in enumerate(zip(kinds, cfg.mission, strict=True)):
+        spec = getattr(step, kind)
+        offsets = getattr(spec, "offsets", None)
+        if offsets is not None and set(offsets) != ids:
+            missing, extra = sorted(ids - set(offsets)), sorted(set(offsets) - ids)
+            out.append((f"mission[{k}].{kind}.offsets", "needs one offset per agent" +
+                        (f"; missing {missing}" if missing else "") +
+                        (f"; not in agents {extra}" if extra else "")))
+    if out:
+        return out
+    return _slot_problems(cfg, kinds)
+
+
+def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
+    from agents.assemble import mission_plan, obstacle_shapes
+
+    plan = mission_plan(cfg)
+    ell = cfg.control.agent_ellipsoid
+    emat = np.array([1 / ell.a_m**2, 1 / ell.b_m**2, 1 / ell.c_m**2])
+    radii = np.array([a.body_radius_m for a in cfg.agents])
+    shapes = obstacle_shapes(cfg)
+    ids, out = cfg.ids, []
+    for st in plan.steps:
+        if st.kind == "land":
+            continue
+        where = f"mission[{st.index}].{kinds[st.index]}"
+        slots = st.end_point[None] - st.offsets
+        d = slots[:, None] - slots[None]
+        rho = np.einsum("ijk,k,ijk->ij", d, emat, d) + np.eye(len(ids)) * 1e9
+        i, j = np.unravel_index(int(np.argmin(rho)), rho.shape)
+        if rho[i, j] < 1.0 + ell.security**2:
+            out.append((where, f"slots of agents {ids[i]} and {ids[j]} are "
+                        f"{np.linalg.norm(d[i, j]):.2f} m apart, inside the agents' safety "
+                        "distance"))
+        for ob, shape in zip(cfg.obstacles, shapes, strict=True):
+            sd = shape.nearest(slots).signed - radii
+            bad = np.nonzero(sd < cfg.control.security_distance_m)[0]
+            if bad.size:
+                a = int(bad[np.argmin(sd[bad])])
+                out.append((where, f"agent {ids[a]}'s slot is {sd[a] + radii[a]:.2f} m from "
+                            f"obstacle {ob.name or type(ob).__name__}'s surface, within "
+                            f"control.security_distance_m {cfg.control.security_distance_m:g} "
+                            f"m (move the step's point)"))
+        if cfg.runtime.geofence is not None:
+            lo = np.asarray(cfg.runtime.geofence.min_enu_m)
+            hi = np.asarray(cfg.runtime.geofence.max_enu_m)
+            outside = np.nonzero(((slots < lo) | (slots > hi)).any(axis=1))[0]
+            if outside.size:
+                out.append((where, f"slots of agents {[ids[a] for a in outside.tolist()]} "
+                            "are outside runtime.geofence"))
+    return out

@@ -1,0 +1,248 @@
+"""A mission flown by the consensus of virtual agents: formation tracking of a moving reference
+(the seed's future work), step by step, each step in predefined time (beyond the seed).
+
+Every agent knows the mission (the fleet file) and the common clock (t since t0), so it knows
+the formation's reference point c(t) and its velocity ċ(t) without anyone sending positions.
+The plan is a list of steps on that clock (`MissionPlan`); each fixes the offsets v_i flown
+(so q_vi = q_i + v_i) and the reference:
+
+- ``form`` / ``reshape`` (duration t_f): c constant. With s the step's own time base and q_vi(T)
+  the virtual position latched at the step's start T, each virtual agent flies
+  r_i(t) = h_p q_vi(T) + (1 − h_p) c (h_p the cubic TBG of Section 4.2 over t_f). The law is
+  (32) on the step's time, its feed-forward −ḣ_p e_vi(T) swapped for the path's
+  ṙ_i = ḣ_p (q_vi(T) − c), and a pin PIN_WEIGHT·k_f (r_i − q_vi): the reference is one more
+  neighbour, of every agent, with that weight:
+
+      u_i = ṙ_i + k_f (e_vi − h_p e_vi(T)) + w_p k_f (r_i − q_vi).
+
+  On r every feedback term is 0, at T the command is ṙ_i(T) = 0 (ḣ_p(0) = 0 and e_v − h_p e_v(T)
+  = 0), and at t_f h_p = ḣ_p = 0: every agent is at its slot c − v_i in the predefined time
+  (for the ideal vehicle, exactly; (32)'s proof with the pin added, each mode's decay rate
+  k_f (λ + w_p)).
+- ``move``: c(t) through the waypoints, each leg from rest to rest on the septic step φ (zero
+  velocity, acceleration and jerk at both ends, `agents.control.tracking.septic`), h_p = 0:
+
+      u_i = ċ + k_f e_vi + w_p k_f (c − q_vi).
+
+- ``hold``: c constant, h_p = 0.
+
+Between steps the command is continuous up to what is left of the last step's error: at a
+step's end h_p = ḣ_p = ċ = 0, at the next one's start the terms that change (the offsets in
+e_v, the pin's reference) are latched so that each is 0 there. A reshape's new offsets make e_v
+jump; (32)'s k_f (e_v − h_p e_v(T)) is 0 at T whatever the jump.
+
+Because every agent is pinned to c(t), the formation reaches the reference on any graph, even
+one an agent's loss has cut in two (each mode decays at least at w_p k_f): the graph's
+consensus keeps the agents together on the way (the seed's role for it), the pin brings the
+whole formation to the reference. Pure numpy; no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.control.consensus import tbg_scalar
+from agents.control.tracking import septic
+
+FloatArray = NDArray[np.float64]
+SEPTIC_PEAK = 2.1875  # the septic step's largest slope, φ'(½) = 35/16: a leg's peak speed is
+# SEPTIC_PEAK · length / duration
+# the reference's weight beside the graph's: every mode of the loop decays at least at
+# k_f × this, the formation's offset from its reference (what avoidance's detours around a
+# column leave) among them. In `gcs sim --dynamics px4` of configs/mission_ring_line.yaml the
+# slot error at the end of its move is 0.52 m at ½ (the clear_slots pin's weight), 0.23 m at 1,
+# 0.14 m at 1.5; the checks hold k_f (λ_max + this) below PX4's stable rate (agents.checks)
+PIN_WEIGHT = 1.0
+
+
+@dataclass(frozen=True)
+class Leg:
+    """c(t) from `start` to `end` on the septic step, t in [t0_s, t1_s] (since t0)."""
+
+    t0_s: float
+    t1_s: float
+    start: FloatArray  # (3,)
+    end: FloatArray  # (3,)
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step on the mission's clock (seconds since t0)."""
+
+    kind: str  # form | move | hold | reshape | land
+    index: int  # its place in the fleet file's `mission:` list
+    t0_s: float
+    t1_s: float
+    offsets: FloatArray  # (N,3) v_i of every agent (fleet file order) during the step
+    point: FloatArray  # (3,) c at the step's start (and all through it but a move)
+    legs: tuple[Leg, ...] = ()
+
+    @property
+    def tf_s(self) -> float:
+        """The predefined time of a form or reshape (its duration); 0 for the others."""
+        return self.t1_s - self.t0_s if self.kind in ("form", "reshape") else 0.0
+
+    @property
+    def end_point(self) -> FloatArray:
+        return self.legs[-1].end if self.legs else self.point
+
+
+@dataclass(frozen=True)
+class MissionPlan:
+    """The steps in order; the last ends at `end_s` (a final `land` takes no time: the fleet
+    lands once the mission's last motion is over)."""
+
+    steps: tuple[Step, ...]
+
+    @property
+    def end_s(self) -> float:
+        return self.steps[-1].t1_s
+
+    def index_at(self, t_s: float) -> int:
+        """The step flying at t (the first before its start, the last motion after the end)."""
+        k = 0
+        for i, st in enumerate(self.steps):
+            if st.kind == "land":
+                break
+            if t_s >= st.t0_s:
+                k = i
+        return k
+
+    def reference(self, t_s: float, k: int | None = None) -> tuple[FloatArray, FloatArray]:
+        """(c(t), ċ(t)), both (3,), of step k (the one at t by default)."""
+        st = self.steps[self.index_at(t_s) if k is None else k]
+        for leg in st.legs:
+            if t_s < leg.t1_s:
+                if t_s <= leg.t0_s:
+                    return leg.start, np.zeros(3)
+                dur = leg.t1_s - leg.t0_s
+                p, d1, _, _ = septic(np.array([(t_s - leg.t0_s) / dur]))
+                d = leg.end - leg.start
+                return leg.start + float(p[0]) * d, (float(d1[0]) / dur) * d
+        return st.end_point, np.zeros(3)
+
+
+def build_plan(offsets0: FloatArray, point0: FloatArray, steps: list[tuple[str, dict]],
+               tf_default_s: float) -> MissionPlan:
+    """The plan of a mission: `steps` as (kind, spec) with specs already resolved to numbers —
+    form/reshape: {"tf_s", "offsets" (N,3) or None (keep), "at" (3,) or None (keep)};
+    move: {"through" (K,3), "speed" or "leg_s" (K,)}; hold: {"s"}; land: {}. `offsets0` the
+    fleet file's offsets (N,3), `point0` the first form's point unless it names one."""
+    out: list[Step] = []
+    t, off, c = 0.0, np.asarray(offsets0, np.float64), np.asarray(point0, np.float64)
+    for i, (kind, spec) in enumerate(steps):
+        if kind in ("form", "reshape"):
+            off = off if spec.get("offsets") is None else np.asarray(spec["offsets"], np.float64)
+            c = c if spec.get("at") is None else np.asarray(spec["at"], np.float64)
+            tf = float(spec.get("tf_s") or tf_default_s)
+            out.append(Step(kind, i, t, t + tf, off, c))
+            t += tf
+        elif kind == "move":
+            legs, t_leg, here = [], t, c
+            through = np.asarray(spec["through"], np.float64).reshape(-1, 3)
+            for j, p in enumerate(through):
+                length = float(np.linalg.norm(p - here))
+                if spec.get("leg_s") is not None:
+                    dur = float(spec["leg_s"][j])
+                else:
+                    dur = max(SEPTIC_PEAK * length / float(spec["speed"]), 1e-3)
+                legs.append(Leg(t_leg, t_leg + dur, here, p))
+                t_leg, here = t_leg + dur, p
+            out.append(Step(kind, i, t, t_leg, off, c, tuple(legs)))
+            t, c = t_leg, here
+        elif kind == "hold":
+            out.append(Step(kind, i, t, t + float(spec["s"]), off, c))
+            t += float(spec["s"])
+        elif kind == "land":
+            out.append(Step(kind, i, t, t, off, c))
+        else:
+            raise ValueError(f"unknown mission step {kind!r}")
+    return MissionPlan(tuple(out))
+
+
+def offset_change(plan: MissionPlan, k: int) -> FloatArray:
+    """Δv (N,3): how step k changes the offsets from the step before (0 for the first)."""
+    return plan.steps[k].offsets - plan.steps[k - 1].offsets if k > 0 else \
+        np.zeros_like(plan.steps[k].offsets)
+
+
+def step_latch(plan: MissionPlan, k: int, rows: NDArray[np.int64], qv: FloatArray,
+               e_v: FloatArray, e_dv: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(e_v(T), q_v(T)) latched for the agents `rows` (their indices in the fleet file) as they
+    begin step k: the first step starts from where they are (qv, e_v: the seed's (32)); a
+    later form or reshape from where the step before left their references — each slot flies
+    from the old slot c − v_old to the new one, r_i(T) = c + v_new,i − v_old,i, and the
+    latched error is the part of e_v the new offsets make, e_dv = Σ_j a_ij (Δv_j − Δv_i)
+    (`offset_change`; the caller sums it over its graph). So at T the pin and the feedback
+    k_f (e_v − h_p e_v(T)) go on from what they were under the old offsets: the command is
+    continuous even where the last step left an error."""
+    st = plan.steps[k]
+    if k == 0 or st.tf_s == 0.0:
+        return e_v, qv
+    prev = plan.steps[k - 1]
+    return e_dv, prev.end_point[None] + (st.offsets - prev.offsets)[rows]
+
+
+def mission_velocity(plan: MissionPlan, k_f: float, t_s: float, step_k: NDArray[np.int64],
+                     e_v: FloatArray, e_v0: FloatArray, q0: FloatArray, qv: FloatArray
+                     ) -> FloatArray:
+    """The formation velocity u_c (N,3) at t of rows latched on step `step_k` (N,) (−1: not
+    latched: 0), with e_v (23) of this period, e_v(T) and q_v(T) (N,3) latched at their step's
+    start, q_v now. Rows of one step share its reference (a host's agents are on one step
+    but for the period in which they cross a boundary)."""
+    u = np.zeros_like(qv)
+    for k in np.unique(step_k).tolist():
+        if k < 0:
+            continue
+        rows = step_k == k
+        st = plan.steps[k]
+        c, c_dot = plan.reference(t_s, k)
+        if st.tf_s > 0.0:  # form, reshape: (32) on the step's time, pinned to its path
+            h, dh = tbg_scalar(t_s - st.t0_s, st.tf_s)
+            r = h * q0[rows] + (1.0 - h) * c
+            r_dot = dh * (q0[rows] - c)
+            fb = k_f * (e_v[rows] - h * e_v0[rows])
+        else:  # move, hold: the formation kept, its point on c(t)
+            r, r_dot, fb = c, c_dot, k_f * e_v[rows]
+        u[rows] = r_dot + fb + PIN_WEIGHT * k_f * (r - qv[rows])
+    return u
+
+
+def repaired_weights(neighbours: dict[int, list[tuple[int, float]]], agent: int,
+                     lost: set[int]) -> list[tuple[int, float]]:
+    """The graph an agent flies once some agents are lost: its edge to each lost neighbour j
+    (weight a_ij) is replaced by edges to j's other neighbours that are not lost (the lost
+    agent's neighbours reconnected to each other), a_ij shared among them equally, and summed
+    where an edge already exists. The agent's weighted degree (its row of the Laplacian) is
+    unchanged, so the Gershgorin bound on λ_max that the gains were checked against still holds.
+    Lost agents' lost neighbours are followed on (a chain of losses), each agent once.
+    `neighbours`: the fleet file's graph, id -> [(neighbour, weight)]."""
+    if not lost:
+        return list(neighbours.get(agent, []))
+    out: dict[int, float] = {}
+    for j, w in neighbours.get(agent, []):
+        if j not in lost:
+            out[j] = out.get(j, 0.0) + w
+            continue
+        seen, frontier, subs = {agent, j}, [j], []
+        while frontier:  # j's live neighbours, through any lost ones next to it
+            nxt = []
+            for x in frontier:
+                for y, _ in neighbours.get(x, []):
+                    if y in seen:
+                        continue
+                    seen.add(y)
+                    (nxt if y in lost else subs).append(y)
+            frontier = nxt
+        for y in subs:
+            out[y] = out.get(y, 0.0) + w / len(subs)
+    return sorted(out.items())
+
+
+def leg_peak_speed(leg: Leg) -> float:
+    dur = leg.t1_s - leg.t0_s
+    return SEPTIC_PEAK * float(np.linalg.norm(leg.end - leg.start)) / dur if dur > 0 else math.inf

@@ -1,0 +1,300 @@
+"""Issue 17: a mission (`mission:` in the fleet file) — its validation, its plan on the common
+clock, the mission law (each step in its predefined time, the command continuous across steps),
+the graph repaired around lost agents, the live agent's bookkeeping, and `gcs sim` of the
+mission config step by step."""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+import pytest
+import yaml
+from conftest import CONFIGS
+from test_host import FakeLink, MemBus
+
+from agents.assemble import mission_plan
+from agents.config import ConfigError, load, parse
+from agents.control.consensus import consensus_error
+from agents.control.mission import (
+    PIN_WEIGHT,
+    SEPTIC_PEAK,
+    leg_peak_speed,
+    mission_velocity,
+    offset_change,
+    repaired_weights,
+    step_latch,
+)
+from agents.runtime import AgentRuntime
+from agents.wire import Lifecycle
+
+CONFIG = CONFIGS / "mission_ring_line.yaml"
+DATA = yaml.safe_load(CONFIG.read_text())
+
+
+def _with(mission, **extra) -> dict:
+    d = copy.deepcopy(DATA)
+    d["mission"] = mission
+    d.update(extra)
+    return d
+
+
+def _problems(d: dict) -> list[tuple[str, str]]:
+    with pytest.raises(ConfigError) as e:
+        parse(d)
+    return e.value.problems
+
+
+# ---- the fleet file ---------------------------------------------------------------------------
+def test_the_mission_config_is_valid_and_every_config_without_one_keeps_its_single_form() -> None:
+    cfg = load(CONFIG)
+    assert [next(iter(type(s).model_fields)) for s in cfg.mission] == \
+        ["form", "move", "hold", "reshape", "land"]
+    for path in sorted(CONFIGS.glob("*.yaml")):
+        if path != CONFIG:
+            assert mission_plan(load(path)) is None, path.name
+
+
+@pytest.mark.parametrize(("mission", "extra", "where", "says"), [
+    ([{"fly": {}}], {}, "mission[0]", "one of form:, move:"),
+    ([{"form": {}, "land": {}}], {}, "mission[0]", "one of form:"),
+    ([{"form": {}}, {"move": {"through_enu_m": [[1, 2, 3]]}}], {}, "mission[1].move",
+     "speed_m_s or leg_s"),
+    ([{"form": {}}, {"move": {"through_enu_m": [[1, 2, 3]], "leg_s": [1, 2]}}], {},
+     "mission[1].move", "2 durations for 1 waypoints"),
+    ([{"form": {}}, {"reshape": {"tf_s": -1, "shape": {"kind": "line"}}}], {},
+     "mission[1].reshape.tf_s", "greater than 0"),
+    ([{"form": {}}, {"reshape": {"tf_s": 5}}], {}, "mission[1].reshape", "shape or offsets"),
+    ([{"form": {}}, {"reshape": {"tf_s": 5, "shape": {"kind": "star"}}}], {},
+     "mission[1].reshape.shape.kind", ""),
+    ([{"move": {"through_enu_m": [[1, 2, 3]], "speed_m_s": 1}}], {}, "mission[0]",
+     "first step must be form"),
+    ([{"form": {}}, {"land": {}}, {"hold": {"s": 1}}], {}, "mission[1]", "last step"),
+    ([{"form": {}}, {"reshape": {"tf_s": 5, "offsets": {1: [0, 0, 0]}}}], {},
+     "mission[1].reshape.offsets", "missing [2, 3, 4, 5, 6]"),
+    ([{"form": {}}, {"reshape": {"tf_s": 5, "shape": {"kind": "line", "spacing_m": 0.5}}}],
+     {}, "mission[1].reshape", "inside the agents' safety distance"),
+    ([{"form": {"at_enu_m": [6.0, 4.9, 3.0]}}], {}, "mission[0].form", "obstacle o1"),
+    ([{"form": {"at_enu_m": [40.0, 0.0, 3.0]}}], {}, "mission[0].form", "outside runtime.geofence"),
+])
+def test_a_bad_mission_is_refused_naming_its_yaml_path(mission, extra, where, says) -> None:
+    got = _problems(_with(mission, **extra))
+    assert any(p == where and says in m for p, m in got), got
+
+
+def test_a_mission_needs_the_predefined_law_and_continue_needs_a_mission() -> None:
+    d = _with(DATA["mission"])
+    d["control"] = {**d["control"], "law": "finite"}
+    assert any(p == "control.law" for p, _ in _problems(d))
+    d = copy.deepcopy(DATA)
+    del d["mission"]
+    assert any(p == "on_agent_loss" for p, _ in _problems(d))
+
+
+# ---- the plan ---------------------------------------------------------------------------------
+def test_the_plan_puts_every_step_on_the_common_clock() -> None:
+    cfg = load(CONFIG)
+    plan = mission_plan(cfg)
+    form, move, hold, reshape, land = plan.steps
+    assert (form.t0_s, form.t1_s, form.tf_s) == (0.0, 15.0, 15.0)
+    np.testing.assert_allclose(form.point, [0, 0, 3])
+    np.testing.assert_allclose(form.offsets, cfg.offsets_enu_m())
+    # each leg at most the speed asked (its peak, at mid-leg), from rest to rest
+    for leg in move.legs:
+        assert leg_peak_speed(leg) == pytest.approx(1.2)
+    assert move.t1_s == pytest.approx(15.0 + 2 * SEPTIC_PEAK * np.hypot(10, 6) / 1.2)
+    assert (hold.t0_s, hold.t1_s) == (move.t1_s, move.t1_s + 3.0)
+    assert reshape.tf_s == 15.0 and land.t0_s == land.t1_s == plan.end_s
+    # the line: 2 m apart along x about the point, each agent to its nearest slot
+    slots = reshape.end_point - reshape.offsets
+    np.testing.assert_allclose(sorted(slots[:, 0]), [15, 17, 19, 21, 23, 25], atol=1e-9)
+    np.testing.assert_allclose(slots[:, 1:], [[0, 3]] * 6, atol=1e-9)
+    # the reference: continuous, at rest at every waypoint and at the step's ends
+    ts = np.linspace(0, plan.end_s, 20001)
+    c = np.array([plan.reference(t)[0] for t in ts])
+    cd = np.array([plan.reference(t)[1] for t in ts])
+    assert np.abs(np.diff(c, axis=0)).max() < 0.01
+    for t in (move.t0_s, move.legs[0].t1_s, move.t1_s):
+        assert np.linalg.norm(plan.reference(t)[1]) < 1e-9
+    assert np.linalg.norm(cd, axis=1).max() == pytest.approx(1.2, rel=1e-3)
+    np.testing.assert_allclose(plan.reference(move.t1_s + 1)[0], [20, 0, 3])
+
+
+def test_the_default_form_point_is_the_consensus_point_of_the_starts() -> None:
+    d = _with([{"form": None}, {"land": None}])
+    cfg = parse(d)
+    plan = mission_plan(cfg)
+    np.testing.assert_allclose(plan.steps[0].point,
+                               (cfg.starts_enu_m() + cfg.offsets_enu_m()).mean(axis=0))
+    assert plan.steps[0].tf_s == cfg.control.predefined.tf_s
+
+
+# ---- the law -----------------------------------------------------------------------------------
+def _ring(n=6):
+    nbr = np.array([[(i - 1) % n, (i + 1) % n] for i in range(n)])
+    return nbr, np.ones((n, 2))
+
+
+def test_on_its_reference_the_mission_law_commands_the_reference_velocity() -> None:
+    """A virtual agent exactly on r_i(t): every feedback term is 0 and the command is ṙ_i — in
+    a form or reshape (the TBG path from the latched start) and in a move (ċ)."""
+    plan = mission_plan(load(CONFIG))
+    nbr, w = _ring()
+    k_f = 1.0
+    # a move, mid-leg: all at c(t) (formed), the command is ċ for every agent
+    t = plan.steps[1].legs[0].t0_s + 5.0
+    c, cd = plan.reference(t, 1)
+    qv = np.tile(c, (6, 1))
+    u = mission_velocity(plan, k_f, t, np.full(6, 1), consensus_error(qv, qv[nbr], w),
+                         np.zeros((6, 3)), qv, qv)
+    np.testing.assert_allclose(u, np.tile(cd, (6, 1)), atol=1e-12)
+    # the reshape: latched at its start from the line's slots' predecessors, then on the path
+    k, st = 3, plan.steps[3]
+    dv = offset_change(plan, k)
+    e_dv = consensus_error(dv, dv[nbr], w)
+    e0, q0 = step_latch(plan, k, np.arange(6), None, None, e_dv)
+    from agents.control.consensus import tbg_scalar
+
+    tau = 4.0
+    h, dh = tbg_scalar(tau, st.tf_s)
+    r = h * q0 + (1 - h) * st.point
+    u = mission_velocity(plan, k_f, st.t0_s + tau, np.full(6, k), consensus_error(r, r[nbr], w),
+                         e0, q0, r)
+    np.testing.assert_allclose(u, dh * (q0 - st.point), atol=1e-9)
+
+
+def test_the_command_is_continuous_across_a_reshape_even_off_the_reference() -> None:
+    """Left 0.3 m off its reference by the step before (a column's detour), the fleet begins
+    the reshape: the command just before and just after its start differ by nothing (the new
+    offsets' jump in e_v is latched, and the pin goes on from the old slot)."""
+    plan = mission_plan(load(CONFIG))
+    nbr, w = _ring()
+    hold, k = plan.steps[2], 3
+    c = hold.end_point
+    rng = np.random.default_rng(3)
+    pos = c - hold.offsets + rng.normal(0, 0.3, (6, 3))  # off the slots
+    qv_old = pos + hold.offsets
+    before = mission_velocity(plan, 1.0, hold.t1_s - 1e-9, np.full(6, 2),
+                              consensus_error(qv_old, qv_old[nbr], w), np.zeros((6, 3)),
+                              qv_old, qv_old)
+    qv_new = pos + plan.steps[k].offsets
+    dv = offset_change(plan, k)
+    e0, q0 = step_latch(plan, k, np.arange(6), qv_new, consensus_error(qv_new, qv_new[nbr], w),
+                        consensus_error(dv, dv[nbr], w))
+    after = mission_velocity(plan, 1.0, plan.steps[k].t0_s, np.full(6, k),
+                             consensus_error(qv_new, qv_new[nbr], w), e0, q0, qv_new)
+    assert np.abs(before).max() > 0.1  # a command that pulls back to the reference
+    np.testing.assert_allclose(after, before, atol=1e-9)
+
+
+def test_a_pinned_ideal_fleet_reaches_each_step_in_its_predefined_time_on_a_broken_graph() -> None:
+    """Integrators flying the mission law at 25 Hz, agent 3 lost at the start of the move and
+    its edges dropped (no repair: the graph in two pieces): every step still ends on its
+    reference — the pin makes each agent converge on any graph."""
+    cfg = load(CONFIG)
+    plan = mission_plan(cfg)
+    nbr, w = _ring()
+    dt, k_f = 0.04, cfg.control.predefined.k_f
+    pos = cfg.starts_enu_m().copy()
+    state_k = np.full(6, -1)
+    e0 = q0 = np.zeros((6, 3))
+    errs = {}
+    alive = np.ones(6, bool)
+    for t in np.arange(0.0, plan.end_s + dt / 2, dt):
+        k = plan.index_at(t)
+        if plan.steps[k].kind == "move" and alive[2]:
+            alive[2] = False
+        ww = w * alive[nbr] * alive[:, None]
+        off = plan.steps[k].offsets
+        qv = pos + off
+        e_v = consensus_error(qv, qv[nbr], ww)
+        if state_k[0] != k:
+            dv = offset_change(plan, k)
+            e0, q0 = step_latch(plan, k, np.arange(6), qv, e_v, consensus_error(dv, dv[nbr], ww))
+            state_k[:] = k
+        u = mission_velocity(plan, k_f, t, state_k, e_v, e0, q0, qv)
+        u[~alive] = 0.0
+        pos = pos + dt * u
+        for j, st in enumerate(plan.steps):
+            if abs(t - (st.t1_s - dt)) < dt / 2:
+                c, _ = plan.reference(st.t1_s, j)
+                errs[st.kind] = np.linalg.norm((pos + st.offsets - c)[alive], axis=1).max()
+    assert errs["form"] < 0.02 and errs["reshape"] < 0.02, errs
+    assert errs["move"] < 0.05 and errs["hold"] < 0.05, errs
+
+
+# ---- the graph, repaired ----------------------------------------------------------------------
+def test_a_lost_neighbour_is_replaced_by_its_own_neighbours_keeping_the_degree() -> None:
+    ring = {i: [((i - 2) % 6 + 1, 1.0), (i % 6 + 1, 1.0)] for i in range(1, 7)}
+    assert repaired_weights(ring, 2, set()) == [(1, 1.0), (3, 1.0)]
+    assert repaired_weights(ring, 2, {3}) == [(1, 1.0), (4, 1.0)]
+    assert repaired_weights(ring, 4, {3}) == [(2, 1.0), (5, 1.0)]  # symmetric
+    # a chain of losses is followed on
+    assert repaired_weights(ring, 2, {3, 4}) == [(1, 1.0), (5, 1.0)]
+    # a hub: its edge shared among its other neighbours, the degree kept
+    star = {0: [(1, 1.0), (2, 1.0), (3, 1.0)], 1: [(0, 1.0), (2, 0.5)], 2: [(0, 1.0), (1, 0.5)],
+            3: [(0, 1.0)]}
+    got = dict(repaired_weights(star, 1, {0}))
+    assert got == {2: pytest.approx(0.5 + 0.5), 3: pytest.approx(0.5)}
+    assert sum(got.values()) == pytest.approx(sum(w for _, w in star[1]))
+    assert repaired_weights(star, 3, {0}) == [(1, 0.5), (2, 0.5)]
+
+
+def test_a_live_agent_repairs_its_graph_when_a_neighbour_goes_silent_and_flies_on() -> None:
+    cfg = load(CONFIG)
+    plan = mission_plan(cfg)
+    bus = MemBus()
+    slots = plan.steps[0].point - cfg.offsets_enu_m()
+    agents = [AgentRuntime(cfg, a.id, bus, FakeLink(p)) for a, p in zip(cfg.agents, slots,
+                                                                          strict=True)]
+    t0 = time.time() - (plan.steps[1].t0_s + 2.0)  # two seconds into the move
+    for a in agents:
+        a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, t0, True
+    for a in agents:
+        a.begin_step()
+        a.pending = None
+        a.end_step()
+    a2 = agents[1]
+    a2.begin_step()
+    assert a2.pending.gate > 0 and a2.ctrl.step_k[0] == 1  # flying the move
+    assert a2.mission_used == [1, 3]
+    b3, _ = bus.latest_[3]
+    bus.latest_[3] = (b3, time.monotonic() - 2 * cfg.bus.neighbour_timeout_s)  # silent
+    a2.pending = None
+    a2.begin_step()
+    assert a2.lost == {3} and a2.mission_used == [1, 4]
+    assert a2.pending.gate > 0  # not paused: the mission goes on
+    # its neighbours' virtual positions are their positions with the step's offsets
+    b4, _ = bus.latest_[4]
+    k4 = a2.mission_used.index(4)
+    np.testing.assert_allclose(a2.pending.nbrs[k4], b4.pos_enu_m + plan.steps[1].offsets[3],
+                               atol=0.05)
+    # every neighbour lost, repaired ones too: isolated, it pauses (it may be the one cut off)
+    for j in (1, 4, 5, 6):
+        b, _ = bus.latest_[j]
+        bus.latest_[j] = (b, time.monotonic() - 2 * cfg.bus.neighbour_timeout_s)
+    a2.pending = None
+    a2.begin_step()
+    assert a2.pending.gate == 0.0
+
+
+# ---- gcs sim -----------------------------------------------------------------------------------
+def test_gcs_sim_flies_the_mission_config_step_by_step() -> None:
+    from gcs.sim import simulate
+    from gcs.simrun import metrics_of
+
+    cfg = load(CONFIG)
+    m = metrics_of(cfg, simulate(cfg))
+    steps = {s["kind"]: s for s in m["mission"]}
+    assert m["collisions"] == [] and all(s["contacts"] == [] for s in m["mission"])
+    tol = cfg.simulation.tolerance_m
+    assert steps["form"]["formation_error_at_end_m"] <= tol
+    assert steps["reshape"]["formation_error_at_end_m"] <= tol
+    assert steps["reshape"]["slot_error_at_end_m"] <= tol
+    assert steps["move"]["formation_error_at_end_m"] <= tol
+    # continuous across every step's start (the avoidance's own turns at the columns are
+    # within the move, not at its ends)
+    for s in m["mission"][1:]:
+        assert s["command_jump_at_start_m_s"] < 0.05, s
+    assert PIN_WEIGHT * cfg.control.predefined.k_f > 0
