@@ -302,12 +302,14 @@ def neighbour_table(a: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
     return idx, w
 
 
-def mission_plan(cfg: FleetConfig) -> MissionPlan | None:
+def mission_plan(cfg: FleetConfig, steps: list | None = None) -> MissionPlan | None:
     """The fleet file's `mission:` as a plan on the mission's clock (`agents.control.mission`);
     None without one (the law alone: one formation). Every agent builds the same plan from the
     same file. A generated shape's slots go to the agents in the order of least total squared
-    travel from the slots of the step before (scipy's assignment: deterministic)."""
-    if cfg.mission is None:
+    travel from the slots of the step before (scipy's assignment: deterministic). `steps`:
+    the mission's steps as amended in flight (`agents.mission_amend`), the file's by default."""
+    steps_in = cfg.mission if steps is None else steps
+    if steps_in is None:
         return None
     from scipy.optimize import linear_sum_assignment
 
@@ -318,7 +320,7 @@ def mission_plan(cfg: FleetConfig) -> MissionPlan | None:
     off = cfg.offsets_enu_m()
     tf = cfg.control.tf_s if cfg.control.tf_s is not None else cfg.control.predefined.tf_s
     steps, first_offsets, first_at = [], None, None
-    for item in cfg.mission:
+    for item in steps_in:
         kind = next(iter(type(item).model_fields))
         spec = getattr(item, kind)
         if kind in ("form", "reshape"):

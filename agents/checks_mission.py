@@ -52,21 +52,29 @@ def mission_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
 def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
     from agents.assemble import mission_plan, obstacle_shapes
 
-    plan = mission_plan(cfg)
+    try:
+        plan = mission_plan(cfg)
+    except ValueError as exc:  # a shape that cannot be made
+        return [("mission", str(exc))]
     ell = cfg.control.agent_ellipsoid
     emat = np.array([1 / ell.a_m**2, 1 / ell.b_m**2, 1 / ell.c_m**2])
     radii = np.array([a.body_radius_m for a in cfg.agents])
     shapes = obstacle_shapes(cfg)
     ids, out = cfg.ids, []
+    out += _speed_problems(cfg, plan, kinds)
+    stops = []  # (where, slots): where the formation stops (every waypoint, every step's end)
     for st in plan.steps:
         if st.kind == "land":
             continue
         where = f"mission[{st.index}].{kinds[st.index]}"
-        slots = st.end_point[None] - st.offsets
+        for leg in st.legs[:-1]:
+            stops.append((where, leg.end[None] - st.offsets, False))
+        stops.append((where, st.end_point[None] - st.offsets, True))
+    for where, slots, pairs in stops:
         d = slots[:, None] - slots[None]
         rho = np.einsum("ijk,k,ijk->ij", d, emat, d) + np.eye(len(ids)) * 1e9
         i, j = np.unravel_index(int(np.argmin(rho)), rho.shape)
-        if rho[i, j] < 1.0 + ell.security**2:
+        if pairs and rho[i, j] < 1.0 + ell.security**2:
             out.append((where, f"slots of agents {ids[i]} and {ids[j]} are "
                         f"{np.linalg.norm(d[i, j]):.2f} m apart, inside the agents' safety "
                         "distance"))
@@ -86,4 +94,39 @@ def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
             if outside.size:
                 out.append((where, f"slots of agents {[ids[a] for a in outside.tolist()]} "
                             "are outside runtime.geofence"))
+    return list(dict.fromkeys(out))
+
+
+def _speed_problems(cfg: FleetConfig, plan, kinds: list[str]) -> list[tuple[str, str]]:
+    """A step faster than the velocity limits allow: its predefined time (a form or reshape:
+    each slot's path under the cubic TBG, peak 1.5·d/t_f) or its legs (peak speed_m_s, or
+    2.1875·L/leg_s) would be a promise the saturated command cannot keep."""
+    from agents.assemble import velocity_limits
+    from agents.control.limits import tf_feasibility
+    from agents.control.mission import SEPTIC_PEAK
+
+    limits = velocity_limits(cfg.control)
+    out, where_from = [], cfg.starts_enu_m()
+    for k, st in enumerate(plan.steps):
+        if st.kind == "land":
+            continue
+        where = f"mission[{st.index}].{kinds[st.index]}"
+        slots = st.end_point[None] - st.offsets
+        if st.tf_s > 0.0:
+            start = where_from if k == 0 else \
+                plan.steps[k - 1].end_point[None] - plan.steps[k - 1].offsets
+            f = tf_feasibility(slots - start, st.tf_s, limits)
+            if not f.ok:
+                out.append((f"{where}.tf_s", f"{st.tf_s:g} s asks agent "
+                            f"{cfg.ids[f.worst_agent]} for {f.peak_speed_m_s:.2f} m/s; the "
+                            f"velocity limits allow {f.allowed_speed_m_s:.2f}: tf_s ≥ "
+                            f"{f.min_tf_s:.2f} s"))
+        for leg in st.legs:
+            d = (leg.end - leg.start)[None]
+            # the septic leg's peak, as the cubic TBG's of an equivalent displacement
+            f = tf_feasibility(d * SEPTIC_PEAK / 1.5, leg.t1_s - leg.t0_s, limits)
+            if not f.ok:
+                out.append((where, f"a leg asks for {f.peak_speed_m_s:.2f} m/s; the velocity "
+                            f"limits allow {f.allowed_speed_m_s:.2f} along it"))
+                break
     return out

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 from typing import Any
 
 from agents.control.controller import ControllerState
@@ -26,7 +27,7 @@ from agents.wire import Lifecycle
 log = logging.getLogger(__name__)
 ANSWERED_KEEP_S = 60.0  # how long an id acted on is remembered: a copy is answered, not acted on
 ANSWERED_MAX = 4096  # and at most this many (the intake takes at most 20 a second per host)
-MOTION = ("takeoff", "goto_start", "start_formation")
+MOTION = ("takeoff", "goto_start", "start_formation", "mission")
 STOPS = ("hold", "land", "abort")
 
 
@@ -64,6 +65,26 @@ class FleetCommands:
         (log.info if ok else log.warning)("command %s: %s %s", name, "ok" if ok else "refused",
                                           why)
 
+    def _amend(self, cmd: FleetCommand) -> tuple[bool, str]:
+        """The fleet command `mission`: the mission amended in flight (agents.mission_amend)."""
+        from agents.mission_amend import AmendRefused, amend, digest, parse_steps
+
+        if self.params.mission is None:
+            return False, "this fleet flies no mission (give its file a mission: to amend one)"
+        if self.state is not Lifecycle.FORMATION or self.t0 is None:
+            return False, f"not flying its mission (state {self.state.name})"
+        if cmd.steps is None or cmd.not_before is None:
+            return False, "mission needs steps and not_before"
+        try:
+            steps, plan = amend(self.cfg, self.mission_steps, self.t0, cmd.not_before,
+                                parse_steps(cmd.steps), time.time())
+        except AmendRefused as exc:
+            return False, str(exc)
+        self.mission_steps, self.mission_digest = steps, digest(steps)
+        self.params = replace(self.params, mission=plan)
+        return True, f"mission {self.mission_digest}: {len(steps)} steps, ends " \
+                     f"{plan.end_s:.1f} s after t0"
+
     def _act(self, cmd: FleetCommand) -> None:
         name, sent = cmd.cmd, cmd.sent_s
         ok, why = True, ""
@@ -98,6 +119,8 @@ class FleetCommands:
                 self.t0, self.latched = t0, False
                 self.ctrl = ControllerState.initial(1)
                 self._enter(Lifecycle.FORMATION)
+        elif name == "mission":
+            ok, why = self._amend(cmd)
         elif name == "hold":
             if s in (Lifecycle.FORMATION, Lifecycle.READY, Lifecycle.GOTO_START,
                      Lifecycle.TAKEOFF, Lifecycle.HOLD):

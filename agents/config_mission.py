@@ -35,6 +35,12 @@ class ShapeSpec(_Strict):
     spacing_m: PositiveFloat = 1.5
     axis_enu: Vec3 = (1.0, 0.0, 0.0)  # a line's direction (made unit)
 
+    @model_validator(mode="after")
+    def _axis(self):
+        if not any(abs(x) > 0.0 for x in self.axis_enu):
+            raise ValueError("axis_enu must not be zero")
+        return self
+
 
 class _Shaped(_Strict):
     shape: ShapeSpec | None = None

@@ -216,7 +216,9 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
     groups: dict[float, list[AgentRuntime]] = {}
     for a in agents:
         if a.pending is not None:
-            groups.setdefault(a.pending.t0, []).append(a)
+            # (one batched call per mission flown: a host's agents apply an amendment in the
+            # same period but for a command copy that reached one later)
+            groups.setdefault((a.pending.t0, a.mission_digest), []).append(a)
     for group in groups.values():
         ins = [a.pending for a in group]
         n = len(group)
@@ -302,9 +304,9 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
         step = plan.index_at(t)
         offsets = plan.steps[step].offsets
         a.offset = offsets[a.index]
-        qv_n, w, held, oldest_n = _mission_neighbours(a, latest, now_m, timeout, offsets)
+        qv_n, w, held, oldest_n, paused = _mission_neighbours(a, latest, now_m, timeout,
+                                                              offsets)
         oldest = max(oldest, oldest_n)
-        paused = not w and bool(a.neighbours)  # none left to hear: isolated (partitioned?)
     else:
         qv_n, w, held = [], [], []
         for j, wj in zip(a.neighbours, a.weights, strict=True):
@@ -352,8 +354,16 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
     nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
     wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
     if plan is not None:
-        if a.ctrl.step_k[0] != step and (step > 0 or not paused):
-            _latch_mission_step(a, plan, step, qv, nb, wt)
+        e_v = consensus_error(qv, nb, wt)
+        graph = tuple(zip(a.mission_used, w, strict=True))
+        if a.ctrl.step_k[0] != step:
+            # the first form latches with every neighbour heard, as (32) does; later steps
+            # start from the plan (`step_latch`)
+            if step > 0 or not (paused or a.lost):
+                _latch_mission_step(a, plan, step, qv, nb, wt)
+        elif graph != a.mission_graph_used:
+            _graph_changed(a, plan, step, t, e_v)
+        a.mission_graph_used, a.mission_e_v = graph, e_v
     elif a.tracking is not None:
         a.tracking.latch(t)  # its reference, once agreed (it holds until then)
     elif not a.latched and not paused:
@@ -368,30 +378,41 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
 
 
 def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
-                        offsets: np.ndarray) -> tuple[list, list, list, float]:
+                        offsets: np.ndarray) -> tuple[list, list, list, float, bool]:
     """Under a mission: the neighbours this agent's consensus reads (q_vj from their beacons'
     positions and the step's offsets, which every agent knows, so a neighbour a period behind
-    across a step's start is read right), their weights, the neighbours lost (silent past
-    `bus.neighbour_timeout_s` or not flying the formation) and the oldest datum's age. A lost
-    neighbour's edge goes to its own neighbours (`agents.control.mission.repaired_weights`),
-    those that are heard; the agent's weighted degree is kept."""
-    def usable(j: int):
-        got = latest.get(j)
-        if got is None or now_m - got[1] > timeout or \
-                got[0].lifecycle is not Lifecycle.FORMATION:
-            return None
-        return got
+    across a step's start is read right), their weights, the neighbours held or lost, the
+    oldest datum's age, and whether the formation pauses.
 
-    lost = {j for j in a.neighbours if usable(j) is None}
+    A neighbour silent past `bus.neighbour_timeout_s` or in FAULT is lost; with
+    `on_agent_loss: continue` its edge goes to its own neighbours that are heard
+    (`agents.control.mission.repaired_weights`) and the mission flies on; otherwise (the
+    fleet is landed on a loss) the formation pauses, as without a mission. A neighbour that
+    holds, lands or is not yet flying pauses it too (an operator's hold, a landing: the fleet
+    stops with it). An agent that hears none of its neighbours, repaired ones included,
+    pauses (it may be the one cut off: what the others take it to do)."""
+    repair = a.cfg.on_agent_loss == "continue"
+
+    def verdict(j: int) -> str:
+        got = latest.get(j)
+        if got is None or now_m - got[1] > timeout or got[0].lifecycle is Lifecycle.FAULT:
+            return "lost"
+        return "ok" if got[0].lifecycle is Lifecycle.FORMATION else "held"
+
     edges = [(j, float(wj)) for j, wj in zip(a.neighbours, a.weights, strict=True)]
-    for _ in range(len(a.cfg.ids)):  # a substitute that is lost too is routed around
-        if lost:
-            edges = repaired_weights(a.mission_graph, a.agent_id, lost)
-        more = {j for j, _ in edges if usable(j) is None} - lost
-        if not more:
-            break
-        lost |= more
-    if lost != a.lost:
+    say = {j: verdict(j) for j, _ in edges}
+    lost = {j for j, v in say.items() if v == "lost"}
+    if repair:
+        for _ in range(len(a.cfg.ids)):  # a substitute that is lost too is routed around
+            if lost:
+                edges = repaired_weights(a.mission_graph, a.agent_id, lost)
+            say.update({j: verdict(j) for j, _ in edges if j not in say})
+            more = {j for j, _ in edges if say[j] == "lost"} - lost
+            if not more:
+                break
+            lost |= more
+    held = sorted(j for j, _ in edges if say[j] != "ok")
+    if repair and lost != a.lost:
         if lost - a.lost:
             log.warning("agent %d: neighbour(s) %s lost: the graph repaired around them, "
                         "the mission goes on with %s", a.agent_id, sorted(lost - a.lost),
@@ -401,9 +422,9 @@ def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
                      sorted(a.lost - lost))
         a.lost = lost
     qv_n, w, oldest = [], [], 0.0
-    a.mission_used = [j for j, _ in edges if j not in lost]
+    a.mission_used = [j for j, _ in edges if say[j] == "ok"]
     for j, wj in edges:
-        if j in lost:
+        if say[j] != "ok":
             continue
         got = latest[j]
         age = now_m - got[1]
@@ -413,7 +434,30 @@ def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
         qv_n.append(carried(got[0].pos_enu_m, got[0].vel_enu_m_s, age) +
                     offsets[a.index_of[j]])
         w.append(wj)
-    return qv_n, w, sorted(lost), oldest
+    paused = bool(a.neighbours) and (not w or any(say[j] == "held" for j, _ in edges) or
+                                     (not repair and bool(lost)))
+    return qv_n, w, (held if (paused or not repair) else []), oldest, paused
+
+
+def _graph_changed(a: AgentRuntime, plan, step: int, t: float, e_v: np.ndarray) -> None:
+    """Under a mission, the graph in use changed (a neighbour lost, repaired, back) while a
+    form or reshape flies: e_v(T) is moved so that the feedback k_f (e_v − h_p e_v(T)) goes on
+    from last period's value instead of jumping by the edges' change (as h_p → 0 the change
+    matters less and less: below MIN_H it is left)."""
+    from agents.control.consensus import tbg_scalar
+
+    st = plan.steps[step]
+    if st.tf_s <= 0.0 or a.mission_e_v is None:
+        return
+    h, _ = tbg_scalar(t - st.t0_s, st.tf_s)
+    if h < REGRAPH_MIN_H:
+        return
+    ctrl = a.ctrl
+    e0 = ctrl.e_v0 + (e_v - a.mission_e_v) / h
+    a.ctrl = latch_step(ctrl, np.array([True]), step, e0, ctrl.ref_q0)
+
+
+REGRAPH_MIN_H = 0.05  # `_graph_changed`: below this h_p a graph change is not latched
 
 
 def _latch_mission_step(a: AgentRuntime, plan, step: int, qv: np.ndarray, nb: np.ndarray,

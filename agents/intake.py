@@ -44,7 +44,7 @@ READ_PER_S = 200.0  # payloads a host reads (burst as many)
 REFUSALS_ANSWERED_PER_S = 5.0
 MAX_PER_STEP = 2  # commands an agent acts on in one control period
 LOG_EVERY_S = 5.0
-COMMAND_NAMES = ("takeoff", "goto_start", "start_formation", "hold", "land", "abort")
+COMMAND_NAMES = ("takeoff", "goto_start", "start_formation", "hold", "land", "abort", "mission")
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 AgentId = Annotated[int, Field(ge=0, le=2**31 - 1)]
@@ -59,6 +59,10 @@ class FleetCommand(BaseModel):
     sent_s: Finite | None = None  # wall clock when the ground first sent it (every copy)
     agents: Annotated[list[AgentId], Field(max_length=MAX_TARGETS)] | None = None  # None: all
     t0: Finite | None = None  # start_formation: the formation's start, wall clock
+    # mission: the new steps (the fleet file's `mission:` items, agents.mission_amend) and the
+    # wall clock they take over at the first step boundary after
+    steps: Annotated[list[dict[str, Any]], Field(max_length=64)] | None = None
+    not_before: Finite | None = None
     origin: Annotated[str, Field(max_length=64)] | None = None  # who: user@host (tool)
 
     def for_agent(self, agent_id: int) -> bool:

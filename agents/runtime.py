@@ -110,7 +110,17 @@ class AgentRuntime(FleetCommands, Landing):
             self.mission_graph[j] = [(cfg.ids[m], float(x)) for m, x in
                                      zip(adj.indices[r], adj.data[r], strict=True)]
         self.lost: set[int] = set()
+        # the mission's steps as flown (amended in flight by the fleet command `mission`) and
+        # their digest, in every status (agents.mission_amend)
+        self.mission_steps = cfg.mission
+        self.mission_digest = None
+        if cfg.mission is not None:
+            from agents.mission_amend import digest
+
+            self.mission_digest = digest(cfg.mission)
         self.mission_used: list[int] = list(self.neighbours)
+        self.mission_graph_used: tuple = ()  # (id, weight) of the edges used last period
+        self.mission_e_v: np.ndarray | None = None  # and the consensus error they gave
         self.key_of = _key_map(tuple(cfg.ids), self.obstacles.k)  # one per fleet: shared
         self.period = 1.0 / cfg.control.rate_hz
         self.state = Lifecycle.CONNECTING
@@ -398,7 +408,16 @@ class AgentRuntime(FleetCommands, Landing):
             "bus": vars(self.bus.stats),
             **({"agreement": self.tracking.status()} if self.tracking is not None else {}),
             **({"response": self.identify.status()} if self.identify is not None else {}),
+            **({"mission": self._mission_status()} if self.params.mission is not None else {}),
         }
+
+    def _mission_status(self) -> dict[str, Any]:
+        plan = self.params.mission
+        t = (time.time() - self.t0) if self.t0 else None
+        k = plan.index_at(t) if t is not None else 0
+        return {"digest": self.mission_digest, "step": plan.steps[k].index,
+                "kind": plan.steps[k].kind, "steps": len(plan.steps),
+                "end_s": round(plan.end_s, 3), "lost": sorted(self.lost)}
 
 
 def _json_floats(v) -> list[float]:

@@ -10,6 +10,9 @@
                   --out FILE
     gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land] [--remote-agents]
     gcs status | hold | land | abort [RUN_DIR | CONFIG] [--connect ENDPOINT] [--agents ID ...]
+    gcs goto [RUN_DIR | CONFIG] --enu X Y Z [--speed S] [--in S]
+    gcs reshape [RUN_DIR | CONFIG] --formation line|ring|grid [--spacing M] [--tf S] [--in S]
+    gcs mission RUN_DIR|CONFIG FILE [--in S]
 
 Exit codes: 0 done, 1 a run that could not complete, 2 bad usage or an invalid config,
 130 interrupted (the fleet was landed first).
@@ -155,7 +158,39 @@ def _parser() -> argparse.ArgumentParser:
         cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
                         "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
         cp.add_argument("--agents", type=int, nargs="+", help="only these agents")
+    _amend_parsers(sub)
     return p
+
+
+def _amend_parsers(sub) -> None:
+    """`gcs goto | reshape | mission`: a flying mission amended (docs/missions.md)."""
+    def common(cp, config_optional: bool = True) -> None:
+        cp.add_argument("config", type=Path, **({"nargs": "?"} if config_optional else {}),
+                        help="the launch's run directory, or a fleet file (its running launch)")
+        cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
+                        "launcher's)")
+        cp.add_argument("--in", dest="lead_s", type=float, default=2.0, metavar="S",
+                        help="take over at the first step boundary at least S seconds from "
+                             "now (default 2)")
+
+    cp = sub.add_parser("goto", help="move the flying formation to a point (then it holds)")
+    common(cp)
+    cp.add_argument("--enu", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+                    help="the formation's point, fleet ENU metres")
+    cp.add_argument("--speed", type=float, help="the leg's peak speed, m/s (default: "
+                    "runtime.goto_speed_m_s)")
+    cp = sub.add_parser("reshape", help="change the flying formation's shape")
+    common(cp)
+    cp.add_argument("--formation", required=True, choices=["line", "ring", "grid"])
+    cp.add_argument("--spacing", type=float, default=2.0, help="between slots, m (default 2)")
+    cp.add_argument("--axis", type=float, nargs=3, default=[1.0, 0.0, 0.0],
+                    metavar=("X", "Y", "Z"), help="a line's direction (default x)")
+    cp.add_argument("--tf", type=float, help="its predefined time, s (default: "
+                    "control.predefined.tf_s)")
+    cp = sub.add_parser("mission", help="fly new mission steps (a YAML file: mission: [...]) "
+                        "after the step in flight")
+    common(cp, config_optional=False)
+    cp.add_argument("file", type=Path, help="YAML: `mission:` and its steps, or the list")
 
 
 def _viewer_args(p: argparse.ArgumentParser) -> None:
@@ -232,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
         from gcs.report import report
 
         return report(args.run_dir, args.config, args.out, console)
-    if args.command in ("dashboard", "status", "hold", "land", "abort"):
+    if args.command in ("dashboard", "status", "hold", "land", "abort", "goto", "reshape",
+                        "mission"):
         problem = _find_launch(args)
         if problem:
             console.print(f"[red]{problem}[/]", highlight=False)
@@ -268,6 +304,10 @@ def main(argv: list[str] | None = None) -> int:
         from gcs.commands import fleet_command
 
         return fleet_command(cfg, args.command, args.connect, args.agents, console)
+    if args.command in ("goto", "reshape", "mission"):
+        from gcs.commands import amend_command
+
+        return amend_command(cfg, args, console)
     return EXIT_USAGE
 
 

@@ -1,8 +1,10 @@
-"""Fleet commands from any terminal: `gcs status | hold | land | abort CONFIG`."""
+"""Fleet commands from any terminal: `gcs status | hold | land | abort CONFIG`, and the
+amendments of a flying mission, `gcs goto | reshape | mission` (docs/missions.md)."""
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 from rich.console import Console
 
@@ -14,7 +16,7 @@ from gcs.view import fleet_table
 
 
 def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[int] | None,
-                  console: Console, wait_s: float = 5.0) -> int:
+                  console: Console, wait_s: float = 5.0, extra: dict | None = None) -> int:
     """Send `cmd` (or read the status) and print what the agents answer, on stdout. A command
     goes again to the agents that have not answered (`Ground`), for at most `wait_s`."""
     out = Console(width=max(Console().width, 160))
@@ -35,7 +37,7 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     try:
         ids = agents or cfg.ids
         if cmd != "status":
-            cid = ground.send(cmd, **({"agents": agents} if agents else {}))
+            cid = ground.send(cmd, **({"agents": agents} if agents else {}), **(extra or {}))
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
             if cmd == "status" and all(s is not None for s in ground.states(ids).values()):
@@ -65,3 +67,50 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     finally:
         ground.close()
         zs.close()
+
+
+def amend_steps(cfg: FleetConfig, args) -> list[dict]:
+    """The steps `gcs goto | reshape | mission` sends (the fleet file's `mission:` items), or
+    ValueError."""
+    if args.command == "goto":
+        speed = args.speed if args.speed is not None else cfg.runtime.goto_speed_m_s
+        return [{"move": {"through_enu_m": [list(args.enu)], "speed_m_s": float(speed)}}]
+    if args.command == "reshape":
+        tf = args.tf if args.tf is not None else cfg.control.predefined.tf_s
+        return [{"reshape": {"shape": {"kind": args.formation, "spacing_m": args.spacing,
+                                       "axis_enu": list(args.axis)}, "tf_s": float(tf)}}]
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(args.file).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"{args.file}: {exc}") from None
+    steps = data.get("mission") if isinstance(data, dict) else data
+    if not isinstance(steps, list):
+        raise ValueError(f"{args.file}: needs a list of steps (mission: [...])")
+    return steps
+
+
+def amend_command(cfg: FleetConfig, args, console: Console) -> int:
+    """Send the amendment, signed as every command, to take over at the first step boundary
+    `--in` seconds from now; print each agent's answer (`fleet_command`)."""
+    import json
+
+    from agents.intake import MAX_COMMAND_BYTES
+    from agents.mission_amend import AmendRefused, parse_steps
+
+    try:
+        steps = amend_steps(cfg, args)
+        parse_steps(steps)  # the schema here; the agents check the whole amended mission
+    except (ValueError, AmendRefused) as exc:
+        console.print(f"[red]{args.command}: {exc}[/]", highlight=False)
+        return 2
+    if args.lead_s < 0.5:
+        console.print("[red]--in must be at least 0.5 s (the agents must all have it)[/]")
+        return 2
+    if len(json.dumps(steps)) > MAX_COMMAND_BYTES - 512:
+        console.print(f"[red]{args.command}: the steps are too long for one command "
+                      f"({MAX_COMMAND_BYTES} bytes with its signature)[/]")
+        return 2
+    return fleet_command(cfg, "mission", args.connect, None, console,
+                         extra={"steps": steps, "not_before": time.time() + args.lead_s})

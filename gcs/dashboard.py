@@ -120,6 +120,11 @@ class Dashboard:
         self.silent: set[int] = set()
         self.trail = [collections.deque() for _ in range(n)]
         self.t0: float | None = None
+        # a mission: followed as the launcher follows it (amendments included), its step in the
+        # log and its reference point in the scene
+        self.mission = None
+        self._amends: list[dict] = []
+        self._step: int | None = None
         self.next_row: float | None = None
         fleet = cfg.fleet.name
         self._subs = [
@@ -231,6 +236,9 @@ class Dashboard:
                                          "answer yet)", "WARN")
             return
         extra = ""
+        if d.get("cmd") == "mission":
+            with self._lock:
+                self._amends.append(d)
         if d.get("cmd") == "start_formation" and isinstance(d.get("t0"), int | float):
             self.t0 = float(d["t0"])
             extra = f" at t0 = {time.strftime('%H:%M:%S', time.localtime(self.t0))}"
@@ -307,8 +315,31 @@ class Dashboard:
             elif not quiet and aid in self.silent:
                 self.silent.discard(aid)
                 events.append((now, f"agent {aid}: beacons again", "INFO"))
+        self._mission_tick(now, events)
         for stamp, text, level in sorted(events):
             self.fl.event(stamp, text, level)
+
+    def _mission_tick(self, now: float, events: list) -> None:
+        """The mission's step (an event when it changes), its offsets for the scene's slots,
+        and its reference point c(t) (`gcs.supervise.MissionAgreement`)."""
+        if self.cfg.mission is None or self.t0 is None:
+            return
+        from gcs.supervise import MissionAgreement
+
+        if self.mission is None or self.mission.t0 != self.t0:
+            self.mission, self._step = MissionAgreement(self.cfg, self.t0), None
+        with self._lock:
+            amends, self._amends = self._amends, []
+        self.mission.follow(amends)
+        plan, t = self.mission.plan, now - self.t0
+        k = plan.index_at(t)
+        st = plan.steps[k]
+        self.fl.offsets = st.offsets
+        if t >= 0.0 and k != self._step:
+            self._step = k
+            events.append((now, f"mission step {st.index + 1}/{len(plan.steps)}: {st.kind} "
+                                f"({st.t1_s - st.t0_s:.1f} s)", "INFO"))
+        self.fl.reference(now, plan.reference(max(t, 0.0))[0])
 
     def _rows(self, end: float, now: float) -> None:
         """Fleet rows on the `row_hz` grid up to `end`: each drone's newest sample at or before

@@ -250,6 +250,12 @@ class FleetLog:
         self.rec.log("world/formation/consensus", rr.Points3D.from_fields(
             radii=[0.12], colors=[(255, 210, 60)], labels=["consensus"]), static=True)
 
+    def reference(self, t: float, point: np.ndarray) -> None:
+        """A mission's reference point c(t) (docs/missions.md)."""
+        self.rec.set_time(TIMELINE, **({"timestamp": t} if self.live else {"duration": t}))
+        self.rec.log("world/mission/reference", rr.Points3D(
+            [point], radii=[0.15], colors=[(80, 220, 120)], labels=["reference"]))
+
     def event(self, stamp: float, text: str, level: str = "INFO") -> None:
         self.rec.set_time(TIMELINE, **({"timestamp": stamp} if self.live
                                        else {"duration": stamp}))

@@ -51,6 +51,7 @@ from gcs.supervise import (
     LAND_WAIT_S,
     MISSION_SETTLE_MAX_S,
     Losses,
+    MissionAgreement,
     MissionFailed,
     OperatorHold,
     OperatorStop,
@@ -285,7 +286,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 view(ground, t0, phase[0])
             if phase[0] not in ("vehicles healthy", "take-off"):  # on or just off the ground
                 # contact, obstacle, geofence: the mission ends
-                watch.check(ground, phase[0], losses.lost if losses is not None else ())
+                watch.check(ground, phase[0], losses.gone if losses is not None else ())
 
         wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + (30 if remote_agents
                                                                     else 10),
@@ -303,9 +304,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         ground.send("start_formation", t0=t0)
         phase[0] = "formation"
         wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
-        limit = formation_wait_s(cfg, duration_s) if plan is None else \
-            (duration_s or plan.end_s + MISSION_SETTLE_MAX_S)
+        limit = formation_wait_s(cfg, duration_s) if plan is None else None
         tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
+        agreed = MissionAgreement(cfg, t0) if plan is not None else None
         losses = Losses(ground, fleet, ids, recorder, {
             a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids}) \
             if plan is not None and cfg.on_agent_loss == "continue" else None
@@ -322,8 +323,11 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                             REMOTE_SILENT_S, "formation")
             if losses is None:
                 check_faults(ground, ids, "formation")
-            check_operator(ground)
+            amends = check_operator(ground)
             if plan is not None:
+                agreed.follow(amends)
+                agreed.check(ground, ids, losses.lost if losses is not None else ())
+                plan = agreed.plan
                 phase[0] = mission_phase(plan, now)
                 err = current_error(cfg, ground, plan.steps[plan.index_at(now)].offsets,
                                     losses.lost if losses is not None else ())
@@ -337,7 +341,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                     break
             else:
                 settled_since = None
-            if now > limit:
+            if now > (limit if plan is None else  # (an amendment moves a mission's end)
+                       (duration_s or plan.end_s + MISSION_SETTLE_MAX_S)):
                 if duration_s or plan is not None:  # a mission is judged step by step
                     break
                 raise MissionFailed(f"no formation within {limit:g} s of t0 "

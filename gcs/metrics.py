@@ -191,6 +191,7 @@ def loop_figures(rec: np.ndarray, t0: float, t1: float, rate_hz: float,
                 "mean": round(float(np.mean(shares)), 4) if shares else None}}
 
 
+FAR_M = 1e6  # `mission_steps`: where a lost agent's samples are put (no contact, no nearest)
 JUMP_WINDOW_S = 0.1  # a step's start: the largest command change between samples this near it
 
 
@@ -204,7 +205,8 @@ def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: Floa
     largest commanded acceleration, and the command's jump across the step's start (how
     continuous the velocity is from one step to the next: its largest change from one sample
     to the next within JUMP_WINDOW_S of the start, m/s). An agent lost (`lost_at_s`, agent
-    id -> time since t0) counts in no step after that."""
+    id -> time since t0) counts in the contacts until then, and in the formation figures of
+    no step that ends after that."""
     lost_at_s = lost_at_s or {}
     out: list[dict[str, Any]] = []
     for k, st in enumerate(plan.steps):
@@ -225,9 +227,13 @@ def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: Floa
         qv = q[end, here] + st.offsets[here]
         row["formation_error_at_end_m"] = round(float(formation_error(qv[None])[0]), 4)
         row["slot_error_at_end_m"] = round(float(np.linalg.norm(qv - c, axis=1).max()), 4)
-        alive = [i for i, h in zip(ids, here, strict=True) if h]
-        cols, min_agent, min_clear = collisions(t[win], q[win][:, here], radii[here], shapes,
-                                                alive)
+        # every agent counts until it was lost (a contact may be why it was): after, its
+        # samples are put far apart (its last beacons are not where its vehicle landed)
+        qw = q[win].copy()
+        for k, i in enumerate(ids):
+            after = t[win] > lost_at_s.get(i, np.inf)
+            qw[after, k] = FAR_M * (k + 1)
+        cols, min_agent, min_clear = collisions(t[win], qw, radii, shapes, ids)
         row["contacts"] = cols
         row["min_agent_distance_m"] = None if min_agent is None else round(min_agent, 3)
         row["min_obstacle_clearance_m"] = None if min_clear is None else round(min_clear, 3)

@@ -87,6 +87,10 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     except ValueError as exc:
         console.print(f"[bold red]{exc}[/]")
         return EXIT_USAGE
+    if stress is not None and cfg.mission is not None:
+        console.print("[bold red]a mission is not simulated under --late/--delay/--jitter/"
+                      "--no-degrade yet (docs/missions.md)[/]")
+        return EXIT_USAGE
     if args.monte_carlo and (args.random_start is not None or args.noise_seed is not None):
         console.print("[bold red]--random-start and --noise-seed replay one run: each "
                       "Monte-Carlo run takes its own from its seed (--seed sets the first)[/]")

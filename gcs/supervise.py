@@ -36,17 +36,22 @@ class OperatorHold(Exception):
     """An operator's `gcs hold`: the mission stops, the fleet hovers until told to land."""
 
 
-def check_operator(ground: Ground) -> None:
-    """An operator's command, sent by someone else than this launcher, is a mission outcome."""
-    held = None
+def check_operator(ground: Ground) -> list[dict]:
+    """An operator's command, sent by someone else than this launcher, is a mission outcome;
+    returns the amendments among them (`mission`: `gcs goto`, `gcs reshape`, `gcs mission`),
+    for the launcher to follow as the agents do."""
+    held, amends = None, []
     for c in ground.take_operator_commands():  # all of them: a land after a hold wins
         who = c.get("agents") or "all"
         if c["cmd"] in ("land", "abort"):
             raise OperatorStop(f"operator {c['cmd']} (agents {who})")
         if c["cmd"] == "hold":
             held = f"operator hold (agents {who})"
+        if c["cmd"] == "mission":
+            amends.append(c)
     if held:
         raise OperatorHold(held)
+    return amends
 
 
 def wait_states(ground: Ground, ids: list[int], states: set[str], timeout_s: float,
@@ -119,6 +124,57 @@ def current_error(cfg, ground: Ground, offsets: np.ndarray | None = None,
 
 
 MISSION_SETTLE_MAX_S = 15.0  # a mission's launch waits this long past its end to settle
+DISAGREE_S = 2.0  # agents reporting another mission than the launcher's this long: it ends
+
+
+class MissionAgreement:
+    """The mission the launcher follows (the file's, amended as the agents amend it by the
+    operator's `mission` commands: `agents.mission_amend`), and the check that every agent not
+    lost reports flying it (the digest in its status): an agent the amendment did not reach
+    (or that refused it) flies another reference, and the mission ends (the fleet is landed)
+    once one has said so for DISAGREE_S."""
+
+    def __init__(self, cfg, t0: float):
+        from agents.assemble import mission_plan
+        from agents.mission_amend import digest
+
+        self.cfg, self.t0 = cfg, t0
+        self.steps = cfg.mission
+        self.plan = mission_plan(cfg)
+        self.digest = digest(cfg.mission)
+        self._since: dict[int, float] = {}
+
+    def follow(self, amends: list[dict]) -> None:
+        from agents.mission_amend import AmendRefused, amend, digest, parse_steps
+
+        for c in amends:
+            try:
+                steps, plan = amend(self.cfg, self.steps, self.t0, float(c.get("not_before")),
+                                    parse_steps(c.get("steps")), time.time())
+            except (AmendRefused, TypeError, ValueError) as exc:
+                log.warning("operator's mission %s refused (as the agents refuse it): %s",
+                            c.get("id"), exc)
+                continue
+            self.steps, self.plan, self.digest = steps, plan, digest(steps)
+            log.info("mission amended by the operator (%s): %d steps, %s, ends %.1f s after "
+                     "t0", c.get("origin") or "?", len(steps),
+                     ", ".join(st.kind for st in plan.steps), plan.end_s)
+
+    def check(self, ground: Ground, ids: list[int], lost=()) -> None:
+        now = time.monotonic()
+        with ground.lock:
+            said = {i: (ground.status.get(i) or {}).get("mission", {}).get("digest")
+                    for i in ids if i not in lost}
+        for i, d in said.items():
+            if d is None or d == self.digest:
+                self._since.pop(i, None)
+                continue
+            first = self._since.setdefault(i, now)
+            if now - first >= DISAGREE_S:
+                others = sorted(j for j, x in said.items() if x not in (None, self.digest))
+                raise MissionFailed(f"agents {others} fly another mission ({d}) than the "
+                                    f"launcher's ({self.digest}): an amendment did not reach "
+                                    "them, or they refused it")
 
 
 def mission_phase(plan, t_s: float) -> str:
@@ -280,18 +336,24 @@ def airborne(ground: Ground, ids: list[int]) -> dict[int, str]:
 
 class Losses:
     """`on_agent_loss: continue`: the agents lost in flight, and what the ground does about
-    each — an agent whose process died or that is in FAULT is lost (said once, with why); its
-    vehicle is landed over its GCS link (`recorder`: the vehicle of a dead agent holds on
-    offboard loss, in the fleet's way; a FAULT agent no longer commands its vehicle), asked
-    again every 2 s while it is armed. The mission ends only when every agent is lost, or
-    another process dies. `lost` maps agent id -> seconds since t0 when it was found lost."""
+    each — an agent whose process died or that is in FAULT is lost (said once, with why). Its
+    vehicle is landed: a dead agent's over its GCS link (`recorder`: it holds on offboard loss,
+    in the fleet's way), a FAULT agent's by a `land` to that agent over the bus (it no longer
+    commands its vehicle until told); asked again every 2 s while armed. A lost vehicle still
+    armed LAND_WAIT_S after its loss ends the mission (the fleet is landed, it is named). The
+    mission ends too when every agent is lost, or another process dies. `lost` maps agent id ->
+    seconds since t0 when it was found lost; `gone`: those whose process died (their last
+    beacons are not where their vehicles are: the contact watch leaves them out, and keeps a
+    FAULT agent, whose beacons still say where its vehicle is)."""
 
     def __init__(self, ground: Ground, fleet: Fleet, ids: list[int], recorder,
                  system_ids: dict[int, int]):
         self.ground, self.fleet, self.ids = ground, fleet, ids
         self.recorder, self.system_ids = recorder, system_ids
         self.lost: dict[int, float] = {}
+        self.gone: set[int] = set()
         self._asked: dict[int, float] = {}
+        self._lost_m: dict[int, float] = {}
 
     def check(self, t_s: float, what: str) -> None:
         dead = self.fleet.dead()
@@ -305,21 +367,38 @@ class Losses:
             if not agents:  # the mock, ...: the mission cannot go on
                 raise MissionFailed(f"process died: {name} (exit {rc})")
             gone.update(dict.fromkeys(agents, f"its process died (exit {rc})"))
+        self.gone |= set(gone)
         for i, s in self.ground.states(self.ids).items():
             if s == "FAULT" and i not in gone:
                 gone[i] = f"FAULT: {self.ground.status.get(i, {}).get('reason')}"
+        now = time.monotonic()
         for i, why in sorted(gone.items()):
             if i not in self.lost:
-                self.lost[i] = t_s
+                self.lost[i], self._lost_m[i] = t_s, now
                 log.warning("%s: agent %d lost at %.1f s (%s): its vehicle is landed, the "
                             "mission goes on without it", what, i, t_s, why)
-        now = time.monotonic()
         for i in self.lost:
-            sysid = self.system_ids.get(i)
-            if self.recorder is None or sysid is None:
+            armed = self._armed(i)
+            if armed is False:
                 continue
-            if self.recorder.armed.get(sysid, True) and now - self._asked.get(i, -1e9) >= 2.0:
+            if now - self._lost_m[i] > LAND_WAIT_S:
+                raise MissionFailed(f"{what}: the vehicle of lost agent {i} is still armed "
+                                    f"{LAND_WAIT_S:g} s after its loss")
+            if now - self._asked.get(i, -1e9) >= 2.0:
                 self._asked[i] = now
-                self.recorder.land(sysid)
+                sysid = self.system_ids.get(i)
+                if i in self.gone and self.recorder is not None and sysid is not None:
+                    self.recorder.land(sysid)
+                else:  # its agent is there (FAULT), or no GCS link: through the agent
+                    self.ground.send("land", agents=[i])
         if len(self.lost) == len(self.ids):
             raise MissionFailed(f"{what}: every agent lost")
+
+    def _armed(self, i: int) -> bool | None:
+        """Whether lost agent i's vehicle is armed, as its GCS link (a dead agent) or its
+        agent's status says; None when unknown."""
+        sysid = self.system_ids.get(i)
+        if i in self.gone and self.recorder is not None and sysid is not None:
+            return self.recorder.armed.get(sysid)
+        with self.ground.lock:
+            return (self.ground.status.get(i) or {}).get("armed")

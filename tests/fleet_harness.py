@@ -31,10 +31,13 @@ class Ground(_Ground):
 
     logs: Path | None = None  # where the agents' logs are (said when a wait runs out)
 
-    def __init__(self, fleet: str, port: int, signer=None, verifier=None):
+    def __init__(self, fleet: str, port: int, signer=None, verifier=None, ids=None):
         self._zs = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+        # with the fleet's ids a command goes again to the agents that have not answered, as
+        # `gcs launch`'s ground sends it (without: once; CI saw a start_formation lost to one
+        # of three agents on the loaded machine, and the test fail on it)
         super().__init__(fleet, self._zs, keep_track=False, signer=signer, origin="test",
-                         verifier=verifier)
+                         verifier=verifier, ids=ids)
 
     def wait_states(self, ids, states, timeout: float) -> dict[int, str | None]:
         states = {states} if isinstance(states, str) else set(states)
@@ -172,7 +175,7 @@ def live_fleet(config_path: Path, *, link: str = "pymavlink", extra_agent_args=(
         cfg_file = Path(config_path).with_name(f".{fleet}.yaml")
         tmp = Path("/tmp") / cfg_file.name
         tmp.write_text(yaml.safe_dump(data))
-        ground = Ground(fleet, zport, signer=signer, verifier=beacon_verifier(cfg))
+        ground = Ground(fleet, zport, signer=signer, verifier=beacon_verifier(cfg), ids=cfg.ids)
         # the agents' logs, kept after the test (small): what a failure is diagnosed from
         ground.logs = LOGS / fleet
         ground.logs.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,7 @@ mission config step by step."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 
 import numpy as np
@@ -77,6 +78,19 @@ def test_the_mission_config_is_valid_and_every_config_without_one_keeps_its_sing
      {}, "mission[1].reshape", "inside the agents' safety distance"),
     ([{"form": {"at_enu_m": [6.0, 4.9, 3.0]}}], {}, "mission[0].form", "obstacle o1"),
     ([{"form": {"at_enu_m": [40.0, 0.0, 3.0]}}], {}, "mission[0].form", "outside runtime.geofence"),
+    # a waypoint is a stop too (each leg ends at rest there)
+    ([{"form": {}}, {"move": {"through_enu_m": [[0, 40, 3], [0, 0, 3]], "speed_m_s": 1.0}}], {},
+     "mission[1].move", "outside runtime.geofence"),
+    # faster than the velocity limits (3 m/s horizontal)
+    ([{"form": {}}, {"move": {"through_enu_m": [[10, 0, 3]], "speed_m_s": 20.0}}], {},
+     "mission[1].move", "the velocity limits allow 3.00"),
+    ([{"form": {}}, {"move": {"through_enu_m": [[20, 0, 3]], "leg_s": [0.5]}}], {},
+     "mission[1].move", "a leg asks for"),
+    ([{"form": {"tf_s": 1.0, "at_enu_m": [25, 0, 3]}}], {}, "mission[0].form.tf_s", "tf_s ≥"),
+    ([{"form": {}}, {"reshape": {"tf_s": 0.2, "shape": {"kind": "line", "spacing_m": 2.0}}}],
+     {}, "mission[1].reshape.tf_s", "tf_s ≥"),
+    ([{"form": {}}, {"reshape": {"tf_s": 5, "shape": {"kind": "line", "axis_enu": [0, 0, 0]}}}],
+     {}, "mission[1].reshape.shape", "axis_enu must not be zero"),
 ])
 def test_a_bad_mission_is_refused_naming_its_yaml_path(mission, extra, where, says) -> None:
     got = _problems(_with(mission, **extra))
@@ -239,6 +253,10 @@ def test_a_lost_neighbour_is_replaced_by_its_own_neighbours_keeping_the_degree()
     assert got == {2: pytest.approx(0.5 + 0.5), 3: pytest.approx(0.5)}
     assert sum(got.values()) == pytest.approx(sum(w for _, w in star[1]))
     assert repaired_weights(star, 3, {0}) == [(1, 0.5), (2, 0.5)]
+    # weighted: the substitute edge weighs the same from both ends (min of the two lost edges)
+    chain = {1: [(2, 1.0)], 2: [(1, 1.0), (3, 2.0)], 3: [(2, 2.0)]}
+    assert repaired_weights(chain, 1, {2}) == [(3, 1.0)]
+    assert repaired_weights(chain, 3, {2}) == [(1, 1.0)]
 
 
 def test_a_live_agent_repairs_its_graph_when_a_neighbour_goes_silent_and_flies_on() -> None:
@@ -279,6 +297,102 @@ def test_a_live_agent_repairs_its_graph_when_a_neighbour_goes_silent_and_flies_o
     assert a2.pending.gate == 0.0
 
 
+def _flying(cfg, t_into_s: float, positions=None):
+    plan = mission_plan(cfg)
+    bus = MemBus()
+    slots = plan.steps[0].point - cfg.offsets_enu_m() if positions is None else positions
+    agents = [AgentRuntime(cfg, a.id, bus, FakeLink(p)) for a, p in zip(cfg.agents, slots,
+                                                                          strict=True)]
+    for a in agents:
+        a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, time.time() - t_into_s, True
+    for a in agents:
+        a.begin_step()
+        a.pending = None
+        a.end_step()
+    return agents, bus
+
+
+def _period(a) -> np.ndarray:
+    from agents.formation import solve_formation
+
+    a.begin_step()
+    solve_formation([a])
+    return a.link.sent[-1]
+
+
+def test_a_neighbour_that_holds_or_lands_pauses_the_mission_and_a_loss_repairs_only_on_continue(
+        ) -> None:
+    cfg = load(CONFIG)
+    agents, bus = _flying(cfg, 20.0)
+    a2 = agents[1]
+    b3, m3 = bus.latest_[3]
+    bus.latest_[3] = (dataclasses.replace(b3, lifecycle=Lifecycle.HOLD), m3)  # a hold
+    a2.begin_step()
+    assert a2.pending.gate == 0.0 and a2.lost == set()
+    a2.pending = None
+    # silent, with on_agent_loss: land (the fleet is landed on a loss): paused, not repaired
+    landing = cfg.model_copy(update={"on_agent_loss": "land"})
+    agents, bus = _flying(landing, 20.0)
+    b3, _ = bus.latest_[3]
+    bus.latest_[3] = (b3, time.monotonic() - 2 * cfg.bus.neighbour_timeout_s)
+    agents[1].begin_step()
+    assert agents[1].pending.gate == 0.0 and agents[1].mission_used == [1]
+
+
+def test_the_first_form_latches_only_with_every_neighbour_heard() -> None:
+    cfg = load(CONFIG)
+    agents, bus = _flying(cfg, 0.5, cfg.starts_enu_m())
+    a2 = agents[1]
+    for a in agents:
+        a.ctrl = a.ctrl._replace(step_k=np.full(1, -1))  # not latched yet
+    b3, _ = bus.latest_[3]
+    bus.latest_[3] = (b3, time.monotonic() - 2 * cfg.bus.neighbour_timeout_s)
+    a2.begin_step()
+    assert a2.ctrl.step_k[0] == -1  # waits for agent 3
+    a2.pending = None
+    bus.latest_[3] = (b3, time.monotonic())
+    a2.begin_step()
+    assert a2.ctrl.step_k[0] == 0
+
+
+def test_a_loss_in_the_middle_of_a_form_does_not_make_the_command_jump() -> None:
+    """Agent 3 faults 6 s into the first form (its beacons still fresh: no stale-data speed cap
+    in the way), the agents still far from their slots: agent 2's graph is repaired (3 → 4)
+    and its command goes on from where it was."""
+    cfg = load(CONFIG)
+    agents, bus = _flying(cfg, 0.0, cfg.starts_enu_m())
+    for a in agents:  # latched at the start (everyone heard); then 6 s on
+        a.begin_step()
+        a.pending = None
+        a.end_step()
+        assert a.ctrl.step_k[0] == 0
+        a.t0 -= 6.0
+    a2 = agents[1]
+    before = _period(a2)
+    b3, m3 = bus.latest_[3]
+    bus.latest_[3] = (dataclasses.replace(b3, lifecycle=Lifecycle.FAULT), m3)
+    after = _period(a2)
+    assert a2.mission_used == [1, 4]
+    assert np.linalg.norm(before) > 0.05
+    assert np.linalg.norm(after - before) < 0.01, (before, after)
+
+
+def test_a_lost_agent_counts_in_the_contacts_until_it_is_lost() -> None:
+    from gcs.metrics import mission_steps
+
+    cfg = load(CONFIG)
+    plan = mission_plan(cfg)
+    t = np.arange(0.0, plan.end_s, 0.1)
+    q = np.broadcast_to(plan.steps[0].point - cfg.offsets_enu_m(), (t.size, 6, 3)).copy()
+    touch = (t > 19.65) & (t < 19.85)
+    q[touch, 1] = q[touch, 0] + [0.3, 0.0, 0.0]  # agents 1 and 2 touch at 19.7 s
+    q[t > 23.0, 1] = q[0, 0]  # agent 2's last beacons, after it was lost, on top of agent 1
+    radii = np.full(6, 0.25)
+    steps = mission_steps(plan, t, q, np.zeros_like(q), radii, [], cfg.ids, {2: 23.0})
+    move = next(s for s in steps if s["kind"] == "move")
+    assert [(c["agents"], round(c["t_s"], 1)) for c in move["contacts"]] == [([1, 2], 19.7)]
+
+
 # ---- gcs sim -----------------------------------------------------------------------------------
 def test_gcs_sim_flies_the_mission_config_step_by_step() -> None:
     from gcs.sim import simulate
@@ -298,3 +412,145 @@ def test_gcs_sim_flies_the_mission_config_step_by_step() -> None:
     for s in m["mission"][1:]:
         assert s["command_jump_at_start_m_s"] < 0.05, s
     assert PIN_WEIGHT * cfg.control.predefined.k_f > 0
+
+
+# ---- amended in flight (gcs goto | reshape | mission) ------------------------------------------
+def _steps(raw):
+    from agents.mission_amend import parse_steps
+
+    return parse_steps(raw)
+
+
+def test_an_amendment_takes_over_at_the_next_step_boundary_keeping_what_was_flown() -> None:
+    from agents.mission_amend import amend, digest, kind_of
+
+    cfg = load(CONFIG)
+    t0 = 1000.0
+    old = mission_plan(cfg)
+    goto = _steps([{"move": {"through_enu_m": [[20.0, 6.0, 3.0]], "speed_m_s": 1.0}}])
+    # sent 20 s into the mission (in the move): the move finishes, then the new leg
+    steps, plan = amend(cfg, cfg.mission, t0, t0 + 22.0, goto, now_unix=t0 + 20.0)
+    assert [kind_of(s) for s in steps] == ["form", "move", "move", "land"]
+    for a, b in zip(old.steps[:2], plan.steps[:2], strict=True):
+        assert (a.t0_s, a.t1_s) == (b.t0_s, b.t1_s)
+        np.testing.assert_array_equal(a.offsets, b.offsets)
+    new = plan.steps[2]
+    assert new.t0_s == old.steps[1].t1_s
+    np.testing.assert_allclose(new.legs[0].start, [20, 0, 3])
+    np.testing.assert_allclose(plan.reference(plan.end_s)[0], [20, 6, 3])
+    assert digest(steps) != digest(cfg.mission)
+    # the same inputs give the same amendment (every agent computes it alike)
+    again, _ = amend(cfg, cfg.mission, t0, t0 + 22.0, goto, now_unix=t0 + 21.0)
+    assert digest(again) == digest(steps)
+    # after the mission's end: held until not_before, then the new steps
+    late = old.end_s + 10.0
+    steps, plan = amend(cfg, cfg.mission, t0, t0 + late, goto, now_unix=t0 + late - 2.0)
+    assert [kind_of(s) for s in steps] == ["form", "move", "hold", "reshape", "hold", "move",
+                                           "land"]
+    assert plan.steps[5].t0_s == pytest.approx(late)
+
+
+def test_an_amendment_that_cannot_be_flown_is_refused_with_why() -> None:
+    from agents.mission_amend import AmendRefused, amend
+
+    cfg = load(CONFIG)
+    t0 = 1000.0
+    into_o1 = _steps([{"move": {"through_enu_m": [[6.0, 4.9, 3.0]], "speed_m_s": 1.0}}])
+    with pytest.raises(AmendRefused, match=r"steps\[0\].move: agent 4's slot .* obstacle o1"):
+        amend(cfg, cfg.mission, t0, t0 + 22.0, into_o1, now_unix=t0 + 20.0)
+    fine = _steps([{"hold": {"s": 2}}])
+    with pytest.raises(AmendRefused, match="ago"):  # a late copy
+        amend(cfg, cfg.mission, t0, t0 + 22.0, fine, now_unix=t0 + 23.0)
+    with pytest.raises(AmendRefused, match="no step"):
+        amend(cfg, cfg.mission, t0, t0 + 22.0, _steps([{"land": None}]), now_unix=t0 + 20.0)
+    with pytest.raises(AmendRefused, match=r"steps\[0\]"):
+        _steps([{"fly": {}}])
+
+
+def test_an_agent_flies_an_amendment_it_is_sent_and_says_so_in_its_status() -> None:
+    cfg = load(CONFIG)
+    plan = mission_plan(cfg)
+    bus = MemBus()
+    a1 = AgentRuntime(cfg, 1, bus, FakeLink(plan.steps[0].point - cfg.offsets_enu_m()[0]))
+    a1.state, a1.t0, a1.was_offboard = Lifecycle.FORMATION, time.time() - 20.0, True
+    before = a1.mission_digest
+    acks = []
+    bus.publish_ack = acks.append
+    a1._on_command({"cmd": "mission", "id": "m1", "sent_s": time.time(),
+                    "not_before": time.time() + 2.0,
+                    "steps": [{"reshape": {"shape": {"kind": "grid", "spacing_m": 2.5},
+                                           "tf_s": 10.0}}]}, time.time())
+    assert acks[-1]["ok"], acks[-1]
+    assert a1.mission_digest != before
+    assert [s.kind for s in a1.params.mission.steps] == ["form", "move", "reshape", "land"]
+    st = a1.status(a1.link.telemetry, time.monotonic())["mission"]
+    assert st["digest"] == a1.mission_digest and st["kind"] == "move"
+    # refused: not flying (the same command to an agent that holds)
+    a1.state = Lifecycle.HOLD
+    a1._on_command({"cmd": "mission", "id": "m2", "sent_s": time.time(),
+                    "not_before": time.time() + 2.0, "steps": [{"hold": {"s": 1.0}}]},
+                   time.time())
+    assert not acks[-1]["ok"] and "not flying" in acks[-1]["reason"]
+
+
+def test_the_launcher_ends_a_mission_whose_agents_fly_different_ones() -> None:
+    import threading
+
+    from gcs.supervise import DISAGREE_S, MissionAgreement, MissionFailed
+
+    cfg = load(CONFIG)
+
+    from types import SimpleNamespace
+
+    G = SimpleNamespace(lock=threading.Lock(), status={})  # the ground's part it reads
+
+    t0 = time.time() - 20.0
+    agreed = MissionAgreement(cfg, t0)
+    first = agreed.digest
+    agreed.follow([{"cmd": "mission", "id": "x", "not_before": time.time() + 2.0,
+                    "steps": [{"hold": {"s": 1.0}}]}])
+    assert agreed.digest != first  # the move finishes, then the new hold (the file's dropped)
+    assert [s.kind for s in agreed.plan.steps] == ["form", "move", "hold", "land"]
+    G.status = {i: {"mission": {"digest": agreed.digest}} for i in cfg.ids}
+    agreed.check(G, cfg.ids)
+    G.status[4] = {"mission": {"digest": first}}  # the amendment did not reach agent 4
+    agreed.check(G, cfg.ids)  # said once: not yet
+    agreed._since[4] -= DISAGREE_S
+    with pytest.raises(MissionFailed, match=r"agents \[4\] fly another mission"):
+        agreed.check(G, cfg.ids)
+    agreed.check(G, cfg.ids, lost={4})  # a lost agent is not asked
+
+
+def test_the_dashboard_shows_the_mission_step_and_its_reference(tmp_path) -> None:
+    """The dashboard follows the mission on the common clock (and the operator's amendments
+    it hears): each step said in the log, the reference point in the scene, the slots drawn
+    with the step's offsets."""
+    from test_dashboard import read_rrd
+
+    from gcs.dashboard import Dashboard
+    from gcs.fleetlog import open_fleet_log
+    from gcs.ground import free_tcp_port, session
+
+    cfg = load(CONFIG)
+    cfg = cfg.model_copy(update={"bus": cfg.bus.model_copy(update={"insecure": True})})
+    plan = mission_plan(cfg)
+    port = free_tcp_port()
+    router = session(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+    fl, _ = open_fleet_log(cfg, tmp_path / "run.rrd", live=True)
+    dash = Dashboard(cfg, router, fl)
+    t0 = time.time()
+    dash.t0 = t0
+    try:
+        for t in (1.0, 20.0, plan.steps[3].t0_s + 1.0):
+            dash.tick(now=t0 + t)
+        np.testing.assert_allclose(fl.offsets, plan.steps[3].offsets)
+        dash.close()
+    finally:
+        router.close()
+    rec = read_rrd(tmp_path / "run.rrd")
+    ref = np.array([p[0] for p in rec["/world/mission/reference"]["Points3D:positions"]])
+    np.testing.assert_allclose(ref[0], plan.reference(1.0)[0], atol=1e-5)
+    np.testing.assert_allclose(ref[1], plan.reference(20.0)[0], atol=1e-5)
+    text = " ".join(t for row in rec["/log"]["TextLog:text"] for t in row)
+    for k, kind in ((1, "form"), (2, "move"), (4, "reshape")):
+        assert f"mission step {k}/5: {kind}" in text, text

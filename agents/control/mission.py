@@ -215,12 +215,15 @@ def mission_velocity(plan: MissionPlan, k_f: float, t_s: float, step_k: NDArray[
 def repaired_weights(neighbours: dict[int, list[tuple[int, float]]], agent: int,
                      lost: set[int]) -> list[tuple[int, float]]:
     """The graph an agent flies once some agents are lost: its edge to each lost neighbour j
-    (weight a_ij) is replaced by edges to j's other neighbours that are not lost (the lost
-    agent's neighbours reconnected to each other), a_ij shared among them equally, and summed
-    where an edge already exists. The agent's weighted degree (its row of the Laplacian) is
-    unchanged, so the Gershgorin bound on λ_max that the gains were checked against still holds.
-    Lost agents' lost neighbours are followed on (a chain of losses), each agent once.
-    `neighbours`: the fleet file's graph, id -> [(neighbour, weight)]."""
+    is replaced by edges to j's other neighbours that are not lost (the lost agent's
+    neighbours reconnected to each other), each of weight min(a_ij, a_jy) / m, m the number of
+    them; summed where an edge already exists. The same rule at y gives y the same weight for
+    its edge to this agent (min is symmetric, and both count j's other live neighbours), so
+    the repaired graph is symmetric once every agent has seen the loss; and the agent's
+    weighted degree never grows (each lost edge's weight is at most shared out). A chain of
+    losses is followed on, through lost neighbours of lost neighbours, with the least weight
+    along the way (symmetric along a chain only where its weights are equal). `neighbours`:
+    the fleet file's graph, id -> [(neighbour, weight)]."""
     if not lost:
         return list(neighbours.get(agent, []))
     out: dict[int, float] = {}
@@ -228,18 +231,18 @@ def repaired_weights(neighbours: dict[int, list[tuple[int, float]]], agent: int,
         if j not in lost:
             out[j] = out.get(j, 0.0) + w
             continue
-        seen, frontier, subs = {agent, j}, [j], []
+        seen, frontier, subs = {agent, j}, [(j, w)], []
         while frontier:  # j's live neighbours, through any lost ones next to it
             nxt = []
-            for x in frontier:
-                for y, _ in neighbours.get(x, []):
+            for x, wx in frontier:
+                for y, wy in neighbours.get(x, []):
                     if y in seen:
                         continue
                     seen.add(y)
-                    (nxt if y in lost else subs).append(y)
+                    (nxt if y in lost else subs).append((y, min(wx, wy)))
             frontier = nxt
-        for y in subs:
-            out[y] = out.get(y, 0.0) + w / len(subs)
+        for y, wy in subs:
+            out[y] = out.get(y, 0.0) + wy / len(subs)
     return sorted(out.items())
 
 
