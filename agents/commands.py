@@ -39,7 +39,8 @@ class FleetCommands:
         and answer every copy; answer a refusal (`agents.intake`) with its reason."""
         if isinstance(cmd, dict):  # given in memory, not off the bus: checked the same way
             cmd = parse_command(cmd)
-        if not cmd.for_agent(self.agent_id):
+        if not cmd.for_agent(self.agent_id) and not (
+                isinstance(cmd, FleetCommand) and cmd.cmd == "mission"):
             return
         if isinstance(cmd, Refusal):
             self._answer(cmd.cmd, cmd.id, False, cmd.reason, remember=False, of=cmd.of)
@@ -75,10 +76,12 @@ class FleetCommands:
             return False, f"not flying its mission (state {self.state.name})"
         if cmd.steps is None or cmd.not_before is None:
             return False, "mission needs steps and not_before"
+        if cmd.agents is not None:  # every agent flies one mission, or they fly apart
+            return False, "a mission amendment goes to the whole fleet (no agents list)"
         try:
             steps, plan = amend(self.cfg, self.mission_steps, self.t0, cmd.not_before,
-                                parse_steps(cmd.steps), time.time())
-        except AmendRefused as exc:
+                                parse_steps(cmd.steps), time.time(), cmd.base)
+        except (AmendRefused, ValueError) as exc:  # (ValueError: pydantic's, never a crash)
             return False, str(exc)
         self.mission_steps, self.mission_digest = steps, digest(steps)
         self.params = replace(self.params, mission=plan)

@@ -357,9 +357,10 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
         e_v = consensus_error(qv, nb, wt)
         graph = tuple(zip(a.mission_used, w, strict=True))
         if a.ctrl.step_k[0] != step:
-            # the first form latches with every neighbour heard, as (32) does; later steps
-            # start from the plan (`step_latch`)
-            if step > 0 or not (paused or a.lost):
+            # the first form latches with its neighbours heard (on the repaired graph under
+            # `continue`; one heard again later is `_graph_changed`), as (32) does; later
+            # steps start from the plan (`step_latch`)
+            if step > 0 or not paused:
                 _latch_mission_step(a, plan, step, qv, nb, wt)
         elif graph != a.mission_graph_used:
             _graph_changed(a, plan, step, t, e_v)
@@ -384,20 +385,25 @@ def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
     across a step's start is read right), their weights, the neighbours held or lost, the
     oldest datum's age, and whether the formation pauses.
 
-    A neighbour silent past `bus.neighbour_timeout_s` or in FAULT is lost; with
+    A neighbour silent past `bus.neighbour_timeout_s`, in FAULT, landing or landed (GONE) is
+    lost, and stays lost until it flies the formation again; with
     `on_agent_loss: continue` its edge goes to its own neighbours that are heard
     (`agents.control.mission.repaired_weights`) and the mission flies on; otherwise (the
     fleet is landed on a loss) the formation pauses, as without a mission. A neighbour that
     holds, lands or is not yet flying pauses it too (an operator's hold, a landing: the fleet
-    stops with it). An agent that hears none of its neighbours, repaired ones included,
+    stops with it; under `continue` an operator's `gcs land --agents` of one is a loss). An
+    agent that hears none of its neighbours, repaired ones included,
     pauses (it may be the one cut off: what the others take it to do)."""
     repair = a.cfg.on_agent_loss == "continue"
 
     def verdict(j: int) -> str:
         got = latest.get(j)
-        if got is None or now_m - got[1] > timeout or got[0].lifecycle is Lifecycle.FAULT:
+        if got is None or now_m - got[1] > timeout or got[0].lifecycle in GONE:
             return "lost"
-        return "ok" if got[0].lifecycle is Lifecycle.FORMATION else "held"
+        if got[0].lifecycle is Lifecycle.FORMATION:
+            return "ok"
+        # lost once, lost until it flies the formation again (a lost agent is landed)
+        return "lost" if repair and j in a.lost else "held"
 
     edges = [(j, float(wj)) for j, wj in zip(a.neighbours, a.weights, strict=True)]
     say = {j: verdict(j) for j, _ in edges}
@@ -458,6 +464,9 @@ def _graph_changed(a: AgentRuntime, plan, step: int, t: float, e_v: np.ndarray) 
 
 
 REGRAPH_MIN_H = 0.05  # `_graph_changed`: below this h_p a graph change is not latched
+# a neighbour in these is lost to a mission (`_mission_neighbours`): the ground lands a lost
+# agent's vehicle, and one that lands is out of the formation for good
+GONE = (Lifecycle.FAULT, Lifecycle.LANDING, Lifecycle.LANDED)
 
 
 def _latch_mission_step(a: AgentRuntime, plan, step: int, qv: np.ndarray, nb: np.ndarray,

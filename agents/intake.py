@@ -63,6 +63,7 @@ class FleetCommand(BaseModel):
     # wall clock they take over at the first step boundary after
     steps: Annotated[list[dict[str, Any]], Field(max_length=64)] | None = None
     not_before: Finite | None = None
+    base: Annotated[str, Field(max_length=32)] | None = None  # the mission it amends (digest)
     origin: Annotated[str, Field(max_length=64)] | None = None  # who: user@host (tool)
 
     def for_agent(self, agent_id: int) -> bool:

@@ -23,7 +23,8 @@ if TYPE_CHECKING:
     from agents.config import FleetConfig
     from agents.control.mission import MissionPlan
 
-MIN_LEAD_S = 0.2  # an amendment must take effect at least this far ahead of now
+MIN_LEAD_S = 0.2  # an amendment's new steps must begin at least this far ahead of now
+MIN_HOLD_S = 1e-3  # the hold that fills the time to not_before after a mission's end
 _STEPS = TypeAdapter(list[MissionStep])
 
 
@@ -55,28 +56,42 @@ def digest(steps: list) -> str:
 
 
 def amend(cfg: FleetConfig, steps: list, t0_unix: float, not_before_unix: float,
-          new_steps: list, now_unix: float) -> tuple[list, MissionPlan]:
-    """(the amended steps, their plan), or AmendRefused."""
+          new_steps: list, now_unix: float, base: str | None = None
+          ) -> tuple[list, MissionPlan]:
+    """(the amended steps, their plan), or AmendRefused. `base`: the digest of the mission
+    the command amends (refused if `steps` are another: amendments apply in the order they
+    were made, never on top of one this agent missed). Refused too when its first new step
+    would begin less than MIN_LEAD_S from `now_unix` (a copy too late to take over at a step
+    boundary still ahead)."""
     from agents.assemble import mission_plan
     from agents.checks_mission import mission_problems
 
-    if not_before_unix < now_unix + MIN_LEAD_S:
-        raise AmendRefused(f"it was to take effect {now_unix - not_before_unix:.1f} s ago "
-                           "(a late copy, or clocks apart)")
-    new_steps = [s for s in new_steps if kind_of(s) != "land"]
+    if base is not None and base != digest(steps):
+        raise AmendRefused(f"it amends mission {base}, and this one flies {digest(steps)} "
+                           "(an amendment in between missed, or sent twice)")
+    kinds = [kind_of(s) for s in new_steps]
+    if "land" in kinds[:-1]:
+        raise AmendRefused(f"steps[{kinds.index('land')}]: land: must be the last step")
+    new_steps = new_steps[:-1] if kinds and kinds[-1] == "land" else new_steps
     if not new_steps:
         raise AmendRefused("no step to fly (land the fleet with gcs land)")
     plan = mission_plan(cfg, steps)
     t_nb = not_before_unix - t0_unix
     kept: list = []
+    boundary = plan.end_s
     for st in plan.steps:
         if st.kind == "land":
             break
         kept.append(steps[st.index])
         if st.t1_s >= t_nb:
+            boundary = st.t1_s
             break
     if t_nb > plan.end_s:  # the mission is over by then: hold until then
-        kept.append(HoldStep(hold=HoldSpec(s=round(t_nb - plan.end_s, 3))))
+        boundary = t_nb
+        kept.append(HoldStep(hold=HoldSpec(s=max(t_nb - plan.end_s, MIN_HOLD_S))))
+    if t0_unix + boundary < now_unix + MIN_LEAD_S:
+        raise AmendRefused(f"its new steps were to begin {now_unix - t0_unix - boundary:.1f} s "
+                           "ago (a late copy, or clocks apart)")
     amended = [*kept, *new_steps, LandStep()]
     problems = mission_problems(cfg.model_copy(update={"mission": amended}))
     if problems:

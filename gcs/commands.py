@@ -16,7 +16,7 @@ from gcs.view import fleet_table
 
 
 def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[int] | None,
-                  console: Console, wait_s: float = 5.0, extra: dict | None = None) -> int:
+                  console: Console, wait_s: float = 5.0, extra=None) -> int:
     """Send `cmd` (or read the status) and print what the agents answer, on stdout. A command
     goes again to the agents that have not answered (`Ground`), for at most `wait_s`."""
     out = Console(width=max(Console().width, 160))
@@ -37,7 +37,10 @@ def fleet_command(cfg: FleetConfig, cmd: str, connect: str | None, agents: list[
     try:
         ids = agents or cfg.ids
         if cmd != "status":
-            cid = ground.send(cmd, **({"agents": agents} if agents else {}), **(extra or {}))
+            more = extra(ground) if callable(extra) else (extra or {})
+            if more is None:
+                return 1  # (said why)
+            cid = ground.send(cmd, **({"agents": agents} if agents else {}), **more)
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
             if cmd == "status" and all(s is not None for s in ground.states(ids).values()):
@@ -105,12 +108,33 @@ def amend_command(cfg: FleetConfig, args, console: Console) -> int:
     except (ValueError, AmendRefused) as exc:
         console.print(f"[red]{args.command}: {exc}[/]", highlight=False)
         return 2
-    if args.lead_s < 0.5:
-        console.print("[red]--in must be at least 0.5 s (the agents must all have it)[/]")
+    if args.lead_s < 1.0:
+        console.print("[red]--in must be at least 1 s (every agent must have it in time)[/]")
         return 2
     if len(json.dumps(steps)) > MAX_COMMAND_BYTES - 512:
         console.print(f"[red]{args.command}: the steps are too long for one command "
                       f"({MAX_COMMAND_BYTES} bytes with its signature)[/]")
         return 2
-    return fleet_command(cfg, "mission", args.connect, None, console,
-                         extra={"steps": steps, "not_before": time.time() + args.lead_s})
+    def fields(ground) -> dict | None:
+        """The command's fields, once the bus is up: the mission it amends (every agent's
+        status names the same one, or nothing is sent) and not_before, from now."""
+        deadline = time.monotonic() + 3.0
+        said: dict = {}
+        while time.monotonic() < deadline:
+            with ground.lock:
+                said = {i: (ground.status.get(i) or {}).get("mission", {}).get("digest")
+                        for i in cfg.ids if ground.status.get(i)}
+            if len(said) == len(cfg.ids):
+                break
+            time.sleep(0.05)
+        flying = {d for d in said.values() if d}
+        if not flying:
+            console.print(f"[red]{args.command}: no agent reports flying a mission[/]")
+            return None
+        if len(flying) > 1:
+            console.print(f"[red]{args.command}: the agents fly different missions "
+                          f"({', '.join(sorted(flying))}): not amended[/]")
+            return None
+        return {"steps": steps, "base": flying.pop(), "not_before": time.time() + args.lead_s}
+
+    return fleet_command(cfg, "mission", args.connect, None, console, extra=fields)

@@ -124,6 +124,7 @@ class Dashboard:
         # log and its reference point in the scene
         self.mission = None
         self._amends: list[dict] = []
+        self._answers: dict[str, bool] = {}  # command id -> an agent accepted it
         self._step: int | None = None
         self.next_row: float | None = None
         fleet = cfg.fleet.name
@@ -209,6 +210,11 @@ class Dashboard:
             return
         if self._repeat(("ack", d.get("id"), d.get("agent"))):
             return  # the answer to a resent copy
+        if d.get("cmd") == "mission" and isinstance(d.get("id"), str):
+            with self._lock:
+                self._answers[d["id"]] = self._answers.get(d["id"], False) or bool(d.get("ok"))
+                while len(self._answers) > 256:
+                    self._answers.pop(next(iter(self._answers)))
         ok = "ok" if d.get("ok") else f"refused: {d.get('reason')}"
         self._event(time.time(), f"agent {d.get('agent')}: {d.get('cmd')} {ok} "
                                  f"(state {d.get('state')})", "INFO" if d.get("ok") else "WARN")
@@ -330,7 +336,9 @@ class Dashboard:
             self.mission, self._step = MissionAgreement(self.cfg, self.t0), None
         with self._lock:
             amends, self._amends = self._amends, []
-        self.mission.follow(amends)
+        with self._lock:
+            answers = dict(self._answers)
+        self.mission.follow(amends, answers.get)
         plan, t = self.mission.plan, now - self.t0
         k = plan.index_at(t)
         st = plan.steps[k]

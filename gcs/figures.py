@@ -311,9 +311,63 @@ def _fig_transition(path, r, cfg, ai, ti, cols, labels) -> None:
     plt.close(fig)
 
 
+def _fig_mission(path, r, cfg, plan, ai, cols, labels, tol: float) -> None:
+    """A mission, step by step: one top view per step (each agent's path during the step, its
+    slots at the step's end, the reference's path), and below, over the whole run, each step's
+    formation error (the step's offsets) and slot error (the largest ‖q_vi − c(t)‖) with the
+    steps shaded and named."""
+    steps = [st for st in plan.steps if st.kind != "land"]
+    n = len(steps)
+    fig = plt.figure(figsize=(max(9.0, 3.2 * n), 6.0))
+    grid = fig.add_gridspec(2, n, height_ratios=[1.25, 1.0])
+    lo, hi = _limits(r.q[:, ai], cfg, grow_m=cfg.control.security_distance_m)
+    for k, st in enumerate(steps):
+        ax = fig.add_subplot(grid[0, k])
+        for ob in cfg.obstacles:
+            _draw_obstacle_top(ax, ob, cfg.control.security_distance_m)
+        win = (r.t >= st.t0_s) & (r.t <= st.t1_s)
+        for j, a in enumerate(ai):
+            ax.plot(r.q[win, a, 0], r.q[win, a, 1], color=cols[j], lw=1.1)
+        slots = st.end_point[None] - st.offsets
+        ax.plot(slots[ai, 0], slots[ai, 1], "o", mfc="none", mec="k", ms=6, label="slots")
+        ts = np.linspace(st.t0_s, st.t1_s, 50)
+        ref = np.array([plan.reference(float(x), plan.steps.index(st))[0] for x in ts])
+        ax.plot(ref[:, 0], ref[:, 1], color="0.3", ls=":", lw=1.2, label="reference")
+        ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal", xlabel="x (m)")
+        if k == 0:
+            ax.set_ylabel("y (m)")
+            ax.legend(fontsize=7, loc="best")
+        ax.set_title(f"{st.index + 1}. {st.kind} ({st.t0_s:.0f}–{st.t1_s:.0f} s)", fontsize=9)
+        ax.grid(alpha=0.3)
+    ax = fig.add_subplot(grid[1, :])
+    k_of = np.array([plan.index_at(float(x)) for x in r.t])
+    offs = np.stack([st.offsets for st in plan.steps])[k_of]
+    qv = r.q + offs
+    ref = np.array([plan.reference(float(x))[0] for x in r.t])
+    err = formation_error(qv)
+    slot = np.linalg.norm(qv - ref[:, None], axis=2).max(axis=1)
+    floor = 1e-4
+    ax.semilogy(r.t, np.maximum(err, floor), color="C0", lw=1.3,
+                label="formation error (the step's offsets)")
+    ax.semilogy(r.t, np.maximum(slot, floor), color="C1", lw=1.1,
+                label=r"slot error $\max_i \|q_{v_i} - c(t)\|$")
+    ax.axhline(tol, color="C3", ls="--", lw=1.0, label=f"tolerance {tol:g} m")
+    for k, st in enumerate(steps):
+        ax.axvspan(st.t0_s, st.t1_s, color=f"C{k % 10}", alpha=0.08, lw=0)
+        ax.text(0.5 * (st.t0_s + st.t1_s), 0.98, st.kind, transform=ax.get_xaxis_transform(),
+                ha="center", va="top", fontsize=8)
+    ax.set(xlabel="t (s)", ylabel="m", xlim=(r.t[0], r.t[-1]))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.suptitle(_title(r, cfg, "Mission, step by step", ai.size), fontsize=10)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+
+
 def write_figures(result: SimResult, cfg: FleetConfig, out_dir: Path, *,
                   tolerance_m: float | None = None) -> list[Path]:
-    """Write the six PNGs of `result` (simulated from `cfg`) into `out_dir`; return their paths.
+    """Write the six PNGs of `result` (simulated from `cfg`) into `out_dir`, and for a mission
+    `mission_steps.png`; return their paths.
 
     `tolerance_m` (m) is the formation-error line; default ``cfg.simulation.tolerance_m``.
     Agent i is labelled ``A<id>`` from ``result.ids`` and keeps its colour in every figure.
@@ -332,6 +386,12 @@ def write_figures(result: SimResult, cfg: FleetConfig, out_dir: Path, *,
     _fig_per_axis(paths["velocities"], *common, which="u")
     _fig_error(paths["formation_error"], result, cfg, ti, tol)
     _fig_transition(paths["transition"], *common)
+    from agents.assemble import mission_plan
+
+    plan = mission_plan(cfg)
+    if plan is not None:  # DIR/mission_steps.png
+        paths["mission_steps"] = out_dir / "mission_steps.png"
+        _fig_mission(paths["mission_steps"], result, cfg, plan, ai, cols, labels, tol)
     return list(paths.values())
 
 

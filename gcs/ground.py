@@ -216,7 +216,7 @@ class Ground:
             if cid in self._sent:
                 return
             if d.get("cmd") in STOP_COMMANDS:  # an operator's stop: nothing of ours sent again
-                self._pending.clear()
+                self._stop_resends(d.get("agents"))
             if isinstance(cid, str):  # a resent copy of one already seen is the same command
                 if cid in self._seen_ops:
                     return
@@ -318,6 +318,21 @@ class Ground:
             parts = list(self._track)
         return np.concatenate(parts) if parts else np.zeros(0, STATE_DTYPE)
 
+    def _stop_resends(self, targets) -> None:
+        """A stop (hold, land, abort): no command sent again — an agent that missed a takeoff
+        must not take off while the fleet lands, even where the land names only those that
+        fly — but for a mission amendment after a stop of some agents only (the launcher
+        landing a lost agent's vehicle): it goes on to the others, who fly the mission on.
+        Called with the lock held."""
+        stopped = {t for t in targets if isinstance(t, int)} if isinstance(targets, list) \
+            else None
+        for cid in list(self._pending):
+            if stopped is not None and self._pending[cid][0].get("cmd") == "mission":
+                self._pending[cid][1] -= stopped
+                if self._pending[cid][1]:
+                    continue
+            del self._pending[cid]
+
     def send(self, cmd: str, **kw: Any) -> str:
         """Send `cmd` to the fleet (or to `agents=[...]`); returns its id. Sent again to the
         agents that have not answered (see the class)."""
@@ -328,8 +343,8 @@ class Ground:
         targets = kw["agents"] if "agents" in kw else self.ids
         now = time.monotonic()
         with self.lock:
-            if cmd in STOP_COMMANDS:
-                self._pending.clear()  # no takeoff or goto_start sent again after a stop
+            if cmd in STOP_COMMANDS:  # no takeoff or goto_start sent again after a stop
+                self._stop_resends(kw.get("agents"))
             self._sent.add(cid)
             if targets:
                 self._pending[cid] = [msg, {int(t) for t in targets}, now, now + RESEND_S]

@@ -46,6 +46,7 @@ from gcs.keyscmd import beacon_verifier, operator_signer, vehicle_keys
 from gcs.metrics import loop_figures, mission_steps
 from gcs.portclaim import PortClaims
 from gcs.procs import DISPLAY_NICE, Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
+from gcs.report import FLOWN
 from gcs.starts import random_start_config
 from gcs.supervise import (
     LAND_WAIT_S,
@@ -56,6 +57,7 @@ from gcs.supervise import (
     OperatorHold,
     OperatorStop,
     Watch,
+    acked,
     check_alive,
     check_faults,
     check_heard,
@@ -303,7 +305,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             (1.0 if remote_agents else 0.0)
         ground.send("start_formation", t0=t0)
         phase[0] = "formation"
-        wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick)
+        early: list = []  # an operator's amendment heard while the agents enter FORMATION
+        wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick, early)
         limit = formation_wait_s(cfg, duration_s) if plan is None else None
         tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
         agreed = MissionAgreement(cfg, t0) if plan is not None else None
@@ -325,7 +328,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 check_faults(ground, ids, "formation")
             amends = check_operator(ground)
             if plan is not None:
-                agreed.follow(amends)
+                agreed.follow(early + amends, acked(ground))
+                early = []
                 agreed.check(ground, ids, losses.lost if losses is not None else ())
                 plan = agreed.plan
                 phase[0] = mission_phase(plan, now)
@@ -361,6 +365,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                       (losses.lost.items() if losses is not None else ())}
             metrics["collisions"] = [c for st in metrics["mission"]
                                      for c in st.get("contacts", [])]
+            if agreed.steps is not cfg.mission:  # amended in flight: what `gcs report` draws
+                (out / FLOWN).write_text(yaml.safe_dump({"mission": [
+                    st.model_dump(mode="json") for st in agreed.steps]}, sort_keys=False))
         land_at = time.time()
         if metrics["collisions"]:
             reason = f"collision: {metrics['collisions'][0]}"

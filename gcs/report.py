@@ -19,6 +19,9 @@ from gcs.trajectory import load_trajectory
 EXIT_OK, EXIT_USAGE = 0, 2
 
 
+FLOWN = "mission_flown.yaml"  # a launch's mission as flown (amended in flight), in its DIR
+
+
 def report(run_dir: Path, config: Path | None, out: Path | None, console: Console) -> int:
     traj = run_dir / "trajectory.npz"
     if not traj.is_file():
@@ -34,7 +37,15 @@ def report(run_dir: Path, config: Path | None, out: Path | None, console: Consol
     try:
         cfg = load(cfg_path)
         r = load_trajectory(traj)
-    except (ConfigError, ValueError, OSError) as exc:
+        flown = run_dir / FLOWN
+        if cfg.mission is not None and flown.is_file():  # as amended in flight
+            import yaml
+
+            from agents.mission_amend import parse_steps
+
+            cfg = cfg.model_copy(update={"mission": parse_steps(
+                yaml.safe_load(flown.read_text())["mission"])})
+    except (ConfigError, ValueError, OSError, KeyError, TypeError) as exc:
         console.print(f"[bold red]cannot read the run[/] {exc}", highlight=False)
         return EXIT_USAGE
     if [int(i) for i in r.ids] != cfg.ids:

@@ -55,7 +55,7 @@ def check_operator(ground: Ground) -> list[dict]:
 
 
 def wait_states(ground: Ground, ids: list[int], states: set[str], timeout_s: float,
-                fleet: Fleet, what: str, on_tick=None) -> None:
+                fleet: Fleet, what: str, on_tick=None, amends: list | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         check_alive(fleet)
@@ -63,7 +63,9 @@ def wait_states(ground: Ground, ids: list[int], states: set[str], timeout_s: flo
         if all(s in states for s in now.values()):
             return
         check_faults(ground, ids, what)
-        check_operator(ground)
+        got = check_operator(ground)
+        if amends is not None:  # kept for the mission that follows
+            amends += got
         if on_tick:
             on_tick()
         time.sleep(0.1)
@@ -125,14 +127,23 @@ def current_error(cfg, ground: Ground, offsets: np.ndarray | None = None,
 
 MISSION_SETTLE_MAX_S = 15.0  # a mission's launch waits this long past its end to settle
 DISAGREE_S = 2.0  # agents reporting another mission than the launcher's this long: it ends
+AMEND_WAIT_S = 15.0  # an amendment no agent has answered this long is not followed
+
+
+def disagree_s(cfg) -> float:
+    """How long agents may report another mission than the launcher's before it ends the
+    mission: 2 s, or two status periods if those are longer."""
+    return max(DISAGREE_S, 2.0 / cfg.bus.status_hz)
 
 
 class MissionAgreement:
-    """The mission the launcher follows (the file's, amended as the agents amend it by the
-    operator's `mission` commands: `agents.mission_amend`), and the check that every agent not
-    lost reports flying it (the digest in its status): an agent the amendment did not reach
-    (or that refused it) flies another reference, and the mission ends (the fleet is landed)
-    once one has said so for DISAGREE_S."""
+    """The mission the launcher (or the dashboard) follows: the file's, amended as the agents
+    amend it (`agents.mission_amend`). An operator's amendment is followed once an agent has
+    accepted it (its acknowledgement), in the order they were sent (each names the mission it
+    amends: `base`), judged as of when it was sent; dropped when every agent that answered
+    refused it, or after AMEND_WAIT_S without an answer. `check` ends the mission when an agent
+    not lost has reported another mission's digest for `disagree_s`: an amendment that did not
+    reach it, or that it refused while others flew it."""
 
     def __init__(self, cfg, t0: float):
         from agents.assemble import mission_plan
@@ -143,22 +154,38 @@ class MissionAgreement:
         self.plan = mission_plan(cfg)
         self.digest = digest(cfg.mission)
         self._since: dict[int, float] = {}
+        self._waiting: list[tuple[dict, float]] = []
 
-    def follow(self, amends: list[dict]) -> None:
+    def follow(self, amends: list[dict], answered) -> None:
+        """`answered(id)`: True once an agent accepted command `id`, False once every agent
+        that answered refused it, None before an answer."""
         from agents.mission_amend import AmendRefused, amend, digest, parse_steps
 
-        for c in amends:
+        now = time.monotonic()
+        self._waiting += [(c, now) for c in amends]
+        keep = []
+        for c, since in self._waiting:
+            got = answered(c.get("id"))
+            if got is None and now - since < AMEND_WAIT_S:
+                keep.append((c, since))
+                continue
+            if not got:
+                log.warning("operator's mission %s: %s", c.get("id"),
+                            "refused by the agents" if got is False else "no agent answered")
+                continue
             try:
+                sent = float(c.get("sent_s") or time.time())
                 steps, plan = amend(self.cfg, self.steps, self.t0, float(c.get("not_before")),
-                                    parse_steps(c.get("steps")), time.time())
+                                    parse_steps(c.get("steps")), sent, c.get("base"))
             except (AmendRefused, TypeError, ValueError) as exc:
-                log.warning("operator's mission %s refused (as the agents refuse it): %s",
+                log.warning("operator's mission %s, accepted by agents, refused here: %s",
                             c.get("id"), exc)
                 continue
             self.steps, self.plan, self.digest = steps, plan, digest(steps)
             log.info("mission amended by the operator (%s): %d steps, %s, ends %.1f s after "
                      "t0", c.get("origin") or "?", len(steps),
                      ", ".join(st.kind for st in plan.steps), plan.end_s)
+        self._waiting = keep
 
     def check(self, ground: Ground, ids: list[int], lost=()) -> None:
         now = time.monotonic()
@@ -170,11 +197,21 @@ class MissionAgreement:
                 self._since.pop(i, None)
                 continue
             first = self._since.setdefault(i, now)
-            if now - first >= DISAGREE_S:
+            if now - first >= disagree_s(self.cfg):
                 others = sorted(j for j, x in said.items() if x not in (None, self.digest))
                 raise MissionFailed(f"agents {others} fly another mission ({d}) than the "
                                     f"launcher's ({self.digest}): an amendment did not reach "
                                     "them, or they refused it")
+
+
+def acked(ground: Ground):
+    """`MissionAgreement.follow`'s `answered` from a Ground's acknowledgements."""
+    def answered(cid) -> bool | None:
+        acks = ground.acks_for(cid) if isinstance(cid, str) else []
+        if any(a.get("ok") for a in acks):
+            return True
+        return False if acks else None
+    return answered
 
 
 def mission_phase(plan, t_s: float) -> str:

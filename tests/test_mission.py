@@ -305,10 +305,12 @@ def _flying(cfg, t_into_s: float, positions=None):
                                                                           strict=True)]
     for a in agents:
         a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, time.time() - t_into_s, True
-    for a in agents:
-        a.begin_step()
-        a.pending = None
-        a.end_step()
+    for _ in range(2):  # everyone heard (in the first round, the later ones not yet)
+        for a in agents:
+            a.begin_step()
+            a.pending = None
+            a.end_step()
+    assert all(not a.lost for a in agents)
     return agents, bus
 
 
@@ -330,6 +332,12 @@ def test_a_neighbour_that_holds_or_lands_pauses_the_mission_and_a_loss_repairs_o
     a2.begin_step()
     assert a2.pending.gate == 0.0 and a2.lost == set()
     a2.pending = None
+    # in FAULT, then landed by the ground: lost all along (the mission goes on)
+    for life in (Lifecycle.FAULT, Lifecycle.LANDING, Lifecycle.LANDED):
+        bus.latest_[3] = (dataclasses.replace(b3, lifecycle=life), time.monotonic())
+        a2.begin_step()
+        assert a2.pending.gate > 0.0 and a2.lost == {3}, life
+        a2.pending = None
     # silent, with on_agent_loss: land (the fleet is landed on a loss): paused, not repaired
     landing = cfg.model_copy(update={"on_agent_loss": "land"})
     agents, bus = _flying(landing, 20.0)
@@ -339,20 +347,23 @@ def test_a_neighbour_that_holds_or_lands_pauses_the_mission_and_a_loss_repairs_o
     assert agents[1].pending.gate == 0.0 and agents[1].mission_used == [1]
 
 
-def test_the_first_form_latches_only_with_every_neighbour_heard() -> None:
-    cfg = load(CONFIG)
-    agents, bus = _flying(cfg, 0.5, cfg.starts_enu_m())
-    a2 = agents[1]
-    for a in agents:
-        a.ctrl = a.ctrl._replace(step_k=np.full(1, -1))  # not latched yet
-    b3, _ = bus.latest_[3]
-    bus.latest_[3] = (b3, time.monotonic() - 2 * cfg.bus.neighbour_timeout_s)
-    a2.begin_step()
-    assert a2.ctrl.step_k[0] == -1  # waits for agent 3
-    a2.pending = None
-    bus.latest_[3] = (b3, time.monotonic())
-    a2.begin_step()
-    assert a2.ctrl.step_k[0] == 0
+def test_the_first_form_latches_with_its_neighbours_heard() -> None:
+    """With on_agent_loss: land an agent waits for every neighbour (as (32) does); with
+    continue a neighbour silent at the start is lost, and the agent latches and flies on the
+    repaired graph (it would otherwise sit out the whole form)."""
+    for policy, latched in (("land", False), ("continue", True)):
+        cfg = load(CONFIG).model_copy(update={"on_agent_loss": policy})
+        agents, bus = _flying(cfg, 0.5, cfg.starts_enu_m())
+        a2 = agents[1]
+        a2.ctrl = a2.ctrl._replace(step_k=np.full(1, -1))  # not latched yet
+        b3, _ = bus.latest_[3]
+        bus.latest_[3] = (b3, time.monotonic() - 2 * cfg.bus.neighbour_timeout_s)
+        a2.begin_step()
+        assert (a2.ctrl.step_k[0] == 0) == latched, policy
+        a2.pending = None
+        bus.latest_[3] = (b3, time.monotonic())
+        a2.begin_step()
+        assert a2.ctrl.step_k[0] == 0
 
 
 def test_a_loss_in_the_middle_of_a_form_does_not_make_the_command_jump() -> None:
@@ -394,12 +405,17 @@ def test_a_lost_agent_counts_in_the_contacts_until_it_is_lost() -> None:
 
 
 # ---- gcs sim -----------------------------------------------------------------------------------
-def test_gcs_sim_flies_the_mission_config_step_by_step() -> None:
+def test_gcs_sim_flies_the_mission_config_step_by_step(tmp_path) -> None:
+    from gcs.figures import write_figures
     from gcs.sim import simulate
     from gcs.simrun import metrics_of
 
     cfg = load(CONFIG)
-    m = metrics_of(cfg, simulate(cfg))
+    r = simulate(cfg)
+    m = metrics_of(cfg, r)
+    drawn = write_figures(r, cfg, tmp_path)
+    fig = tmp_path / "mission_steps.png"
+    assert fig in drawn and fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     steps = {s["kind"]: s for s in m["mission"]}
     assert m["collisions"] == [] and all(s["contacts"] == [] for s in m["mission"])
     tol = cfg.simulation.tolerance_m
@@ -459,8 +475,17 @@ def test_an_amendment_that_cannot_be_flown_is_refused_with_why() -> None:
     with pytest.raises(AmendRefused, match=r"steps\[0\].move: agent 4's slot .* obstacle o1"):
         amend(cfg, cfg.mission, t0, t0 + 22.0, into_o1, now_unix=t0 + 20.0)
     fine = _steps([{"hold": {"s": 2}}])
-    with pytest.raises(AmendRefused, match="ago"):  # a late copy
-        amend(cfg, cfg.mission, t0, t0 + 22.0, fine, now_unix=t0 + 23.0)
+    # a copy later than its not_before still takes over where it was to (the move's end is
+    # ahead); one whose boundary has passed is refused
+    amend(cfg, cfg.mission, t0, t0 + 22.0, fine, now_unix=t0 + 23.0)
+    with pytest.raises(AmendRefused, match="ago"):
+        amend(cfg, cfg.mission, t0, t0 + 22.0, fine, now_unix=t0 + 57.6)
+    # amendments apply in order: one made on another mission is refused
+    with pytest.raises(AmendRefused, match="amends mission 0123"):
+        amend(cfg, cfg.mission, t0, t0 + 22.0, fine, now_unix=t0 + 20.0, base="0123")
+    with pytest.raises(AmendRefused, match=r"steps\[1\]: land: must be the last"):
+        amend(cfg, cfg.mission, t0, t0 + 22.0, _steps([{"hold": {"s": 1}}, {"land": None},
+                                                       {"hold": {"s": 1}}]), now_unix=t0 + 20)
     with pytest.raises(AmendRefused, match="no step"):
         amend(cfg, cfg.mission, t0, t0 + 22.0, _steps([{"land": None}]), now_unix=t0 + 20.0)
     with pytest.raises(AmendRefused, match=r"steps\[0\]"):
@@ -491,6 +516,30 @@ def test_an_agent_flies_an_amendment_it_is_sent_and_says_so_in_its_status() -> N
                     "not_before": time.time() + 2.0, "steps": [{"hold": {"s": 1.0}}]},
                    time.time())
     assert not acks[-1]["ok"] and "not flying" in acks[-1]["reason"]
+    # to some agents only: refused (every agent flies one mission, or they fly apart)
+    a1.state = Lifecycle.FORMATION
+    a1._on_command({"cmd": "mission", "id": "m3", "sent_s": time.time(), "agents": [2],
+                    "not_before": time.time() + 2.0, "steps": [{"hold": {"s": 1.0}}]},
+                   time.time())
+    assert not acks[-1]["ok"] and "whole fleet" in acks[-1]["reason"]
+
+
+def test_a_stop_to_some_agents_leaves_the_others_resends() -> None:
+    from gcs.ground import Ground, free_tcp_port, session
+
+    zs = session(mode="router", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"])
+    g = Ground("resend", zs, keep_track=False, ids=[1, 2, 3])
+    try:
+        cid = g.send("mission", steps=[], not_before=0.0)
+        takeoff = g.send("takeoff")
+        g.send("land", agents=[3])  # the launcher landing a lost agent's vehicle
+        assert g._pending[cid][1] == {1, 2}
+        assert not g.unanswered(takeoff)  # (a motion command stops for everyone)
+        g.send("hold")  # the whole fleet
+        assert cid not in g._pending
+    finally:
+        g.close()
+        zs.close()
 
 
 def test_the_launcher_ends_a_mission_whose_agents_fly_different_ones() -> None:
@@ -507,8 +556,12 @@ def test_the_launcher_ends_a_mission_whose_agents_fly_different_ones() -> None:
     t0 = time.time() - 20.0
     agreed = MissionAgreement(cfg, t0)
     first = agreed.digest
-    agreed.follow([{"cmd": "mission", "id": "x", "not_before": time.time() + 2.0,
-                    "steps": [{"hold": {"s": 1.0}}]}])
+    cmd = {"cmd": "mission", "id": "x", "not_before": time.time() + 2.0, "sent_s": time.time(),
+           "steps": [{"hold": {"s": 1.0}}], "base": first}
+    agreed.follow([cmd], {}.get)  # no agent has answered yet: not followed
+    assert agreed.digest == first
+    agreed.follow([], {"x": True}.get)  # an agent accepted it
+
     assert agreed.digest != first  # the move finishes, then the new hold (the file's dropped)
     assert [s.kind for s in agreed.plan.steps] == ["form", "move", "hold", "land"]
     G.status = {i: {"mission": {"digest": agreed.digest}} for i in cfg.ids}
