@@ -352,3 +352,13 @@ def mission_plan(cfg: FleetConfig, steps: list | None = None) -> MissionPlan | N
     point0 = np.asarray(first_at, np.float64) if first_at is not None else \
         (cfg.starts_enu_m() + first_offsets).mean(axis=0)  # what (32) converges to
     return build_plan(cfg.offsets_enu_m(), point0, steps, tf)
+
+
+def graph_by_id(cfg: FleetConfig) -> dict[int, list[tuple[int, float]]]:
+    """The fleet file's graph as id -> [(neighbour id, weight)] (what
+    `agents.control.mission.repaired_weights` repairs)."""
+    adj, ids = graph_csr(cfg), cfg.ids
+    return {j: [(ids[m], float(x)) for m, x in zip(adj.indices[adj.indptr[k]:adj.indptr[k + 1]],
+                                                   adj.data[adj.indptr[k]:adj.indptr[k + 1]],
+                                                   strict=True)]
+            for k, j in enumerate(ids)}

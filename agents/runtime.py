@@ -46,7 +46,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.assemble import control_params, graph_csr, obstacle_shapes, pinned_detours
+from agents.assemble import (
+    control_params,
+    graph_by_id,
+    graph_csr,
+    obstacle_shapes,
+    pinned_detours,
+)
 from agents.commands import FleetCommands
 from agents.config import FleetConfig
 from agents.control.barrier import sensing_for
@@ -104,11 +110,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.index_of = {j: k for k, j in enumerate(cfg.ids)}
         # a mission (`control.mission`): the fleet file's graph by id, to repair it around
         # lost neighbours (agents.formation._mission_neighbours); those lost, those used
-        self.mission_graph: dict[int, list[tuple[int, float]]] = {}
-        for k, j in enumerate(cfg.ids):
-            r = slice(adj.indptr[k], adj.indptr[k + 1])
-            self.mission_graph[j] = [(cfg.ids[m], float(x)) for m, x in
-                                     zip(adj.indices[r], adj.data[r], strict=True)]
+        self.mission_graph = graph_by_id(cfg)
         self.lost: set[int] = set()
         # the mission's steps as flown (amended in flight by the fleet command `mission`) and
         # their digest, in every status (agents.mission_amend)

@@ -1,6 +1,6 @@
 """The `gcs` command: thin argument parsing over importable functions.
 
-    gcs sim CONFIG --out DIR [--dynamics ideal|first-order|px4] [--duration S]
+    gcs sim CONFIG --out DIR [--dynamics ideal|first-order|px4] [--duration S] [--lose ID@T]
                              [--random-start SEED] [--noise-seed SEED]
                              [--monte-carlo N --seed S --jobs J [--noise [--keep-start]]]
     gcs check CONFIG
@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-degrade", action="store_true", help="stress: the seed's fixed gains "
                    "(no slowing of the formation as data age and lateness grow)")
     s.add_argument("--stress-seed", type=int, default=0, help="seed of the stress draws")
+    s.add_argument("--lose", action="append", metavar="ID@T", help="a mission with "
+                   "on_agent_loss: continue: agent ID lost T s after t0 (its controller stops, "
+                   "its vehicle holds 1 s and is landed; the others fly on); repeatable")
     s.add_argument("--avoidance", choices=["seed", "one_sided", "barrier", "both"],
                    help="avoidance scheme (default: control.avoidance of the config): the "
                    "seed's, or every barrier at once (docs/barrier.md); both: a Monte-Carlo "

@@ -343,6 +343,9 @@ def _fig_mission(path, r, cfg, plan, ai, cols, labels, tol: float) -> None:
     k_of = np.array([plan.index_at(float(x)) for x in r.t])
     offs = np.stack([st.offsets for st in plan.steps])[k_of]
     qv = r.q + offs
+    if r.lost_at_s:  # the agents never lost (a lost one's vehicle lands off its slot)
+        keep = np.array([int(i) not in r.lost_at_s for i in r.ids])
+        qv = qv[:, keep] if keep.any() else qv
     ref = np.array([plan.reference(float(x))[0] for x in r.t])
     err = formation_error(qv)
     slot = np.linalg.norm(qv - ref[:, None], axis=2).max(axis=1)

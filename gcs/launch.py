@@ -43,7 +43,7 @@ from gcs.flight import flight_metrics, live_trajectory, missed_deadlines, with_m
 from gcs.ground import DEFAULT_PORT, Ground, ground_tls, session
 from gcs.journal import CommandJournal
 from gcs.keyscmd import beacon_verifier, operator_signer, vehicle_keys
-from gcs.metrics import loop_figures, mission_steps
+from gcs.metrics import loop_figures, mission_steps, without_lost
 from gcs.portclaim import PortClaims
 from gcs.procs import DISPLAY_NICE, Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
 from gcs.report import FLOWN
@@ -363,6 +363,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 losses.lost if losses is not None else None)
             metrics["agents_lost"] = {str(i): round(t, 2) for i, t in
                                       (losses.lost.items() if losses is not None else ())}
+            if losses is not None and losses.lost:
+                metrics = without_lost(metrics, flight.t, flight.q, flight.offsets, ids,
+                                       losses.lost, metrics["tolerance_m"], cfg.control.tf_s)
             metrics["collisions"] = [c for st in metrics["mission"]
                                      for c in st.get("contacts", [])]
             if agreed.steps is not cfg.mission:  # amended in flight: what `gcs report` draws

@@ -191,6 +191,26 @@ def loop_figures(rec: np.ndarray, t0: float, t1: float, rate_hz: float,
                 "mean": round(float(np.mean(shares)), 4) if shares else None}}
 
 
+def without_lost(m: dict[str, Any], t: FloatArray, q: FloatArray, offsets: FloatArray,
+                 ids: list[int], lost_at_s: dict[int, float], tolerance_m: float,
+                 tf_s: float | None) -> dict[str, Any]:
+    """A run's formation figures (`run_metrics`' formation_error_*, convergence_time_s,
+    consensus_point_m) over the agents never lost: a lost agent's vehicle landed off its slot
+    is no formation error of the others. Its contacts stay counted."""
+    keep = np.array([i not in lost_at_s for i in ids])
+    if not keep.any():
+        return m
+    q_v = q[:, keep] + offsets[keep][None]
+    err = formation_error(q_v)
+    m = dict(m)
+    m.update({"formation_error_initial_m": float(err[0]),
+              "formation_error_at_tf_m": value_at(t, err, tf_s) if tf_s is not None else None,
+              "formation_error_final_m": float(err[-1]),
+              "convergence_time_s": convergence_time(t, err, tolerance_m),
+              "consensus_point_m": [float(x) for x in q_v[-1].mean(axis=0)]})
+    return m
+
+
 FAR_M = 1e6  # `mission_steps`: where a lost agent's samples are put (no contact, no nearest)
 JUMP_WINDOW_S = 0.1  # a step's start: the largest command change between samples this near it
 

@@ -42,6 +42,7 @@ from agents.control.mission import offset_change, step_latch
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import (
+    REGRAPH_MIN_H,
     SILENT_DRIFT_S,
     StaleGuard,
     carried,
@@ -217,6 +218,7 @@ def simulate(
     noise_seed: int | None = None,
     stress: Stress | None = None,
     plan_from_file: bool = False,
+    losses: dict[int, float] | None = None,
 ) -> SimResult:
     """Run the whole fleet of `cfg` from its start positions (or `starts_enu_m`).
 
@@ -228,7 +230,9 @@ def simulate(
     controllers see the truth plus each vehicle's position error, and each vehicle flies its
     command minus its velocity error (PX4 tracks the command in its estimate). The result holds
     the truth; `q_est` what the controllers saw. `stress` replays a loaded machine's timing
-    (late periods, old neighbour data: `Stress`)."""
+    (late periods, old neighbour data: `Stress`). `losses` (agent id -> seconds since t0, a
+    mission with `on_agent_loss: continue` only): each agent's controller stops then, as a
+    killed agent's does (`SimLosses`)."""
     params = control_params(cfg)
     shapes = ObstacleSet(obstacle_shapes(cfg))
     plan_q0 = None if plan_from_file else starts_enu_m
@@ -240,6 +244,7 @@ def simulate(
     plan = params.mission
     if plan is not None and stress is not None:
         raise ValueError("a mission is not simulated under --late/--delay/--jitter yet")
+    lose = SimLosses(cfg, losses) if losses else None
     duration = duration_s if duration_s is not None else sim_duration(cfg, plan)
     n_steps = round(duration / dt)
     ctrl_every = max(1, round(1.0 / (cfg.control.rate_hz * dt)))
@@ -314,6 +319,8 @@ def simulate(
                 k = plan.index_at(t)
                 offsets = plan.steps[k].offsets
                 qv = pos + offsets
+                if lose is not None:  # the graph repaired around the agents lost by now
+                    nbr_idx, nbr_w, ctrl = lose.graph(t, plan, k, ctrl, qv)
                 if ctrl.step_k[0] != k:
                     dv = offset_change(plan, k)
                     ctrl = latch_step(ctrl, np.ones(n, bool), k, *step_latch(
@@ -330,6 +337,8 @@ def simulate(
             u = np.where(static[:, None], 0.0, out.u) if any_static else out.u
             if freeze_s > 0.0:  # safe to be frozen with, as the live agents command it
                 u = freeze_safe(u, pos, freeze_s, radii, shapes, *_all_others(pos))
+            if lose is not None:
+                u = lose.vehicles(t, u, veh.pos_enu_m)
             h, acting = out.h, out.acting
         if step % rec_every == 0 and r < n_rec:
             rec_t[r], rec_q[r], rec_v[r] = t, veh.pos_enu_m, veh.vel_enu_m_s
@@ -352,7 +361,82 @@ def simulate(
     return SimResult(t=rec_t, q=rec_q, v=rec_v[:r], u=rec_u[:r], q_v=rec_qv[:r],
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
                      dynamics=model.name if noise is None else f"{model.name}+noise",
-                     q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r])
+                     q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r],
+                     lost_at_s=dict(losses) if losses else None)
+
+
+class SimLosses:
+    """Agents lost in a simulated mission (`simulate(losses=...)`), as a killed agent is live:
+    from its time its controller stops; its vehicle holds for PX4's offboard-loss time
+    (COM_OF_LOSS_T, 1 s) and is then landed by the ground (down at LAND_SPEED_M_S); the others
+    take it for lost once it has been silent for `bus.neighbour_timeout_s` and fly on, their
+    graph repaired (`agents.control.mission.repaired_weights`, the live agents' rule), a change
+    in the middle of a form or reshape latched as the live agents latch it
+    (`agents.formation._graph_changed`). Avoidance senses its true position (the live agents:
+    its last beacon, carried on for 1 s and then held)."""
+
+    HOLD_S = 1.0
+    LAND_SPEED_M_S = 0.7
+
+    def __init__(self, cfg: FleetConfig, losses: dict[int, float]):
+        from agents.assemble import graph_by_id
+
+        unknown = sorted(set(losses) - set(cfg.ids))
+        if unknown:
+            raise ValueError(f"--lose: agents {unknown} are not in the fleet")
+        if cfg.mission is None or cfg.on_agent_loss != "continue":
+            raise ValueError("--lose flies a mission on without the lost agents: it needs a "
+                             "mission: and on_agent_loss: continue")
+        self.cfg, self.losses = cfg, dict(losses)
+        self.ids = cfg.ids
+        self.index = {j: k for k, j in enumerate(self.ids)}
+        self.by_id = graph_by_id(cfg)
+        self.timeout = cfg.bus.neighbour_timeout_s
+        self.rows = np.array([self.index[j] for j in losses], np.int64)
+        self.at = np.array([losses[j] for j in losses])
+        self._key: frozenset | None = None
+        self._table = None
+        self._e_v: FloatArray | None = None
+
+    def graph(self, t: float, plan, k: int, ctrl, qv: FloatArray):
+        """(neighbour table, weights, controller state) for the period at t."""
+        from agents.control.consensus import tbg_scalar
+        from agents.control.mission import repaired_weights
+
+        lost = frozenset(j for j, at in self.losses.items() if t >= at + self.timeout)
+        if lost != self._key:
+            rows = [[] if j in lost else
+                    [(self.index[y], w) for y, w in repaired_weights(self.by_id, j, set(lost))
+                     if y not in lost] for j in self.ids]
+            m = max(1, max(len(r) for r in rows))
+            idx = np.tile(np.arange(len(self.ids))[:, None], (1, m))
+            wt = np.zeros((len(self.ids), m))
+            for i, r in enumerate(rows):
+                for c, (y, w) in enumerate(r):
+                    idx[i, c], wt[i, c] = y, w
+            changed = self._table is not None
+            self._key, self._table = lost, (idx, wt)
+            st = plan.steps[k]
+            if changed and self._e_v is not None and st.tf_s > 0 and ctrl.step_k[0] == k:
+                h, _ = tbg_scalar(t - st.t0_s, st.tf_s)
+                if h >= REGRAPH_MIN_H:
+                    e_v = consensus_error(qv, qv[idx], wt)
+                    ctrl = ctrl._replace(e_v0=ctrl.e_v0 + (e_v - self._e_v) / h)
+        idx, wt = self._table
+        self._e_v = consensus_error(qv, qv[idx], wt)
+        return idx, wt, ctrl
+
+    def vehicles(self, t: float, u: FloatArray, pos: FloatArray) -> FloatArray:
+        """The commands the lost agents' vehicles fly: nothing from their agents after their
+        time; held, then landed."""
+        gone = t >= self.at
+        if not gone.any():
+            return u
+        u = u.copy()
+        for r, at in zip(self.rows[gone].tolist(), self.at[gone].tolist(), strict=True):
+            landing = t >= at + self.HOLD_S and pos[r, 2] > 0.05
+            u[r] = (0.0, 0.0, -self.LAND_SPEED_M_S) if landing else (0.0, 0.0, 0.0)
+        return u
 
 
 def _all_others(pos: FloatArray) -> tuple:

@@ -46,6 +46,19 @@ def _clear_flag(args: argparse.Namespace) -> bool | None:
     return None if args.clear_slots is None else args.clear_slots == "on"
 
 
+def _losses(specs: list[str]) -> dict[int, float]:
+    """`--lose ID@T` (repeatable): agent ID lost T seconds after t0."""
+    out = {}
+    for spec in specs:
+        aid, _, at = spec.partition("@")
+        try:
+            out[int(aid)] = float(at)
+        except ValueError:
+            raise ValueError(f"--lose {spec!r}: ID@T, e.g. 3@23 (agent 3, 23 s after t0)") \
+                from None
+    return out
+
+
 def stress_of(args: argparse.Namespace):
     """The `gcs.sim.Stress` of `--late`, `--delay`, `--jitter`, `--no-degrade` (None if none is
     given); ValueError with the CLI's wording on a bad value."""
@@ -131,12 +144,21 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
         console.print(f"[bold red]cannot draw a random start[/]: {exc}")
         return EXIT_USAGE
     duration = args.duration or sim_duration(cfg)
+    try:
+        losses = _losses(args.lose or [])
+        if losses:
+            from gcs.sim import SimLosses
+
+            SimLosses(cfg, losses)  # said before the run, not after it
+    except ValueError as exc:
+        console.print(f"[bold red]{exc}[/]")
+        return EXIT_USAGE
     t0 = time.perf_counter()
     with _progress(console) as prog:
         task = prog.add_task("simulating", total=duration)
         r = simulate(cfg, dynamics=args.dynamics, starts_enu_m=starts, duration_s=duration,
                      progress=lambda t: prog.update(task, completed=t),
-                     noise_seed=args.noise_seed, stress=stress)
+                     noise_seed=args.noise_seed, stress=stress, losses=losses or None)
     wall = time.perf_counter() - t0
     m = simrun.metrics_of(cfg, r)
     m["wall_time_s"] = wall

@@ -19,7 +19,7 @@ import numpy as np
 from agents.assemble import consensus_shift, mission_plan, obstacle_shapes
 from agents.checks import blocked_slots as slots_inside_r
 from agents.config import FleetConfig
-from gcs.metrics import formation_error, mission_steps, run_metrics
+from gcs.metrics import formation_error, mission_steps, run_metrics, without_lost
 from gcs.sim import SimResult, Stress, random_graph, random_starts, simulate
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,11 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     plan = mission_plan(cfg)
     if plan is not None:
         m["mission"] = mission_steps(plan, r.t, r.q, r.u, common["radii"], common["shapes"],
-                                     cfg.ids)
+                                     cfg.ids, r.lost_at_s)
+        if r.lost_at_s:
+            m["agents_lost"] = {str(i): t for i, t in r.lost_at_s.items()}
+            m = without_lost(m, r.t, r.q if r.q_est is None else r.q_est, r.offsets, cfg.ids,
+                             r.lost_at_s, m["tolerance_m"], cfg.control.tf_s)
     return m
 
 

@@ -35,6 +35,7 @@ class SimResult:
     dynamics: str
     q_est: FloatArray | None = None  # (T,N,3) the positions the controllers saw (with noise)
     acting: NDArray[np.bool_] | None = None  # (T,N) avoidance changing the command (sim only)
+    lost_at_s: dict[int, float] | None = None  # a mission's agents lost (id -> s since t0)
 
     @property
     def live(self) -> bool:

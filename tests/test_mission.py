@@ -607,3 +607,27 @@ def test_the_dashboard_shows_the_mission_step_and_its_reference(tmp_path) -> Non
     text = " ".join(t for row in rec["/log"]["TextLog:text"] for t in row)
     for k, kind in ((1, "form"), (2, "move"), (4, "reshape")):
         assert f"mission step {k}/5: {kind}" in text, text
+
+
+def test_gcs_sim_flies_the_mission_on_without_an_agent_lost_mid_move() -> None:
+    """`gcs sim --lose 3@23`: agent 3 stops 8 s into the move (its vehicle holds, then is
+    landed), the others take it for lost after the bus timeout and fly on, their graph
+    repaired, every later step reached, nobody touched."""
+    from gcs.sim import SimLosses, simulate
+    from gcs.simrun import metrics_of
+
+    cfg = load(CONFIG)
+    r = simulate(cfg, losses={3: 23.0})
+    m = metrics_of(cfg, r)
+    assert m["agents_lost"] == {"3": 23.0}
+    assert m["collisions"] == [] and all(s["contacts"] == [] for s in m["mission"])
+    steps = {s["kind"]: s for s in m["mission"]}
+    tol = cfg.simulation.tolerance_m
+    assert steps["reshape"]["formation_error_at_end_m"] <= tol  # the five others
+    assert steps["reshape"]["slot_error_at_end_m"] <= tol
+    assert r.q[-1, cfg.index_of(3), 2] < 0.2  # landed
+    assert m["formation_error_final_m"] <= tol  # over the agents never lost
+    with pytest.raises(ValueError, match="not in the fleet"):
+        SimLosses(cfg, {9: 1.0})
+    with pytest.raises(ValueError, match="on_agent_loss: continue"):
+        SimLosses(cfg.model_copy(update={"on_agent_loss": "land"}), {3: 1.0})
