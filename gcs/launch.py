@@ -385,6 +385,9 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
     except OperatorHold as exc:
         code = EXIT_OPERATOR
         phase[0] = "held by the operator"
+        if plan is not None:  # a mission's reference moves on: the whole fleet holds, not
+            # only the agents named (their neighbours would pause, the others fly away)
+            ground.send("hold")
         try:
             reason = hold_until_told(ground, fleet, ids, tick, str(exc), out)
         except KeyboardInterrupt:

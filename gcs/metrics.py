@@ -193,10 +193,13 @@ def loop_figures(rec: np.ndarray, t0: float, t1: float, rate_hz: float,
 
 def without_lost(m: dict[str, Any], t: FloatArray, q: FloatArray, offsets: FloatArray,
                  ids: list[int], lost_at_s: dict[int, float], tolerance_m: float,
-                 tf_s: float | None) -> dict[str, Any]:
+                 tf_s: float | None, u: FloatArray | None = None,
+                 v: FloatArray | None = None) -> dict[str, Any]:
     """A run's formation figures (`run_metrics`' formation_error_*, convergence_time_s,
-    consensus_point_m) over the agents never lost: a lost agent's vehicle landed off its slot
-    is no formation error of the others. Its contacts stay counted."""
+    consensus_point_m, and with the commands `u` and velocities `v` max_speed_m_s,
+    max_accel_m_s2, deadlocked) over the agents never lost: a lost agent's vehicle landed off
+    its slot is no formation error of the others, its stop no command of theirs. Its contacts
+    stay counted."""
     keep = np.array([i not in lost_at_s for i in ids])
     if not keep.any():
         return m
@@ -208,6 +211,15 @@ def without_lost(m: dict[str, Any], t: FloatArray, q: FloatArray, offsets: Float
               "formation_error_final_m": float(err[-1]),
               "convergence_time_s": convergence_time(t, err, tolerance_m),
               "consensus_point_m": [float(x) for x in q_v[-1].mean(axis=0)]})
+    if u is not None and t.size > 1:  # what the agents sent (not a lost vehicle's stop)
+        uk = u[:, keep]
+        m["max_speed_m_s"] = float(np.linalg.norm(uk, axis=2).max())
+        m["max_accel_m_s2"] = float(np.linalg.norm(np.diff(uk, axis=0) / np.diff(t)[:, None, None],
+                                                   axis=2).max())
+    if v is not None and m.get("deadlocked") is not None:
+        tail = t >= t[-1] - REST_WINDOW_S
+        at_rest = bool(np.linalg.norm(v[tail][:, keep], axis=2).max() < REST_SPEED_M_S)
+        m["deadlocked"] = bool(err[-1] > tolerance_m) and at_rest
     return m
 
 
@@ -216,8 +228,8 @@ JUMP_WINDOW_S = 0.1  # a step's start: the largest command change between sample
 
 
 def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: FloatArray,
-                  shapes: list, ids: list[int], lost_at_s: dict[int, float] | None = None
-                  ) -> list[dict[str, Any]]:
+                  shapes: list, ids: list[int], lost_at_s: dict[int, float] | None = None,
+                  truth: bool = False) -> list[dict[str, Any]]:
     """The figures of each step of a mission (`agents.control.mission.MissionPlan`): at the
     step's end (its t_f for a form or reshape) the formation error of the step's offsets
     (`formation_error`) and the slot error (the largest ‖q_vi − c‖, how far the formation is
@@ -225,8 +237,9 @@ def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: Floa
     largest commanded acceleration, and the command's jump across the step's start (how
     continuous the velocity is from one step to the next: its largest change from one sample
     to the next within JUMP_WINDOW_S of the start, m/s). An agent lost (`lost_at_s`, agent
-    id -> time since t0) counts in the contacts until then, and in the formation figures of
-    no step that ends after that."""
+    id -> time since t0) counts in the formation figures of no step that ends after that, and
+    in the contacts until then (a flight: its last beacons are not where its vehicle lands) or
+    all along (`truth`: the simulator's positions are its vehicle's)."""
     lost_at_s = lost_at_s or {}
     out: list[dict[str, Any]] = []
     for k, st in enumerate(plan.steps):
@@ -252,7 +265,8 @@ def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: Floa
         qw = q[win].copy()
         for k, i in enumerate(ids):
             after = t[win] > lost_at_s.get(i, np.inf)
-            qw[after, k] = FAR_M * (k + 1)
+            if not truth:
+                qw[after, k] = FAR_M * (k + 1)
         cols, min_agent, min_clear = collisions(t[win], qw, radii, shapes, ids)
         row["contacts"] = cols
         row["min_agent_distance_m"] = None if min_agent is None else round(min_agent, 3)

@@ -365,6 +365,25 @@ def simulate(
                      lost_at_s=dict(losses) if losses else None)
 
 
+DOWN_M = 0.05  # `SimLosses`: a landing vehicle this low is down (held at z = 0)
+GAIN_1_S = 2.0  # and the position hold that keeps it where it lands
+
+
+def _rows_changed(old: tuple, new: tuple) -> NDArray[np.bool_]:
+    """(N,) the rows whose neighbour table (idx, w) differs."""
+    (i0, w0), (i1, w1) = old, new
+    m = max(i0.shape[1], i1.shape[1])
+
+    def pad(i, w):
+        k = m - i.shape[1]
+        return (np.pad(i, ((0, 0), (0, k)), constant_values=-1),
+                np.pad(w, ((0, 0), (0, k))))
+
+    (i0, w0), (i1, w1) = pad(i0, w0), pad(i1, w1)
+    i0, i1 = np.where(w0 > 0, i0, -1), np.where(w1 > 0, i1, -1)
+    return (i0 != i1).any(axis=1) | (w0 != w1).any(axis=1)
+
+
 class SimLosses:
     """Agents lost in a simulated mission (`simulate(losses=...)`), as a killed agent is live:
     from its time its controller stops; its vehicle holds for PX4's offboard-loss time
@@ -377,6 +396,7 @@ class SimLosses:
 
     HOLD_S = 1.0
     LAND_SPEED_M_S = 0.7
+    CRAWL_M_S, CRAWL_BELOW_M = 0.3, 1.0
 
     def __init__(self, cfg: FleetConfig, losses: dict[int, float]):
         from agents.assemble import graph_by_id
@@ -384,6 +404,9 @@ class SimLosses:
         unknown = sorted(set(losses) - set(cfg.ids))
         if unknown:
             raise ValueError(f"--lose: agents {unknown} are not in the fleet")
+        bad = [j for j, at in losses.items() if not (math.isfinite(at) and at >= 0.0)]
+        if bad:
+            raise ValueError(f"--lose: agent {bad[0]}'s time is not a time after t0")
         if cfg.mission is None or cfg.on_agent_loss != "continue":
             raise ValueError("--lose flies a mission on without the lost agents: it needs a "
                              "mission: and on_agent_loss: continue")
@@ -397,6 +420,8 @@ class SimLosses:
         self._key: frozenset | None = None
         self._table = None
         self._e_v: FloatArray | None = None
+        self._last: dict[int, FloatArray] = {}  # a lost vehicle's last setpoint
+        self._held: dict[int, FloatArray] = {}  # where it lands (x, y)
 
     def graph(self, t: float, plan, k: int, ctrl, qv: FloatArray):
         """(neighbour table, weights, controller state) for the period at t."""
@@ -414,28 +439,42 @@ class SimLosses:
             for i, r in enumerate(rows):
                 for c, (y, w) in enumerate(r):
                     idx[i, c], wt[i, c] = y, w
-            changed = self._table is not None
+            old = self._table
             self._key, self._table = lost, (idx, wt)
             st = plan.steps[k]
-            if changed and self._e_v is not None and st.tf_s > 0 and ctrl.step_k[0] == k:
+            if old is not None and self._e_v is not None and st.tf_s > 0 and \
+                    ctrl.step_k[0] == k:
                 h, _ = tbg_scalar(t - st.t0_s, st.tf_s)
-                if h >= REGRAPH_MIN_H:
+                if h >= REGRAPH_MIN_H:  # the rows whose edges changed, as each live agent
                     e_v = consensus_error(qv, qv[idx], wt)
-                    ctrl = ctrl._replace(e_v0=ctrl.e_v0 + (e_v - self._e_v) / h)
+                    rows = _rows_changed(old, (idx, wt))
+                    ctrl = ctrl._replace(e_v0=np.where(
+                        rows[:, None], ctrl.e_v0 + (e_v - self._e_v) / h, ctrl.e_v0))
         idx, wt = self._table
         self._e_v = consensus_error(qv, qv[idx], wt)
         return idx, wt, ctrl
 
     def vehicles(self, t: float, u: FloatArray, pos: FloatArray) -> FloatArray:
-        """The commands the lost agents' vehicles fly: nothing from their agents after their
-        time; held, then landed."""
+        """The commands the lost agents' vehicles fly, as PX4 (and the mock) fly them: the
+        last setpoint for COM_OF_LOSS_T (HOLD_S), then landed where they are (the ground's
+        land: down at LAND_SPEED_M_S, CRAWL_M_S below CRAWL_BELOW_M, horizontally held), at
+        rest on the ground (z = 0) once down."""
         gone = t >= self.at
+        for r in self.rows[~gone].tolist():  # what each sends, while it does
+            self._last[r] = u[r].copy()
         if not gone.any():
             return u
         u = u.copy()
         for r, at in zip(self.rows[gone].tolist(), self.at[gone].tolist(), strict=True):
-            landing = t >= at + self.HOLD_S and pos[r, 2] > 0.05
-            u[r] = (0.0, 0.0, -self.LAND_SPEED_M_S) if landing else (0.0, 0.0, 0.0)
+            if t < at + self.HOLD_S:  # its last setpoint, still flown
+                u[r] = self._last.get(r, np.zeros(3))
+                continue
+            here = self._held.setdefault(r, pos[r, :2].copy())
+            z = float(pos[r, 2])
+            down = z <= DOWN_M
+            vz = -GAIN_1_S * z if down else \
+                -(self.CRAWL_M_S if z < self.CRAWL_BELOW_M else self.LAND_SPEED_M_S)
+            u[r] = (*(GAIN_1_S * (here - pos[r, :2])), vz)
         return u
 
 

@@ -52,9 +52,13 @@ def _losses(specs: list[str]) -> dict[int, float]:
     for spec in specs:
         aid, _, at = spec.partition("@")
         try:
-            out[int(aid)] = float(at)
+            k = int(aid)
+            if k in out:
+                raise ValueError
+            out[k] = float(at)
         except ValueError:
-            raise ValueError(f"--lose {spec!r}: ID@T, e.g. 3@23 (agent 3, 23 s after t0)") \
+            raise ValueError(f"--lose {spec!r}: ID@T, e.g. 3@23 (agent 3, 23 s after t0), "
+                             "each agent once") \
                 from None
     return out
 

@@ -54,11 +54,11 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     plan = mission_plan(cfg)
     if plan is not None:
         m["mission"] = mission_steps(plan, r.t, r.q, r.u, common["radii"], common["shapes"],
-                                     cfg.ids, r.lost_at_s)
+                                     cfg.ids, r.lost_at_s, truth=True)
         if r.lost_at_s:
             m["agents_lost"] = {str(i): t for i, t in r.lost_at_s.items()}
             m = without_lost(m, r.t, r.q if r.q_est is None else r.q_est, r.offsets, cfg.ids,
-                             r.lost_at_s, m["tolerance_m"], cfg.control.tf_s)
+                             r.lost_at_s, m["tolerance_m"], cfg.control.tf_s, r.u, r.v)
     return m
 
 

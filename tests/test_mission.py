@@ -625,9 +625,31 @@ def test_gcs_sim_flies_the_mission_on_without_an_agent_lost_mid_move() -> None:
     tol = cfg.simulation.tolerance_m
     assert steps["reshape"]["formation_error_at_end_m"] <= tol  # the five others
     assert steps["reshape"]["slot_error_at_end_m"] <= tol
-    assert r.q[-1, cfg.index_of(3), 2] < 0.2  # landed
+    k3 = cfg.index_of(3)
+    assert r.q[-1, k3, 2] < 0.05 and r.q[:, k3, 2].min() > -0.05  # landed, on the ground
+    down = np.nonzero(r.q[:, k3, 2] < 0.1)[0][0]
+    assert np.linalg.norm(r.q[-1, k3, :2] - r.q[down, k3, :2]) < 0.1  # where it came down
+    # it flew its last setpoint for PX4's offboard-loss second, then was landed
+    held = (r.t >= 23.0) & (r.t < 24.0)
+    assert np.ptp(r.u[held, k3], axis=0).max() < 1e-9
     assert m["formation_error_final_m"] <= tol  # over the agents never lost
     with pytest.raises(ValueError, match="not in the fleet"):
         SimLosses(cfg, {9: 1.0})
+    with pytest.raises(ValueError, match="not a time"):
+        SimLosses(cfg, {3: float("nan")})
     with pytest.raises(ValueError, match="on_agent_loss: continue"):
         SimLosses(cfg.model_copy(update={"on_agent_loss": "land"}), {3: 1.0})
+
+
+def test_a_loss_mid_form_in_the_simulator_steps_no_command() -> None:
+    """Agent 3 lost 6 s into the form: at 6.5 s (the bus timeout) agents 2 and 4 repair their
+    graph and the others' does not change; nobody's command steps there (the simulator moves
+    e_v(T) of the rows whose edges changed, as each live agent does)."""
+    from gcs.sim import simulate
+
+    cfg = load(CONFIG)
+    r = simulate(cfg, losses={3: 6.0}, duration_s=8.0)
+    near = np.nonzero(np.abs(r.t - 6.5) <= 0.1)[0]
+    du = np.linalg.norm(np.diff(r.u[near], axis=0), axis=2).max(axis=0)  # (N,)
+    others = [cfg.index_of(i) for i in (1, 2, 4, 5, 6)]
+    assert du[others].max() < 0.01, du
