@@ -89,3 +89,38 @@ def test_goto_and_reshape_amend_a_flying_mission(tmp_path) -> None:
     # where the operator sent it, in a line along x
     final = np.array(m["consensus_point_m"])
     np.testing.assert_allclose(final, goal, atol=2 * tol)
+
+
+@pytest.mark.xdist_group("heavy")
+def test_a_hold_of_one_agent_holds_a_flying_mission_whole(tmp_path) -> None:
+    """`gcs hold --agents 1` while the mission moves: the reference moves on, so only its
+    neighbours pausing would tear the formation apart — the launcher holds the whole fleet,
+    then lands it on the operator's `gcs land`."""
+    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
+    data["fleet"]["name"] = "hold-live"
+    data["mission"] = [{"form": {"tf_s": 8.0}},
+                       {"move": {"through_enu_m": [[6.0, 3.0, 2.5]], "speed_m_s": 0.5}}]
+    fleet = tmp_path / "hold.yaml"
+    fleet.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs", "launch", str(fleet), "--headless", "--out", str(out),
+         "--no-figures"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True, start_new_session=True)
+    try:
+        log = out / "logs" / "agents-1.log"
+        _wait_log(log, "mission step 1 (move) begins", proc, 240)
+        time.sleep(2.0)
+        got = _gcs("hold", str(out), "--agents", "1")
+        assert got.returncode == 0, got.stdout + got.stderr
+        _wait_log(log, "agent 3: FORMATION -> HOLD", proc, 20)  # not named, held all the same
+        assert "agent 2: FORMATION -> HOLD" in log.read_text()
+        got = _gcs("land", str(out))
+        assert got.returncode == 0, got.stdout + got.stderr
+        text, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(30)
+    assert proc.returncode == 3, text[-3000:]  # an operator's command ended it
+    assert "NOT LANDED" not in text
