@@ -189,6 +189,14 @@ def fly(config: str, out: Path, args, extra: list[str], tree: Path | None = None
     no_figures = ["--no-figures"] if 'la.add_argument("--no-figures"' in cli else []
     cmd = [sys.executable, "-m", "gcs", "launch", config, "--headless", "--out", str(out),
            *([] if not args.no_dashboard else ["--no-dashboard"]), *no_figures, *extra]
+    stops = []  # read before the launch starts: a bad one must not leave a fleet behind
+    for spec in args.stop:
+        name, _, rest = spec.partition(":")
+        secs, _, at = rest.partition("@")
+        try:
+            stops.append((name, float(secs or 5), float(at or 3)))
+        except ValueError:
+            raise SystemExit(f"--stop {spec!r}: NAME:S[@T], one per --stop") from None
     busy = [mp.Process(target=_spin, daemon=True) for _ in range(args.busy)]
     for b in busy:
         b.start()
@@ -197,10 +205,8 @@ def fly(config: str, out: Path, args, extra: list[str], tree: Path | None = None
                             env=env, cwd=tree)
     sampler = Sampler(psutil.Process(proc.pid))
     events: list[str] = []
-    for spec in args.stop:
-        name, _, rest = spec.partition(":")
-        secs, _, at = rest.partition("@")
-        freeze_later(sampler, out, name, float(secs or 5), float(at or 3), events)
+    for name, secs, at in stops:
+        freeze_later(sampler, out, name, secs, at, events)
     text, _ = proc.communicate()
     wall_end = time.monotonic()
     cpu = sampler.stop()
