@@ -37,19 +37,24 @@ def _gcs(*args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=60)
 
 
-@pytest.mark.xdist_group("heavy")
-def test_goto_and_reshape_amend_a_flying_mission(tmp_path) -> None:
+def _launch_triangle(tmp_path, name: str, mission: list):
+    """triangle_live.yaml with `mission`, launched headless: (its config, run dir, process)."""
     data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
-    data["fleet"]["name"] = "amend-live"
-    data["mission"] = [{"form": {"tf_s": 8.0}}]
-    fleet = tmp_path / "amend.yaml"
+    data["fleet"]["name"] = name
+    data["mission"] = mission
+    fleet = tmp_path / f"{name}.yaml"
     fleet.write_text(yaml.safe_dump(data))
-    cfg = load(fleet)
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "launch", str(fleet), "--headless", "--out", str(out),
          "--no-figures"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
         text=True, start_new_session=True)
+    return load(fleet), out, proc
+
+
+@pytest.mark.xdist_group("heavy")
+def test_goto_and_reshape_amend_a_flying_mission(tmp_path) -> None:
+    cfg, out, proc = _launch_triangle(tmp_path, "amend-live", [{"form": {"tf_s": 8.0}}])
     try:
         log = out / "logs" / "agents-1.log"
         _wait_log(log, "mission step 0 (form) begins", proc, 240)
@@ -96,17 +101,9 @@ def test_a_hold_of_one_agent_holds_a_flying_mission_whole(tmp_path) -> None:
     """`gcs hold --agents 1` while the mission moves: the reference moves on, so only its
     neighbours pausing would tear the formation apart — the launcher holds the whole fleet,
     then lands it on the operator's `gcs land`."""
-    data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
-    data["fleet"]["name"] = "hold-live"
-    data["mission"] = [{"form": {"tf_s": 8.0}},
-                       {"move": {"through_enu_m": [[6.0, 3.0, 2.5]], "speed_m_s": 0.5}}]
-    fleet = tmp_path / "hold.yaml"
-    fleet.write_text(yaml.safe_dump(data))
-    out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "gcs", "launch", str(fleet), "--headless", "--out", str(out),
-         "--no-figures"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        text=True, start_new_session=True)
+    _, out, proc = _launch_triangle(tmp_path, "hold-live", [
+        {"form": {"tf_s": 8.0}},
+        {"move": {"through_enu_m": [[6.0, 3.0, 2.5]], "speed_m_s": 0.5}}])
     try:
         log = out / "logs" / "agents-1.log"
         _wait_log(log, "mission step 1 (move) begins", proc, 240)
