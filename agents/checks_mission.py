@@ -15,12 +15,12 @@ if TYPE_CHECKING:
 
 
 def mission_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
+    out: list[tuple[str, str]] = _reserve_problems(cfg)
     if cfg.mission is None:
         if cfg.on_agent_loss == "continue":
-            return [("on_agent_loss", "continue needs a mission: (without one the fleet "
-                     "forms once and lands; a loss lands it)")]
-        return []
-    out: list[tuple[str, str]] = []
+            out.append(("on_agent_loss", "continue needs a mission: (without one the fleet "
+                        "forms once and lands; a loss lands it)"))
+        return out
     if cfg.control.law != "predefined":
         out.append(("control.law", f"a mission flies the predefined law's time base: law "
                     f"{cfg.control.law} has no mission (use law: predefined)"))
@@ -47,6 +47,24 @@ def mission_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     if out:
         return out
     return _slot_problems(cfg, kinds)
+
+
+def _reserve_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
+    """A reserve (`agents[i].reserve`) joins a flying mission: its neighbours fly without
+    it until it has, as they fly without a lost agent."""
+    out = []
+    for i, a in enumerate(cfg.agents):
+        if not a.reserve:
+            continue
+        if cfg.mission is None or cfg.on_agent_loss != "continue":
+            out.append((f"agents[{i}].reserve", "a reserve joins a flying mission: it needs "
+                        "a mission: and on_agent_loss: continue (its neighbours fly without "
+                        "it until it joins)"))
+        if a.static:
+            out.append((f"agents[{i}].reserve", "a reserve joins the formation: not static"))
+    if cfg.agents and all(a.reserve for a in cfg.agents):
+        out.append(("agents", "every agent is a reserve: none would fly the mission"))
+    return out
 
 
 def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:

@@ -27,7 +27,7 @@ from agents.wire import Lifecycle
 log = logging.getLogger(__name__)
 ANSWERED_KEEP_S = 60.0  # how long an id acted on is remembered: a copy is answered, not acted on
 ANSWERED_MAX = 4096  # and at most this many (the intake takes at most 20 a second per host)
-MOTION = ("takeoff", "goto_start", "start_formation", "mission")
+MOTION = ("takeoff", "goto_start", "start_formation", "mission", "join")
 STOPS = ("hold", "land", "abort")
 
 
@@ -72,7 +72,9 @@ class FleetCommands:
 
         if self.params.mission is None:
             return False, "this fleet flies no mission (give its file a mission: to amend one)"
-        if self.state is not Lifecycle.FORMATION or self.t0 is None:
+        waiting = self.reserve and (self.joining is not None or self.state in (
+            Lifecycle.HEALTHY, Lifecycle.ARMED, Lifecycle.TAKEOFF))  # a reserve's, on its way
+        if (self.state is not Lifecycle.FORMATION and not waiting) or self.t0 is None:
             return False, f"not flying its mission (state {self.state.name})"
         if cmd.steps is None or cmd.not_before is None:
             return False, "mission needs steps and not_before"
@@ -114,7 +116,11 @@ class FleetCommands:
                 ok, why = False, f"cannot go to start from {s.name}"
         elif name == "start_formation":
             t0 = cmd.t0
-            if s is not Lifecycle.READY:
+            if self.reserve and s is Lifecycle.HEALTHY and self.joining is None and \
+                    t0 is not None:  # the fleet's clock, kept on the ground (agents.join)
+                self.t0 = t0
+                why = "a reserve: on the ground until `gcs join`"
+            elif s is not Lifecycle.READY:
                 ok, why = False, f"not ready (state {s.name})"
             elif t0 is None:
                 ok, why = False, "start_formation needs a finite t0 (wall-clock seconds)"
@@ -124,6 +130,13 @@ class FleetCommands:
                 self._enter(Lifecycle.FORMATION)
         elif name == "mission":
             ok, why = self._amend(cmd)
+        elif name == "join":
+            from agents.join import join_refusal, start_join
+
+            why = join_refusal(self, time.time()) or ""
+            ok = not why
+            if ok:
+                start_join(self)
         elif name == "hold":
             if s in (Lifecycle.FORMATION, Lifecycle.READY, Lifecycle.GOTO_START,
                      Lifecycle.TAKEOFF, Lifecycle.HOLD):

@@ -63,6 +63,9 @@ class AgentConfig(_Strict):
     offset_enu_m: Vec3  # v_i of (21): q_vi = q_i + v_i, so the agent's slot is (consensus − v_i)
     body_radius_m: PositiveFloat = 0.25
     static: bool = False  # hovers where it is and runs no formation law (the seed's Section 5)
+    # a mission's reserve: waits on the ground under its start until `gcs join` takes it into
+    # the flying formation (docs/missions.md); its neighbours fly without it until then
+    reserve: bool = False
 
 
 def _weighted(edge: Any) -> Any:

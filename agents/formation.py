@@ -20,9 +20,10 @@ import numpy as np
 from agents.control.consensus import consensus_error
 from agents.control.controller import control_step, latch_start, latch_step, stack_states
 from agents.control.freeze import freeze_safe
-from agents.control.mission import offset_change, repaired_weights, step_latch
+from agents.control.mission import offset_change, regraph_step, repaired_weights, step_latch
 from agents.control.tracking import detour_weights
-from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, Lifecycle
+from agents.join import join_progress
+from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, FLAG_JOINING, Lifecycle
 
 if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
@@ -304,9 +305,12 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
         step = plan.index_at(t)
         offsets = plan.steps[step].offsets
         a.offset = offsets[a.index]
-        qv_n, w, held, oldest_n, paused = _mission_neighbours(a, latest, now_m, timeout,
-                                                              offsets)
-        oldest = max(oldest, oldest_n)
+        if a.joining is None:
+            qv_n, w, held, oldest_n, paused = _mission_neighbours(a, latest, now_m, timeout,
+                                                                  offsets)
+            oldest = max(oldest, oldest_n)
+        else:  # a reserve joining (agents.join): pinned to its reference alone until it has
+            qv_n, w, held, paused, a.mission_used = [], [], [], False, []
     else:
         qv_n, w, held = [], [], []
         for j, wj in zip(a.neighbours, a.weights, strict=True):
@@ -365,6 +369,8 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
         elif graph != a.mission_graph_used:
             _graph_changed(a, plan, step, t, e_v)
         a.mission_graph_used, a.mission_e_v = graph, e_v
+        if a.joining is not None:
+            join_progress(a, plan, step, t, qv)
     elif a.tracking is not None:
         a.tracking.latch(t)  # its reference, once agreed (it holds until then)
     elif not a.latched and not paused:
@@ -398,12 +404,15 @@ def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
 
     def verdict(j: int) -> str:
         got = latest.get(j)
-        if got is None or now_m - got[1] > timeout or got[0].lifecycle in GONE:
+        if got is None or now_m - got[1] > timeout or got[0].lifecycle in GONE or \
+                got[0].flags & FLAG_JOINING:  # (a reserve on its way in: agents.join)
             return "lost"
         if got[0].lifecycle is Lifecycle.FORMATION:
+            a.unjoined.discard(j)
             return "ok"
-        # lost once, lost until it flies the formation again (a lost agent is landed)
-        return "lost" if repair and j in a.lost else "held"
+        # lost once, lost until it flies the formation again (a lost agent is landed); a
+        # reserve, until it has joined
+        return "lost" if repair and (j in a.lost or j in a.unjoined) else "held"
 
     edges = [(j, float(wj)) for j, wj in zip(a.neighbours, a.weights, strict=True)]
     say = {j: verdict(j) for j, _ in edges}
@@ -446,24 +455,15 @@ def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
 
 
 def _graph_changed(a: AgentRuntime, plan, step: int, t: float, e_v: np.ndarray) -> None:
-    """Under a mission, the graph in use changed (a neighbour lost, repaired, back) while a
-    form or reshape flies: e_v(T) is moved so that the feedback k_f (e_v − h_p e_v(T)) goes on
-    from last period's value instead of jumping by the edges' change (as h_p → 0 the change
-    matters less and less: below MIN_H it is left)."""
-    from agents.control.consensus import tbg_scalar
-
-    st = plan.steps[step]
-    if st.tf_s <= 0.0 or a.mission_e_v is None:
+    """Under a mission, the graph in use changed (a neighbour lost, repaired, back, a reserve
+    joined): the change of the consensus error is taken up so that the feedback goes on from
+    last period's value instead of jumping by the edges' change
+    (`agents.control.mission.regraph_step`)."""
+    if a.mission_e_v is None:
         return
-    h, _ = tbg_scalar(t - st.t0_s, st.tf_s)
-    if h < REGRAPH_MIN_H:
-        return
-    ctrl = a.ctrl
-    e0 = ctrl.e_v0 + (e_v - a.mission_e_v) / h
-    a.ctrl = latch_step(ctrl, np.array([True]), step, e0, ctrl.ref_q0)
+    a.ctrl = regraph_step(a.ctrl, np.array([True]), plan, step, t, e_v - a.mission_e_v)
 
 
-REGRAPH_MIN_H = 0.05  # `_graph_changed`: below this h_p a graph change is not latched
 # a neighbour in these is lost to a mission (`_mission_neighbours`): the ground lands a lost
 # agent's vehicle, and one that lands is out of the formation for good
 GONE = (Lifecycle.FAULT, Lifecycle.LANDING, Lifecycle.LANDED)

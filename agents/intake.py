@@ -44,7 +44,8 @@ READ_PER_S = 200.0  # payloads a host reads (burst as many)
 REFUSALS_ANSWERED_PER_S = 5.0
 MAX_PER_STEP = 2  # commands an agent acts on in one control period
 LOG_EVERY_S = 5.0
-COMMAND_NAMES = ("takeoff", "goto_start", "start_formation", "hold", "land", "abort", "mission")
+COMMAND_NAMES = ("takeoff", "goto_start", "start_formation", "hold", "land", "abort", "mission",
+                 "join")
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 AgentId = Annotated[int, Field(ge=0, le=2**31 - 1)]

@@ -70,6 +70,7 @@ from agents.formation import (
 from agents.geofence import fence_command
 from agents.identifying import StartIdentification
 from agents.intake import MAX_PER_STEP
+from agents.join import enter_approach
 from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
@@ -97,6 +98,11 @@ class AgentRuntime(FleetCommands, Landing):
         self.offset = np.array(agent.offset_enu_m, float)
         self.start = np.array(agent.start_enu_m, float)
         self.static = agent.static
+        # a mission's reserve: on the ground until `gcs join` (agents.join); "takeoff" then
+        # "approach" while it joins, None once it flies the formation with the others
+        self.reserve = agent.reserve
+        self.joining: str | None = None
+        self.join_asked_m = 0.0
         self.body_radius = agent.body_radius_m
         self.max_body_radius = max(a.body_radius_m for a in cfg.agents)  # of the others
         self.params = control_params(cfg)
@@ -112,6 +118,8 @@ class AgentRuntime(FleetCommands, Landing):
         # lost neighbours (agents.formation._mission_neighbours); those lost, those used
         self.mission_graph = graph_by_id(cfg)
         self.lost: set[int] = set()
+        # the reserves not yet seen flying the formation: lost to a mission until they have
+        self.unjoined = {a.id for a in cfg.agents if a.reserve and a.id != agent_id}
         # the mission's steps as flown (amended in flight by the fleet command `mission`) and
         # their digest, in every status (agents.mission_amend)
         self.mission_steps = cfg.mission
@@ -343,7 +351,12 @@ class AgentRuntime(FleetCommands, Landing):
             if s is Lifecycle.GOTO_START and at_start and (ident is None or ident.done) and \
                     self.state is Lifecycle.GOTO_START:
                 self._enter(Lifecycle.READY)
+        elif s is Lifecycle.HOLD and self.joining == "takeoff":
+            enter_approach(self)  # a reserve up, into the flying mission (agents.join)
         elif s is Lifecycle.FORMATION:
+            if self.joining is not None and not self.was_offboard:
+                self._stream(np.zeros(3), tel, now_m)  # a joiner: the join begins in OFFBOARD
+                return
             if self.tracking is not None and self.t0 is not None:
                 self.tracking.step(tel, now_m, now_w)  # agree on the start (law tracking)
             if self.t0 is not None and now_w < self.t0:
@@ -403,6 +416,7 @@ class AgentRuntime(FleetCommands, Landing):
             "speed_cap_m_s": round(self.speed_cap, 3) if math.isfinite(self.speed_cap) else None,
             "degraded": self.degraded_count,
             "reclaiming": bool(self.flags & FLAG_RECLAIMING),
+            **({"reserve": True, "joining": self.joining} if self.reserve else {}),
             "t_s": (time.time() - self.t0) if self.t0 else None,
             "missed_deadlines": self.stats.missed_deadlines, "periods": self.stats.periods,
             "compute_ms": self.stats.compute_s.quantiles_ms(),

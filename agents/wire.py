@@ -74,6 +74,7 @@ FLAG_FORMATION_PAUSED = 2  # a neighbour is silent: formation motion stopped
 FLAG_VEHICLE_LOST = 4
 FLAG_DEGRADED = 8  # data or the loop late: formation gain scaled down (see agents.runtime)
 FLAG_RECLAIMING = 16  # taking the vehicle back after the agent's own stall
+FLAG_JOINING = 32  # a reserve on its way into a flying mission: not yet its neighbours' peer
 
 
 class WireError(ValueError):

@@ -10,6 +10,7 @@
                   --out FILE
     gcs launch CONFIG [--headless] [--out DIR] [--duration S] [--no-land] [--remote-agents]
     gcs status | hold | land | abort [RUN_DIR | CONFIG] [--connect ENDPOINT] [--agents ID ...]
+    gcs join [RUN_DIR | CONFIG] --agents ID ...
     gcs goto [RUN_DIR | CONFIG] --enu X Y Z [--speed S] [--in S]
     gcs reshape [RUN_DIR | CONFIG] --formation line|ring|grid [--spacing M] [--tf S] [--in S]
     gcs mission RUN_DIR|CONFIG FILE [--in S]
@@ -161,6 +162,13 @@ def _parser() -> argparse.ArgumentParser:
         cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
                         "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
         cp.add_argument("--agents", type=int, nargs="+", help="only these agents")
+    cp = sub.add_parser("join", help="take a mission's reserve (agents[i].reserve) off the "
+                        "ground into the flying formation")
+    cp.add_argument("config", type=Path, nargs="?", help="the launch's run directory, or a "
+                    "fleet file (its running launch); none: the one launch that runs")
+    cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the launcher's)")
+    cp.add_argument("--agents", type=int, nargs="+", required=True,
+                    help="the reserves to join")
     _amend_parsers(sub)
     return p
 
@@ -270,8 +278,8 @@ def main(argv: list[str] | None = None) -> int:
         from gcs.report import report
 
         return report(args.run_dir, args.config, args.out, console)
-    if args.command in ("dashboard", "status", "hold", "land", "abort", "goto", "reshape",
-                        "mission"):
+    if args.command in ("dashboard", "status", "hold", "land", "abort", "join", "goto",
+                        "reshape", "mission"):
         problem = _find_launch(args)
         if problem:
             console.print(f"[red]{problem}[/]", highlight=False)
@@ -303,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         return _launch(cfg, args, console)
     if args.command == "dashboard":
         return _dashboard(cfg, args, console)
-    if args.command in ("status", "hold", "land", "abort"):
+    if args.command in ("status", "hold", "land", "abort", "join"):
         from gcs.commands import fleet_command
 
         return fleet_command(cfg, args.command, args.connect, args.agents, console)

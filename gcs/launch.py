@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import secrets
 import signal
 import sys
@@ -56,6 +57,7 @@ from gcs.supervise import (
     MissionFailed,
     OperatorHold,
     OperatorStop,
+    Reserves,
     Watch,
     acked,
     check_alive,
@@ -293,12 +295,17 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         wait_states(ground, ids, {"HEALTHY"}, v.health_timeout_s + (30 if remote_agents
                                                                     else 10),
                     fleet, "vehicles healthy", tick)
-        ground.send("takeoff")
+        # a mission's reserves stay on the ground until `gcs join` (agents.join); they keep
+        # the fleet's t0 (start_formation goes to every agent)
+        reserves = Reserves(cfg)
+        flying = [i for i in ids if i not in reserves.ids]
+        only = {"agents": flying} if reserves.ids else {}
+        ground.send("takeoff", **only)
         phase[0] = "take-off"
-        wait_states(ground, ids, {"HOLD"}, 90, fleet, "takeoff", tick)
-        ground.send("goto_start")
+        wait_states(ground, flying, {"HOLD"}, 90, fleet, "takeoff", tick)
+        ground.send("goto_start", **only)
         phase[0] = "start positions"
-        wait_states(ground, ids, {"READY"}, 90, fleet, "start positions", tick)
+        wait_states(ground, flying, {"READY"}, 90, fleet, "start positions", tick)
         # the tracking law agrees and plans before t0 (agents.tracking_start): a longer lead
         # (remote: through routers, and maybe a lossy link)
         t0 = time.time() + (START_LEAD_S if cfg.control.law == "tracking" else 2.0) + \
@@ -306,7 +313,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         ground.send("start_formation", t0=t0)
         phase[0] = "formation"
         early: list = []  # an operator's amendment heard while the agents enter FORMATION
-        wait_states(ground, ids, {"FORMATION"}, 5, fleet, "formation start", tick, early)
+        wait_states(ground, flying, {"FORMATION"}, 5, fleet, "formation start", tick, early)
         limit = formation_wait_s(cfg, duration_s) if plan is None else None
         tol = cfg.vehicles.live_tolerance_m(cfg.simulation.tolerance_m)
         agreed = MissionAgreement(cfg, t0) if plan is not None else None
@@ -317,6 +324,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         while True:
             tick()
             now = time.time() - t0
+            reserves.update(ground, now)
             if losses is not None:
                 losses.check(now, "mission")
             else:
@@ -334,7 +342,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                 plan = agreed.plan
                 phase[0] = mission_phase(plan, now)
                 err = current_error(cfg, ground, plan.steps[plan.index_at(now)].offsets,
-                                    losses.lost if losses is not None else ())
+                                    set(losses.lost if losses is not None else ()) |
+                                    reserves.out)
                 done = now >= plan.end_s  # the mission flown: then settled at its last step
             else:
                 err = current_error(cfg, ground)
@@ -360,12 +369,20 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             metrics["mission"] = mission_steps(
                 plan, flight.t, flight.q, flight.u,
                 np.array([a.body_radius_m for a in cfg.agents]), obstacle_shapes(cfg), ids,
-                losses.lost if losses is not None else None)
+                losses.lost if losses is not None else None,
+                joined_at_s={i: reserves.joined.get(i, math.inf) for i in reserves.ids})
             metrics["agents_lost"] = {str(i): round(t, 2) for i, t in
                                       (losses.lost.items() if losses is not None else ())}
-            if losses is not None and losses.lost:
+            if reserves.ids:
+                metrics["agents_joined"] = {str(i): round(t, 2) for i, t in
+                                            reserves.joined.items()}
+            # the run's formation figures over the agents in it all along: none lost, no
+            # reserve (a joiner comes from the ground)
+            apart = {**dict.fromkeys(reserves.ids, 0.0),
+                     **(losses.lost if losses is not None else {})}
+            if apart:
                 metrics = without_lost(metrics, flight.t, flight.q, flight.offsets, ids,
-                                       losses.lost, metrics["tolerance_m"], cfg.control.tf_s)
+                                       apart, metrics["tolerance_m"], cfg.control.tf_s)
             metrics["collisions"] = [c for st in metrics["mission"]
                                      for c in st.get("contacts", [])]
             if agreed.steps is not cfg.mission:  # amended in flight: what `gcs report` draws

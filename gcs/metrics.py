@@ -229,7 +229,8 @@ JUMP_WINDOW_S = 0.1  # a step's start: the largest command change between sample
 
 def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: FloatArray,
                   shapes: list, ids: list[int], lost_at_s: dict[int, float] | None = None,
-                  truth: bool = False) -> list[dict[str, Any]]:
+                  truth: bool = False, joined_at_s: dict[int, float] | None = None
+                  ) -> list[dict[str, Any]]:
     """The figures of each step of a mission (`agents.control.mission.MissionPlan`): at the
     step's end (its t_f for a form or reshape) the formation error of the step's offsets
     (`formation_error`) and the slot error (the largest ‖q_vi − c‖, how far the formation is
@@ -239,8 +240,10 @@ def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: Floa
     to the next within JUMP_WINDOW_S of the start, m/s). An agent lost (`lost_at_s`, agent
     id -> time since t0) counts in the formation figures of no step that ends after that, and
     in the contacts until then (a flight: its last beacons are not where its vehicle lands) or
-    all along (`truth`: the simulator's positions are its vehicle's)."""
-    lost_at_s = lost_at_s or {}
+    all along (`truth`: the simulator's positions are its vehicle's). A reserve (`joined_at_s`:
+    id -> when it joined the formation, inf: never) counts in the formation figures of the
+    steps that end after it joined, in the contacts all along."""
+    lost_at_s, joined_at_s = lost_at_s or {}, joined_at_s or {}
     out: list[dict[str, Any]] = []
     for k, st in enumerate(plan.steps):
         if st.kind == "land":
@@ -250,7 +253,8 @@ def mission_steps(plan, t: FloatArray, q: FloatArray, u: FloatArray, radii: Floa
                                "t1_s": round(st.t1_s, 3)}
         if st.tf_s > 0.0:
             row["tf_s"] = round(st.tf_s, 3)
-        here = np.array([lost_at_s.get(i, np.inf) > st.t1_s for i in ids])
+        here = np.array([lost_at_s.get(i, np.inf) > st.t1_s >= joined_at_s.get(i, -np.inf)
+                         for i in ids])
         if not win.any() or not here.any():
             row["flown"] = False
             out.append(row)

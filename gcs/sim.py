@@ -38,11 +38,10 @@ from agents.control.controller import (
     latch_step,
 )
 from agents.control.freeze import freeze_safe
-from agents.control.mission import offset_change, step_latch
+from agents.control.mission import offset_change, regraph_step, step_latch
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import (
-    REGRAPH_MIN_H,
     SILENT_DRIFT_S,
     StaleGuard,
     carried,
@@ -244,7 +243,10 @@ def simulate(
     plan = params.mission
     if plan is not None and stress is not None:
         raise ValueError("a mission is not simulated under --late/--delay/--jitter yet")
-    lose = SimLosses(cfg, losses) if losses else None
+    # a mission's reserves (`agents[i].reserve`) wait on the ground all through: the others
+    # fly without them from the start, as live before a `gcs join` (a join is not simulated)
+    grounded = [a.id for a in cfg.agents if a.reserve]
+    lose = SimLosses(cfg, losses or {}, grounded) if (losses or grounded) else None
     duration = duration_s if duration_s is not None else sim_duration(cfg, plan)
     n_steps = round(duration / dt)
     ctrl_every = max(1, round(1.0 / (cfg.control.rate_hz * dt)))
@@ -252,6 +254,9 @@ def simulate(
 
     model = make_dynamics(dynamics or cfg.simulation.dynamics)
     q0 = cfg.starts_enu_m() if starts_enu_m is None else np.asarray(starts_enu_m, np.float64)
+    if grounded:
+        q0 = q0.copy()
+        q0[[cfg.index_of(i) for i in grounded], 2] = 0.0  # under its start, on the ground
     veh = model.init(q0)
     # clear_slots: the pinned paths' planned detours (N,K,3); the controllers take every
     # virtual position less its agent's Σ_k ψ_k(t/t_f) b_k (`ControlParams.pin_m`)
@@ -362,7 +367,7 @@ def simulate(
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
                      dynamics=model.name if noise is None else f"{model.name}+noise",
                      q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r],
-                     lost_at_s=dict(losses) if losses else None)
+                     lost_at_s=lose.lost_at_s if lose is not None else None)
 
 
 DOWN_M = 0.05  # `SimLosses`: a landing vehicle this low is down (held at z = 0)
@@ -398,7 +403,9 @@ class SimLosses:
     LAND_SPEED_M_S = 0.7
     CRAWL_M_S, CRAWL_BELOW_M = 0.3, 1.0
 
-    def __init__(self, cfg: FleetConfig, losses: dict[int, float]):
+    def __init__(self, cfg: FleetConfig, losses: dict[int, float], grounded=()):
+        """`grounded`: reserves on the ground all along (lost at −inf: out of the graph from
+        the start, their vehicles at rest)."""
         from agents.assemble import graph_by_id
 
         unknown = sorted(set(losses) - set(cfg.ids))
@@ -410,7 +417,11 @@ class SimLosses:
         if cfg.mission is None or cfg.on_agent_loss != "continue":
             raise ValueError("--lose flies a mission on without the lost agents: it needs a "
                              "mission: and on_agent_loss: continue")
-        self.cfg, self.losses = cfg, dict(losses)
+        self.cfg, self.losses = cfg, {**dict(losses), **dict.fromkeys(grounded, -math.inf)}
+        losses = self.losses
+        # id -> when lost (s since t0; −inf: a reserve on the ground), what the run's figures
+        # leave out
+        self.lost_at_s = dict(self.losses)
         self.ids = cfg.ids
         self.index = {j: k for k, j in enumerate(self.ids)}
         self.by_id = graph_by_id(cfg)
@@ -425,7 +436,6 @@ class SimLosses:
 
     def graph(self, t: float, plan, k: int, ctrl, qv: FloatArray):
         """(neighbour table, weights, controller state) for the period at t."""
-        from agents.control.consensus import tbg_scalar
         from agents.control.mission import repaired_weights
 
         lost = frozenset(j for j, at in self.losses.items() if t >= at + self.timeout)
@@ -441,15 +451,11 @@ class SimLosses:
                     idx[i, c], wt[i, c] = y, w
             old = self._table
             self._key, self._table = lost, (idx, wt)
-            st = plan.steps[k]
-            if old is not None and self._e_v is not None and st.tf_s > 0 and \
-                    ctrl.step_k[0] == k:
-                h, _ = tbg_scalar(t - st.t0_s, st.tf_s)
-                if h >= REGRAPH_MIN_H:  # the rows whose edges changed, as each live agent
-                    e_v = consensus_error(qv, qv[idx], wt)
-                    rows = _rows_changed(old, (idx, wt))
-                    ctrl = ctrl._replace(e_v0=np.where(
-                        rows[:, None], ctrl.e_v0 + (e_v - self._e_v) / h, ctrl.e_v0))
+            if old is not None and self._e_v is not None and ctrl.step_k[0] == k:
+                # the rows whose edges changed take it up, as each live agent does
+                e_v = consensus_error(qv, qv[idx], wt)
+                ctrl = regraph_step(ctrl, _rows_changed(old, (idx, wt)), plan, k, t,
+                                    e_v - self._e_v)
         idx, wt = self._table
         self._e_v = consensus_error(qv, qv[idx], wt)
         return idx, wt, ctrl

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -56,7 +57,9 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
         m["mission"] = mission_steps(plan, r.t, r.q, r.u, common["radii"], common["shapes"],
                                      cfg.ids, r.lost_at_s, truth=True)
         if r.lost_at_s:
-            m["agents_lost"] = {str(i): t for i, t in r.lost_at_s.items()}
+            m["agents_lost"] = {str(i): t for i, t in r.lost_at_s.items() if math.isfinite(t)}
+            m["reserves_on_the_ground"] = [i for i, t in r.lost_at_s.items()
+                                           if not math.isfinite(t)]
             m = without_lost(m, r.t, r.q if r.q_est is None else r.q_est, r.offsets, cfg.ids,
                              r.lost_at_s, m["tolerance_m"], cfg.control.tf_s, r.u, r.v)
     return m

@@ -371,6 +371,29 @@ def airborne(ground: Ground, ids: list[int]) -> dict[int, str]:
     return out
 
 
+class Reserves:
+    """A mission's reserves (`agents[i].reserve`): on the ground until an operator's `gcs
+    join`, then on their way in (status `joining`), then in the formation. `out`: those not
+    yet in it (no formation error of the others'), `joined`: agent id -> seconds since t0 when
+    each was first seen in it."""
+
+    def __init__(self, cfg):
+        self.ids = [a.id for a in cfg.agents if a.reserve]
+        self.joined: dict[int, float] = {}
+
+    def update(self, ground: Ground, t_s: float) -> None:
+        with ground.lock:
+            now = {i: dict(ground.status.get(i) or {}) for i in self.ids if i not in self.joined}
+        for i, st in now.items():
+            if st.get("state") == "FORMATION" and not st.get("joining"):
+                self.joined[i] = t_s
+                log.warning("reserve agent %d joined the formation at %.1f s", i, t_s)
+
+    @property
+    def out(self) -> set[int]:
+        return {i for i in self.ids if i not in self.joined}
+
+
 class Losses:
     """`on_agent_loss: continue`: the agents lost in flight, and what the ground does about
     each — an agent whose process died or that is in FAULT is lost (said once, with why). Its

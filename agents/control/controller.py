@@ -104,6 +104,12 @@ class ControllerState(NamedTuple):
     all_stepped: bool = False  # every row has run at least one period
     # `ControlParams.mission`: the step each row latched (−1: none yet); None without one
     step_k: NDArray[np.int64] | None = None
+    # and a reserve's join (`agents.control.mission.join_row`): (N,5) [start s since t0,
+    # duration s, the virtual position it began at (3)]; start NaN: not joining
+    join: FloatArray | None = None
+    # and a graph change faded out (`agents.control.mission.regraph_latch`): (N,4) [its time
+    # s since t0 (NaN: none), the consensus error's change it took up (3)]
+    regraph: FloatArray | None = None
 
     @staticmethod
     def initial(n: int) -> ControllerState:
@@ -121,6 +127,8 @@ class ControllerState(NamedTuple):
             ref_t0=np.full(n, np.nan),
             pin_b=np.zeros((n, len(PIN_WINDOWS), 3)),
             step_k=np.full(n, -1, np.int64),
+            join=np.full((n, 5), np.nan),
+            regraph=np.column_stack([np.full(n, np.nan), np.zeros((n, 3))]),
         )
 
 
@@ -186,7 +194,8 @@ def formation_velocity(params: ControlParams, e_v: FloatArray, state: Controller
         return finite_time_velocity(e_v, params.k)
     if params.mission is not None:
         return mission_velocity(params.mission, params.k_f, t_s, state.step_k, e_v,
-                                state.e_v0, state.ref_q0, qv_self)
+                                state.e_v0, state.ref_q0, qv_self, state.join,
+                                state.regraph)
     if params.law == "tracking":
         return params.tracking.velocity(qv_self, state.ref_q0, state.ref_c, state.ref_b,
                                         state.ref_t0, t_s)

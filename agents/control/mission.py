@@ -187,29 +187,126 @@ def step_latch(plan: MissionPlan, k: int, rows: NDArray[np.int64], qv: FloatArra
     return e_dv, prev.end_point[None] + (st.offsets - prev.offsets)[rows]
 
 
+def step_reference(plan: MissionPlan, k: int, t_s: float, q0: FloatArray
+                   ) -> tuple[FloatArray, FloatArray, float, float]:
+    """(r, ṙ) (N,3) of rows on step k at t, latched at q_v(T) = q0 (N,3), with the step's
+    (h_p, ḣ_p): what each virtual agent's reference is, and how it moves."""
+    st = plan.steps[k]
+    c, c_dot = plan.reference(t_s, k)
+    if st.tf_s > 0.0:  # form, reshape: from q_v(T) to c on the step's TBG
+        h, dh = tbg_scalar(t_s - st.t0_s, st.tf_s)
+        return h * q0 + (1.0 - h) * c, dh * (q0 - c), h, dh
+    return np.broadcast_to(c, q0.shape), np.broadcast_to(c_dot, q0.shape), 0.0, 0.0
+
+
 def mission_velocity(plan: MissionPlan, k_f: float, t_s: float, step_k: NDArray[np.int64],
-                     e_v: FloatArray, e_v0: FloatArray, q0: FloatArray, qv: FloatArray
+                     e_v: FloatArray, e_v0: FloatArray, q0: FloatArray, qv: FloatArray,
+                     join: FloatArray | None = None, regraph: FloatArray | None = None
                      ) -> FloatArray:
     """The formation velocity u_c (N,3) at t of rows latched on step `step_k` (N,) (−1: not
     latched: 0), with e_v (23) of this period, e_v(T) and q_v(T) (N,3) latched at their step's
-    start, q_v now. Rows of one step share its reference (a host's agents are on one step
-    but for the period in which they cross a boundary)."""
+    start, q_v now; `join` (N,5) the rows joining (`join_row`), `regraph` (N,4) the graph
+    changes being faded out (`regraph_latch`). Rows of one step share its reference (a host's
+    agents are on one step but for the period in which they cross a boundary)."""
     u = np.zeros_like(qv)
+    if regraph is not None:
+        fade = regraph_fade(regraph, t_s)
+        if fade.any():
+            e_v = e_v - fade[:, None] * regraph[:, 1:]
     for k in np.unique(step_k).tolist():
         if k < 0:
             continue
         rows = step_k == k
-        st = plan.steps[k]
-        c, c_dot = plan.reference(t_s, k)
-        if st.tf_s > 0.0:  # form, reshape: (32) on the step's time, pinned to its path
-            h, dh = tbg_scalar(t_s - st.t0_s, st.tf_s)
-            r = h * q0[rows] + (1.0 - h) * c
-            r_dot = dh * (q0[rows] - c)
-            fb = k_f * (e_v[rows] - h * e_v0[rows])
-        else:  # move, hold: the formation kept, its point on c(t)
-            r, r_dot, fb = c, c_dot, k_f * e_v[rows]
+        r, r_dot, h, _ = step_reference(plan, k, t_s, q0[rows])
+        # form, reshape: (32) on the step's time, pinned to its path; move, hold: the
+        # formation kept, its point on c(t) (h = 0)
+        fb = k_f * (e_v[rows] - h * e_v0[rows])
+        if join is not None:
+            r, r_dot = join_blend(join[rows], t_s, r, r_dot)
         u[rows] = r_dot + fb + PIN_WEIGHT * k_f * (r - qv[rows])
     return u
+
+
+# A graph change (a neighbour lost, or back, or a reserve joined) changes e_v at once. In a
+# form or reshape whose h_p is still ≥ REGRAPH_MIN_H it is taken into e_v(T) (e_v(T) += Δ/h_p:
+# the step's own TBG fades it, its predefined time kept); otherwise (a move, a hold, the end
+# of a form) its change Δ is taken up and faded out over REGRAPH_S on a TBG of its own:
+# k_f (e_v − h_g Δ) goes on from last period's value and reaches k_f e_v, continuous.
+REGRAPH_MIN_H = 0.05
+REGRAPH_S = 2.0
+
+
+def regraph_fade(regraph: FloatArray, t_s: float) -> FloatArray:
+    """h_g (N,) of each row's graph change being faded out at t (0: none)."""
+    t0 = regraph[:, 0]
+    on = np.isfinite(t0)
+    if not on.any():
+        return np.zeros(t0.shape)
+    s = np.clip((t_s - np.where(on, t0, t_s)) / REGRAPH_S, 0.0, 1.0)
+    return np.where(on & (s < 1.0), 2.0 * s**3 - 3.0 * s**2 + 1.0, 0.0)
+
+
+def regraph_latch(regraph: FloatArray, rows: NDArray[np.bool_], t_s: float,
+                  delta: FloatArray) -> FloatArray:
+    """`regraph` with the change `delta` (N,3) of the consensus error of rows `rows` (N,)
+    taken up at t (a fade still running goes on inside the new one)."""
+    h = regraph_fade(regraph, t_s)[:, None]
+    new = np.column_stack([np.full(len(regraph), t_s), h * regraph[:, 1:] + delta])
+    return np.where(np.asarray(rows, bool)[:, None], new, regraph)
+
+
+def regraph_step(state, rows: NDArray[np.bool_], plan: MissionPlan, k: int, t_s: float,
+                 delta: FloatArray):
+    """The controller state `state` of rows `rows` on step k whose graph changed at t, the
+    consensus error by `delta` (N,3): in e_v(T) (a form or reshape with h_p ≥ REGRAPH_MIN_H)
+    or faded out (`regraph_latch`), so that the command does not jump (the live agents'
+    `agents.formation._graph_changed` and `gcs sim --lose` alike)."""
+    st = plan.steps[k]
+    rows = np.asarray(rows, bool)
+    if st.tf_s > 0.0:
+        h, _ = tbg_scalar(t_s - st.t0_s, st.tf_s)
+        if h >= REGRAPH_MIN_H:
+            return state._replace(e_v0=np.where(rows[:, None], state.e_v0 + delta / h,
+                                                state.e_v0))
+    return state._replace(regraph=regraph_latch(state.regraph, rows, t_s, delta))
+
+
+# A reserve joining a flying mission (`gcs join`) flies from where it began, q_j (virtual,
+# at rest), onto its moving reference r(t) on a TBG of its own:
+#     r_j(t) = h_j q_j + (1 − h_j) r(t),   ṙ_j = ḣ_j (q_j − r) + (1 − h_j) ṙ,
+# h_j from 1 to 0 over the join's duration T_j, so its command begins at 0 (h_j = 1, ḣ_j = 0:
+# the vehicle's hover) and ends on the mission's own law (h_j = ḣ_j = 0), each continuous.
+# Its neighbours take it for lost until it is within the start tolerance of r (FLAG_JOINING):
+# a far joiner never pulls the formation towards it.
+JOIN_MIN_S = 4.0  # the shortest join
+JOIN_SPEED_SHARE = 0.8  # of the runtime's goto speed: the approach's peak 1.5 d / T_j
+
+
+def join_duration(distance_m: float, speed_m_s: float) -> float:
+    """T_j for a join `distance_m` from its reference: the TBG's peak speed 1.5 d / T_j at
+    JOIN_SPEED_SHARE of `speed_m_s` (on top of the reference's own motion), JOIN_MIN_S at least."""
+    return max(JOIN_MIN_S, 1.5 * distance_m / (JOIN_SPEED_SHARE * speed_m_s))
+
+
+def join_row(t_s: float, duration_s: float, qv: FloatArray) -> FloatArray:
+    """The (5,) join state of a row that begins to join at t from virtual position qv (3,)."""
+    return np.array([t_s, duration_s, *np.asarray(qv, np.float64).reshape(3)])
+
+
+def join_blend(join: FloatArray, t_s: float, r: FloatArray, r_dot: FloatArray
+               ) -> tuple[FloatArray, FloatArray]:
+    """(r_j, ṙ_j) of rows `join` (N,5) at t (the rows not joining, or done, keep r, ṙ)."""
+    t0, dur = join[:, 0], join[:, 1]
+    on = np.isfinite(t0) & (t_s < t0 + dur)
+    if not on.any():
+        return r, r_dot
+    r, r_dot = np.array(r, np.float64), np.array(r_dot, np.float64)
+    for i in np.flatnonzero(on).tolist():
+        h, dh = tbg_scalar(max(0.0, t_s - t0[i]), float(dur[i]))
+        qj = join[i, 2:]
+        r_dot[i] = dh * (qj - r[i]) + (1.0 - h) * r_dot[i]
+        r[i] = h * qj + (1.0 - h) * r[i]
+    return r, r_dot
 
 
 def repaired_weights(neighbours: dict[int, list[tuple[int, float]]], agent: int,
