@@ -320,26 +320,34 @@ def mission_plan(cfg: FleetConfig, steps: list | None = None) -> MissionPlan | N
     off = cfg.offsets_enu_m()
     tf = cfg.control.tf_s if cfg.control.tf_s is not None else cfg.control.predefined.tf_s
     steps, first_offsets, first_at = [], None, None
+    gone: set[int] = set()  # rows left out by now (`without`): they keep their offsets
     for item in steps_in:
         kind = next(iter(type(item).model_fields))
         spec = getattr(item, kind)
         if kind in ("form", "reshape"):
+            gone |= {ids.index(i) for i in spec.without if i in ids}
+            keep = np.array([k for k in range(n) if k not in gone], np.int64)
             new = None
             if spec.offsets is not None:
-                new = np.array([spec.offsets[i] for i in ids], np.float64)
-            elif spec.shape is not None:
-                sl = slots(spec.shape.kind, n, spec.shape.spacing_m, spec.shape.axis_enu)
-                prev = -off  # each agent's slot relative to the point, in the step before
+                new = off.copy()
+                for k, i in enumerate(ids):
+                    if i in spec.offsets:
+                        new[k] = spec.offsets[i]
+            elif spec.shape is not None and keep.size:
+                sl = slots(spec.shape.kind, keep.size, spec.shape.spacing_m,
+                           spec.shape.axis_enu)
+                prev = -off[keep]  # each agent's slot relative to the point, the step before
                 cost = ((prev[:, None, :] - sl[None, :, :]) ** 2).sum(axis=2)
                 rows, cols = linear_sum_assignment(cost)
-                new = np.empty((n, 3))
-                new[rows] = -sl[cols]
+                new = off.copy()
+                new[keep[rows]] = -sl[cols]
             if new is not None:
                 off = new
             if first_offsets is None:
                 first_offsets, first_at = off, getattr(spec, "at_enu_m", None)
             steps.append((kind, {"tf_s": spec.tf_s, "offsets": new,
-                                 "at": getattr(spec, "at_enu_m", None)}))
+                                 "at": getattr(spec, "at_enu_m", None),
+                                 "out": tuple(sorted(gone))}))
         elif kind == "move":
             steps.append((kind, {"through": spec.through_enu_m, "speed": spec.speed_m_s,
                                  "leg_s": spec.leg_s}))

@@ -14,8 +14,13 @@ if TYPE_CHECKING:
     from agents.config import FleetConfig
 
 
-def mission_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
+def mission_problems(cfg: FleetConfig, amended: bool = False) -> list[tuple[str, str]]:
+    """`amended`: a mission amended in flight (`agents.mission_amend`), where steps may leave
+    lost agents out (`without`, the ground's `reassign_slots`)."""
     out: list[tuple[str, str]] = _reserve_problems(cfg)
+    if cfg.reassign_slots and cfg.on_agent_loss != "continue":
+        out.append(("reassign_slots", "reassigns the slots of the agents lost in a mission "
+                    "flown on: it needs on_agent_loss: continue (and a mission:)"))
     if cfg.mission is None:
         if cfg.on_agent_loss == "continue":
             out.append(("on_agent_loss", "continue needs a mission: (without one the fleet "
@@ -35,12 +40,22 @@ def mission_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
     for k, kind in enumerate(kinds):
         if kind == "land" and k != len(kinds) - 1:
             out.append((f"mission[{k}]", "land: must be the last step"))
-    ids = set(cfg.ids)
+    ids, gone = set(cfg.ids), set()
     for k, (kind, step) in enumerate(zip(kinds, cfg.mission, strict=True)):
         spec = getattr(step, kind)
+        without = set(getattr(spec, "without", ()))
+        if without and not amended:
+            out.append((f"mission[{k}].{kind}.without", "leaves out agents lost in flight "
+                        "(the ground's reassign_slots): a fleet file's mission flies them all"))
+        elif without - ids:
+            out.append((f"mission[{k}].{kind}.without", f"not in agents "
+                        f"{sorted(without - ids)}"))
+        gone |= without & ids
+        if gone and gone == ids:
+            out.append((f"mission[{k}].{kind}.without", "leaves out every agent"))
         offsets = getattr(spec, "offsets", None)
-        if offsets is not None and set(offsets) != ids:
-            missing, extra = sorted(ids - set(offsets)), sorted(set(offsets) - ids)
+        if offsets is not None and (ids - gone - set(offsets) or set(offsets) - ids):
+            missing, extra = sorted(ids - gone - set(offsets)), sorted(set(offsets) - ids)
             out.append((f"mission[{k}].{kind}.offsets", "needs one offset per agent" +
                         (f"; missing {missing}" if missing else "") +
                         (f"; not in agents {extra}" if extra else "")))
@@ -64,6 +79,19 @@ def _reserve_problems(cfg: FleetConfig) -> list[tuple[str, str]]:
             out.append((f"agents[{i}].reserve", "a reserve joins the formation: not static"))
     if cfg.agents and all(a.reserve for a in cfg.agents):
         out.append(("agents", "every agent is a reserve: none would fly the mission"))
+    elif any(a.reserve for a in cfg.agents):
+        from agents.assemble import graph_by_id
+        from agents.control.mission import repaired_weights
+
+        # each agent that flies from the start hears someone on the graph repaired around
+        # the reserves (as its live agent repairs it), or it would pause until a join
+        reserves = {a.id for a in cfg.agents if a.reserve}
+        graph = graph_by_id(cfg)
+        alone = [a.id for a in cfg.agents if not a.reserve and graph.get(a.id) and not
+                 [j for j, _ in repaired_weights(graph, a.id, reserves) if j not in reserves]]
+        if alone:
+            out.append(("graph", f"agents {alone} have no neighbour but reserves: they would "
+                        "not fly the mission until one joins"))
     return out
 
 
@@ -86,18 +114,23 @@ def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
             continue
         where = f"mission[{st.index}].{kinds[st.index]}"
         for leg in st.legs[:-1]:
-            stops.append((where, leg.end[None] - st.offsets, False))
-        stops.append((where, st.end_point[None] - st.offsets, True))
-    for where, slots, pairs in stops:
+            stops.append((where, leg.end[None] - st.offsets, False, st.out))
+        stops.append((where, st.end_point[None] - st.offsets, True, st.out))
+    for where, slots, pairs, gone in stops:
+        if gone:  # agents left out (lost): their slots are no one's
+            slots = slots.copy()
+            slots[list(gone)] = np.nan
         d = slots[:, None] - slots[None]
-        rho = np.einsum("ijk,k,ijk->ij", d, emat, d) + np.eye(len(ids)) * 1e9
+        rho = np.nan_to_num(np.einsum("ijk,k,ijk->ij", d, emat, d), nan=1e9) + \
+            np.eye(len(ids)) * 1e9
         i, j = np.unravel_index(int(np.argmin(rho)), rho.shape)
         if pairs and rho[i, j] < 1.0 + ell.security**2:
             out.append((where, f"slots of agents {ids[i]} and {ids[j]} are "
                         f"{np.linalg.norm(d[i, j]):.2f} m apart, inside the agents' safety "
                         "distance"))
         for ob, shape in zip(cfg.obstacles, shapes, strict=True):
-            sd = shape.nearest(slots).signed - radii
+            sd = shape.nearest(np.nan_to_num(slots)).signed - radii
+            sd[list(gone)] = np.inf
             bad = np.nonzero(sd < cfg.control.security_distance_m)[0]
             if bad.size:
                 a = int(bad[np.argmin(sd[bad])])
@@ -108,7 +141,7 @@ def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
         if cfg.runtime.geofence is not None:
             lo = np.asarray(cfg.runtime.geofence.min_enu_m)
             hi = np.asarray(cfg.runtime.geofence.max_enu_m)
-            outside = np.nonzero(((slots < lo) | (slots > hi)).any(axis=1))[0]
+            outside = np.nonzero(((slots < lo) | (slots > hi)).any(axis=1))[0]  # (NaN: no)
             if outside.size:
                 out.append((where, f"slots of agents {[ids[a] for a in outside.tolist()]} "
                             "are outside runtime.geofence"))
@@ -133,7 +166,9 @@ def _speed_problems(cfg: FleetConfig, plan, kinds: list[str]) -> list[tuple[str,
         if st.tf_s > 0.0:
             start = where_from if k == 0 else \
                 plan.steps[k - 1].end_point[None] - plan.steps[k - 1].offsets
-            f = tf_feasibility(slots - start, st.tf_s, limits)
+            move = slots - start
+            move[list(st.out)] = 0.0  # (left out: not flown)
+            f = tf_feasibility(move, st.tf_s, limits)
             if not f.ok:
                 out.append((f"{where}.tf_s", f"{st.tf_s:g} s asks agent "
                             f"{cfg.ids[f.worst_agent]} for {f.peak_speed_m_s:.2f} m/s; the "

@@ -85,6 +85,10 @@ class FleetCommands:
                                 parse_steps(cmd.steps), time.time(), cmd.base)
         except (AmendRefused, ValueError) as exc:  # (ValueError: pydantic's, never a crash)
             return False, str(exc)
+        if self.index in plan.steps[-1].out and self.state is Lifecycle.FORMATION:
+            # (the ground leaves out the agents it has lost: this one flies, its slot is needed)
+            return False, ("it leaves this agent out (without), and this agent flies the "
+                           "formation")
         self.mission_steps, self.mission_digest = steps, digest(steps)
         self.params = replace(self.params, mission=plan)
         return True, f"mission {self.mission_digest}: {len(steps)} steps, ends " \
@@ -96,6 +100,10 @@ class FleetCommands:
         s = self.state
         if name in STOPS and sent is not None:
             self.last_stop_sent_s = max(self.last_stop_sent_s, sent)
+        if name in STOPS and self.joining is not None:  # a stop ends a join, at any stage
+            from agents.join import end_join
+
+            end_join(self, f"stopped by {name}")
         if self.exiting and name in MOTION:
             ok, why = False, "stopping"
         elif name in MOTION and sent is not None and \
@@ -138,8 +146,11 @@ class FleetCommands:
             if ok:
                 start_join(self)
         elif name == "hold":
-            if s in (Lifecycle.FORMATION, Lifecycle.READY, Lifecycle.GOTO_START,
-                     Lifecycle.TAKEOFF, Lifecycle.HOLD):
+            if s is Lifecycle.ARMED and self.reserve:  # armed for a join: it stays down
+                self._land_now()
+                why = "a reserve armed on the ground: it stays there"
+            elif s in (Lifecycle.FORMATION, Lifecycle.READY, Lifecycle.GOTO_START,
+                       Lifecycle.TAKEOFF, Lifecycle.HOLD):
                 self.link.hold()
                 self.was_offboard = False
                 self._enter(Lifecycle.HOLD)

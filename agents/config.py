@@ -249,6 +249,10 @@ class FleetConfig(_Strict):
     # an agent lost in flight (its process gone, FAULT, silent): `land` ends the mission and
     # lands the fleet; `continue` flies the mission on without it (its vehicle landed)
     on_agent_loss: AgentLoss = "land"
+    # with `continue`: the ground reassigns the slots of the shapes still to fly among the
+    # agents left (a reshape of the current shape without the lost at the next step boundary,
+    # and every later shape made for them: agents.mission_amend.reassigned)
+    reassign_slots: bool = False
 
     # ---- derived views --------------------------------------------------------------------
     @property

@@ -45,6 +45,9 @@ class ShapeSpec(_Strict):
 class _Shaped(_Strict):
     shape: ShapeSpec | None = None
     offsets: dict[int, Vec3] | None = None  # agent id -> v_i, every agent of the fleet
+    # agents left out from this step on (lost ones: the ground's reassignment of the slots,
+    # `reassign_slots`): a shape is made for the others; their slots are not checked
+    without: list[int] = Field(default_factory=list, max_length=512)
 
     @model_validator(mode="after")
     def _one(self):

@@ -20,7 +20,13 @@ import numpy as np
 from agents.control.consensus import consensus_error
 from agents.control.controller import control_step, latch_start, latch_step, stack_states
 from agents.control.freeze import freeze_safe
-from agents.control.mission import offset_change, regraph_step, repaired_weights, step_latch
+from agents.control.mission import (
+    offset_change,
+    regraph_latch,
+    regraph_step,
+    repaired_weights,
+    step_latch,
+)
 from agents.control.tracking import detour_weights
 from agents.join import join_progress
 from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, FLAG_JOINING, Lifecycle
@@ -309,6 +315,8 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
             qv_n, w, held, oldest_n, paused = _mission_neighbours(a, latest, now_m, timeout,
                                                                   offsets)
             oldest = max(oldest, oldest_n)
+            if a.index in plan.steps[step].out:  # left out (the ground took it for lost):
+                paused = True  # no slot of its own; it holds, avoiding, until told
         else:  # a reserve joining (agents.join): pinned to its reference alone until it has
             qv_n, w, held, paused, a.mission_used = [], [], [], False, []
     else:
@@ -366,6 +374,14 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
             # steps start from the plan (`step_latch`)
             if step > 0 or not paused:
                 _latch_mission_step(a, plan, step, qv, nb, wt)
+                if step > 0 and a.mission_graph_used and graph != a.mission_graph_used and \
+                        a.mission_e_v is not None:
+                    # the graph changed in the same period: what the latch does not take up
+                    # (e_v less the offsets' part against the last step's), faded out
+                    h0 = 1.0 if plan.steps[step].tf_s > 0.0 else 0.0
+                    delta = e_v - h0 * a.ctrl.e_v0 - a.mission_e_v
+                    a.ctrl = a.ctrl._replace(regraph=regraph_latch(
+                        a.ctrl.regraph, np.array([True]), t, delta))
         elif graph != a.mission_graph_used:
             _graph_changed(a, plan, step, t, e_v)
         a.mission_graph_used, a.mission_e_v = graph, e_v
@@ -479,6 +495,13 @@ def _latch_mission_step(a: AgentRuntime, plan, step: int, qv: np.ndarray, nb: np
     e0, q0 = step_latch(plan, step, np.array([a.index]), qv, consensus_error(qv, nb, wt),
                         e_dv[None])
     a.ctrl = latch_step(a.ctrl, np.array([True]), step, e0, q0)
+    join = a.ctrl.join
+    if a.joining is not None and np.isfinite(join[0, 0]):
+        # a joiner's start q_j is virtual: it moves with the offsets as q_v and r do, or the
+        # blend h_j q_j + (1 − h_j) r would jump by h_j Δv
+        join = join.copy()
+        join[0, 2:] += dv[a.index]
+        a.ctrl = a.ctrl._replace(join=join)
     log.info("agent %d: mission step %d (%s) begins", a.agent_id, plan.steps[step].index,
              plan.steps[step].kind)
 

@@ -43,6 +43,9 @@ log = logging.getLogger(__name__)
 COLUMN_ABOVE_M = 1.0  # an agent this far above the take-off height still blocks the column
 
 
+JOIN_OFFBOARD_S = 10.0  # a joiner up whose vehicle is not in OFFBOARD this long faults
+
+
 def join_refusal(a: AgentRuntime, now_w: float) -> str | None:
     """Why the fleet command `join` cannot be acted on now, or None."""
     plan = a.params.mission
@@ -50,6 +53,8 @@ def join_refusal(a: AgentRuntime, now_w: float) -> str | None:
         return "not a reserve (agents[i].reserve in the fleet file)"
     if a.joining is not None:
         return "already joining"
+    if a.last_stop_sent_s > -math.inf or a.exiting:
+        return "the fleet was told to stop (hold, land or abort): no join after it"
     if a.state is not Lifecycle.HEALTHY:
         return f"a reserve joins from the ground (state {a.state.name})"
     if plan is None or a.t0 is None:
@@ -80,7 +85,49 @@ def _column_blocked(a: AgentRuntime) -> str | None:
         k = int(over[np.argmin(d[over])])
         return f"agent {int(ids[mine][k])} is over the take-off column ({d[k]:.1f} m off " \
                f"it, {pos[mine][k, 2]:.1f} m up; clear: {clear:.1f} m): join again later"
+    # and where the mission takes the others while it climbs (PX4's take-off does not avoid;
+    # the others avoid it only as far as their barriers can)
+    t_now = a._now_w - a.t0
+    climb_s = CLIMB_MARGIN_S + top / CLIMB_M_S
+    plan = a.params.mission
+    rows = [k for k in range(len(a.cfg.ids)) if k != a.index]
+    for t in np.arange(t_now, min(t_now + climb_s, plan.end_s) + 1e-9, 0.25):
+        p = planned_positions(a.cfg, plan, float(t))[rows]
+        d = np.linalg.norm(p[:, :2] - here[:2], axis=1)
+        hit = np.flatnonzero(d < clear)
+        if hit.size:
+            k = rows[int(hit[np.argmin(d[hit])])]
+            return f"the mission takes agent {a.cfg.ids[k]} over the take-off column " \
+                   f"{t - t_now:.0f} s from now (climb ~{climb_s:.0f} s): join again later"
     return None
+
+
+CLIMB_M_S, CLIMB_MARGIN_S = 0.5, 5.0  # the take-off's time, as `_column_blocked` allows for it
+
+
+def planned_positions(cfg, plan, t_s: float) -> np.ndarray:
+    """Where the mission has every agent at t (N,3): its slot on the step's path (the first
+    form: from its start, on the step's TBG; a move: the moving slot), the agents left out
+    (`without`) included where they were."""
+    from agents.control.consensus import tbg_scalar
+
+    k = plan.index_at(t_s)
+    st = plan.steps[k]
+    c, _ = plan.reference(t_s, k)
+    slots = c[None] - st.offsets
+    if st.tf_s <= 0.0:
+        return slots
+    h, _ = tbg_scalar(t_s - st.t0_s, st.tf_s)
+    before = cfg.starts_enu_m() if k == 0 else \
+        plan.steps[k - 1].end_point[None] - plan.steps[k - 1].offsets
+    return h * before + (1.0 - h) * slots
+
+
+def end_join(a: AgentRuntime, why: str) -> None:
+    """A join given up (a stop): the agent is no longer on its way in."""
+    log.warning("agent %d: join ended (%s, in %s)", a.agent_id, why, a.state.name)
+    a.joining = None
+    a.flags &= ~FLAG_JOINING
 
 
 def start_join(a: AgentRuntime) -> None:

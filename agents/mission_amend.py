@@ -17,13 +17,22 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import TypeAdapter, ValidationError
 
-from agents.config_mission import HoldSpec, HoldStep, LandStep, MissionStep
+from agents.config_mission import (
+    HoldSpec,
+    HoldStep,
+    LandStep,
+    MissionStep,
+    ReshapeSpec,
+    ReshapeStep,
+)
 
 if TYPE_CHECKING:
     from agents.config import FleetConfig
     from agents.control.mission import MissionPlan
 
 MIN_LEAD_S = 0.2  # an amendment's new steps must begin at least this far ahead of now
+REASSIGN_LEAD_S = 2.0  # `reassign_slots`: the ground's amendment takes over from a boundary
+# this far after it found the loss (`gcs.supervise.SlotReassignment`; `gcs sim` the same)
 MIN_HOLD_S = 1e-3  # the hold that fills the time to not_before after a mission's end
 _STEPS = TypeAdapter(list[MissionStep])
 
@@ -93,7 +102,7 @@ def amend(cfg: FleetConfig, steps: list, t0_unix: float, not_before_unix: float,
         raise AmendRefused(f"its new steps were to begin {now_unix - t0_unix - boundary:.1f} s "
                            "ago (a late copy, or clocks apart)")
     amended = [*kept, *new_steps, LandStep()]
-    problems = mission_problems(cfg.model_copy(update={"mission": amended}))
+    problems = mission_problems(cfg.model_copy(update={"mission": amended}), amended=True)
     if problems:
         p, m = problems[0]
         if p.startswith("mission["):  # name the new step as the command numbered it
@@ -101,3 +110,55 @@ def amend(cfg: FleetConfig, steps: list, t0_unix: float, not_before_unix: float,
             p = f"steps[{k - len(kept)}]{p[p.index(']') + 1:]}" if k >= len(kept) else p
         raise AmendRefused(f"{p}: {m}")
     return amended, mission_plan(cfg, amended)
+
+
+def boundary_index(plan: MissionPlan, t_nb_s: float) -> int | None:
+    """The step whose end is the first step boundary at or after t_nb (s since t0), where an
+    amendment takes over (`amend`); None once the mission's last motion is over."""
+    for k, st in enumerate(plan.steps):
+        if st.kind == "land":
+            return None
+        if st.t1_s >= t_nb_s:
+            return k
+    return None
+
+
+def reassigned(cfg: FleetConfig, steps: list, t0_unix: float, not_before_unix: float,
+               lost: set[int]) -> list | None:
+    """`reassign_slots`: the new steps (for `amend`) that reassign the slots among the agents
+    not `lost` — a reshape of the shape flown at the boundary, made for them (if that shape is
+    generated: `shape:`, not `offsets:`), then the mission's steps after the boundary with the
+    lost agents left out (`without`: each later shape made for the agents left). None when
+    there is nothing to reassign (the mission over by then, or its shapes all given as
+    offsets)."""
+    from agents.assemble import mission_plan
+
+    plan = mission_plan(cfg, steps)
+    b = boundary_index(plan, not_before_unix - t0_unix)
+    if b is None or not lost:
+        return None
+    k = plan.steps[b].index
+    shape = None
+    for item in steps[:k + 1]:
+        kind = kind_of(item)
+        if kind in ("form", "reshape"):
+            spec = getattr(item, kind)
+            shape = spec.shape if spec.shape is not None else \
+                (None if spec.offsets is not None else shape)
+    out = sorted(lost)
+    new: list = []
+    if shape is not None:
+        tf = cfg.control.predefined.tf_s
+        new.append(ReshapeStep(reshape=ReshapeSpec(shape=shape, tf_s=tf, without=out)))
+    later = False
+    for item in steps[k + 1:]:
+        kind = kind_of(item)
+        if kind == "land":
+            break
+        if kind in ("form", "reshape"):
+            spec = getattr(item, kind)
+            item = item.model_copy(update={kind: spec.model_copy(update={
+                "without": sorted(set(spec.without) | set(out))})})
+            later = later or spec.shape is not None
+        new.append(item)
+    return new if (shape is not None or later) else None

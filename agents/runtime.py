@@ -70,7 +70,7 @@ from agents.formation import (
 from agents.geofence import fence_command
 from agents.identifying import StartIdentification
 from agents.intake import MAX_PER_STEP
-from agents.join import enter_approach
+from agents.join import JOIN_OFFBOARD_S, enter_approach
 from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
@@ -317,7 +317,9 @@ class AgentRuntime(FleetCommands, Landing):
                 self._fault(f"arming refused (result {self.link.results.get('arm')})")
         elif s is Lifecycle.TAKEOFF:
             up = tel.pos_enu_m[2] >= max(1.0, float(self.start[2])) - 0.35
-            if up and tel.mode == "AUTO.LOITER":
+            if up and tel.mode == "AUTO.LOITER" and self.joining == "takeoff":
+                enter_approach(self)  # a reserve up, into the flying mission (agents.join)
+            elif up and tel.mode == "AUTO.LOITER":
                 self._enter(Lifecycle.HOLD)
             elif in_state > 60.0:
                 self._fault("takeoff did not complete in 60 s")
@@ -351,10 +353,12 @@ class AgentRuntime(FleetCommands, Landing):
             if s is Lifecycle.GOTO_START and at_start and (ident is None or ident.done) and \
                     self.state is Lifecycle.GOTO_START:
                 self._enter(Lifecycle.READY)
-        elif s is Lifecycle.HOLD and self.joining == "takeoff":
-            enter_approach(self)  # a reserve up, into the flying mission (agents.join)
         elif s is Lifecycle.FORMATION:
             if self.joining is not None and not self.was_offboard:
+                if in_state > JOIN_OFFBOARD_S:  # it hovers in PX4's hold: no longer ours
+                    self._fault(f"joining: the vehicle not in OFFBOARD {JOIN_OFFBOARD_S:g} s "
+                                f"after its take-off (now {tel.mode})")
+                    return
                 self._stream(np.zeros(3), tel, now_m)  # a joiner: the join begins in OFFBOARD
                 return
             if self.tracking is not None and self.t0 is not None:

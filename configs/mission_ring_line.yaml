@@ -3,7 +3,8 @@
 # x, and land. Each step in its predefined time, the formation pinned to a reference every
 # agent computes from this file and the common clock (no positions sent from the ground).
 # `on_agent_loss: continue`: an agent lost in flight (its process gone, a fault, silent) has
-# its vehicle landed and the others fly on, their graph repaired around it.
+# its vehicle landed and the others fly on, their graph repaired around it; `reassign_slots`:
+# at the next step boundary they re-form the ring without it, and the line is made for them.
 # Gains and avoidance as paper_predefined_live.yaml (a PX4 multirotor's response, 25 Hz).
 version: 1
 fleet:
@@ -32,12 +33,13 @@ obstacles:
   - {type: column, name: o1, center_xy_m: [4.0, 4.9], radius_m: 0.2}
   - {type: column, name: o2, center_xy_m: [16.0, 1.8], radius_m: 0.2}
 mission:
-  - form: {at_enu_m: [0.0, 0.0, 3.0], tf_s: 15}
+  - form: {at_enu_m: [0.0, 0.0, 3.0], shape: {kind: ring, spacing_m: 2.0}, tf_s: 15}
   - move: {through_enu_m: [[10.0, 6.0, 3.0], [20.0, 0.0, 3.0]], speed_m_s: 1.2}
   - hold: {s: 3}
   - reshape: {shape: {kind: line, spacing_m: 2.0, axis_enu: [1, 0, 0]}, tf_s: 15}
   - land:
 on_agent_loss: continue
+reassign_slots: true  # ... and the ground re-forms the shape flown without it (docs/missions.md)
 simulation:
   dt_s: 0.005
   dynamics: px4

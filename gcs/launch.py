@@ -58,6 +58,7 @@ from gcs.supervise import (
     OperatorHold,
     OperatorStop,
     Reserves,
+    SlotReassignment,
     Watch,
     acked,
     check_alive,
@@ -320,6 +321,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
         losses = Losses(ground, fleet, ids, recorder, {
             a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids}) \
             if plan is not None and cfg.on_agent_loss == "continue" else None
+        reassign = SlotReassignment(cfg, ground, t0) if losses is not None and \
+            cfg.reassign_slots else None
         settled_since = None
         while True:
             tick()
@@ -327,6 +330,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             reserves.update(ground, now)
             if losses is not None:
                 losses.check(now, "mission")
+                if reassign is not None:
+                    reassign.check(losses.lost, agreed)
             else:
                 check_alive(fleet)
             if remote_agents:  # no process to watch: their beacons

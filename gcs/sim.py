@@ -9,6 +9,7 @@ between periods), physics at ``simulation.dt_s``.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -61,6 +62,8 @@ STRESS_MAX_AGE_S = 2.0  # the oldest neighbour datum drawn (older than bus.neigh
 ALL_PAIRS_MAX_N = 48  # above this: the neighbour lists (the seed's avoidance) or a k-d tree
 NEARBY_K = 8  # agents considered per agent by the barriers when using the tree
 MISSION_SETTLE_S = 3.0  # a mission is simulated this long beyond its last step
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -197,10 +200,16 @@ def candidates_for(pos: FloatArray, attention: Attention, params, keys: NDArray[
     return attention.attend(pos, other, valid, n_fixed + idx, n_fixed + keys)
 
 
-def sim_duration(cfg: FleetConfig, plan=None) -> float:
+def sim_duration(cfg: FleetConfig, plan=None, losses: dict[int, float] | None = None
+                 ) -> float:
     """How long a run of `cfg` is simulated by default: `simulation.duration_s`, and for a
-    mission at least the whole mission and MISSION_SETTLE_S beyond it."""
+    mission at least the whole mission and MISSION_SETTLE_S beyond it — as amended by
+    `reassign_slots` after `losses`, if any."""
     plan = plan if plan is not None else mission_plan(cfg)
+    if plan is not None and losses and cfg.reassign_slots:
+        lose = SimLosses(cfg, losses)
+        for t in sorted(set(losses.values())):
+            plan = lose.replan(t) or plan
     if plan is None:
         return cfg.simulation.duration_s
     return max(cfg.simulation.duration_s, plan.end_s + MISSION_SETTLE_S)
@@ -247,7 +256,7 @@ def simulate(
     # fly without them from the start, as live before a `gcs join` (a join is not simulated)
     grounded = [a.id for a in cfg.agents if a.reserve]
     lose = SimLosses(cfg, losses or {}, grounded) if (losses or grounded) else None
-    duration = duration_s if duration_s is not None else sim_duration(cfg, plan)
+    duration = duration_s if duration_s is not None else sim_duration(cfg, plan, losses)
     n_steps = round(duration / dt)
     ctrl_every = max(1, round(1.0 / (cfg.control.rate_hz * dt)))
     rec_every = record_every or ctrl_every
@@ -321,6 +330,9 @@ def simulate(
         elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
             if plan is not None:  # the step's offsets; a new step latches its start
+                if lose is not None and (got := lose.replan(t)) is not None:
+                    plan = got  # the slots reassigned among those left (reassign_slots)
+                    params = replace(params, mission=plan)
                 k = plan.index_at(t)
                 offsets = plan.steps[k].offsets
                 qv = pos + offsets
@@ -367,7 +379,8 @@ def simulate(
                      h=rec_h[:r], ids=np.array(cfg.ids, np.int64), offsets=offsets,
                      dynamics=model.name if noise is None else f"{model.name}+noise",
                      q_est=None if rec_e is None else rec_e[:r], acting=rec_a[:r],
-                     lost_at_s=lose.lost_at_s if lose is not None else None)
+                     lost_at_s=lose.lost_at_s if lose is not None else None,
+                     mission_flown=lose.flown if lose is not None else None)
 
 
 DOWN_M = 0.05  # `SimLosses`: a landing vehicle this low is down (held at z = 0)
@@ -422,6 +435,9 @@ class SimLosses:
         # id -> when lost (s since t0; −inf: a reserve on the ground), what the run's figures
         # leave out
         self.lost_at_s = dict(self.losses)
+        # reassign_slots: the mission as the launcher amends it once it finds agents lost
+        self.steps, self.flown = cfg.mission, None
+        self._reassigned: set[int] = set()
         self.ids = cfg.ids
         self.index = {j: k for k, j in enumerate(self.ids)}
         self.by_id = graph_by_id(cfg)
@@ -459,6 +475,30 @@ class SimLosses:
         idx, wt = self._table
         self._e_v = consensus_error(qv, qv[idx], wt)
         return idx, wt, ctrl
+
+    def replan(self, t: float):
+        """`reassign_slots`: the plan amended at t, when the launcher would amend it (agents
+        lost by now that it has not reassigned yet: `gcs.supervise.SlotReassignment`, its
+        not_before REASSIGN_LEAD_S on), or None."""
+        from agents.mission_amend import REASSIGN_LEAD_S, AmendRefused, amend, reassigned
+
+        if not self.cfg.reassign_slots:
+            return None
+        lost = {j for j, at in self.losses.items() if math.isfinite(at) and t >= at}
+        if not lost - self._reassigned:
+            return None
+        self._reassigned |= lost
+        nb = t + REASSIGN_LEAD_S
+        new = reassigned(self.cfg, self.steps, 0.0, nb, lost)
+        if new is None:
+            return None
+        try:
+            steps, plan = amend(self.cfg, self.steps, 0.0, nb, new, t)
+        except AmendRefused as exc:  # as the live agents refuse it: flown on unamended
+            log.warning("reassign_slots at %.1f s: refused: %s", t, exc)
+            return None
+        self.steps = self.flown = steps
+        return plan
 
     def vehicles(self, t: float, u: FloatArray, pos: FloatArray) -> FloatArray:
         """The commands the lost agents' vehicles fly, as PX4 (and the mock) fly them: the

@@ -147,7 +147,6 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     except (ValueError, RuntimeError) as exc:
         console.print(f"[bold red]cannot draw a random start[/]: {exc}")
         return EXIT_USAGE
-    duration = args.duration or sim_duration(cfg)
     try:
         losses = _losses(args.lose or [])
         if losses:
@@ -157,6 +156,7 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     except ValueError as exc:
         console.print(f"[bold red]{exc}[/]")
         return EXIT_USAGE
+    duration = args.duration or sim_duration(cfg, losses=losses or None)
     t0 = time.perf_counter()
     with _progress(console) as prog:
         task = prog.add_task("simulating", total=duration)
@@ -164,6 +164,13 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
                      progress=lambda t: prog.update(task, completed=t),
                      noise_seed=args.noise_seed, stress=stress, losses=losses or None)
     wall = time.perf_counter() - t0
+    if r.mission_flown is not None:  # amended in the run (reassign_slots): as `gcs report` reads
+        import yaml
+
+        from gcs.report import FLOWN
+
+        (out / FLOWN).write_text(yaml.safe_dump({"mission": [
+            st.model_dump(mode="json") for st in r.mission_flown]}, sort_keys=False))
     m = simrun.metrics_of(cfg, r)
     m["wall_time_s"] = wall
     if args.random_start is not None:
@@ -182,7 +189,9 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     if not args.no_figures:
         from gcs.figures import write_figures
 
-        write_figures(r, cfg, out, tolerance_m=m["tolerance_m"])  # as judged: noisy, 0.4 m
+        flown = cfg if r.mission_flown is None else cfg.model_copy(
+            update={"mission": r.mission_flown})
+        write_figures(r, flown, out, tolerance_m=m["tolerance_m"])  # as judged: noisy, 0.4 m
     from gcs.fleetlog import write_sim_recording
 
     write_sim_recording(cfg, r, out / "run.rrd")

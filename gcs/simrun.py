@@ -52,7 +52,7 @@ def metrics_of(cfg: FleetConfig, r: SimResult) -> dict[str, Any]:
     m["blocked_slots"] = blocked_slots(cfg, r, common["shapes"])
     shift = consensus_shift(cfg, r.q[0], common["shapes"])  # as the run's agents computed it
     m["consensus_shift_m"] = None if shift is None else [round(x, 4) for x in shift]
-    plan = mission_plan(cfg)
+    plan = mission_plan(cfg, r.mission_flown)
     if plan is not None:
         m["mission"] = mission_steps(plan, r.t, r.q, r.u, common["radii"], common["shapes"],
                                      cfg.ids, r.lost_at_s, truth=True)

@@ -156,6 +156,11 @@ class MissionAgreement:
         self._since: dict[int, float] = {}
         self._waiting: list[tuple[dict, float]] = []
 
+    @property
+    def waiting(self) -> bool:
+        """An amendment sent and not yet answered (followed or dropped)."""
+        return bool(self._waiting)
+
     def follow(self, amends: list[dict], answered) -> None:
         """`answered(id)`: True once an agent accepted command `id`, False once every agent
         that answered refused it, None before an answer."""
@@ -202,6 +207,39 @@ class MissionAgreement:
                 raise MissionFailed(f"agents {others} fly another mission ({d}) than the "
                                     f"launcher's ({self.digest}): an amendment did not reach "
                                     "them, or they refused it")
+
+
+class SlotReassignment:
+    """`reassign_slots`: once agents are lost in a mission flown on, the launcher amends the
+    mission (`agents.mission_amend.reassigned`, the fleet command `mission`, followed as an
+    operator's once an agent accepted it): at the first step boundary REASSIGN_LEAD_S ahead, the
+    shape flown is re-formed for the agents left, and every later shape made for them. One
+    amendment at a time: losses found while one waits are reassigned after it."""
+
+    def __init__(self, cfg, ground: Ground, t0: float):
+        self.cfg, self.ground, self.t0 = cfg, ground, t0
+        self.done: set[int] = set()
+
+    def check(self, lost, agreed: MissionAgreement) -> None:
+        from agents.mission_amend import REASSIGN_LEAD_S, kind_of, reassigned
+
+        if not set(lost) - self.done or agreed.waiting:
+            return
+        nb = time.time() + REASSIGN_LEAD_S
+        steps = reassigned(self.cfg, agreed.steps, self.t0, nb, set(lost))
+        self.done |= set(lost)
+        if steps is None:
+            log.warning("agents %s lost: no slot to reassign (the mission is flown, or its "
+                        "shapes are given as offsets)", sorted(lost))
+            return
+        body = {"steps": [st.model_dump(mode="json") for st in steps], "base": agreed.digest,
+                "not_before": nb}
+        cid = self.ground.send("mission", **body)
+        log.warning("agents %s lost: their slots reassigned among the others from the first "
+                    "step boundary after %.1f s (%s)", sorted(lost), nb - self.t0,
+                    ", ".join(kind_of(st) for st in steps))
+        agreed.follow([{"cmd": "mission", "id": cid, "sent_s": time.time(),
+                        "origin": "gcs launch (reassign_slots)", **body}], acked(self.ground))
 
 
 def acked(ground: Ground):
@@ -322,11 +360,15 @@ def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorde
     # (an agent this launch did not start runs elsewhere: it is reached over the bus)
     alive = [i for i in ids if i not in fleet.agent_proc or
              fleet.procs[fleet.agent_proc[i]].poll() is None]
-    flying = [i for i, s in ground.states(alive).items()
-              if s not in (None, "CONNECTING", "HEALTHY", "LANDED")]
+    states = ground.states(alive)
+    flying = [i for i, s in states.items() if s not in (None, "CONNECTING", "HEALTHY", "LANDED")]
     if flying:
         log.info("landing agents %s", flying)
-        ground.send("land", agents=flying)
+    told = [i for i, s in states.items() if s is not None]
+    if flying or (told and ground_reserves(ground, told)):
+        # the agents on the ground too: a stop they have acted on refuses any later motion
+        # (a reserve's `gcs join` in flight), and they answer at once
+        ground.send("land", agents=told)
     orphans = {}  # agent id -> system id of a vehicle still armed whose agent is gone
     if recorder is not None and system_ids:
         orphans = {i: system_ids[i] for i in ids if i not in alive and i in fleet.agent_proc
@@ -354,6 +396,12 @@ def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorde
                 log.debug("view failed", exc_info=True)
         time.sleep(0.2)
     return up
+
+
+def ground_reserves(ground: Ground, ids: list[int]) -> list[int]:
+    """The agents among `ids` whose status says they are a mission's reserves."""
+    with ground.lock:
+        return [i for i in ids if (ground.status.get(i) or {}).get("reserve")]
 
 
 def airborne(ground: Ground, ids: list[int]) -> dict[int, str]:

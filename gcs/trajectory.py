@@ -36,6 +36,7 @@ class SimResult:
     q_est: FloatArray | None = None  # (T,N,3) the positions the controllers saw (with noise)
     acting: NDArray[np.bool_] | None = None  # (T,N) avoidance changing the command (sim only)
     lost_at_s: dict[int, float] | None = None  # a mission's agents lost (id -> s since t0)
+    mission_flown: list | None = None  # a mission's steps as amended in the run (reassigned)
 
     @property
     def live(self) -> bool:

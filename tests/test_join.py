@@ -41,6 +41,17 @@ def test_a_reserve_needs_a_mission_flown_on_without_it() -> None:
             _reserve_cfg(**extra)
         assert any(w == f"agents[{RESERVE - 1}].reserve" and says in m
                    for w, m in e.value.problems), e.value.problems
+    # an agent that hears no one on the graph repaired around the reserves (only it flies
+    # from the start): refused, it would pause until a join
+    d = copy.deepcopy(DATA)
+    d["agents"][0]["reserve"] = d["agents"][2]["reserve"] = True
+    parse(d)  # 2's neighbours 1 and 3 are reserves: repaired around them, it hears 4 and 6
+    for a in d["agents"][2:]:
+        a["reserve"] = True
+    with pytest.raises(ConfigError) as e:
+        parse(d)
+    assert any(w == "graph" and "agents [2] have no neighbour but reserves" in m
+               for w, m in e.value.problems), e.value.problems
     d = copy.deepcopy(DATA)
     for a in d["agents"]:
         a["reserve"] = True
@@ -113,6 +124,9 @@ class Vehicle(FakeLink):
     def hold(self) -> None:
         self.telemetry.mode = "AUTO.LOITER"
 
+    def land(self) -> None:
+        self.telemetry.mode = "AUTO.LAND"
+
     def send_velocity_enu(self, u) -> None:
         super().send_velocity_enu(u)
         self.u = np.array(u, float)
@@ -123,56 +137,71 @@ class Vehicle(FakeLink):
             self.telemetry.vel_enu_m_s = self.u.copy()
 
 
-def test_a_reserve_waits_on_the_ground_then_joins_the_flying_mission(monkeypatch) -> None:
-    import test_host
+class Flight:
+    """The ring mission in one process on ideal vehicles, `t_into` s after t0, reserve 6 on
+    the ground under its start, healthy, with the fleet's t0; the others in FORMATION at their
+    slots. `period()` steps every agent one control period on the test's own clock."""
 
-    import agents.commands
-    import agents.join
-    import agents.runtime as runtime
+    def __init__(self, monkeypatch, t_into: float, home=None) -> None:
+        import test_host
 
-    clock = Clock()
-    for mod in (runtime, agents.commands, agents.join, test_host):
-        monkeypatch.setattr(mod, "time", clock)
-    monkeypatch.setattr(runtime, "OFFBOARD_PRESTREAM_S", 0.0)
-    cfg = _reserve_cfg()
-    plan = mission_plan(cfg)
-    bus = MemBus()
-    t_into = plan.steps[1].t0_s + 4.0  # 4 s into the move
-    c, _ = plan.reference(t_into)
-    slots = c - cfg.offsets_enu_m()
-    home = np.array(cfg.agents[RESERVE - 1].start_enu_m) * [1, 1, 0]
-    links = [Vehicle(home if a.id == RESERVE else slots[k], a.id != RESERVE)
-             for k, a in enumerate(cfg.agents)]
-    agents = [AgentRuntime(cfg, a.id, bus, ln) for a, ln in zip(cfg.agents, links,
-                                                                strict=True)]
-    t0 = clock.time() - t_into
-    acks = []
-    bus.publish_ack = acks.append
-    for a in agents:
-        if a.reserve:  # healthy on the ground; the fleet's start_formation keeps its t0
-            a.state = Lifecycle.HEALTHY
-            a._on_command({"cmd": "start_formation", "id": "s1", "t0": t0}, clock.time())
-            assert acks[-1]["ok"] and a.state is Lifecycle.HEALTHY and a.t0 == t0
-        else:
-            a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, t0, True
-    r6 = agents[RESERVE - 1]
-    dt = 1.0 / cfg.control.rate_hz
-    sent: dict[int, list] = {a.agent_id: [] for a in agents}
+        import agents.commands
+        import agents.join
+        import agents.runtime as runtime
 
-    def period() -> None:
-        clock.sleep(dt)  # (the test's clock: a loaded machine moves no time)
-        for a in agents:
+        self.clock = clock = Clock()
+        for mod in (runtime, agents.commands, agents.join, test_host):
+            monkeypatch.setattr(mod, "time", clock)
+        monkeypatch.setattr(runtime, "OFFBOARD_PRESTREAM_S", 0.0)
+        self.cfg = cfg = _reserve_cfg()
+        self.plan = plan = mission_plan(cfg)
+        bus = MemBus()
+        c, _ = plan.reference(t_into)
+        slots = c - plan.steps[plan.index_at(t_into)].offsets
+        if home is None:
+            home = np.array(cfg.agents[RESERVE - 1].start_enu_m) * [1, 1, 0]
+        self.links = [Vehicle(home if a.id == RESERVE else slots[k], a.id != RESERVE)
+                      for k, a in enumerate(cfg.agents)]
+        self.agents = [AgentRuntime(cfg, a.id, bus, ln) for a, ln in zip(cfg.agents, self.links,
+                                                                         strict=True)]
+        t0 = clock.time() - t_into
+        self.acks = acks = []
+        bus.publish_ack = acks.append
+        for a in self.agents:
+            if a.reserve:  # healthy on the ground; the fleet's start_formation keeps its t0
+                a.state = Lifecycle.HEALTHY
+                a._on_command({"cmd": "start_formation", "id": "s1", "t0": t0}, clock.time())
+                assert acks[-1]["ok"] and a.state is Lifecycle.HEALTHY and a.t0 == t0
+            else:
+                a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, t0, True
+        self.reserve = self.agents[RESERVE - 1]
+        self.dt = 1.0 / cfg.control.rate_hz
+        self.sent: dict[int, list] = {a.agent_id: [] for a in self.agents}
+        for a in self.agents:  # everyone heard once
             a.begin_step()
-        solve_formation([a for a in agents if a.pending is not None])
-        for a, ln in zip(agents, links, strict=True):
+            a.pending = None
             a.end_step()
-            ln.fly(dt)
-            sent[a.agent_id].append((a.t0, ln.u.copy(), a.state, a.flags))
 
-    for a in agents:  # everyone heard once
-        a.begin_step()
-        a.pending = None
-        a.end_step()
+    def period(self) -> None:
+        self.clock.sleep(self.dt)  # (the test's clock: a loaded machine moves no time)
+        for a in self.agents:
+            a.begin_step()
+        solve_formation([a for a in self.agents if a.pending is not None])
+        for a, ln in zip(self.agents, self.links, strict=True):
+            a.end_step()
+            ln.fly(self.dt)
+            self.sent[a.agent_id].append((a.t0, ln.u.copy(), a.state, a.flags))
+
+    def command(self, a, cmd: str, **kw) -> dict:
+        a._on_command({"cmd": cmd, "id": f"{cmd}-{len(self.acks)}",
+                       "sent_s": self.clock.time(), **kw}, self.clock.time())
+        return self.acks[-1]
+
+
+def test_a_reserve_waits_on_the_ground_then_joins_the_flying_mission(monkeypatch) -> None:
+    f = Flight(monkeypatch, mission_plan(_reserve_cfg()).steps[1].t0_s + 4.0)  # into the move
+    cfg, plan, agents, sent, dt, r6 = f.cfg, f.plan, f.agents, f.sent, f.dt, f.reserve
+    clock, period = f.clock, f.period
     for _ in range(3):
         period()
     a1, a5 = agents[0], agents[4]
@@ -181,10 +210,10 @@ def test_a_reserve_waits_on_the_ground_then_joins_the_flying_mission(monkeypatch
         assert not a.flags & 2 and a.scale > 0.9  # (FLAG_FORMATION_PAUSED)
     assert np.linalg.norm(a1.link.u) > 0.1  # flying the move
     # `join` to an agent that is not a reserve: refused, said why
-    a1._on_command({"cmd": "join", "id": "j0", "agents": [1]}, clock.time())
-    assert not acks[-1]["ok"] and "not a reserve" in acks[-1]["reason"]
-    r6._on_command({"cmd": "join", "id": "j1", "agents": [RESERVE]}, clock.time())
-    assert acks[-1]["ok"], acks[-1]
+    got = f.command(a1, "join", agents=[1])
+    assert not got["ok"] and "not a reserve" in got["reason"]
+    got = f.command(r6, "join", agents=[RESERVE])
+    assert got["ok"], got
     assert r6.state is Lifecycle.ARMED and r6.joining == "takeoff"
     joined_at = None
     for _ in range(int(60 / dt)):
@@ -220,6 +249,60 @@ def test_a_reserve_waits_on_the_ground_then_joins_the_flying_mission(monkeypatch
     slot = c - plan.steps[plan.index_at(t_now)].offsets[RESERVE - 1]
     assert np.linalg.norm(r6.link.telemetry.pos_enu_m - slot) < cfg.runtime.start_tolerance_m
     assert r6.status(r6.link.telemetry, clock.monotonic())["joining"] is None
+
+
+def test_a_join_across_a_reshape_does_not_make_the_command_jump(monkeypatch) -> None:
+    """Joined during the hold, its approach crosses into the reshape (new offsets): its start
+    q_j moves with the offsets as q_v and r do (2 m/s of jump otherwise)."""
+    plan = mission_plan(_reserve_cfg())
+    f = Flight(monkeypatch, plan.steps[2].t0_s + 0.5)
+    assert f.command(f.reserve, "join", agents=[RESERVE])["ok"]
+    reshape_t0 = plan.steps[3].t0_s
+    while f.clock.time() - f.reserve.t0 < reshape_t0 + 3.0:
+        f.period()
+    got = [(t0, u) for t0, u, s, _ in f.sent[RESERVE] if s is Lifecycle.FORMATION]
+    assert f.reserve.joining == "approach"  # still on its way in across the boundary
+    us = np.array([u for _, u in got])
+    assert np.linalg.norm(np.diff(us, axis=0), axis=1).max() < 0.35
+
+
+def test_a_stop_ends_a_join_and_no_join_follows_a_stop(monkeypatch) -> None:
+    """An operator's hold during the join's take-off leaves the reserve hovering where it is
+    (not flying on into the formation); a hold while it is armed on the ground lands it there;
+    and a `join` after any stop is refused."""
+    plan = mission_plan(_reserve_cfg())
+    f = Flight(monkeypatch, plan.steps[1].t0_s + 4.0)
+    r6 = f.reserve
+    assert f.command(r6, "join", agents=[RESERVE])["ok"]
+    f.period()  # armed: taking off
+    assert r6.state is Lifecycle.TAKEOFF
+    got = f.command(r6, "hold")
+    assert got["ok"] and r6.state is Lifecycle.HOLD and r6.joining is None
+    for _ in range(50):
+        f.period()
+    assert r6.state is Lifecycle.HOLD and not r6.flags & FLAG_JOINING
+    got = f.command(r6, "join", agents=[RESERVE])
+    assert not got["ok"] and "told to stop" in got["reason"], got
+    # armed on the ground when the hold comes: it stays down
+    f = Flight(monkeypatch, plan.steps[1].t0_s + 4.0)
+    assert f.command(f.reserve, "join", agents=[RESERVE])["ok"]
+    assert f.reserve.state is Lifecycle.ARMED
+    got = f.command(f.reserve, "hold")
+    assert got["ok"] and f.reserve.state is Lifecycle.LANDING and f.reserve.joining is None
+
+
+def test_a_join_is_refused_while_the_mission_takes_the_others_over_its_column(
+        monkeypatch) -> None:
+    """PX4's take-off does not avoid: a reserve whose column the formation will cross while it
+    climbs (here: under the move's path, 10 s ahead) is told so and stays down."""
+    plan = mission_plan(_reserve_cfg())
+    t = plan.steps[1].t0_s + 4.0
+    c_ahead, _ = plan.reference(t + 10.0)
+    slot = c_ahead - plan.steps[1].offsets[0]  # agent 1's slot 10 s ahead
+    f = Flight(monkeypatch, t, home=slot * [1, 1, 0])
+    got = f.command(f.reserve, "join", agents=[RESERVE])
+    assert not got["ok"] and "over the take-off column" in got["reason"], got
+    assert f.reserve.state is Lifecycle.HEALTHY
 
 
 def test_the_simulator_flies_the_mission_with_its_reserve_on_the_ground() -> None:

@@ -113,7 +113,7 @@ def test_the_plan_puts_every_step_on_the_common_clock() -> None:
     form, move, hold, reshape, land = plan.steps
     assert (form.t0_s, form.t1_s, form.tf_s) == (0.0, 15.0, 15.0)
     np.testing.assert_allclose(form.point, [0, 0, 3])
-    np.testing.assert_allclose(form.offsets, cfg.offsets_enu_m())
+    np.testing.assert_allclose(form.offsets, cfg.offsets_enu_m(), atol=1e-6)  # (its ring)
     # each leg at most the speed asked (its peak, at mid-leg), from rest to rest
     for leg in move.legs:
         assert leg_peak_speed(leg) == pytest.approx(1.2)
@@ -633,6 +633,23 @@ def test_gcs_sim_flies_the_mission_on_without_an_agent_lost_mid_move() -> None:
     held = (r.t >= 23.0) & (r.t < 24.0)
     assert np.ptp(r.u[held, k3], axis=0).max() < 1e-9
     assert m["formation_error_final_m"] <= tol  # over the agents never lost
+    # reassign_slots: at the move's end the five re-form the ring (of five, 2 m apart), and
+    # the line is made for them: no gap where agent 3 flew
+    assert [s["kind"] for s in m["mission"]] == ["form", "move", "reshape", "hold", "reshape"]
+    ring = m["mission"][2]
+    assert ring["t0_s"] == steps["move"]["t1_s"] and ring["slot_error_at_end_m"] <= tol
+    others = [k for k in range(6) if k != k3]
+    end = np.nonzero(r.t <= ring["t1_s"])[0][-1]
+    c = r.q[end, others, :2].mean(axis=0)
+    np.testing.assert_allclose(np.linalg.norm(r.q[end, others, :2] - c, axis=1),
+                               2.0 / (2 * np.sin(np.pi / 5)), atol=0.1)
+    xs = np.sort(r.q[-1, others, 0])
+    np.testing.assert_allclose(np.diff(xs), 2.0, atol=0.1)
+    assert [type(st).__name__ for st in r.mission_flown][2] == "ReshapeStep"
+    # without reassign_slots the line keeps agent 3's slot empty
+    r = simulate(cfg.model_copy(update={"reassign_slots": False}), losses={3: 23.0})
+    xs = np.sort(r.q[-1, others, 0])
+    assert r.mission_flown is None and np.diff(xs).max() > 3.5, xs
     with pytest.raises(ValueError, match="not in the fleet"):
         SimLosses(cfg, {9: 1.0})
     with pytest.raises(ValueError, match="not a time"):

@@ -23,6 +23,7 @@ from test_launch import _tlog_tracks
 from agents.assemble import obstacle_shapes
 from agents.config import load
 from gcs.metrics import collisions
+from gcs.trajectory import load_trajectory
 
 pytestmark = pytest.mark.slow
 
@@ -87,6 +88,20 @@ def test_a_mission_flies_on_when_one_agent_dies_mid_move(tmp_path) -> None:
     assert steps["form"]["formation_error_at_end_m"] <= tol, steps["form"]
     assert steps["reshape"]["formation_error_at_end_m"] <= tol, steps["reshape"]
     assert steps["reshape"]["slot_error_at_end_m"] <= 2 * tol, steps["reshape"]
+    # reassign_slots: the ground amended the mission — at the move's end the five re-form the
+    # ring without agent 3, then make the line for five (no gap where it flew)
+    assert "slots reassigned among the others" in text, tail
+    kinds = [st["kind"] for st in m["mission"]]
+    assert kinds == ["form", "move", "reshape", "hold", "reshape"], kinds
+    ring = m["mission"][2]
+    assert ring["t0_s"] == steps["move"]["t1_s"], ring
+    assert ring["formation_error_at_end_m"] <= tol, ring
+    flight = load_trajectory(out / "trajectory.npz")
+    others = [k for k, i in enumerate(flight.ids) if i != VICTIM]
+    xs = np.sort(flight.q[-1, others, 0])
+    print("the line of five, x:", np.round(xs, 2))
+    np.testing.assert_allclose(np.diff(xs), 2.0, atol=2 * tol)
+    assert (out / "mission_flown.yaml").is_file()
     # the agents' own judgement is not the whole truth: the vehicles' tlogs, the lost one's too
     cfg = load(out / "config.yaml")
     tracks = _tlog_tracks(out, len(cfg.agents))

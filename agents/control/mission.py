@@ -80,6 +80,7 @@ class Step:
     offsets: FloatArray  # (N,3) v_i of every agent (fleet file order) during the step
     point: FloatArray  # (3,) c at the step's start (and all through it but a move)
     legs: tuple[Leg, ...] = ()
+    out: tuple[int, ...] = ()  # rows (fleet file order) left out by now (`without`)
 
     @property
     def tf_s(self) -> float:
@@ -129,17 +130,20 @@ class MissionPlan:
 def build_plan(offsets0: FloatArray, point0: FloatArray, steps: list[tuple[str, dict]],
                tf_default_s: float) -> MissionPlan:
     """The plan of a mission: `steps` as (kind, spec) with specs already resolved to numbers —
-    form/reshape: {"tf_s", "offsets" (N,3) or None (keep), "at" (3,) or None (keep)};
+    form/reshape: {"tf_s", "offsets" (N,3) or None (keep), "at" (3,) or None (keep), "out"
+    (rows left out from it on, added to those before)};
     move: {"through" (K,3), "speed" or "leg_s" (K,)}; hold: {"s"}; land: {}. `offsets0` the
     fleet file's offsets (N,3), `point0` the first form's point unless it names one."""
     out: list[Step] = []
     t, off, c = 0.0, np.asarray(offsets0, np.float64), np.asarray(point0, np.float64)
+    gone: tuple[int, ...] = ()
     for i, (kind, spec) in enumerate(steps):
         if kind in ("form", "reshape"):
             off = off if spec.get("offsets") is None else np.asarray(spec["offsets"], np.float64)
             c = c if spec.get("at") is None else np.asarray(spec["at"], np.float64)
             tf = float(spec.get("tf_s") or tf_default_s)
-            out.append(Step(kind, i, t, t + tf, off, c))
+            gone = tuple(sorted(set(gone) | set(spec.get("out", ()))))
+            out.append(Step(kind, i, t, t + tf, off, c, (), gone))
             t += tf
         elif kind == "move":
             legs, t_leg, here = [], t, c
@@ -152,13 +156,13 @@ def build_plan(offsets0: FloatArray, point0: FloatArray, steps: list[tuple[str, 
                     dur = max(SEPTIC_PEAK * length / float(spec["speed"]), 1e-3)
                 legs.append(Leg(t_leg, t_leg + dur, here, p))
                 t_leg, here = t_leg + dur, p
-            out.append(Step(kind, i, t, t_leg, off, c, tuple(legs)))
+            out.append(Step(kind, i, t, t_leg, off, c, tuple(legs), gone))
             t, c = t_leg, here
         elif kind == "hold":
-            out.append(Step(kind, i, t, t + float(spec["s"]), off, c))
+            out.append(Step(kind, i, t, t + float(spec["s"]), off, c, (), gone))
             t += float(spec["s"])
         elif kind == "land":
-            out.append(Step(kind, i, t, t, off, c))
+            out.append(Step(kind, i, t, t, off, c, (), gone))
         else:
             raise ValueError(f"unknown mission step {kind!r}")
     return MissionPlan(tuple(out))
