@@ -183,3 +183,29 @@ def _speed_problems(cfg: FleetConfig, plan, kinds: list[str]) -> list[tuple[str,
                             f"limits allow {f.allowed_speed_m_s:.2f} along it"))
                 break
     return out
+
+
+def keep_out_problems(cfg: FleetConfig, plan, first: int, points: np.ndarray
+                      ) -> list[tuple[str, str]]:
+    """Where a stop of step `first` or a later one (every waypoint, every step's end) has the
+    slot of an agent not left out within the agents' safety distance of one of `points`
+    (M,3): the last known positions of agents lost (`gcs.supervise.SlotReassignment`)."""
+    ell = cfg.control.agent_ellipsoid
+    emat = np.array([1 / ell.a_m**2, 1 / ell.b_m**2, 1 / ell.c_m**2])
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    out = []
+    for st in plan.steps[first:]:
+        if st.kind == "land":
+            continue
+        keep = [k for k in range(len(cfg.ids)) if k not in st.out]
+        for end in [leg.end for leg in st.legs[:-1]] + [st.end_point]:
+            slots = end[None] - st.offsets[keep]
+            d = slots[:, None] - pts[None]
+            rho = np.einsum("ijk,k,ijk->ij", d, emat, d)
+            i, j = np.unravel_index(int(np.argmin(rho)), rho.shape)
+            if rho[i, j] < 1.0 + ell.security**2:
+                out.append((f"mission[{st.index}]", f"agent {cfg.ids[keep[i]]}'s new slot is "
+                            f"{np.linalg.norm(d[i, j]):.2f} m from where a lost agent was last "
+                            "reported, inside the agents' safety distance"))
+                break
+    return out

@@ -90,6 +90,7 @@ class FleetCommands:
             return False, ("it leaves this agent out (without), and this agent flies the "
                            "formation")
         self.mission_steps, self.mission_digest = steps, digest(steps)
+        self.mission_amendments += 1
         self.params = replace(self.params, mission=plan)
         return True, f"mission {self.mission_digest}: {len(steps)} steps, ends " \
                      f"{plan.end_s:.1f} s after t0"

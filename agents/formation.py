@@ -18,18 +18,11 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from agents.control.consensus import consensus_error
-from agents.control.controller import control_step, latch_start, latch_step, stack_states
+from agents.control.controller import control_step, latch_start, stack_states
 from agents.control.freeze import freeze_safe
-from agents.control.mission import (
-    offset_change,
-    regraph_latch,
-    regraph_step,
-    repaired_weights,
-    step_latch,
-)
 from agents.control.tracking import detour_weights
-from agents.join import join_progress
-from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, FLAG_JOINING, Lifecycle
+from agents.mission_inputs import mission_latch, mission_neighbours
+from agents.wire import FLAG_DEGRADED, FLAG_FORMATION_PAUSED, Lifecycle
 
 if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
@@ -309,16 +302,9 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
     plan = a.params.mission
     if plan is not None:  # the mission's offsets; lost neighbours repaired around
         step = plan.index_at(t)
-        offsets = plan.steps[step].offsets
-        a.offset = offsets[a.index]
-        if a.joining is None:
-            qv_n, w, held, oldest_n, paused = _mission_neighbours(a, latest, now_m, timeout,
-                                                                  offsets)
-            oldest = max(oldest, oldest_n)
-            if a.index in plan.steps[step].out:  # left out (the ground took it for lost):
-                paused = True  # no slot of its own; it holds, avoiding, until told
-        else:  # a reserve joining (agents.join): pinned to its reference alone until it has
-            qv_n, w, held, paused, a.mission_used = [], [], [], False, []
+        qv_n, w, held, oldest_n, paused = mission_neighbours(a, plan, step, latest, now_m,
+                                                             timeout)
+        oldest = max(oldest, oldest_n)
     else:
         qv_n, w, held = [], [], []
         for j, wj in zip(a.neighbours, a.weights, strict=True):
@@ -366,27 +352,7 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
     nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
     wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
     if plan is not None:
-        e_v = consensus_error(qv, nb, wt)
-        graph = tuple(zip(a.mission_used, w, strict=True))
-        if a.ctrl.step_k[0] != step:
-            # the first form latches with its neighbours heard (on the repaired graph under
-            # `continue`; one heard again later is `_graph_changed`), as (32) does; later
-            # steps start from the plan (`step_latch`)
-            if step > 0 or not paused:
-                _latch_mission_step(a, plan, step, qv, nb, wt)
-                if step > 0 and a.mission_graph_used and graph != a.mission_graph_used and \
-                        a.mission_e_v is not None:
-                    # the graph changed in the same period: what the latch does not take up
-                    # (e_v less the offsets' part against the last step's), faded out
-                    h0 = 1.0 if plan.steps[step].tf_s > 0.0 else 0.0
-                    delta = e_v - h0 * a.ctrl.e_v0 - a.mission_e_v
-                    a.ctrl = a.ctrl._replace(regraph=regraph_latch(
-                        a.ctrl.regraph, np.array([True]), t, delta))
-        elif graph != a.mission_graph_used:
-            _graph_changed(a, plan, step, t, e_v)
-        a.mission_graph_used, a.mission_e_v = graph, e_v
-        if a.joining is not None:
-            join_progress(a, plan, step, t, qv)
+        mission_latch(a, plan, step, t, qv, nb, wt, paused)
     elif a.tracking is not None:
         a.tracking.latch(t)  # its reference, once agreed (it holds until then)
     elif not a.latched and not paused:
@@ -398,112 +364,6 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
                            a.key_of[a.agent_id],
                            0.0 if (paused or a.static) else a.scale,
                            tel.pos_enu_m, op_age, a.loop_dt, tel.vel_enu_m_s, op_vel)
-
-
-def _mission_neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
-                        offsets: np.ndarray) -> tuple[list, list, list, float, bool]:
-    """Under a mission: the neighbours this agent's consensus reads (q_vj from their beacons'
-    positions and the step's offsets, which every agent knows, so a neighbour a period behind
-    across a step's start is read right), their weights, the neighbours held or lost, the
-    oldest datum's age, and whether the formation pauses.
-
-    A neighbour silent past `bus.neighbour_timeout_s`, in FAULT, landing or landed (GONE) is
-    lost, and stays lost until it flies the formation again; with
-    `on_agent_loss: continue` its edge goes to its own neighbours that are heard
-    (`agents.control.mission.repaired_weights`) and the mission flies on; otherwise (the
-    fleet is landed on a loss) the formation pauses, as without a mission. A neighbour that
-    holds, lands or is not yet flying pauses it too (an operator's hold, a landing: the fleet
-    stops with it; under `continue` an operator's `gcs land --agents` of one is a loss). An
-    agent that hears none of its neighbours, repaired ones included,
-    pauses (it may be the one cut off: what the others take it to do)."""
-    repair = a.cfg.on_agent_loss == "continue"
-
-    def verdict(j: int) -> str:
-        got = latest.get(j)
-        if got is None or now_m - got[1] > timeout or got[0].lifecycle in GONE or \
-                got[0].flags & FLAG_JOINING:  # (a reserve on its way in: agents.join)
-            return "lost"
-        if got[0].lifecycle is Lifecycle.FORMATION:
-            a.unjoined.discard(j)
-            return "ok"
-        # lost once, lost until it flies the formation again (a lost agent is landed); a
-        # reserve, until it has joined
-        return "lost" if repair and (j in a.lost or j in a.unjoined) else "held"
-
-    edges = [(j, float(wj)) for j, wj in zip(a.neighbours, a.weights, strict=True)]
-    say = {j: verdict(j) for j, _ in edges}
-    lost = {j for j, v in say.items() if v == "lost"}
-    if repair:
-        for _ in range(len(a.cfg.ids)):  # a substitute that is lost too is routed around
-            if lost:
-                edges = repaired_weights(a.mission_graph, a.agent_id, lost)
-            say.update({j: verdict(j) for j, _ in edges if j not in say})
-            more = {j for j, _ in edges if say[j] == "lost"} - lost
-            if not more:
-                break
-            lost |= more
-    held = sorted(j for j, _ in edges if say[j] != "ok")
-    if repair and lost != a.lost:
-        if lost - a.lost:
-            log.warning("agent %d: neighbour(s) %s lost: the graph repaired around them, "
-                        "the mission goes on with %s", a.agent_id, sorted(lost - a.lost),
-                        [j for j, _ in edges if j not in lost])
-        if a.lost - lost:
-            log.info("agent %d: neighbour(s) %s heard again", a.agent_id,
-                     sorted(a.lost - lost))
-        a.lost = lost
-    qv_n, w, oldest = [], [], 0.0
-    a.mission_used = [j for j, _ in edges if say[j] == "ok"]
-    for j, wj in edges:
-        if say[j] != "ok":
-            continue
-        got = latest[j]
-        age = now_m - got[1]
-        a.stats.neighbour_age_s.append(age)
-        a.nbr_age_s = max(a.nbr_age_s, age)
-        oldest = max(oldest, age)
-        qv_n.append(carried(got[0].pos_enu_m, got[0].vel_enu_m_s, age) +
-                    offsets[a.index_of[j]])
-        w.append(wj)
-    paused = bool(a.neighbours) and (not w or any(say[j] == "held" for j, _ in edges) or
-                                     (not repair and bool(lost)))
-    return qv_n, w, (held if (paused or not repair) else []), oldest, paused
-
-
-def _graph_changed(a: AgentRuntime, plan, step: int, t: float, e_v: np.ndarray) -> None:
-    """Under a mission, the graph in use changed (a neighbour lost, repaired, back, a reserve
-    joined): the change of the consensus error is taken up so that the feedback goes on from
-    last period's value instead of jumping by the edges' change
-    (`agents.control.mission.regraph_step`)."""
-    if a.mission_e_v is None:
-        return
-    a.ctrl = regraph_step(a.ctrl, np.array([True]), plan, step, t, e_v - a.mission_e_v)
-
-
-# a neighbour in these is lost to a mission (`_mission_neighbours`): the ground lands a lost
-# agent's vehicle, and one that lands is out of the formation for good
-GONE = (Lifecycle.FAULT, Lifecycle.LANDING, Lifecycle.LANDED)
-
-
-def _latch_mission_step(a: AgentRuntime, plan, step: int, qv: np.ndarray, nb: np.ndarray,
-                        wt: np.ndarray) -> None:
-    """Begin mission step `step` (`agents.control.mission.step_latch`)."""
-    dv = offset_change(plan, step)
-    e_dv = np.zeros(3)
-    for j, wj in zip(a.mission_used, wt[0].tolist(), strict=False):  # (no neighbour: 0)
-        e_dv += wj * (dv[a.index_of[j]] - dv[a.index])
-    e0, q0 = step_latch(plan, step, np.array([a.index]), qv, consensus_error(qv, nb, wt),
-                        e_dv[None])
-    a.ctrl = latch_step(a.ctrl, np.array([True]), step, e0, q0)
-    join = a.ctrl.join
-    if a.joining is not None and np.isfinite(join[0, 0]):
-        # a joiner's start q_j is virtual: it moves with the offsets as q_v and r do, or the
-        # blend h_j q_j + (1 − h_j) r would jump by h_j Δv
-        join = join.copy()
-        join[0, 2:] += dv[a.index]
-        a.ctrl = a.ctrl._replace(join=join)
-    log.info("agent %d: mission step %d (%s) begins", a.agent_id, plan.steps[step].index,
-             plan.steps[step].kind)
 
 
 def _seen_self(a: AgentRuntime, tel, now_m: float) -> np.ndarray:

@@ -3,7 +3,7 @@
 A fleet file's `agents[i].reserve: true` agent waits on the ground under its start, its
 vehicle healthy and disarmed, with the fleet's t0 (the `start_formation` every agent gets) and
 its mission, amended as the others amend it. Its neighbours take it for lost from the start
-(`agents.formation._mission_neighbours`: the graph repaired around it, as around a lost
+(`agents.mission_inputs._neighbours`: the graph repaired around it, as around a lost
 agent). The fleet command `join` (to it alone):
 
 1. is refused while another agent's last beacon is over its take-off column (horizontally
@@ -21,7 +21,7 @@ agent). The fleet command `join` (to it alone):
 5. once the join's time is over and it is within `runtime.start_tolerance_m` of its
    reference, clears FLAG_JOINING: its neighbours hear it in the formation again and their
    graph goes back to the file's around it, the change latched as any graph change
-   (`agents.formation._graph_changed`).
+   (`agents.mission_inputs._graph_changed`).
 """
 
 from __future__ import annotations

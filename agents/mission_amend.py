@@ -147,9 +147,13 @@ def reassigned(cfg: FleetConfig, steps: list, t0_unix: float, not_before_unix: f
                 (None if spec.offsets is not None else shape)
     out = sorted(lost)
     new: list = []
+    after = steps[k + 1] if k + 1 < len(steps) else None
+    if after is not None and kind_of(after) in ("form", "reshape") and \
+            getattr(after, kind_of(after)).shape is not None:
+        shape = None  # a shape is made next anyway (an earlier reassignment's): no other
     if shape is not None:
-        tf = cfg.control.predefined.tf_s
-        new.append(ReshapeStep(reshape=ReshapeSpec(shape=shape, tf_s=tf, without=out)))
+        new.append(ReshapeStep(reshape=ReshapeSpec(shape=shape, tf_s=cfg.control.predefined.tf_s,
+                                                   without=out)))
     later = False
     for item in steps[k + 1:]:
         kind = kind_of(item)
@@ -161,4 +165,24 @@ def reassigned(cfg: FleetConfig, steps: list, t0_unix: float, not_before_unix: f
                 "without": sorted(set(spec.without) | set(out))})})
             later = later or spec.shape is not None
         new.append(item)
-    return new if (shape is not None or later) else None
+    if shape is None and not later:
+        return None
+    return _feasible_tf(cfg, list(steps[:k + 1]), new) if shape is not None else new
+
+
+def _feasible_tf(cfg: FleetConfig, kept: list, new: list) -> list:
+    """`new` with its first step (the inserted reshape) slow enough for the velocity limits:
+    its t_f `control.predefined.tf_s`, or 5 % over the least t_f its slots' paths allow
+    (`tf_feasibility`)."""
+    from agents.assemble import mission_plan, velocity_limits
+    from agents.control.limits import tf_feasibility
+
+    plan = mission_plan(cfg, [*kept, *new])
+    st, prev = plan.steps[len(kept)], plan.steps[len(kept) - 1]
+    keep = [k for k in range(len(cfg.ids)) if k not in st.out]
+    move = (st.end_point[None] - st.offsets)[keep] - (prev.end_point[None] - prev.offsets)[keep]
+    f = tf_feasibility(move, st.tf_s, velocity_limits(cfg.control))
+    if f.ok:
+        return new
+    spec = new[0].reshape
+    return [ReshapeStep(reshape=spec.model_copy(update={"tf_s": 1.05 * f.min_tf_s})), *new[1:]]

@@ -82,6 +82,7 @@ from agents.wire import (
     FLAG_VEHICLE_LOST,
     Lifecycle,
     StateBeacon,
+    mission_tag,
 )
 
 log = logging.getLogger(__name__)
@@ -115,7 +116,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.weights = np.array(adj.data[row], float)
         self.index_of = {j: k for k, j in enumerate(cfg.ids)}
         # a mission (`control.mission`): the fleet file's graph by id, to repair it around
-        # lost neighbours (agents.formation._mission_neighbours); those lost, those used
+        # lost neighbours (agents.mission_inputs._neighbours); those lost, those used
         self.mission_graph = graph_by_id(cfg)
         self.lost: set[int] = set()
         # the reserves not yet seen flying the formation: lost to a mission until they have
@@ -128,6 +129,11 @@ class AgentRuntime(FleetCommands, Landing):
             from agents.mission_amend import digest
 
             self.mission_digest = digest(cfg.mission)
+        # neighbours whose beacons tag another mission than ours, since when (monotonic s)
+        self.tag_apart: dict[int, tuple[int, float]] = {}  # j -> (its tag, since)
+        self.mission_amendments = 0  # the amendments taken (in the beacons' mission tag)
+        self.mission_behind = False  # a neighbour took one we have not: paused for good
+        self.tag_said_m = -math.inf  # the start of the last such episode said in the log
         self.mission_used: list[int] = list(self.neighbours)
         self.mission_graph_used: tuple = ()  # (id, weight) of the edges used last period
         self.mission_e_v: np.ndarray | None = None  # and the consensus error they gave
@@ -258,7 +264,7 @@ class AgentRuntime(FleetCommands, Landing):
                 here + self.offset, self.flags,
                 self.sent_u if self.sent_u is not None else np.zeros(3),
                 self.h if self.state is Lifecycle.FORMATION else 0.0, self.nbr_age_s,
-                self.stats.missed_deadlines))
+                self.stats.missed_deadlines, self.mission_tag))
         if now_m - self.last_status_m >= 1.0 / self.cfg.bus.status_hz:
             self.last_status_m = now_m
             self.bus.publish_status(self.status(tel, now_m))
@@ -271,6 +277,11 @@ class AgentRuntime(FleetCommands, Landing):
             stacked, k = self._ctrl_row
             self._ctrl = state_row(stacked, k)
         return self._ctrl
+
+    @property
+    def mission_tag(self) -> int:
+        """Our mission's 16-bit tag, in every beacon (`agents.wire.mission_tag`)."""
+        return mission_tag(self.mission_digest, self.mission_amendments)
 
     @ctrl.setter
     def ctrl(self, st: ControllerState) -> None:

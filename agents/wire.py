@@ -24,7 +24,12 @@ The beacon is a fixed 88-byte little-endian record, version 2:
     magic 'FB' | version u8 | lifecycle u8 | agent id u32 | seq u32 | stamp f64 (wall s)
     | pos_enu_m 3×f32 | vel_enu_m_s 3×f32 | qv_enu_m 3×f32
     | cmd_enu_m_s 3×f32 | h f32 | neighbour_age_s f32 | missed_deadlines u32
-    | flags u16 | reserved u16 | crc u32
+    | flags u16 | mission tag u16 | crc u32
+
+The mission tag is the count of amendments the agent took (4 bits) and the first 12 bits of the
+digest of the mission it flies (`mission_tag`; 0: none, or a sender from before it was kept),
+so that neighbours see one that flies another mission, and one that missed an amendment
+(`agents.mission_inputs._neighbours`).
 
 Neighbours use the first part (position, velocity, virtual position); the ground station and
 the dashboard also read the controller's side: the velocity command sent this period, the
@@ -95,6 +100,7 @@ class StateBeacon:
     h: float = 0.0  # transition h(t) of the avoidance task
     neighbour_age_s: float = -1.0  # oldest neighbour datum used this period; −1: none used
     missed_deadlines: int = 0
+    mission_tag: int = 0  # `mission_tag` of the mission flown (0: none)
 
 
 def state_key(fleet: str, agent_id: int | str) -> str:
@@ -167,7 +173,8 @@ def encode_state(b: StateBeacon) -> bytes:
                       b.seq & 0xFFFFFFFF, float(b.stamp_s), *_floats3(b.pos_enu_m),
                       *_floats3(b.vel_enu_m_s), *_floats3(b.qv_enu_m),
                       *_floats3(b.cmd_enu_m_s), float(b.h), float(b.neighbour_age_s),
-                      int(b.missed_deadlines) & 0xFFFFFFFF, b.flags & 0xFFFF, 0)
+                      int(b.missed_deadlines) & 0xFFFFFFFF, b.flags & 0xFFFF,
+                      b.mission_tag & 0xFFFF)
     return body + _CRC.pack(zlib.crc32(body))
 
 
@@ -192,10 +199,10 @@ def decode_state(payload: bytes, expected_id: int | None = None) -> StateBeacon:
     vals = rest[:14]
     if not (math.isfinite(stamp) and all(math.isfinite(x) for x in vals)):
         raise WireError("non-finite number in beacon")
-    missed, flags = rest[14], rest[15]
+    missed, flags, tag = rest[14], rest[15], rest[16]
     return StateBeacon(aid, seq, stamp, lifecycle, np.array(vals[0:3]), np.array(vals[3:6]),
                        np.array(vals[6:9]), flags, np.array(vals[9:12]), vals[12], vals[13],
-                       missed)
+                       missed, tag)
 
 
 # the same record as a numpy dtype, for decoding many beacons at once (the dashboard's path)
@@ -203,7 +210,7 @@ STATE_DTYPE = np.dtype([
     ("magic", "S2"), ("version", "u1"), ("lifecycle", "u1"), ("agent_id", "<u4"),
     ("seq", "<u4"), ("stamp_s", "<f8"), ("pos_enu_m", "<f4", 3), ("vel_enu_m_s", "<f4", 3),
     ("qv_enu_m", "<f4", 3), ("cmd_enu_m_s", "<f4", 3), ("h", "<f4"), ("neighbour_age_s", "<f4"),
-    ("missed_deadlines", "<u4"), ("flags", "<u2"), ("reserved", "<u2"), ("crc", "<u4")])
+    ("missed_deadlines", "<u4"), ("flags", "<u2"), ("mission_tag", "<u2"), ("crc", "<u4")])
 assert STATE_DTYPE.itemsize == STATE_SIZE
 _N_LIFECYCLE = len(Lifecycle)
 
@@ -214,7 +221,8 @@ def beacon_of_record(r: np.void) -> StateBeacon:
                        Lifecycle(int(r["lifecycle"])), r["pos_enu_m"].astype(float),
                        r["vel_enu_m_s"].astype(float), r["qv_enu_m"].astype(float),
                        int(r["flags"]), r["cmd_enu_m_s"].astype(float), float(r["h"]),
-                       float(r["neighbour_age_s"]), int(r["missed_deadlines"]))
+                       float(r["neighbour_age_s"]), int(r["missed_deadlines"]),
+                       int(r["mission_tag"]))
 
 
 def decode_states(payloads: list[bytes], key_ids: list[int]) -> tuple[np.ndarray, int]:
@@ -233,6 +241,15 @@ def decode_states(payloads: list[bytes], key_ids: list[int]) -> tuple[np.ndarray
     good = (rec["magic"] == MAGIC) & (rec["version"] == VERSION) & \
         (rec["lifecycle"] < _N_LIFECYCLE) & (rec["agent_id"] == keys) & finite
     return rec[good].copy(), len(payloads) - int(good.sum())
+
+
+def mission_tag(digest: str | None, amendments: int = 0) -> int:
+    """A mission as its beacons' 16-bit tag: the count of amendments taken (mod 16) in the top
+    4 bits, the digest's (hex, `agents.mission_amend.digest`) first 12 bits below, never 0
+    (0 is no mission); 0 for None. A neighbour's higher count says this agent missed one."""
+    if not digest:
+        return 0
+    return ((amendments & 0xF) << 12 | int(digest[:3], 16)) or 1
 
 
 def id_ranges(ids: list[int]) -> str:

@@ -371,10 +371,13 @@ class Ground:
                         del self._pending[cid]
                     elif now >= nxt:
                         self._pending[cid][3] = now + RESEND_S
-                        out.append({**msg, "agents": sorted(missing)})
+                        # (a mission amendment goes to the whole fleet, copies too: an agent
+                        # refuses one with an agents list, and one that acted answers a copy)
+                        out.append(msg if msg["cmd"] == "mission" else
+                                   {**msg, "agents": sorted(missing)})
             for msg in out:
                 log.debug("command %s %s: no answer yet from agents %s, sent again",
-                          msg["cmd"], msg["id"], msg["agents"])
+                          msg["cmd"], msg["id"], msg.get("agents", "(all)"))
                 try:
                     self._cmd.put(self._wire(msg))
                 except zenoh.ZError:  # the session is closing

@@ -331,7 +331,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             if losses is not None:
                 losses.check(now, "mission")
                 if reassign is not None:
-                    reassign.check(losses.lost, agreed)
+                    reassign.check(losses, agreed)
             else:
                 check_alive(fleet)
             if remote_agents:  # no process to watch: their beacons

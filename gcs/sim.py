@@ -206,10 +206,10 @@ def sim_duration(cfg: FleetConfig, plan=None, losses: dict[int, float] | None = 
     mission at least the whole mission and MISSION_SETTLE_S beyond it — as amended by
     `reassign_slots` after `losses`, if any."""
     plan = plan if plan is not None else mission_plan(cfg)
-    if plan is not None and losses and cfg.reassign_slots:
-        lose = SimLosses(cfg, losses)
+    if plan is not None and losses and cfg.reassign_slots:  # (an estimate: the vehicles'
+        lose = SimLosses(cfg, losses)  # landing moves the amendment by ~ 10 s at most)
         for t in sorted(set(losses.values())):
-            plan = lose.replan(t) or plan
+            plan = lose.replan(t + SimLosses.HOLD_S + 10.0) or plan
     if plan is None:
         return cfg.simulation.duration_s
     return max(cfg.simulation.duration_s, plan.end_s + MISSION_SETTLE_S)
@@ -330,7 +330,7 @@ def simulate(
         elif step % ctrl_every == 0:
             pos = veh.pos_enu_m if noise is None else veh.pos_enu_m + noise.pos_err
             if plan is not None:  # the step's offsets; a new step latches its start
-                if lose is not None and (got := lose.replan(t)) is not None:
+                if lose is not None and (got := lose.replan(t, veh.pos_enu_m)) is not None:
                     plan = got  # the slots reassigned among those left (reassign_slots)
                     params = replace(params, mission=plan)
                 k = plan.index_at(t)
@@ -409,7 +409,7 @@ class SimLosses:
     take it for lost once it has been silent for `bus.neighbour_timeout_s` and fly on, their
     graph repaired (`agents.control.mission.repaired_weights`, the live agents' rule), a change
     in the middle of a form or reshape latched as the live agents latch it
-    (`agents.formation._graph_changed`). Avoidance senses its true position (the live agents:
+    (`agents.mission_inputs._graph_changed`). Avoidance senses its true position (the live agents:
     its last beacon, carried on for 1 s and then held)."""
 
     HOLD_S = 1.0
@@ -438,6 +438,7 @@ class SimLosses:
         # reassign_slots: the mission as the launcher amends it once it finds agents lost
         self.steps, self.flown = cfg.mission, None
         self._reassigned: set[int] = set()
+        self._lost_pos: dict[int, FloatArray] = {}  # row -> where it was when lost
         self.ids = cfg.ids
         self.index = {j: k for k, j in enumerate(self.ids)}
         self.by_id = graph_by_id(cfg)
@@ -476,10 +477,13 @@ class SimLosses:
         self._e_v = consensus_error(qv, qv[idx], wt)
         return idx, wt, ctrl
 
-    def replan(self, t: float):
+    def replan(self, t: float, pos: FloatArray | None = None):
         """`reassign_slots`: the plan amended at t, when the launcher would amend it (agents
-        lost by now that it has not reassigned yet: `gcs.supervise.SlotReassignment`, its
-        not_before REASSIGN_LEAD_S on), or None."""
+        lost by now that it has not reassigned yet, every one's vehicle down: on the ground in
+        `pos` (N,3); `gcs.supervise.SlotReassignment`, its not_before REASSIGN_LEAD_S on, and
+        no new slot near where a lost agent was lost, where live agents' avoidance keeps its
+        last beacon), or None. Without `pos` (`sim_duration`'s estimate) it does not wait."""
+        from agents.checks_mission import keep_out_problems
         from agents.mission_amend import REASSIGN_LEAD_S, AmendRefused, amend, reassigned
 
         if not self.cfg.reassign_slots:
@@ -487,6 +491,9 @@ class SimLosses:
         lost = {j for j, at in self.losses.items() if math.isfinite(at) and t >= at}
         if not lost - self._reassigned:
             return None
+        rows = [self.index[j] for j in sorted(lost)]
+        if pos is not None and (pos[rows, 2] > DOWN_M).any():
+            return None  # not yet down
         self._reassigned |= lost
         nb = t + REASSIGN_LEAD_S
         new = reassigned(self.cfg, self.steps, 0.0, nb, lost)
@@ -496,6 +503,10 @@ class SimLosses:
             steps, plan = amend(self.cfg, self.steps, 0.0, nb, new, t)
         except AmendRefused as exc:  # as the live agents refuse it: flown on unamended
             log.warning("reassign_slots at %.1f s: refused: %s", t, exc)
+            return None
+        seen = [self._lost_pos[r] for r in rows if r in self._lost_pos]
+        if seen and keep_out_problems(self.cfg, plan, len(steps) - len(new) - 1,
+                                      np.array(seen)):
             return None
         self.steps = self.flown = steps
         return plan
@@ -512,6 +523,8 @@ class SimLosses:
             return u
         u = u.copy()
         for r, at in zip(self.rows[gone].tolist(), self.at[gone].tolist(), strict=True):
+            if r not in self._lost_pos:
+                self._lost_pos[r] = pos[r].copy()
             if t < at + self.HOLD_S:  # its last setpoint, still flown
                 u[r] = self._last.get(r, np.zeros(3))
                 continue

@@ -213,24 +213,43 @@ class SlotReassignment:
     """`reassign_slots`: once agents are lost in a mission flown on, the launcher amends the
     mission (`agents.mission_amend.reassigned`, the fleet command `mission`, followed as an
     operator's once an agent accepted it): at the first step boundary REASSIGN_LEAD_S ahead, the
-    shape flown is re-formed for the agents left, and every later shape made for them. One
-    amendment at a time: losses found while one waits are reassigned after it."""
+    shape flown is re-formed for the agents left, and every later shape made for them. Only
+    once every lost vehicle is disarmed (a survivor's new slot may be where one was), and only
+    where no new slot comes within the agents' safety distance of a lost agent's last reported
+    position (where the others' avoidance still puts it: a dead agent's last beacon). One
+    amendment at a time; again whenever the mission flown leaves out fewer agents than are lost
+    (an operator's amendment after it drops its `without`)."""
 
     def __init__(self, cfg, ground: Ground, t0: float):
         self.cfg, self.ground, self.t0 = cfg, ground, t0
-        self.done: set[int] = set()
+        self.tried: tuple | None = None  # (mission digest, lost) last judged
 
-    def check(self, lost, agreed: MissionAgreement) -> None:
-        from agents.mission_amend import REASSIGN_LEAD_S, kind_of, reassigned
+    def check(self, losses: Losses, agreed: MissionAgreement) -> None:
+        from agents.checks_mission import keep_out_problems
+        from agents.mission_amend import REASSIGN_LEAD_S, AmendRefused, amend, kind_of, reassigned
 
-        if not set(lost) - self.done or agreed.waiting:
+        lost = set(losses.lost)
+        out = {self.cfg.ids[k] for k in agreed.plan.steps[-1].out}
+        if not lost - out or agreed.waiting or self.tried == (agreed.digest, frozenset(lost)):
             return
+        if any(losses._armed(i) is not False for i in lost):
+            return  # not yet down (judged again next tick)
+        self.tried = (agreed.digest, frozenset(lost))
         nb = time.time() + REASSIGN_LEAD_S
-        steps = reassigned(self.cfg, agreed.steps, self.t0, nb, set(lost))
-        self.done |= set(lost)
-        if steps is None:
-            log.warning("agents %s lost: no slot to reassign (the mission is flown, or its "
-                        "shapes are given as offsets)", sorted(lost))
+        steps = reassigned(self.cfg, agreed.steps, self.t0, nb, lost)
+        why = None if steps is not None else "the mission is flown, or its shapes are offsets"
+        if steps is not None:
+            try:
+                amended, plan = amend(self.cfg, agreed.steps, self.t0, nb, steps, time.time(),
+                                      agreed.digest)
+                pos = self.ground.latest_positions(sorted(lost))
+                bad = [] if pos is None else keep_out_problems(
+                    self.cfg, plan, len(amended) - len(steps) - 1, pos)
+                why = bad[0][1] if bad else None
+            except AmendRefused as exc:
+                why = str(exc)
+        if why:
+            log.warning("agents %s lost: their slots not reassigned (%s)", sorted(lost), why)
             return
         body = {"steps": [st.model_dump(mode="json") for st in steps], "base": agreed.digest,
                 "not_before": nb}

@@ -98,3 +98,95 @@ def test_an_agent_left_out_while_it_flies_refuses_and_one_left_out_pauses() -> N
     a3.t0 -= flown.steps[2].t0_s - 20.0 + 1.0  # 1 s into the ring of five
     a3.begin_step()
     assert a3.pending is not None and a3.pending.gate == 0.0
+
+
+def test_agents_see_a_neighbour_that_flies_another_mission(monkeypatch) -> None:
+    """Every beacon tags its mission (16 bits of its digest): a neighbour that missed an
+    amendment — its tag another for MISSION_APART_S — is lost to the others (their graph
+    repaired around it, the mission flown on); it, hearing no neighbour of its own mission,
+    pauses. They fly on together again once the tags agree."""
+    import test_host
+    from test_host import Clock
+
+    import agents.runtime as runtime
+    from agents.formation import solve_formation
+    from agents.mission_inputs import MISSION_APART_S
+    from agents.wire import FLAG_FORMATION_PAUSED, decode_state, encode_state, mission_tag
+
+    clock = Clock()
+    for mod in (runtime, test_host):
+        monkeypatch.setattr(mod, "time", clock)
+    cfg = load(CONFIG)
+    plan = mission_plan(cfg)
+    bus = MemBus()
+    slots = plan.steps[0].point - cfg.offsets_enu_m()
+    agents = [AgentRuntime(cfg, a.id, bus, FakeLink(p)) for a, p in
+              zip(cfg.agents, slots, strict=True)]
+    for a in agents:
+        a.state, a.t0, a.was_offboard = Lifecycle.FORMATION, clock.time() - 20.0, True
+
+    def period():
+        for a in agents:
+            a.begin_step()
+        solve_formation([a for a in agents if a.pending is not None])
+        for a in agents:
+            a.end_step()
+        clock.sleep(0.04)
+
+    period()
+    b = bus.latest_[3][0]
+    assert b.mission_tag == mission_tag(agents[2].mission_digest) != 0
+    assert decode_state(encode_state(b)).mission_tag == b.mission_tag  # on the wire
+    a2, a3, a4 = agents[1], agents[2], agents[3]
+    a3.mission_digest = "ffff" + a3.mission_digest[4:]  # it missed an amendment
+    period()
+    assert 3 in a2.mission_used  # within the grace: amendments reach agents apart
+    for _ in range(int(MISSION_APART_S / 0.04) + 2):
+        period()
+    assert 3 in a2.lost and a2.mission_used == [1, 4]  # repaired around it, flying
+    assert not a2.flags & FLAG_FORMATION_PAUSED
+    assert a3.mission_used == [] and a3.flags & FLAG_FORMATION_PAUSED
+    a3.mission_digest = a2.mission_digest  # the same mission again
+    for _ in range(3):
+        period()
+    assert 3 in a2.mission_used and 3 not in a2.lost and a4.mission_used == [3, 5]
+    assert not a3.flags & FLAG_FORMATION_PAUSED
+    # a whole host that missed an amendment (here agents 3 and 4 together: they hear their
+    # own tag from each other) sees its neighbours' higher count: each pauses, for good (a
+    # later amendment names a mission it does not fly); the others fly on around them
+    for a in agents:
+        if a.agent_id not in (3, 4):
+            a.mission_amendments += 1
+    for _ in range(int(2 * MISSION_APART_S / 0.04) + 4):  # (4 judged once 3 is lost: later)
+        period()
+    for a in (a3, a4):
+        assert a.mission_behind and a.flags & FLAG_FORMATION_PAUSED, a.agent_id
+    assert {3, 4} <= a2.lost and a2.mission_used == [1, 5]
+    assert not a2.flags & FLAG_FORMATION_PAUSED
+
+
+def test_no_slot_is_reassigned_onto_where_a_lost_agent_was_and_none_twice() -> None:
+    """Agent 3 lost as the move ends: the ring of five would put a survivor within the safety
+    distance of where it was (the others' avoidance keeps a dead agent's last beacon there):
+    `keep_out_problems` says so (the ground then does not amend); landed 3 m below, it is
+    clear. A second loss before the boundary adds to the reshape already coming, not a second
+    one; and before a reshape of the mission's own, none is inserted (that one reassigns)."""
+    from agents.checks_mission import keep_out_problems
+
+    cfg = load(CONFIG)
+    plan = mission_plan(cfg)
+    k3 = cfg.index_of(3)
+    mid_move = plan.steps[1].t0_s + 8.0
+    new = reassigned(cfg, cfg.mission, 0.0, mid_move, {3})
+    steps, flown = amend(cfg, cfg.mission, 0.0, mid_move, new, mid_move - 2.0)
+    where3 = plan.steps[1].end_point - plan.steps[1].offsets[k3]  # its slot at the move's end
+    first = len(steps) - len(new) - 1
+    bad = keep_out_problems(cfg, flown, first, where3[None])
+    assert bad and "inside the agents' safety distance" in bad[0][1], bad
+    assert keep_out_problems(cfg, flown, first, (where3 - [0.0, 0.0, 3.0])[None]) == []
+    again = reassigned(cfg, steps, 0.0, mid_move + 3.0, {3, 5})
+    assert [kind_of(s) for s in again] == ["reshape", "hold", "reshape"]
+    assert again[0].reshape.without == [3, 5]
+    in_hold = reassigned(cfg, cfg.mission, 0.0, plan.steps[2].t0_s + 0.5, {3})
+    assert [kind_of(s) for s in in_hold] == ["reshape"]
+    assert in_hold[0].reshape.shape.kind == "line" and in_hold[0].reshape.without == [3]

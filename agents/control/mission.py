@@ -264,7 +264,7 @@ def regraph_step(state, rows: NDArray[np.bool_], plan: MissionPlan, k: int, t_s:
     """The controller state `state` of rows `rows` on step k whose graph changed at t, the
     consensus error by `delta` (N,3): in e_v(T) (a form or reshape with h_p ≥ REGRAPH_MIN_H)
     or faded out (`regraph_latch`), so that the command does not jump (the live agents'
-    `agents.formation._graph_changed` and `gcs sim --lose` alike)."""
+    `agents.mission_inputs._graph_changed` and `gcs sim --lose` alike)."""
     st = plan.steps[k]
     rows = np.asarray(rows, bool)
     if st.tf_s > 0.0:
