@@ -103,7 +103,6 @@ def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
     except ValueError as exc:  # a shape that cannot be made
         return [("mission", str(exc))]
     ell = cfg.control.agent_ellipsoid
-    emat = np.array([1 / ell.a_m**2, 1 / ell.b_m**2, 1 / ell.c_m**2])
     radii = np.array([a.body_radius_m for a in cfg.agents])
     shapes = obstacle_shapes(cfg)
     ids, out = cfg.ids, []
@@ -121,8 +120,7 @@ def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
             slots = slots.copy()
             slots[list(gone)] = np.nan
         d = slots[:, None] - slots[None]
-        rho = np.nan_to_num(np.einsum("ijk,k,ijk->ij", d, emat, d), nan=1e9) + \
-            np.eye(len(ids)) * 1e9
+        rho = np.nan_to_num(_rho(cfg, d), nan=1e9) + np.eye(len(ids)) * 1e9
         i, j = np.unravel_index(int(np.argmin(rho)), rho.shape)
         if pairs and rho[i, j] < 1.0 + ell.security**2:
             out.append((where, f"slots of agents {ids[i]} and {ids[j]} are "
@@ -146,6 +144,14 @@ def _slot_problems(cfg: FleetConfig, kinds: list[str]) -> list[tuple[str, str]]:
                 out.append((where, f"slots of agents {[ids[a] for a in outside.tolist()]} "
                             "are outside runtime.geofence"))
     return list(dict.fromkeys(out))
+
+
+def _rho(cfg: FleetConfig, d: np.ndarray) -> np.ndarray:
+    """The agents' ellipsoid metric of displacements d (..., 3): < 1 + security² is inside
+    their safety distance."""
+    e = cfg.control.agent_ellipsoid
+    return np.einsum("...k,k,...k->...", d, np.array([1 / e.a_m**2, 1 / e.b_m**2,
+                                                      1 / e.c_m**2]), d)
 
 
 def _speed_problems(cfg: FleetConfig, plan, kinds: list[str]) -> list[tuple[str, str]]:
@@ -191,7 +197,6 @@ def keep_out_problems(cfg: FleetConfig, plan, first: int, points: np.ndarray
     slot of an agent not left out within the agents' safety distance of one of `points`
     (M,3): the last known positions of agents lost (`gcs.supervise.SlotReassignment`)."""
     ell = cfg.control.agent_ellipsoid
-    emat = np.array([1 / ell.a_m**2, 1 / ell.b_m**2, 1 / ell.c_m**2])
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     out = []
     for st in plan.steps[first:]:
@@ -201,7 +206,7 @@ def keep_out_problems(cfg: FleetConfig, plan, first: int, points: np.ndarray
         for end in [leg.end for leg in st.legs[:-1]] + [st.end_point]:
             slots = end[None] - st.offsets[keep]
             d = slots[:, None] - pts[None]
-            rho = np.einsum("ijk,k,ijk->ij", d, emat, d)
+            rho = _rho(cfg, d)
             i, j = np.unravel_index(int(np.argmin(rho)), rho.shape)
             if rho[i, j] < 1.0 + ell.security**2:
                 out.append((f"mission[{st.index}]", f"agent {cfg.ids[keep[i]]}'s new slot is "

@@ -64,10 +64,10 @@ def join_refusal(a: AgentRuntime, now_w: float) -> str | None:
         return f"the fleet's mission begins in {-t:.1f} s: join once it has"
     if t >= plan.end_s:
         return "the fleet's mission is flown"
-    return _column_blocked(a)
+    return _column_blocked(a, t)
 
 
-def _column_blocked(a: AgentRuntime) -> str | None:
+def _column_blocked(a: AgentRuntime, t_now: float) -> str | None:
     """Another agent over this one's take-off column, said, or None."""
     ids, pos, _, _ = a.bus.snapshot()
     here = np.asarray(a._tel.pos_enu_m, float)
@@ -87,7 +87,6 @@ def _column_blocked(a: AgentRuntime) -> str | None:
                f"it, {pos[mine][k, 2]:.1f} m up; clear: {clear:.1f} m): join again later"
     # and where the mission takes the others while it climbs (PX4's take-off does not avoid;
     # the others avoid it only as far as their barriers can)
-    t_now = a._now_w - a.t0
     climb_s = CLIMB_MARGIN_S + top / CLIMB_M_S
     plan = a.params.mission
     rows = [k for k in range(len(a.cfg.ids)) if k != a.index]
@@ -124,8 +123,8 @@ def planned_positions(cfg, plan, t_s: float) -> np.ndarray:
 
 
 def end_join(a: AgentRuntime, why: str) -> None:
-    """A join given up (a stop): the agent is no longer on its way in."""
-    log.warning("agent %d: join ended (%s, in %s)", a.agent_id, why, a.state.name)
+    """A join over (joined, or a stop): the agent is no longer on its way in."""
+    log.warning("agent %d: join ended: %s (in %s)", a.agent_id, why, a.state.name)
     a.joining = None
     a.flags &= ~FLAG_JOINING
 
@@ -165,7 +164,5 @@ def join_progress(a: AgentRuntime, plan, step: int, t_s: float, qv: np.ndarray) 
                  off, dur)
         return
     if t_s >= float(row[0] + row[1]) and off <= a.cfg.runtime.start_tolerance_m:
-        a.joining = None
-        a.flags &= ~FLAG_JOINING
-        log.warning("agent %d: joined the formation (%.2f m from its slot, %.1f s after the "
-                    "command)", a.agent_id, off, time.monotonic() - a.join_asked_m)
+        end_join(a, f"joined the formation, {off:.2f} m from its slot, "
+                    f"{time.monotonic() - a.join_asked_m:.1f} s after the command")

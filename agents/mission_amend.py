@@ -86,18 +86,13 @@ def amend(cfg: FleetConfig, steps: list, t0_unix: float, not_before_unix: float,
         raise AmendRefused("no step to fly (land the fleet with gcs land)")
     plan = mission_plan(cfg, steps)
     t_nb = not_before_unix - t0_unix
-    kept: list = []
-    boundary = plan.end_s
-    for st in plan.steps:
-        if st.kind == "land":
-            break
-        kept.append(steps[st.index])
-        if st.t1_s >= t_nb:
-            boundary = st.t1_s
-            break
-    if t_nb > plan.end_s:  # the mission is over by then: hold until then
-        boundary = t_nb
+    b = boundary_index(plan, t_nb)
+    if b is not None:
+        kept, boundary = list(steps[:plan.steps[b].index + 1]), plan.steps[b].t1_s
+    else:  # the mission is over by then: hold until then
+        kept = [steps[st.index] for st in plan.steps if st.kind != "land"]
         kept.append(HoldStep(hold=HoldSpec(s=max(t_nb - plan.end_s, MIN_HOLD_S))))
+        boundary = max(t_nb, plan.end_s)
     if t0_unix + boundary < now_unix + MIN_LEAD_S:
         raise AmendRefused(f"its new steps were to begin {now_unix - t0_unix - boundary:.1f} s "
                            "ago (a late copy, or clocks apart)")

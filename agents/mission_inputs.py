@@ -63,7 +63,7 @@ def mission_latch(a: AgentRuntime, plan, step: int, t: float, qv: np.ndarray, nb
         # `continue`; one heard again later is `_graph_changed`), as (32) does; later steps
         # start from the plan (`step_latch`)
         if step > 0 or not paused:
-            _latch_mission_step(a, plan, step, qv, nb, wt)
+            _latch_mission_step(a, plan, step, qv, wt, e_v)
             if step > 0 and a.mission_graph_used and graph != a.mission_graph_used and \
                     a.mission_e_v is not None:
                 # the graph changed in the same period: what the latch does not take up (e_v
@@ -201,15 +201,14 @@ def _apart(a: AgentRuntime, j: int, theirs: int, mine: int, now_m: float,
     return not ahead
 
 
-def _latch_mission_step(a: AgentRuntime, plan, step: int, qv: np.ndarray, nb: np.ndarray,
-                        wt: np.ndarray) -> None:
-    """Begin mission step `step` (`agents.control.mission.step_latch`)."""
+def _latch_mission_step(a: AgentRuntime, plan, step: int, qv: np.ndarray, wt: np.ndarray,
+                        e_v: np.ndarray) -> None:
+    """Begin mission step `step` (`agents.control.mission.step_latch`), e_v this period's."""
     dv = offset_change(plan, step)
     e_dv = np.zeros(3)
     for j, wj in zip(a.mission_used, wt[0].tolist(), strict=False):  # (no neighbour: 0)
         e_dv += wj * (dv[a.index_of[j]] - dv[a.index])
-    e0, q0 = step_latch(plan, step, np.array([a.index]), qv, consensus_error(qv, nb, wt),
-                        e_dv[None])
+    e0, q0 = step_latch(plan, step, np.array([a.index]), qv, e_v, e_dv[None])
     a.ctrl = latch_step(a.ctrl, np.array([True]), step, e0, q0)
     join = a.ctrl.join
     if a.joining is not None and np.isfinite(join[0, 0]):

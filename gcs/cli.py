@@ -146,6 +146,7 @@ def _parser() -> argparse.ArgumentParser:
     px.add_argument("--first-instance", type=int, default=None)
     px.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for ready")
 
+    from gcs.commands import add_parsers as commands_parser
     from gcs.keyscmd import add_parser as keys_parser
     from gcs.newfleet import add_parser as new_fleet_parser
     from gcs.router import add_parser as router_parser
@@ -154,54 +155,8 @@ def _parser() -> argparse.ArgumentParser:
     router_parser(sub)
     keys_parser(sub)
 
-    for name, what in (("status", "print every agent's status"), ("hold", "hold the fleet"),
-                       ("land", "land the fleet"), ("abort", "abort: land now")):
-        cp = sub.add_parser(name, help=what)
-        cp.add_argument("config", type=Path, nargs="?", help="the launch's run directory, or "
-                        "a fleet file (its running launch); none: the one launch that runs")
-        cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
-                        "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
-        cp.add_argument("--agents", type=int, nargs="+", help="only these agents")
-    cp = sub.add_parser("join", help="take a mission's reserve (agents[i].reserve) off the "
-                        "ground into the flying formation")
-    cp.add_argument("config", type=Path, nargs="?", help="the launch's run directory, or a "
-                    "fleet file (its running launch); none: the one launch that runs")
-    cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the launcher's)")
-    cp.add_argument("--agents", type=int, nargs="+", required=True,
-                    help="the reserves to join")
-    _amend_parsers(sub)
+    commands_parser(sub)
     return p
-
-
-def _amend_parsers(sub) -> None:
-    """`gcs goto | reshape | mission`: a flying mission amended (docs/missions.md)."""
-    def common(cp, config_optional: bool = True) -> None:
-        cp.add_argument("config", type=Path, **({"nargs": "?"} if config_optional else {}),
-                        help="the launch's run directory, or a fleet file (its running launch)")
-        cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
-                        "launcher's)")
-        cp.add_argument("--in", dest="lead_s", type=float, default=2.0, metavar="S",
-                        help="take over at the first step boundary at least S seconds from "
-                             "now (default 2)")
-
-    cp = sub.add_parser("goto", help="move the flying formation to a point (then it holds)")
-    common(cp)
-    cp.add_argument("--enu", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
-                    help="the formation's point, fleet ENU metres")
-    cp.add_argument("--speed", type=float, help="the leg's peak speed, m/s (default: "
-                    "runtime.goto_speed_m_s)")
-    cp = sub.add_parser("reshape", help="change the flying formation's shape")
-    common(cp)
-    cp.add_argument("--formation", required=True, choices=["line", "ring", "grid"])
-    cp.add_argument("--spacing", type=float, default=2.0, help="between slots, m (default 2)")
-    cp.add_argument("--axis", type=float, nargs=3, default=[1.0, 0.0, 0.0],
-                    metavar=("X", "Y", "Z"), help="a line's direction (default x)")
-    cp.add_argument("--tf", type=float, help="its predefined time, s (default: "
-                    "control.predefined.tf_s)")
-    cp = sub.add_parser("mission", help="fly new mission steps (a YAML file: mission: [...]) "
-                        "after the step in flight")
-    common(cp, config_optional=False)
-    cp.add_argument("file", type=Path, help="YAML: `mission:` and its steps, or the list")
 
 
 def _viewer_args(p: argparse.ArgumentParser) -> None:

@@ -1,4 +1,4 @@
-"""Fleet commands from any terminal: `gcs status | hold | land | abort CONFIG`, and the
+"""Fleet commands from any terminal: `gcs status | hold | land | abort | join CONFIG`, and the
 amendments of a flying mission, `gcs goto | reshape | mission` (docs/missions.md)."""
 
 from __future__ import annotations
@@ -138,3 +138,54 @@ def amend_command(cfg: FleetConfig, args, console: Console) -> int:
         return {"steps": steps, "base": flying.pop(), "not_before": time.time() + args.lead_s}
 
     return fleet_command(cfg, "mission", args.connect, None, console, extra=fields)
+
+
+def add_parsers(sub) -> None:
+    """`gcs status | hold | land | abort | join` and the amendments `gcs goto | reshape |
+    mission`: the fleet commands from any terminal."""
+    for name, what, agents_help in (
+            ("status", "print every agent's status", "only these agents"),
+            ("hold", "hold the fleet", "only these agents"),
+            ("land", "land the fleet", "only these agents"),
+            ("abort", "abort: land now", "only these agents"),
+            ("join", "take a mission's reserve (agents[i].reserve) off the ground into the "
+             "flying formation", "the reserves to join")):
+        cp = sub.add_parser(name, help=what)
+        cp.add_argument("config", type=Path, nargs="?", help="the launch's run directory, or "
+                        "a fleet file (its running launch); none: the one launch that runs")
+        cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
+                        "launcher's, tcp/127.0.0.1:7447, or the config's bus.connect)")
+        cp.add_argument("--agents", type=int, nargs="+", required=name == "join",
+                        help=agents_help)
+    _amend_parsers(sub)
+
+
+def _amend_parsers(sub) -> None:
+    """`gcs goto | reshape | mission`: a flying mission amended (docs/missions.md)."""
+    def common(cp, config_optional: bool = True) -> None:
+        cp.add_argument("config", type=Path, **({"nargs": "?"} if config_optional else {}),
+                        help="the launch's run directory, or a fleet file (its running launch)")
+        cp.add_argument("--connect", help="Zenoh endpoint of the fleet (default: the "
+                        "launcher's)")
+        cp.add_argument("--in", dest="lead_s", type=float, default=2.0, metavar="S",
+                        help="take over at the first step boundary at least S seconds from "
+                             "now (default 2)")
+
+    cp = sub.add_parser("goto", help="move the flying formation to a point (then it holds)")
+    common(cp)
+    cp.add_argument("--enu", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+                    help="the formation's point, fleet ENU metres")
+    cp.add_argument("--speed", type=float, help="the leg's peak speed, m/s (default: "
+                    "runtime.goto_speed_m_s)")
+    cp = sub.add_parser("reshape", help="change the flying formation's shape")
+    common(cp)
+    cp.add_argument("--formation", required=True, choices=["line", "ring", "grid"])
+    cp.add_argument("--spacing", type=float, default=2.0, help="between slots, m (default 2)")
+    cp.add_argument("--axis", type=float, nargs=3, default=[1.0, 0.0, 0.0],
+                    metavar=("X", "Y", "Z"), help="a line's direction (default x)")
+    cp.add_argument("--tf", type=float, help="its predefined time, s (default: "
+                    "control.predefined.tf_s)")
+    cp = sub.add_parser("mission", help="fly new mission steps (a YAML file: mission: [...]) "
+                        "after the step in flight")
+    common(cp, config_optional=False)
+    cp.add_argument("file", type=Path, help="YAML: `mission:` and its steps, or the list")

@@ -383,8 +383,7 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
                                             reserves.joined.items()}
             # the run's formation figures over the agents in it all along: none lost, no
             # reserve (a joiner comes from the ground)
-            apart = {**dict.fromkeys(reserves.ids, 0.0),
-                     **(losses.lost if losses is not None else {})}
+            apart = set(reserves.ids) | set(losses.lost if losses is not None else ())
             if apart:
                 metrics = without_lost(metrics, flight.t, flight.q, flight.offsets, ids,
                                        apart, metrics["tolerance_m"], cfg.control.tf_s)
@@ -428,7 +427,8 @@ def _launch(config: Path, out: Path, claims: PortClaims, *, headless: bool = Tru
             if not (no_land and code == EXIT_OK):
                 up = land_all(ground, fleet, ids, recorder,
                               {a: cfg.vehicles.instance_of(cfg.index_of(a)) + 1 for a in ids},
-                              on_tick=(lambda: view(ground, t0, "landing")) if view else None)
+                              on_tick=(lambda: view(ground, t0, "landing")) if view else None,
+                              reserves=[a.id for a in cfg.agents if a.reserve])
                 if up:
                     not_down = "; ".join(f"agent {i}: {w}" for i, w in up.items())
                     log.error("NOT LANDED after %g s: %s — take these vehicles over",

@@ -192,15 +192,15 @@ def loop_figures(rec: np.ndarray, t0: float, t1: float, rate_hz: float,
 
 
 def without_lost(m: dict[str, Any], t: FloatArray, q: FloatArray, offsets: FloatArray,
-                 ids: list[int], lost_at_s: dict[int, float], tolerance_m: float,
+                 ids: list[int], lost, tolerance_m: float,
                  tf_s: float | None, u: FloatArray | None = None,
                  v: FloatArray | None = None) -> dict[str, Any]:
     """A run's formation figures (`run_metrics`' formation_error_*, convergence_time_s,
     consensus_point_m, and with the commands `u` and velocities `v` max_speed_m_s,
-    max_accel_m_s2, deadlocked) over the agents never lost: a lost agent's vehicle landed off
-    its slot is no formation error of the others, its stop no command of theirs. Its contacts
-    stay counted."""
-    keep = np.array([i not in lost_at_s for i in ids])
+    max_accel_m_s2, deadlocked) over the agents never lost (`lost`: their ids): a lost agent's
+    vehicle landed off its slot is no formation error of the others, its stop no command of
+    theirs. Its contacts stay counted."""
+    keep = np.array([i not in lost for i in ids])
     if not keep.any():
         return m
     q_v = q[:, keep] + offsets[keep][None]

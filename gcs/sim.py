@@ -39,7 +39,7 @@ from agents.control.controller import (
     latch_step,
 )
 from agents.control.freeze import freeze_safe
-from agents.control.mission import offset_change, regraph_step, step_latch
+from agents.control.mission import offset_change, regraph_step, repaired_weights, step_latch
 from agents.control.obstacles import ObstacleSet
 from agents.control.tasks import Attention, Chosen
 from agents.formation import (
@@ -453,8 +453,6 @@ class SimLosses:
 
     def graph(self, t: float, plan, k: int, ctrl, qv: FloatArray):
         """(neighbour table, weights, controller state) for the period at t."""
-        from agents.control.mission import repaired_weights
-
         lost = frozenset(j for j, at in self.losses.items() if t >= at + self.timeout)
         if lost != self._key:
             rows = [[] if j in lost else
@@ -483,14 +481,14 @@ class SimLosses:
         `pos` (N,3); `gcs.supervise.SlotReassignment`, its not_before REASSIGN_LEAD_S on, and
         no new slot near where a lost agent was lost, where live agents' avoidance keeps its
         last beacon), or None. Without `pos` (`sim_duration`'s estimate) it does not wait."""
-        from agents.checks_mission import keep_out_problems
-        from agents.mission_amend import REASSIGN_LEAD_S, AmendRefused, amend, reassigned
-
         if not self.cfg.reassign_slots:
             return None
         lost = {j for j, at in self.losses.items() if math.isfinite(at) and t >= at}
         if not lost - self._reassigned:
             return None
+        from agents.checks_mission import keep_out_problems
+        from agents.mission_amend import REASSIGN_LEAD_S, AmendRefused, amend, reassigned
+
         rows = [self.index[j] for j in sorted(lost)]
         if pos is not None and (pos[rows, 2] > DOWN_M).any():
             return None  # not yet down

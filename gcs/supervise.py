@@ -232,7 +232,7 @@ class SlotReassignment:
         out = {self.cfg.ids[k] for k in agreed.plan.steps[-1].out}
         if not lost - out or agreed.waiting or self.tried == (agreed.digest, frozenset(lost)):
             return
-        if any(losses._armed(i) is not False for i in lost):
+        if any(losses.armed(i) is not False for i in lost):
             return  # not yet down (judged again next tick)
         self.tried = (agreed.digest, frozenset(lost))
         nb = time.time() + REASSIGN_LEAD_S
@@ -370,12 +370,14 @@ def hold_until_told(ground: Ground, fleet: Fleet, ids: list[int], tick, why: str
 
 
 def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorder | None = None,
-             system_ids: dict[int, int] | None = None, on_tick=None) -> dict[int, str]:
+             system_ids: dict[int, int] | None = None, on_tick=None, reserves=()
+             ) -> dict[int, str]:
     """Land whatever is flying and wait, at most LAND_WAIT_S, until every vehicle is landed
     and disarmed. A vehicle whose agent process is gone (its PX4 holds on offboard loss) is
     landed by the ground itself, over its GCS link (`recorder`), and judged by that link's
     heartbeats. Returns the vehicles that are not down, each with what is known of it (state,
-    mode, height, or the link's armed flag). `on_tick()` is called on every poll (the view)."""
+    mode, height, or the link's armed flag). `on_tick()` is called on every poll (the view).
+    `reserves`: a mission's reserves (`agents[i].reserve`), told too even on the ground."""
     # (an agent this launch did not start runs elsewhere: it is reached over the bus)
     alive = [i for i in ids if i not in fleet.agent_proc or
              fleet.procs[fleet.agent_proc[i]].poll() is None]
@@ -384,7 +386,7 @@ def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorde
     if flying:
         log.info("landing agents %s", flying)
     told = [i for i, s in states.items() if s is not None]
-    if flying or (told and ground_reserves(ground, told)):
+    if flying or set(told) & set(reserves):
         # the agents on the ground too: a stop they have acted on refuses any later motion
         # (a reserve's `gcs join` in flight), and they answer at once
         ground.send("land", agents=told)
@@ -415,12 +417,6 @@ def land_all(ground: Ground, fleet: Fleet, ids: list[int], recorder: TlogRecorde
                 log.debug("view failed", exc_info=True)
         time.sleep(0.2)
     return up
-
-
-def ground_reserves(ground: Ground, ids: list[int]) -> list[int]:
-    """The agents among `ids` whose status says they are a mission's reserves."""
-    with ground.lock:
-        return [i for i in ids if (ground.status.get(i) or {}).get("reserve")]
 
 
 def airborne(ground: Ground, ids: list[int]) -> dict[int, str]:
@@ -505,7 +501,7 @@ class Losses:
                 log.warning("%s: agent %d lost at %.1f s (%s): its vehicle is landed, the "
                             "mission goes on without it", what, i, t_s, why)
         for i in self.lost:
-            armed = self._armed(i)
+            armed = self.armed(i)
             if armed is False:
                 continue
             if now - self._lost_m[i] > LAND_WAIT_S:
@@ -521,7 +517,7 @@ class Losses:
         if len(self.lost) == len(self.ids):
             raise MissionFailed(f"{what}: every agent lost")
 
-    def _armed(self, i: int) -> bool | None:
+    def armed(self, i: int) -> bool | None:
         """Whether lost agent i's vehicle is armed, as its GCS link (a dead agent) or its
         agent's status says; None when unknown."""
         sysid = self.system_ids.get(i)

@@ -17,7 +17,14 @@ from test_host import Clock, FakeLink, MemBus
 
 from agents.assemble import mission_plan
 from agents.config import ConfigError, parse
-from agents.control.mission import join_blend, join_duration, join_row, mission_velocity
+from agents.control.mission import (
+    JOIN_MIN_S,
+    JOIN_SPEED_SHARE,
+    join_blend,
+    join_duration,
+    join_row,
+    mission_velocity,
+)
 from agents.formation import solve_formation
 from agents.runtime import AgentRuntime
 from agents.wire import FLAG_JOINING, Lifecycle
@@ -71,7 +78,9 @@ def test_the_join_begins_at_rest_and_ends_on_the_mission_law() -> None:
     c, _ = plan.reference(t_join, k)
     q_j = c + np.array([5.0, -4.0, -1.0])  # virtual: where it hovers, off its reference
     dur = join_duration(float(np.linalg.norm(q_j - c)), cfg.runtime.goto_speed_m_s)
-    assert dur == pytest.approx(1.5 * np.linalg.norm(q_j - c) / (0.8 * 1.0))
+    # the approach's own peak (the TBG's 1.5 d / T_j) within its share of the goto speed
+    assert 1.5 * np.linalg.norm(q_j - c) / dur <= \
+        JOIN_SPEED_SHARE * cfg.runtime.goto_speed_m_s + 1e-9 and dur >= JOIN_MIN_S
     join = join_row(t_join, dur, q_j)[None]
     zero, step = np.zeros((1, 3)), np.full(1, k)
     k_f = cfg.control.predefined.k_f
@@ -91,7 +100,10 @@ def test_the_join_begins_at_rest_and_ends_on_the_mission_law() -> None:
     end = t_join + dur
     c_end, _ = plan.reference(end, k)
     np.testing.assert_allclose(qv, c_end, atol=0.05)
-    np.testing.assert_allclose(u(end, qv), u(end, qv, None), atol=1e-9)  # the mission's law
+    # the command's last period of the join is the mission's law's, to within what the TBG
+    # has left there: ḣ_j ≈ 6 dt / T_j² times the distance it blends over
+    left = 6.0 * dt / dur**2 * 2.0 * float(np.linalg.norm(q_j - c))
+    assert np.linalg.norm(u(end - dt, qv) - u(end - dt, qv, None)) < left < 0.01
     assert worst < 0.02, worst  # m/s per 10 ms
     # the rows not joining are untouched
     r, r_dot = np.ones((2, 3)), np.full((2, 3), 0.5)
@@ -301,7 +313,7 @@ def test_a_join_is_refused_while_the_mission_takes_the_others_over_its_column(
     slot = c_ahead - plan.steps[1].offsets[0]  # agent 1's slot 10 s ahead
     f = Flight(monkeypatch, t, home=slot * [1, 1, 0])
     got = f.command(f.reserve, "join", agents=[RESERVE])
-    assert not got["ok"] and "over the take-off column" in got["reason"], got
+    assert not got["ok"] and "the mission takes agent" in got["reason"], got  # (the plan)
     assert f.reserve.state is Lifecycle.HEALTHY
 
 

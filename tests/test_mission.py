@@ -113,7 +113,8 @@ def test_the_plan_puts_every_step_on_the_common_clock() -> None:
     form, move, hold, reshape, land = plan.steps
     assert (form.t0_s, form.t1_s, form.tf_s) == (0.0, 15.0, 15.0)
     np.testing.assert_allclose(form.point, [0, 0, 3])
-    np.testing.assert_allclose(form.offsets, cfg.offsets_enu_m(), atol=1e-6)  # (its ring)
+    # its `shape: ring`: the agents' offsets, which the file gives to 6 decimals
+    np.testing.assert_allclose(form.offsets, cfg.offsets_enu_m(), atol=1e-6)
     # each leg at most the speed asked (its peak, at mid-leg), from rest to rest
     for leg in move.legs:
         assert leg_peak_speed(leg) == pytest.approx(1.2)

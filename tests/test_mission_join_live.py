@@ -66,7 +66,7 @@ def test_a_reserve_joins_a_flying_mission_on_the_operators_join(tmp_path) -> Non
         got = _gcs("join", str(out), "--agents", str(RESERVE))
         print(got.stdout, got.stderr)
         assert got.returncode == 0 and "join ok" in got.stdout, got.stdout + got.stderr
-        _wait_log(log, f"agent {RESERVE}: joined the formation", proc, 60)
+        _wait_log(log, f"agent {RESERVE}: join ended: joined the formation", proc, 60)
         text, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
