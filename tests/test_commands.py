@@ -55,8 +55,9 @@ def test_a_command_reaches_an_agent_that_missed_it_and_is_acted_on_once() -> Non
         a2 = AgentRuntime(CFG, 2, h2.ports[2], HoldLink(CFG.agents[1].start_enu_m))
         a2.state, a2.was_offboard = Lifecycle.FORMATION, True
         assert _wait(lambda: len(h2.ports[2].commands) >= 1)  # a copy, sent again
-        step(a2)
-        assert _wait(lambda: not g.unanswered(cid))
+        # stepped while waited for, as agent 1 above (its answer can be dropped too: CI saw
+        # one missed, and the ground's next copy is then answered from memory)
+        assert _wait(lambda: (step(a2), not g.unanswered(cid))[-1], 10.0)
         assert a2.state is Lifecycle.HOLD and a2.link.holds == 1
         copy = {"cmd": "hold", "id": cid}
         answered = []
