@@ -134,15 +134,15 @@ def test_dashboard_on_a_real_bus_drops_garbage_and_keeps_order(tmp_path: Path) -
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
     out = tmp_path_factory.mktemp("launch-dashboard")
-    # the triangle, held 25 s once formed (3 s in the file): on a loaded machine Chromium took
+    # the triangle, held 35 s once formed (3 s in the file): on a loaded machine Chromium took
     # 28 s to open the viewer, and a fleet that had landed by then had closed its data source
     data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
-    data["runtime"]["hold_s"] = 25.0  # formed by t_f = 8 s: within --duration 35
+    data["runtime"]["hold_s"] = 35.0  # formed by t_f = 8 s: within --duration 45
     config = out.parent / f"{out.name}-triangle.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "launch", str(config),
-         "--headless", "--web", "--duration", "35", "--no-figures", "--out", str(out)],
+         "--headless", "--web", "--duration", "45", "--no-figures", "--out", str(out)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         yield out, proc
@@ -216,30 +216,39 @@ def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> No
     with Browser() as b:
         b.goto(url.replace("url=rerun+", "url=rerun%2B"))
         t_open = time.monotonic()
-        title = None
-        while time.monotonic() - t_open < 60:
+        title, scene = None, (0.0, 0)
+        # the viewer first opens with an empty panel, and on a loaded machine its wasm takes tens
+        # of seconds to draw what it has been sent: screenshots until the scene is drawn, while
+        # the fleet is still in the air (it holds until about 45 s after the launch)
+        while time.monotonic() - t_open < 75 and proc.poll() is None:
             streams = [u for u in b.requests if grpc_host in u and "ReadMessages" in u]
             try:  # the page's main thread can be busy compiling the viewer's wasm
                 title = b.evaluate("document.title")
             except TimeoutError:
                 continue
             if streams and title == "Rerun Viewer" and time.monotonic() - t_open > 12:
-                break
+                shot = b.screenshot(out / "web_viewer.png")
+                scene = _scene(mpimg.imread(shot)[..., :3])
+                if scene[0] > 0.01 and scene[1] > 50:
+                    break
             time.sleep(1.0)
-        shot = b.screenshot(out / "web_viewer.png")
         errors = [c for c in b.console if "Data source failed" in c]
     assert title == "Rerun Viewer", title
     assert streams, f"the viewer never asked {grpc_host} for data: {b.requests[:20]}"
     assert not errors, errors
-    img = mpimg.imread(shot)[..., :3]
-    h, w = img.shape[:2]
-    view3d = img[int(0.08 * h):int(0.55 * h), int(0.02 * w):int(0.5 * w)]
     # the 3-D view holds the scene (obstacle-free triangle: drones, ellipsoids, edges, grid), not
     # an empty panel: many distinct colours and a good share of non-background pixels
+    assert scene[0] > 0.01 and scene[1] > 50, (scene, out / "web_viewer.png")
+
+
+def _scene(img: np.ndarray) -> tuple[float, int]:
+    """A screenshot's 3-D view: its share of non-background pixels, and its distinct colours."""
+    h, w = img.shape[:2]
+    view3d = img[int(0.08 * h):int(0.55 * h), int(0.02 * w):int(0.5 * w)]
     bg = np.median(view3d.reshape(-1, 3), axis=0)
     busy = np.abs(view3d - bg).max(axis=2) > 0.08
     colours = len(np.unique((view3d * 31).astype(int).reshape(-1, 3), axis=0))
-    assert busy.mean() > 0.01 and colours > 50, (busy.mean(), colours, shot)
+    return float(busy.mean()), colours
 
 
 def _agent_log(out: Path) -> list[str]:
