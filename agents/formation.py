@@ -17,7 +17,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from agents.control.consensus import consensus_error
+from agents.control.consensus import (  # noqa: F401  (CARRY_MAX_S, carried: theirs)
+    CARRY_MAX_S,
+    carried,
+    carried_beacons,
+    consensus_error,
+)
 from agents.control.controller import control_step, latch_start, stack_states
 from agents.control.freeze import freeze_safe
 from agents.control.tracking import detour_weights
@@ -40,27 +45,9 @@ DEGRADED_ON, DEGRADED_OFF, DEGRADED_LOG_S = 0.75, 0.9, 5.0
 VEHICLE_LAG_S = 0.3
 
 
-# The consensus reads every position carried on to the period's time by its velocity over its
-# age (`carried`): the vehicle's own (streamed at the control rate, so up to a period old, in a
-# phase against the loop that each run draws anew) and each neighbour's beacon. Uncarried, those
-# ages add to the vehicle's lag: on the live config (k_f·λ_max = 5.2 1/s) a run whose own
-# positions came 40 ms old rang on after t_f at 0.04-0.06 m against its 0.05 m tolerance for
-# 12 s (formed at 32 s, not 21 s); carried, the simulator with own data 40-60 ms and
-# neighbours' 60-120 ms old forms as it does on fresh data (20.8 s). Never beyond this age
-# (older data pauses the formation or faults the vehicle anyway).
-CARRY_MAX_S = 0.5
 # a beacon carries its vehicle's position on to its stamp if the position is at most this many
 # control periods old (the stream's own rate and jitter); older, it goes stamped as sampled
 OWN_CARRY_PERIODS = 1.5
-
-
-def carried(pos, vel, age_s):
-    """Where a vehicle whose data is `age_s` old is now, to first order: `pos` + `vel` · age,
-    the age clipped to [0, CARRY_MAX_S]; a velocity that is not finite carries nothing.
-    Arrays broadcast: (3,), (K,3) with (K,) ages."""
-    age = np.clip(np.asarray(age_s, dtype=np.float64), 0.0, CARRY_MAX_S)
-    vel = np.asarray(vel, dtype=np.float64)
-    return pos + age[..., None] * np.where(np.isfinite(vel), vel, 0.0)
 
 
 def degrade_scale(data_age_s: float, loop_dt_s: float, period_s: float) -> float:
@@ -176,15 +163,40 @@ class FormationInputs(NamedTuple):
     nbrs: np.ndarray  # (K,3) the usable neighbours' virtual positions
     weights: np.ndarray  # (K,)
     seen: np.ndarray  # (3,) own position as avoidance judges it
-    others: np.ndarray  # (M,3) every other agent, as obstacles
-    other_keys: np.ndarray  # (M,)
+    snap: tuple  # the bus's `snapshot` (ids, pos, vel, sampled) of every agent heard
+    now_m: float  # monotonic s: when the period read it (the others' ages are from it)
+    agent_id: int
+    key_of: dict  # agent id -> attention key (the host's shared map)
+    lookahead_s: float
     self_key: int
     gate: float  # formation gain factor: 0 paused, else `degrade_scale`
     pos: np.ndarray  # (3,) own position, for `StaleGuard`
-    other_ages: np.ndarray  # (M,) s, the age of each of `others`' data
     loop_dt: float  # s since the agent's last period
     vel: np.ndarray  # (3,) own velocity as the vehicle reports it (the barriers' lag margin)
-    other_vel: np.ndarray  # (M,3) `others`' velocities as their beacons carry them (0 silent)
+
+    def _row(self) -> tuple:
+        op, ok, keys, ages, ov = others_batch(self.snap, np.array([self.now_m]),
+                                              np.array([self.agent_id]), self.key_of,
+                                              self.lookahead_s)
+        k = ok[0]
+        return op[0][k], keys[0][k], ages[0][k], ov[0][k]
+
+    # each other agent, as `solve_formation` reads it for this row (`others_batch`)
+    @property
+    def others(self) -> np.ndarray:  # (M,3) every other agent, as obstacles
+        return self._row()[0]
+
+    @property
+    def other_keys(self) -> np.ndarray:  # (M,)
+        return self._row()[1]
+
+    @property
+    def other_ages(self) -> np.ndarray:  # (M,) s, the age of each of `others`' data
+        return self._row()[2]
+
+    @property
+    def other_vel(self) -> np.ndarray:  # (M,3) their velocities as beacons carry them (0 silent)
+        return self._row()[3]
 
 
 _GROUP_PARAMS: dict[tuple, Any] = {}
@@ -223,16 +235,10 @@ def solve_formation(agents: list[AgentRuntime]) -> None:
         ins = [a.pending for a in group]
         n = len(group)
         k = max(1, max(len(i.weights) for i in ins))
-        m = max(len(i.others) for i in ins)
         nb, wt = np.zeros((n, k, 3)), np.zeros((n, k))
-        op, ok, ov = np.zeros((n, m, 3)), np.zeros((n, m), bool), np.zeros((n, m, 3))
-        keys = np.full((n, m), -2, np.int64)
-        ages = np.full((n, m), np.inf)  # inf: no agent in this column
         for r, i in enumerate(ins):
             nb[r, :len(i.weights)], wt[r, :len(i.weights)] = i.nbrs, i.weights
-            op[r, :len(i.others)], ok[r, :len(i.others)] = i.others, True
-            ov[r, :len(i.others)] = i.other_vel
-            keys[r, :len(i.others)], ages[r, :len(i.others)] = i.other_keys, i.other_ages
+        op, ok, keys, ages, ov = _others_of(ins)
         qv = np.array([i.qv for i in ins])
         seen = np.array([i.seen for i in ins])
         lead = group[0]
@@ -306,7 +312,7 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
                                                              timeout)
         oldest = max(oldest, oldest_n)
     else:
-        qv_n, w, held = [], [], []
+        used, w, held = [], [], []
         for j, wj in zip(a.neighbours, a.weights, strict=True):
             got = latest.get(j)
             if got is None or now_m - got[1] > timeout or \
@@ -317,9 +323,11 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
             a.stats.neighbour_age_s.append(age)
             a.nbr_age_s = max(a.nbr_age_s, age)
             oldest = max(oldest, age)
-            qv_n.append(carried(got[0].qv_enu_m, got[0].vel_enu_m_s, age)
-                        - detour_at(a.detours, j, t, a.params.tf_s))
+            used.append((j, got[0], age))
             w.append(wj)
+        qv_n = carried_beacons(used, "qv_enu_m")
+        if used and a.detours is not None:
+            qv_n -= np.array([detour_at(a.detours, j, t, a.params.tf_s) for j, _, _ in used])
         paused = bool(held)
     if paused and held != a.paused_by:
         log.warning("agent %d: neighbour(s) %s silent or not in formation: formation "
@@ -330,7 +338,6 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
     a.flags = (a.flags | FLAG_FORMATION_PAUSED) if paused else \
         (a.flags & ~FLAG_FORMATION_PAUSED)
     a.scale = degrade_scale(oldest, a.loop_dt, a.period)
-    op, keys, op_age, op_vel = _others(a, now_m)
     pos = tel.pos_enu_m[None, :]
     capped = a.speed_cap < a.stale_guard.speed_bound_m_s  # as of the last period
     # the flag (overload seen) with hysteresis: set below DEGRADED_ON, cleared above
@@ -349,7 +356,7 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
         a.flags &= ~FLAG_DEGRADED
     qv = carried(pos, tel.vel_enu_m_s, now_m - tel.last_position_s) + a.offset - \
         detour_at(a.detours, a.agent_id, t, a.params.tf_s)
-    nb = np.array(qv_n, float).reshape(1, -1, 3) if qv_n else np.zeros((1, 1, 3))
+    nb = qv_n.reshape(1, -1, 3) if len(qv_n) else np.zeros((1, 1, 3))
     wt = np.array(w, float).reshape(1, -1) if w else np.zeros((1, 1))
     if plan is not None:
         mission_latch(a, plan, step, t, qv, nb, wt, paused)
@@ -360,10 +367,10 @@ def formation_inputs(a: AgentRuntime, tel, now_m: float, now_w: float
                                 a.detours is None else a.detours[a.agent_id])
         a.latched = True
     return FormationInputs(a.t0 or now_w, t, qv[0], nb[0], wt[0],
-                           _seen_self(a, tel, now_m), op, keys,
-                           a.key_of[a.agent_id],
+                           _seen_self(a, tel, now_m), a.bus.snapshot(), now_m, a.agent_id,
+                           a.key_of, a.params.lookahead_s, a.key_of[a.agent_id],
                            0.0 if (paused or a.static) else a.scale,
-                           tel.pos_enu_m, op_age, a.loop_dt, tel.vel_enu_m_s, op_vel)
+                           tel.pos_enu_m, a.loop_dt, tel.vel_enu_m_s)
 
 
 def _seen_self(a: AgentRuntime, tel, now_m: float) -> np.ndarray:
@@ -374,19 +381,52 @@ def _seen_self(a: AgentRuntime, tel, now_m: float) -> np.ndarray:
     return tel.pos_enu_m + ahead * tel.vel_enu_m_s
 
 
-def _others(a: AgentRuntime, now_m: float):
-    """Every other agent ever heard, as an obstacle: fresh or silent, in any lifecycle
-    state. Each is carried on by its velocity over its data's age (at most
-    SILENT_DRIFT_S: a silent agent's vehicle holds) and the look-ahead. From the bus's
-    `snapshot` (a host builds it once per period for all its agents). Also their
-    velocities, for the barriers' lag margin: 0 for one silent longer than that."""
-    ids, pos, vel, sampled = a.bus.snapshot()
-    mine = ids != a.agent_id
-    age = now_m - sampled[mine]
-    keys = _keys_of(ids, a.key_of)[mine]
-    v = vel[mine]
-    return (pos[mine] + (a.params.lookahead_s + np.minimum(age, SILENT_DRIFT_S))[:, None]
-            * v, keys, age, np.where((age > SILENT_DRIFT_S)[:, None], 0.0, v))
+def others_batch(snap: tuple, now_m: np.ndarray, self_ids: np.ndarray, key_of: dict,
+                 lookahead_s: float) -> tuple:
+    """Every agent of the bus's snapshot `snap` as an obstacle to each of n agents (`self_ids`,
+    their periods' times `now_m`, (n,)): fresh or silent, in any lifecycle state, each carried
+    on by its velocity over its data's age (at most SILENT_DRIFT_S: a silent agent's vehicle
+    holds) and the look-ahead. Returns (n,S) arrays over the snapshot's S agents: positions
+    (n,S,3), valid (not the row's own agent), attention keys, ages and velocities for the
+    barriers' lag margin (n,S,3; 0 for one silent longer than SILENT_DRIFT_S); where not
+    valid, as an empty column: position and velocity 0, key -2, age inf. A host's agents
+    share one snapshot a period: one call for all."""
+    ids, pos, vel, sampled = snap
+    age = now_m[:, None] - sampled[None, :]
+    ok = ids[None, :] != self_ids[:, None]
+    lead = np.minimum(age, SILENT_DRIFT_S)
+    lead += lookahead_s
+    op = pos[None] + lead[..., None] * vel[None]
+    ov = np.where((age > SILENT_DRIFT_S)[..., None], 0.0, vel[None])
+    op[~ok] = 0.0  # a row's own column as an empty one (never read: not valid)
+    ov[~ok] = 0.0
+    keys = np.where(ok, _keys_of(ids, key_of)[None, :], -2)
+    return op, ok, keys, np.where(ok, age, np.inf), ov
+
+
+def _others_of(ins: list[FormationInputs]) -> tuple:
+    """`others_batch` for a batch's rows: one call per snapshot they read (one, unless a
+    beacon came in between two agents' reads), padded to the largest."""
+    by_snap: dict[int, list[int]] = {}
+    for r, i in enumerate(ins):
+        by_snap.setdefault(id(i.snap), []).append(r)
+
+    def of(rows: list[int]) -> tuple:
+        i = ins[rows[0]]
+        return others_batch(i.snap, np.array([ins[r].now_m for r in rows]),
+                            np.array([ins[r].agent_id for r in rows]), i.key_of, i.lookahead_s)
+
+    if len(by_snap) == 1:
+        return of(list(range(len(ins))))
+    n, m = len(ins), max(len(i.snap[0]) for i in ins)
+    op, ok, ov = np.zeros((n, m, 3)), np.zeros((n, m), bool), np.zeros((n, m, 3))
+    keys, ages = np.full((n, m), -2, np.int64), np.full((n, m), np.inf)  # inf: no agent
+    for rows in by_snap.values():
+        got = of(rows)
+        s = got[0].shape[1]
+        for whole, part in zip((op, ok, keys, ages, ov), got, strict=True):
+            whole[rows, :s] = part
+    return op, ok, keys, ages, ov
 
 
 _KEYS: tuple = (None, None, None)  # the last snapshot's ids, the key map, their keys

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.control.consensus import consensus_error
+from agents.control.consensus import carried_beacons, consensus_error
 from agents.control.controller import latch_step
 from agents.control.mission import (
     offset_change,
@@ -37,7 +37,7 @@ GONE = (Lifecycle.FAULT, Lifecycle.LANDING, Lifecycle.LANDED)
 
 
 def mission_neighbours(a: AgentRuntime, plan, step: int, latest, now_m: float,
-                       timeout: float) -> tuple[list, list, list, float, bool]:
+                       timeout: float) -> tuple[np.ndarray, list, list, float, bool]:
     """(the neighbours' virtual positions, their weights, the neighbours held or lost, the
     oldest datum's age, whether the formation pauses) for mission step `step` (its offsets
     are this agent's now: `a.offset`)."""
@@ -45,7 +45,7 @@ def mission_neighbours(a: AgentRuntime, plan, step: int, latest, now_m: float,
     a.offset = offsets[a.index]
     if a.joining is not None:  # a reserve joining (agents.join): pinned to its reference
         a.mission_used = []  # alone until it has
-        return [], [], [], 0.0, False
+        return np.zeros((0, 3)), [], [], 0.0, False
     qv_n, w, held, oldest, paused = _neighbours(a, latest, now_m, timeout, offsets)
     if a.index in plan.steps[step].out:  # left out (the ground took it for lost): no slot of
         paused = True  # its own; it holds, avoiding, until told
@@ -121,7 +121,7 @@ def _neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
         # another mission: this agent is the one that differs (no repair around them: their
         # substitutes fly theirs too); it pauses
         a.mission_used = []
-        return [], [], sorted(apart), 0.0, True
+        return np.zeros((0, 3)), [], sorted(apart), 0.0, True
     lost = {j for j, v in say.items() if v == "lost"}
     if repair:
         for _ in range(len(a.cfg.ids)):  # a substitute that is lost too is routed around
@@ -142,9 +142,7 @@ def _neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
             log.info("agent %d: neighbour(s) %s heard again", a.agent_id,
                      sorted(a.lost - lost))
         a.lost = lost
-    from agents.formation import carried
-
-    qv_n, w, oldest = [], [], 0.0
+    used, w, oldest = [], [], 0.0
     a.mission_used = [j for j, _ in edges if say[j] == "ok"]
     for j, wj in edges:
         if say[j] != "ok":
@@ -154,9 +152,11 @@ def _neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
         a.stats.neighbour_age_s.append(age)
         a.nbr_age_s = max(a.nbr_age_s, age)
         oldest = max(oldest, age)
-        qv_n.append(carried(got[0].pos_enu_m, got[0].vel_enu_m_s, age) +
-                    offsets[a.index_of[j]])
+        used.append((j, got[0], age))
         w.append(wj)
+    qv_n = carried_beacons(used, "pos_enu_m")
+    if used:
+        qv_n += offsets[[a.index_of[j] for j, _, _ in used]]
     paused = bool(a.neighbours) and (not w or any(say[j] == "held" for j, _ in edges) or
                                      (not repair and bool(lost)))
     return qv_n, w, (held if (paused or not repair) else []), oldest, paused

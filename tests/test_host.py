@@ -184,6 +184,39 @@ def test_a_silent_agent_stays_an_obstacle_and_a_held_neighbour_pauses_the_format
     np.testing.assert_allclose(drift, (1.0 + a1.params.lookahead_s) * b2.vel_enu_m_s)
 
 
+def test_a_batch_reads_each_rows_others_from_the_snapshot_that_row_read() -> None:
+    """`solve_formation` builds every row's obstacles in one call per snapshot read: when a
+    beacon came in between two agents' reads (two snapshots in one batch), each row holds its
+    own snapshot's agents, carried by its own period's time, and nothing of itself."""
+    from agents.formation import SILENT_DRIFT_S, _others_of
+
+    agents = _fleet([a.start_enu_m for a in CFG.agents], time.time() - 1.0)
+    a1, a2 = agents[0], agents[1]
+    a1.begin_step()
+    bus = a1.bus
+    b7, _ = bus.latest_[7]
+    del bus.latest_[7]  # agent 2 reads a snapshot without agent 7
+    a2.begin_step()
+    bus.latest_[7] = (b7, time.monotonic())
+    ins = [a1.pending, a2.pending]
+    assert ins[0].snap is not ins[1].snap
+    op, ok, keys, ages, ov = _others_of(ins)
+    for r, (a, i) in enumerate(zip((a1, a2), ins, strict=True)):
+        ids, pos, vel, sampled = i.snap
+        heard = [j for j in ids.tolist() if j != a.agent_id]
+        assert sorted(keys[r][ok[r]].tolist()) == sorted(a.key_of[j] for j in heard)
+        assert not ok[r][len(ids):].any() and np.isinf(ages[r][~ok[r]]).all()
+        for c in np.flatnonzero(ok[r]):
+            k = int(np.flatnonzero(ids == ids[c])[0])
+            age = i.now_m - sampled[k]
+            assert ages[r, c] == pytest.approx(age)
+            want = pos[k] + (a.params.lookahead_s + min(age, SILENT_DRIFT_S)) * vel[k]
+            np.testing.assert_allclose(op[r, c], want)
+            np.testing.assert_allclose(ov[r, c], vel[k] if age <= SILENT_DRIFT_S else 0.0)
+    assert 7 in ins[0].snap[0].tolist() and 7 not in ins[1].snap[0].tolist()
+    assert a2.key_of[7] not in keys[1][ok[1]].tolist()
+
+
 def test_the_consensus_reads_positions_carried_on_over_their_age() -> None:
     """Own position streamed 30 ms before the period and a neighbour's beacon 80 ms old:
     the consensus reads both where their velocities have taken them since (uncarried, the
@@ -233,6 +266,10 @@ def test_carried_data_is_never_carried_beyond_its_bound() -> None:
     np.testing.assert_allclose(many[:, 0], [0.1, 0.2])
     bad = carried(p, np.array([np.nan, 1.0, np.inf]), 0.2)  # never a NaN position from it
     np.testing.assert_allclose(bad, p + np.array([0.0, 0.2, 0.0]))
+    np.testing.assert_allclose(carried(p, v, float("nan")), p)  # nor from a NaN age
+    rows = carried(np.zeros((4, 3)), np.array([[1.0, 0, 0], [np.nan, 1, 0], [1, 0, 0], [1, 0, 0]]),
+                   np.array([np.nan, 0.2, 30.0, -1.0]))  # a host's neighbours in one call
+    np.testing.assert_allclose(rows, [[0, 0, 0], [0, 0.2, 0], [CARRY_MAX_S, 0, 0], [0, 0, 0]])
 
 
 def _host(fleet, ids, port, listen: bool, namespace: str | None = None):

@@ -7,10 +7,49 @@ start t0.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+
+
+# The consensus reads every position carried on to the period's time by its velocity over its
+# age (`carried`): the vehicle's own (streamed at the control rate, so up to a period old, in a
+# phase against the loop that each run draws anew) and each neighbour's beacon. Uncarried, those
+# ages add to the vehicle's lag: on the live config (k_f·λ_max = 5.2 1/s) a run whose own
+# positions came 40 ms old rang on after t_f at 0.04-0.06 m against its 0.05 m tolerance for
+# 12 s (formed at 32 s, not 21 s); carried, the simulator with own data 40-60 ms and
+# neighbours' 60-120 ms old forms as it does on fresh data (20.8 s). Never beyond this age
+# (older data pauses the formation or faults the vehicle anyway).
+CARRY_MAX_S = 0.5
+
+
+def carried(pos, vel, age_s):
+    """Where a vehicle whose data is `age_s` old is now, to first order: `pos` + `vel` · age,
+    the age clipped to [0, CARRY_MAX_S] (not a number: 0); a velocity that is not finite
+    carries nothing. (3,) with a float age, or (K,3) with (K,) ages: an agent host calls it
+    once per agent and period for its own position and once for all its neighbours'."""
+    vel = np.asarray(vel, dtype=np.float64)
+    if not math.isfinite(float(np.vdot(vel, vel))):  # a NaN or inf (or a square past 1e308)
+        vel = np.where(np.isfinite(vel), vel, 0.0)
+    if isinstance(age_s, float | int) or np.ndim(age_s) == 0:  # one: Python's arithmetic
+        age = float(age_s)
+        return pos + (min(age, CARRY_MAX_S) if age > 0.0 else 0.0) * vel
+    age = np.fmin(np.fmax(age_s, 0.0), CARRY_MAX_S)  # fmax takes 0 over a NaN
+    return pos + age[..., None] * vel
+
+
+def carried_beacons(used: list, field: str) -> np.ndarray:
+    """(K,3): `field` (a position) of each neighbour's beacon state in `used` ((id, state, age
+    s) rows; the state has `vel_enu_m_s` too) carried on by its velocity over its age, in one
+    call for them all; (0,3) if none."""
+    if not used:
+        return np.zeros((0, 3))
+    return carried(np.array([getattr(st, field) for _, st, _ in used]),
+                   np.array([st.vel_enu_m_s for _, st, _ in used]),
+                   np.array([age for _, _, age in used]))
 
 
 def virtual_positions(pos_enu_m: FloatArray, offset_enu_m: FloatArray) -> FloatArray:
