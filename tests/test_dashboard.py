@@ -134,15 +134,15 @@ def test_dashboard_on_a_real_bus_drops_garbage_and_keeps_order(tmp_path: Path) -
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
     out = tmp_path_factory.mktemp("launch-dashboard")
-    # the triangle, held 35 s once formed (3 s in the file): on a loaded machine Chromium took
+    # the triangle, held 60 s once formed (3 s in the file): on a loaded machine Chromium took
     # 28 s to open the viewer, and a fleet that had landed by then had closed its data source
     data = yaml.safe_load((CONFIGS / "triangle_live.yaml").read_text())
-    data["runtime"]["hold_s"] = 35.0  # formed by t_f = 8 s: within --duration 45
+    data["runtime"]["hold_s"] = 60.0  # formed by t_f = 8 s: within --duration 70
     config = out.parent / f"{out.name}-triangle.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "launch", str(config),
-         "--headless", "--web", "--duration", "45", "--no-figures", "--out", str(out)],
+         "--headless", "--web", "--duration", "70", "--no-figures", "--out", str(out)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         yield out, proc
@@ -219,20 +219,24 @@ def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> No
         title, scene = None, (0.0, 0)
         # the viewer first opens with an empty panel, and on a loaded machine its wasm takes tens
         # of seconds to draw what it has been sent: screenshots until the scene is drawn, while
-        # the fleet is still in the air (it holds until about 45 s after the launch)
-        while time.monotonic() - t_open < 75 and proc.poll() is None:
+        # the fleet is still in the air (it holds until about 70 s after the launch)
+        shots = 0
+        while time.monotonic() - t_open < 120 and proc.poll() is None:
             streams = [u for u in b.requests if grpc_host in u and "ReadMessages" in u]
-            try:  # the page's main thread can be busy compiling the viewer's wasm
-                title = b.evaluate("document.title")
+            try:  # the page's main thread can be busy compiling the viewer's wasm, or drawing
+                title = b.evaluate("document.title") or title
             except TimeoutError:
-                continue
+                pass  # (a screenshot still comes from the compositor)
             if streams and title == "Rerun Viewer" and time.monotonic() - t_open > 12:
-                shot = b.screenshot(out / "web_viewer.png")
+                shot, shots = b.screenshot(out / "web_viewer.png"), shots + 1
                 scene = _scene(mpimg.imread(shot)[..., :3])
                 if scene[0] > 0.01 and scene[1] > 50:
                     break
             time.sleep(1.0)
         errors = [c for c in b.console if "Data source failed" in c]
+        print(f"web viewer: {shots} screenshot(s) in {time.monotonic() - t_open:.0f} s, the "
+              f"last {scene[0]:.1%} busy, {scene[1]} colours; launch "
+              f"{'running' if proc.poll() is None else f'ended ({proc.returncode})'}")
     assert title == "Rerun Viewer", title
     assert streams, f"the viewer never asked {grpc_host} for data: {b.requests[:20]}"
     assert not errors, errors
