@@ -40,7 +40,6 @@ import collections
 import functools
 import logging
 import math
-import sys
 import time
 from typing import Any
 
@@ -74,10 +73,10 @@ from agents.join import JOIN_OFFBOARD_S, enter_approach
 from agents.landing import Landing
 from agents.loopstats import LoopStats
 from agents.ports import NeighbourBus, VehicleLink
+from agents.status import agent_status
 from agents.tracking_start import TrackingStart
 from agents.wire import (
     FLAG_AVOIDING,
-    FLAG_FORMATION_PAUSED,
     FLAG_RECLAIMING,
     FLAG_VEHICLE_LOST,
     Lifecycle,
@@ -417,51 +416,8 @@ class AgentRuntime(FleetCommands, Landing):
 
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:
-        latest = self.bus.latest()
-        ages = {str(j): (round(now_m - latest[j][1], 3) if j in latest else None)
-                for j in self.neighbours}
-        return {
-            "agent": self.agent_id, "state": self.state.name, "mode": tel.mode,
-            "armed": tel.armed, "pos_enu_m": _json_floats(tel.pos_enu_m),
-            "vel_enu_m_s": _json_floats(tel.vel_enu_m_s),
-            "cmd_enu_m_s": [float(x) for x in self.last_u], "h": self.h,
-            "neighbour_age_s": ages, "paused": bool(self.flags & FLAG_FORMATION_PAUSED),
-            "vehicle_lost": bool(self.flags & FLAG_VEHICLE_LOST), "reason": self.reason,
-            "paused_by": self.paused_by, "formation_scale": round(self.scale, 3),
-            "speed_cap_m_s": round(self.speed_cap, 3) if math.isfinite(self.speed_cap) else None,
-            "degraded": self.degraded_count,
-            "reclaiming": bool(self.flags & FLAG_RECLAIMING),
-            **({"reserve": True, "joining": self.joining} if self.reserve else {}),
-            "t_s": (time.time() - self.t0) if self.t0 else None,
-            "missed_deadlines": self.stats.missed_deadlines, "periods": self.stats.periods,
-            "compute_ms": self.stats.compute_s.quantiles_ms(),
-            "neighbour_age_ms": self.stats.neighbour_age_s.quantiles_ms(),
-            "bus": vars(self.bus.stats),
-            **({"agreement": self.tracking.status()} if self.tracking is not None else {}),
-            **({"response": self.identify.status()} if self.identify is not None else {}),
-            **({"mission": self._mission_status()} if self.params.mission is not None else {}),
-        }
-
-    def _mission_status(self) -> dict[str, Any]:
-        plan = self.params.mission
-        t = (time.time() - self.t0) if self.t0 else None
-        k = plan.index_at(t) if t is not None else 0
-        return {"digest": self.mission_digest, "step": plan.steps[k].index,
-                "kind": plan.steps[k].kind, "steps": len(plan.steps),
-                "end_s": round(plan.end_s, 3), "lost": sorted(self.lost)}
-
-
-def _json_floats(v) -> list[float]:
-    """A vector as JSON can carry it: NaN as 0, ±inf as ±the largest float (`numpy.nan_to_num`'s
-    rule, at a tenth of its cost: a 100-agent host sends 400 statuses a second)."""
-    out = []
-    for x in v.tolist():
-        if x != x:
-            x = 0.0
-        elif x in (math.inf, -math.inf):
-            x = math.copysign(sys.float_info.max, x)
-        out.append(float(x))
-    return out
+        """This agent's status, a few times a second to the ground (`agents.status`)."""
+        return agent_status(self, tel, now_m)
 
 
 @functools.lru_cache(maxsize=8)

@@ -150,7 +150,7 @@ def run_sim(cfg: FleetConfig, args: argparse.Namespace, console: Console) -> int
     try:
         losses = _losses(args.lose or [])
         if losses:
-            from gcs.sim import SimLosses
+            from gcs.sim_losses import SimLosses
 
             SimLosses(cfg, losses)  # said before the run, not after it
     except ValueError as exc:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agents.loopstats import Recent
-from agents.runtime import _json_floats
+from agents.status import json_floats as _json_floats
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 10, 1999, 2000, 5001])

@@ -614,7 +614,8 @@ def test_gcs_sim_flies_the_mission_on_without_an_agent_lost_mid_move() -> None:
     """`gcs sim --lose 3@23`: agent 3 stops 8 s into the move (its vehicle holds, then is
     landed), the others take it for lost after the bus timeout and fly on, their graph
     repaired, every later step reached, nobody touched."""
-    from gcs.sim import SimLosses, simulate
+    from gcs.sim import simulate
+    from gcs.sim_losses import SimLosses
     from gcs.simrun import metrics_of
 
     cfg = load(CONFIG)
