@@ -80,7 +80,7 @@ def mission_latch(a: AgentRuntime, plan, step: int, t: float, qv: np.ndarray, nb
 
 
 def _neighbours(a: AgentRuntime, latest, now_m: float, timeout: float,
-                        offsets: np.ndarray) -> tuple[list, list, list, float, bool]:
+                        offsets: np.ndarray) -> tuple[np.ndarray, list, list, float, bool]:
     """Under a mission: the neighbours this agent's consensus reads (q_vj from their beacons'
     positions and the step's offsets, which every agent knows, so a neighbour a period behind
     across a step's start is read right), their weights, the neighbours held or lost, the

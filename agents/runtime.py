@@ -417,7 +417,7 @@ class AgentRuntime(FleetCommands, Landing):
     # ---- status and exit ------------------------------------------------------------------------
     def status(self, tel, now_m: float) -> dict[str, Any]:
         """This agent's status, a few times a second to the ground (`agents.status`)."""
-        return agent_status(self, tel, now_m)
+        return agent_status(self, tel, now_m, time.time())
 
 
 @functools.lru_cache(maxsize=8)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from typing import TYPE_CHECKING, Any
 
 from agents.wire import FLAG_FORMATION_PAUSED, FLAG_RECLAIMING, FLAG_VEHICLE_LOST
@@ -14,10 +13,10 @@ if TYPE_CHECKING:
     from agents.runtime import AgentRuntime
 
 
-def agent_status(a: AgentRuntime, tel, now_m: float) -> dict[str, Any]:
+def agent_status(a: AgentRuntime, tel, now_m: float, now_w: float) -> dict[str, Any]:
     """What an agent tells the ground of itself (its status JSON, `bus.status_hz`): lifecycle,
     vehicle, command, neighbours' ages, degradation, loop timing, and the agreement, response
-    and mission where it has them."""
+    and mission where it has them. `now_m`, `now_w`: the runtime's monotonic and wall clocks."""
     latest = a.bus.latest()
     ages = {str(j): (round(now_m - latest[j][1], 3) if j in latest else None)
             for j in a.neighbours}
@@ -33,21 +32,21 @@ def agent_status(a: AgentRuntime, tel, now_m: float) -> dict[str, Any]:
         "degraded": a.degraded_count,
         "reclaiming": bool(a.flags & FLAG_RECLAIMING),
         **({"reserve": True, "joining": a.joining} if a.reserve else {}),
-        "t_s": (time.time() - a.t0) if a.t0 else None,
+        "t_s": (now_w - a.t0) if a.t0 else None,
         "missed_deadlines": a.stats.missed_deadlines, "periods": a.stats.periods,
         "compute_ms": a.stats.compute_s.quantiles_ms(),
         "neighbour_age_ms": a.stats.neighbour_age_s.quantiles_ms(),
         "bus": vars(a.bus.stats),
         **({"agreement": a.tracking.status()} if a.tracking is not None else {}),
         **({"response": a.identify.status()} if a.identify is not None else {}),
-        **({"mission": _mission_status(a)} if a.params.mission is not None else {}),
+        **({"mission": _mission_status(a, now_w)} if a.params.mission is not None else {}),
     }
 
 
-def _mission_status(a: AgentRuntime) -> dict[str, Any]:
+def _mission_status(a: AgentRuntime, now_w: float) -> dict[str, Any]:
     """Under a mission: its digest, the step being flown, the agents it has lost."""
     plan = a.params.mission
-    t = (time.time() - a.t0) if a.t0 else None
+    t = (now_w - a.t0) if a.t0 else None
     k = plan.index_at(t) if t is not None else 0
     return {"digest": a.mission_digest, "step": plan.steps[k].index,
             "kind": plan.steps[k].kind, "steps": len(plan.steps),

@@ -9,7 +9,6 @@ between periods), physics at ``simulation.dt_s``.
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -64,7 +63,6 @@ ALL_PAIRS_MAX_N = 48  # above this: the neighbour lists (the seed's avoidance) o
 NEARBY_K = 8  # agents considered per agent by the barriers when using the tree
 MISSION_SETTLE_S = 3.0  # a mission is simulated this long beyond its last step
 
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)

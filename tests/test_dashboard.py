@@ -220,7 +220,7 @@ def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> No
         # the viewer first opens with an empty panel, and on a loaded machine its wasm takes tens
         # of seconds to draw what it has been sent: screenshots until the scene is drawn, while
         # the fleet is still in the air (it holds until about 70 s after the launch)
-        shots = 0
+        shots = seen = 0
         while time.monotonic() - t_open < 120 and proc.poll() is None:
             streams = [u for u in b.requests if grpc_host in u and "ReadMessages" in u]
             try:  # the page's main thread can be busy compiling the viewer's wasm, or drawing
@@ -233,7 +233,11 @@ def test_web_viewer_in_headless_chromium_shows_the_running_fleet(launched) -> No
                 if scene[0] > 0.01 and scene[1] > 50:
                     break
             time.sleep(1.0)
-        errors = [c for c in b.console if "Data source failed" in c]
+            seen = len(b.console)
+        if proc.poll() is None:
+            seen = len(b.console)
+        # what the page logged while the fleet flew (the launch's exit closes its data source)
+        errors = [c for c in b.console[:seen] if "Data source failed" in c]
         print(f"web viewer: {shots} screenshot(s) in {time.monotonic() - t_open:.0f} s, the "
               f"last {scene[0]:.1%} busy, {scene[1]} colours; launch "
               f"{'running' if proc.poll() is None else f'ended ({proc.returncode})'}")

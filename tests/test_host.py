@@ -185,36 +185,41 @@ def test_a_silent_agent_stays_an_obstacle_and_a_held_neighbour_pauses_the_format
 
 
 def test_a_batch_reads_each_rows_others_from_the_snapshot_that_row_read() -> None:
-    """`solve_formation` builds every row's obstacles in one call per snapshot read: when a
-    beacon came in between two agents' reads (two snapshots in one batch), each row holds its
-    own snapshot's agents, carried by its own period's time, and nothing of itself."""
+    """`solve_formation` builds every row's obstacles in one call per snapshot read: the
+    host's agents sharing one (the live case), or, when a beacon came in between two agents'
+    reads, one call for each; each row holds its own snapshot's agents, carried by its own
+    period's time, and nothing of itself."""
     from agents.formation import SILENT_DRIFT_S, _others_of
 
     agents = _fleet([a.start_enu_m for a in CFG.agents], time.time() - 1.0)
-    a1, a2 = agents[0], agents[1]
-    a1.begin_step()
+    a1, a2, a3 = agents[:3]
+    for a in (a1, a2, a3):
+        a.begin_step()
     bus = a1.bus
     b7, _ = bus.latest_[7]
-    del bus.latest_[7]  # agent 2 reads a snapshot without agent 7
+    del bus.latest_[7]  # then agent 2 reads a snapshot without agent 7
     a2.begin_step()
     bus.latest_[7] = (b7, time.monotonic())
-    ins = [a1.pending, a2.pending]
-    assert ins[0].snap is not ins[1].snap
-    op, ok, keys, ages, ov = _others_of(ins)
-    for r, (a, i) in enumerate(zip((a1, a2), ins, strict=True)):
-        ids, pos, vel, sampled = i.snap
-        heard = [j for j in ids.tolist() if j != a.agent_id]
-        assert sorted(keys[r][ok[r]].tolist()) == sorted(a.key_of[j] for j in heard)
-        assert not ok[r][len(ids):].any() and np.isinf(ages[r][~ok[r]]).all()
-        for c in np.flatnonzero(ok[r]):
-            k = int(np.flatnonzero(ids == ids[c])[0])
-            age = i.now_m - sampled[k]
-            assert ages[r, c] == pytest.approx(age)
-            want = pos[k] + (a.params.lookahead_s + min(age, SILENT_DRIFT_S)) * vel[k]
-            np.testing.assert_allclose(op[r, c], want)
-            np.testing.assert_allclose(ov[r, c], vel[k] if age <= SILENT_DRIFT_S else 0.0)
-    assert 7 in ins[0].snap[0].tolist() and 7 not in ins[1].snap[0].tolist()
-    assert a2.key_of[7] not in keys[1][ok[1]].tolist()
+    shared = a1.pending.snap  # agents 1 and 3 read the same one, as a live host's agents do
+    cases = {"shared": [a1.pending, a3.pending._replace(snap=shared)],
+             "mixed": [a1.pending, a2.pending]}
+    assert 7 in shared[0].tolist() and 7 not in a2.pending.snap[0].tolist()
+    for name, ins in cases.items():
+        op, ok, keys, ages, ov = _others_of(ins)
+        assert op.shape[:2] == ok.shape == keys.shape == ages.shape == ov.shape[:2], name
+        for r, i in enumerate(ins):
+            ids, pos, vel, sampled = i.snap
+            heard = [j for j in ids.tolist() if j != i.agent_id]
+            assert sorted(keys[r][ok[r]].tolist()) == sorted(a1.key_of[j] for j in heard)
+            assert not ok[r][len(ids):].any() and np.isinf(ages[r][~ok[r]]).all()
+            assert (keys[r][~ok[r]] == -2).all() and not op[r][~ok[r]].any()
+            for c in np.flatnonzero(ok[r]):  # column c is the snapshot's agent c
+                age = i.now_m - sampled[c]
+                assert ages[r, c] == pytest.approx(age)
+                want = pos[c] + (i.lookahead_s + min(age, SILENT_DRIFT_S)) * vel[c]
+                np.testing.assert_allclose(op[r, c], want)
+                np.testing.assert_allclose(ov[r, c], vel[c] if age <= SILENT_DRIFT_S else 0.0)
+    assert a2.key_of[7] not in _others_of(cases["mixed"])[2][1].tolist()
 
 
 def test_the_consensus_reads_positions_carried_on_over_their_age() -> None:
