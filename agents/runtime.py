@@ -150,7 +150,7 @@ class AgentRuntime(FleetCommands, Landing):
         self.entered_m = self.started_m
         self.prestream_since: float | None = None
         self.offboard_asked_m = -1e9
-        self.last_status_m = 0.0
+        self.next_status_m = 0.0  # when the next status is due (`_status_due`)
         self.reason = ""
         self.stats = LoopStats()
         self.last_u = np.zeros(3)
@@ -264,9 +264,24 @@ class AgentRuntime(FleetCommands, Landing):
                 self.sent_u if self.sent_u is not None else np.zeros(3),
                 self.h if self.state is Lifecycle.FORMATION else 0.0, self.nbr_age_s,
                 self.stats.missed_deadlines, self.mission_tag))
-        if now_m - self.last_status_m >= 1.0 / self.cfg.bus.status_hz:
-            self.last_status_m = now_m
+        if self._status_due(now_m):
             self.bus.publish_status(self.status(tel, now_m))
+
+    def _status_due(self, now_m: float) -> bool:
+        """Whether this period carries the status: the first period does, then every
+        1/`bus.status_hz` s on this agent's own phase (its id times the golden ratio, as a
+        share of the interval), so that a host's agents spread their statuses over the
+        periods instead of all sending theirs in one (100 statuses in one period made it late,
+        and the ground took them in one burst). After a stall the agent goes back to its
+        phase, not to a burst."""
+        if now_m < self.next_status_m:
+            return False
+        dt = 1.0 / self.cfg.bus.status_hz
+        nxt = self.next_status_m + dt
+        if self.next_status_m == 0.0 or nxt <= now_m:
+            nxt = now_m + dt * (0.5 + (self.agent_id * 0.6180339887) % 1.0)
+        self.next_status_m = nxt
+        return True
 
     @property
     def ctrl(self) -> ControllerState:

@@ -241,6 +241,7 @@ def test_hosts_take_only_sealed_beacons_on_real_zenoh() -> None:
         # anchor tables (law: tracking) are sealed too: agent 2's reaches b, a rogue's not
         table = {"agent": 2, "t0": 12.5, "known": {"2": [2.0, 0.0, 2.0]}}
         a.ports[2].publish_anchor(table)
+        a.flush()  # as the host's loop does every period (JSON goes with it, once it flushes)
         assert wait(lambda: b.anchors().get(2) == table)
         unsigned = b.stats.beacons_refused_by.get("unsigned", 0)
         rogue.put(f"fleet/{fleet}/agent/1/anchor",

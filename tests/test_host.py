@@ -333,6 +333,63 @@ def test_hosts_exchange_batches_aged_by_their_stamps_on_real_zenoh() -> None:
         a.close()
 
 
+def test_a_flushing_hosts_statuses_wait_for_its_flush_on_real_zenoh() -> None:
+    """Before any flush a status goes out at once (a host stepped by hand); once a loop
+    flushes, statuses and answers go with the period's flush, so that the publisher thread
+    runs while the loop sleeps (it took the GIL from the loop's socket calls mid-period)."""
+    from agents.wire import status_key
+
+    fleet = f"host-{uuid.uuid4().hex[:6]}"
+    port = free_tcp_port()
+    a = _host(fleet, [1, 2], port, listen=True)
+    b = _host(fleet, [3], port, listen=False)
+    got: list[bytes] = []
+    sub = b.session.declare_subscriber(status_key(fleet, 1),
+                                       lambda s: got.append(s.payload.to_bytes()))
+    try:
+        time.sleep(0.5)
+        a.publish_json(status_key(fleet, 1), {"agent": 1, "n": 0})
+        assert _wait(lambda: len(got) == 1)  # no loop yet: at once
+        a.flush()
+        time.sleep(0.3)  # the publisher has sent the flush's (nothing) and waits again
+        a.publish_json(status_key(fleet, 1), {"agent": 1, "n": 1})
+        time.sleep(0.5)
+        assert len(got) == 1  # held for the flush
+        a.flush()
+        assert _wait(lambda: len(got) == 2)
+        assert b'"n": 1' in got[1]
+    finally:
+        sub.undeclare()
+        b.close()
+        a.close()
+
+
+def test_a_hosts_agents_spread_their_statuses_over_the_periods() -> None:
+    """100 agents at 4 Hz in 20 ms periods: about 8 statuses a period, never all 100 in one
+    (they were, every 13th period), each agent at its rate; after a 1 s stall one period
+    carries them all, and the next ones are spread again."""
+    from types import SimpleNamespace
+
+    due = AgentRuntime._status_due
+    agents = [SimpleNamespace(agent_id=i, cfg=CFG, next_status_m=0.0) for i in range(1, 101)]
+    assert CFG.bus.status_hz == 4.0
+    period, counts, per_agent = 0.02, [], np.zeros(100)
+    times = [1000.0 + k * period for k in range(500)]
+    times += [times[-1] + 1.0 + k * period for k in range(500)]  # a 1 s stall
+    for t in times:
+        sent = [due(a, t) for a in agents]
+        counts.append(sum(sent))
+        per_agent += sent
+    counts = np.array(counts)
+    assert counts[0] == 100  # the first period: every agent says where it is at once
+    steady, after = counts[50:500], counts[502:]
+    assert steady.max() <= 20 and after.max() <= 20, (steady.max(), after.max())
+    assert 7.0 < steady.mean() < 9.0
+    assert counts[500] >= 90  # the stall's end: all were due
+    rate = per_agent / (len(times) * period)  # about 4 Hz each (a stall skips none)
+    assert np.all((rate > 3.5) & (rate < 4.5)), rate
+
+
 def test_two_launches_of_one_fleet_on_one_router_never_hear_each_other() -> None:
     """Same fleet name, same ids, one shared Zenoh router (the worst case: a user who points
     both at one bus): each launch's namespace keeps its beacons and commands to itself."""

@@ -112,6 +112,7 @@ class ZenohHost:
         self._batch: dict[int, bytes] = {}
         self._json: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=512)
         self._wake = threading.Condition(self.lock)
+        self._flushed = False  # a loop calls `flush` every period: JSON waits for it
         self._closing = False
         self._pubs: dict[str, zenoh.Publisher] = {}
         scope = self.cells.scope
@@ -279,7 +280,8 @@ class ZenohHost:
             if len(self._json) == self._json.maxlen:
                 self.stats.outbox_dropped += 1
             self._json.append((key, data))
-            self._wake.notify()
+            if not self._flushed:
+                self._wake.notify()
 
     def publish_anchor(self, agent_id: int, msg: dict[str, Any]) -> None:
         """Seen by the local agents at once; out on Zenoh with the JSON queue."""
@@ -292,8 +294,12 @@ class ZenohHost:
             return dict(self._anchors)
 
     def flush(self) -> None:
-        """Hand this period's beacons to the publisher thread (never blocks on the network)."""
+        """Hand this period's beacons, statuses and answers to the publisher thread (never
+        blocks on the network). Once a loop flushes, JSON waits for its flush too: the thread
+        then runs while the loop sleeps, not in the middle of its period, where it took the GIL
+        from the loop's every socket call (a 100-agent host's statuses woke it mid-period)."""
         with self.lock:
+            self._flushed = True
             self._wake.notify()
 
     def _publisher(self, key: str) -> zenoh.Publisher:
