@@ -121,7 +121,8 @@ def current_error(cfg, ground: Ground, offsets: np.ndarray | None = None,
     if pos is None or not ids:
         return None
     off = cfg.offsets_enu_m() if offsets is None else offsets
-    rows = [cfg.index_of(i) for i in ids]
+    row_of = {a: k for k, a in enumerate(cfg.ids)}  # (`index_of` per agent: N² at 100 drones)
+    rows = [row_of[i] for i in ids]
     return float(formation_error(pos[None] + off[rows][None])[0])
 
 
