@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import socket
 import struct
-import sys
 import threading
 import time
 from pathlib import Path
 
-from agents import mavfast
+from agents import kernelstamp, mavfast
 
 
 def mavlink_frames(data: bytes):
@@ -46,9 +45,6 @@ def mavlink_frames(data: bytes):
 # LOCAL_POSITION_NED, VFR_HUD (4 Hz: speeds, heading, altitude, climb) and ALTITUDE
 GCS_STREAM_HZ = {30: 5.0, 33: 5.0, 32: -1.0, 74: -1.0, 141: -1.0}
 DRAIN_S = 0.05  # the socket is read this often, everything waiting at once
-# Linux: the kernel's arrival time of each datagram (SO_TIMESTAMPNS = SCM_TIMESTAMPNS = 35, a
-# struct timespec; Python's socket module does not name it)
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)
 
 
 class TlogRecorder:
@@ -71,11 +67,7 @@ class TlogRecorder:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.setblocking(False)
-        if _SO_TIMESTAMPNS is not None:
-            try:
-                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-            except OSError:
-                pass  # then each frame is stamped when it is read (at most DRAIN_S late)
+        kernelstamp.enable(self.sock)  # else each frame is stamped when read (≤ DRAIN_S late)
         self.out_dir = out_dir
         self.files: dict[int, object] = {}
         self._enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
@@ -120,14 +112,9 @@ class TlogRecorder:
     def _recv(self) -> tuple[bytes, object, float] | None:
         """The next waiting datagram, its sender and its arrival (wall s); None if none."""
         try:
-            data, anc, _, addr = self.sock.recvmsg(65536, 64)
+            data, addr, stamp = kernelstamp.recv(self.sock, 65536)
         except (BlockingIOError, InterruptedError):
             return None
-        stamp = None
-        for level, kind, raw in anc:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
-                sec, nsec = struct.unpack("@qq", raw[:16])
-                stamp = sec + nsec * 1e-9
         return data, addr, time.time() if stamp is None else stamp
 
     def _run(self) -> None:

@@ -29,7 +29,9 @@ CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 class MessageHandling:
     """Mixed into MockServer: uses its state, clock, scheduler and views."""
 
-    def _handle(self, v: MockVehicle, link: Link, msg) -> None:
+    def _handle(self, v: MockVehicle, link: Link, msg, arrived: float | None = None) -> None:
+        """One message for vehicle `v`; `arrived`: when its datagram came (the mock's clock,
+        the kernel's stamp), which a setpoint's age counts from."""
         t = msg.get_type()
         sysid = v.ap.system_id
         target = getattr(msg, "target_system", 0)
@@ -38,8 +40,8 @@ class MessageHandling:
         now = self.now()
         pos = self.state.pos_enu_m[v.index]
         if t == "SET_POSITION_TARGET_LOCAL_NED":
-            sp = parse_setpoint(msg, now, v.ap.yaw_enu_rad, self.state.pos_enu_m[v.index],
-                                v.ap.home_enu_m)
+            sp = parse_setpoint(msg, now if arrived is None else arrived, v.ap.yaw_enu_rad,
+                                pos, v.ap.home_enu_m)
             if sp is not None:
                 v.ap.on_setpoint(sp)
         elif t in ("COMMAND_LONG", "COMMAND_INT"):

@@ -6,10 +6,11 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+import time
 
 from pymavlink.dialects.v20 import development as mav
 
-from agents import mavfast
+from agents import kernelstamp, mavfast
 from sitl_mock.link import Link
 
 log = logging.getLogger("sitl_mock.server")
@@ -45,14 +46,19 @@ class Receiving:
         """Read up to `limit` datagrams from one socket; False once it is drained."""
         v = self.vehicles[row]
         link = v.links[li]
+        mock_minus_wall = self.now() - time.time()  # the kernel's stamps on the mock's clock
         for _ in range(limit):
             try:
-                data, addr = link.sock.recvfrom(RECV_BYTES)
+                data, addr, stamp = kernelstamp.recv(link.sock, RECV_BYTES)
             except (BlockingIOError, InterruptedError):
                 return False
             except OSError:  # e.g. ICMP port unreachable reported on a UDP socket
                 continue
             link.stats.rx_datagrams += 1
+            now = self.now()
+            # when it came: a mock behind on its reading (a loaded machine) takes a setpoint
+            # as PX4, on its own processor, would have taken it then
+            arrived = now if stamp is None else min(now, stamp + mock_minus_wall)
             for msg in self._parse(link, data):
                 if link.peer is None:  # PX4 keeps its first partner (see Link.peer)
                     link.peer = addr
@@ -60,7 +66,7 @@ class Receiving:
                 if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
                     link.heard_heartbeat = True
                 try:
-                    self._handle(v, link, msg)
+                    self._handle(v, link, msg, arrived)
                 except Exception:
                     link.stats.rx_bad += 1
                     log.debug("message %s from %s rejected", msg.get_type(), addr,

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import development as mav
 
+from agents import kernelstamp
 from sitl_mock import streams
 from sitl_mock.autopilot import (
     Autopilot,
@@ -46,6 +47,7 @@ RX_SLICE_S = 0.002  # input holds the physics tick and due telemetry back this l
 TX_SLICE_S = 0.005
 PARAMS_PER_STEP = 5  # PARAM_REQUEST_LIST is answered over a few wake-ups, as PX4 queues it
 MAX_CATCH_UP_TICKS = 5
+READ_BEFORE_LOSS_TURNS = 8  # of RX_BATCH datagrams per socket (`_read_before_loss`)
 _HOVER = np.zeros(3)
 
 
@@ -124,6 +126,7 @@ class MockServer(MessageHandling, Receiving):
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 sock.setblocking(False)
                 sock.bind((self.ports.bind_host, bind))
+                kernelstamp.enable(sock)  # when each datagram came (`Receiving._receive`)
                 m = Codec(None, srcSystem=ap.system_id, srcComponent=1)
                 m.robust_parsing = True
                 key = (signing_keys or {}).get(inst)
@@ -260,6 +263,8 @@ class MockServer(MessageHandling, Receiving):
         for v in self.vehicles:
             i = v.index
             try:
+                if v.ap.mode is Mode.OFFBOARD:
+                    self._read_before_loss(v, now)
                 v.ap.tick(pos[i], vel[i], now)  # ground contact and landing: the truth
                 ui = v.ap.velocity_command(est_pos[i], est_vel[i], now, dt)
                 if self.noise is not None and v.ap.armed:
@@ -294,6 +299,20 @@ class MockServer(MessageHandling, Receiving):
         if self.noise is not None:
             self.noise.step(dt)
         self._views = [None] * len(self.vehicles)
+
+    def _read_before_loss(self, v: MockVehicle, now: float) -> None:
+        """A vehicle in OFFBOARD whose newest setpoint is older than COM_OF_LOSS_T: its
+        sockets are read first. A mock behind on its reading (its machine loaded) would
+        otherwise fail over a vehicle whose setpoints came in time and wait unread; PX4, on its
+        own processor, read them as they came. What is read is judged by when it came (the
+        kernel's stamps), so a stream that really stopped is still lost on time."""
+        sp = v.ap.setpoint
+        if sp is not None and now - sp.t_s <= v.ap.params["COM_OF_LOSS_T"]:
+            return
+        for li in range(len(v.links)):
+            for _ in range(READ_BEFORE_LOSS_TURNS):  # bounded: a flood never holds the tick
+                if not self._receive(v.index, li):
+                    break
 
     def _flush_texts(self, v: MockVehicle) -> None:
         while v.ap.texts:

@@ -151,3 +151,65 @@ def test_every_vehicles_socket_is_read_within_a_few_wake_ups_when_the_slice_fall
     finally:
         tx.close()
         server.close()
+
+
+def _offboard_vehicle():
+    """A one-vehicle mock whose vehicle flies OFFBOARD, and a client that streams to it."""
+    from sitl_mock.px4 import Mode
+
+    base = free_port_block(2)
+    server = MockServer(np.zeros((1, 3)), (47.397742, 8.545594, 488.0),
+                        ports=Ports(onboard_port=base, onboard_target=9, gcs_port=base + 1,
+                                    gcs_target=9, target_cap=None), boot_time_s=0.1)
+    ap = server.vehicles[0].ap
+    ap.armed, ap.mode = True, Mode.OFFBOARD
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    enc = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    setpoint = mav.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, 1, 0b110111000111, 0, 0, 0, 0.2, 0.0, 0.0, 0, 0, 0, 0, 0).pack(enc)
+
+    def send() -> None:
+        client.sendto(setpoint, ("127.0.0.1", base))
+
+    send()
+    for _ in range(5):
+        server.step(max_wait_s=0.02)
+    assert ap.setpoint is not None and ap.mode is Mode.OFFBOARD
+    return server, client, send, ap, Mode
+
+
+def test_a_stalled_mock_keeps_offboard_for_setpoints_that_came_in_time() -> None:
+    """The mock's loop stalls 1.5 s (> COM_OF_LOSS_T) while the agent's setpoints keep coming
+    at 50 Hz: they wait unread. Its next physics tick reads them before it judges the stream
+    and, by their kernel stamps, finds the newest a few ms old: the vehicle stays in OFFBOARD,
+    as PX4 on its own processor does. (Judged by when the mock got round to reading them, a
+    100-drone CI run lost a vehicle's OFFBOARD this way.)"""
+    server, client, send, ap, Mode = _offboard_vehicle()
+    try:
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:  # the mock does nothing meanwhile
+            send()
+            time.sleep(0.02)
+        now = server.now()
+        server._tick(now)  # the tick first, before any read of the wake-up
+        assert ap.mode is Mode.OFFBOARD
+        assert now - ap.setpoint.t_s < 0.2
+    finally:
+        server.close()
+        client.close()
+
+
+def test_a_stalled_mock_still_fails_over_a_stream_that_stopped() -> None:
+    """The stream's last setpoint came 1.5 s ago and waited unread through the stall: read
+    now, it is judged by when it came, and the vehicle leaves OFFBOARD (its failsafe) at once,
+    never kept on by a late read."""
+    server, client, send, ap, Mode = _offboard_vehicle()
+    try:
+        send()  # the last one; then the agent is gone
+        time.sleep(1.5)
+        server._tick(server.now())
+        assert ap.mode is not Mode.OFFBOARD
+        assert server.vehicles[0].links[0].stats.rx_datagrams >= 2  # it was read, and refused
+    finally:
+        server.close()
+        client.close()
