@@ -217,6 +217,15 @@ class Autopilot:
         if len(self.recent) > 8:
             del self.recent[0]
 
+    def in_force(self, now_s: float) -> Setpoint | None:
+        """The setpoint in force at `now_s`: the newest received by then. A tick that runs
+        behind the mock's clock (catching up after a stall) never sees one that came after it,
+        to fly or to keep the stream alive by; one from before the 8 kept, the oldest kept."""
+        sp = self.setpoint
+        if sp is None or sp.t_s <= now_s:
+            return sp
+        return next((r for r in reversed(self.recent) if r.t_s <= now_s), self.recent[0])
+
     # ---- the control the autopilot asks of the vehicle --------------------------------------
     def velocity_command(self, pos: np.ndarray, vel: np.ndarray, now_s: float,
                          dt_s: float) -> np.ndarray:
@@ -228,9 +237,7 @@ class Autopilot:
         u = np.zeros(3)
         m = self.mode
         if m is Mode.OFFBOARD and self.setpoint is not None:
-            sp = self.setpoint
-            if now_s < sp.t_s:  # a tick from before it came: what was in force then
-                sp = next((r for r in reversed(self.recent) if r.t_s <= now_s), self.recent[0])
+            sp = self.in_force(now_s)
             if sp.pos_enu_m is not None:
                 u = np.array([HOLD_P_XY, HOLD_P_XY, HOLD_P_Z]) * (sp.pos_enu_m - pos)
                 if sp.vel_enu_m_s is not None:
@@ -321,7 +328,7 @@ class Autopilot:
         agl = pos[2] - self.home_ground_z
         on_ground = agl <= GROUND_EPS_M and vel[2] <= 0.05
         if self.mode is Mode.OFFBOARD:
-            sp = self.setpoint
+            sp = self.in_force(now_s)
             if sp is None or now_s - sp.t_s > p["COM_OF_LOSS_T"]:
                 self._offboard_lost(pos, now_s)
         if self.mode is Mode.AUTO_TAKEOFF and agl >= self.takeoff_alt_m - p["NAV_MC_ALT_RAD"]:

@@ -263,7 +263,7 @@ class MockServer(MessageHandling, Receiving):
         for v in self.vehicles:
             i = v.index
             try:
-                if v.ap.mode is Mode.OFFBOARD:
+                if v.ap.mode is Mode.OFFBOARD and v.ap.armed:  # (disarmed: never failed over)
                     self._read_before_loss(v, now)
                 v.ap.tick(pos[i], vel[i], now)  # ground contact and landing: the truth
                 ui = v.ap.velocity_command(est_pos[i], est_vel[i], now, dt)
@@ -306,7 +306,7 @@ class MockServer(MessageHandling, Receiving):
         otherwise fail over a vehicle whose setpoints came in time and wait unread; PX4, on its
         own processor, read them as they came. What is read is judged by when it came (the
         kernel's stamps), so a stream that really stopped is still lost on time."""
-        sp = v.ap.setpoint
+        sp = v.ap.in_force(now)
         if sp is not None and now - sp.t_s <= v.ap.params["COM_OF_LOSS_T"]:
             return
         for li in range(len(v.links)):

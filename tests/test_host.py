@@ -386,7 +386,7 @@ def test_a_hosts_agents_spread_their_statuses_over_the_periods() -> None:
     assert steady.max() <= 20 and after.max() <= 20, (steady.max(), after.max())
     assert 7.0 < steady.mean() < 9.0
     assert counts[500] >= 90  # the stall's end: all were due
-    rate = per_agent / (len(times) * period)  # about 4 Hz each (a stall skips none)
+    rate = per_agent / (len(times) * period)  # about 4 Hz each, over the flown periods
     assert np.all((rate > 3.5) & (rate < 4.5)), rate
 
 

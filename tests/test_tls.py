@@ -56,6 +56,7 @@ def test_only_members_connect_and_each_puts_only_its_own_keys(tmp_path) -> None:
                                                            np.zeros(3), p)),
                               h1.flush(), 1 in g.beacons)[-1])
         h1.publish_json(status_key(fleet, 1), {"agent": 1, "state": "FORMATION"})
+        h1.flush()  # as the host's loop does every period (JSON goes with it, once it flushes)
         assert _wait(lambda: g.status.get(1, {}).get("state") == "FORMATION")
         # and hears the ground: a command reaches agent 2's session
         g.send("hold")
