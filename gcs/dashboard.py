@@ -18,14 +18,13 @@ single-beacon decoder) and logs it in the layout of `gcs.fleetlog`:
 
 A garbled, impersonating, stale or replayed beacon is counted or dropped, never logged; a
 silent drone keeps its last value in the rows and gets a log entry; the dashboard only listens,
-so nothing it does can slow the fleet's control loops (it runs in its own process).
+so nothing it does can slow the fleet's control loops (it runs in its own process). What it
+hears, and how each payload is checked: `gcs.dashboard_intake`.
 """
 
 from __future__ import annotations
 
 import collections
-import json
-import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -34,29 +33,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from agents.beaconseal import BeaconVerifier, endorse_key
-from agents.beaconseal import Unsealed as BeaconUnsealed
-from agents.bus.cells import ALL
 from agents.bus.session import undeclare_all
 from agents.config import FleetConfig
-from agents.keys import KeyFileError, load_agent_pubs, load_public
-from agents.signed import Unsealed, check_fresh, unseal
-from agents.wire import (
-    Lifecycle,
-    ack_key,
-    batch_key,
-    batch_key_ids,
-    cmd_key,
-    decode_states,
-    record_id,
-    split_batch,
-    state_key,
-    status_key,
-)
+from agents.wire import Lifecycle, decode_states
+from gcs.dashboard_intake import Intake, operator_key_of, shown_beacons_verifier
 from gcs.fleetlog import TRAIL_S, FleetLog, open_fleet_log
-from gcs.ground import keyed_json
 
-log = logging.getLogger(__name__)
 HOLD_BACK_S = 0.05  # fleet rows stay this far behind the newest beacon: late datagrams count
 SILENT_S = 1.0  # a drone without a beacon for this long gets a log entry
 SCENE_DT_S = 0.2  # the 3-D scene (ellipsoids, edges, slots): at most 5 rows a second
@@ -89,13 +71,15 @@ def _values(r: np.ndarray) -> tuple[np.ndarray, ...]:
             np.where(age >= 0, age * 1e3, np.nan), r["missed_deadlines"].astype(np.float64))
 
 
-class Dashboard:
+class Dashboard(Intake):
+    """The logging side: what `Intake` queued, decoded and drawn once a tick."""
+
     def __init__(self, cfg: FleetConfig, zs: zenoh.Session, fl: FleetLog, *,
                  rate_hz: float = 2.5, row_hz: float = 10.0):
         self.cfg, self.fl = cfg, fl
         self.ids = cfg.ids
-        self.operator_key = _operator_key(cfg)  # commands it did not sign: said, not shown
-        self.verifier = _beacon_verifier(cfg)  # beacons their agents did not seal: dropped
+        self.operator_key = operator_key_of(cfg)  # commands it did not sign: said, not shown
+        self.verifier = shown_beacons_verifier(cfg)  # beacons their agents did not seal: dropped
         self._unsealed_said = -np.inf
         self.refused, self._refused_said = 0, -np.inf
         self.index = {aid: k for k, aid in enumerate(self.ids)}
@@ -127,145 +111,7 @@ class Dashboard:
         self._answers: dict[str, bool] = {}  # command id -> an agent accepted it
         self._step: int | None = None
         self.next_row: float | None = None
-        fleet = cfg.fleet.name
-        self._subs = [
-            zs.declare_subscriber(state_key(fleet, "*"), self._on_state),
-            zs.declare_subscriber(batch_key(fleet, "*", ALL), self._on_batch),
-            zs.declare_subscriber(status_key(fleet, "*"), self._on_status),
-            zs.declare_subscriber(ack_key(fleet, "*"), self._on_ack),
-            zs.declare_subscriber(cmd_key(fleet), self._on_cmd),
-            *([zs.declare_subscriber(endorse_key(fleet, "*"),
-                                     lambda s: self.verifier.heard(s.payload.to_bytes()))]
-              if self.verifier is not None else []),
-        ]
-
-    # ---- Zenoh callbacks: decode and queue, nothing more ---------------------------------------
-    def _unseal(self, key: str, payload: bytes, ids) -> bytes | None:
-        """The payload as its host sealed it, or None (counted, and said once a second in
-        the log: not every beacon of a flood)."""
-        if self.verifier is None:
-            return payload
-        try:
-            return self.verifier.open(key, payload, ids)
-        except BeaconUnsealed as exc:
-            with self._lock:
-                self.stats.unsealed += 1
-                now = time.monotonic()
-                say = exc.cause != "unknown session" and now - self._unsealed_said >= 1.0
-                if say:
-                    self._unsealed_said = now
-            if say:
-                self._event(time.time(), f"beacon on {key} refused ({exc.cause}); "
-                                         f"{self.stats.unsealed} so far", "WARN")
-            return None
-
-    def _on_state(self, s) -> None:
-        key = str(s.key_expr)
-        try:
-            key_id = int(key.split("/")[3])
-        except (ValueError, IndexError):
-            self.stats.garbled += 1
-            return
-        payload = self._unseal(key, s.payload.to_bytes(), (key_id,))
-        if payload is None:
-            return
-        with self._lock:  # decoded in bulk by the tick
-            self._pending.append((key_id, payload))
-
-    def _on_batch(self, s) -> None:
-        key = str(s.key_expr)
-        ids = batch_key_ids(key)
-        payload = self._unseal(key, s.payload.to_bytes(), ids) if ids is not None else None
-        if payload is None and ids is not None:
-            return  # counted by _unseal
-        records = split_batch(payload) if payload is not None else None
-        if ids is None or records is None:
-            self.stats.garbled += 1
-            return
-        # each record is held to the ids the key names (-1: none, rejected in the tick)
-        got = [(aid if aid in ids else -1, r) for aid, r in
-               ((record_id(r), r) for r in records)]
-        with self._lock:
-            self._pending.extend(got)
-
-    def _json(self, s) -> dict | None:
-        try:
-            d = json.loads(s.payload.to_bytes())
-        except (ValueError, UnicodeDecodeError):
-            return None
-        return d if isinstance(d, dict) else None
-
-    def _on_status(self, s) -> None:
-        d = keyed_json(s)  # the agent its key names, only
-        if d is None:
-            return
-        aid, why = d.get("agent"), d.get("reason")
-        if isinstance(aid, int) and isinstance(why, str) and why and self.reason.get(aid) != why:
-            self.reason[aid] = why
-            self._event(time.time(), f"agent {aid}: {why}", "ERROR")
-
-    def _on_ack(self, s) -> None:
-        d = keyed_json(s)
-        if d is None:
-            return
-        if self._repeat(("ack", d.get("id"), d.get("agent"))):
-            return  # the answer to a resent copy
-        if d.get("cmd") == "mission" and isinstance(d.get("id"), str):
-            with self._lock:
-                self._answers[d["id"]] = self._answers.get(d["id"], False) or bool(d.get("ok"))
-                while len(self._answers) > 256:
-                    self._answers.pop(next(iter(self._answers)))
-        ok = "ok" if d.get("ok") else f"refused: {d.get('reason')}"
-        self._event(time.time(), f"agent {d.get('agent')}: {d.get('cmd')} {ok} "
-                                 f"(state {d.get('state')})", "INFO" if d.get("ok") else "WARN")
-
-    def _on_cmd(self, s) -> None:
-        try:
-            d = unseal(self._json(s), self.operator_key)
-            if not isinstance(d, dict):
-                return
-            if self.operator_key is not None:
-                sent = d.get("sent_s")
-                check_fresh(float(sent) if isinstance(sent, int | float) else None, time.time())
-        except Unsealed as exc:  # at most one line a second: a flood must not flood the log
-            self.refused += 1
-            now = time.time()
-            if now - self._refused_said >= 1.0:
-                self._refused_said = now
-                self._event(now, f"a command not believed ({exc.cause}: {exc.reason}); "
-                                 f"{self.refused} so far", "WARN")
-            return
-        who = d.get("agents") or "all"
-        if self._repeat(("cmd", d.get("id"))):
-            if not self._repeat(("resent", d.get("id"))):  # said once per command
-                self._event(time.time(), f"command {d.get('cmd')} sent again to {who} (no "
-                                         "answer yet)", "WARN")
-            return
-        extra = ""
-        if d.get("cmd") == "mission":
-            with self._lock:
-                self._amends.append(d)
-        if d.get("cmd") == "start_formation" and isinstance(d.get("t0"), int | float):
-            self.t0 = float(d["t0"])
-            extra = f" at t0 = {time.strftime('%H:%M:%S', time.localtime(self.t0))}"
-        self._event(time.time(), f"command {d.get('cmd')} to {who}{extra}, by "
-                                 f"{d.get('origin', 'unknown')}", "INFO")
-
-    def _repeat(self, key: tuple) -> bool:
-        """Whether `key` was seen before (a command's id, an agent's answer to it)."""
-        if key[1] is None:
-            return False
-        with self._lock:
-            if key in self._seen:
-                return True
-            self._seen[key] = None
-            if len(self._seen) > 1000:
-                self._seen.popitem(last=False)
-        return False
-
-    def _event(self, stamp: float, text: str, level: str) -> None:
-        with self._lock:
-            self._events.append((stamp, text, level))
+        self._subs = self._subscribe(zs)
 
     # ---- the logging tick ----------------------------------------------------------------------
     def tick(self, now: float | None = None) -> None:
@@ -433,33 +279,3 @@ def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, w
         d.close()
         zs.close()
     return d.stats
-
-
-def _beacon_verifier(cfg: FleetConfig) -> BeaconVerifier | None:
-    """The agents' public keys, to believe only beacons they sealed; None with security off.
-    Fails closed: the beacons of an agent whose key this machine lacks are not shown (its
-    host's payloads are refused as not endorsed), and the log says whose."""
-    if cfg.bus.insecure:
-        return None
-    pubs, missing = {}, []
-    for aid in cfg.ids:
-        try:
-            pubs.update(load_agent_pubs(cfg.keys_dir(), [aid]))
-        except KeyFileError as exc:
-            missing.append((aid, exc))
-    if missing:
-        log.warning("dashboard: beacons of agents %s not shown (their keys: %s)",
-                    [a for a, _ in missing], missing[0][1])
-    return BeaconVerifier(cfg.fleet.name, pubs, cfg.bus.namespace, cfg.control.rate_hz)
-
-
-def _operator_key(cfg: FleetConfig):
-    """The operator's public key, to tell its commands from others'; None with security off
-    or where this machine has no key (then every command is shown as it came)."""
-    if cfg.bus.insecure:
-        return None
-    try:
-        return load_public(cfg.keys_dir() / "operator.pub")
-    except KeyFileError as exc:
-        log.warning("dashboard: commands shown unchecked: %s", exc)
-        return None

@@ -263,8 +263,11 @@ class MockServer(MessageHandling, Receiving):
         for v in self.vehicles:
             i = v.index
             try:
-                if v.ap.mode is Mode.OFFBOARD and v.ap.armed:  # (disarmed: never failed over)
-                    self._read_before_loss(v, now)
+                ap = v.ap
+                if ap.mode is Mode.OFFBOARD and ap.armed and (  # (disarmed: never failed over)
+                        ap.setpoint is None or
+                        now - ap.setpoint.t_s > ap.params["COM_OF_LOSS_T"]):
+                    self._read_before_loss(v, now)  # (the newest is late: the one in force too)
                 v.ap.tick(pos[i], vel[i], now)  # ground contact and landing: the truth
                 ui = v.ap.velocity_command(est_pos[i], est_vel[i], now, dt)
                 if self.noise is not None and v.ap.armed:
