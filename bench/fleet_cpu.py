@@ -123,14 +123,17 @@ def find(sampler: Sampler, name: str) -> list[psutil.Process]:
 
 
 def _ids_of(p: psutil.Process) -> list[str]:
+    """The agent ids a process hosts: every `--id X` (an agent host has one per agent) and
+    `--ids X Y ...` of its command line. (Only the first flag's were read: `agent3` found no
+    process in a host of agents 1-7, and its stop froze nothing.)"""
     cmd = p.cmdline()
     out = []
-    for flag in ("--id", "--ids"):
-        if flag in cmd:
-            k = cmd.index(flag) + 1
-            while k < len(cmd) and not cmd[k].startswith("--"):
-                out.append(cmd[k])
-                k += 1
+    for k, word in enumerate(cmd):
+        if word in ("--id", "--ids"):
+            j = k + 1
+            while j < len(cmd) and not cmd[j].startswith("--"):
+                out.append(cmd[j])
+                j += 1
     return out
 
 
@@ -217,9 +220,12 @@ def fly(config: str, out: Path, args, extra: list[str], tree: Path | None = None
     metrics = {}
     if (out / "metrics.json").exists():
         metrics = json.loads((out / "metrics.json").read_text())
-    logs = "".join(f.read_text(errors="replace") for f in (out / "logs").glob("agent*.log"))
+    # the vehicles that left OFFBOARD, as the launch's metrics list them (the ground's tlog
+    # of their GCS links); this counted "left OFFBOARD" in the agents' logs, which no longer
+    # say it, so it gave 0 whatever happened
+    losses = metrics.get("offboard_losses")
     return {"code": proc.returncode, "wall_s": wall, "cpu_s": cpu, "events": events,
-            "metrics": metrics, "offboard_losses": logs.count("left OFFBOARD"),
+            "metrics": metrics, "offboard_losses": None if losses is None else len(losses),
             "tail": text.strip().splitlines()[-3:]}
 
 
