@@ -277,6 +277,33 @@ def test_carried_data_is_never_carried_beyond_its_bound() -> None:
     np.testing.assert_allclose(rows, [[0, 0, 0], [0, 0.2, 0], [CARRY_MAX_S, 0, 0], [0, 0, 0]])
 
 
+def test_a_hosts_neighbours_are_carried_as_carried_carries_them() -> None:
+    """`carried_beacons` (Python floats, a host's hot path) gives bit for bit what `carried`
+    gives on the stacked arrays: NaN, negative and stale ages, NaN and infinite velocities,
+    float32 fields as the wire decodes them."""
+    from agents.control.consensus import carried_beacons
+    from agents.formation import carried
+
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        k = int(rng.integers(1, 9))
+        ages = rng.uniform(-0.2, 0.8, k)
+        ages[rng.random(k) < 0.1] = np.nan
+        vel = rng.normal(0.0, 2.0, (k, 3))
+        vel[rng.random((k, 3)) < 0.05] = np.nan
+        vel[rng.random((k, 3)) < 0.05] = np.inf
+        dtype = np.float32 if trial % 2 else np.float64
+        used = [(j, StateBeacon(j, 1, 0.0, Lifecycle.FORMATION, rng.normal(size=3),
+                                vel[j].astype(dtype), rng.normal(size=3).astype(dtype)),
+                 float(ages[j])) for j in range(k)]
+        want = carried(np.array([st.qv_enu_m for _, st, _ in used]),
+                       np.array([st.vel_enu_m_s for _, st, _ in used]), ages)
+        got = carried_beacons(used, "qv_enu_m")
+        assert got.shape == (k, 3) and got.dtype == np.float64
+        np.testing.assert_array_equal(got, want)
+    assert carried_beacons([], "qv_enu_m").shape == (0, 3)
+
+
 def _host(fleet, ids, port, listen: bool, namespace: str | None = None):
     from agents.bus.zenoh_bus import ZenohHost
 

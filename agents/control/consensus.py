@@ -43,13 +43,23 @@ def carried(pos, vel, age_s):
 
 def carried_beacons(used: list, field: str) -> np.ndarray:
     """(K,3): `field` (a position) of each neighbour's beacon state in `used` ((id, state, age
-    s) rows; the state has `vel_enu_m_s` too) carried on by its velocity over its age, in one
-    call for them all; (0,3) if none."""
+    s) rows; the state has `vel_enu_m_s` too) carried on by its velocity over its age, as
+    `carried` carries them (the same floating-point operations); (0,3) if none. In Python's
+    arithmetic: a host calls it for every agent each period, with a handful of neighbours,
+    where stacking them into arrays for `carried` cost three times as much."""
     if not used:
         return np.zeros((0, 3))
-    return carried(np.array([getattr(st, field) for _, st, _ in used]),
-                   np.array([st.vel_enu_m_s for _, st, _ in used]),
-                   np.array([age for _, _, age in used]))
+    rows = []
+    for _, st, age in used:
+        p, v = getattr(st, field).tolist(), st.vel_enu_m_s.tolist()
+        a = age if age > 0.0 else 0.0  # a NaN age carries nothing, as `carried`
+        if a > CARRY_MAX_S:
+            a = CARRY_MAX_S
+        # a component that is not finite carries nothing (x - x is 0 only for a finite x)
+        rows.append([p[0] + a * v[0] if v[0] - v[0] == 0.0 else p[0],
+                     p[1] + a * v[1] if v[1] - v[1] == 0.0 else p[1],
+                     p[2] + a * v[2] if v[2] - v[2] == 0.0 else p[2]])
+    return np.array(rows, dtype=np.float64)
 
 
 def virtual_positions(pos_enu_m: FloatArray, offset_enu_m: FloatArray) -> FloatArray:
