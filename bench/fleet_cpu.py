@@ -220,9 +220,9 @@ def fly(config: str, out: Path, args, extra: list[str], tree: Path | None = None
     metrics = {}
     if (out / "metrics.json").exists():
         metrics = json.loads((out / "metrics.json").read_text())
-    # the vehicles that left OFFBOARD, as the launch's metrics list them (the ground's tlog
-    # of their GCS links); this counted "left OFFBOARD" in the agents' logs, which no longer
-    # say it, so it gave 0 whatever happened
+    # the times a vehicle left OFFBOARD in formation, as the launch's metrics list them (the
+    # ground's tlog of the GCS links); this counted "left OFFBOARD" in the agents' logs,
+    # which say it only where the agent faults, and missed every loss an agent took back
     losses = metrics.get("offboard_losses")
     return {"code": proc.returncode, "wall_s": wall, "cpu_s": cpu, "events": events,
             "metrics": metrics, "offboard_losses": None if losses is None else len(losses),

@@ -278,9 +278,9 @@ def test_carried_data_is_never_carried_beyond_its_bound() -> None:
 
 
 def test_a_hosts_neighbours_are_carried_as_carried_carries_them() -> None:
-    """`carried_beacons` (Python floats, a host's hot path) gives bit for bit what `carried`
-    gives on the stacked arrays: NaN, negative and stale ages, NaN and infinite velocities,
-    float32 fields as the wire decodes them."""
+    """`carried_beacons` (Python floats, a host's hot path) gives exactly what `carried` gives
+    on the stacked arrays (a zero's sign aside): NaN, negative and stale ages, as Python or
+    numpy floats, NaN and infinite velocities, float32 fields as the wire decodes them."""
     from agents.control.consensus import carried_beacons
     from agents.formation import carried
 
@@ -295,9 +295,11 @@ def test_a_hosts_neighbours_are_carried_as_carried_carries_them() -> None:
         dtype = np.float32 if trial % 2 else np.float64
         used = [(j, StateBeacon(j, 1, 0.0, Lifecycle.FORMATION, rng.normal(size=3),
                                 vel[j].astype(dtype), rng.normal(size=3).astype(dtype)),
-                 float(ages[j])) for j in range(k)]
+                 (float(ages[j]), np.float64(ages[j]), np.float32(ages[j]))[trial % 3])
+                for j in range(k)]
         want = carried(np.array([st.qv_enu_m for _, st, _ in used]),
-                       np.array([st.vel_enu_m_s for _, st, _ in used]), ages)
+                       np.array([st.vel_enu_m_s for _, st, _ in used]),
+                       np.array([float(age) for _, _, age in used]))
         got = carried_beacons(used, "qv_enu_m")
         assert got.shape == (k, 3) and got.dtype == np.float64
         np.testing.assert_array_equal(got, want)

@@ -44,7 +44,8 @@ def carried(pos, vel, age_s):
 def carried_beacons(used: list, field: str) -> np.ndarray:
     """(K,3): `field` (a position) of each neighbour's beacon state in `used` ((id, state, age
     s) rows; the state has `vel_enu_m_s` too) carried on by its velocity over its age, as
-    `carried` carries them (the same floating-point operations); (0,3) if none. In Python's
+    `carried` carries them (the same floating-point operations; only a zero's sign may
+    differ); (0,3) if none. In Python's
     arithmetic: a host calls it for every agent each period, with a handful of neighbours,
     where stacking them into arrays for `carried` cost three times as much."""
     if not used:
@@ -52,7 +53,8 @@ def carried_beacons(used: list, field: str) -> np.ndarray:
     rows = []
     for _, st, age in used:
         p, v = getattr(st, field).tolist(), st.vel_enu_m_s.tolist()
-        a = age if age > 0.0 else 0.0  # a NaN age carries nothing, as `carried`
+        a = float(age)  # (a float32 age would round the sums to float32)
+        a = a if a > 0.0 else 0.0  # a NaN age carries nothing, as `carried`
         if a > CARRY_MAX_S:
             a = CARRY_MAX_S
         # a component that is not finite carries nothing (x - x is 0 only for a finite x)
