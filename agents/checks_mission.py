@@ -195,7 +195,7 @@ def keep_out_problems(cfg: FleetConfig, plan, first: int, points: np.ndarray
                       ) -> list[tuple[str, str]]:
     """Where a stop of step `first` or a later one (every waypoint, every step's end) has the
     slot of an agent not left out within the agents' safety distance of one of `points`
-    (M,3): the last known positions of agents lost (`gcs.supervise.SlotReassignment`)."""
+    (M,3): the last known positions of agents lost (`gcs.mission_watch.SlotReassignment`)."""
     ell = cfg.control.agent_ellipsoid
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     out = []

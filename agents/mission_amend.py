@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 
 MIN_LEAD_S = 0.2  # an amendment's new steps must begin at least this far ahead of now
 REASSIGN_LEAD_S = 2.0  # `reassign_slots`: the ground's amendment takes over from a boundary
-# this far after it found the loss (`gcs.supervise.SlotReassignment`; `gcs sim` the same)
+# this far after it found the loss (`gcs.mission_watch.SlotReassignment`; `gcs sim` the same)
 MIN_HOLD_S = 1e-3  # the hold that fills the time to not_before after a mission's end
 _STEPS = TypeAdapter(list[MissionStep])
 

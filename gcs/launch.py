@@ -45,22 +45,25 @@ from gcs.ground import DEFAULT_PORT, Ground, ground_tls, session
 from gcs.journal import CommandJournal
 from gcs.keyscmd import beacon_verifier, operator_signer, vehicle_keys
 from gcs.metrics import loop_figures, mission_steps, without_lost
+from gcs.mission_watch import (
+    MISSION_SETTLE_MAX_S,
+    Losses,
+    MissionAgreement,
+    Reserves,
+    SlotReassignment,
+    acked,
+    mission_phase,
+)
 from gcs.portclaim import PortClaims
 from gcs.procs import DISPLAY_NICE, Fleet, die_with_parent  # noqa: F401  (die_with_parent: re-exported)
 from gcs.report import FLOWN
 from gcs.starts import random_start_config
 from gcs.supervise import (
     LAND_WAIT_S,
-    MISSION_SETTLE_MAX_S,
-    Losses,
-    MissionAgreement,
     MissionFailed,
     OperatorHold,
     OperatorStop,
-    Reserves,
-    SlotReassignment,
     Watch,
-    acked,
     check_alive,
     check_faults,
     check_heard,
@@ -69,7 +72,6 @@ from gcs.supervise import (
     formation_wait_s,
     hold_until_told,
     land_all,
-    mission_phase,
     wait_states,
 )
 from gcs.tlog import TlogRecorder

@@ -113,7 +113,7 @@ class SimLosses:
     def replan(self, t: float, pos: FloatArray | None = None):
         """`reassign_slots`: the plan amended at t, when the launcher would amend it (agents
         lost by now that it has not reassigned yet, every one's vehicle down: on the ground in
-        `pos` (N,3); `gcs.supervise.SlotReassignment`, its not_before REASSIGN_LEAD_S on, and
+        `pos` (N,3); `gcs.mission_watch.SlotReassignment`, its not_before REASSIGN_LEAD_S on, and
         no new slot near where a lost agent was lost, where live agents' avoidance keeps its
         last beacon), or None. Without `pos` (`sim_duration`'s estimate) it does not wait."""
         if not self.cfg.reassign_slots:

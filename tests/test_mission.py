@@ -546,7 +546,8 @@ def test_a_stop_to_some_agents_leaves_the_others_resends() -> None:
 def test_the_launcher_ends_a_mission_whose_agents_fly_different_ones() -> None:
     import threading
 
-    from gcs.supervise import DISAGREE_S, MissionAgreement, MissionFailed
+    from gcs.mission_watch import DISAGREE_S, MissionAgreement
+    from gcs.supervise import MissionFailed
 
     cfg = load(CONFIG)
 
