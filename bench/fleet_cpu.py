@@ -96,8 +96,11 @@ class Sampler:
                 continue
             known = self.cpu.get(p.pid)
             # a process's component is read once, while its command line can be read (an
-            # exiting process's cannot: it would count as '?')
-            name = known[0] if known and known[0] != "?" else component(p, self.launcher.pid)
+            # exiting process's cannot: it would count as '?'), and read again while it is
+            # 'other': a child seen between its fork and its exec has the launcher's command
+            # line (a 100-agent host counted as 'other' for a whole flight)
+            name = known[0] if known and known[0] not in ("?", "other") else \
+                component(p, self.launcher.pid)
             if name == "agents" and self.first_agent_at is None:
                 self.first_agent_at = time.monotonic()
             first = known[1] if known else used
