@@ -5,7 +5,8 @@ publishes). The Zenoh callbacks only queue the raw payloads; every `1/rate_hz` s
 decodes what arrived in one numpy pass (`agents.wire.decode_states`, every check of the
 single-beacon decoder) and logs it in the layout of `gcs.fleetlog`:
 
-* each drone's positions at their own beacon stamps (one `send_columns` per drone and tick);
+* each drone's positions at their own beacon stamps (one `send_columns` per drone and tick;
+  in a fleet of more than DRONES_EACH_TICK, per drone and DRONE_LOG_S);
 * the time series (formation error, setpoints, h, h_p, neighbour data age, missed deadlines) on
   a `row_hz` (10 Hz: a display rate) grid of the beacons' own stamps — each drone's newest
   sample at or before the grid time — kept `HOLD_BACK_S` behind the newest beacon so a late
@@ -44,6 +45,12 @@ SILENT_S = 1.0  # a drone without a beacon for this long gets a log entry
 SCENE_DT_S = 0.2  # the 3-D scene (ellipsoids, edges, slots): at most 5 rows a second
 TRAIL_STEP_S = 0.2  # a trail point every 0.2 s ...
 TRAIL_LOG_S = 1.0  # ... and the trails logged once a second
+# each drone's own positions (`world/drone/<id>`, every beacon stamp) go out in one call per
+# drone at most this often in a fleet of more than DRONES_EACH_TICK: Rerun costs ~0.3 ms a
+# call, and 100 drones at every tick took 37 % of the dashboard's CPU. The drones' calls are
+# spread over the ticks; the 3-D scene shows where every drone is at each tick all the same.
+DRONE_LOG_S = 1.0
+DRONES_EACH_TICK = 20
 
 
 @dataclass
@@ -94,6 +101,10 @@ class Dashboard(Intake):
         self.id_array = np.array(self.ids, np.int64)
         self.stamp = np.full(n, -np.inf)  # each drone's newest beacon stamp
         self.buffer: list[list] = [[] for _ in range(n)]  # beacon records not yet behind a row
+        # each drone's positions not yet logged, and when they are due (`_drone`)
+        self.drone_buf: list[list] = [[] for _ in range(n)]
+        self.drone_due = np.full(n, -np.inf)
+        self.drone_log_s = DRONE_LOG_S if n > DRONES_EACH_TICK else 0.0
         self.last_scene = -np.inf
         self.last_trails = -np.inf
         # each drone's value at the last row: pos, qv, cmd (N,3); h, age (ms), missed (N,)
@@ -139,7 +150,7 @@ class Dashboard(Intake):
             newest = self.stamp[k] if newest is None else max(newest, self.stamp[k])
             self.stats.beacons += r.size
             self.stats.lags.append(now - r["stamp_s"])
-            self.fl.drone_samples(aid, r["stamp_s"], r["pos_enu_m"])
+            self.drone_buf[k].append((r["stamp_s"], r["pos_enu_m"]))
             life = r["lifecycle"]
             prev = self.lifecycle.get(aid)
             first = prev is not None and life[0] != prev
@@ -154,6 +165,9 @@ class Dashboard(Intake):
                 if not tr or t - tr[-1][0] >= TRAIL_STEP_S:
                     tr.append((float(t), p.astype(np.float64)))
             self.buffer[k].append(r)
+        for k in range(self.n):  # a silent drone's last positions go out too, when due
+            if self.drone_buf[k] and now >= self.drone_due[k]:
+                self._drone(k, now)
         if newest is not None:
             for tr in self.trail:
                 while tr and tr[0][0] < newest - TRAIL_S:
@@ -173,10 +187,10 @@ class Dashboard(Intake):
 
     def _mission_tick(self, now: float, events: list) -> None:
         """The mission's step (an event when it changes), its offsets for the scene's slots,
-        and its reference point c(t) (`gcs.supervise.MissionAgreement`)."""
+        and its reference point c(t) (`gcs.mission_watch.MissionAgreement`)."""
         if self.cfg.mission is None or self.t0 is None:
             return
-        from gcs.supervise import MissionAgreement
+        from gcs.mission_watch import MissionAgreement
 
         if self.mission is None or self.mission.t0 != self.t0:
             self.mission, self._step = MissionAgreement(self.cfg, self.t0), None
@@ -251,8 +265,24 @@ class Dashboard(Intake):
             time.sleep(max(0.0, nxt - time.monotonic()))
         self.tick()
 
+    def _drone(self, k: int, now: float, final: bool = False) -> None:
+        """Drone `k`'s positions kept since its last call, in one call once it is due (every
+        tick in a small fleet; every `drone_log_s` on its own phase in a big one)."""
+        buf = self.drone_buf[k]
+        if not buf or not (final or now >= self.drone_due[k]):
+            return
+        t = np.concatenate([b[0] for b in buf]) if len(buf) > 1 else buf[0][0]
+        pos = np.concatenate([b[1] for b in buf]) if len(buf) > 1 else buf[0][1]
+        self.fl.drone_samples(self.ids[k], t, pos)
+        buf.clear()
+        due = self.drone_due[k]
+        self.drone_due[k] = now + self.drone_log_s * (k + 1) / self.n if due == -np.inf \
+            else max(due + self.drone_log_s, now)
+
     def close(self) -> None:
         undeclare_all(self._subs)
+        for k in range(self.n):  # what each drone has not logged yet
+            self._drone(k, time.time(), final=True)
         self.fl.rec.flush()
         self.fl.rec.disconnect()  # closes the sinks: the .rrd gets its footer
 

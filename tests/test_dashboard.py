@@ -304,3 +304,63 @@ def test_run_rrd_positions_match_the_vehicle_telemetry(launched) -> None:
         for what in ("CONNECTING → HEALTHY", "READY → FORMATION", "FORMATION → LANDING",
                      "start_formation ok"):
             assert f"agent {aid}: {what}" in " | ".join(texts), (aid, what, texts)
+
+
+def test_a_big_fleets_drones_are_logged_once_a_second_each_and_none_lost(tmp_path) -> None:
+    """30 drones (over DRONES_EACH_TICK): each drone's positions go out in one call about once
+    a second on its own phase, not one call per drone and tick (Rerun's cost per call was 37 %
+    of a 100-drone dashboard); every beacon stamp is logged once, a silent drone's last ones
+    too, and what is left goes out at close."""
+    from types import SimpleNamespace
+
+    from gcs.dashboard import DRONE_LOG_S, DRONES_EACH_TICK
+    from gcs.newfleet import generate
+
+    n = 30
+    args = SimpleNamespace(count=n, formation="grid", shape=None, spacing=None, graph="random:6",
+                           starts="grid", start_spacing=None, altitude=3.0, law="predefined",
+                           tf=None, tolerance=0.1, name="big", out=tmp_path / "big.yaml")
+    args.out.write_text(generate(args, ["--count", str(n)]).text)
+    cfg = load(args.out)
+    cfg = cfg.model_copy(update={"bus": cfg.bus.model_copy(update={"insecure": True})})
+    assert n > DRONES_EACH_TICK
+    zs = session(mode="peer", listen=[], connect=[])
+    fl, _ = open_fleet_log(cfg, tmp_path / "run.rrd", live=True)
+    dash = Dashboard(cfg, zs, fl)
+    calls: list[tuple[int, float, np.ndarray]] = []
+    log_drone = fl.drone_samples
+    fl.drone_samples = lambda aid, t, pos: (calls.append((aid, tick_now, np.array(t))),
+                                            log_drone(aid, t, pos))
+    t0, sent = time.time(), {aid: [] for aid in cfg.ids}
+    silent = cfg.ids[0]  # goes quiet after 1 s
+    try:
+        for k in range(10):  # 4 s at the dashboard's 2.5 Hz
+            tick_now = t0 + 0.4 * (k + 1)
+            for j in range(20):  # 50 Hz beacons since the last tick
+                stamp = t0 + 0.4 * k + 0.02 * j
+                for aid in cfg.ids:
+                    if aid == silent and stamp > t0 + 1.0:
+                        continue
+                    sent[aid].append(stamp)
+                    dash._pending.append((aid, encode_state(StateBeacon(
+                        aid, len(sent[aid]), stamp, Lifecycle.FORMATION, np.array([aid, 0, 2.0]),
+                        np.zeros(3), np.array([aid, 0, 2.0])))))
+            dash.tick(now=tick_now)
+        tick_now = t0 + 5.0
+        dash.close()
+    finally:
+        zs.close()
+    per_tick = defaultdict(int)
+    for _, when, _ in calls:
+        per_tick[when] += 1
+    later = [c for when, c in per_tick.items() if when > t0 + 0.5 and when < t0 + 5.0]
+    assert later and max(later) <= 16, per_tick  # about n · 0.4 s / 1 s = 12 a tick, never n
+    for aid in cfg.ids:
+        mine = [(when, t) for a, when, t in calls if a == aid]
+        logged = np.concatenate([t for _, t in mine])
+        np.testing.assert_allclose(np.sort(logged), sent[aid])  # each stamp once, none lost
+        gaps = np.diff([when for when, _ in mine if when < t0 + 5.0])
+        # ~once a second (a tick is 0.4 s), after the first gap that sets the drone's phase
+        assert (gaps[1:] >= DRONE_LOG_S - 0.4 - 1e-6).all(), (aid, gaps)
+    before_close = [t for a, when, t in calls if a == silent and when < t0 + 5.0]
+    np.testing.assert_allclose(np.sort(np.concatenate(before_close)), sent[silent])
