@@ -54,6 +54,8 @@ def component(p: psutil.Process, launcher_pid: int) -> str:
         return "launcher"
     try:
         cmd = " ".join(p.cmdline())
+        if cmd == " ".join(psutil.Process(launcher_pid).cmdline()):
+            return "?"  # forked, not yet exec'd: read again at the next sample
     except psutil.Error:
         return "?"
     if "sitl_mock" in cmd:
@@ -96,11 +98,10 @@ class Sampler:
                 continue
             known = self.cpu.get(p.pid)
             # a process's component is read once, while its command line can be read (an
-            # exiting process's cannot: it would count as '?'), and read again while it is
-            # 'other': a child seen between its fork and its exec has the launcher's command
-            # line (a 100-agent host counted as 'other' for a whole flight)
-            name = known[0] if known and known[0] not in ("?", "other") else \
-                component(p, self.launcher.pid)
+            # exiting process's cannot) and is its own: a child seen between its fork and its
+            # exec has the launcher's (a 100-agent host counted as 'other' for a whole flight);
+            # both are '?', read again
+            name = known[0] if known and known[0] != "?" else component(p, self.launcher.pid)
             if name == "agents" and self.first_agent_at is None:
                 self.first_agent_at = time.monotonic()
             first = known[1] if known else used

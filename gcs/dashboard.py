@@ -26,6 +26,7 @@ hears, and how each payload is checked: `gcs.dashboard_intake`.
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -269,22 +270,26 @@ class Dashboard(Intake):
         """Drone `k`'s positions kept since its last call, in one call once it is due (every
         tick in a small fleet; every `drone_log_s` on its own phase in a big one)."""
         buf = self.drone_buf[k]
-        if not buf or not (final or now >= self.drone_due[k]):
+        if not buf or not (final or self.drone_log_s == 0.0 or now >= self.drone_due[k]):
             return
         t = np.concatenate([b[0] for b in buf]) if len(buf) > 1 else buf[0][0]
         pos = np.concatenate([b[1] for b in buf]) if len(buf) > 1 else buf[0][1]
         self.fl.drone_samples(self.ids[k], t, pos)
         buf.clear()
-        due = self.drone_due[k]
-        self.drone_due[k] = now + self.drone_log_s * (k + 1) / self.n if due == -np.inf \
-            else max(due + self.drone_log_s, now)
+        due, step = self.drone_due[k], self.drone_log_s
+        if due == -np.inf:  # the first: this drone's phase
+            self.drone_due[k] = now + step * (k + 1) / self.n
+        elif step > 0.0:  # on its phase, after a stall too (not all drones at once then)
+            self.drone_due[k] = due + step * (math.floor((now - due) / step) + 1)
 
     def close(self) -> None:
         undeclare_all(self._subs)
-        for k in range(self.n):  # what each drone has not logged yet
-            self._drone(k, time.time(), final=True)
-        self.fl.rec.flush()
-        self.fl.rec.disconnect()  # closes the sinks: the .rrd gets its footer
+        try:
+            for k in range(self.n):  # what each drone has not logged yet
+                self._drone(k, time.time(), final=True)
+        finally:
+            self.fl.rec.flush()
+            self.fl.rec.disconnect()  # closes the sinks: the .rrd gets its footer
 
 
 def run_dashboard(cfg: FleetConfig, endpoints: list[str], rrd: Path | None, *, web: bool = False,

@@ -316,7 +316,7 @@ def test_a_big_fleets_drones_are_logged_once_a_second_each_and_none_lost(tmp_pat
     from gcs.dashboard import DRONE_LOG_S, DRONES_EACH_TICK
     from gcs.newfleet import generate
 
-    n = 30
+    n, STALL_S, END_S = 30, 3.0, 20.0
     args = SimpleNamespace(count=n, formation="grid", shape=None, spacing=None, graph="random:6",
                            starts="grid", start_spacing=None, altitude=3.0, law="predefined",
                            tf=None, tolerance=0.1, name="big", out=tmp_path / "big.yaml")
@@ -334,8 +334,8 @@ def test_a_big_fleets_drones_are_logged_once_a_second_each_and_none_lost(tmp_pat
     t0, sent = time.time(), {aid: [] for aid in cfg.ids}
     silent = cfg.ids[0]  # goes quiet after 1 s
     try:
-        for k in range(10):  # 4 s at the dashboard's 2.5 Hz
-            tick_now = t0 + 0.4 * (k + 1)
+        for k in range(20):  # 8 s at the dashboard's 2.5 Hz, stalled 3 s after the 10th tick
+            tick_now = t0 + 0.4 * (k + 1) + (STALL_S if k >= 10 else 0.0)
             for j in range(20):  # 50 Hz beacons since the last tick
                 stamp = t0 + 0.4 * k + 0.02 * j
                 for aid in cfg.ids:
@@ -346,21 +346,24 @@ def test_a_big_fleets_drones_are_logged_once_a_second_each_and_none_lost(tmp_pat
                         aid, len(sent[aid]), stamp, Lifecycle.FORMATION, np.array([aid, 0, 2.0]),
                         np.zeros(3), np.array([aid, 0, 2.0])))))
             dash.tick(now=tick_now)
-        tick_now = t0 + 5.0
+        tick_now = t0 + END_S
         dash.close()
     finally:
         zs.close()
     per_tick = defaultdict(int)
     for _, when, _ in calls:
         per_tick[when] += 1
-    later = [c for when, c in per_tick.items() if when > t0 + 0.5 and when < t0 + 5.0]
-    assert later and max(later) <= 16, per_tick  # about n · 0.4 s / 1 s = 12 a tick, never n
+    first, after_stall = t0 + 0.4, t0 + 4.4 + STALL_S  # every drone is due at these two
+    later = [c for when, c in per_tick.items() if when not in (first, after_stall) and
+             when < t0 + END_S]
+    # about n · 0.4 s / 1 s = 12 a tick, never n; after the stall too (each drone's phase kept)
+    assert len(later) == 18 and max(later) <= 16, per_tick
     for aid in cfg.ids:
         mine = [(when, t) for a, when, t in calls if a == aid]
         logged = np.concatenate([t for _, t in mine])
         np.testing.assert_allclose(np.sort(logged), sent[aid])  # each stamp once, none lost
-        gaps = np.diff([when for when, _ in mine if when < t0 + 5.0])
+        gaps = np.diff([when for when, _ in mine if when < t0 + 4.1])
         # ~once a second (a tick is 0.4 s), after the first gap that sets the drone's phase
         assert (gaps[1:] >= DRONE_LOG_S - 0.4 - 1e-6).all(), (aid, gaps)
-    before_close = [t for a, when, t in calls if a == silent and when < t0 + 5.0]
+    before_close = [t for a, when, t in calls if a == silent and when < t0 + END_S]
     np.testing.assert_allclose(np.sort(np.concatenate(before_close)), sent[silent])
