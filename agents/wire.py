@@ -150,6 +150,16 @@ def batch_key_ids(key: str) -> frozenset[int] | None:
     return ids if ids and all(a >= 0 for a in ids) else None
 
 
+def key_agent_id(key: str) -> int | None:
+    """The agent id a `fleet/<fleet>/agent/<id>/...` key names, or None if it names none
+    (every receiver believes a body only for the agent its key names)."""
+    parts = key.split("/")
+    try:
+        return int(parts[3]) if len(parts) > 3 else None
+    except ValueError:
+        return None
+
+
 def record_id(record: bytes) -> int:
     """The agent id field of a beacon record (unchecked: `decode_state` checks the rest)."""
     return int.from_bytes(record[4:8], "little") if len(record) >= 8 else -1

@@ -22,6 +22,7 @@ from agents.wire import (
     batch_key,
     batch_key_ids,
     cmd_key,
+    key_agent_id,
     record_id,
     split_batch,
     state_key,
@@ -69,9 +70,8 @@ class Intake:
 
     def _on_state(self, s) -> None:
         key = str(s.key_expr)
-        try:
-            key_id = int(key.split("/")[3])
-        except (ValueError, IndexError):
+        key_id = key_agent_id(key)
+        if key_id is None:
             self.stats.garbled += 1
             return
         payload = self._unseal(key, s.payload.to_bytes(), (key_id,))

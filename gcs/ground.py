@@ -31,6 +31,7 @@ from agents.wire import (
     beacon_of_record,
     cmd_key,
     decode_states,
+    key_agent_id,
     record_id,
     split_batch,
     state_key,
@@ -99,10 +100,11 @@ def keyed_json(s) -> dict | None:
     the id in the body is believed only where it is the key's."""
     try:
         d = json.loads(s.payload.to_bytes())
-        key_id = int(str(s.key_expr).split("/")[3])
-    except (ValueError, IndexError, UnicodeDecodeError, RecursionError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         return None
-    if not isinstance(d, dict) or d.get("agent") != key_id or isinstance(d.get("agent"), bool):
+    key_id = key_agent_id(str(s.key_expr))
+    if key_id is None or not isinstance(d, dict) or d.get("agent") != key_id or \
+            isinstance(d.get("agent"), bool):
         return None
     return d
 
@@ -230,9 +232,8 @@ class Ground:
 
     def _on_state(self, s) -> None:
         key = str(s.key_expr)
-        try:
-            key_id = int(key.split("/")[3])
-        except (ValueError, IndexError):
+        key_id = key_agent_id(key)
+        if key_id is None:
             self._drop()
             return
         payload = unsealed(self.verifier, key, s.payload.to_bytes(), (key_id,))

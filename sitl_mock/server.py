@@ -267,7 +267,7 @@ class MockServer(MessageHandling, Receiving):
                 if ap.mode is Mode.OFFBOARD and ap.armed and (  # (disarmed: never failed over)
                         ap.setpoint is None or
                         now - ap.setpoint.t_s > ap.params["COM_OF_LOSS_T"]):
-                    self._read_before_loss(v, now)  # (the newest is late: the one in force too)
+                    self._read_before_loss(v)  # (the newest is late: the one in force too)
                 v.ap.tick(pos[i], vel[i], now)  # ground contact and landing: the truth
                 ui = v.ap.velocity_command(est_pos[i], est_vel[i], now, dt)
                 if self.noise is not None and v.ap.armed:
@@ -303,15 +303,13 @@ class MockServer(MessageHandling, Receiving):
             self.noise.step(dt)
         self._views = [None] * len(self.vehicles)
 
-    def _read_before_loss(self, v: MockVehicle, now: float) -> None:
+    def _read_before_loss(self, v: MockVehicle) -> None:
         """A vehicle in OFFBOARD whose newest setpoint is older than COM_OF_LOSS_T: its
         sockets are read first. A mock behind on its reading (its machine loaded) would
         otherwise fail over a vehicle whose setpoints came in time and wait unread; PX4, on its
         own processor, read them as they came. What is read is judged by when it came (the
-        kernel's stamps), so a stream that really stopped is still lost on time."""
-        sp = v.ap.in_force(now)
-        if sp is not None and now - sp.t_s <= v.ap.params["COM_OF_LOSS_T"]:
-            return
+        kernel's stamps), so a stream that really stopped is still lost on time. (`_tick`
+        calls it where the newest setpoint is that old: the one in force is no newer.)"""
         for li in range(len(v.links)):
             for _ in range(READ_BEFORE_LOSS_TURNS):  # bounded: a flood never holds the tick
                 if not self._receive(v.index, li):

@@ -231,3 +231,14 @@ def test_agents_faulted_for_one_reason_are_named_together() -> None:
         check_faults(Reported(), list(range(1, 101)), "vehicles healthy")
     assert str(got.value) == (f"vehicles healthy: agent fault agents 3-21,27-28,35-39: {slow}; "
                               "agent 50: vehicle silent")
+
+
+def test_the_agent_a_key_names() -> None:
+    """Every receiver (agent host, ground, dashboard) reads the agent id of a key with one
+    function; a key that names none gives None, never an exception."""
+    from agents.wire import anchor_key, key_agent_id, state_key, status_key
+
+    assert key_agent_id(state_key("f", 3)) == 3 and key_agent_id(status_key("f", 12)) == 12
+    assert key_agent_id(anchor_key("f", 1)) == 1
+    assert key_agent_id("fleet/f/agent/x/state") is None
+    assert key_agent_id("fleet/f") is None

@@ -62,6 +62,7 @@ from agents.wire import (
     cmd_key,
     decode_state,
     encode_state,
+    key_agent_id,
     neighbour_key,
     split_batch,
     state_key,
@@ -206,9 +207,8 @@ class ZenohHost:
 
     def _on_single(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        try:
-            key_id = int(key.split("/")[3])
-        except (IndexError, ValueError):
+        key_id = key_agent_id(key)
+        if key_id is None:
             self.stats.dropped_garbled += 1
             return
         payload = self._unseal(key, sample.payload.to_bytes(), (key_id,))
@@ -221,7 +221,9 @@ class ZenohHost:
         its agent's host sealed (as its beacons: `agents.beaconseal`)."""
         key = str(sample.key_expr)
         try:
-            key_id = int(key.split("/")[3])
+            key_id = key_agent_id(key)
+            if key_id is None:
+                raise ValueError("no agent id")
             payload = sample.payload.to_bytes()
             if len(payload) > MAX_ANCHOR_BYTES:
                 raise ValueError("too long")
